@@ -1,0 +1,41 @@
+# Two commands from a fresh clone: `make run` and `make test`. Each creates .venv on first use,
+# installs what it needs, then does its job; later runs skip the install while pyproject.toml
+# is unchanged.
+
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+DEV    := $(VENV)/.installed-dev
+
+.PHONY: run test lint typecheck unit bench bench-geometry clean
+
+$(DEV): pyproject.toml
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[dev]'
+	@touch $@
+
+## run: what exists so far: the geometry benchmark (the server comes with the service issue)
+run: $(DEV)
+	@echo "reloc: the REST/gRPC server is not built yet; running the geometry benchmark instead."
+	$(BIN)/python -m bench.geometry --quick
+
+## test: lint, type-check and the whole test suite
+test: lint typecheck unit
+
+lint: $(DEV)
+	$(BIN)/ruff check .
+
+typecheck: $(DEV)
+	$(BIN)/mypy
+
+unit: $(DEV)
+	$(BIN)/pytest
+
+## bench-geometry: IoU and projection throughput -> bench/results/geometry.{md,json}
+bench-geometry: $(DEV)
+	$(BIN)/python -m bench.geometry
+
+bench: bench-geometry
+
+clean:
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache .hypothesis

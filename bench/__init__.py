@@ -1,0 +1,1 @@
+"""Benchmarks: run by make targets, results written to bench/results/."""

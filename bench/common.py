@@ -1,0 +1,55 @@
+"""Timing and reporting helpers shared by the benchmarks.
+
+Machines here are shared and noisy: every figure is the median of several repeats, and
+comparisons are ratios measured in the same run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import statistics
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+RESULTS = Path(__file__).parent / "results"
+
+
+def median_seconds(fn: Callable[[], Any], repeats: int = 7, min_time: float = 0.05) -> float:
+    """Median wall time of one call of ``fn``; each repeat loops until ``min_time`` elapsed."""
+    fn()  # warm up
+    samples = []
+    for _ in range(repeats):
+        n, start = 0, time.perf_counter()
+        while True:
+            fn()
+            n += 1
+            elapsed = time.perf_counter() - start
+            if elapsed >= min_time:
+                break
+        samples.append(elapsed / n)
+    return statistics.median(samples)
+
+
+def machine() -> dict[str, Any]:
+    """What the figures were measured on."""
+    return {"python": platform.python_version(), "numpy": np.__version__,
+            "cpus": os.cpu_count(), "machine": platform.machine()}
+
+
+def write_results(name: str, command: str, data: dict[str, Any], markdown: str) -> Path:
+    """Write ``bench/results/<name>.json`` and ``<name>.md``; returns the markdown path."""
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    payload = {"command": command, "measured": stamp, "machine": machine(), **data}
+    (RESULTS / f"{name}.json").write_text(json.dumps(payload, indent=2) + "\n")
+    header = (f"<!-- written by `{command}`; do not edit -->\n\n"
+              f"Measured {stamp} on {machine()} with `{command}`.\n\n")
+    path = RESULTS / f"{name}.md"
+    path.write_text(header + markdown)
+    return path

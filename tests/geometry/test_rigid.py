@@ -1,0 +1,83 @@
+"""Rigid transforms and quaternions: conventions (order, direction) and round trips."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from service.geometry.rigid import CV_FROM_GL, Quaternion, Rigid3, rotation_angle_deg
+
+
+def random_rigid(seed: int) -> Rigid3:
+    rng = np.random.default_rng(seed)
+    return Rigid3(Rotation.random(random_state=rng).as_matrix(), rng.normal(size=3))
+
+
+seeds = st.integers(0, 2**32 - 1)
+
+
+def test_quaternion_fields_are_scalar_last() -> None:
+    half = np.sin(np.pi / 4)
+    q = Quaternion(x=half, y=0.0, z=0.0, w=np.cos(np.pi / 4))  # 90° about +x
+    np.testing.assert_allclose(q.as_matrix() @ [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], atol=1e-12)
+    assert Quaternion.from_matrix(np.eye(3)).as_dict() == {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
+
+
+@given(seeds)
+def test_quaternion_matrix_round_trip_and_sign(seed: int) -> None:
+    R = Rotation.random(random_state=np.random.default_rng(seed)).as_matrix()
+    q = Quaternion.from_matrix(R)
+    assert q.w >= 0
+    np.testing.assert_allclose(q.as_matrix(), R, atol=1e-12)
+    np.testing.assert_allclose(Quaternion.from_dict(q.as_dict()).as_matrix(), R, atol=1e-12)
+
+
+def test_quaternion_validation() -> None:
+    with pytest.raises(ValueError, match="unit norm"):
+        Quaternion(0.0, 0.0, 0.0, 2.0)
+    with pytest.raises(ValueError, match="finite"):
+        Quaternion(0.0, 0.0, float("nan"), 1.0)
+    with pytest.raises(ValueError, match="missing"):
+        Quaternion.from_dict({"x": 0.0, "y": 0.0, "w": 1.0})
+    q = Quaternion.from_dict({"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0004})  # renormalized
+    assert q.w == 1.0
+
+
+@given(seeds, seeds)
+def test_composition_and_inverse(seed_a: int, seed_b: int) -> None:
+    c_from_b, b_from_a = random_rigid(seed_a), random_rigid(seed_b)
+    x_in_a = np.random.default_rng(seed_a ^ seed_b).normal(size=(5, 3))
+    c_from_a = c_from_b * b_from_a
+    np.testing.assert_allclose(c_from_a.apply(x_in_a), c_from_b.apply(b_from_a.apply(x_in_a)),
+                               atol=1e-12)
+    np.testing.assert_allclose((b_from_a.inverse() * b_from_a).matrix(), np.eye(4), atol=1e-12)
+    np.testing.assert_allclose(Rigid3.from_matrix(b_from_a.matrix()).matrix(), b_from_a.matrix())
+
+
+def test_camera_centre_of_cam_from_world() -> None:
+    R = Rotation.from_euler("y", 30, degrees=True).as_matrix()
+    center = np.array([1.0, 2.0, 3.0])
+    cam_from_world = Rigid3(R, -R @ center)
+    np.testing.assert_allclose(cam_from_world.origin_of_b_in_a, center)
+    np.testing.assert_allclose(cam_from_world.inverse().t, center)  # world_from_cam.t
+    np.testing.assert_allclose(cam_from_world.apply(center), 0.0, atol=1e-12)
+
+
+def test_opengl_axes() -> None:
+    # OpenGL looks down -z with y up; OpenCV looks down +z with y down.
+    np.testing.assert_allclose(CV_FROM_GL @ [0.0, 1.0, -1.0], [0.0, -1.0, 1.0])
+    np.testing.assert_allclose(CV_FROM_GL @ CV_FROM_GL, np.eye(3))
+
+
+def test_rigid_validation_and_angles() -> None:
+    with pytest.raises(ValueError, match="orthonormal"):
+        Rigid3(np.diag([1.0, 1.0, -1.0]), np.zeros(3))
+    with pytest.raises(ValueError, match="t"):
+        Rigid3(np.eye(3), np.zeros(2))
+    with pytest.raises(ValueError, match="last row"):
+        Rigid3.from_matrix(np.ones((4, 4)))
+    R = Rotation.from_euler("z", 12.5, degrees=True).as_matrix()
+    assert rotation_angle_deg(np.eye(3), R) == pytest.approx(12.5)
