@@ -124,3 +124,19 @@ def test_box_iou() -> None:
     assert float(box_iou([0, 0, 1, 1], [2, 2, 3, 3])) == 0.0
     unit = np.array([0.0, 0.0, 1.0, 1.0])
     assert box_iou(np.tile(unit, (3, 1, 1)), np.tile(unit, (5, 1))).shape == (3, 5)
+
+
+def test_monte_carlo_reference(rng: np.random.Generator) -> None:
+    # An independent check that shares no code with the exact method or the polygon
+    # reference: uniform samples in the union box, 4 standard errors of tolerance.
+    a = Ellipse([0.0, 0.0], [30.0, 8.0], 0.4)
+    b = Ellipse([6.0, 3.0], [20.0, 12.0], -0.9)
+    n = 400_000
+    lo = np.minimum(a.box()[:2], b.box()[:2])
+    hi = np.maximum(a.box()[2:], b.box()[2:])
+    pts = rng.uniform(lo, hi, (n, 2))
+    in_a, in_b = a.normalized_radius(pts) < 1, b.normalized_radius(pts) < 1
+    p_inter, p_union = np.mean(in_a & in_b), np.mean(in_a | in_b)
+    estimate = p_inter / p_union
+    stderr = np.sqrt(estimate * (1 - estimate) / (n * p_union))
+    assert abs(iou(a, b) - estimate) < 4 * stderr
