@@ -3,9 +3,17 @@
 from __future__ import annotations
 
 import hashlib
+import os
 
 import numpy as np
 import pytest
+from hypothesis import settings
+
+# Deadlines are meaningless on a shared, noisy machine. CI runs derandomized so that a given
+# commit always tests the same examples; local runs keep exploring new ones.
+settings.register_profile("dev", deadline=None)
+settings.register_profile("ci", deadline=None, derandomize=True)
+settings.load_profile("ci" if os.environ.get("CI") else "dev")
 
 
 @pytest.fixture

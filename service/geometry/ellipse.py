@@ -12,6 +12,10 @@ With ``R(θ) = [[cos θ, -sin θ], [sin θ, cos θ]]`` the shape matrix is ``S =
 Conics are defined up to scale and sign; every ``from_*`` accepts any scale. The type keeps
 primal and dual apart: ``from_conic``/``as_conic`` are primal, ``from_dual``/``as_dual`` dual.
 
+Parameters are the canonical representation. A conic matrix in pixel coordinates of a small
+ellipse far from the origin is ill-conditioned (entries grow like ``(|c| / b)²``, so about
+``2 log10(|c| / b)`` digits are lost): use conics for transforms, not for storage.
+
 Every :class:`Ellipse` holds a batch of ellipses (possibly of shape ``()``); all methods are
 vectorized over it. An ellipse whose parameters are all NaN marks "no ellipse" (for example the
 projection of an ellipsoid behind the camera); :attr:`Ellipse.valid` tells which are real.

@@ -22,12 +22,18 @@ def ellipses(draw: st.DrawFn, max_ratio: float = 1e3) -> Ellipse:
 
 
 def assert_same_ellipse(e1: Ellipse, e2: Ellipse, rtol: float = 1e-7) -> None:
-    """Same centre, axes and (for non-circles) canonical angle modulo the wrap boundary."""
+    """Same centre, axes and shape matrix (which carries the angle without its wrap ambiguity).
+
+    A conic in pixel coordinates of a small ellipse far from the origin is ill-conditioned:
+    its entries grow like (|c| / b)², so about 2·log10(|c| / b) digits are lost. The
+    tolerance grows with that condition number.
+    """
     scale = float(np.max(e1.axes))
-    np.testing.assert_allclose(e1.center, e2.center, atol=rtol * (scale + np.abs(e1.center).max()))
-    np.testing.assert_allclose(e1.axes, e2.axes, rtol=rtol * 10, atol=rtol * scale)
-    # The shape matrix carries the angle without the ±pi/2 wrap ambiguity.
-    np.testing.assert_allclose(e1.shape_matrix(), e2.shape_matrix(), atol=10 * rtol * scale**2)
+    cond = (1 + float(np.abs(e1.center).max() / e1.axes[1])) ** 2
+    tol = max(rtol, 1e-12 * cond)
+    np.testing.assert_allclose(e1.center, e2.center, atol=tol * (scale + np.abs(e1.center).max()))
+    np.testing.assert_allclose(e1.axes, e2.axes, rtol=tol * 10, atol=tol * scale)
+    np.testing.assert_allclose(e1.shape_matrix(), e2.shape_matrix(), atol=10 * tol * scale**2)
 
 
 # ------------------------------------------------------------------ feature / round trips
@@ -47,17 +53,17 @@ def test_conic_scale_and_sign_do_not_matter(e: Ellipse, s: float) -> None:
     assert_same_ellipse(e, Ellipse.from_dual(s * e.as_dual()))
 
 
-def _up_to_scale(M: np.ndarray) -> np.ndarray:
-    """M / ‖M‖ with the sign that makes its largest-magnitude entry positive."""
-    flat = M.ravel()
-    return M / (np.linalg.norm(M) * np.sign(flat[np.argmax(np.abs(flat))]))
+def assert_proportional(M1: np.ndarray, M2: np.ndarray, tol: float = 1e-7) -> None:
+    """M1 = s M2 for some scalar s (of either sign), to a relative tolerance."""
+    s = np.sum(M1 * M2) / np.sum(M2 * M2)
+    assert np.linalg.norm(M1 - s * M2) <= tol * np.linalg.norm(M1)
 
 
 @given(ellipses(max_ratio=100))
 def test_dual_of_dual_is_the_primal(e: Ellipse) -> None:
     C, Cs = e.as_conic(), e.as_dual()
-    np.testing.assert_allclose(_up_to_scale(np.linalg.inv(Cs)), _up_to_scale(C), atol=1e-7)
-    np.testing.assert_allclose(_up_to_scale(np.linalg.inv(C)), _up_to_scale(Cs), atol=1e-7)
+    assert_proportional(np.linalg.inv(Cs), C)
+    assert_proportional(np.linalg.inv(C), Cs)
 
 
 @given(ellipses())
