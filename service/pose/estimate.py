@@ -1,0 +1,216 @@
+"""Pose estimation for one frame: solver choice, robust search, refinement, report.
+
+What the frame offers decides the solver (the paper, §3, and the authors' later code):
+
+* an orientation prior and >= 1 candidate pair: P1E, one pair per hypothesis;
+* no prior, >= 3 detections with candidates: P3P on ellipse centres, three pairs per
+  hypothesis; P2E is tried as well when P3P finds nothing consistent;
+* no prior and 2 detections: P2E (zero-roll, scene ``up``).
+
+Association is by label: a detection may match every ellipsoid of its label, so objects that
+share a label only add candidate pairs. Hypotheses are scored by ellipse IoU with a one-to-one
+assignment (:mod:`service.pose.scoring`), the best is refined on its inliers
+(:mod:`service.pose.refine`) and kept if it scores at least as well.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from service.geometry.rigid import Rigid3
+from service.geometry.types import FloatArray
+from service.pose.ransac import RansacOptions, ransac
+from service.pose.refine import refine_pose
+from service.pose.scoring import candidate_pairs, score_poses
+from service.pose.solvers.p1e import p1e
+from service.pose.solvers.p2e import p2e
+from service.pose.solvers.p3p import p3p
+from service.pose.types import (
+    FailureReason,
+    IntArray,
+    PoseOptions,
+    PoseProblem,
+    PoseReport,
+    Solver,
+)
+
+
+@dataclass(frozen=True)
+class Hypotheses:
+    """A batch of H poses ``cam_from_world = (R, t)`` with the solver that made each."""
+
+    R: FloatArray
+    t: FloatArray
+    solver: Solver
+
+    def __len__(self) -> int:
+        return len(self.R)
+
+
+class _PairEstimator:
+    """Adapts a minimal solver to :class:`service.pose.ransac.Estimator` (data = pairs)."""
+
+    def __init__(self, problem: PoseProblem, pairs: IntArray, options: PoseOptions,
+                 solver: Solver, prior_R_wc: FloatArray | None) -> None:
+        self.problem, self.pairs, self.options = problem, pairs, options
+        self.solver, self.prior_R_wc = solver, prior_R_wc
+
+    @property
+    def num_data(self) -> int:
+        return len(self.pairs)
+
+    @property
+    def sample_size(self) -> int:
+        return {Solver.P1E: 1, Solver.P2E: 2, Solver.P3P: 3}[self.solver]
+
+    def valid_samples(self, samples: IntArray) -> np.ndarray:
+        """Samples whose pairs use distinct detections and distinct ellipsoids."""
+        chosen = self.pairs[samples]  # (B, s, 2)
+        ok = np.ones(len(samples), bool)
+        s = samples.shape[1]
+        for i in range(s):
+            for j in range(i + 1, s):
+                ok &= np.all(chosen[:, i] != chosen[:, j], -1)
+        return ok
+
+    def generate(self, samples: IntArray) -> Hypotheses:
+        chosen = self.pairs[samples]
+        if self.solver is Solver.P1E:
+            return self._p1e(chosen[:, 0])
+        if self.solver is Solver.P3P:
+            return self._p3p(chosen)
+        return self._p2e(chosen)
+
+    def _p1e(self, pairs: IntArray) -> Hypotheses:
+        assert self.prior_R_wc is not None
+        prob = self.problem
+        centers, ok = p1e(self.prior_R_wc, prob.ellipsoids[pairs[:, 1]],
+                          prob.ellipses[pairs[:, 0]], prob.K)
+        R = np.broadcast_to(self.prior_R_wc.T, (int(ok.sum()), 3, 3)).copy()
+        t = -np.einsum("hij,hj->hi", R, centers[ok])
+        return Hypotheses(R, t, Solver.P1E)
+
+    def _p3p(self, triplets: IntArray) -> Hypotheses:
+        prob = self.problem
+        K_inv = np.linalg.inv(prob.K)
+        centers = prob.ellipses.center[triplets[..., 0]]  # (B, 3, 2)
+        rays = np.concatenate([centers, np.ones((*centers.shape[:-1], 1))], -1) @ K_inv.T
+        R, t, valid = p3p(rays, prob.ellipsoids.center[triplets[..., 1]])
+        return Hypotheses(R[valid], t[valid], Solver.P3P)
+
+    def _p2e(self, couples: IntArray) -> Hypotheses:
+        prob = self.problem
+        Rs, ts = [], []
+        for couple in couples:
+            R_wc, centers = p2e(prob.ellipsoids[couple[:, 1]], prob.ellipses[couple[:, 0]],
+                                prob.K, prob.up)
+            Rs.append(np.swapaxes(R_wc, -1, -2))
+            ts.append(-np.einsum("hij,hj->hi", np.swapaxes(R_wc, -1, -2), centers))
+        return Hypotheses(np.concatenate(Rs), np.concatenate(ts), Solver.P2E)
+
+    def score(self, models: Hypotheses) -> tuple[np.ndarray, np.ndarray]:
+        if len(models) == 0:
+            return np.zeros(0), np.zeros(0, np.int64)
+        scores = score_poses(self.problem, self.pairs, models.R, models.t,
+                             self.options.min_inlier_iou, self.options.rescore_top_k)
+        return scores.score, scores.num_inliers
+
+    def select(self, models: Hypotheses, index: int) -> Hypotheses:
+        return Hypotheses(models.R[index : index + 1], models.t[index : index + 1], models.solver)
+
+
+def _prior_matrix(orientation_prior: Any) -> FloatArray | None:
+    """``R_world_from_cam`` (3, 3) from a rotation matrix or an ``{x, y, z, w}`` mapping.
+
+    Raises ``ValueError`` for anything that is not a rotation (zero-norm quaternion, ...).
+    """
+    if orientation_prior is None:
+        return None
+    if isinstance(orientation_prior, dict):
+        q = np.array([orientation_prior.get(k, np.nan) for k in "xyzw"], dtype=float)
+        norm = np.linalg.norm(q)
+        if not np.isfinite(norm) or norm < 1e-6:
+            raise ValueError("orientation prior: quaternion must be finite with non-zero norm")
+        x, y, z, w = q / norm
+        return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                         [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    return Rigid3(np.asarray(orientation_prior, dtype=float), np.zeros(3)).R
+
+
+def _search(problem: PoseProblem, pairs: IntArray, options: PoseOptions, solver: Solver,
+            prior_R_wc: FloatArray | None) -> tuple[Hypotheses | None, int]:
+    estimator = _PairEstimator(problem, pairs, options, solver, prior_R_wc)
+    report = ransac(estimator, RansacOptions(
+        max_exhaustive=options.max_exhaustive, max_iterations=options.max_iterations,
+        confidence=options.confidence, seed=options.seed,
+        batch_size=64 if solver is Solver.P2E else 512))
+    return (report.model if report.success else None), report.num_models
+
+
+def estimate_pose(problem: PoseProblem, options: PoseOptions | None = None,
+                  orientation_prior: Any = None) -> PoseReport:
+    """Estimate ``cam_from_world`` for one frame; never raises for bad data.
+
+    Args:
+        problem: detections (undistorted ellipses and labels) and the scene's ellipsoids.
+        options: see :class:`PoseOptions` (validated here; invalid options do raise).
+        orientation_prior: optional ``world_from_cam`` rotation, as a (3, 3) matrix or an
+            ``{x, y, z, w}`` quaternion mapping.
+    """
+    options = options or PoseOptions()
+    options.validate()
+    D = problem.num_detections
+    try:
+        prior = _prior_matrix(orientation_prior)
+    except ValueError:
+        return PoseReport.failure(FailureReason.INVALID_INPUT, D)
+    pairs = candidate_pairs(problem)
+    n_dets = len(np.unique(pairs[:, 0])) if len(pairs) else 0
+    if prior is not None:
+        plan = [Solver.P1E] if n_dets >= 1 else []
+    else:
+        plan = [Solver.P3P, Solver.P2E] if n_dets >= 3 else [Solver.P2E] if n_dets == 2 else []
+    if not plan:
+        return PoseReport.failure(FailureReason.TOO_FEW_CORRESPONDENCES, D)
+    best, tried = None, 0
+    for solver in plan:
+        best, count = _search(problem, pairs, options, solver, prior)
+        tried += count
+        if best is not None:
+            break
+    if best is None:
+        return PoseReport.failure(FailureReason.NO_CONSISTENT_POSE, D, tried)
+    return _finish(problem, pairs, options, best, prior, tried)
+
+
+def _finish(problem: PoseProblem, pairs: IntArray, options: PoseOptions, best: Hypotheses,
+            prior: FloatArray | None, tried: int) -> PoseReport:
+    """Refine the winner on its inliers and build the report."""
+    R, t = best.R[0], best.t[0]
+    scores = score_poses(problem, pairs, best.R, best.t, options.min_inlier_iou, 1)
+    matches, ious = scores.matches[0], scores.ious[0]
+    refined = False
+    if options.refine and np.any(matches >= 0):
+        inliers = np.flatnonzero(matches >= 0)
+        inlier_pairs = np.stack([inliers, matches[inliers]], 1)
+        exact_prior = prior is not None and options.orientation_prior_sigma_deg == 0
+        fix = exact_prior or len(inliers) < 2
+        result = refine_pose(problem, inlier_pairs, R, t, fix_rotation=fix,
+                             prior_R=None if prior is None else prior.T,
+                             prior_sigma_rad=np.radians(options.orientation_prior_sigma_deg),
+                             residual_sigma=options.levelset_sigma)
+        again = score_poses(problem, pairs, result.R[None], result.t[None],
+                            options.min_inlier_iou, 1)
+        if again.score[0] >= scores.score[0] - 1e-9:
+            R, t, refined = result.R, result.t, True
+            matches, ious = again.matches[0], again.ious[0]
+    inlier = matches >= 0
+    if not np.any(inlier):
+        return PoseReport.failure(FailureReason.NO_CONSISTENT_POSE, problem.num_detections, tried)
+    return PoseReport(True, Rigid3(R, t), best.solver, inlier, matches, ious,
+                      float(ious[inlier].sum()), tried, refined, None)
+

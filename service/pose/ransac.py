@@ -1,0 +1,166 @@
+"""A generic, batched RANSAC loop over an estimator contract (PoseLib / COLMAP style).
+
+Knows nothing about ellipses: an estimator turns minimal samples of data indices into a batch
+of models and scores them. Samples are processed in batches so that estimators can vectorize.
+
+Exhaustive enumeration replaces random sampling when the number of minimal samples is small
+(the usual case here: a frame has a handful of detections), which is both faster and
+deterministic. Otherwise samples are drawn at random until the adaptive stopping rule is met:
+after the best model so far explains a fraction ``ε`` of the data, ``N = log(1 - p) /
+log(1 - ε^s)`` samples make the chance of never drawing an all-inlier sample at most ``1 - p``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+from itertools import combinations
+from typing import Generic, Protocol, TypeVar
+
+import numpy as np
+
+from service.pose.types import IntArray
+
+ModelBatch = TypeVar("ModelBatch")
+ModelBatch_co = TypeVar("ModelBatch_co", covariant=True)
+
+
+class Estimator(Protocol[ModelBatch]):
+    """What the loop needs from a problem.
+
+    ``generate`` may return any number of models per sample (zero to several); ``score``
+    returns one score and one inlier count per model of the batch; ``select`` picks one model
+    of a batch (as a batch of one).
+    """
+
+    @property
+    def num_data(self) -> int:
+        """How many data points (here: candidate ellipse–ellipsoid pairs)."""
+        ...
+
+    @property
+    def sample_size(self) -> int:
+        """Data points per minimal sample."""
+        ...
+
+    def valid_samples(self, samples: IntArray) -> np.ndarray:
+        """Mask (B,) of the samples (B, s) worth solving."""
+        ...
+
+    def generate(self, samples: IntArray) -> ModelBatch:
+        """Models from valid samples (B, s)."""
+        ...
+
+    def score(self, models: ModelBatch) -> tuple[np.ndarray, np.ndarray]:
+        """Scores (H,) (higher is better) and inlier counts (H,) of H models."""
+        ...
+
+    def select(self, models: ModelBatch, index: int) -> ModelBatch:
+        """Model ``index`` of a batch."""
+        ...
+
+
+@dataclass(frozen=True)
+class RansacOptions:
+    """Loop options; see the module docstring for the stopping rule."""
+
+    max_exhaustive: int = 20000
+    max_iterations: int = 5000
+    min_iterations: int = 0
+    confidence: float = 0.999
+    batch_size: int = 256
+    seed: int = 0
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` for options out of range."""
+        if not 0 < self.confidence < 1:
+            raise ValueError("RansacOptions: confidence must be in (0, 1)")
+        if self.max_iterations < 1 or self.batch_size < 1 or self.min_iterations < 0:
+            raise ValueError("RansacOptions: iteration counts must be positive")
+
+
+@dataclass(frozen=True)
+class RansacReport(Generic[ModelBatch]):
+    """Result of the loop.
+
+    Attributes:
+        success: a model with a finite score was found.
+        model: the best model (a batch of one), or None when not successful.
+        score, num_inliers: of the best model.
+        num_samples: minimal samples drawn (valid or not); num_models: models scored.
+        exhaustive: whether every minimal sample was enumerated.
+    """
+
+    success: bool
+    model: ModelBatch | None
+    score: float
+    num_inliers: int
+    num_samples: int
+    num_models: int
+    exhaustive: bool
+
+
+def required_iterations(inlier_ratio: float, sample_size: int, confidence: float) -> float:
+    """Samples needed so that one is all-inlier with probability ``confidence``.
+
+    >>> round(required_iterations(0.5, 3, 0.99))
+    35
+    """
+    if inlier_ratio <= 0:
+        return math.inf
+    p_good = inlier_ratio**sample_size
+    if p_good >= 1:
+        return 1.0
+    return math.log(1 - confidence) / math.log(1 - p_good)
+
+
+def _all_samples(n: int, s: int, batch: int) -> Iterator[IntArray]:
+    combos = combinations(range(n), s)
+    while True:
+        chunk = [c for _, c in zip(range(batch), combos, strict=False)]
+        if not chunk:
+            return
+        yield np.array(chunk, dtype=np.int64).reshape(-1, s)
+
+
+def _random_samples(n: int, s: int, batch: int, rng: np.random.Generator) -> IntArray:
+    keys = rng.random((batch, n))
+    return np.argsort(keys, 1)[:, :s].astype(np.int64)
+
+
+def ransac(estimator: Estimator[ModelBatch], options: RansacOptions) -> RansacReport[ModelBatch]:
+    """Run the loop; never raises for lack of data (the report says so)."""
+    options.validate()
+    n, s = estimator.num_data, estimator.sample_size
+    if n < s:
+        return RansacReport(False, None, -math.inf, 0, 0, 0, False)
+    exhaustive = math.comb(n, s) <= options.max_exhaustive
+    best: tuple[float, int, ModelBatch | None] = (-math.inf, 0, None)
+    drawn = scored = 0
+    rng = np.random.default_rng(options.seed)
+    batches = (_all_samples(n, s, options.batch_size) if exhaustive else None)
+    while True:
+        if batches is not None:
+            samples = next(batches, None)
+            if samples is None:
+                break
+        else:
+            limit = max(options.min_iterations, min(
+                options.max_iterations, required_iterations(best[1] / n, s, options.confidence)))
+            if drawn >= limit:
+                break
+            samples = _random_samples(n, s, min(options.batch_size, options.max_iterations - drawn),
+                                      rng)
+        drawn += len(samples)
+        samples = samples[estimator.valid_samples(samples)]
+        if len(samples) == 0:
+            continue
+        models = estimator.generate(samples)
+        scores, inliers = estimator.score(models)
+        scored += len(scores)
+        if len(scores) and np.max(scores) > best[0]:
+            i = int(np.argmax(scores))
+            best = (float(scores[i]), int(inliers[i]), estimator.select(models, i))
+    return RansacReport(best[2] is not None and math.isfinite(best[0]), best[2], best[0],
+                        best[1], drawn, scored, exhaustive)

@@ -1,0 +1,121 @@
+"""Scoring pose hypotheses by ellipse IoU with a one-to-one assignment (batched).
+
+For H candidate poses, every ellipsoid is projected under every pose at once. A detection can
+only match an ellipsoid of its label (the candidate pairs). Each hypothesis then gets the
+greedy one-to-one assignment: pairs in decreasing IoU, each detection and each ellipsoid used
+once, a pair kept when its IoU reaches the inlier threshold; the score is the sum of the kept
+IoUs (equivalently, ``Σ_detections (1 - IoU)`` with unmatched detections costing 1, as in the
+authors' code).
+
+Exact ellipse IoU costs ~7 µs a pair here, so all hypotheses are first ranked with the IoU of
+the boxes (cheap), and only the ``top_k`` best are re-scored exactly (``algorithms.md`` §5.2).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from service.geometry.ellipse import Ellipse, params_box
+from service.geometry.iou import box_iou, ellipse_iou
+from service.geometry.types import FloatArray
+from service.pose.types import IntArray, PoseProblem
+
+
+def candidate_pairs(problem: PoseProblem) -> IntArray:
+    """Pairs (P, 2) ``[detection, ellipsoid]`` with the same label, detections valid."""
+    same = problem.detection_labels[:, None] == problem.object_labels[None, :]
+    same &= problem.ellipses.valid[:, None]
+    return np.argwhere(same).astype(np.int64)
+
+
+def project_all(problem: PoseProblem, R: FloatArray, t: FloatArray) -> FloatArray:
+    """Params (H, M, 5) of every ellipsoid under H poses ``cam_from_world = (R, t)``.
+
+    Entries are NaN where the outline is not a real ellipse (ellipsoid not entirely in front
+    or camera inside it).
+    """
+    P = problem.K @ np.concatenate([R, t[:, :, None]], -1)  # (H, 3, 4)
+    Q = problem.ellipsoids.as_dual_quadric()  # (M, 4, 4)
+    dual = np.einsum("hij,mjk,hlk->hmil", P, Q, P)
+    centers_cam = np.einsum("hij,mj->hmi", R, problem.ellipsoids.center) + t[:, None, :]
+    camera = -np.einsum("hji,hj->hi", R, t)  # camera centres (H, 3)
+    d = camera[:, None, :] - problem.ellipsoids.center[None]
+    Re = problem.ellipsoids.R
+    local = np.einsum("mji,hmj->hmi", Re, d) / problem.ellipsoids.axes[None]
+    ok = (dual[..., 2, 2] < 0) & (centers_cam[..., 2] > 0) & (np.sum(local**2, -1) > 1.0)
+    params = Ellipse.from_dual(dual, strict=False).as_params()
+    return np.where(ok[..., None], params, np.nan)
+
+
+def greedy_assignment(ious: FloatArray, pairs: IntArray, num_detections: int,
+                      num_objects: int, threshold: float) -> tuple[IntArray, FloatArray]:
+    """One-to-one matches per hypothesis from pair IoUs (H, P).
+
+    Returns:
+        matches (H, D): ellipsoid index per detection or -1; match_iou (H, D).
+    """
+    H = ious.shape[0]
+    order = np.argsort(-ious, axis=1, kind="stable")
+    rows = np.arange(H)
+    det_used = np.zeros((H, num_detections), bool)
+    obj_used = np.zeros((H, num_objects), bool)
+    matches = -np.ones((H, num_detections), np.int64)
+    match_iou = np.zeros((H, num_detections))
+    for k in range(ious.shape[1]):
+        p = order[:, k]
+        iou = ious[rows, p]
+        d, m = pairs[p, 0], pairs[p, 1]
+        ok = (iou >= threshold) & ~det_used[rows, d] & ~obj_used[rows, m]
+        matches[rows[ok], d[ok]] = m[ok]
+        match_iou[rows[ok], d[ok]] = iou[ok]
+        det_used[rows[ok], d[ok]] = True
+        obj_used[rows[ok], m[ok]] = True
+    return matches, match_iou
+
+
+@dataclass(frozen=True)
+class Scores:
+    """Scores of H hypotheses (exact for the re-scored ones, box-based for the others).
+
+    Attributes:
+        score: (H,) sum of inlier IoUs.
+        num_inliers: (H,).
+        matches: (H, D) matched ellipsoid per detection or -1.
+        ious: (H, D) IoU of each detection with its match.
+        exact: (H,) whether the row was scored with the exact ellipse IoU.
+    """
+
+    score: FloatArray
+    num_inliers: IntArray
+    matches: IntArray
+    ious: FloatArray
+    exact: np.ndarray
+
+
+def score_poses(problem: PoseProblem, pairs: IntArray, R: FloatArray, t: FloatArray,
+                threshold: float, top_k: int) -> Scores:
+    """Score H poses (R (H, 3, 3), t (H, 3)) against the frame's detections."""
+    D, M = problem.num_detections, len(problem.ellipsoids)
+    H = len(R)
+    params = project_all(problem, R, t)  # (H, M, 5)
+    det_params = problem.ellipses.as_params()
+    proj_boxes = params_box(params[:, pairs[:, 1]])  # (H, P, 4)
+    box_scores = np.nan_to_num(box_iou(params_box(det_params[pairs[:, 0]])[None], proj_boxes))
+    matches, ious = greedy_assignment(box_scores, pairs, D, M, threshold)
+    score = ious.sum(1)
+    exact = np.zeros(H, bool)
+    top = np.argsort(-score, kind="stable")[: min(top_k, H)]
+    top = top[score[top] > 0]
+    if len(top):
+        pair_params = params[top][:, pairs[:, 1]]  # (k, P, 5)
+        det = Ellipse.from_params(np.broadcast_to(det_params[pairs[:, 0]], pair_params.shape))
+        exact_ious = ellipse_iou(det, Ellipse.from_params(pair_params))
+        m_top, i_top = greedy_assignment(exact_ious, pairs, D, M, threshold)
+        matches[top], ious[top] = m_top, i_top
+        score[top] = i_top.sum(1)
+        exact[top] = True
+    # Box scores are only a ranking: a hypothesis never scored exactly cannot win.
+    score = np.where(exact, score, -np.inf)
+    return Scores(score, np.count_nonzero(matches >= 0, 1), matches, ious, exact)

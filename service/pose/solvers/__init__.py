@@ -1,0 +1,1 @@
+"""Minimal solvers: pure functions that return every candidate pose."""

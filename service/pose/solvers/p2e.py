@@ -1,0 +1,135 @@
+"""P2E: full camera pose from two ellipse–ellipsoid pairs, assuming zero camera roll.
+
+Gaudillière, Simon, Berger, "Perspective-2-Ellipsoid: Bridging the Gap Between Object
+Detections and 3D Camera Poses", RA-L 2020 reduces the pose to one degree of freedom under two
+assumptions and solves it by a 1-D search. Its text could not be read here; this is the
+reconstruction of ``algorithms.md`` §4, with these assumptions:
+
+* (A1) zero roll: the camera's x axis is horizontal (orthogonal to the scene's ``up``), so
+  ``R_wc`` depends on yaw ψ (about ``up``) and pitch φ only;
+* (A2) the two ellipse centres are the images of the two ellipsoid centres, so the segment
+  ``L = c₂ - c₁`` lies in the plane spanned by the two rays ``d₁, d₂``:
+  ``(R_wc(ψ, φ) (d₁ × d₂)) · L = 0``, which for a fixed φ reads ``α cos ψ + β sin ψ + γ = 0``
+  (0 or 2 yaws).
+
+For each pitch on a grid and each yaw branch, P1E gives one camera centre per pair; the pose
+is consistent where the two centres agree. Local minima of ``‖E₁ - E₂‖`` along φ, refined by
+parabolic interpolation, are the candidates (their centre is the mean of ``E₁, E₂``). A2 only
+holds approximately (ellipse centres are not projected centres), so candidates are close,
+not exact: the caller refines them on all inliers.
+
+Preconditions: ``up`` is the scene's vertical; the camera roll is small; the two ellipsoid
+centres are not aligned with the camera.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from service.geometry.ellipse import Ellipse
+from service.geometry.ellipsoid import Ellipsoid
+from service.geometry.types import FloatArray
+from service.pose.solvers.p1e import p1e
+
+#: Pitch grid of the search (radians): -85° to 85° every 0.5°.
+PITCH_GRID = np.radians(np.arange(-85.0, 85.0 + 1e-9, 0.5))
+
+
+def _world_basis(up: FloatArray) -> FloatArray:
+    """Rows e₁, e₂, up: a right-handed orthonormal basis of the world with ``up`` last."""
+    u = np.asarray(up, dtype=float) / np.linalg.norm(up)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(u[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = helper - (helper @ u) * u
+    e1 /= np.linalg.norm(e1)
+    return np.stack([e1, np.cross(u, e1), u])
+
+
+def zero_roll_rotation(yaw: FloatArray, pitch: FloatArray, up: FloatArray) -> FloatArray:
+    """``R_wc`` (..., 3, 3) of an OpenCV camera with the given yaw and pitch and zero roll.
+
+    Forward ``z = cos φ (cos ψ e₁ + sin ψ e₂) + sin φ up``; right ``x = (z × up) / |z × up|``;
+    down ``y = z × x``. The columns of ``R_wc`` are x, y, z in world coordinates.
+    """
+    basis = _world_basis(up)
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    forward_local = np.stack([cp * np.cos(yaw), cp * np.sin(yaw), sp * np.ones_like(yaw)], -1)
+    right_local = np.stack([np.sin(yaw), -np.cos(yaw), np.zeros_like(yaw)], -1)
+    down_local = np.cross(forward_local, right_local)
+    local = np.stack([right_local, down_local, forward_local], -1)  # columns, local coords
+    return np.asarray(np.einsum("ji,...jk->...ik", basis, local))
+
+
+def _yaws(normal_cam: FloatArray, segment: FloatArray, up: FloatArray) -> FloatArray:
+    """The two yaw branches (P, 2) solving ``α cos ψ + β sin ψ + γ = 0`` per pitch (NaN: none)."""
+    basis = _world_basis(up)
+    R0 = zero_roll_rotation(np.zeros_like(PITCH_GRID), PITCH_GRID, up)
+    n0 = basis @ np.einsum("pij,j->pi", R0, normal_cam).T  # (3, P) in the local basis
+    L = basis @ segment
+    alpha = L[0] * n0[0] + L[1] * n0[1]
+    beta = L[1] * n0[0] - L[0] * n0[1]
+    gamma = L[2] * n0[2]
+    amp = np.hypot(alpha, beta)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        spread = np.where(np.abs(gamma) <= amp, np.arccos(np.clip(-gamma / amp, -1, 1)), np.nan)
+    base = np.arctan2(beta, alpha)
+    return np.stack([base + spread, base - spread], -1)
+
+
+def p2e(ellipsoids: Ellipsoid, ellipses: Ellipse, K: FloatArray, up: FloatArray,
+        max_candidates: int = 4) -> tuple[FloatArray, FloatArray]:
+    """Candidate poses from two pairs (ellipsoid i ↔ ellipse i, i = 0, 1).
+
+    Args:
+        ellipsoids: (2,) world ellipsoids.
+        ellipses: (2,) their detected ellipses (px, undistorted).
+        K: (3, 3) intrinsics.
+        up: (3,) the scene's vertical.
+        max_candidates: keep at most this many minima, best first.
+
+    Returns:
+        ``R_world_from_cam`` (C, 3, 3) and camera centres (C, 3), C <= ``max_candidates``.
+    """
+    K_inv = np.linalg.inv(K)
+    rays = np.c_[ellipses.center, np.ones(2)] @ K_inv.T
+    normal = np.cross(rays[0], rays[1])
+    normal /= np.linalg.norm(normal)
+    yaw = _yaws(normal, ellipsoids.center[1] - ellipsoids.center[0], up)  # (P, 2)
+    P = len(PITCH_GRID)
+    pitch = np.repeat(PITCH_GRID[:, None], 2, 1)
+    ok = np.isfinite(yaw)
+    R = zero_roll_rotation(np.where(ok, yaw, 0.0), pitch, up)  # (P, 2, 3, 3)
+    flat_R = R.reshape(-1, 3, 3)
+    pairs = Ellipsoid(np.repeat(ellipsoids.center[None], P * 2, 0).reshape(-1, 3),
+                      np.repeat(ellipsoids.axes[None], P * 2, 0).reshape(-1, 3),
+                      np.repeat(ellipsoids.R[None], P * 2, 0).reshape(-1, 3, 3))
+    obs = Ellipse.from_params(np.repeat(ellipses.as_params()[None], P * 2, 0).reshape(-1, 5))
+    centers, valid = p1e(np.repeat(flat_R, 2, 0), pairs, obs, K)
+    centers = centers.reshape(P, 2, 2, 3)
+    valid = valid.reshape(P, 2, 2).all(-1) & ok
+    cost = np.where(valid, np.linalg.norm(centers[:, :, 0] - centers[:, :, 1], axis=-1), np.inf)
+    return _minima(cost, yaw, centers, up, max_candidates)
+
+
+def _minima(cost: FloatArray, yaw: FloatArray, centers: FloatArray, up: FloatArray,
+            max_candidates: int) -> tuple[FloatArray, FloatArray]:
+    """Local minima of cost (P, 2) along the pitch grid, refined by parabolic interpolation."""
+    found: list[tuple[float, FloatArray, FloatArray]] = []
+    step = PITCH_GRID[1] - PITCH_GRID[0]
+    for b in range(2):
+        c = cost[:, b]
+        inner = np.flatnonzero(np.isfinite(c[1:-1]) & (c[1:-1] <= c[:-2]) & (c[1:-1] <= c[2:])) + 1
+        for i in inner:
+            denom = c[i - 1] - 2 * c[i] + c[i + 1]
+            shift = 0.5 * (c[i - 1] - c[i + 1]) / denom if np.isfinite(denom) and denom > 0 else 0.0
+            shift = float(np.clip(shift, -1.0, 1.0))
+            j = i + (1 if shift > 0 else -1)
+            frac = abs(shift) if np.isfinite(yaw[j, b]) and np.isfinite(c[j]) else 0.0
+            yaw_i = yaw[i, b] + frac * np.angle(np.exp(1j * (yaw[j, b] - yaw[i, b])))
+            R = zero_roll_rotation(np.array(yaw_i), np.array(PITCH_GRID[i] + shift * step), up)
+            center = (1 - frac) * centers[i, b].mean(0) + frac * centers[j, b].mean(0)
+            found.append((float(c[i]), R, center))
+    found.sort(key=lambda f: f[0])
+    found = found[:max_candidates]
+    if not found:
+        return np.zeros((0, 3, 3)), np.zeros((0, 3))
+    return np.stack([f[1] for f in found]), np.stack([f[2] for f in found])

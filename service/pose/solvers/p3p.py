@@ -1,0 +1,84 @@
+"""P3P on ellipse centres: camera pose from three point–bearing pairs, batched (Grunert 1841).
+
+The authors' released code takes the centres of the detected ellipses as images of the
+ellipsoid centres and runs P3P on every triplet (``algorithms.md`` §5). Under perspective the
+ellipse centre is not the image of the ellipsoid centre (a few px for close objects), so this
+pose is biased; the refinement removes the bias.
+
+Equations (Grunert's solution as reviewed by Haralick et al., IJCV 1994). With world points
+``X₁, X₂, X₃``, unit bearings ``j₁, j₂, j₃`` in the camera frame, side lengths
+``a = |X₂X₃|, b = |X₁X₃|, c = |X₁X₂|``, cosines ``cos α = j₂·j₃, cos β = j₁·j₃, cos γ = j₁·j₂``
+and depths along the rays ``s₂ = u s₁, s₃ = v s₁``, the law of cosines gives a quartic
+``A₄v⁴ + A₃v³ + A₂v² + A₁v + A₀ = 0`` (coefficients in :func:`_grunert_quartic`), then
+``u = ((K₁ - 1) v² - 2 K₁ cos β v + 1 + K₁) / (2 (cos γ - v cos α))`` with
+``K₁ = (a² - c²)/b²`` and ``s₁² = b² / (1 + v² - 2 v cos β)``. Each positive real root gives the
+camera-frame points ``s_i j_i`` and the pose by rigid alignment.
+
+Preconditions: the three world points are not collinear; the bearings are distinct. Up to four
+solutions per triplet; invalid slots are flagged.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from service.geometry.polynomial import quartic_roots
+from service.geometry.types import BoolArray, FloatArray
+from service.pose.solvers.absolute_orientation import rigid_from_points
+
+
+def _grunert_quartic(a2: FloatArray, b2: FloatArray, c2: FloatArray, ca: FloatArray,
+                     cb: FloatArray, cg: FloatArray) -> FloatArray:
+    """Coefficients (T, 5), highest first, of Grunert's quartic in ``v``."""
+    k1 = (a2 - c2) / b2
+    k2 = (a2 + c2) / b2
+    A4 = (k1 - 1) ** 2 - 4 * c2 / b2 * ca**2
+    A3 = 4 * (k1 * (1 - k1) * cb - (1 - k2) * ca * cg + 2 * c2 / b2 * ca**2 * cb)
+    A2 = 2 * (k1**2 - 1 + 2 * k1**2 * cb**2 + 2 * (b2 - c2) / b2 * ca**2
+              - 4 * k2 * ca * cb * cg + 2 * (b2 - a2) / b2 * cg**2)
+    A1 = 4 * (-k1 * (1 + k1) * cb + 2 * a2 / b2 * cg**2 * cb - (1 - k2) * ca * cg)
+    A0 = (1 + k1) ** 2 - 4 * a2 / b2 * cg**2
+    return np.stack([A4, A3, A2, A1, A0], -1)
+
+
+def p3p(bearings: FloatArray, x_in_world: FloatArray
+        ) -> tuple[FloatArray, FloatArray, BoolArray]:
+    """All P3P solutions for T triplets.
+
+    Args:
+        bearings: (T, 3, 3) rays ``K⁻¹ [u, v, 1]`` of the three image points, any length.
+        x_in_world: (T, 3, 3) the three world points (rows).
+
+    Returns:
+        R (T, 4, 3, 3) and t (T, 4, 3) of ``cam_from_world`` candidates, and valid (T, 4).
+    """
+    j = bearings / np.linalg.norm(bearings, axis=-1, keepdims=True)
+    X = np.asarray(x_in_world, dtype=float)
+    a2 = np.sum((X[:, 1] - X[:, 2]) ** 2, -1)
+    b2 = np.sum((X[:, 0] - X[:, 2]) ** 2, -1)
+    c2 = np.sum((X[:, 0] - X[:, 1]) ** 2, -1)
+    ca = np.sum(j[:, 1] * j[:, 2], -1)
+    cb = np.sum(j[:, 0] * j[:, 2], -1)
+    cg = np.sum(j[:, 0] * j[:, 1], -1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        coeffs = _grunert_quartic(a2, b2, c2, ca, cb, cg)
+        ok_poly = np.all(np.isfinite(coeffs), -1) & (np.abs(coeffs[:, 0]) > 1e-12)
+        safe = np.where(ok_poly[:, None], coeffs, [1.0, 0.0, 0.0, 0.0, -1.0])
+        roots = quartic_roots(safe.astype(complex))
+        v = roots.real
+        real = np.abs(roots.imag) <= 1e-7 * np.maximum(1.0, np.abs(roots))
+        k1 = ((a2 - c2) / b2)[:, None]
+        u = (((k1 - 1) * v**2 - 2 * k1 * cb[:, None] * v + 1 + k1)
+             / (2 * (cg[:, None] - v * ca[:, None])))
+        s1 = np.sqrt(b2[:, None] / (1 + v**2 - 2 * v * cb[:, None]))
+    valid = ok_poly[:, None] & real & (v > 0) & (u > 0) & np.isfinite(s1) & np.isfinite(u)
+    depths = np.stack([s1, u * s1, v * s1], -1)  # (T, 4, 3)
+    depths = np.where(valid[..., None], depths, 1.0)
+    x_in_cam = depths[..., None] * j[:, None, :, :]  # (T, 4, 3, 3)
+    R, t = rigid_from_points(np.broadcast_to(X[:, None], x_in_cam.shape), x_in_cam)
+    # Rigid alignment of exact depths reproduces the points; drop spurious roots that do not.
+    fit = np.einsum("tkij,tkpj->tkpi", R, np.broadcast_to(X[:, None], x_in_cam.shape)) + t[
+        :, :, None, :]
+    scale = np.sqrt(np.maximum(np.maximum(a2, b2), c2))[:, None]
+    valid &= np.max(np.linalg.norm(fit - x_in_cam, axis=-1), -1) < 1e-6 * scale
+    return R, t, valid

@@ -1,0 +1,168 @@
+"""Inputs, options and reports of the pose layer (plain data, no behaviour beyond checks)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+import numpy as np
+import numpy.typing as npt
+
+from service.geometry.ellipse import Ellipse
+from service.geometry.ellipsoid import Ellipsoid
+from service.geometry.rigid import Rigid3
+from service.geometry.types import BoolArray, FloatArray, as_float_array
+
+IntArray = npt.NDArray[np.int64]
+
+
+class FailureReason(StrEnum):
+    """Stable reason codes of a pose report that did not localize."""
+
+    TOO_FEW_CORRESPONDENCES = "too_few_correspondences"
+    NO_CONSISTENT_POSE = "no_consistent_pose"
+    INVALID_INPUT = "invalid_input"
+
+
+class Solver(StrEnum):
+    """The minimal solver that produced the winning hypothesis."""
+
+    P1E = "p1e"
+    P2E = "p2e"
+    P3P = "p3p"
+
+
+@dataclass(frozen=True, eq=False)
+class PoseProblem:
+    """One frame's correspondence problem.
+
+    Attributes:
+        ellipses: (D,) detected ellipses, undistorted px.
+        detection_labels: (D,) integer labels of the detections.
+        ellipsoids: (M,) the scene's ellipsoids (world frame).
+        object_labels: (M,) their labels (same label space as the detections).
+        K: (3, 3) intrinsics of the undistorted pixels.
+        up: (3,) the scene's vertical (P2E's zero-roll assumption uses it).
+    """
+
+    ellipses: Ellipse
+    detection_labels: IntArray
+    ellipsoids: Ellipsoid
+    object_labels: IntArray
+    K: FloatArray
+    up: FloatArray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
+
+    def __post_init__(self) -> None:
+        labels = np.asarray(self.detection_labels, dtype=np.int64).reshape(-1)
+        objects = np.asarray(self.object_labels, dtype=np.int64).reshape(-1)
+        if self.ellipses.shape != labels.shape:
+            raise ValueError("detection_labels: one label per ellipse")
+        if self.ellipsoids.shape != objects.shape:
+            raise ValueError("object_labels: one label per ellipsoid")
+        up = as_float_array(self.up, (3,), "up")
+        if np.linalg.norm(up) < 1e-9:
+            raise ValueError("up: must be a non-zero vector")
+        object.__setattr__(self, "detection_labels", labels)
+        object.__setattr__(self, "object_labels", objects)
+        object.__setattr__(self, "K", as_float_array(self.K, (3, 3), "K"))
+        object.__setattr__(self, "up", up / np.linalg.norm(up))
+
+    @property
+    def num_detections(self) -> int:
+        """D."""
+        return int(self.detection_labels.shape[0])
+
+
+@dataclass(frozen=True)
+class PoseOptions:
+    """Options of :func:`service.pose.estimate.estimate_pose`.
+
+    Attributes:
+        min_inlier_iou: a detection is an inlier when the IoU of its ellipse with the
+            projection of its matched ellipsoid reaches this.
+        refine: refine the best hypothesis on all its inliers.
+        orientation_prior_sigma_deg: spread of the orientation prior; 0 means exact (P1E
+            refines the position only), > 0 lets the refinement correct the orientation
+            within about that spread.
+        levelset_sigma: expected noise of one level-set residual; weighs the orientation
+            prior against the image evidence.
+        max_exhaustive: enumerate every minimal sample when there are at most this many,
+            otherwise sample at random with the adaptive stopping rule.
+        max_iterations: cap on random samples.
+        confidence: RANSAC stopping confidence.
+        rescore_top_k: hypotheses re-scored with the exact ellipse IoU after the box-IoU
+            pre-score.
+        seed: random seed of the sampler.
+    """
+
+    min_inlier_iou: float = 0.5
+    refine: bool = True
+    orientation_prior_sigma_deg: float = 0.0
+    levelset_sigma: float = 0.05
+    max_exhaustive: int = 20000
+    max_iterations: int = 5000
+    confidence: float = 0.999
+    rescore_top_k: int = 16
+    seed: int = 0
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the first option out of range."""
+        checks = [
+            (0.0 < self.min_inlier_iou <= 1.0, "min_inlier_iou must be in (0, 1]"),
+            (self.orientation_prior_sigma_deg >= 0, "orientation_prior_sigma_deg must be >= 0"),
+            (self.levelset_sigma > 0, "levelset_sigma must be > 0"),
+            (self.max_exhaustive >= 0, "max_exhaustive must be >= 0"),
+            (self.max_iterations >= 1, "max_iterations must be >= 1"),
+            (0.0 < self.confidence < 1.0, "confidence must be in (0, 1)"),
+            (self.rescore_top_k >= 1, "rescore_top_k must be >= 1"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ValueError(f"PoseOptions: {message}")
+
+
+@dataclass(frozen=True, eq=False)
+class PoseReport:
+    """The outcome of one pose estimation; never ``None`` fields on success.
+
+    Attributes:
+        success: whether a consistent pose was found.
+        cam_from_world: the pose (identity when not successful).
+        solver: the minimal solver of the winning hypothesis, if any.
+        inlier_mask: (D,) detections explained by the pose.
+        matches: (D,) index of the ellipsoid matched to each detection, -1 for none.
+        ious: (D,) IoU of each detection with its matched ellipsoid's projection (0 if none).
+        score: sum of the inliers' IoUs.
+        num_hypotheses: how many poses were scored.
+        refined: whether the refinement ran and was kept.
+        failure_reason: why not, when not successful.
+    """
+
+    success: bool
+    cam_from_world: Rigid3
+    solver: Solver | None
+    inlier_mask: BoolArray
+    matches: IntArray
+    ious: FloatArray
+    score: float
+    num_hypotheses: int
+    refined: bool
+    failure_reason: FailureReason | None
+
+    @property
+    def num_inliers(self) -> int:
+        """How many detections the pose explains."""
+        return int(np.count_nonzero(self.inlier_mask))
+
+    @property
+    def mean_iou(self) -> float:
+        """Mean IoU over the inliers (0 without inliers)."""
+        return float(self.ious[self.inlier_mask].mean()) if self.num_inliers else 0.0
+
+    @classmethod
+    def failure(cls, reason: FailureReason, num_detections: int,
+                num_hypotheses: int = 0) -> PoseReport:
+        """A report that did not localize."""
+        return cls(False, Rigid3.identity(), None, np.zeros(num_detections, bool),
+                   -np.ones(num_detections, np.int64), np.zeros(num_detections), 0.0,
+                   num_hypotheses, False, reason)
