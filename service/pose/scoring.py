@@ -7,8 +7,15 @@ once, a pair kept when its IoU reaches the inlier threshold; the score is the su
 IoUs (equivalently, ``Σ_detections (1 - IoU)`` with unmatched detections costing 1, as in the
 authors' code).
 
-Exact ellipse IoU costs ~7 µs a pair here, so all hypotheses are first ranked with the IoU of
-the boxes (cheap), and only the ``top_k`` best are re-scored exactly (``algorithms.md`` §5.2).
+Scoring is a cascade, each stage cheaper per hypothesis than the next (``algorithms.md`` §5.2):
+
+1. when there are many hypotheses, the ellipsoid centres alone are projected and each
+   detection counts as explained when a projected centre of its label falls inside its
+   ellipse; the ``8 × top_k`` best hypotheses go on;
+2. every ellipsoid is projected (dual quadrics) and the pairs are scored by the IoU of the
+   boxes, with the one-to-one assignment;
+3. the ``top_k`` best are re-scored with the exact ellipse IoU (~7 µs a pair here); only
+   those can win.
 """
 
 from __future__ import annotations
@@ -38,12 +45,13 @@ def project_all(problem: PoseProblem, R: FloatArray, t: FloatArray) -> FloatArra
     """
     P = problem.K @ np.concatenate([R, t[:, :, None]], -1)  # (H, 3, 4)
     Q = problem.ellipsoids.as_dual_quadric()  # (M, 4, 4)
-    dual = np.einsum("hij,mjk,hlk->hmil", P, Q, P)
-    centers_cam = np.einsum("hij,mj->hmi", R, problem.ellipsoids.center) + t[:, None, :]
-    camera = -np.einsum("hji,hj->hi", R, t)  # camera centres (H, 3)
-    d = camera[:, None, :] - problem.ellipsoids.center[None]
+    dual = (P[:, None] @ Q[None]) @ np.swapaxes(P, -1, -2)[:, None]  # (H, M, 3, 3)
+    centers = problem.ellipsoids.center
+    centers_cam = centers @ np.swapaxes(R, -1, -2) + t[:, None, :]  # (H, M, 3)
+    camera = -(np.swapaxes(R, -1, -2) @ t[:, :, None])[..., 0]  # camera centres (H, 3)
+    d = camera[:, None, :] - centers[None]
     Re = problem.ellipsoids.R
-    local = np.einsum("mji,hmj->hmi", Re, d) / problem.ellipsoids.axes[None]
+    local = (d[:, :, None, :] @ Re[None])[:, :, 0, :] / problem.ellipsoids.axes[None]
     ok = (dual[..., 2, 2] < 0) & (centers_cam[..., 2] > 0) & (np.sum(local**2, -1) > 1.0)
     params = Ellipse.from_dual(dual, strict=False).as_params()
     return np.where(ok[..., None], params, np.nan)
@@ -94,9 +102,48 @@ class Scores:
     exact: np.ndarray
 
 
+def centre_prescore(problem: PoseProblem, pairs: IntArray, R: FloatArray,
+                    t: FloatArray) -> FloatArray:
+    """Stage 1: per hypothesis, how many detections contain a projected centre of their label.
+
+    Ties are broken by closeness (normalized radius). Returns (H,) scores.
+    """
+    x_cam = problem.ellipsoids.center @ np.swapaxes(R, -1, -2) + t[:, None, :]  # (H, M, 3)
+    uv = x_cam[..., :2] / np.where(x_cam[..., 2:] > 0, x_cam[..., 2:], np.nan)
+    px = uv * problem.K[[0, 1], [0, 1]] + problem.K[:2, 2]
+    det = problem.ellipses[pairs[:, 0]]
+    d = px[:, pairs[:, 1]] - det.center  # (H, P, 2)
+    Di = det.inverse_shape_matrix()  # (P, 2, 2)
+    radius2 = (Di[:, 0, 0] * d[..., 0] ** 2 + 2 * Di[:, 0, 1] * d[..., 0] * d[..., 1]
+               + Di[:, 1, 1] * d[..., 1] ** 2)
+    closeness = np.nan_to_num(np.maximum(0.0, 1.0 - radius2), nan=0.0)  # > 0 iff inside
+    per_det = np.zeros((len(R), problem.num_detections))
+    np.maximum.at(per_det, (slice(None), pairs[:, 0]), closeness)
+    return np.asarray(np.count_nonzero(per_det > 0, 1) + per_det.mean(1))
+
+
 def score_poses(problem: PoseProblem, pairs: IntArray, R: FloatArray, t: FloatArray,
                 threshold: float, top_k: int) -> Scores:
     """Score H poses (R (H, 3, 3), t (H, 3)) against the frame's detections."""
+    D, M = problem.num_detections, len(problem.ellipsoids)
+    H = len(R)
+    keep = np.arange(H)
+    if H > 8 * top_k:
+        pre = centre_prescore(problem, pairs, R, t)
+        keep = np.sort(np.argsort(-pre, kind="stable")[: 8 * top_k])
+    out = _score_subset(problem, pairs, R[keep], t[keep], threshold, top_k)
+    if len(keep) == H:
+        return out
+    full = Scores(np.full(H, -np.inf), np.zeros(H, np.int64), -np.ones((H, D), np.int64),
+                  np.zeros((H, D)), np.zeros(H, bool))
+    for name in ("score", "num_inliers", "matches", "ious", "exact"):
+        getattr(full, name)[keep] = getattr(out, name)
+    return full
+
+
+def _score_subset(problem: PoseProblem, pairs: IntArray, R: FloatArray, t: FloatArray,
+                  threshold: float, top_k: int) -> Scores:
+    """Stages 2 and 3 of the cascade on H poses."""
     D, M = problem.num_detections, len(problem.ellipsoids)
     H = len(R)
     params = project_all(problem, R, t)  # (H, M, 5)

@@ -102,7 +102,7 @@ class PoseOptions:
     max_exhaustive: int = 20000
     max_iterations: int = 5000
     confidence: float = 0.999
-    rescore_top_k: int = 16
+    rescore_top_k: int = 8
     seed: int = 0
 
     def validate(self) -> None:

@@ -27,12 +27,15 @@ from __future__ import annotations
 import numpy as np
 
 from service.geometry.ellipse import Ellipse
-from service.geometry.ellipsoid import Ellipsoid
+from service.geometry.ellipsoid import Ellipsoid, project_ellipsoids
+from service.geometry.rigid import Rigid3
 from service.geometry.types import FloatArray
 from service.pose.solvers.p1e import p1e
 
-#: Pitch grid of the search (radians): -85° to 85° every 0.5°.
+#: Pitch grid of the first scan (radians): -85° to 85° every 0.5°.
 PITCH_GRID = np.radians(np.arange(-85.0, 85.0 + 1e-9, 0.5))
+#: The re-scans after a centre correction look ±10° around the candidate's pitch, every 0.25°.
+LOCAL_WINDOW = np.radians(np.arange(-10.0, 10.0 + 1e-9, 0.25))
 
 
 def _world_basis(up: FloatArray) -> FloatArray:
@@ -59,10 +62,11 @@ def zero_roll_rotation(yaw: FloatArray, pitch: FloatArray, up: FloatArray) -> Fl
     return np.asarray(np.einsum("ji,...jk->...ik", basis, local))
 
 
-def _yaws(normal_cam: FloatArray, segment: FloatArray, up: FloatArray) -> FloatArray:
+def _yaws(normal_cam: FloatArray, segment: FloatArray, up: FloatArray,
+          grid: FloatArray) -> FloatArray:
     """The two yaw branches (P, 2) solving ``α cos ψ + β sin ψ + γ = 0`` per pitch (NaN: none)."""
     basis = _world_basis(up)
-    R0 = zero_roll_rotation(np.zeros_like(PITCH_GRID), PITCH_GRID, up)
+    R0 = zero_roll_rotation(np.zeros_like(grid), grid, up)
     n0 = basis @ np.einsum("pij,j->pi", R0, normal_cam).T  # (3, P) in the local basis
     L = basis @ segment
     alpha = L[0] * n0[0] + L[1] * n0[1]
@@ -76,8 +80,13 @@ def _yaws(normal_cam: FloatArray, segment: FloatArray, up: FloatArray) -> FloatA
 
 
 def p2e(ellipsoids: Ellipsoid, ellipses: Ellipse, K: FloatArray, up: FloatArray,
-        max_candidates: int = 4) -> tuple[FloatArray, FloatArray]:
+        max_candidates: int = 4, iterations: int = 3) -> tuple[FloatArray, FloatArray]:
     """Candidate poses from two pairs (ellipsoid i ↔ ellipse i, i = 0, 1).
+
+    A2 is corrected iteratively: at each candidate pose, the offsets between the projected
+    ellipse centres and the projected ellipsoid centres are removed from the detected centres
+    and the search is run again, keeping the minimum closest to the candidate. At the true
+    pose the corrected centres are exact, so the iteration has the truth as a fixed point.
 
     Args:
         ellipsoids: (2,) world ellipsoids.
@@ -85,17 +94,58 @@ def p2e(ellipsoids: Ellipsoid, ellipses: Ellipse, K: FloatArray, up: FloatArray,
         K: (3, 3) intrinsics.
         up: (3,) the scene's vertical.
         max_candidates: keep at most this many minima, best first.
+        iterations: centre-offset corrections per candidate.
 
     Returns:
         ``R_world_from_cam`` (C, 3, 3) and camera centres (C, 3), C <= ``max_candidates``.
     """
+    costs, Rs, Cs = _search(ellipsoids, ellipses, ellipses.center, K, up, max_candidates,
+                            PITCH_GRID)
+    out = []
+    for cost, R, C in zip(costs, Rs, Cs, strict=True):
+        for _ in range(iterations):
+            offsets = _centre_offsets(ellipsoids, K, R, C)
+            if offsets is None:
+                break
+            pitch = np.arcsin(np.clip(R[:, 2] @ (up / np.linalg.norm(up)), -1.0, 1.0))
+            c2, R2, C2 = _search(ellipsoids, ellipses, ellipses.center - offsets, K, up,
+                                 max_candidates, pitch + LOCAL_WINDOW)
+            if len(R2) == 0:
+                break
+            j = int(np.argmin(np.linalg.norm(R2 - R, axis=(1, 2))))
+            cost, R, C = c2[j], R2[j], C2[j]
+        out.append((cost, R, C))
+    out.sort(key=lambda f: f[0])
+    if not out:
+        return np.zeros((0, 3, 3)), np.zeros((0, 3))
+    return np.stack([f[1] for f in out]), np.stack([f[2] for f in out])
+
+
+def _centre_offsets(ellipsoids: Ellipsoid, K: FloatArray, R_wc: FloatArray,
+                    center: FloatArray) -> FloatArray | None:
+    """Projected ellipse centres minus projected ellipsoid centres (2, 2) px at a pose."""
+    cam_from_world = Rigid3(R_wc.T, -R_wc.T @ center)
+    proj = project_ellipsoids(ellipsoids, K, cam_from_world)
+    if not proj.valid.all():
+        return None
+    x = cam_from_world.apply(ellipsoids.center) @ K.T
+    return np.asarray(proj.ellipses.center - x[:, :2] / x[:, 2:])
+
+
+def _search(ellipsoids: Ellipsoid, ellipses: Ellipse, ray_centers: FloatArray, K: FloatArray,
+            up: FloatArray, max_candidates: int, grid: FloatArray
+            ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """One scan over the pitch ``grid`` (G,) with the rays through ``ray_centers`` (2, 2).
+
+    Returns the costs, ``R_wc`` and camera centres of the local minima, best first.
+    """
     K_inv = np.linalg.inv(K)
-    rays = np.c_[ellipses.center, np.ones(2)] @ K_inv.T
+    rays = np.c_[ray_centers, np.ones(2)] @ K_inv.T
     normal = np.cross(rays[0], rays[1])
     normal /= np.linalg.norm(normal)
-    yaw = _yaws(normal, ellipsoids.center[1] - ellipsoids.center[0], up)  # (P, 2)
-    P = len(PITCH_GRID)
-    pitch = np.repeat(PITCH_GRID[:, None], 2, 1)
+    yaw = _yaws(normal, ellipsoids.center[1] - ellipsoids.center[0], up, grid)  # (P, 2)
+    P = len(grid)
+    pitch = np.repeat(grid[:, None], 2, 1)
     ok = np.isfinite(yaw)
     R = zero_roll_rotation(np.where(ok, yaw, 0.0), pitch, up)  # (P, 2, 3, 3)
     flat_R = R.reshape(-1, 3, 3)
@@ -107,14 +157,14 @@ def p2e(ellipsoids: Ellipsoid, ellipses: Ellipse, K: FloatArray, up: FloatArray,
     centers = centers.reshape(P, 2, 2, 3)
     valid = valid.reshape(P, 2, 2).all(-1) & ok
     cost = np.where(valid, np.linalg.norm(centers[:, :, 0] - centers[:, :, 1], axis=-1), np.inf)
-    return _minima(cost, yaw, centers, up, max_candidates)
+    return _minima(cost, yaw, centers, up, max_candidates, grid)
 
 
 def _minima(cost: FloatArray, yaw: FloatArray, centers: FloatArray, up: FloatArray,
-            max_candidates: int) -> tuple[FloatArray, FloatArray]:
+            max_candidates: int, grid: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Local minima of cost (P, 2) along the pitch grid, refined by parabolic interpolation."""
     found: list[tuple[float, FloatArray, FloatArray]] = []
-    step = PITCH_GRID[1] - PITCH_GRID[0]
+    step = grid[1] - grid[0]
     for b in range(2):
         c = cost[:, b]
         inner = np.flatnonzero(np.isfinite(c[1:-1]) & (c[1:-1] <= c[:-2]) & (c[1:-1] <= c[2:])) + 1
@@ -124,12 +174,17 @@ def _minima(cost: FloatArray, yaw: FloatArray, centers: FloatArray, up: FloatArr
             shift = float(np.clip(shift, -1.0, 1.0))
             j = i + (1 if shift > 0 else -1)
             frac = abs(shift) if np.isfinite(yaw[j, b]) and np.isfinite(c[j]) else 0.0
-            yaw_i = yaw[i, b] + frac * np.angle(np.exp(1j * (yaw[j, b] - yaw[i, b])))
-            R = zero_roll_rotation(np.array(yaw_i), np.array(PITCH_GRID[i] + shift * step), up)
-            center = (1 - frac) * centers[i, b].mean(0) + frac * centers[j, b].mean(0)
+            if frac == 0.0:
+                yaw_i, pitch_i, center = yaw[i, b], grid[i], centers[i, b].mean(0)
+            else:
+                yaw_i = yaw[i, b] + frac * np.angle(np.exp(1j * (yaw[j, b] - yaw[i, b])))
+                pitch_i = grid[i] + shift * step
+                center = (1 - frac) * centers[i, b].mean(0) + frac * centers[j, b].mean(0)
+            R = zero_roll_rotation(np.array(yaw_i), np.array(pitch_i), up)
             found.append((float(c[i]), R, center))
     found.sort(key=lambda f: f[0])
     found = found[:max_candidates]
     if not found:
-        return np.zeros((0, 3, 3)), np.zeros((0, 3))
-    return np.stack([f[1] for f in found]), np.stack([f[2] for f in found])
+        return np.zeros(0), np.zeros((0, 3, 3)), np.zeros((0, 3))
+    return (np.array([f[0] for f in found]), np.stack([f[1] for f in found]),
+            np.stack([f[2] for f in found]))

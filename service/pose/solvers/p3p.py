@@ -24,7 +24,7 @@ import numpy as np
 
 from service.geometry.polynomial import quartic_roots
 from service.geometry.types import BoolArray, FloatArray
-from service.pose.solvers.absolute_orientation import rigid_from_points
+from service.pose.solvers.absolute_orientation import rigid_from_triplets
 
 
 def _grunert_quartic(a2: FloatArray, b2: FloatArray, c2: FloatArray, ca: FloatArray,
@@ -73,12 +73,15 @@ def p3p(bearings: FloatArray, x_in_world: FloatArray
         s1 = np.sqrt(b2[:, None] / (1 + v**2 - 2 * v * cb[:, None]))
     valid = ok_poly[:, None] & real & (v > 0) & (u > 0) & np.isfinite(s1) & np.isfinite(u)
     depths = np.stack([s1, u * s1, v * s1], -1)  # (T, 4, 3)
-    depths = np.where(valid[..., None], depths, 1.0)
-    x_in_cam = depths[..., None] * j[:, None, :, :]  # (T, 4, 3, 3)
-    R, t = rigid_from_points(np.broadcast_to(X[:, None], x_in_cam.shape), x_in_cam)
-    # Rigid alignment of exact depths reproduces the points; drop spurious roots that do not.
-    fit = np.einsum("tkij,tkpj->tkpi", R, np.broadcast_to(X[:, None], x_in_cam.shape)) + t[
-        :, :, None, :]
-    scale = np.sqrt(np.maximum(np.maximum(a2, b2), c2))[:, None]
-    valid &= np.max(np.linalg.norm(fit - x_in_cam, axis=-1), -1) < 1e-6 * scale
+    tri, slot = np.nonzero(valid)
+    x_in_cam = depths[tri, slot][..., None] * j[tri]  # (V, 3, 3) for the V valid roots
+    R_v, t_v = rigid_from_triplets(X[tri], x_in_cam)
+    # Alignment of exact depths reproduces the points; drop spurious roots that do not.
+    fit = X[tri] @ np.swapaxes(R_v, -1, -2) + t_v[:, None, :]
+    scale = np.sqrt(np.maximum(np.maximum(a2, b2), c2))[tri]
+    good = np.max(np.linalg.norm(fit - x_in_cam, axis=-1), -1) < 1e-6 * scale
+    R = np.tile(np.eye(3), (*valid.shape, 1, 1))
+    t = np.zeros((*valid.shape, 3))
+    R[tri, slot], t[tri, slot] = R_v, t_v
+    valid[tri, slot] = good
     return R, t, valid
