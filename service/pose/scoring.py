@@ -117,16 +117,16 @@ def centre_prescore(problem: PoseProblem, pairs: IntArray, R: FloatArray,
     radius2 = (Di[:, 0, 0] * d[..., 0] ** 2 + 2 * Di[:, 0, 1] * d[..., 0] * d[..., 1]
                + Di[:, 1, 1] * d[..., 1] ** 2)
     closeness = np.nan_to_num(np.maximum(0.0, 1.0 - radius2), nan=0.0)  # > 0 iff inside
-    per_det = np.zeros((len(R), problem.num_detections))
-    np.maximum.at(per_det, (slice(None), pairs[:, 0]), closeness)
+    per_det = np.zeros((problem.num_detections, len(R)))
+    np.maximum.at(per_det, pairs[:, 0], closeness.T)  # best pair of each detection
+    per_det = per_det.T
     return np.asarray(np.count_nonzero(per_det > 0, 1) + per_det.mean(1))
 
 
 def score_poses(problem: PoseProblem, pairs: IntArray, R: FloatArray, t: FloatArray,
                 threshold: float, top_k: int) -> Scores:
     """Score H poses (R (H, 3, 3), t (H, 3)) against the frame's detections."""
-    D, M = problem.num_detections, len(problem.ellipsoids)
-    H = len(R)
+    D, H = problem.num_detections, len(R)
     keep = np.arange(H)
     if H > 8 * top_k:
         pre = centre_prescore(problem, pairs, R, t)
