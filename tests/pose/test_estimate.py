@@ -1,0 +1,125 @@
+"""End-to-end pose estimation on generated frames: exactness, inlier masks, failures."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service.geometry.ellipse import Ellipse
+from service.geometry.ellipsoid import Ellipsoid
+from service.geometry.rigid import Quaternion, rotation_angle_deg
+from service.pose.estimate import estimate_pose
+from service.pose.scoring import greedy_assignment
+from service.pose.types import FailureReason, PoseOptions, PoseProblem, PoseReport, Solver
+from tests.fixtures.geometry import VGA
+from tests.fixtures.scenes import Scene, SceneOptions, make_ellipsoid_scene
+
+
+def errors(report: PoseReport, scene: Scene) -> tuple[float, float]:
+    est, gt = report.cam_from_world, scene.cam_from_world
+    return (float(np.linalg.norm(est.origin_of_b_in_a - gt.origin_of_b_in_a)),
+            rotation_angle_deg(est.R, gt.R))
+
+
+def subset(scene: Scene, keep: np.ndarray) -> PoseProblem:
+    p = scene.problem
+    return PoseProblem(p.ellipses[keep], p.detection_labels[keep], p.ellipsoids,
+                       p.object_labels, p.K, p.up)
+
+
+@pytest.mark.parametrize("solver", ["p1e", "p3p"])
+def test_exact_ellipses_give_the_exact_pose(solver: str, rng: np.random.Generator) -> None:
+    for _ in range(3):
+        scene = make_ellipsoid_scene(rng, SceneOptions(roll_deg=10))
+        prior = scene.cam_from_world.R.T if solver == "p1e" else None
+        report = estimate_pose(scene.problem, orientation_prior=prior)
+        assert report.success and report.solver == Solver(solver) and report.refined
+        position, angle = errors(report, scene)
+        assert position < 1e-7 and angle < 1e-5
+        np.testing.assert_array_equal(report.matches, scene.true_match)
+
+
+def test_p2e_with_two_detections_is_exact_after_refinement(rng: np.random.Generator) -> None:
+    done = 0
+    while done < 3:
+        scene = make_ellipsoid_scene(rng, SceneOptions(roll_deg=0, min_visible=2))
+        keep = np.flatnonzero(scene.true_match >= 0)[:2]
+        problem = subset(scene, keep)
+        if len(set(problem.detection_labels)) < 2:
+            continue  # keep the test about the solver, not about label ambiguity
+        report = estimate_pose(problem)
+        assert report.success and report.solver is Solver.P2E
+        position, angle = errors(report, scene)
+        assert position < 1e-6 and angle < 1e-4
+        done += 1
+
+
+def test_outliers_get_the_exact_inlier_mask(rng: np.random.Generator) -> None:
+    for _ in range(3):
+        scene = make_ellipsoid_scene(rng, SceneOptions(noise_px=1.0, num_outliers=3))
+        report = estimate_pose(scene.problem)
+        assert report.success
+        np.testing.assert_array_equal(report.inlier_mask, scene.true_match >= 0)
+        np.testing.assert_array_equal(report.matches, scene.true_match)
+        assert report.num_inliers == np.count_nonzero(scene.true_match >= 0)
+        assert 0.8 < report.mean_iou <= 1.0
+
+
+def test_orientation_prior_as_quaternion_and_with_spread(rng: np.random.Generator) -> None:
+    scene = make_ellipsoid_scene(rng, SceneOptions(noise_px=0.0))
+    q = Quaternion.from_matrix(scene.cam_from_world.R.T).as_dict()
+    exact = estimate_pose(scene.problem, orientation_prior=q)
+    assert exact.success and errors(exact, scene)[0] < 1e-7
+    # A prior 2° off: with a spread, the refinement corrects the orientation from the images.
+    tilt = Quaternion(np.sin(np.radians(1)), 0.0, 0.0, np.cos(np.radians(1))).as_matrix()
+    off = scene.cam_from_world.R.T @ tilt
+    loose = estimate_pose(scene.problem, PoseOptions(orientation_prior_sigma_deg=5.0), off)
+    held = estimate_pose(scene.problem, PoseOptions(orientation_prior_sigma_deg=0.0), off)
+    assert loose.success and held.success
+    assert errors(loose, scene)[1] < 0.2 < errors(held, scene)[1]
+    assert errors(loose, scene)[0] < errors(held, scene)[0]
+
+
+def test_degenerate_inputs_return_failure_reports(rng: np.random.Generator) -> None:
+    scene = make_ellipsoid_scene(rng)
+    one = subset(scene, np.flatnonzero(scene.true_match >= 0)[:1])
+    assert estimate_pose(one).failure_reason is FailureReason.TOO_FEW_CORRESPONDENCES
+    zero_q = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 0.0}
+    report = estimate_pose(scene.problem, orientation_prior=zero_q)
+    assert not report.success and report.failure_reason is FailureReason.INVALID_INPUT
+    # Labels that match nothing in the map.
+    p = scene.problem
+    alien = PoseProblem(p.ellipses, p.detection_labels + 100, p.ellipsoids, p.object_labels, p.K)
+    assert estimate_pose(alien).failure_reason is FailureReason.TOO_FEW_CORRESPONDENCES
+    # Placeholder (NaN) and needle-thin ellipses are unusable, not fatal.
+    weird = Ellipse([[np.nan, np.nan], [300.0, 200.0], [100.0, 100.0]],
+                    [[np.nan, np.nan], [200.0, 1e-9], [5.0, 5.0]], [np.nan, 0.3, 0.0])
+    bad = PoseProblem(weird, [0, 0, 1], p.ellipsoids, p.object_labels, p.K)
+    assert not estimate_pose(bad).success
+    # Collinear ellipsoid centres (P3P cannot resolve them) and an ellipsoid behind the camera.
+    line = Ellipsoid(np.c_[np.linspace(-1, 1, 4), np.zeros((4, 2))], np.full((4, 3), 0.1),
+                     np.eye(3))
+    dets = Ellipse(np.c_[np.linspace(100, 500, 4), np.full(4, 240.0)], np.full((4, 2), 20.0),
+                   np.zeros(4))
+    collinear = PoseProblem(dets, np.arange(4), line, np.arange(4), VGA.K)
+    assert isinstance(estimate_pose(collinear), PoseReport)
+    for report in (estimate_pose(collinear), estimate_pose(bad)):
+        assert report.inlier_mask.shape == (report.matches.shape[0],)
+
+
+def test_greedy_assignment_is_one_to_one() -> None:
+    # Detection 0 overlaps objects 0 and 1; detection 1 overlaps only object 0.
+    pairs = np.array([[0, 0], [0, 1], [1, 0]])
+    ious = np.array([[0.9, 0.8, 0.85]])
+    matches, match_iou = greedy_assignment(ious, pairs, 2, 2, threshold=0.5)
+    assert matches.tolist() == [[0, -1]]  # greedy: the best pair first, each used once
+    ious = np.array([[0.9, 0.8, 0.95]])
+    matches, _ = greedy_assignment(ious, pairs, 2, 2, threshold=0.5)
+    assert matches.tolist() == [[1, 0]]
+    matches, _ = greedy_assignment(np.array([[0.4, 0.3, 0.2]]), pairs, 2, 2, threshold=0.5)
+    assert matches.tolist() == [[-1, -1]]
+
+
+def test_invalid_options_raise() -> None:
+    with pytest.raises(ValueError, match="min_inlier_iou"):
+        PoseOptions(min_inlier_iou=0.0).validate()
