@@ -113,6 +113,7 @@ def test_greedy_assignment_is_one_to_one() -> None:
     ious = np.array([[0.9, 0.8, 0.85]])
     matches, match_iou = greedy_assignment(ious, pairs, 2, 2, threshold=0.5)
     assert matches.tolist() == [[0, -1]]  # greedy: the best pair first, each used once
+    assert match_iou.tolist() == [[0.9, 0.0]]
     ious = np.array([[0.9, 0.8, 0.95]])
     matches, _ = greedy_assignment(ious, pairs, 2, 2, threshold=0.5)
     assert matches.tolist() == [[1, 0]]
