@@ -7,7 +7,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 DEV    := $(VENV)/.installed-dev
 
-.PHONY: run test lint typecheck unit bench bench-geometry clean
+.PHONY: run test lint typecheck unit bench bench-geometry bench-pose clean
 
 $(DEV): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -35,7 +35,11 @@ unit: $(DEV)
 bench-geometry: $(DEV)
 	$(BIN)/python -m bench.geometry
 
-bench: bench-geometry
+## bench-pose: pose accuracy vs noise/outliers and time per frame -> bench/results/pose.{md,json}
+bench-pose: $(DEV)
+	$(BIN)/python -m bench.pose
+
+bench: bench-geometry bench-pose
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache .hypothesis

@@ -24,7 +24,7 @@ from service.geometry.rigid import Rigid3
 from service.geometry.types import FloatArray
 from service.pose.ransac import RansacOptions, ransac
 from service.pose.refine import refine_pose
-from service.pose.scoring import candidate_pairs, score_poses
+from service.pose.scoring import Scores, candidate_pairs, score_poses
 from service.pose.solvers.p1e import p1e
 from service.pose.solvers.p2e import p2e
 from service.pose.solvers.p3p import p3p
@@ -40,11 +40,16 @@ from service.pose.types import (
 
 @dataclass(frozen=True)
 class Hypotheses:
-    """A batch of H poses ``cam_from_world = (R, t)`` with the solver that made each."""
+    """A batch of H poses ``cam_from_world = (R, t)`` with the solver that made each.
+
+    ``scores`` is filled in once the batch has been scored (kept for the winner so that it
+    need not be scored again).
+    """
 
     R: FloatArray
     t: FloatArray
     solver: Solver
+    scores: Scores | None = None
 
     def __len__(self) -> int:
         return len(self.R)
@@ -57,6 +62,7 @@ class _PairEstimator:
                  solver: Solver, prior_R_wc: FloatArray | None) -> None:
         self.problem, self.pairs, self.options = problem, pairs, options
         self.solver, self.prior_R_wc = solver, prior_R_wc
+        self._last: tuple[Hypotheses, Scores] | None = None
 
     @property
     def num_data(self) -> int:
@@ -116,10 +122,17 @@ class _PairEstimator:
             return np.zeros(0), np.zeros(0, np.int64)
         scores = score_poses(self.problem, self.pairs, models.R, models.t,
                              self.options.min_inlier_iou, self.options.rescore_top_k)
+        self._last = (models, scores)
         return scores.score, scores.num_inliers
 
     def select(self, models: Hypotheses, index: int) -> Hypotheses:
-        return Hypotheses(models.R[index : index + 1], models.t[index : index + 1], models.solver)
+        picked = slice(index, index + 1)
+        scores = None
+        if self._last is not None and self._last[0] is models:
+            s = self._last[1]
+            scores = Scores(s.score[picked], s.num_inliers[picked], s.matches[picked],
+                            s.ious[picked], s.exact[picked])
+        return Hypotheses(models.R[picked], models.t[picked], models.solver, scores)
 
 
 def _prior_matrix(orientation_prior: Any) -> FloatArray | None:
@@ -191,7 +204,7 @@ def _finish(problem: PoseProblem, pairs: IntArray, options: PoseOptions, best: H
             prior: FloatArray | None, tried: int) -> PoseReport:
     """Refine the winner on its inliers and build the report."""
     R, t = best.R[0], best.t[0]
-    scores = score_poses(problem, pairs, best.R, best.t, options.min_inlier_iou, 1)
+    scores = best.scores or score_poses(problem, pairs, best.R, best.t, options.min_inlier_iou, 1)
     matches, ious = scores.matches[0], scores.ious[0]
     refined = False
     if options.refine and np.any(matches >= 0):

@@ -148,13 +148,18 @@ def _score_subset(problem: PoseProblem, pairs: IntArray, R: FloatArray, t: Float
     H = len(R)
     params = project_all(problem, R, t)  # (H, M, 5)
     det_params = problem.ellipses.as_params()
-    proj_boxes = params_box(params[:, pairs[:, 1]])  # (H, P, 4)
-    box_scores = np.nan_to_num(box_iou(params_box(det_params[pairs[:, 0]])[None], proj_boxes))
-    matches, ious = greedy_assignment(box_scores, pairs, D, M, threshold)
-    score = ious.sum(1)
+    if H <= top_k:  # every hypothesis gets the exact score: no ranking needed
+        matches, ious = -np.ones((H, D), np.int64), np.zeros((H, D))
+        score, top = np.zeros(H), np.arange(H)
+    else:
+        proj_boxes = params_box(params[:, pairs[:, 1]])  # (H, P, 4)
+        box_scores = np.nan_to_num(box_iou(params_box(det_params[pairs[:, 0]])[None],
+                                           proj_boxes))
+        matches, ious = greedy_assignment(box_scores, pairs, D, M, threshold)
+        score = ious.sum(1)
+        top = np.argsort(-score, kind="stable")[:top_k]
+        top = top[score[top] > 0]
     exact = np.zeros(H, bool)
-    top = np.argsort(-score, kind="stable")[: min(top_k, H)]
-    top = top[score[top] > 0]
     if len(top):
         pair_params = params[top][:, pairs[:, 1]]  # (k, P, 5)
         det = Ellipse.from_params(np.broadcast_to(det_params[pairs[:, 0]], pair_params.shape))

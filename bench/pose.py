@@ -1,0 +1,202 @@
+"""Pose accuracy and speed on generated frames, for every solver path and OpenCV's PnP-RANSAC.
+
+Run: ``make bench-pose`` (``--quick`` for fewer frames). Writes ``bench/results/pose.{json,md}``.
+
+Frames come from ``tests/fixtures/scenes.py``: 10 ellipsoids (semi-axes 4–15 cm, 6 labels, so
+labels are shared), cameras at a chosen distance looking at them, exact projections plus
+Gaussian noise (px, on centres and axes) and spurious detections with scene labels.
+
+Methods:
+
+* ``p1e``: orientation prior = the true ``world_from_cam`` rotation (an ideal IMU);
+* ``p1e-2deg``: prior off by a random 2° rotation, refined with a 5° spread;
+* ``p3p``: no prior, all detections;
+* ``p2e``: no prior, the first two true detections only (zero camera roll, as it assumes);
+* ``opencv``: ``cv2.solvePnPRansac`` (SOLVEPNP_AP3P + LM refinement) on the ellipse centres,
+  given the *true* association for real detections and a random same-label object for
+  spurious ones — more than our methods get, which must find the association themselves.
+
+Each with and without refinement. "Localized" means within 10 cm and 5° of the truth.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from collections.abc import Callable
+from dataclasses import replace
+from typing import Any
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from bench.common import write_results
+from service.geometry.rigid import Rigid3, rotation_angle_deg
+from service.pose.estimate import estimate_pose
+from service.pose.types import PoseOptions, PoseProblem
+from tests.fixtures.scenes import Scene, SceneOptions, make_ellipsoid_scene
+
+COMMAND = "make bench-pose"
+
+Method = Callable[[Scene, bool, np.random.Generator], Rigid3 | None]
+
+
+def _ours(scene: Scene, refine: bool, problem: PoseProblem | None = None,
+          prior: Any = None, sigma_deg: float = 0.0) -> Rigid3 | None:
+    options = PoseOptions(refine=refine, orientation_prior_sigma_deg=sigma_deg)
+    report = estimate_pose(problem or scene.problem, options, prior)
+    return report.cam_from_world if report.success else None
+
+
+def p1e(scene: Scene, refine: bool, rng: np.random.Generator) -> Rigid3 | None:
+    return _ours(scene, refine, prior=scene.cam_from_world.R.T)
+
+
+def p1e_noisy(scene: Scene, refine: bool, rng: np.random.Generator) -> Rigid3 | None:
+    axis = rng.normal(size=3)
+    tilt = Rotation.from_rotvec(np.radians(2.0) * axis / np.linalg.norm(axis)).as_matrix()
+    return _ours(scene, refine, prior=scene.cam_from_world.R.T @ tilt, sigma_deg=5.0)
+
+
+def p3p(scene: Scene, refine: bool, rng: np.random.Generator) -> Rigid3 | None:
+    return _ours(scene, refine)
+
+
+def p2e(scene: Scene, refine: bool, rng: np.random.Generator) -> Rigid3 | None:
+    p = scene.problem
+    keep = np.flatnonzero(scene.true_match >= 0)[:2]
+    two = PoseProblem(p.ellipses[keep], p.detection_labels[keep], p.ellipsoids, p.object_labels,
+                      p.K, p.up)
+    return _ours(scene, refine, problem=two)
+
+
+def opencv(scene: Scene, refine: bool, rng: np.random.Generator) -> Rigid3 | None:
+    p = scene.problem
+    match = scene.true_match.copy()
+    for i in np.flatnonzero(match < 0):
+        same = np.flatnonzero(p.object_labels == p.detection_labels[i])
+        match[i] = rng.choice(same)
+    world = p.ellipsoids.center[match].astype(np.float64)
+    image = p.ellipses.center.astype(np.float64)
+    if len(world) < 4:
+        return None
+    ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+        world, image, p.K, None, reprojectionError=8.0, iterationsCount=100,
+        flags=cv2.SOLVEPNP_AP3P)
+    if not ok or inliers is None:
+        return None
+    if refine:
+        idx = inliers[:, 0]
+        rvec, tvec = cv2.solvePnPRefineLM(world[idx], image[idx], p.K, None, rvec, tvec)
+    return Rigid3(cv2.Rodrigues(rvec)[0], tvec[:, 0])
+
+
+METHODS: dict[str, Method] = {"p1e": p1e, "p1e-2deg": p1e_noisy, "p3p": p3p, "p2e": p2e,
+                              "opencv": opencv}
+
+
+def run_cell(method: Method, refine: bool, scenes: list[Scene], seed: int) -> dict[str, float]:
+    rng = np.random.default_rng(seed)
+    pos, rot, times = [], [], []
+    for scene in scenes:
+        start = time.perf_counter()
+        pose = method(scene, refine, rng)
+        times.append(time.perf_counter() - start)
+        if pose is None:
+            pos.append(np.inf)
+            rot.append(np.inf)
+            continue
+        pos.append(float(np.linalg.norm(pose.origin_of_b_in_a
+                                        - scene.cam_from_world.origin_of_b_in_a)))
+        rot.append(rotation_angle_deg(pose.R, scene.cam_from_world.R))
+    pos_a, rot_a = np.array(pos), np.array(rot)
+    return {"median_position_m": float(np.median(pos_a)),
+            "median_rotation_deg": float(np.median(rot_a)),
+            "localized": float(np.mean((pos_a < 0.10) & (rot_a < 5.0))),
+            "median_ms": 1e3 * statistics.median(times)}
+
+
+def scenes_for(n: int, noise: float, outliers: int, distance: tuple[float, float],
+               seed: int) -> list[Scene]:
+    rng = np.random.default_rng(seed)
+    base = SceneOptions(distance=distance, noise_px=noise, num_outliers=outliers, roll_deg=0.0)
+    return [make_ellipsoid_scene(rng, replace(base)) for _ in range(n)]
+
+
+def accuracy_table(n: int, seed: int) -> list[dict[str, Any]]:
+    rows = []
+    for noise in (0.0, 1.0, 2.0, 4.0):
+        for outliers in (0, 1, 2):
+            scenes = scenes_for(n, noise, outliers, (1.0, 2.0), seed)
+            for name, method in METHODS.items():
+                for refine in (False, True):
+                    cell = run_cell(method, refine, scenes, seed)
+                    rows.append({"method": name, "refine": refine, "noise_px": noise,
+                                 "outliers": outliers, **cell})
+    return rows
+
+
+def timing_table(n: int, seed: int) -> list[dict[str, Any]]:
+    """8 detections, 2 of them spurious, 2 px noise, cameras at 0.5–3 m."""
+    rng = np.random.default_rng(seed + 1)
+    scenes = []
+    while len(scenes) < n:
+        opts = SceneOptions(distance=(0.5, 3.0), noise_px=2.0, num_outliers=2, min_visible=6)
+        scene = make_ellipsoid_scene(rng, opts)
+        real = np.flatnonzero(scene.true_match >= 0)
+        if len(real) >= 6:
+            keep = np.sort(np.r_[real[:6], np.flatnonzero(scene.true_match < 0)])
+            p = scene.problem
+            sub = PoseProblem(p.ellipses[keep], p.detection_labels[keep], p.ellipsoids,
+                              p.object_labels, p.K, p.up)
+            scenes.append(Scene(sub, scene.cam_from_world, scene.camera, scene.true_match[keep],
+                                scene.exact[keep]))
+    return [{"method": name, "refine": True, **run_cell(m, True, scenes, seed)}
+            for name, m in METHODS.items()]
+
+
+def markdown(acc: list[dict[str, Any]], timing: list[dict[str, Any]], n: int) -> str:
+    lines = [f"## Accuracy ({n} frames per cell, objects 1–2 m away)", "",
+             "median position error (mm) / median rotation error (deg) / localized (%)", "",
+             "| noise px | outliers | " + " | ".join(
+                 f"{m}{'+ref' if r else ''}" for m in METHODS for r in (False, True)) + " |",
+             "|---:|---:|" + "---:|" * (2 * len(METHODS))]
+    for noise in (0.0, 1.0, 2.0, 4.0):
+        for outliers in (0, 1, 2):
+            cells = []
+            for m in METHODS:
+                for r in (False, True):
+                    row = next(x for x in acc if x["method"] == m and x["refine"] == r
+                               and x["noise_px"] == noise and x["outliers"] == outliers)
+                    cells.append(f"{1e3 * row['median_position_m']:.3g} / "
+                                 f"{row['median_rotation_deg']:.2g} / "
+                                 f"{100 * row['localized']:.0f}")
+            lines.append(f"| {noise:g} | {outliers} | " + " | ".join(cells) + " |")
+    lines += ["", "## Time per frame (8 detections, 2 spurious, 2 px noise, 0.5–3 m, refined)",
+              "", "| method | median ms | localized % | median position mm |",
+              "|---|---:|---:|---:|"]
+    for row in timing:
+        lines.append(f"| {row['method']} | {row['median_ms']:.2f} | "
+                     f"{100 * row['localized']:.0f} | {1e3 * row['median_position_m']:.3g} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="10 frames per cell, not 40")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    n = 10 if args.quick else 40
+    acc = accuracy_table(n, args.seed)
+    timing = timing_table(2 * n, args.seed)
+    text = markdown(acc, timing, n)
+    path = write_results("pose", COMMAND + (" --quick" if args.quick else ""),
+                         {"accuracy": acc, "timing": timing, "frames_per_cell": n}, text)
+    print(text)
+    print(f"written to {path}")
+
+
+if __name__ == "__main__":
+    main()
