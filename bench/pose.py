@@ -6,7 +6,7 @@ Frames come from ``tests/fixtures/scenes.py``: 10 ellipsoids (semi-axes 4–15 c
 labels are shared), cameras at a chosen distance looking at them, exact projections plus
 Gaussian noise (px, on centres and axes) and spurious detections with scene labels.
 
-Methods:
+The methods compared:
 
 * ``p1e``: orientation prior = the true ``world_from_cam`` rotation (an ideal IMU);
 * ``p1e-2deg``: prior off by a random 2° rotation, refined with a 5° spread;
