@@ -3,9 +3,12 @@
 Subcommands so far:
 
 * ``reloc project`` — project ellipsoids given on the command line into a camera and print
-  the image ellipses, their boxes and visibility as JSON (the geometry core, by hand).
+  the image ellipses, their boxes and visibility as JSON (the geometry core, by hand);
+* ``reloc map build`` — a scene map from box annotations in >= 3 posed views;
+* ``reloc map annotate`` — ground-truth ellipses and boxes for every image of a dataset;
+* ``reloc map show`` — a PNG of a map (and its outlines over one image).
 
-``reloc serve``, ``reloc map ...``, ``reloc train ...`` arrive with their parts.
+``reloc serve`` and ``reloc train ...`` arrive with their parts.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ import json
 import sys
 from collections.abc import Sequence
 from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -22,6 +26,12 @@ import numpy as np
 from service.geometry.camera import CameraIntrinsics
 from service.geometry.ellipsoid import Ellipsoid, project_ellipsoids, visibility
 from service.geometry.rigid import Quaternion, Rigid3
+from service.mapping import build as map_build
+from service.mapping.annotate import annotate_dataset
+from service.mapping.build import BuildOptions, build_scene_map, load_box_annotations
+from service.mapping.show import show_map
+from service.scene.dataset import load_dataset, save_dataset
+from service.scene.scene_map import load_scene_map, save_scene_map
 
 
 def _floats(text: str, counts: tuple[int, ...], what: str) -> list[float]:
@@ -85,6 +95,77 @@ def _project(args: argparse.Namespace) -> int:
     return 0
 
 
+def _map_build(args: argparse.Namespace) -> int:
+    images = load_dataset(args.dataset)
+    boxes = load_box_annotations(args.boxes)
+    scene, reports = build_scene_map(images, boxes, args.name or Path(args.output).stem,
+                                     BuildOptions(refine=not args.no_refine))
+    save_scene_map(scene, args.output)
+    doc = {"map": str(args.output), "objects": [r.as_dict() for r in reports]}
+    if args.report:
+        Path(args.report).write_text(json.dumps(doc, indent=2) + "\n")
+    for r in reports:
+        sys.stderr.write(f"object {r.object_id} ({r.label}): {len(r.views)} views, mean box IoU "
+                         f"{np.mean(r.box_iou):.4f} (closed form "
+                         f"{np.mean(r.closed_form_box_iou):.4f})\n")
+    sys.stderr.write(f"wrote {args.output}\n")
+    return 0
+
+
+def _map_annotate(args: argparse.Namespace) -> int:
+    scene = load_scene_map(args.map)
+    images = annotate_dataset(scene, load_dataset(args.dataset), keep_hidden=args.keep_hidden)
+    save_dataset(images, args.output)
+    total = sum(len(im.annotations) for im in images)
+    sys.stderr.write(f"wrote {args.output}: {len(images)} images, {total} annotations\n")
+    return 0
+
+
+def _map_show(args: argparse.Namespace) -> int:
+    scene = load_scene_map(args.map)
+    images = load_dataset(args.dataset) if args.dataset else []
+    overlay = None
+    if args.image:
+        if not args.dataset:
+            raise ValueError("--image needs --dataset (its pose and camera come from there)")
+        matches = [im for im in images if im.file_name == args.image]
+        if not matches:
+            raise ValueError(f"--image {args.image!r} is not a file_name of the dataset")
+        overlay = matches[0]
+    out = show_map(scene, args.output, images, overlay)
+    sys.stderr.write(f"wrote {out}\n")
+    return 0
+
+
+def _add_map_commands(sub: Any) -> None:
+    maps = sub.add_parser("map", help="build, annotate and look at scene maps")
+    cmds = maps.add_subparsers(dest="map_command", required=True)
+    build = cmds.add_parser("build", help="build a scene map from boxed, posed images",
+                            description=map_build.__doc__,
+                            formatter_class=argparse.RawDescriptionHelpFormatter)
+    build.add_argument("--dataset", required=True, help="posed-image dataset JSON")
+    build.add_argument("--boxes", required=True, help="box annotations JSON (see above)")
+    build.add_argument("--output", required=True, help="scene map to write")
+    build.add_argument("--name", help="scene name (default: the output file's stem)")
+    build.add_argument("--report", help="also write the per-object report (JSON) here")
+    build.add_argument("--no-refine", action="store_true",
+                       help="keep Rubino's closed form, skip the box refinement")
+    build.set_defaults(func=_map_build)
+    annotate = cmds.add_parser("annotate", help="reproject a map into every image of a dataset")
+    annotate.add_argument("--map", required=True, help="scene map JSON")
+    annotate.add_argument("--dataset", required=True, help="posed-image dataset JSON")
+    annotate.add_argument("--output", required=True, help="annotated dataset to write")
+    annotate.add_argument("--keep-hidden", action="store_true",
+                          help="also list objects behind the camera (flagged, no ellipse)")
+    annotate.set_defaults(func=_map_annotate)
+    show = cmds.add_parser("show", help="draw a map (and its outlines over an image) to PNG")
+    show.add_argument("--map", required=True, help="scene map JSON")
+    show.add_argument("--output", required=True, help="PNG to write")
+    show.add_argument("--dataset", help="dataset whose cameras are drawn")
+    show.add_argument("--image", help="file_name of a dataset image to overlay")
+    show.set_defaults(func=_map_show)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``reloc`` (exposed for tests and docs)."""
     try:
@@ -111,13 +192,21 @@ def build_parser() -> argparse.ArgumentParser:
                          metavar="QX,QY,QZ,QW,TX,TY,TZ",
                          help="x_cam = R x_world + t, R as a unit quaternion (scalar last)")
     project.set_defaults(func=_project)
+    _add_map_commands(sub)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``reloc`` console script."""
+    """Entry point of the ``reloc`` console script.
+
+    Bad input files end with a message on stderr and exit status 2, not a traceback.
+    """
     args = build_parser().parse_args(argv)
-    return int(args.func(args))
+    try:
+        return int(args.func(args))
+    except (ValueError, FileNotFoundError, OSError) as exc:  # DocumentError, MapBuildError too
+        sys.stderr.write(f"reloc: error: {exc}\n")
+        return 2
 
 
 if __name__ == "__main__":

@@ -1,0 +1,1 @@
+"""Offline scene-map building: reconstruction from boxed views, annotation by reprojection."""

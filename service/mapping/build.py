@@ -1,0 +1,238 @@
+"""``reloc map build``: a scene map from box annotations in a posed-image dataset.
+
+The paper's steps (i)–(iv) (§5.1): a user boxes each object in >= 3 calibrated images; the
+axis-aligned ellipses inscribed in the boxes give Rubino's closed form
+(:mod:`service.mapping.reconstruct`); a nonlinear refinement then fits the boxes of the
+ellipsoid's projections to the annotated boxes in every view (the box is what was actually
+observed; the inscribed ellipse is only an approximation of the outline). Checks: a real
+ellipsoid, in front of every annotating camera, and the boxes reproduced (IoU reported).
+
+Box annotations file — a JSON list, one entry per box::
+
+    [{"file_name": "images/000.jpg", "label": "mug", "object_id": 0,
+      "box": [x1, y1, x2, y2]}, ...]
+
+``file_name`` must name an image of the dataset; ``object_id`` ties the boxes of one object
+together; labels become category ids in sorted order.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from service.geometry.camera import projection_matrix
+from service.geometry.ellipse import Ellipse
+from service.geometry.ellipsoid import Ellipsoid, project_ellipsoids
+from service.geometry.iou import box_iou
+from service.mapping.reconstruct import ellipsoid_from_ellipses
+from service.scene.dataset import PosedImage
+from service.scene.scene_map import SceneMap, SceneObject
+from service.scene.validation import Checker
+
+
+class MapBuildError(ValueError):
+    """The annotations cannot give a map; the message says which object and why."""
+
+
+@dataclass(frozen=True)
+class BoxAnnotation:
+    """One box of one object in one image."""
+
+    file_name: str
+    label: str
+    object_id: int
+    box: tuple[float, float, float, float]
+
+
+@dataclass(frozen=True)
+class BuildOptions:
+    """Options of :func:`build_scene_map`.
+
+    Attributes:
+        min_views: views needed per object (Rubino's closed form needs 3).
+        min_view_angle_deg: the largest angle between two viewing rays of an object must
+            reach this, otherwise the views are too nearly parallel to triangulate it.
+        border_tolerance_px: how far a box may extend past the image border.
+        refine: fit the projected boxes to the annotated ones after the closed form.
+    """
+
+    min_views: int = 3
+    min_view_angle_deg: float = 10.0
+    border_tolerance_px: float = 1.0
+    refine: bool = True
+
+
+@dataclass(frozen=True)
+class ObjectReport:
+    """How one object was built: its views and how well its boxes are reproduced."""
+
+    object_id: int
+    label: str
+    views: tuple[str, ...]
+    box_iou: tuple[float, ...]
+    closed_form_box_iou: tuple[float, ...]
+    max_view_angle_deg: float
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON form."""
+        return {"object_id": self.object_id, "label": self.label, "views": list(self.views),
+                "box_iou": [round(v, 6) for v in self.box_iou],
+                "closed_form_box_iou": [round(v, 6) for v in self.closed_form_box_iou],
+                "mean_box_iou": round(float(np.mean(self.box_iou)), 6),
+                "max_view_angle_deg": round(self.max_view_angle_deg, 3)}
+
+
+def parse_box_annotations(data: Any) -> list[BoxAnnotation]:
+    """Validate the box-annotation document (problems reported with their JSON paths)."""
+    check = Checker()
+    out: list[BoxAnnotation] = []
+    if not isinstance(data, list):
+        check.fail("must be a JSON list of boxes")
+    for i, entry in enumerate(data if isinstance(data, list) else []):
+        with check.at(i):
+            if not isinstance(entry, dict):
+                check.fail("must be an object")
+                continue
+            name, label = check.field(entry, "file_name"), check.field(entry, "label")
+            oid = check.field(entry, "object_id")
+            with check.at("box"):
+                box = check.vector(entry.get("box"), 4)
+                if box is not None and (box[2] <= box[0] or box[3] <= box[1]):
+                    check.fail("must be [x1, y1, x2, y2] with x2 > x1 and y2 > y1")
+                    box = None
+            bad = [k for k, v in (("file_name", name), ("label", label)) if v is not None
+                   and not (isinstance(v, str) and v)]
+            for key in bad:
+                with check.at(key):
+                    check.fail("must be a non-empty string")
+            if oid is not None and (isinstance(oid, bool) or not isinstance(oid, int)):
+                with check.at("object_id"):
+                    check.fail("must be an integer")
+                oid = None
+            if None not in (name, label, oid, box) and not bad and box is not None:
+                out.append(BoxAnnotation(name, label, oid, (box[0], box[1], box[2], box[3])))
+    check.raise_if_any("box annotations")
+    return out
+
+
+def load_box_annotations(path: str | Path) -> list[BoxAnnotation]:
+    """Read a box-annotation file."""
+    return parse_box_annotations(json.loads(Path(path).read_text()))
+
+
+def _view_angle_deg(ellipses: Ellipse, images: list[PosedImage]) -> float:
+    """Largest angle between the world rays through the ellipse centres of an object."""
+    rays = []
+    for i, im in enumerate(images):
+        d = np.linalg.inv(im.camera.K) @ np.r_[ellipses.center[i], 1.0]
+        rays.append(im.cam_from_world.R.T @ (d / np.linalg.norm(d)))
+    r = np.stack(rays)
+    cos = np.clip(r @ r.T, -1.0, 1.0)
+    return float(np.degrees(np.arccos(cos.min())))
+
+
+def _projected_boxes(ellipsoid: Ellipsoid, images: list[PosedImage]) -> np.ndarray:
+    """Boxes (n, 4) of the ellipsoid's outline in each image (NaN where not projectable)."""
+    out = []
+    for im in images:
+        proj = project_ellipsoids(ellipsoid, im.camera.K, im.cam_from_world)
+        out.append(proj.ellipses.box() if proj.valid else np.full(4, np.nan))
+    return np.stack(out)
+
+
+def _refine(e0: Ellipsoid, boxes: np.ndarray, images: list[PosedImage]) -> Ellipsoid:
+    """Fit centre, log-axes and rotation so the projected boxes match the annotated ones."""
+    P = np.stack([projection_matrix(im.camera.K, im.cam_from_world) for im in images])
+    size = np.maximum(boxes[:, 2:] - boxes[:, :2], 1.0)
+    scale = np.concatenate([size, size], 1)  # residuals relative to each box's size
+
+    def unpack(x: np.ndarray) -> Ellipsoid:
+        return Ellipsoid(x[:3], np.exp(x[3:6]), Rotation.from_rotvec(x[6:]).as_matrix() @ e0.R)
+
+    def residuals(x: np.ndarray) -> np.ndarray:
+        Q = unpack(x).as_dual_quadric()
+        dual = P @ Q @ np.swapaxes(P, -1, -2)
+        e = Ellipse.from_dual(dual, strict=False)
+        r = (e.box() - boxes) / scale
+        return np.asarray(np.nan_to_num(r, nan=10.0).ravel())
+
+    x0 = np.r_[e0.center, np.log(e0.axes), np.zeros(3)]
+    result = least_squares(residuals, x0, method="trf", loss="soft_l1", f_scale=0.05,
+                           max_nfev=200)
+    return unpack(result.x)
+
+
+def _build_object(oid: int, label: str, anns: list[BoxAnnotation], by_name: dict[str, PosedImage],
+                  options: BuildOptions) -> tuple[Ellipsoid, ObjectReport]:
+    images = [by_name[a.file_name] for a in anns]
+    boxes = np.array([a.box for a in anns])
+    if len({a.file_name for a in anns}) < options.min_views:
+        views = len({a.file_name for a in anns})
+        raise MapBuildError(f"object {oid} ({label}): boxed in {views} view(s); at least "
+                            f"{options.min_views} are needed")
+    for a, im in zip(anns, images, strict=True):
+        tol = options.border_tolerance_px
+        x1, y1, x2, y2 = a.box
+        if x1 < -0.5 - tol or y1 < -0.5 - tol or x2 > im.camera.width - 0.5 + tol or (
+                y2 > im.camera.height - 0.5 + tol):
+            box = [round(float(v), 1) for v in a.box]
+            raise MapBuildError(f"object {oid} ({label}): box {box} lies outside image "
+                                f"{a.file_name} ({im.camera.width}x{im.camera.height})")
+    inscribed = Ellipse.inscribed_in_box(boxes)
+    angle = _view_angle_deg(inscribed, images)
+    if angle < options.min_view_angle_deg:
+        raise MapBuildError(f"object {oid} ({label}): viewing directions span only {angle:.1f}°"
+                            f" (< {options.min_view_angle_deg}°): views too nearly parallel")
+    P = np.stack([projection_matrix(im.camera.K, im.cam_from_world) for im in images])
+    try:
+        closed = ellipsoid_from_ellipses(inscribed, P)
+    except ValueError as exc:
+        raise MapBuildError(f"object {oid} ({label}): no real ellipsoid fits the boxes "
+                            f"({exc})") from exc
+    closed_iou = np.nan_to_num(box_iou(_projected_boxes(closed, images), boxes))
+    ellipsoid = _refine(closed, boxes, images) if options.refine else closed
+    projected = _projected_boxes(ellipsoid, images)
+    if np.any(np.isnan(projected)):
+        raise MapBuildError(f"object {oid} ({label}): the ellipsoid is not entirely in front of "
+                            f"every annotating camera")
+    report = ObjectReport(oid, label, tuple(a.file_name for a in anns),
+                          tuple(float(v) for v in box_iou(projected, boxes)),
+                          tuple(float(v) for v in closed_iou), angle)
+    return ellipsoid, report
+
+
+def build_scene_map(images: list[PosedImage], annotations: list[BoxAnnotation], name: str,
+                    options: BuildOptions | None = None
+                    ) -> tuple[SceneMap, list[ObjectReport]]:
+    """Build the map and a report per object; raises :class:`MapBuildError` with a reason."""
+    options = options or BuildOptions()
+    by_name = {im.file_name: im for im in images}
+    unknown = sorted({a.file_name for a in annotations} - by_name.keys())
+    if unknown:
+        raise MapBuildError(f"annotated images not in the dataset: {', '.join(unknown[:5])}")
+    labels = sorted({a.label for a in annotations})
+    if not labels:
+        raise MapBuildError("no box annotations")
+    category = {label: i for i, label in enumerate(labels)}
+    groups: dict[int, list[BoxAnnotation]] = {}
+    for a in annotations:
+        groups.setdefault(a.object_id, []).append(a)
+    objects, reports = [], []
+    for oid in sorted(groups):
+        anns = groups[oid]
+        obj_labels = {a.label for a in anns}
+        if len(obj_labels) > 1:
+            raise MapBuildError(f"object {oid}: boxes carry several labels {sorted(obj_labels)}")
+        label = anns[0].label
+        ellipsoid, report = _build_object(oid, label, anns, by_name, options)
+        objects.append(SceneObject(oid, category[label], ellipsoid))
+        reports.append(report)
+    scene = SceneMap(name, tuple(objects), {i: label for label, i in category.items()})
+    return scene, reports

@@ -1,0 +1,1 @@
+"""Scene maps and posed-image datasets: file formats, loading, validation (imports geometry)."""

@@ -1,0 +1,226 @@
+"""Posed-image dataset files: calibrated images with their poses and optional annotations.
+
+The reference implementation's format, extended (``conventions.md``): a JSON list of::
+
+    {"file_name": "images/000.jpg", "width": 640, "height": 480,
+     "K": [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], "R": [[..3] x 3], "t": [..3],
+     "annotations": [{"category_id": 0, "object_id": 7, "bbox": [x1, y1, x2, y2],
+                      "ellipse": {"center": [cx, cy], "axes": [a, b], "angle": θ}}]}
+
+``R, t`` are ``cam_from_world``. ``file_name`` is relative to the dataset file's folder (an
+absolute path is kept as is). ``annotations`` and their ``ellipse`` are optional; ``object_id``
+may be omitted in annotations that only a detector uses. Extra annotation fields written by
+``reloc map annotate`` (``behind_camera``, ``truncated``, ``visible_fraction``) round-trip.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from service.geometry.camera import CameraIntrinsics
+from service.geometry.ellipse import Ellipse
+from service.geometry.rigid import Rigid3
+from service.scene.validation import Checker
+
+#: Extra per-annotation fields kept verbatim (flags written by ``reloc map annotate``).
+EXTRA_FIELDS = ("behind_camera", "truncated", "visible_fraction", "score")
+
+
+@dataclass(frozen=True)
+class Annotation:
+    """One object in one image."""
+
+    category_id: int
+    bbox: tuple[float, float, float, float]
+    object_id: int | None = None
+    ellipse: Ellipse | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, eq=False)
+class PosedImage:
+    """A calibrated image: its file, camera, ``cam_from_world`` pose and annotations."""
+
+    file_name: str
+    path: Path
+    camera: CameraIntrinsics
+    cam_from_world: Rigid3
+    annotations: tuple[Annotation, ...] = ()
+
+
+def parse_dataset(data: Any, base_dir: Path) -> list[PosedImage]:
+    """Validate a decoded dataset document; every problem is reported with its JSON path."""
+    check = Checker()
+    if not isinstance(data, list):
+        check.fail("must be a JSON list of images")
+        check.raise_if_any("dataset")
+    images = []
+    for i, entry in enumerate(data):
+        with check.at(i):
+            image = _image(check, entry, base_dir)
+        if image is not None:
+            images.append(image)
+    check.raise_if_any("dataset")
+    return images
+
+
+def _image(check: Checker, entry: Any, base_dir: Path) -> PosedImage | None:
+    if not isinstance(entry, dict):
+        check.fail("must be an object")
+        return None
+    name = check.field(entry, "file_name")
+    if name is not None and (not isinstance(name, str) or not name):
+        with check.at("file_name"):
+            check.fail("must be a non-empty string")
+        name = None
+    size = []
+    for key in ("width", "height"):
+        value = check.field(entry, key)
+        with check.at(key):
+            if value is not None and (isinstance(value, bool) or not isinstance(value, int)
+                                      or value <= 0):
+                check.fail("must be a positive integer")
+                value = None
+        size.append(value)
+    with check.at("K"):
+        K = check.matrix(entry.get("K"), 3, 3)
+    with check.at("R"):
+        R = check.matrix(entry.get("R"), 3, 3)
+    with check.at("t"):
+        t = check.vector(entry.get("t"), 3)
+    camera = pose = None
+    if K is not None and size[0] is not None and size[1] is not None:
+        with check.at("K"):
+            camera = _camera(check, np.asarray(K), size[0], size[1])
+    if R is not None and t is not None:
+        with check.at("R"):
+            try:
+                pose = Rigid3(np.asarray(R), np.asarray(t))
+            except ValueError:
+                check.fail("must be a rotation (orthonormal, det +1)")
+    annotations = _annotations(check, entry.get("annotations", []))
+    if name is None or camera is None or pose is None or annotations is None:
+        return None
+    path = Path(name) if Path(name).is_absolute() else base_dir / name
+    return PosedImage(name, path, camera, pose, tuple(annotations))
+
+
+def _camera(check: Checker, K: np.ndarray, width: int, height: int) -> CameraIntrinsics | None:
+    try:
+        return CameraIntrinsics.from_K(K, width, height)
+    except ValueError as exc:
+        check.fail(str(exc))
+        return None
+
+
+def _annotations(check: Checker, raw: Any) -> list[Annotation] | None:
+    with check.at("annotations"):
+        if not isinstance(raw, list):
+            check.fail("must be a list")
+            return None
+        out = []
+        before = len(check.problems)
+        for j, ann in enumerate(raw):
+            with check.at(j):
+                parsed = parse_annotation(check, ann)
+            if parsed is not None:
+                out.append(parsed)
+        return out if len(check.problems) == before else None
+
+
+def parse_annotation(check: Checker, ann: Any) -> Annotation | None:
+    """One ``{category_id, object_id?, bbox, ellipse?}`` entry."""
+    if not isinstance(ann, dict):
+        check.fail("must be an object")
+        return None
+    ids: list[int | None] = []
+    for key, required in (("category_id", True), ("object_id", False)):
+        value = check.field(ann, key, required)
+        with check.at(key):
+            if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
+                check.fail("must be an integer")
+                value = None
+        ids.append(value)
+    with check.at("bbox"):
+        box = check.vector(ann.get("bbox"), 4)
+        if box is not None and (box[2] <= box[0] or box[3] <= box[1]):
+            check.fail("must be [x1, y1, x2, y2] with x2 > x1 and y2 > y1")
+            box = None
+    ellipse = None
+    if "ellipse" in ann and ann["ellipse"] is not None:
+        with check.at("ellipse"):
+            ellipse = parse_ellipse(check, ann["ellipse"])
+            if ellipse is None:
+                return None
+    if ids[0] is None or box is None:
+        return None
+    extra = {k: ann[k] for k in EXTRA_FIELDS if k in ann}
+    return Annotation(ids[0], (box[0], box[1], box[2], box[3]), ids[1], ellipse, extra)
+
+
+def parse_ellipse(check: Checker, raw: Any) -> Ellipse | None:
+    """``{"center": [cx, cy], "axes": [a, b], "angle": θ}`` (px, radians)."""
+    if not isinstance(raw, dict):
+        check.fail("must be an object with center, axes and angle")
+        return None
+    with check.at("center"):
+        center = check.vector(raw.get("center"), 2)
+    with check.at("axes"):
+        axes = check.vector(raw.get("axes"), 2, positive=True)
+    with check.at("angle"):
+        angle = check.number(raw.get("angle"))
+    if center is None or axes is None or angle is None:
+        return None
+    return Ellipse(center, axes, angle)
+
+
+def ellipse_to_dict(e: Ellipse) -> dict[str, Any]:
+    """The JSON form of one ellipse."""
+    return {"center": e.center.tolist(), "axes": e.axes.tolist(), "angle": float(e.angle)}
+
+
+def load_dataset(path: str | Path) -> list[PosedImage]:
+    """Read and validate a dataset file; image paths resolve against its folder."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from exc
+    return parse_dataset(data, path.parent)
+
+
+def image_to_dict(image: PosedImage, base_dir: Path | None = None) -> dict[str, Any]:
+    """The JSON form of one posed image; ``file_name`` relative to ``base_dir`` if given."""
+    name = os.path.relpath(image.path, base_dir) if base_dir else image.file_name
+    doc: dict[str, Any] = {"file_name": name, "width": image.camera.width,
+                           "height": image.camera.height, "K": image.camera.K.tolist(),
+                           "R": image.cam_from_world.R.tolist(),
+                           "t": image.cam_from_world.t.tolist()}
+    anns = []
+    for a in image.annotations:
+        ann: dict[str, Any] = {"category_id": a.category_id, "bbox": list(a.bbox)}
+        if a.object_id is not None:
+            ann["object_id"] = a.object_id
+        if a.ellipse is not None:
+            ann["ellipse"] = ellipse_to_dict(a.ellipse)
+        ann.update(a.extra)
+        anns.append(ann)
+    if anns:
+        doc["annotations"] = anns
+    return doc
+
+
+def save_dataset(images: list[PosedImage], path: str | Path) -> Path:
+    """Write a dataset file with image paths relative to its folder."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    base = path.parent.resolve()
+    doc = [image_to_dict(im, base) for im in images]
+    path.write_text(json.dumps(doc, indent=1) + "\n")
+    return path

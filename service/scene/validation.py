@@ -1,0 +1,99 @@
+"""Collecting validation problems with the JSON path of each (``objects[3].ellipsoid.axes[1]``)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any
+
+
+class DocumentError(ValueError):
+    """A document (scene map, dataset, annotations) failed validation.
+
+    Attributes:
+        problems: ``(path, message)`` pairs, in document order.
+    """
+
+    def __init__(self, what: str, problems: list[tuple[str, str]]) -> None:
+        self.problems = problems
+        lines = "\n".join(f"  {p or '<root>'}: {m}" for p, m in problems)
+        super().__init__(f"invalid {what} ({len(problems)} problem(s)):\n{lines}")
+
+
+class Checker:
+    """Walks a JSON document, recording problems instead of stopping at the first."""
+
+    def __init__(self) -> None:
+        self.problems: list[tuple[str, str]] = []
+        self._path: list[str] = []
+
+    @property
+    def path(self) -> str:
+        """The current JSON path."""
+        out = ""
+        for part in self._path:
+            out += part if part.startswith("[") or not out else f".{part}"
+        return out
+
+    @contextmanager
+    def at(self, key: str | int) -> Iterator[None]:
+        """Descend into ``key`` (a field name or a list index) for the ``with`` block."""
+        self._path.append(f"[{key}]" if isinstance(key, int) else key)
+        try:
+            yield
+        finally:
+            self._path.pop()
+
+    def fail(self, message: str) -> None:
+        """Record a problem at the current path."""
+        self.problems.append((self.path, message))
+
+    def field(self, obj: dict[str, Any], key: str, required: bool = True) -> Any:
+        """``obj[key]``, recording a problem when it is missing and required."""
+        if key not in obj:
+            if required:
+                with self.at(key):
+                    self.fail("is required")
+            return None
+        return obj[key]
+
+    def number(self, value: Any, *, positive: bool = False) -> float | None:
+        """A finite number (bools are not numbers), or None after recording why not."""
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            self.fail("must be a number")
+            return None
+        if not math.isfinite(value):
+            self.fail("must be finite")
+            return None
+        if positive and value <= 0:
+            self.fail("must be > 0")
+            return None
+        return float(value)
+
+    def vector(self, value: Any, n: int, *, positive: bool = False) -> list[float] | None:
+        """A list of ``n`` finite numbers; each bad entry is reported at its own index."""
+        if not isinstance(value, list) or len(value) != n:
+            self.fail(f"must be a list of {n} numbers")
+            return None
+        out = []
+        for i, v in enumerate(value):
+            with self.at(i):
+                out.append(self.number(v, positive=positive))
+        return None if any(v is None for v in out) else [float(v) for v in out if v is not None]
+
+    def matrix(self, value: Any, rows: int, cols: int) -> list[list[float]] | None:
+        """A ``rows × cols`` nested list of finite numbers."""
+        if not isinstance(value, list) or len(value) != rows:
+            self.fail(f"must be a {rows}x{cols} matrix (list of rows)")
+            return None
+        out = []
+        for i, row in enumerate(value):
+            with self.at(i):
+                out.append(self.vector(row, cols))
+        return None if any(r is None for r in out) else [r for r in out if r is not None]
+
+    def raise_if_any(self, what: str) -> None:
+        """Raise :class:`DocumentError` if problems were recorded."""
+        if self.problems:
+            raise DocumentError(what, self.problems)
