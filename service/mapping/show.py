@@ -26,22 +26,26 @@ _COLORS = [(230, 159, 0), (86, 180, 233), (0, 158, 115), (240, 228, 66), (0, 114
            (213, 94, 0), (204, 121, 167), (120, 120, 120)]  # Okabe–Ito, as BGR-ish tuples
 
 
-def _viewer(scene: SceneMap, width: int, height: int) -> tuple[CameraIntrinsics, Rigid3]:
-    """A virtual camera above and aside the objects that frames them all."""
+def _viewer(scene: SceneMap, width: int, height: int, extra_points: FloatArray
+            ) -> tuple[CameraIntrinsics, Rigid3]:
+    """A virtual camera above and aside the objects that frames them and ``extra_points``."""
     centers = scene.ellipsoids.center
-    target = centers.mean(0)
-    radius = float(np.max(np.linalg.norm(centers - target, axis=1) + scene.ellipsoids.axes.max(1)))
+    target = np.r_[centers, extra_points].mean(0) if len(extra_points) else centers.mean(0)
+    reach = np.linalg.norm(centers - target, axis=1) + scene.ellipsoids.axes.max(1)
+    if len(extra_points):
+        reach = np.r_[reach, np.linalg.norm(extra_points - target, axis=1)]
+    radius = float(np.max(reach))
     up = scene.up
     side = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
     side /= np.linalg.norm(side)
     direction = 0.8 * side + 0.6 * up
-    eye = target + direction / np.linalg.norm(direction) * max(3.0 * radius, 0.5)
+    eye = target + direction / np.linalg.norm(direction) * max(2.2 * radius, 0.5)
     z = (target - eye) / np.linalg.norm(target - eye)
     x = np.cross(z, up)
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     R = np.stack([x, y, z])
-    f = 0.9 * width
+    f = 0.85 * width
     return CameraIntrinsics(width, height, f, f, width / 2, height / 2), Rigid3(R, -R @ eye)
 
 
@@ -79,7 +83,8 @@ def render_map(scene: SceneMap, cameras: list[PosedImage] | None = None,
                size: tuple[int, int] = (900, 700)) -> np.ndarray:
     """The 3D panel as a BGR image (height, width, 3)."""
     width, height = size
-    viewer, pose = _viewer(scene, width, height)
+    centers = np.array([im.cam_from_world.origin_of_b_in_a for im in cameras or []])
+    viewer, pose = _viewer(scene, width, height, centers.reshape(-1, 3))
     canvas = np.full((height, width, 3), 255, np.uint8)
     origin = np.zeros(3)
     length = float(scene.ellipsoids.axes.max()) * 2
