@@ -138,6 +138,27 @@ def _view_angle_deg(ellipses: Ellipse, images: list[PosedImage]) -> float:
     return float(np.degrees(np.arccos(cos.min())))
 
 
+def _sphere_from_boxes(ellipses: Ellipse, images: list[PosedImage]) -> Ellipsoid:
+    """A sphere at the least-squares intersection of the rays through the box centres.
+
+    Its radius is the mean over views of depth × box half-size / focal length. Used to start
+    the refinement when the closed form does not give a real ellipsoid.
+    """
+    A, b, rays = np.zeros((3, 3)), np.zeros(3), []
+    for i, im in enumerate(images):
+        d = im.cam_from_world.R.T @ (np.linalg.inv(im.camera.K) @ np.r_[ellipses.center[i], 1.0])
+        d /= np.linalg.norm(d)
+        c = im.cam_from_world.origin_of_b_in_a
+        proj = np.eye(3) - np.outer(d, d)
+        A += proj
+        b += proj @ c
+        rays.append((c, d))
+    center = np.linalg.solve(A, b)
+    radius = np.mean([float((center - c) @ d) * float(ellipses.axes[i].mean()) / images[i].camera.fx
+                      for i, (c, d) in enumerate(rays)])
+    return Ellipsoid(center, np.full(3, max(radius, 1e-3)), np.eye(3))
+
+
 def _projected_boxes(ellipsoid: Ellipsoid, images: list[PosedImage]) -> np.ndarray:
     """Boxes (n, 4) of the ellipsoid's outline in each image (NaN where not projectable)."""
     out = []
@@ -194,8 +215,10 @@ def _build_object(oid: int, label: str, anns: list[BoxAnnotation], by_name: dict
     try:
         closed = ellipsoid_from_ellipses(inscribed, P)
     except ValueError as exc:
-        raise MapBuildError(f"object {oid} ({label}): no real ellipsoid fits the boxes "
-                            f"({exc})") from exc
+        if not options.refine:
+            raise MapBuildError(f"object {oid} ({label}): no real ellipsoid fits the boxes "
+                                f"({exc})") from exc
+        closed = _sphere_from_boxes(inscribed, images)  # a start the refinement can use
     closed_iou = np.nan_to_num(box_iou(_projected_boxes(closed, images), boxes))
     ellipsoid = _refine(closed, boxes, images) if options.refine else closed
     projected = _projected_boxes(ellipsoid, images)

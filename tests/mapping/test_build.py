@@ -1,0 +1,130 @@
+"""reloc map build / annotate / show: clear errors, reports, flags, the PNG, the demo map."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from service.cli import main
+from service.geometry.ellipse import Ellipse
+from service.geometry.ellipsoid import Ellipsoid
+from service.geometry.rigid import Rigid3
+from service.mapping.annotate import annotate_image, visible_fraction
+from service.mapping.build import BoxAnnotation, MapBuildError, build_scene_map
+from service.mapping.show import show_map
+from service.scene.dataset import PosedImage, load_dataset
+from service.scene.scene_map import SceneMap, SceneObject, load_scene_map
+from tests.fixtures import tabletop
+from tests.fixtures.geometry import VGA, look_at
+from tests.mapping.test_reconstruct import boxed_scene
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_fewer_than_three_views_is_a_clear_error(rng: np.random.Generator) -> None:
+    _, images, boxes = boxed_scene(rng, 2)
+    with pytest.raises(MapBuildError, match=r"object 0 \(thing\): boxed in 2 view\(s\)"):
+        build_scene_map(images, boxes, "t")
+
+
+def test_nearly_parallel_views_are_rejected() -> None:
+    target = np.zeros(3)
+    images, boxes = [], []
+    for k, d in enumerate((1.5, 2.0, 2.5)):  # one viewing direction, three distances
+        cam = look_at(np.array([0.0, -d, 0.3]), target)
+        name = f"{k}.jpg"
+        images.append(PosedImage(name, Path(name), VGA, cam))
+        half = 60 / d
+        boxes.append(BoxAnnotation(name, "mug", 0, (319.5 - half, 239.5 - half, 319.5 + half,
+                                                     239.5 + half)))
+    with pytest.raises(MapBuildError, match="too nearly parallel"):
+        build_scene_map(images, boxes, "t")
+
+
+def test_boxes_outside_the_image_and_unknown_images(rng: np.random.Generator) -> None:
+    _, images, boxes = boxed_scene(rng, 3)
+    bad = [replace(boxes[0], box=(600.0, 10.0, 700.0, 50.0)), *boxes[1:]]
+    with pytest.raises(MapBuildError, match=r"outside image 0\.jpg"):
+        build_scene_map(images, bad, "t")
+    stranger = [*boxes, replace(boxes[0], file_name="nowhere.jpg")]
+    with pytest.raises(MapBuildError, match=r"not in the dataset: nowhere\.jpg"):
+        build_scene_map(images, stranger, "t")
+    mixed = [*boxes[:2], replace(boxes[2], label="other")]
+    with pytest.raises(MapBuildError, match="several labels"):
+        build_scene_map(images, mixed, "t")
+
+
+def test_annotate_flags_behind_truncated_and_visible_fraction() -> None:
+    scene = SceneMap("t", (
+        SceneObject(0, 0, Ellipsoid([0.0, 0.0, 3.0], [0.2, 0.2, 0.2], np.eye(3))),   # centred
+        SceneObject(1, 0, Ellipsoid([0.0, 0.0, -3.0], [0.2, 0.2, 0.2], np.eye(3))),  # behind
+        SceneObject(2, 0, Ellipsoid([1.6, 0.0, 3.0], [0.2, 0.2, 0.2], np.eye(3))),   # at border
+        SceneObject(3, 0, Ellipsoid([40.0, 0.0, 3.0], [0.2, 0.2, 0.2], np.eye(3))),  # off-image
+    ), {0: "ball"})
+    image = PosedImage("a.jpg", Path("a.jpg"), VGA, Rigid3.identity())
+    out = annotate_image(scene, image, keep_hidden=True)
+    by_id = {a.object_id: a for a in out.annotations}
+    assert sorted(by_id) == [0, 1, 2]
+    assert by_id[0].extra == {"behind_camera": False, "truncated": False, "visible_fraction": 1.0}
+    assert by_id[1].extra == {"behind_camera": True} and by_id[1].ellipse is None
+    assert by_id[2].extra["truncated"] and 0.3 < by_id[2].extra["visible_fraction"] < 0.7
+    assert not any(a.object_id == 1 for a in annotate_image(scene, image).annotations)
+    # A circle centred on the left border is half inside.
+    half = visible_fraction(Ellipse([[-0.5, 240.0]], [[50.0, 50.0]], [0.0]), 640, 480)
+    assert half[0] == pytest.approx(0.5, abs=0.02)
+
+
+def test_show_writes_a_png_with_both_panels(tmp_path: Path) -> None:
+    scene = load_scene_map(ROOT / "scene_maps" / "tabletop.json")
+    images = load_dataset(ROOT / "scene_maps" / "sources" / "tabletop" / "dataset.json")
+    photo = replace(images[0], path=tmp_path / "000.jpg")
+    cv2.imwrite(str(photo.path), np.full((480, 640, 3), 200, np.uint8))
+    out = show_map(scene, tmp_path / "map.png", images, photo)
+    png = cv2.imread(str(out))
+    assert png is not None and png.shape[0] == 700 and png.shape[1] > 900
+    # Something was drawn in both panels: colours other than the backgrounds.
+    assert np.count_nonzero(np.any(png[:, :900] != 255, axis=2)) > 2000
+    assert np.count_nonzero(np.any(png[:, 900:] != 200, axis=2)) > 2000
+
+
+def test_the_demo_map_rebuilds_from_its_sources(tmp_path: Path) -> None:
+    sources = tmp_path / "tabletop"
+    dataset, boxes = tabletop.write_sources(sources)
+    committed = ROOT / "scene_maps" / "sources" / "tabletop"
+    assert json.loads(dataset.read_text()) == json.loads((committed / "dataset.json").read_text())
+    assert json.loads(boxes.read_text()) == json.loads((committed / "boxes.json").read_text())
+    out = tmp_path / "tabletop.json"
+    code = main(["map", "build", "--dataset", str(dataset), "--boxes", str(boxes),
+                 "--output", str(out), "--report", str(tmp_path / "report.json")])
+    assert code == 0
+    rebuilt, bundled = load_scene_map(out), load_scene_map(ROOT / "scene_maps" / "tabletop.json")
+    np.testing.assert_allclose(rebuilt.ellipsoids.center, bundled.ellipsoids.center, atol=1e-9)
+    np.testing.assert_allclose(rebuilt.ellipsoids.shape_matrix(),
+                               bundled.ellipsoids.shape_matrix(), atol=1e-9)
+    # The map is close to the objects the boxes came from (1 px box jitter).
+    _, truth = tabletop.ground_truth()
+    assert np.max(np.linalg.norm(bundled.ellipsoids.center - truth.center, axis=1)) < 0.01
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert all(o["mean_box_iou"] > 0.95 for o in report["objects"])
+
+
+def test_cli_annotate_and_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    dataset = ROOT / "scene_maps" / "sources" / "tabletop" / "dataset.json"
+    out = tmp_path / "annotated.json"
+    assert main(["map", "annotate", "--map", str(ROOT / "scene_maps" / "tabletop.json"),
+                 "--dataset", str(dataset), "--output", str(out)]) == 0
+    images = load_dataset(out)
+    assert len(images) == 24 and all(len(im.annotations) >= 4 for im in images)
+    broken = tmp_path / "broken.json"
+    broken.write_text(json.dumps({"format_version": 1, "category_id_to_label": {"0": "a"},
+                                  "objects": [{"object_id": 0, "category_id": 0,
+                                               "ellipsoid": {"center": [0, 0, 0],
+                                                             "axes": [1, -1, 1],
+                                                             "R": np.eye(3).tolist()}}]}))
+    assert main(["map", "show", "--map", str(broken), "--output", str(tmp_path / "x.png")]) == 2
+    assert "objects[0].ellipsoid.axes[1]: must be > 0" in capsys.readouterr().err
