@@ -14,10 +14,9 @@ $(DEV): pyproject.toml
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[dev]'
 	@touch $@
 
-## run: what exists so far: the geometry benchmark (the server comes with the service issue)
+## run: serve the bundled demo scene over REST on 127.0.0.1:8000 (gRPC comes later)
 run: $(DEV)
-	@echo "reloc: the REST/gRPC server is not built yet; running the geometry benchmark instead."
-	$(BIN)/python -m bench.geometry --quick
+	$(BIN)/reloc serve --scenes scene_maps --host 127.0.0.1 --port 8000
 
 ## test: lint, type-check and the whole test suite
 test: lint typecheck unit

@@ -6,15 +6,17 @@ Subcommands so far:
   the image ellipses, their boxes and visibility as JSON (the geometry core, by hand);
 * ``reloc map build`` — a scene map from box annotations in >= 3 posed views;
 * ``reloc map annotate`` — ground-truth ellipses and boxes for every image of a dataset;
-* ``reloc map show`` — a PNG of a map (and its outlines over one image).
+* ``reloc map show`` — a PNG of a map (and its outlines over one image);
+* ``reloc serve`` — the REST API over every scene map of a folder.
 
-``reloc serve`` and ``reloc train ...`` arrive with their parts.
+gRPC and ``reloc train ...`` arrive with their parts.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 from collections.abc import Sequence
 from importlib.metadata import PackageNotFoundError, version
@@ -23,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from service.api.serve import serve
+from service.api.settings import Settings
 from service.geometry.camera import CameraIntrinsics
 from service.geometry.ellipsoid import Ellipsoid, project_ellipsoids, visibility
 from service.geometry.rigid import Quaternion, Rigid3
@@ -137,6 +141,15 @@ def _map_show(args: argparse.Namespace) -> int:
     return 0
 
 
+def _serve(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.INFO,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    overrides = {k: v for k, v in (("scenes_dir", args.scenes), ("host", args.host),
+                                   ("port", args.port)) if v is not None}
+    serve(Settings(**overrides))
+    return 0
+
+
 def _add_map_commands(sub: Any) -> None:
     maps = sub.add_parser("map", help="build, annotate and look at scene maps")
     cmds = maps.add_subparsers(dest="map_command", required=True)
@@ -193,6 +206,11 @@ def build_parser() -> argparse.ArgumentParser:
                          help="x_cam = R x_world + t, R as a unit quaternion (scalar last)")
     project.set_defaults(func=_project)
     _add_map_commands(sub)
+    srv = sub.add_parser("serve", help="serve the REST API (settings also from RELOC_* env)")
+    srv.add_argument("--scenes", type=Path, help="folder of scene maps (default: scene_maps/)")
+    srv.add_argument("--host", help="bind address (default 127.0.0.1)")
+    srv.add_argument("--port", type=int, help="REST port (default 8000)")
+    srv.set_defaults(func=_serve)
     return parser
 
 

@@ -61,12 +61,16 @@ class BuildOptions:
             reach this, otherwise the views are too nearly parallel to triangulate it.
         border_tolerance_px: how far a box may extend past the image border.
         refine: fit the projected boxes to the annotated ones after the closed form.
+        min_box_iou: every annotated box must be reproduced at least this well by the
+            ellipsoid's projected box; below it the boxes disagree (wrong object id, wrong
+            pose, a box of another object) and the build fails naming the view.
     """
 
     min_views: int = 3
     min_view_angle_deg: float = 10.0
     border_tolerance_px: float = 1.0
     refine: bool = True
+    min_box_iou: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -112,10 +116,9 @@ def parse_box_annotations(data: Any) -> list[BoxAnnotation]:
             for key in bad:
                 with check.at(key):
                     check.fail("must be a non-empty string")
-            if oid is not None and (isinstance(oid, bool) or not isinstance(oid, int)):
+            if oid is not None:
                 with check.at("object_id"):
-                    check.fail("must be an integer")
-                oid = None
+                    oid = check.integer(oid)
             if None not in (name, label, oid, box) and not bad and box is not None:
                 out.append(BoxAnnotation(name, label, oid, (box[0], box[1], box[2], box[3])))
     check.raise_if_any("box annotations")
@@ -225,9 +228,15 @@ def _build_object(oid: int, label: str, anns: list[BoxAnnotation], by_name: dict
     if np.any(np.isnan(projected)):
         raise MapBuildError(f"object {oid} ({label}): the ellipsoid is not entirely in front of "
                             f"every annotating camera")
+    ious = box_iou(projected, boxes)
+    worst = int(np.argmin(ious))
+    if ious[worst] < options.min_box_iou:
+        raise MapBuildError(f"object {oid} ({label}): its box in {anns[worst].file_name} is "
+                            f"reproduced with IoU {ious[worst]:.2f} only (< "
+                            f"{options.min_box_iou}): the boxes of this object disagree")
     report = ObjectReport(oid, label, tuple(a.file_name for a in anns),
-                          tuple(float(v) for v in box_iou(projected, boxes)),
-                          tuple(float(v) for v in closed_iou), angle)
+                          tuple(float(v) for v in ious), tuple(float(v) for v in closed_iou),
+                          angle)
     return ellipsoid, report
 
 

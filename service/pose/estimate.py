@@ -181,6 +181,8 @@ def estimate_pose(problem: PoseProblem, options: PoseOptions | None = None,
         prior = _prior_matrix(orientation_prior)
     except ValueError:
         return PoseReport.failure(FailureReason.INVALID_INPUT, D)
+    if D == 0:
+        return PoseReport.failure(FailureReason.NO_OBJECTS_DETECTED, D)
     pairs = candidate_pairs(problem)
     n_dets = len(np.unique(pairs[:, 0])) if len(pairs) else 0
     if prior is not None:

@@ -19,6 +19,7 @@ IntArray = npt.NDArray[np.int64]
 class FailureReason(StrEnum):
     """Stable reason codes of a pose report that did not localize."""
 
+    NO_OBJECTS_DETECTED = "no_objects_detected"
     TOO_FEW_CORRESPONDENCES = "too_few_correspondences"
     NO_CONSISTENT_POSE = "no_consistent_pose"
     INVALID_INPUT = "invalid_input"

@@ -83,11 +83,7 @@ def _image(check: Checker, entry: Any, base_dir: Path) -> PosedImage | None:
     for key in ("width", "height"):
         value = check.field(entry, key)
         with check.at(key):
-            if value is not None and (isinstance(value, bool) or not isinstance(value, int)
-                                      or value <= 0):
-                check.fail("must be a positive integer")
-                value = None
-        size.append(value)
+            size.append(None if value is None else check.integer(value, positive=True))
     with check.at("K"):
         K = check.matrix(entry.get("K"), 3, 3)
     with check.at("R"):
@@ -143,10 +139,7 @@ def parse_annotation(check: Checker, ann: Any) -> Annotation | None:
     for key, required in (("category_id", True), ("object_id", False)):
         value = check.field(ann, key, required)
         with check.at(key):
-            if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
-                check.fail("must be an integer")
-                value = None
-        ids.append(value)
+            ids.append(None if value is None else check.integer(value))
     with check.at("bbox"):
         box = check.vector(ann.get("bbox"), 4)
         if box is not None and (box[2] <= box[0] or box[3] <= box[1]):

@@ -181,10 +181,7 @@ def _object(check: Checker, obj: Any, labels: dict[int, str], seen: set[int]
     for key in ("object_id", "category_id"):
         value = check.field(obj, key)
         with check.at(key):
-            if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
-                check.fail("must be an integer")
-                value = None
-        ids.append(value)
+            ids.append(None if value is None else check.integer(value))
     object_id, category_id = ids
     with check.at("object_id"):
         if object_id is not None and object_id in seen:

@@ -71,6 +71,16 @@ class Checker:
             return None
         return float(value)
 
+    def integer(self, value: Any, *, positive: bool = False) -> int | None:
+        """An integer (bools are not), or None after recording why not."""
+        if isinstance(value, bool) or not isinstance(value, int):
+            self.fail("must be an integer")
+            return None
+        if positive and value <= 0:
+            self.fail("must be > 0")
+            return None
+        return value
+
     def vector(self, value: Any, n: int, *, positive: bool = False) -> list[float] | None:
         """A list of ``n`` finite numbers; each bad entry is reported at its own index."""
         if not isinstance(value, list) or len(value) != n:

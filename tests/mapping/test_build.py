@@ -15,10 +15,16 @@ from service.geometry.ellipse import Ellipse
 from service.geometry.ellipsoid import Ellipsoid
 from service.geometry.rigid import Rigid3
 from service.mapping.annotate import annotate_image, visible_fraction
-from service.mapping.build import BoxAnnotation, MapBuildError, build_scene_map
+from service.mapping.build import (
+    BoxAnnotation,
+    MapBuildError,
+    build_scene_map,
+    parse_box_annotations,
+)
 from service.mapping.show import show_map
 from service.scene.dataset import PosedImage, load_dataset
 from service.scene.scene_map import SceneMap, SceneObject, load_scene_map
+from service.scene.validation import DocumentError
 from tests.fixtures import tabletop
 from tests.fixtures.geometry import VGA, look_at
 from tests.mapping.test_reconstruct import boxed_scene
@@ -57,6 +63,22 @@ def test_boxes_outside_the_image_and_unknown_images(rng: np.random.Generator) ->
     mixed = [*boxes[:2], replace(boxes[2], label="other")]
     with pytest.raises(MapBuildError, match="several labels"):
         build_scene_map(images, mixed, "t")
+
+
+def test_inconsistent_boxes_are_rejected(rng: np.random.Generator) -> None:
+    _, images, boxes = boxed_scene(rng, 5)
+    corner = (5.0, 5.0, 45.0, 35.0)  # in one view, a box around something else entirely
+    bad = [*boxes[:2], replace(boxes[2], box=corner), *boxes[3:]]
+    # The bad box spoils the fit everywhere, so the worst view need not be the bad one.
+    with pytest.raises(MapBuildError, match=r"object 0 \(thing\): its box in \d\.jpg is "):
+        build_scene_map(images, bad, "t")
+
+
+def test_box_annotation_file_errors() -> None:
+    with pytest.raises(DocumentError) as exc:
+        parse_box_annotations([{"file_name": "a.jpg", "label": "", "object_id": True,
+                                "box": [0, 0, -1, 5]}, "x"])
+    assert [p for p, _ in exc.value.problems] == ["[0].box", "[0].label", "[0].object_id", "[1]"]
 
 
 def test_annotate_flags_behind_truncated_and_visible_fraction() -> None:

@@ -1,0 +1,1 @@
+"""REST (and later gRPC) adapters over the pipeline; settings in one typed place."""

@@ -1,0 +1,1 @@
+"""The FastAPI application: schemas, routes, RFC 9457 problem responses."""

@@ -1,0 +1,238 @@
+"""The REST application: ``create_app(settings, localizer)``, thin routes, problem responses.
+
+Errors are ``application/problem+json`` (RFC 9457) with a stable ``code``: 400 malformed body,
+404 unknown scene, 413 too large (checked before the body is parsed), 415 not JSON/multipart or
+not an image, 422 invalid values. Bad input never produces a 500.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import logging
+from typing import Any
+
+import cv2
+import numpy as np
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from pydantic import ValidationError
+from starlette.concurrency import run_in_threadpool
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from service.api.rest.convert import to_query, to_response
+from service.api.rest.schemas import LocalizeRequest, LocalizeResponse, Problem, SceneSummary
+from service.api.settings import Settings
+from service.pipeline.localizer import LocalizeError, Localizer
+from service.scene.scene_map import scene_map_to_dict
+
+PROBLEM = "application/problem+json"
+log = logging.getLogger(__name__)
+_KIND_STATUS = {"not_found": 404, "invalid": 422, "unsupported": 422}
+
+
+class ApiError(Exception):
+    """An error answered with a problem document."""
+
+    def __init__(self, status: int, code: str, detail: str,
+                 errors: list[dict[str, Any]] | None = None) -> None:
+        super().__init__(detail)
+        self.status, self.code, self.detail, self.errors = status, code, detail, errors
+
+
+def problem(status: int, code: str, detail: str,
+            errors: list[dict[str, Any]] | None = None) -> JSONResponse:
+    """A problem+json response."""
+    titles = {400: "Bad Request", 404: "Not Found", 413: "Content Too Large",
+              415: "Unsupported Media Type", 422: "Unprocessable Content",
+              500: "Internal Server Error", 503: "Service Unavailable"}
+    body = Problem(title=titles.get(status, "Error"), status=status, detail=detail, code=code,
+                   errors=errors)
+    return JSONResponse(body.model_dump(exclude_none=True), status_code=status,
+                        media_type=PROBLEM)
+
+
+class BodyLimit:
+    """ASGI middleware: 413 for bodies over ``limit`` bytes, before anything parses them.
+
+    Checks ``Content-Length`` first, then counts the bytes of chunked bodies as they arrive.
+    """
+
+    def __init__(self, app: ASGIApp, limit: int) -> None:
+        self.app, self.limit = app, limit
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        """Pass the request on, or answer 413."""
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        length = dict(scope.get("headers") or []).get(b"content-length")
+        if length is not None and length.isdigit() and int(length) > self.limit:
+            await self._reject(scope, receive, send)
+            return
+        seen = 0
+
+        async def counting() -> Message:
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > self.limit:
+                    raise _TooLarge
+            return message
+
+        try:
+            await self.app(scope, counting, send)
+        except _TooLarge:
+            await self._reject(scope, receive, send)
+
+    async def _reject(self, scope: Scope, receive: Receive, send: Send) -> None:
+        response = problem(413, "body_too_large", f"request body exceeds {self.limit} bytes")
+        await response(scope, receive, send)
+
+
+class _TooLarge(Exception):
+    pass
+
+
+def _validation_problem(exc: ValidationError) -> ApiError:
+    errors = [{"loc": ".".join(str(p) for p in e["loc"]), "msg": e["msg"], "type": e["type"]}
+              for e in exc.errors(include_url=False, include_context=False, include_input=False)]
+    if any(e["type"] in ("json_invalid", "json_type") for e in errors):
+        return ApiError(400, "malformed_json", "the body is not valid JSON", errors)
+    return ApiError(422, "invalid_request", "the request has invalid values", errors)
+
+
+def decode_image(data: bytes, settings: Settings) -> np.ndarray:
+    """Decode JPEG/PNG bytes (grey, RGB or RGBA; EXIF orientation ignored) or raise ApiError."""
+    header = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+    if header is None:
+        raise ApiError(415, "not_an_image", "the image is not a decodable JPEG or PNG")
+    if header.shape[0] * header.shape[1] > settings.max_image_pixels:
+        raise ApiError(413, "image_too_large",
+                       f"image has more than {settings.max_image_pixels} pixels")
+    return np.asarray(header)
+
+
+async def _parse(request: Request, settings: Settings) -> tuple[LocalizeRequest, np.ndarray | None]:
+    """The request model and image from a JSON or multipart body."""
+    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    raw_image: bytes | None = None
+    if ctype == "application/json":
+        body = await request.body()
+        try:
+            req = LocalizeRequest.model_validate_json(body)
+        except ValidationError as exc:
+            raise _validation_problem(exc) from exc
+        if req.image is not None:
+            try:
+                raw_image = base64.b64decode(req.image, validate=True)
+            except (binascii.Error, ValueError) as exc:
+                raise ApiError(400, "malformed_image", "image is not valid base64") from exc
+    elif ctype == "multipart/form-data":
+        req, raw_image = await _parse_multipart(request)
+    else:
+        raise ApiError(415, "unsupported_media_type",
+                       "send application/json or multipart/form-data")
+    if req.detections is not None and len(req.detections) > settings.max_detections:
+        raise ApiError(413, "too_many_detections",
+                       f"more than {settings.max_detections} detections")
+    image = None
+    if raw_image is not None:
+        image = decode_image(raw_image, settings)
+        if image.shape[1] != req.camera.width or image.shape[0] != req.camera.height:
+            raise ApiError(422, "image_size_mismatch",
+                           f"image is {image.shape[1]}x{image.shape[0]} but camera says "
+                           f"{req.camera.width}x{req.camera.height}")
+    return req, image
+
+
+async def _parse_multipart(request: Request) -> tuple[LocalizeRequest, bytes | None]:
+    try:
+        form = await request.form()
+    except Exception as exc:  # the multipart parser's own errors
+        raise ApiError(400, "malformed_multipart", f"unreadable multipart body: {exc}") from exc
+    part = form.get("request")
+    text = part if isinstance(part, str) else (await part.read()).decode() if part else None
+    if text is None:
+        raise ApiError(422, "invalid_request", "multipart body needs a 'request' part (JSON)")
+    try:
+        req = LocalizeRequest.model_validate_json(text)
+    except ValidationError as exc:
+        raise _validation_problem(exc) from exc
+    if req.image is not None:
+        raise ApiError(422, "invalid_request", "send the image as the 'image' file part")
+    upload = form.get("image")
+    raw = None if upload is None or isinstance(upload, str) else await upload.read()
+    return req, raw
+
+
+def create_app(settings: Settings, localizer: Localizer) -> FastAPI:
+    """The FastAPI app over one localizer (tests inject their own)."""
+    app = FastAPI(title="reloc", version="0.1.0",
+                  description="Object-based camera relocalization with 3D-aware ellipses.")
+
+    @app.exception_handler(ApiError)
+    async def _api_error(_: Request, exc: ApiError) -> JSONResponse:
+        return problem(exc.status, exc.code, exc.detail, exc.errors)
+
+    @app.exception_handler(LocalizeError)
+    async def _localize_error(_: Request, exc: LocalizeError) -> JSONResponse:
+        return problem(_KIND_STATUS.get(exc.kind, 422), exc.code, exc.message)
+
+    @app.exception_handler(RequestValidationError)
+    async def _request_invalid(_: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = [{"loc": ".".join(str(p) for p in e["loc"]), "msg": e["msg"]}
+                  for e in exc.errors()]
+        return problem(422, "invalid_request", "the request has invalid values", errors)
+
+    @app.exception_handler(Exception)
+    async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("unexpected error on %s %s", request.method, request.url.path)
+        return problem(500, "internal_error", "the server failed on this request; it is logged")
+
+    _add_routes(app, settings, localizer)
+    app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
+    return app
+
+
+def _add_routes(app: FastAPI, settings: Settings, localizer: Localizer) -> None:
+    schema_ref = {"requestBody": {"content": {
+        "application/json": {"schema": LocalizeRequest.model_json_schema()},
+        "multipart/form-data": {"schema": {"type": "object", "properties": {
+            "request": {"type": "string", "description": "LocalizeRequest JSON without image"},
+            "image": {"type": "string", "format": "binary"}}}}}, "required": True}}
+
+    @app.post("/v1/localize", response_model=LocalizeResponse, openapi_extra=schema_ref,
+              responses={code: {"model": Problem} for code in (400, 404, 413, 415, 422)})
+    async def localize(request: Request) -> LocalizeResponse:
+        req, image = await _parse(request, settings)
+        query = to_query(req, image)
+        result = await run_in_threadpool(localizer.localize, query)
+        return to_response(result, req)
+
+    @app.get("/v1/scenes", response_model=list[SceneSummary])
+    async def scenes() -> list[SceneSummary]:
+        return [SceneSummary(name=s.name, num_objects=len(s.objects),
+                             labels=sorted(set(s.category_id_to_label.values())),
+                             has_detector="detector" in s.models,
+                             has_predictor="predictor" in s.models)
+                for s in localizer.scenes.values()]
+
+    @app.get("/v1/scenes/{name}", responses={404: {"model": Problem}})
+    async def scene(name: str) -> dict[str, Any]:
+        doc = scene_map_to_dict(localizer.scene(name))
+        doc.pop("models", None)  # server file paths are not the client's business
+        return doc
+
+    @app.get("/health/live")
+    async def live() -> dict[str, str]:
+        return {"status": "ok"}
+
+    @app.get("/health/ready", responses={503: {"model": Problem}})
+    async def ready() -> Any:
+        if not localizer.scenes:
+            return problem(503, "no_scenes", "no scene map is loaded")
+        return {"status": "ready", "scenes": sorted(localizer.scenes)}
+

@@ -1,0 +1,33 @@
+"""Service settings, validated at start-up (environment variables ``RELOC_*`` or arguments)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+DEFAULT_SCENES = Path(__file__).resolve().parents[2] / "scene_maps"
+
+
+class Settings(BaseSettings):
+    """Everything configurable about the server.
+
+    Attributes:
+        scenes_dir: folder whose ``*.json`` scene maps are served.
+        host, port: REST bind address.
+        max_body_bytes: request bodies above this get 413 before they are parsed.
+        max_image_pixels: images above this many pixels get 413.
+        max_detections: requests with more detections get 413.
+        min_inlier_iou: IoU a detection needs with its ellipsoid's projection to be an inlier.
+    """
+
+    model_config = SettingsConfigDict(env_prefix="RELOC_", frozen=True)
+
+    scenes_dir: Path = DEFAULT_SCENES
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    max_body_bytes: int = Field(20 * 1024 * 1024, gt=0)
+    max_image_pixels: int = Field(4096 * 4096, gt=0)
+    max_detections: int = Field(256, gt=0)
+    min_inlier_iou: float = Field(0.5, gt=0, le=1)

@@ -1,0 +1,202 @@
+"""The REST API on the bundled demo scene: localization, conventions, every error path."""
+
+from __future__ import annotations
+
+import base64
+import json
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from service.api.rest.app import create_app
+from service.api.serve import build_localizer, load_scenes
+from service.api.settings import Settings
+from service.geometry.ellipsoid import project_ellipsoids, visibility
+from service.geometry.rigid import CV_FROM_GL, Quaternion, Rigid3, rotation_angle_deg
+from tests.fixtures import tabletop
+
+ROOT = Path(__file__).resolve().parents[2]
+SETTINGS = Settings(scenes_dir=ROOT / "scene_maps", max_body_bytes=200_000, max_detections=20)
+
+
+@pytest.fixture(scope="module")
+def client() -> TestClient:
+    return TestClient(create_app(SETTINGS, build_localizer(SETTINGS)))
+
+
+def frame(view: int = 3) -> tuple[Rigid3, dict[str, Any]]:
+    """A request for tabletop view ``view`` with the exact outlines of the bundled map."""
+    scene = load_scenes(ROOT / "scene_maps")["tabletop"]
+    cam = tabletop.views()[view]
+    K = tabletop.CAMERA
+    proj = project_ellipsoids(scene.ellipsoids, K.K, cam)
+    vis = visibility(proj, K.width, K.height)
+    dets = []
+    for i in np.flatnonzero(vis.in_image):
+        e = proj.ellipses[i]
+        dets.append({"label": scene.label(scene.objects[i].category_id),
+                     "ellipse": {"center": e.center.tolist(), "axes": e.axes.tolist(),
+                                 "angle": float(e.angle)}, "box": vis.box[i].tolist()})
+    camera = {"width": K.width, "height": K.height, "fx": K.fx, "fy": K.fy, "cx": K.cx,
+              "cy": K.cy}
+    return cam, {"scene": "tabletop", "camera": camera, "detections": dets,
+                 "request_id": "abc", "capture_timestamp": 12.5}
+
+
+def test_localizes_from_ellipses_with_the_documented_response(client: TestClient) -> None:
+    cam, body = frame()
+    r = client.post("/v1/localize", json=body)
+    assert r.status_code == 200, r.text
+    out = r.json()
+    assert out["status"] == "localized" and out["failure_reason"] is None
+    assert out["request_id"] == "abc" and out["capture_timestamp"] == 12.5
+    assert out["scene"] == "tabletop" and out["quality"]["num_inliers"] == len(body["detections"])
+    np.testing.assert_allclose(out["pose"]["position"], cam.origin_of_b_in_a, atol=1e-6)
+    q = Quaternion.from_dict(out["pose"]["orientation"])
+    assert rotation_angle_deg(q.as_matrix(), cam.R.T) < 1e-4
+    np.testing.assert_allclose(np.array(out["pose"]["cam_from_world"]), cam.matrix(), atol=1e-6)
+    np.testing.assert_allclose(np.array(out["pose"]["world_from_cam"]) @ cam.matrix(),
+                               np.eye(4), atol=1e-6)
+    assert all(e["inlier"] and e["object_id"] is not None for e in out["ellipses"])
+    assert out["conventions"]["camera_axes"] == "opencv" and set(out["timings_ms"]) == {
+        "ellipses", "pose"}
+
+
+def test_inscribed_baseline_and_the_orientation_prior(client: TestClient) -> None:
+    cam, body = frame(5)
+    boxes = [{"label": d["label"], "box": d["box"]} for d in body["detections"]]
+    r = client.post("/v1/localize", json={**body, "detections": boxes,
+                                          "ellipse_mode": "inscribed"})
+    assert r.status_code == 200 and r.json()["status"] == "localized"
+    assert np.linalg.norm(np.array(r.json()["pose"]["position"]) - cam.origin_of_b_in_a) < 0.1
+    prior = Quaternion.from_matrix(cam.R.T).as_dict()
+    r = client.post("/v1/localize", json={**body, "orientation": prior})
+    assert r.json()["quality"]["solver"] == "p1e"
+    np.testing.assert_allclose(r.json()["pose"]["position"], cam.origin_of_b_in_a, atol=1e-6)
+
+
+def test_opengl_axes_apply_to_the_prior_and_the_pose(client: TestClient) -> None:
+    cam, body = frame(7)
+    R_wc_gl = cam.R.T @ CV_FROM_GL
+    prior = Quaternion.from_matrix(R_wc_gl).as_dict()
+    r = client.post("/v1/localize", json={**body, "camera_axes": "opengl", "orientation": prior})
+    out = r.json()
+    assert out["status"] == "localized" and out["conventions"]["camera_axes"] == "opengl"
+    np.testing.assert_allclose(np.array(out["pose"]["world_from_cam"])[:3, :3], R_wc_gl,
+                               atol=1e-6)
+    np.testing.assert_allclose(out["pose"]["position"], cam.origin_of_b_in_a, atol=1e-6)
+
+
+def test_not_localized_is_still_200(client: TestClient) -> None:
+    _, body = frame()
+    r = client.post("/v1/localize", json={**body, "detections": []})
+    assert r.status_code == 200
+    assert r.json()["status"] == "not_localized"
+    assert r.json()["failure_reason"] == "no_objects_detected" and r.json()["pose"] is None
+    r = client.post("/v1/localize", json={**body, "detections": body["detections"][:1]})
+    assert r.json()["failure_reason"] == "too_few_correspondences"
+
+
+def png_b64(width: int, height: int) -> str:
+    ok, data = cv2.imencode(".png", np.zeros((height, width, 3), np.uint8))
+    assert ok
+    return base64.b64encode(data.tobytes()).decode()
+
+
+@pytest.mark.parametrize(
+    ("patch", "status", "code"),
+    [
+        ({"scene": "nowhere"}, 404, "unknown_scene"),
+        ({"camera": {"width": 640, "height": 480, "fx": -1, "fy": 600, "cx": 1, "cy": 1}}, 422,
+         "invalid_request"),
+        ({"orientation": {"x": 0, "y": 0, "z": 0, "w": 0}}, 422, "invalid_request"),
+        ({"detections": [{"label": "mug", "ellipse": {"center": [1, 2], "axes": [3, -1],
+                                                      "angle": 0}}]}, 422, "invalid_request"),
+        ({"detections": [{"label": "mug"}]}, 422, "invalid_request"),
+        ({"detections": [{"label": "mug", "box": [10, 10, 5, 20]}]}, 422, "invalid_request"),
+        ({"detections": [{"label": "mug", "box": [10, 10, 50, 60]}]}, 422, "no_predictor"),
+        ({"detections": None}, 422, "no_detector"),
+        ({"detections": None, "image": png_b64(64, 48)}, 422, "image_size_mismatch"),
+        ({"detections": None, "image": base64.b64encode(b"not an image").decode()}, 415,
+         "not_an_image"),
+        ({"image": "%%%"}, 400, "malformed_image"),
+        ({"colour": "blue"}, 422, "invalid_request"),
+        ({"detections": [{"label": "mug", "box": [0, 0, 1, 1]}] * 21}, 413,
+         "too_many_detections"),
+    ],
+)
+def test_error_paths_are_problem_documents(client: TestClient, patch: dict[str, Any],
+                                           status: int, code: str) -> None:
+    _, body = frame()
+    r = client.post("/v1/localize", json={**body, **patch})
+    assert r.status_code == status, r.text
+    assert r.headers["content-type"].startswith("application/problem+json")
+    problem = r.json()
+    assert problem["code"] == code and problem["status"] == status and problem["detail"]
+
+
+def test_transport_level_errors(client: TestClient) -> None:
+    r = client.post("/v1/localize", content=b"{not json", headers={"content-type":
+                                                                   "application/json"})
+    assert r.status_code == 400 and r.json()["code"] == "malformed_json"
+    r = client.post("/v1/localize", content=b"hello", headers={"content-type": "text/plain"})
+    assert r.status_code == 415 and r.json()["code"] == "unsupported_media_type"
+    big = b"x" * (SETTINGS.max_body_bytes + 1)
+    r = client.post("/v1/localize", content=big, headers={"content-type": "application/json"})
+    assert r.status_code == 413 and r.json()["code"] == "body_too_large"
+    assert client.get("/v1/scenes/nowhere").status_code == 404
+
+
+def test_multipart_with_an_image_part(client: TestClient) -> None:
+    _, body = frame()
+    body.pop("detections")
+    ok, data = cv2.imencode(".jpg", np.zeros((480, 640, 3), np.uint8))
+    assert ok
+    r = client.post("/v1/localize", files={"image": ("f.jpg", data.tobytes(), "image/jpeg")},
+                    data={"request": json.dumps(body)})
+    # The image decodes and matches the camera; the demo scene has no detector yet.
+    assert r.status_code == 422 and r.json()["code"] == "no_detector"
+    r = client.post("/v1/localize", files={"image": ("f.jpg", b"garbage", "image/jpeg")},
+                    data={"request": json.dumps(body)})
+    assert r.status_code == 415
+    r = client.post("/v1/localize", files={"image": ("f.jpg", data.tobytes(), "image/jpeg")})
+    assert r.status_code == 422 and "request" in r.json()["detail"]
+
+
+def test_scenes_and_health(client: TestClient) -> None:
+    scenes = client.get("/v1/scenes").json()
+    assert scenes == [{"name": "tabletop", "num_objects": 6,
+                       "labels": ["book", "bottle", "bowl", "can", "mug"],
+                       "has_detector": False, "has_predictor": False}]
+    doc = client.get("/v1/scenes/tabletop").json()
+    assert len(doc["objects"]) == 6 and "models" not in doc
+    assert client.get("/health/live").json() == {"status": "ok"}
+    assert client.get("/health/ready").json()["status"] == "ready"
+    assert "/v1/localize" in client.get("/openapi.json").json()["paths"]
+
+
+def test_32_concurrent_requests_are_all_answered_correctly(client: TestClient) -> None:
+    frames = [frame(v) for v in range(0, 24, 3)]
+
+    def call(k: int) -> float:
+        cam, body = frames[k % len(frames)]
+        out = client.post("/v1/localize", json=body).json()
+        return float(np.linalg.norm(np.array(out["pose"]["position"]) - cam.origin_of_b_in_a))
+
+    with ThreadPoolExecutor(8) as pool:
+        errors = list(pool.map(call, range(32)))
+    assert max(errors) < 1e-6
+
+
+def test_the_readme_example_request_localizes(client: TestClient) -> None:
+    body = json.loads((ROOT / "examples" / "localize_tabletop.json").read_text())
+    out = client.post("/v1/localize", json=body).json()
+    cam = tabletop.views()[3]
+    assert out["status"] == "localized" and out["quality"]["num_inliers"] == 6
+    # The example's ellipses are rounded to 1e-3 px, hence a few µm.
+    assert np.linalg.norm(np.array(out["pose"]["position"]) - cam.origin_of_b_in_a) < 1e-4
