@@ -146,6 +146,19 @@ class Ellipse:
         object.__setattr__(self, "axes", axes)
         object.__setattr__(self, "angle", angle)
 
+    @classmethod
+    def _canonical(cls, center: FloatArray, axes: FloatArray, angle: FloatArray) -> Ellipse:
+        """Trusted constructor for arrays that are already canonical and consistent.
+
+        For results computed here (``a >= b``, angle wrapped, whole rows NaN for
+        placeholders, matching batch shapes); skips the ~100 µs of checks of ``__init__``.
+        """
+        out = object.__new__(cls)
+        object.__setattr__(out, "center", center)
+        object.__setattr__(out, "axes", axes)
+        object.__setattr__(out, "angle", angle)
+        return out
+
     # ----------------------------------------------------------------- batch handling
     @property
     def shape(self) -> tuple[int, ...]:
@@ -158,7 +171,9 @@ class Ellipse:
         return self.shape[0]
 
     def __getitem__(self, index: Any) -> Ellipse:
-        return Ellipse(self.center[index], self.axes[index], self.angle[index])
+        if isinstance(index, tuple) and any(i is None or i is Ellipsis for i in index):
+            return Ellipse(self.center[index], self.axes[index], self.angle[index])
+        return Ellipse._canonical(self.center[index], self.axes[index], self.angle[index])
 
     def __repr__(self) -> str:
         if not self.shape:
@@ -169,8 +184,9 @@ class Ellipse:
     @classmethod
     def stack(cls, ellipses: Sequence[Ellipse]) -> Ellipse:
         """Stack ellipses (each of the same batch shape) along a new first axis."""
-        return cls(np.stack([e.center for e in ellipses]), np.stack([e.axes for e in ellipses]),
-                   np.stack([e.angle for e in ellipses]))
+        return cls._canonical(np.stack([e.center for e in ellipses]),
+                              np.stack([e.axes for e in ellipses]),
+                              np.stack([e.angle for e in ellipses]))
 
     @classmethod
     def from_params(cls, params: FloatArray) -> Ellipse:
@@ -244,7 +260,9 @@ class Ellipse:
         ok &= pd
         if strict:
             _raise_if_invalid(ok, "dual conic")
-        return cls(np.where(ok[..., None], c, np.nan), axes, angle)
+        nan = ~ok
+        return cls._canonical(np.where(ok[..., None], c, np.nan),
+                              np.where(nan[..., None], np.nan, axes), np.where(nan, np.nan, angle))
 
     @classmethod
     def from_conic(cls, conic: FloatArray, *, strict: bool = True) -> Ellipse:
@@ -326,7 +344,9 @@ class Ellipse:
         ok = missed & out.valid
         if strict:
             _raise_if_invalid(ok | ~self.valid, "transformed ellipse")
-        return Ellipse(np.where(ok[..., None], out.center, np.nan), out.axes, out.angle)
+        return Ellipse._canonical(np.where(ok[..., None], out.center, np.nan),
+                                  np.where(ok[..., None], out.axes, np.nan),
+                                  np.where(ok, out.angle, np.nan))
 
 
 def fit_ellipse(points: FloatArray) -> Ellipse:

@@ -157,8 +157,9 @@ def project_ellipsoids(ellipsoids: Ellipsoid, K: FloatArray, cam_from_world: Rig
     camera_outside = ~ellipsoids.contains(cam_from_world.origin_of_b_in_a)
     ellipses = Ellipse.from_dual(dual, strict=False)
     valid = in_front & camera_outside & ellipses.valid
-    ellipses = Ellipse(np.where(valid[..., None], ellipses.center, np.nan), ellipses.axes,
-                       ellipses.angle)
+    ellipses = Ellipse._canonical(np.where(valid[..., None], ellipses.center, np.nan),
+                                  np.where(valid[..., None], ellipses.axes, np.nan),
+                                  np.where(valid, ellipses.angle, np.nan))
     return Projection(ellipses, valid, in_front, camera_outside)
 
 

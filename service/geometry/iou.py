@@ -51,9 +51,17 @@ def ellipse_iou(e1: Ellipse, e2: Ellipse) -> FloatArray:
     >>> round(float(ellipse_iou(e, Ellipse([0.0, 0.0], [2.0, 1.0], np.pi / 2))), 6)
     0.418776
     """
-    shape = np.broadcast_shapes(e1.shape, e2.shape)
-    p1 = np.broadcast_to(e1.as_params(), (*shape, 5)).reshape(-1, 5)
-    p2 = np.broadcast_to(e2.as_params(), (*shape, 5)).reshape(-1, 5)
+    return params_iou(e1.as_params(), e2.as_params())
+
+
+def params_iou(params1: FloatArray, params2: FloatArray) -> FloatArray:
+    """:func:`ellipse_iou` on rows ``[cx, cy, a, b, angle]`` (..., 5), broadcast together.
+
+    Rows must be canonical ellipses or all-NaN placeholders (as ``Ellipse.as_params`` gives).
+    """
+    shape = np.broadcast_shapes(params1.shape[:-1], params2.shape[:-1])
+    p1 = np.broadcast_to(params1, (*shape, 5)).reshape(-1, 5)
+    p2 = np.broadcast_to(params2, (*shape, 5)).reshape(-1, 5)
     out = np.zeros(len(p1))
     b1, b2 = params_box(p1), params_box(p2)  # NaN boxes of placeholders never overlap
     overlap = np.all((b1[:, :2] < b2[:, 2:]) & (b2[:, :2] < b1[:, 2:]), 1)

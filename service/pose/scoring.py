@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from service.geometry.ellipse import Ellipse, params_box
-from service.geometry.iou import box_iou, ellipse_iou
+from service.geometry.iou import box_iou, params_iou
 from service.geometry.types import FloatArray
 from service.pose.types import IntArray, PoseProblem
 
@@ -162,8 +162,7 @@ def _score_subset(problem: PoseProblem, pairs: IntArray, R: FloatArray, t: Float
     exact = np.zeros(H, bool)
     if len(top):
         pair_params = params[top][:, pairs[:, 1]]  # (k, P, 5)
-        det = Ellipse.from_params(np.broadcast_to(det_params[pairs[:, 0]], pair_params.shape))
-        exact_ious = ellipse_iou(det, Ellipse.from_params(pair_params))
+        exact_ious = params_iou(det_params[pairs[:, 0]], pair_params)
         m_top, i_top = greedy_assignment(exact_ious, pairs, D, M, threshold)
         matches[top], ious[top] = m_top, i_top
         score[top] = i_top.sum(1)
