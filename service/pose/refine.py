@@ -35,10 +35,9 @@ def rodrigues(omega: FloatArray) -> FloatArray:
     theta = np.linalg.norm(omega, axis=-1)
     small = theta < 1e-12
     k = omega / np.where(small, 1.0, theta)[..., None]
-    zero = np.zeros_like(theta)
-    W = np.stack([np.stack([zero, -k[..., 2], k[..., 1]], -1),
-                  np.stack([k[..., 2], zero, -k[..., 0]], -1),
-                  np.stack([-k[..., 1], k[..., 0], zero], -1)], -2)
+    W = np.zeros((*theta.shape, 3, 3))
+    W[..., 0, 1], W[..., 0, 2], W[..., 1, 2] = -k[..., 2], k[..., 1], -k[..., 0]
+    W[..., 1, 0], W[..., 2, 0], W[..., 2, 1] = k[..., 2], -k[..., 1], k[..., 0]
     sin = np.where(small, 1.0, np.sin(theta))[..., None, None]
     cos1 = np.where(small, 0.0, 1 - np.cos(theta))[..., None, None]
     # For tiny angles: I + [ω]× (k holds ω itself then, since theta was replaced by 1).

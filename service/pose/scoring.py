@@ -31,7 +31,10 @@ from service.pose.types import IntArray, PoseProblem
 
 
 def candidate_pairs(problem: PoseProblem) -> IntArray:
-    """Pairs (P, 2) ``[detection, ellipsoid]`` with the same label, detections valid."""
+    """Pairs (P, 2) ``[detection, ellipsoid]`` with the same label, detections valid.
+
+    Sorted by detection (the scoring relies on it).
+    """
     same = problem.detection_labels[:, None] == problem.object_labels[None, :]
     same &= problem.ellipses.valid[:, None]
     return np.argwhere(same).astype(np.int64)
@@ -74,6 +77,8 @@ def greedy_assignment(ious: FloatArray, pairs: IntArray, num_detections: int,
     for k in range(ious.shape[1]):
         p = order[:, k]
         iou = ious[rows, p]
+        if not np.any(iou >= threshold):
+            break  # each row is sorted: nothing further can pass
         d, m = pairs[p, 0], pairs[p, 1]
         ok = (iou >= threshold) & ~det_used[rows, d] & ~obj_used[rows, m]
         matches[rows[ok], d[ok]] = m[ok]
@@ -117,9 +122,9 @@ def centre_prescore(problem: PoseProblem, pairs: IntArray, R: FloatArray,
     radius2 = (Di[:, 0, 0] * d[..., 0] ** 2 + 2 * Di[:, 0, 1] * d[..., 0] * d[..., 1]
                + Di[:, 1, 1] * d[..., 1] ** 2)
     closeness = np.nan_to_num(np.maximum(0.0, 1.0 - radius2), nan=0.0)  # > 0 iff inside
-    per_det = np.zeros((problem.num_detections, len(R)))
-    np.maximum.at(per_det, pairs[:, 0], closeness.T)  # best pair of each detection
-    per_det = per_det.T
+    # Best pair of each detection: pairs come grouped by detection (candidate_pairs).
+    starts = np.flatnonzero(np.r_[True, pairs[1:, 0] != pairs[:-1, 0]])
+    per_det = np.maximum.reduceat(closeness, starts, axis=1)
     return np.asarray(np.count_nonzero(per_det > 0, 1) + per_det.mean(1))
 
 
