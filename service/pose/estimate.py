@@ -37,6 +37,9 @@ from service.pose.types import (
     Solver,
 )
 
+#: Pairs per minimal sample, which is also the fewest inliers a pose must explain.
+MIN_INLIERS = {Solver.P1E: 1, Solver.P2E: 2, Solver.P3P: 3}
+
 
 @dataclass(frozen=True)
 class Hypotheses:
@@ -70,7 +73,7 @@ class _PairEstimator:
 
     @property
     def sample_size(self) -> int:
-        return {Solver.P1E: 1, Solver.P2E: 2, Solver.P3P: 3}[self.solver]
+        return MIN_INLIERS[self.solver]
 
     def valid_samples(self, samples: IntArray) -> np.ndarray:
         """Samples whose pairs use distinct detections and distinct ellipsoids."""
@@ -122,6 +125,10 @@ class _PairEstimator:
             return np.zeros(0), np.zeros(0, np.int64)
         scores = score_poses(self.problem, self.pairs, models.R, models.t,
                              self.options.min_inlier_iou, self.options.rescore_top_k)
+        # A pose that does not even explain the pairs it was solved from is not consistent.
+        consistent = scores.num_inliers >= self.sample_size
+        scores = Scores(np.where(consistent, scores.score, -np.inf), scores.num_inliers,
+                        scores.matches, scores.ious, scores.exact)
         self._last = (models, scores)
         return scores.score, scores.num_inliers
 
@@ -157,10 +164,15 @@ def _prior_matrix(orientation_prior: Any) -> FloatArray | None:
 def _search(problem: PoseProblem, pairs: IntArray, options: PoseOptions, solver: Solver,
             prior_R_wc: FloatArray | None) -> tuple[Hypotheses | None, int]:
     estimator = _PairEstimator(problem, pairs, options, solver, prior_R_wc)
-    report = ransac(estimator, RansacOptions(
-        max_exhaustive=options.max_exhaustive, max_iterations=options.max_iterations,
-        confidence=options.confidence, seed=options.seed,
-        batch_size=64 if solver is Solver.P2E else 512))
+    if solver is Solver.P2E:  # expensive per sample: bounded
+        limits = RansacOptions(max_exhaustive=options.max_p2e_samples,
+                               max_iterations=options.max_p2e_samples,
+                               confidence=options.confidence, seed=options.seed, batch_size=4)
+    else:
+        limits = RansacOptions(max_exhaustive=options.max_exhaustive,
+                               max_iterations=options.max_iterations,
+                               confidence=options.confidence, seed=options.seed, batch_size=512)
+    report = ransac(estimator, limits)
     return (report.model if report.success else None), report.num_models
 
 
@@ -224,7 +236,7 @@ def _finish(problem: PoseProblem, pairs: IntArray, options: PoseOptions, best: H
             R, t, refined = result.R, result.t, True
             matches, ious = again.matches[0], again.ious[0]
     inlier = matches >= 0
-    if not np.any(inlier):
+    if np.count_nonzero(inlier) < MIN_INLIERS[best.solver]:
         return PoseReport.failure(FailureReason.NO_CONSISTENT_POSE, problem.num_detections, tried)
     return PoseReport(True, Rigid3(R, t), best.solver, inlier, matches, ious,
                       float(ious[inlier].sum()), tried, refined, None)

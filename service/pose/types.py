@@ -93,6 +93,8 @@ class PoseOptions:
         confidence: RANSAC stopping confidence.
         rescore_top_k: hypotheses re-scored with the exact ellipse IoU after the box-IoU
             pre-score.
+        max_p2e_samples: P2E costs ~40 ms a sample here (a 1-D search with re-scans), so
+            at most this many pairs of pairs are tried (all of them when there are fewer).
         seed: random seed of the sampler.
     """
 
@@ -104,6 +106,7 @@ class PoseOptions:
     max_iterations: int = 5000
     confidence: float = 0.999
     rescore_top_k: int = 8
+    max_p2e_samples: int = 12
     seed: int = 0
 
     def validate(self) -> None:
@@ -116,6 +119,7 @@ class PoseOptions:
             (self.max_iterations >= 1, "max_iterations must be >= 1"),
             (0.0 < self.confidence < 1.0, "confidence must be in (0, 1)"),
             (self.rescore_top_k >= 1, "rescore_top_k must be >= 1"),
+            (self.max_p2e_samples >= 1, "max_p2e_samples must be >= 1"),
         ]
         for ok, message in checks:
             if not ok:

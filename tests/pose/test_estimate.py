@@ -124,3 +124,24 @@ def test_greedy_assignment_is_one_to_one() -> None:
 def test_invalid_options_raise() -> None:
     with pytest.raises(ValueError, match="min_inlier_iou"):
         PoseOptions(min_inlier_iou=0.0).validate()
+
+
+def test_p2e_fallback_is_bounded(rng: np.random.Generator, monkeypatch: pytest.MonkeyPatch) -> None:
+    import service.pose.estimate as estimate_module
+
+    calls = []
+    real = estimate_module.p2e
+
+    def counting(*args: object, **kwargs: object) -> object:
+        calls.append(1)
+        return real(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(estimate_module, "p2e", counting)
+    scene = make_ellipsoid_scene(rng, SceneOptions(num_objects=10, num_labels=2))
+    p = scene.problem
+    # Detections scattered at random: P3P finds nothing consistent, P2E is the fallback.
+    junk = Ellipse(rng.uniform(50, 600, (8, 2)), rng.uniform(5, 15, (8, 2)), np.zeros(8))
+    problem = PoseProblem(junk, np.zeros(8, np.int64), p.ellipsoids, p.object_labels, p.K)
+    report = estimate_pose(problem, PoseOptions(max_p2e_samples=5))
+    assert not report.success and report.failure_reason is FailureReason.NO_CONSISTENT_POSE
+    assert 1 <= len(calls) <= 5
