@@ -1,9 +1,9 @@
-# Serving image: the REST API with the bundled demo scene. No torch, no training code.
+# Serving image: REST + gRPC with the bundled demo scene. No torch, no training code.
 # Build: docker build -t reloc .   Run: docker run -p 8000:8000 reloc
 FROM python:3.11-slim AS runtime
 
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 \
-    RELOC_SCENES_DIR=/app/scene_maps RELOC_HOST=0.0.0.0 RELOC_PORT=8000
+    RELOC_SCENES_DIR=/app/scene_maps RELOC_HOST=0.0.0.0 RELOC_PORT=8000 RELOC_GRPC_PORT=50051
 WORKDIR /app
 
 # Dependencies and package first (cached while the sources below change).
@@ -14,6 +14,6 @@ RUN pip install . && pip check
 COPY scene_maps ./scene_maps
 RUN useradd --create-home --uid 10001 reloc
 USER reloc
-EXPOSE 8000
+EXPOSE 8000 50051
 HEALTHCHECK --interval=10s --timeout=3s CMD python -c "import urllib.request, sys; urllib.request.urlopen('http://127.0.0.1:8000/health/ready'); sys.exit(0)"
 CMD ["reloc", "serve"]

@@ -7,16 +7,21 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 DEV    := $(VENV)/.installed-dev
 
-.PHONY: run test lint typecheck unit bench bench-geometry bench-pose clean
+.PHONY: run test lint typecheck unit bench bench-geometry bench-pose proto clean
 
 $(DEV): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[dev]'
 	@touch $@
 
-## run: serve the bundled demo scene over REST on 127.0.0.1:8000 (gRPC comes later)
+## run: serve the bundled demo scene: REST on 127.0.0.1:8000, gRPC on 127.0.0.1:50051
 run: $(DEV)
-	$(BIN)/reloc serve --scenes scene_maps --host 127.0.0.1 --port 8000
+	$(BIN)/reloc serve --scenes scene_maps --host 127.0.0.1 --port 8000 --grpc-port 50051
+
+## proto: regenerate the gRPC stubs in service/api/grpc/_generated from proto/
+proto: $(DEV)
+	$(BIN)/python -m grpc_tools.protoc -Iservice/api/grpc/_generated=proto --python_out=. \
+		--pyi_out=. --grpc_python_out=. proto/reloc/v1/relocalizer.proto
 
 ## test: lint, type-check and the whole test suite
 test: lint typecheck unit

@@ -7,9 +7,9 @@ Subcommands so far:
 * ``reloc map build`` — a scene map from box annotations in >= 3 posed views;
 * ``reloc map annotate`` — ground-truth ellipses and boxes for every image of a dataset;
 * ``reloc map show`` — a PNG of a map (and its outlines over one image);
-* ``reloc serve`` — the REST API over every scene map of a folder.
+* ``reloc serve`` — REST and gRPC over every scene map of a folder.
 
-gRPC and ``reloc train ...`` arrive with their parts.
+``reloc train ...`` arrives with its part.
 """
 
 from __future__ import annotations
@@ -144,8 +144,13 @@ def _map_show(args: argparse.Namespace) -> int:
 def _serve(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    overrides = {k: v for k, v in (("scenes_dir", args.scenes), ("host", args.host),
-                                   ("port", args.port)) if v is not None}
+    overrides: dict[str, Any] = {k: v for k, v in (
+        ("scenes_dir", args.scenes), ("host", args.host), ("port", args.port),
+        ("grpc_port", args.grpc_port)) if v is not None}
+    if args.no_rest:
+        overrides["rest"] = False
+    if args.no_grpc:
+        overrides["grpc"] = False
     serve(Settings(**overrides))
     return 0
 
@@ -206,10 +211,13 @@ def build_parser() -> argparse.ArgumentParser:
                          help="x_cam = R x_world + t, R as a unit quaternion (scalar last)")
     project.set_defaults(func=_project)
     _add_map_commands(sub)
-    srv = sub.add_parser("serve", help="serve the REST API (settings also from RELOC_* env)")
+    srv = sub.add_parser("serve", help="serve REST and gRPC (settings also from RELOC_* env)")
     srv.add_argument("--scenes", type=Path, help="folder of scene maps (default: scene_maps/)")
     srv.add_argument("--host", help="bind address (default 127.0.0.1)")
     srv.add_argument("--port", type=int, help="REST port (default 8000)")
+    srv.add_argument("--grpc-port", type=int, help="gRPC port (default 50051)")
+    srv.add_argument("--no-rest", action="store_true", help="do not serve REST")
+    srv.add_argument("--no-grpc", action="store_true", help="do not serve gRPC")
     srv.set_defaults(func=_serve)
     return parser
 

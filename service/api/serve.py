@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import logging
+import signal
+import threading
 from pathlib import Path
 
 import uvicorn
 
+from service.api.grpc.server import create_server, stop_server
 from service.api.rest.app import create_app
 from service.api.settings import Settings
 from service.pipeline.localizer import Localizer
@@ -39,6 +42,30 @@ def build_localizer(settings: Settings) -> Localizer:
 
 
 def serve(settings: Settings) -> None:
-    """Run the REST server until SIGINT/SIGTERM (in-flight requests finish first)."""
-    app = create_app(settings, build_localizer(settings))
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level="info")
+    """Run REST and/or gRPC until SIGINT/SIGTERM; in-flight requests finish first.
+
+    gRPC health turns NOT_SERVING before its server stops.
+    """
+    if not (settings.rest or settings.grpc):
+        raise ValueError("nothing to serve: both REST and gRPC are disabled")
+    localizer = build_localizer(settings)
+    grpc_server = None
+    if settings.grpc:
+        grpc_server = create_server(settings, localizer, f"{settings.host}:{settings.grpc_port}")
+    try:
+        if settings.rest:
+            uvicorn.run(create_app(settings, localizer), host=settings.host, port=settings.port,
+                        log_level="info")  # returns after a graceful SIGINT/SIGTERM shutdown
+        else:
+            _wait_for_signal()
+    finally:
+        if grpc_server is not None:
+            stop_server(grpc_server[0], grpc_server[2])
+
+
+def _wait_for_signal() -> None:
+    """Block until SIGINT or SIGTERM."""
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    stop.wait()

@@ -15,7 +15,9 @@ class Settings(BaseSettings):
 
     Attributes:
         scenes_dir: folder whose ``*.json`` scene maps are served.
-        host, port: REST bind address.
+        host, port: REST bind address; grpc_port: gRPC port on the same host.
+        rest, grpc: serve that transport.
+        grpc_workers: threads of the gRPC server.
         max_body_bytes: request bodies above this get 413 before they are parsed.
         max_image_pixels: images above this many pixels get 413.
         max_detections: requests with more detections get 413.
@@ -27,6 +29,10 @@ class Settings(BaseSettings):
     scenes_dir: Path = DEFAULT_SCENES
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
+    grpc_port: int = Field(50051, ge=0, le=65535)
+    rest: bool = True
+    grpc: bool = True
+    grpc_workers: int = Field(8, gt=0)
     max_body_bytes: int = Field(20 * 1024 * 1024, gt=0)
     max_image_pixels: int = Field(4096 * 4096, gt=0)
     max_detections: int = Field(256, gt=0)

@@ -12,7 +12,6 @@ import binascii
 import logging
 from typing import Any
 
-import cv2
 import numpy as np
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -21,6 +20,7 @@ from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service.api.common import ApiError, checked_image
 from service.api.rest.convert import to_query, to_response
 from service.api.rest.schemas import LocalizeRequest, LocalizeResponse, Problem, SceneSummary
 from service.api.settings import Settings
@@ -29,16 +29,6 @@ from service.scene.scene_map import scene_map_to_dict
 
 PROBLEM = "application/problem+json"
 log = logging.getLogger(__name__)
-_KIND_STATUS = {"not_found": 404, "invalid": 422, "unsupported": 422}
-
-
-class ApiError(Exception):
-    """An error answered with a problem document."""
-
-    def __init__(self, status: int, code: str, detail: str,
-                 errors: list[dict[str, Any]] | None = None) -> None:
-        super().__init__(detail)
-        self.status, self.code, self.detail, self.errors = status, code, detail, errors
 
 
 def problem(status: int, code: str, detail: str,
@@ -104,17 +94,6 @@ def _validation_problem(exc: ValidationError) -> ApiError:
     return ApiError(422, "invalid_request", "the request has invalid values", errors)
 
 
-def decode_image(data: bytes, settings: Settings) -> np.ndarray:
-    """Decode JPEG/PNG bytes (grey, RGB or RGBA; EXIF orientation ignored) or raise ApiError."""
-    header = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
-    if header is None:
-        raise ApiError(415, "not_an_image", "the image is not a decodable JPEG or PNG")
-    if header.shape[0] * header.shape[1] > settings.max_image_pixels:
-        raise ApiError(413, "image_too_large",
-                       f"image has more than {settings.max_image_pixels} pixels")
-    return np.asarray(header)
-
-
 async def _parse(request: Request, settings: Settings) -> tuple[LocalizeRequest, np.ndarray | None]:
     """The request model and image from a JSON or multipart body."""
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
@@ -135,17 +114,7 @@ async def _parse(request: Request, settings: Settings) -> tuple[LocalizeRequest,
     else:
         raise ApiError(415, "unsupported_media_type",
                        "send application/json or multipart/form-data")
-    if req.detections is not None and len(req.detections) > settings.max_detections:
-        raise ApiError(413, "too_many_detections",
-                       f"more than {settings.max_detections} detections")
-    image = None
-    if raw_image is not None:
-        image = decode_image(raw_image, settings)
-        if image.shape[1] != req.camera.width or image.shape[0] != req.camera.height:
-            raise ApiError(422, "image_size_mismatch",
-                           f"image is {image.shape[1]}x{image.shape[0]} but camera says "
-                           f"{req.camera.width}x{req.camera.height}")
-    return req, image
+    return req, checked_image(req, raw_image, settings)
 
 
 async def _parse_multipart(request: Request) -> tuple[LocalizeRequest, bytes | None]:
@@ -179,7 +148,8 @@ def create_app(settings: Settings, localizer: Localizer) -> FastAPI:
 
     @app.exception_handler(LocalizeError)
     async def _localize_error(_: Request, exc: LocalizeError) -> JSONResponse:
-        return problem(_KIND_STATUS.get(exc.kind, 422), exc.code, exc.message)
+        err = ApiError.from_localize(exc)
+        return problem(err.status, err.code, err.detail)
 
     @app.exception_handler(RequestValidationError)
     async def _request_invalid(_: Request, exc: RequestValidationError) -> JSONResponse:

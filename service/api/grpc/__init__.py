@@ -1,0 +1,1 @@
+"""gRPC adapter: the Relocalizer service, health and reflection (package reloc.v1)."""

@@ -1,0 +1,206 @@
+"""The gRPC server: ``Relocalizer`` (reloc.v1), ``grpc.health.v1`` and server reflection.
+
+Requests are validated by the same request model as REST (the protobuf message is turned into
+that model's fields), so both transports accept and reject exactly the same things; REST
+problem statuses map to gRPC codes (:data:`GRPC_CODE`) and the stable problem code leads the
+status message (``"unknown_scene: no scene named ..."``) and is sent as trailing metadata
+``problem-code``.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator
+from concurrent import futures
+from typing import Any
+
+import grpc
+from google.protobuf.json_format import MessageToDict
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
+from pydantic import ValidationError
+
+from service.api.common import ApiError, checked_image
+from service.api.grpc._generated.reloc.v1 import relocalizer_pb2 as pb
+from service.api.grpc._generated.reloc.v1 import relocalizer_pb2_grpc as pb_grpc
+from service.api.rest.convert import to_query, to_response
+from service.api.rest.schemas import LocalizeRequest, LocalizeResponse
+from service.api.settings import Settings
+from service.pipeline.localizer import LocalizeError, Localizer
+from service.scene.scene_map import SceneMap
+
+log = logging.getLogger(__name__)
+SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Relocalizer"].full_name
+
+#: gRPC status of each HTTP problem status.
+GRPC_CODE = {400: grpc.StatusCode.INVALID_ARGUMENT, 404: grpc.StatusCode.NOT_FOUND,
+             413: grpc.StatusCode.RESOURCE_EXHAUSTED, 415: grpc.StatusCode.INVALID_ARGUMENT,
+             422: grpc.StatusCode.INVALID_ARGUMENT, 500: grpc.StatusCode.INTERNAL}
+
+
+def request_model(msg: pb.LocalizeRequest) -> LocalizeRequest:
+    """The REST request model of a protobuf request (validated the same way)."""
+    d = MessageToDict(msg, preserving_proto_field_name=True)
+    fields: dict[str, Any] = {k: d[k] for k in ("scene", "request_id", "capture_timestamp")
+                              if k in d}
+    fields["camera"] = d.get("camera", {})
+    for key in ("width", "height"):  # proto3 omits zeros: let validation see them
+        fields["camera"].setdefault(key, 0)
+    if "orientation" in d:
+        fields["orientation"] = {k: d["orientation"].get(k, 0.0) for k in "xyzw"}
+    fields["camera_axes"] = msg.camera_axes or "opencv"
+    fields["ellipse_mode"] = msg.ellipse_mode or "predicted"
+    if msg.has_detections:
+        fields["detections"] = [_detection(det) for det in d.get("detections", [])]
+    return LocalizeRequest.model_validate(fields)
+
+
+def _detection(d: dict[str, Any]) -> dict[str, Any]:
+    out: dict[str, Any] = {"label": d.get("label", "")}
+    if d.get("box"):
+        out["box"] = d["box"]
+    if "ellipse" in d:
+        e = d["ellipse"]
+        out["ellipse"] = {"center": e.get("center", []), "axes": e.get("axes", []),
+                          "angle": e.get("angle", 0.0)}
+    if "score" in d:
+        out["score"] = d["score"]
+    return out
+
+
+def response_message(r: LocalizeResponse) -> pb.LocalizeResponse:
+    """The protobuf response of a REST response model."""
+    msg = pb.LocalizeResponse(status=r.status, failure_reason=r.failure_reason or "",
+                              scene=r.scene, timings_ms=r.timings_ms,
+                              quality=pb.Quality(**r.quality.model_dump(exclude_none=True)),
+                              conventions=pb.Conventions(**r.conventions.model_dump()))
+    if r.request_id is not None:
+        msg.request_id = r.request_id
+    if r.capture_timestamp is not None:
+        msg.capture_timestamp = str(r.capture_timestamp)
+    if r.pose is not None:
+        msg.pose.CopyFrom(pb.Pose(
+            position=list(r.pose.position),
+            orientation=pb.Quaternion(**r.pose.orientation.model_dump()),
+            world_from_cam=[v for row in r.pose.world_from_cam for v in row],
+            cam_from_world=[v for row in r.pose.cam_from_world for v in row]))
+    for e in r.ellipses:
+        item = pb.EllipseResult(label=e.label, box=list(e.box), inlier=e.inlier,
+                                ellipse=pb.Ellipse(center=list(e.ellipse.center),
+                                                   axes=list(e.ellipse.axes),
+                                                   angle=e.ellipse.angle))
+        if e.score is not None:
+            item.score = e.score
+        if e.object_id is not None:
+            item.object_id = e.object_id
+        msg.ellipses.append(item)
+    return msg
+
+
+def scene_message(scene: SceneMap) -> pb.SceneMap:
+    """The protobuf form of a scene map (no server paths)."""
+    return pb.SceneMap(
+        name=scene.name, units=scene.units, up=scene.up.tolist(),
+        category_id_to_label=scene.category_id_to_label,
+        objects=[pb.SceneObject(object_id=o.object_id, category_id=o.category_id,
+                                ellipsoid=pb.Ellipsoid(center=o.ellipsoid.center.tolist(),
+                                                       axes=o.ellipsoid.axes.tolist(),
+                                                       R=o.ellipsoid.R.ravel().tolist()))
+                 for o in scene.objects])
+
+
+class RelocalizerServicer(pb_grpc.RelocalizerServicer):  # type: ignore[misc]
+    """Thin adapter: protobuf in, pipeline, protobuf out."""
+
+    def __init__(self, settings: Settings, localizer: Localizer) -> None:
+        self.settings, self.localizer = settings, localizer
+
+    def _serve_one(self, msg: pb.LocalizeRequest) -> pb.LocalizeResponse:
+        """Answer one request or raise :class:`ApiError`."""
+        try:
+            req = request_model(msg)
+        except ValidationError as exc:
+            errors = [{"loc": ".".join(str(p) for p in e["loc"]), "msg": e["msg"]}
+                      for e in exc.errors(include_url=False, include_input=False)]
+            detail = "; ".join(f"{e['loc']}: {e['msg']}" for e in errors)
+            raise ApiError(422, "invalid_request", detail, errors) from exc
+        image = checked_image(req, msg.image or None, self.settings)
+        try:
+            result = self.localizer.localize(to_query(req, image))
+        except LocalizeError as exc:
+            raise ApiError.from_localize(exc) from exc
+        return response_message(to_response(result, req))
+
+    def Localize(self, request: pb.LocalizeRequest,
+                 context: grpc.ServicerContext) -> pb.LocalizeResponse:
+        """One frame."""
+        try:
+            return self._serve_one(request)
+        except ApiError as exc:
+            context.set_trailing_metadata((("problem-code", exc.code),))
+            context.abort(GRPC_CODE.get(exc.status, grpc.StatusCode.INVALID_ARGUMENT),
+                          f"{exc.code}: {exc.detail}")
+            raise  # unreachable: abort raises
+
+    def LocalizeStream(self, request_iterator: Iterator[pb.LocalizeRequest],
+                       context: grpc.ServicerContext) -> Iterator[pb.LocalizeStreamResponse]:
+        """One answer per frame, in order; a bad frame gets its problem, the stream goes on."""
+        for request in request_iterator:
+            try:
+                yield pb.LocalizeStreamResponse(response=self._serve_one(request))
+            except ApiError as exc:
+                yield pb.LocalizeStreamResponse(problem=pb.Problem(
+                    code=exc.code, status=exc.status, detail=exc.detail))
+
+    def ListScenes(self, request: pb.ListScenesRequest,
+                   context: grpc.ServicerContext) -> pb.ListScenesResponse:
+        """The loaded scenes."""
+        return pb.ListScenesResponse(scenes=[
+            pb.SceneSummary(name=s.name, num_objects=len(s.objects),
+                            labels=sorted(set(s.category_id_to_label.values())),
+                            has_detector="detector" in s.models,
+                            has_predictor="predictor" in s.models)
+            for s in self.localizer.scenes.values()])
+
+    def GetScene(self, request: pb.GetSceneRequest,
+                 context: grpc.ServicerContext) -> pb.SceneMap:
+        """One scene map."""
+        try:
+            return scene_message(self.localizer.scene(request.name or None))
+        except LocalizeError as exc:
+            err = ApiError.from_localize(exc)
+            context.set_trailing_metadata((("problem-code", err.code),))
+            context.abort(GRPC_CODE[err.status], f"{err.code}: {err.detail}")
+            raise
+
+
+def create_server(settings: Settings, localizer: Localizer, address: str
+                  ) -> tuple[grpc.Server, int, health.HealthServicer]:
+    """A started server bound to ``address`` (``"127.0.0.1:0"`` picks a free port).
+
+    Returns the server, the bound port and its health servicer (SERVING once started).
+    """
+    limit = settings.max_body_bytes
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=settings.grpc_workers),
+                         options=[("grpc.max_receive_message_length", limit),
+                                  ("grpc.max_send_message_length", limit)])
+    pb_grpc.add_RelocalizerServicer_to_server(RelocalizerServicer(settings, localizer), server)
+    health_servicer = health.HealthServicer()
+    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
+    reflection.enable_server_reflection(
+        (SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), server)
+    port = server.add_insecure_port(address)
+    if port == 0:
+        raise OSError(f"could not bind gRPC to {address}")
+    server.start()
+    for name in ("", SERVICE_NAME):
+        health_servicer.set(name, health_pb2.HealthCheckResponse.SERVING)
+    log.info("gRPC listening on %s (port %d)", address, port)
+    return server, port, health_servicer
+
+
+def stop_server(server: grpc.Server, health_servicer: health.HealthServicer,
+                grace_s: float = 5.0) -> None:
+    """Report NOT_SERVING first, then stop, letting in-flight calls finish."""
+    health_servicer.enter_graceful_shutdown()
+    server.stop(grace_s).wait()
