@@ -7,7 +7,8 @@ Subcommands so far:
 * ``reloc map build`` — a scene map from box annotations in >= 3 posed views;
 * ``reloc map annotate`` — ground-truth ellipses and boxes for every image of a dataset;
 * ``reloc map show`` — a PNG of a map (and its outlines over one image);
-* ``reloc serve`` — REST and gRPC over every scene map of a folder.
+* ``reloc serve`` — REST and gRPC over every scene map of a folder;
+* ``reloc localize`` — send a frame to a running server and print (and draw) the answer.
 
 ``reloc train ...`` arrives with its part.
 """
@@ -23,17 +24,20 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 from service.api.serve import serve
 from service.api.settings import Settings
+from service.client import GrpcClient, LocalizeAnswer, RestClient, ServiceError
 from service.geometry.camera import CameraIntrinsics
+from service.geometry.ellipse import Ellipse
 from service.geometry.ellipsoid import Ellipsoid, project_ellipsoids, visibility
 from service.geometry.rigid import Quaternion, Rigid3
 from service.mapping import build as map_build
 from service.mapping.annotate import annotate_dataset
 from service.mapping.build import BuildOptions, build_scene_map, load_box_annotations
-from service.mapping.show import show_map
+from service.mapping.show import draw_ellipses, show_map
 from service.scene.dataset import load_dataset, save_dataset
 from service.scene.scene_map import load_scene_map, save_scene_map
 
@@ -155,6 +159,51 @@ def _serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _localize(args: argparse.Namespace) -> int:
+    frame = cv2.imread(str(args.image), cv2.IMREAD_COLOR)
+    if frame is None:
+        raise ValueError(f"cannot read image {args.image}")
+    fx, fy, cx, cy = _floats(args.intrinsics, (4,), "--intrinsics")
+    camera = {"width": frame.shape[1], "height": frame.shape[0], "fx": fx, "fy": fy, "cx": cx,
+              "cy": cy}
+    detections = json.loads(Path(args.detections).read_text()) if args.detections else None
+    orientation = None
+    if args.orientation:
+        orientation = dict(zip("xyzw", _floats(args.orientation, (4,), "--orientation"),
+                               strict=True))
+    client: RestClient | GrpcClient = GrpcClient(args.grpc) if args.grpc else RestClient(
+        args.server)
+    image = None if detections is not None else Path(args.image).read_bytes()
+    try:
+        answer = client.localize(camera, detections, image, scene=args.scene,
+                                 orientation=orientation,
+                                 ellipse_mode="inscribed" if args.inscribed else None)
+    except ServiceError as exc:
+        sys.stderr.write(f"reloc: the server refused the frame: {exc}\n")
+        return 1
+    summary = {"status": answer.status, "failure_reason": answer.failure_reason,
+               "position": answer.position, "orientation": answer.orientation,
+               "quality": vars(answer.quality), "scene": answer.scene}
+    json.dump(summary, sys.stdout, indent=2)
+    sys.stdout.write("\n")
+    if args.draw:
+        _draw_answer(frame, answer, Path(args.draw))
+    return 0 if answer.localized else 3
+
+
+def _draw_answer(frame: np.ndarray, answer: LocalizeAnswer, output: Path) -> None:
+    """The frame with each detection's ellipse: green inliers, red outliers."""
+    e = answer.ellipses
+    if e:
+        ellipses = Ellipse([d["ellipse"]["center"] for d in e], [d["ellipse"]["axes"] for d in e],
+                           [d["ellipse"]["angle"] for d in e])
+        colors = [(0, 200, 0) if d["inlier"] else (0, 0, 230) for d in e]
+        draw_ellipses(frame, ellipses, [d["label"] for d in e], colors)
+    if not cv2.imwrite(str(output), frame):
+        raise OSError(f"could not write {output}")
+    sys.stderr.write(f"wrote {output}\n")
+
+
 def _add_map_commands(sub: Any) -> None:
     maps = sub.add_parser("map", help="build, annotate and look at scene maps")
     cmds = maps.add_subparsers(dest="map_command", required=True)
@@ -219,6 +268,19 @@ def build_parser() -> argparse.ArgumentParser:
     srv.add_argument("--no-rest", action="store_true", help="do not serve REST")
     srv.add_argument("--no-grpc", action="store_true", help="do not serve gRPC")
     srv.set_defaults(func=_serve)
+    loc = sub.add_parser("localize", help="send a frame to a running server, print the pose")
+    loc.add_argument("image", type=Path, help="the frame (JPEG or PNG); its size is the camera's")
+    loc.add_argument("--intrinsics", required=True, metavar="FX,FY,CX,CY", help="px")
+    loc.add_argument("--scene", help="scene name (optional when the server has one)")
+    loc.add_argument("--detections", help="JSON list of {label, box?, ellipse?, score?} to "
+                     "send instead of the image (until scenes ship a detector)")
+    loc.add_argument("--inscribed", action="store_true",
+                     help="ellipse_mode inscribed: the axis-aligned ellipse of each box")
+    loc.add_argument("--orientation", metavar="QX,QY,QZ,QW", help="world_from_cam prior")
+    loc.add_argument("--server", default="http://127.0.0.1:8000", help="REST base URL")
+    loc.add_argument("--grpc", metavar="HOST:PORT", help="use gRPC at this target instead")
+    loc.add_argument("--draw", help="save the frame with the answer's ellipses (PNG)")
+    loc.set_defaults(func=_localize)
     return parser
 
 
@@ -230,7 +292,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))
-    except (ValueError, FileNotFoundError, OSError) as exc:  # DocumentError, MapBuildError too
+    except (ValueError, OSError, argparse.ArgumentTypeError) as exc:  # DocumentError too
         sys.stderr.write(f"reloc: error: {exc}\n")
         return 2
 

@@ -1,0 +1,94 @@
+"""The Python client and ``reloc localize`` against live servers (REST thread, gRPC port 0)."""
+
+from __future__ import annotations
+
+import json
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import uvicorn
+
+from service.api.grpc.server import create_server, stop_server
+from service.api.rest.app import create_app
+from service.api.serve import build_localizer
+from service.cli import main
+from service.client import GrpcClient, RestClient, ServiceError
+from tests.api.test_rest import SETTINGS, frame
+
+
+@pytest.fixture(scope="module")
+def servers() -> Iterator[tuple[str, str]]:
+    localizer = build_localizer(SETTINGS)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    rest = uvicorn.Server(uvicorn.Config(create_app(SETTINGS, localizer), host="127.0.0.1",
+                                         port=port, log_level="warning"))
+    thread = threading.Thread(target=rest.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 10
+    while not rest.started and time.monotonic() < deadline:
+        time.sleep(0.05)
+    grpc_server, grpc_port, health = create_server(SETTINGS, localizer, "127.0.0.1:0")
+    yield f"http://127.0.0.1:{port}", f"127.0.0.1:{grpc_port}"
+    rest.should_exit = True
+    thread.join(5)
+    stop_server(grpc_server, health, grace_s=0.5)
+
+
+def test_same_pose_over_both_transports(servers: tuple[str, str]) -> None:
+    cam, body = frame(9)
+    dets = body["detections"]
+    rest = RestClient(servers[0]).localize(body["camera"], dets, scene="tabletop")
+    grpc_client = GrpcClient(servers[1])
+    over_grpc = grpc_client.localize(body["camera"], dets, scene="tabletop")
+    grpc_client.close()
+    assert rest.localized and over_grpc.localized
+    assert rest.position is not None and over_grpc.position is not None
+    np.testing.assert_allclose(rest.position, cam.origin_of_b_in_a, atol=1e-6)
+    np.testing.assert_allclose(over_grpc.position, rest.position, atol=1e-12)
+    assert rest.quality == over_grpc.quality
+    assert [e["object_id"] for e in rest.ellipses] == [int(e["object_id"])
+                                                        for e in over_grpc.ellipses]
+    assert RestClient(servers[0]).scenes()[0]["name"] == "tabletop"
+
+
+def test_errors_carry_the_problem_code(servers: tuple[str, str]) -> None:
+    _, body = frame()
+    with pytest.raises(ServiceError) as exc:
+        RestClient(servers[0]).localize(body["camera"], body["detections"], scene="nowhere")
+    assert exc.value.status == 404 and exc.value.code == "unknown_scene"
+    client = GrpcClient(servers[1])
+    with pytest.raises(ServiceError) as exc:
+        client.localize(body["camera"], body["detections"], scene="nowhere")
+    client.close()
+    assert exc.value.status == "NOT_FOUND" and exc.value.code == "unknown_scene"
+
+
+def test_reloc_localize_prints_and_draws(servers: tuple[str, str], tmp_path: Path,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    cam, body = frame(11)
+    image = tmp_path / "frame.png"
+    cv2.imwrite(str(image), np.full((480, 640, 3), 90, np.uint8))
+    dets = tmp_path / "dets.json"
+    dets.write_text(json.dumps(body["detections"]))
+    c = body["camera"]
+    out = tmp_path / "drawn.png"
+    for transport in (["--server", servers[0]], ["--grpc", servers[1]]):
+        code = main(["localize", str(image), "--intrinsics", f"{c['fx']},{c['fy']},{c['cx']},"
+                     f"{c['cy']}", "--detections", str(dets), "--draw", str(out), *transport])
+        assert code == 0
+        printed = json.loads(capsys.readouterr().out)
+        np.testing.assert_allclose(printed["position"], cam.origin_of_b_in_a, atol=1e-6)
+    drawn = cv2.imread(str(out))
+    assert drawn is not None and np.count_nonzero(np.any(drawn != 90, axis=2)) > 500
+    # Without detections the image is sent, and the demo scene has no detector yet.
+    code = main(["localize", str(image), "--intrinsics", "600,600,319.5,239.5",
+                 "--server", servers[0]])
+    assert code == 1 and "no_detector" in capsys.readouterr().err
