@@ -1,0 +1,1 @@
+"""Synthetic scenes: posed, rendered datasets with ground truth (offline; the "synth" extra)."""
