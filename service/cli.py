@@ -8,7 +8,8 @@ Subcommands so far:
 * ``reloc map annotate`` — ground-truth ellipses and boxes for every image of a dataset;
 * ``reloc map show`` — a PNG of a map (and its outlines over one image);
 * ``reloc serve`` — REST and gRPC over every scene map of a folder;
-* ``reloc localize`` — send a frame to a running server and print (and draw) the answer.
+* ``reloc localize`` — send a frame to a running server and print (and draw) the answer;
+* ``reloc synth tabletop`` — render a synthetic posed dataset with ground truth.
 
 ``reloc train ...`` arrives with its part.
 """
@@ -204,6 +205,17 @@ def _draw_answer(frame: np.ndarray, answer: LocalizeAnswer, output: Path) -> Non
     sys.stderr.write(f"wrote {output}\n")
 
 
+def _synth(args: argparse.Namespace) -> int:
+    from service.synth.tabletop import TabletopOptions, generate  # needs the "synth" extra
+
+    width, height = (int(v) for v in args.size.lower().split("x"))
+    options = TabletopOptions(num_views=args.views, num_objects=args.objects, width=width,
+                              height=height, focal=args.focal, depth=args.depth, seed=args.seed)
+    out = generate(options, Path(args.output), progress=not args.quiet)
+    sys.stderr.write(f"wrote {out}\n")
+    return 0
+
+
 def _add_map_commands(sub: Any) -> None:
     maps = sub.add_parser("map", help="build, annotate and look at scene maps")
     cmds = maps.add_subparsers(dest="map_command", required=True)
@@ -281,6 +293,18 @@ def build_parser() -> argparse.ArgumentParser:
     loc.add_argument("--grpc", metavar="HOST:PORT", help="use gRPC at this target instead")
     loc.add_argument("--draw", help="save the frame with the answer's ellipses (PNG)")
     loc.set_defaults(func=_localize)
+    synth = sub.add_parser("synth", help="render synthetic posed datasets with ground truth")
+    worlds = synth.add_subparsers(dest="world", required=True)
+    table = worlds.add_parser("tabletop", help="5-8 objects on a board, hemisphere cameras")
+    table.add_argument("--output", required=True, help="folder to write")
+    table.add_argument("--views", type=int, default=200, help="frames (default 200)")
+    table.add_argument("--objects", type=int, help="objects on the board (default 5-8)")
+    table.add_argument("--size", default="640x480", help="WxH px (default 640x480)")
+    table.add_argument("--focal", type=float, default=580.0, help="focal length px")
+    table.add_argument("--depth", action="store_true", help="also write depth maps (mm)")
+    table.add_argument("--seed", type=int, default=0)
+    table.add_argument("--quiet", action="store_true", help="no progress line")
+    table.set_defaults(func=_synth)
     return parser
 
 

@@ -10,7 +10,8 @@ The reference implementation's format, extended (``conventions.md``): a JSON lis
 ``R, t`` are ``cam_from_world``. ``file_name`` is relative to the dataset file's folder (an
 absolute path is kept as is). ``annotations`` and their ``ellipse`` are optional; ``object_id``
 may be omitted in annotations that only a detector uses. Extra annotation fields written by
-``reloc map annotate`` (``behind_camera``, ``truncated``, ``visible_fraction``) round-trip.
+``reloc map annotate`` (``behind_camera``, ``truncated``, ``visible_fraction``) and by
+``reloc synth`` (``mask_pixels``) round-trip.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from service.geometry.rigid import Rigid3
 from service.scene.validation import Checker
 
 #: Extra per-annotation fields kept verbatim (flags written by ``reloc map annotate``).
-EXTRA_FIELDS = ("behind_camera", "truncated", "visible_fraction", "score")
+EXTRA_FIELDS = ("behind_camera", "truncated", "visible_fraction", "score", "mask_pixels")
 
 
 @dataclass(frozen=True)
