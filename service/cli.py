@@ -9,7 +9,7 @@ Subcommands so far:
 * ``reloc map show`` — a PNG of a map (and its outlines over one image);
 * ``reloc serve`` — REST and gRPC over every scene map of a folder;
 * ``reloc localize`` — send a frame to a running server and print (and draw) the answer;
-* ``reloc synth tabletop`` — render a synthetic posed dataset with ground truth.
+* ``reloc synth tabletop|room`` — render a synthetic posed dataset with ground truth.
 
 ``reloc train ...`` arrives with its part.
 """
@@ -206,12 +206,24 @@ def _draw_answer(frame: np.ndarray, answer: LocalizeAnswer, output: Path) -> Non
 
 
 def _synth(args: argparse.Namespace) -> int:
-    from service.synth.tabletop import TabletopOptions, generate  # needs the "synth" extra
+    # Imported here: the "synth" extra (moderngl, trimesh, pybullet, scikit-image).
+    from service.synth import room, tabletop
+    from service.synth.world import RenderOptions, generate
 
-    width, height = (int(v) for v in args.size.lower().split("x"))
-    options = TabletopOptions(num_views=args.views, num_objects=args.objects, width=width,
-                              height=height, focal=args.focal, depth=args.depth, seed=args.seed)
-    out = generate(options, Path(args.output), progress=not args.quiet)
+    try:
+        width, height = (int(v) for v in args.size.lower().split("x"))
+    except ValueError as exc:
+        raise ValueError(f"--size must be WxH, got {args.size!r}") from exc
+    render = RenderOptions(width, height, args.focal, args.depth, args.workers, args.seed)
+    if args.world == "tabletop":
+        t_opts = tabletop.TabletopOptions(args.views, args.objects, sequence=args.sequence,
+                                          seed=args.seed)
+        world, cameras = tabletop.build_world(t_opts), tabletop.views(t_opts)
+    else:
+        r_opts = room.RoomOptions(args.views, args.objects, args.capture, seed=args.seed)
+        world = room.build_world(r_opts)
+        cameras = room.views(world, r_opts)
+    out = generate(world, cameras, render, Path(args.output), progress=not args.quiet)
     sys.stderr.write(f"wrote {out}\n")
     return 0
 
@@ -296,15 +308,22 @@ def build_parser() -> argparse.ArgumentParser:
     synth = sub.add_parser("synth", help="render synthetic posed datasets with ground truth")
     worlds = synth.add_subparsers(dest="world", required=True)
     table = worlds.add_parser("tabletop", help="5-8 objects on a board, hemisphere cameras")
-    table.add_argument("--output", required=True, help="folder to write")
-    table.add_argument("--views", type=int, default=200, help="frames (default 200)")
-    table.add_argument("--objects", type=int, help="objects on the board (default 5-8)")
-    table.add_argument("--size", default="640x480", help="WxH px (default 640x480)")
-    table.add_argument("--focal", type=float, default=580.0, help="focal length px")
-    table.add_argument("--depth", action="store_true", help="also write depth maps (mm)")
-    table.add_argument("--seed", type=int, default=0)
-    table.add_argument("--quiet", action="store_true", help="no progress line")
-    table.set_defaults(func=_synth)
+    table.add_argument("--sequence", action="store_true",
+                       help="a smooth orbit instead of independent views")
+    rm = worlds.add_parser("room", help="8-12 objects on furniture, hand-held trajectory")
+    rm.add_argument("--capture", choices=("near", "far"), default="near",
+                    help="camera 0.5-1.5 m (near) or 2-4 m (far) from the aimed objects")
+    for p in (table, rm):
+        p.add_argument("--output", required=True, help="folder to write")
+        p.add_argument("--views", type=int, default=200, help="frames (default 200)")
+        p.add_argument("--objects", type=int, help="objects (default 5-8 / 8-12)")
+        p.add_argument("--size", default="640x480", help="WxH px (default 640x480)")
+        p.add_argument("--focal", type=float, default=580.0, help="focal length px")
+        p.add_argument("--depth", action="store_true", help="also write depth maps (mm)")
+        p.add_argument("--workers", type=int, default=1, help="rendering processes")
+        p.add_argument("--seed", type=int, default=0)
+        p.add_argument("--quiet", action="store_true", help="no progress line")
+        p.set_defaults(func=_synth)
     return parser
 
 
