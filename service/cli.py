@@ -9,7 +9,8 @@ Subcommands so far:
 * ``reloc map show`` — a PNG of a map (and its outlines over one image);
 * ``reloc serve`` — REST and gRPC over every scene map of a folder;
 * ``reloc localize`` — send a frame to a running server and print (and draw) the answer;
-* ``reloc synth tabletop|room`` — render a synthetic posed dataset with ground truth.
+* ``reloc synth tabletop|room`` — render a synthetic posed dataset with ground truth;
+  ``reloc synth boxes`` — the boxes a person would draw in it, for ``reloc map build``.
 
 ``reloc train ...`` arrives with its part.
 """
@@ -228,6 +229,20 @@ def _synth(args: argparse.Namespace) -> int:
     return 0
 
 
+def _synth_boxes(args: argparse.Namespace) -> int:
+    from service.synth.boxes import BoxOptions, pick_boxes
+
+    boxes = pick_boxes(Path(args.dataset), BoxOptions(args.views_per_object, args.min_visible,
+                                                      jitter_px=args.jitter, seed=args.seed))
+    Path(args.output).write_text(json.dumps(boxes, indent=1) + "\n")
+    per_object: dict[int, int] = {}
+    for b in boxes:
+        per_object[b["object_id"]] = per_object.get(b["object_id"], 0) + 1
+    sys.stderr.write(f"wrote {args.output}: {len(boxes)} boxes, views per object "
+                     f"{dict(sorted(per_object.items()))}\n")
+    return 0
+
+
 def _add_map_commands(sub: Any) -> None:
     maps = sub.add_parser("map", help="build, annotate and look at scene maps")
     cmds = maps.add_subparsers(dest="map_command", required=True)
@@ -313,6 +328,15 @@ def build_parser() -> argparse.ArgumentParser:
     rm = worlds.add_parser("room", help="8-12 objects on furniture, hand-held trajectory")
     rm.add_argument("--capture", choices=("near", "far"), default="near",
                     help="camera 0.5-1.5 m (near) or 2-4 m (far) from the aimed objects")
+    bx = worlds.add_parser("boxes", help="box annotations of well-seen views, for map build")
+    bx.add_argument("--dataset", required=True, help="dataset.json written by reloc synth")
+    bx.add_argument("--output", required=True, help="box annotations JSON to write")
+    bx.add_argument("--views-per-object", type=int, default=4)
+    bx.add_argument("--min-visible", type=float, default=0.9,
+                    help="mask / silhouette area, relative to the object's best view")
+    bx.add_argument("--jitter", type=float, default=0.0, help="annotator noise (px, std)")
+    bx.add_argument("--seed", type=int, default=0)
+    bx.set_defaults(func=_synth_boxes)
     for p in (table, rm):
         p.add_argument("--output", required=True, help="folder to write")
         p.add_argument("--views", type=int, default=200, help="frames (default 200)")

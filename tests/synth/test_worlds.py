@@ -132,3 +132,31 @@ def test_room_near_and_far_captures(tmp_path: Path) -> None:
             assert sum(len(im.annotations) for im in images) >= 3  # objects are in view
     # Distances to the nearest object (other objects can be closer than the aimed one).
     assert distances["near"] < 1.6 and distances["far"] > 1.5 * distances["near"]
+
+
+def test_boxes_of_well_seen_views_build_a_map(tmp_path: Path) -> None:
+    from service.cli import main
+    from service.scene.scene_map import load_scene_map
+
+    options = tabletop.TabletopOptions(num_views=16, num_objects=4, seed=5)
+    dataset = render_tabletop(tmp_path / "t", options,
+                              RenderOptions(width=320, height=240, focal=290.0, seed=5))
+    boxes, scene = tmp_path / "boxes.json", tmp_path / "map.json"
+    assert main(["synth", "boxes", "--dataset", str(dataset), "--output", str(boxes),
+                 "--jitter", "0.5"]) == 0
+    picked = json.loads(boxes.read_text())
+    per_object: dict[int, int] = {}
+    for b in picked:
+        per_object[b["object_id"]] = per_object.get(b["object_id"], 0) + 1
+        x1, y1, x2, y2 = b["box"]
+        assert 0 < x1 < x2 < 319 and 0 < y1 < y2 < 239
+    assert len(per_object) == 4 and min(per_object.values()) >= 3
+    assert main(["map", "build", "--dataset", str(dataset), "--boxes", str(boxes),
+                 "--output", str(scene), "--report", str(tmp_path / "r.json")]) == 0
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert min(o["mean_box_iou"] for o in report["objects"]) > 0.85
+    built = load_scene_map(scene)
+    world = json.loads((tmp_path / "t" / "world.json").read_text())
+    truth = {o["object_id"]: np.array(o["world_from_object"])[:3, 3] for o in world["objects"]}
+    for o in built.objects:  # each ellipsoid sits on its object (centre within 5 cm of the base)
+        assert np.linalg.norm(o.ellipsoid.center[:2] - truth[o.object_id][:2]) < 0.05
