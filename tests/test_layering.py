@@ -58,6 +58,16 @@ def test_the_check_would_catch_a_violation(tmp_path: Path) -> None:
     assert imported_modules(bad) == {"service.pose", "torch"}
 
 
+def test_training_imports_only_geometry_and_inference_from_service() -> None:
+    allowed = ("service.geometry", "service.inference")
+    bad = []
+    for path in sorted((ROOT.parent / "training").rglob("*.py")):
+        for name in imported_modules(path):
+            if name.startswith("service") and not name.startswith(allowed):
+                bad.append(f"{path.relative_to(ROOT.parent)} imports {name}")
+    assert bad == []
+
+
 def test_no_module_of_service_imports_torch() -> None:
     offenders = [str(p) for p in ROOT.rglob("*.py") if any(
         n == "torch" or n.startswith("torch.") for n in imported_modules(p))]

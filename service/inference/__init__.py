@@ -1,0 +1,1 @@
+"""Inference-side helpers: preprocessing for the ONNX models (imports geometry, cv2)."""

@@ -1,0 +1,1 @@
+"""Offline training toolchain (torch only here, as the "train" extra); never imported by service."""

@@ -1,0 +1,1 @@
+"""Training data: crops, augmentations and targets (numpy + OpenCV; no torch needed)."""
