@@ -1,0 +1,1 @@
+"""torch → ONNX export with metadata, and its parity check."""

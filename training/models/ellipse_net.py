@@ -1,0 +1,96 @@
+"""The 3D-aware ellipse predictor (the paper §4): a CNN on square crops, MultiBin angle.
+
+Backbone: the light default fit for CPU (five 3×3 conv blocks with batch norm, ReLU and
+stride 2, global average pooling), or VGG-19's convolutional part (the paper's; from scratch,
+no weights can be fetched here). Heads: four parallel 3-layer MLPs with ReLU, as in the paper
+— centre (2), axes (2), bin scores (n) and bin corrections (2n, normalized to unit cos/sin) —
+one set per scene object, so that one batched call predicts, for every crop, the ellipse of
+every object (the pose layer matches them by label, like the reference code's one network per
+object). Centre and axes are sigmoids: fractions of the crop size.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+
+@dataclass(frozen=True)
+class EllipseNetConfig:
+    """Architecture: crop size, backbone, bins, objects, widths."""
+
+    input_size: int = 128
+    backbone: str = "small"  # "small" or "vgg19"
+    num_bins: int = 4
+    num_objects: int = 1
+    width: int = 32
+    head_width: int = 128
+
+
+def _small_backbone(width: int) -> tuple[nn.Module, int]:
+    layers: list[nn.Module] = []
+    channels = [3, width, width * 2, width * 4, width * 4, width * 8]
+    for cin, cout in itertools.pairwise(channels):
+        layers += [nn.Conv2d(cin, cout, 3, stride=2, padding=1, bias=False),
+                   nn.BatchNorm2d(cout), nn.ReLU(inplace=True)]
+    layers += [nn.AdaptiveAvgPool2d(1), nn.Flatten()]
+    return nn.Sequential(*layers), channels[-1]
+
+
+def _vgg19_backbone() -> tuple[nn.Module, int]:
+    cfg = [64, 64, "M", 128, 128, "M", 256, 256, 256, 256, "M", 512, 512, 512, 512, "M",
+           512, 512, 512, 512, "M"]
+    layers: list[nn.Module] = []
+    cin = 3
+    for v in cfg:
+        if v == "M":
+            layers.append(nn.MaxPool2d(2))
+        else:
+            layers += [nn.Conv2d(cin, int(v), 3, padding=1), nn.ReLU(inplace=True)]
+            cin = int(v)
+    layers += [nn.AdaptiveAvgPool2d(1), nn.Flatten()]
+    return nn.Sequential(*layers), 512
+
+
+def _mlp(cin: int, hidden: int, cout: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(cin, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, hidden),
+                         nn.ReLU(inplace=True), nn.Linear(hidden, cout))
+
+
+class EllipseNet(nn.Module):
+    """Crops (B, 3, S, S) in [0, 1] → per object: centre, axes, bin scores, corrections."""
+
+    def __init__(self, config: EllipseNetConfig) -> None:
+        super().__init__()
+        self.config = config
+        if config.backbone == "vgg19":
+            self.backbone, features = _vgg19_backbone()
+        elif config.backbone == "small":
+            self.backbone, features = _small_backbone(config.width)
+        else:
+            raise ValueError(f"unknown backbone {config.backbone!r}")
+        m, n, h = config.num_objects, config.num_bins, config.head_width
+        self.center = _mlp(features, h, 2 * m)
+        self.axes = _mlp(features, h, 2 * m)
+        self.bins = _mlp(features, h, n * m)
+        self.corrections = _mlp(features, h, 2 * n * m)
+        self.register_buffer("mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1))
+        self.register_buffer("std", torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1))
+
+    def forward(self, crops: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Per object: centre, axes (B, M, 2), bin logits (B, M, n), corrections (B, M, n, 2).
+
+        Corrections have unit norm; centre and axes are fractions of the crop size.
+        """
+        b = crops.shape[0]
+        m, n = self.config.num_objects, self.config.num_bins
+        f = self.backbone((crops - self.mean) / self.std)
+        center = torch.sigmoid(self.center(f)).view(b, m, 2)
+        axes = torch.sigmoid(self.axes(f)).view(b, m, 2)
+        bins = self.bins(f).view(b, m, n)
+        corr = self.corrections(f).view(b, m, n, 2)
+        corr = corr / corr.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+        return center, axes, bins, corr
