@@ -1,0 +1,67 @@
+"""From a rendered, mapped and annotated dataset to predictor crops and targets."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.cli import main
+from service.geometry.ellipse import Ellipse
+from service.geometry.multibin import MultiBin
+from service.scene.scene_map import load_scene_map
+from service.synth import tabletop
+from service.synth.world import RenderOptions, generate
+from training.data.augment import AugmentOptions
+from training.data.crops import make_crop, samples
+
+
+@pytest.fixture(scope="module")
+def annotated(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[int]]:
+    root = tmp_path_factory.mktemp("pipeline")
+    options = tabletop.TabletopOptions(num_views=12, num_objects=3, seed=21)
+    dataset = generate(tabletop.build_world(options), tabletop.views(options),
+                       RenderOptions(width=320, height=240, focal=290.0, seed=21), root / "t",
+                       progress=False)
+    assert main(["synth", "boxes", "--dataset", str(dataset), "--output",
+                 str(root / "boxes.json")]) == 0
+    assert main(["map", "build", "--dataset", str(dataset), "--boxes", str(root / "boxes.json"),
+                 "--output", str(root / "map.json")]) == 0
+    assert main(["map", "annotate", "--map", str(root / "map.json"), "--dataset", str(dataset),
+                 "--output", str(root / "t" / "annotated.json")]) == 0
+    ids = load_scene_map(root / "map.json").object_ids.tolist()
+    return root / "t" / "annotated.json", ids
+
+
+def test_samples_and_exact_targets(annotated: tuple[Path, list[int]],
+                                   rng: np.random.Generator) -> None:
+    path, ids = annotated
+    found = samples(path, ids)
+    assert len(found) >= 12 and {s.object_index for s in found} == set(range(len(ids)))
+    mb = MultiBin(4, 0.2)
+    plain = make_crop(found[0], 96, mb, None)
+    assert plain is not None and plain.crop.shape == (96, 96, 3) and plain.crop.dtype == np.uint8
+    # Without augmentation the square crop centres the ellipse's box and keeps its aspect.
+    a, b = found[0].ellipse.axes
+    half_w = np.sqrt(found[0].ellipse.shape_matrix()[0, 0])
+    half_h = np.sqrt(found[0].ellipse.shape_matrix()[1, 1])
+    scale = 96 / (2 * max(half_w, half_h) * 1.1)
+    np.testing.assert_allclose(plain.center, [(95 / 2) / 96] * 2, atol=1e-9)
+    np.testing.assert_allclose(plain.axes, np.array([a, b]) * scale / 96, rtol=1e-9)
+    back = MultiBin(4, 0.2).decode(np.eye(4)[plain.bin], plain.corrections)
+    assert float(np.angle(np.exp(2j * (back - plain.angle)))) == pytest.approx(0.0, abs=1e-9)
+    # With augmentation the target moves with the pixels: the crop's centre pixel shifts.
+    augmented = [make_crop(s, 96, mb, rng, AugmentOptions(p=1.0)) for s in found[:8]]
+    kept = [c for c in augmented if c is not None]
+    assert len(kept) >= 6
+    assert max(np.abs(c.center - 0.5 * 95 / 96).max() for c in kept) > 0.01
+
+
+def test_annotated_ellipses_came_from_the_map(annotated: tuple[Path, list[int]]) -> None:
+    path, _ = annotated
+    doc = json.loads(path.read_text())
+    e = doc[0]["annotations"][0]["ellipse"]
+    Ellipse(e["center"], e["axes"], e["angle"])  # a valid canonical ellipse
+    assert "visible_fraction" in doc[0]["annotations"][0]

@@ -1,0 +1,80 @@
+"""Predictor training samples from an annotated dataset (``reloc map annotate`` output).
+
+Each sample is one object in one image: its ground-truth ellipse (the reprojection of the
+map's ellipsoid — never a fit to pixels) and the box a detector would give (the box of that
+ellipse, the paper's step vi). The crop is the paper's square around the box, completed with
+image content; augmentation composes a random homography with the crop map and the target
+follows exactly. Targets: centre and axes as fractions of the crop size, MultiBin angle.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from service.geometry.crop import crop_from_image
+from service.geometry.ellipse import Ellipse
+from service.geometry.multibin import MultiBin
+from service.inference.preprocess import warp_crop
+from service.scene.dataset import load_dataset
+from training.data.augment import AugmentOptions, photometric, random_homography
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One object in one image."""
+
+    image: Path
+    ellipse: Ellipse
+    object_index: int
+
+
+@dataclass(frozen=True)
+class CropTargets:
+    """A crop (S, S, 3) uint8 RGB and its targets."""
+
+    crop: np.ndarray
+    center: np.ndarray  # (2,) fraction of S
+    axes: np.ndarray    # (2,) fraction of S
+    angle: float        # canonical radians
+    covering: np.ndarray  # (n,) bool
+    corrections: np.ndarray  # (n, 2)
+    bin: int
+    object_index: int
+
+
+def samples(dataset: Path, object_ids: list[int], min_visible: float = 0.6) -> list[Sample]:
+    """Every annotation with an ellipse, enough of it in the image, of a known object."""
+    index = {oid: i for i, oid in enumerate(object_ids)}
+    out = []
+    for im in load_dataset(dataset):
+        for a in im.annotations:
+            if a.ellipse is None or a.object_id not in index:
+                continue
+            if float(a.extra.get("visible_fraction", 1.0)) < min_visible:
+                continue
+            out.append(Sample(im.path, a.ellipse, index[a.object_id]))
+    return out
+
+
+def make_crop(sample: Sample, size: int, multibin: MultiBin, rng: np.random.Generator | None,
+              augment: AugmentOptions | None = None, margin: float = 0.1) -> CropTargets | None:
+    """The (augmented) crop and targets of a sample; None if augmentation broke the ellipse."""
+    image = cv2.imread(str(sample.image), cv2.IMREAD_COLOR)
+    if image is None:
+        raise FileNotFoundError(f"cannot read {sample.image}")
+    H = crop_from_image(sample.ellipse.box(), size, margin)
+    if rng is not None and augment is not None:
+        H = random_homography(rng, size, augment) @ H
+    target = sample.ellipse.transform(H, strict=False)
+    if not target.valid:
+        return None
+    crop = warp_crop(image, H, size)[:, :, ::-1]  # RGB
+    if rng is not None and augment is not None:
+        crop = photometric(rng, crop, augment)
+    covering, corr, best = multibin.encode(np.asarray(target.angle))
+    return CropTargets(np.ascontiguousarray(crop), target.center / size, target.axes / size,
+                       float(target.angle), covering, corr, int(best), sample.object_index)
