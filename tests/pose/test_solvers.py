@@ -68,9 +68,9 @@ def test_p3p_returns_the_true_pose_among_its_solutions(seed: int) -> None:
     assert valid[0].any()
     errors = [np.linalg.norm(Rs[0, k] - R) + np.linalg.norm(ts[0, k] - t)
               for k in range(4) if valid[0, k]]
-    # Grunert's elimination loses digits near degenerate triplets (1.4e-6 seen for one draw);
-    # the refinement, not the minimal solver, is what makes poses exact.
-    assert min(errors) < 1e-5
+    # Grunert's elimination alone lost up to ~2e-5 near degenerate triplets; with the Newton
+    # polish of the depths the worst of 5000 random triplets was 1e-10.
+    assert min(errors) < 1e-8
     # Every returned solution reproduces the bearings.
     for k in np.flatnonzero(valid[0]):
         x_cam = X[0] @ Rs[0, k].T + ts[0, k]

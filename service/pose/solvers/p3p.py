@@ -41,6 +41,33 @@ def _grunert_quartic(a2: FloatArray, b2: FloatArray, c2: FloatArray, ca: FloatAr
     return np.stack([A4, A3, A2, A1, A0], -1)
 
 
+def _polish_depths(s: FloatArray, valid: BoolArray, a2: FloatArray, b2: FloatArray,
+                   c2: FloatArray, ca: FloatArray, cb: FloatArray, cg: FloatArray,
+                   steps: int = 3) -> FloatArray:
+    """Newton steps on the three law-of-cosines equations for the depths (T, 4, 3).
+
+    Grunert's elimination can lose digits near degenerate triplets (~1e-5 seen); the
+    equations themselves are well conditioned there, so a few steps restore full precision.
+    """
+    ca, cb, cg = ca[:, None], cb[:, None], cg[:, None]
+    a2, b2, c2 = a2[:, None], b2[:, None], c2[:, None]
+    for _ in range(steps):
+        s1, s2, s3 = s[..., 0], s[..., 1], s[..., 2]
+        F = np.stack([s2 * s2 + s3 * s3 - 2 * s2 * s3 * ca - a2,
+                      s1 * s1 + s3 * s3 - 2 * s1 * s3 * cb - b2,
+                      s1 * s1 + s2 * s2 - 2 * s1 * s2 * cg - c2], -1)
+        zero = np.zeros_like(s1)
+        J = np.stack([np.stack([zero, 2 * s2 - 2 * s3 * ca, 2 * s3 - 2 * s2 * ca], -1),
+                      np.stack([2 * s1 - 2 * s3 * cb, zero, 2 * s3 - 2 * s1 * cb], -1),
+                      np.stack([2 * s1 - 2 * s2 * cg, 2 * s2 - 2 * s1 * cg, zero], -1)], -2)
+        ok = valid & (np.abs(np.linalg.det(np.where(valid[..., None, None], J, np.eye(3))))
+                      > 1e-12)
+        step = np.linalg.solve(np.where(ok[..., None, None], J, np.eye(3)),
+                               np.where(ok[..., None], F, 0.0)[..., None])[..., 0]
+        s = s - np.where(ok[..., None], step, 0.0)
+    return s
+
+
 def p3p(bearings: FloatArray, x_in_world: FloatArray
         ) -> tuple[FloatArray, FloatArray, BoolArray]:
     """All P3P solutions for T triplets.
@@ -73,6 +100,7 @@ def p3p(bearings: FloatArray, x_in_world: FloatArray
         s1 = np.sqrt(b2[:, None] / (1 + v**2 - 2 * v * cb[:, None]))
     valid = ok_poly[:, None] & real & (v > 0) & (u > 0) & np.isfinite(s1) & np.isfinite(u)
     depths = np.stack([s1, u * s1, v * s1], -1)  # (T, 4, 3)
+    depths = _polish_depths(depths, valid, a2, b2, c2, ca, cb, cg)
     tri, slot = np.nonzero(valid)
     x_in_cam = depths[tri, slot][..., None] * j[tri]  # (V, 3, 3) for the V valid roots
     R_v, t_v = rigid_from_triplets(X[tri], x_in_cam)
