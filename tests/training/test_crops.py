@@ -65,3 +65,25 @@ def test_annotated_ellipses_came_from_the_map(annotated: tuple[Path, list[int]])
     e = doc[0]["annotations"][0]["ellipse"]
     Ellipse(e["center"], e["axes"], e["angle"])  # a valid canonical ellipse
     assert "visible_fraction" in doc[0]["annotations"][0]
+
+
+def test_a_short_training_run_learns_and_resumes(annotated: tuple[Path, list[int]],
+                                                 tmp_path: Path) -> None:
+    import onnx
+
+    from training.train_predictor import TrainConfig, train
+
+    path, _ = annotated
+    config = TrainConfig(str(path), str(path.parent.parent / "map.json"), epochs=2, size=64,
+                         batch=16, lr=3e-3, width=8, val_every=4)
+    run = tmp_path / "run"
+    first = train(config, run, progress=False)
+    assert first["epoch"] == 2 and np.isfinite(first["loss"]) and first["val_count"] > 0
+    assert 0.0 <= first["val_iou"] <= 1.0 and first["val_inscribed_iou"] > 0.5
+    again = train(TrainConfig(**{**config.__dict__, "epochs": 4}), run, progress=False)
+    lines = (run / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(line)["epoch"] for line in lines] == [1, 2, 3, 4]  # resumed, not redone
+    assert again["epoch"] == 4
+    model = onnx.load(str(run / "ellipse_net" / "model.onnx"))
+    meta = {p.key: json.loads(p.value) for p in model.metadata_props}
+    assert meta["input_size"] == 64 and len(meta["object_ids"]) == 3
