@@ -36,7 +36,7 @@ from bench.common import write_results
 from service.geometry.rigid import Rigid3, rotation_angle_deg
 from service.pose.estimate import estimate_pose
 from service.pose.types import PoseOptions, PoseProblem
-from tests.fixtures.scenes import Scene, SceneOptions, make_ellipsoid_scene
+from tests.fixtures.scenes import Scene, SceneOptions, make_ellipsoid_scene, subset
 
 COMMAND = "make bench-pose"
 
@@ -65,11 +65,8 @@ def p3p(scene: Scene, refine: bool, rng: np.random.Generator) -> Rigid3 | None:
 
 
 def p2e(scene: Scene, refine: bool, rng: np.random.Generator) -> Rigid3 | None:
-    p = scene.problem
     keep = np.flatnonzero(scene.true_match >= 0)[:2]
-    two = PoseProblem(p.ellipses[keep], p.detection_labels[keep], p.ellipsoids, p.object_labels,
-                      p.K, p.up)
-    return _ours(scene, refine, problem=two)
+    return _ours(scene, refine, problem=subset(scene, keep).problem)
 
 
 def opencv(scene: Scene, refine: bool, rng: np.random.Generator) -> Rigid3 | None:
@@ -148,11 +145,7 @@ def timing_table(n: int, seed: int) -> list[dict[str, Any]]:
         real = np.flatnonzero(scene.true_match >= 0)
         if len(real) >= 6:
             keep = np.sort(np.r_[real[:6], np.flatnonzero(scene.true_match < 0)])
-            p = scene.problem
-            sub = PoseProblem(p.ellipses[keep], p.detection_labels[keep], p.ellipsoids,
-                              p.object_labels, p.K, p.up)
-            scenes.append(Scene(sub, scene.cam_from_world, scene.camera, scene.true_match[keep],
-                                scene.exact[keep]))
+            scenes.append(subset(scene, keep))
     return [{"method": name, "refine": True, **run_cell(m, True, scenes, seed)}
             for name, m in METHODS.items()]
 

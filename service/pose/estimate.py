@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from service.geometry.rigid import Rigid3
+from service.geometry.rigid import Quaternion, Rigid3
 from service.geometry.types import FloatArray
 from service.pose.ransac import RansacOptions, ransac
 from service.pose.refine import refine_pose
@@ -154,10 +154,7 @@ def _prior_matrix(orientation_prior: Any) -> FloatArray | None:
         norm = np.linalg.norm(q)
         if not np.isfinite(norm) or norm < 1e-6:
             raise ValueError("orientation prior: quaternion must be finite with non-zero norm")
-        x, y, z, w = q / norm
-        return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                         [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+        return Quaternion(*(float(v) for v in q / norm)).as_matrix()
     return Rigid3(np.asarray(orientation_prior, dtype=float), np.zeros(3)).R
 
 

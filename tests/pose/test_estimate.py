@@ -12,19 +12,13 @@ from service.pose.estimate import estimate_pose
 from service.pose.scoring import greedy_assignment
 from service.pose.types import FailureReason, PoseOptions, PoseProblem, PoseReport, Solver
 from tests.fixtures.geometry import VGA
-from tests.fixtures.scenes import Scene, SceneOptions, make_ellipsoid_scene
+from tests.fixtures.scenes import Scene, SceneOptions, make_ellipsoid_scene, subset
 
 
 def errors(report: PoseReport, scene: Scene) -> tuple[float, float]:
     est, gt = report.cam_from_world, scene.cam_from_world
     return (float(np.linalg.norm(est.origin_of_b_in_a - gt.origin_of_b_in_a)),
             rotation_angle_deg(est.R, gt.R))
-
-
-def subset(scene: Scene, keep: np.ndarray) -> PoseProblem:
-    p = scene.problem
-    return PoseProblem(p.ellipses[keep], p.detection_labels[keep], p.ellipsoids,
-                       p.object_labels, p.K, p.up)
 
 
 @pytest.mark.parametrize("solver", ["p1e", "p3p"])
@@ -44,7 +38,7 @@ def test_p2e_with_two_detections_is_exact_after_refinement(rng: np.random.Genera
     while done < 3:
         scene = make_ellipsoid_scene(rng, SceneOptions(roll_deg=0, min_visible=2))
         keep = np.flatnonzero(scene.true_match >= 0)[:2]
-        problem = subset(scene, keep)
+        problem = subset(scene, keep).problem
         if len(set(problem.detection_labels)) < 2:
             continue  # keep the test about the solver, not about label ambiguity
         report = estimate_pose(problem)
@@ -82,7 +76,7 @@ def test_orientation_prior_as_quaternion_and_with_spread(rng: np.random.Generato
 
 def test_degenerate_inputs_return_failure_reports(rng: np.random.Generator) -> None:
     scene = make_ellipsoid_scene(rng)
-    one = subset(scene, np.flatnonzero(scene.true_match >= 0)[:1])
+    one = subset(scene, np.flatnonzero(scene.true_match >= 0)[:1]).problem
     assert estimate_pose(one).failure_reason is FailureReason.TOO_FEW_CORRESPONDENCES
     zero_q = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 0.0}
     report = estimate_pose(scene.problem, orientation_prior=zero_q)

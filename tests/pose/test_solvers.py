@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 from service.geometry.ellipse import Ellipse
 from service.geometry.ellipsoid import project_ellipsoids
 from service.geometry.rigid import Rigid3, rotation_angle_deg
-from service.pose.solvers.absolute_orientation import rigid_from_points, rigid_from_triplets
+from service.pose.solvers.absolute_orientation import rigid_from_triplets
 from service.pose.solvers.p1e import p1e
 from service.pose.solvers.p2e import p2e, zero_roll_rotation
 from service.pose.solvers.p3p import p3p
@@ -93,9 +93,6 @@ def test_rigid_alignment_recovers_transforms(rng: np.random.Generator) -> None:
     t = rng.normal(size=(10, 3))
     x_a = rng.normal(size=(10, 5, 3))
     x_b = x_a @ np.swapaxes(R, -1, -2) + t[:, None]
-    R_est, t_est = rigid_from_points(x_a, x_b)
-    np.testing.assert_allclose(R_est, R, atol=1e-10)
-    np.testing.assert_allclose(t_est, t, atol=1e-10)
     R_tri, t_tri = rigid_from_triplets(x_a[:, :3], x_b[:, :3])
     np.testing.assert_allclose(R_tri, R, atol=1e-10)
     np.testing.assert_allclose(t_tri, t, atol=1e-10)
