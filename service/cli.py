@@ -12,7 +12,11 @@ Subcommands so far:
 * ``reloc synth tabletop|room`` — render a synthetic posed dataset with ground truth;
   ``reloc synth boxes`` — the boxes a person would draw in it, for ``reloc map build``.
 
-``reloc train ...`` arrives with its part.
+Other installed packages add subcommands through the ``reloc.commands`` entry point: the
+training toolchain adds ``reloc train predictor|detector|demo``, ``reloc export`` and
+``reloc eval`` (``training/cli.py``). The server never imports them; a package whose
+entry point cannot be imported (e.g. the serving image, which has no training code) simply
+adds nothing.
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ import json
 import logging
 import sys
 from collections.abc import Sequence
-from importlib.metadata import PackageNotFoundError, version
+from importlib.metadata import PackageNotFoundError, entry_points, version
 from pathlib import Path
 from typing import Any
 
@@ -348,7 +352,19 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--seed", type=int, default=0)
         p.add_argument("--quiet", action="store_true", help="no progress line")
         p.set_defaults(func=_synth)
+    _add_plugin_commands(sub)
     return parser
+
+
+def _add_plugin_commands(sub: Any) -> None:
+    """Subcommands registered by other packages under the ``reloc.commands`` entry point."""
+    for ep in entry_points(group="reloc.commands"):
+        try:
+            register = ep.load()
+        except ImportError as exc:  # that package is not installed here
+            logging.getLogger(__name__).debug("reloc.commands %s unavailable: %s", ep.name, exc)
+            continue
+        register(sub)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -361,6 +377,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.func(args))
     except (ValueError, OSError, argparse.ArgumentTypeError) as exc:  # DocumentError too
         sys.stderr.write(f"reloc: error: {exc}\n")
+        return 2
+    except ImportError as exc:  # an optional extra that this command needs
+        sys.stderr.write(f"reloc: error: {exc}: this command needs an optional extra "
+                         "(pip install -e '.[train]' or '.[synth]')\n")
         return 2
 
 

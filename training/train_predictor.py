@@ -1,21 +1,17 @@
-"""Training the ellipse predictor on an annotated dataset: a resumable run folder.
+"""Training the ellipse predictor on an annotated dataset (``reloc train predictor``).
 
-    python -m training.train_predictor --dataset annotated.json --map map.json
-        --output runs/predictor [--epochs 30] [--size 128] [--val-every 5]
+The run folder (see :mod:`training.runs`) gets ``config.json``, ``checkpoint.pt``,
+``metrics.jsonl``, ``curves.png`` and, at the end, the ONNX export in ``ellipse_net/``.
 
-The run folder holds ``config.json``, ``checkpoint.pt`` (model, optimizer, epoch: a new call
-with the same folder resumes), ``metrics.jsonl`` (one line per epoch: losses, and on held-out
-views the mean IoU of the predicted ellipses with the ground truth next to the IoU of the
-inscribed-ellipse baseline on the same boxes) and, at the end, the ONNX export.
-
-Held-out views: every ``val_every``-th image of the dataset.
+Held-out views are every ``val_every``-th image of the dataset. Each epoch reports, on them,
+the mean IoU in the image between the ground-truth ellipse and (a) the predicted ellipse,
+(b) the axis-aligned ellipse inscribed in the same box (the paper's baseline), both for the
+exact box of the ground-truth ellipse and for a detector-like box (each side moved by
+N(0, ``val_jitter`` × the box size), fixed draws).
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -27,28 +23,32 @@ import torch
 from service.geometry.ellipse import Ellipse
 from service.geometry.iou import ellipse_iou
 from service.geometry.multibin import MultiBin
+from service.inference.predictor import decode_ellipses
 from service.scene.scene_map import load_scene_map
 from training.data.augment import AugmentOptions
-from training.data.crops import CropTargets, Sample, make_crop, samples
+from training.data.crops import CropTargets, ImageCache, Sample, jitter_box, make_crop, samples
 from training.export.onnx_export import export_ellipse_net
 from training.models.ellipse_net import EllipseNet, EllipseNetConfig
 from training.models.loss import multibin_loss
+from training.runs import append_metrics, git_commit, progress, read_metrics, write_config
 
 
 @dataclass(frozen=True)
-class TrainConfig:
-    """Everything that defines a run (saved as ``config.json``)."""
+class PredictorConfig:
+    """Everything that defines a predictor run (saved as ``config.json``)."""
 
     dataset: str
     map: str
     epochs: int = 30
     size: int = 128
+    backbone: str = "small"
     batch: int = 32
     lr: float = 1e-3
     num_bins: int = 4
     overlap: float = 0.2
     width: int = 32
     val_every: int = 5
+    val_jitter: float = 0.05
     margin: float = 0.1
     seed: int = 0
 
@@ -68,106 +68,138 @@ def _pick(pred: tuple[torch.Tensor, ...], obj: torch.Tensor) -> tuple[torch.Tens
     return tuple(t[rows, obj] for t in pred)
 
 
-def evaluate(net: EllipseNet, items: list[Sample], config: TrainConfig) -> dict[str, float]:
-    """Mean IoU with the ground truth of predicted vs inscribed ellipses, in the crops."""
-    mb = MultiBin(config.num_bins, config.overlap)
-    crops = [c for c in (make_crop(s, config.size, mb, None, margin=config.margin)
-                         for s in items) if c is not None]
-    if not crops:
-        return {"val_iou": float("nan"), "val_inscribed_iou": float("nan"), "val_count": 0}
+def predict_in_image(net: EllipseNet, crops: list[CropTargets], multibin: MultiBin,
+                     chunk: int = 64) -> Ellipse:
+    """The network's ellipse of each crop's own object, mapped back to image pixels (B,)."""
     net.eval()
-    x, *_, obj = _batch(crops)
-    with torch.no_grad():
-        center, axes, bins, corr = _pick(net(x), obj)
-    angle = mb.decode(bins.numpy(), corr.numpy())
-    s = config.size
-    pred = Ellipse(center.numpy() * s, np.maximum(axes.numpy() * s, 1e-3), angle)
-    truth = Ellipse(np.stack([c.center for c in crops]) * s, np.stack([c.axes for c in crops]) * s,
-                    np.array([c.angle for c in crops]))
-    inscribed = Ellipse.inscribed_in_box(truth.box())
-    return {"val_iou": float(np.mean(ellipse_iou(pred, truth))),
-            "val_inscribed_iou": float(np.mean(ellipse_iou(inscribed, truth))),
-            "val_count": len(crops)}
+    out = []
+    for i in range(0, len(crops), chunk):
+        part = crops[i : i + chunk]
+        x, *_, obj = _batch(part)
+        with torch.no_grad():
+            center, axes, bins, corr = (t.numpy() for t in _pick(net(x), obj))
+        H = np.stack([c.crop_from_image for c in part])
+        out.append(decode_ellipses(center, axes, bins, corr, H, net.config.input_size,
+                                   multibin))
+    return Ellipse.concatenate(out)
 
 
-def train(config: TrainConfig, output: Path, progress: bool = True) -> dict[str, Any]:
-    """Run (or resume) training; returns the last metrics line."""
+def evaluate(net: EllipseNet, items: list[Sample], config: PredictorConfig,
+             images: ImageCache) -> dict[str, float]:
+    """Held-out IoUs (image frame) of predicted and inscribed ellipses, exact and noisy boxes."""
+    mb = MultiBin(config.num_bins, config.overlap)
+    rng = np.random.default_rng(12345)
+    out: dict[str, float] = {"val_count": float(len(items))}
+    if not items:
+        return out
+    truth = Ellipse.stack([s.ellipse for s in items])
+    for tag, jitter in (("", 0.0), ("_jittered", config.val_jitter)):
+        boxes = [jitter_box(s.ellipse.box(), rng, jitter) if jitter else s.ellipse.box()
+                 for s in items]
+        crops = [make_crop(s, config.size, mb, None, margin=config.margin, box=b, images=images)
+                 for s, b in zip(items, boxes, strict=True)]
+        pred = predict_in_image(net, [c for c in crops if c is not None], mb)
+        keep = np.array([c is not None for c in crops])
+        iou = np.zeros(len(items))
+        iou[keep] = np.nan_to_num(ellipse_iou(pred, truth[keep]))
+        inscribed = Ellipse.inscribed_in_box(np.stack(boxes))
+        out[f"val_iou{tag}"] = float(np.mean(iou))
+        out[f"val_inscribed_iou{tag}"] = float(np.mean(ellipse_iou(inscribed, truth)))
+    return out
+
+
+def split(every: list[Sample], val_every: int) -> tuple[list[Sample], list[Sample]]:
+    """Training and held-out samples: every ``val_every``-th image is held out."""
+    names = sorted({s.image for s in every})
+    held = set(names[::val_every])
+    return ([s for s in every if s.image not in held], [s for s in every if s.image in held])
+
+
+def train_predictor(config: PredictorConfig, output: Path, show_progress: bool = True
+                    ) -> dict[str, Any]:
+    """Run (or resume) a predictor run; returns the last metrics line."""
     output.mkdir(parents=True, exist_ok=True)
-    (output / "config.json").write_text(json.dumps(asdict(config), indent=2) + "\n")
+    write_config(output, asdict(config))
     scene = load_scene_map(config.map)
     ids = scene.object_ids.tolist()
-    every = samples(Path(config.dataset), ids)
-    names = sorted({s.image for s in every})
-    held = set(names[:: config.val_every])
-    train_set = [s for s in every if s.image not in held]
-    val_set = [s for s in every if s.image in held]
+    train_set, val_set = split(samples(Path(config.dataset), ids), config.val_every)
+    if not train_set:
+        raise ValueError(f"{config.dataset}: no usable annotation of the map's objects")
     torch.manual_seed(config.seed)
-    net = EllipseNet(EllipseNetConfig(config.size, "small", config.num_bins, len(ids),
-                                      config.width))
+    net = build_net(config, len(ids))
     opt = torch.optim.Adam(net.parameters(), lr=config.lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(1, config.epochs))
     start = 0
     ckpt = output / "checkpoint.pt"
     if ckpt.exists():
         state = torch.load(ckpt, weights_only=True)
         net.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        sched.T_max = max(1, config.epochs)  # the run may have been extended
         start = int(state["epoch"])
     mb = MultiBin(config.num_bins, config.overlap)
     augment = AugmentOptions()
-    last: dict[str, Any] = {}
+    images = ImageCache()
+    history = read_metrics(output)
+    last: dict[str, Any] = history[-1] if history else {}
     for epoch in range(start, config.epochs):
         rng = np.random.default_rng([config.seed, epoch])
         order = rng.permutation(len(train_set))
         net.train()
         losses, t0 = [], time.perf_counter()
-        for i in range(0, len(order), config.batch):
+        starts = range(0, len(order), config.batch)
+        for i in progress(starts, len(starts), f"epoch {epoch + 1}/{config.epochs}",
+                          show_progress):
             crops = [c for c in (make_crop(train_set[j], config.size, mb, rng, augment,
-                                           config.margin) for j in order[i : i + config.batch])
-                     if c is not None]
+                                           config.margin, images=images)
+                                 for j in order[i : i + config.batch]) if c is not None]
             if len(crops) < 2:
                 continue
             x, center, axes, cov, corr, best, obj = _batch(crops)
-            terms = multibin_loss(_pick(net(x), obj), center, axes, cov, corr, best)
+            terms = multibin_loss(_pick(net(x), obj), center, axes, cov, corr, best,
+                                  scale=config.size)
             opt.zero_grad()
             terms["total"].backward()
             opt.step()
-            losses.append(float(terms["total"]))
+            losses.append(terms["total"].item())
+        sched.step()
         last = {"epoch": epoch + 1, "loss": float(np.mean(losses)) if losses else float("nan"),
-                "seconds": round(time.perf_counter() - t0, 2), **evaluate(net, val_set, config)}
-        with (output / "metrics.jsonl").open("a") as f:
-            f.write(json.dumps(last) + "\n")
+                "seconds": round(time.perf_counter() - t0, 2),
+                **evaluate(net, val_set, config, images)}
+        append_metrics(output, last)
         torch.save({"model": net.state_dict(), "optimizer": opt.state_dict(),
-                    "epoch": epoch + 1}, ckpt)
-        if progress:
-            sys.stderr.write(f"epoch {epoch + 1}/{config.epochs}: loss {last['loss']:.4f} "
-                             f"val IoU {last['val_iou']:.3f} (inscribed "
-                             f"{last['val_inscribed_iou']:.3f})\n")
-    labels = [scene.label(o.category_id) for o in scene.objects]
-    export_ellipse_net(net, output / "ellipse_net", {"object_ids": ids, "labels": labels,
-                                                     "scene": scene.name,
-                                                     "margin": config.margin,
-                                                     "overlap": config.overlap})
+                    "scheduler": sched.state_dict(), "epoch": epoch + 1}, ckpt)
+        if show_progress:
+            print_epoch(last, config.epochs)
+    export_predictor(net, config, output / "ellipse_net", last)
     return last
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Command line of this module."""
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--dataset", required=True, help="annotated dataset (reloc map annotate)")
-    p.add_argument("--map", required=True, help="the scene map the annotations come from")
-    p.add_argument("--output", required=True, help="run folder (resumed if it exists)")
-    p.add_argument("--epochs", type=int, default=30)
-    p.add_argument("--size", type=int, default=128)
-    p.add_argument("--batch", type=int, default=32)
-    p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--val-every", type=int, default=5)
-    p.add_argument("--seed", type=int, default=0)
-    a = p.parse_args(argv)
-    config = TrainConfig(a.dataset, a.map, a.epochs, a.size, a.batch, a.lr, val_every=a.val_every,
-                         seed=a.seed)
-    train(config, Path(a.output))
-    return 0
+def build_net(config: PredictorConfig, num_objects: int) -> EllipseNet:
+    """The network a run's configuration describes (fresh weights)."""
+    return EllipseNet(EllipseNetConfig(config.size, config.backbone, config.num_bins,
+                                       num_objects, config.width))
 
 
-if __name__ == "__main__":
-    raise SystemExit(main())
+def export_predictor(net: EllipseNet, config: PredictorConfig, folder: Path,
+                     metrics: dict[str, Any]) -> Path:
+    """ONNX export with the metadata the server reads (objects, bins, margin, commit)."""
+    scene = load_scene_map(config.map)
+    return export_ellipse_net(net, folder, {
+        "object_ids": scene.object_ids.tolist(),
+        "labels": [scene.label(o.category_id) for o in scene.objects], "scene": scene.name,
+        "margin": config.margin, "overlap": config.overlap, "training_commit": git_commit(),
+        "metrics": {k: v for k, v in metrics.items() if k.startswith("val")}})
+
+
+def print_epoch(line: dict[str, Any], epochs: int) -> None:
+    """One line per epoch on stderr."""
+    import sys
+
+    sys.stderr.write(
+        f"epoch {line['epoch']}/{epochs}: loss {line['loss']:.4f}  held-out IoU "
+        f"{line.get('val_iou', float('nan')):.3f} (inscribed "
+        f"{line.get('val_inscribed_iou', float('nan')):.3f}), noisy boxes "
+        f"{line.get('val_iou_jittered', float('nan')):.3f} (inscribed "
+        f"{line.get('val_inscribed_iou_jittered', float('nan')):.3f})  {line['seconds']} s\n")

@@ -13,6 +13,7 @@ from service.api.grpc.server import create_server, stop_server
 from service.api.rest.app import create_app
 from service.api.settings import Settings
 from service.pipeline.localizer import Localizer
+from service.pipeline.models import load_scene_models, warm_up
 from service.pose.types import PoseOptions
 from service.scene.scene_map import SceneMap, load_scene_map
 
@@ -36,9 +37,23 @@ def load_scenes(folder: Path) -> dict[str, SceneMap]:
 
 
 def build_localizer(settings: Settings) -> Localizer:
-    """The localizer over the settings' scene folder."""
-    return Localizer(load_scenes(settings.scenes_dir),
-                     PoseOptions(min_inlier_iou=settings.min_inlier_iou))
+    """The localizer over the settings' scene folder, with every scene's models loaded.
+
+    Each model gets one ONNX Runtime session, warmed up here (before any transport reports
+    ready) unless ``settings.warm_up`` is off.
+    """
+    scenes = load_scenes(settings.scenes_dir)
+    models = {}
+    for name, scene in scenes.items():
+        if not scene.models:
+            continue
+        loaded = load_scene_models(scene, settings.onnx_threads)
+        if settings.warm_up:
+            warm_up(loaded)
+        models[name] = loaded
+        log.info("scene %s: detector %s, predictor %s", name,
+                 "yes" if loaded.detector else "no", "yes" if loaded.predictor else "no")
+    return Localizer(scenes, PoseOptions(min_inlier_iou=settings.min_inlier_iou), models)
 
 
 def serve(settings: Settings) -> None:

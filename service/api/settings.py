@@ -22,6 +22,9 @@ class Settings(BaseSettings):
         max_image_pixels: images above this many pixels get 413.
         max_detections: requests with more detections get 413.
         min_inlier_iou: IoU a detection needs with its ellipsoid's projection to be an inlier.
+        onnx_threads: intra-op threads of each ONNX Runtime session (0: the CPUs this
+            process may use).
+        warm_up: run every model once before reporting ready.
     """
 
     model_config = SettingsConfigDict(env_prefix="RELOC_", frozen=True)
@@ -37,3 +40,5 @@ class Settings(BaseSettings):
     max_image_pixels: int = Field(4096 * 4096, gt=0)
     max_detections: int = Field(256, gt=0)
     min_inlier_iou: float = Field(0.5, gt=0, le=1)
+    onnx_threads: int = Field(0, ge=0)
+    warm_up: bool = True

@@ -189,6 +189,13 @@ class Ellipse:
                               np.stack([e.angle for e in ellipses]))
 
     @classmethod
+    def concatenate(cls, ellipses: Sequence[Ellipse]) -> Ellipse:
+        """Join batches of ellipses (each (N_i,)) along their first axis."""
+        return cls._canonical(np.concatenate([e.center for e in ellipses]),
+                              np.concatenate([e.axes for e in ellipses]),
+                              np.concatenate([e.angle for e in ellipses]))
+
+    @classmethod
     def from_params(cls, params: FloatArray) -> Ellipse:
         """From rows ``[cx, cy, a, b, angle]`` (..., 5)."""
         p = as_float_array(params, (5,), "params", allow_nan=True)

@@ -16,3 +16,20 @@ def warp_crop(image: np.ndarray, crop_from_image: FloatArray, out_size: int) -> 
     return np.asarray(cv2.warpPerspective(
         image, np.asarray(crop_from_image, np.float64), (out_size, out_size),
         flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE))
+
+
+def to_rgb(image: np.ndarray) -> np.ndarray:
+    """An 8-bit frame as decoded by OpenCV (grey, BGR or BGRA) → (H, W, 3) RGB uint8.
+
+    Raises:
+        ValueError: not 8-bit, or not 1, 3 or 4 channels.
+    """
+    if image.dtype != np.uint8:
+        raise ValueError(f"the image has {image.dtype} pixels: send an 8-bit image")
+    if image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 1):
+        return np.asarray(cv2.cvtColor(image, cv2.COLOR_GRAY2RGB))
+    if image.ndim == 3 and image.shape[2] == 3:
+        return np.asarray(cv2.cvtColor(image, cv2.COLOR_BGR2RGB))
+    if image.ndim == 3 and image.shape[2] == 4:
+        return np.asarray(cv2.cvtColor(image, cv2.COLOR_BGRA2RGB))
+    raise ValueError(f"the image has shape {image.shape}: need grey, RGB or RGBA")

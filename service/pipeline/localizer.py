@@ -6,11 +6,13 @@ Entry modes (``conventions.md``):
 * client **boxes**: the ellipse predictor runs on the boxes — or, with
   ``ellipse_mode="inscribed"``, the axis-aligned ellipse inscribed in each box is used (the
   paper's baseline);
-* an **image** alone: the detector runs first.
+* an **image** alone: the scene's detector runs first, then the predictor on its boxes.
 
-The detector and predictor arrive with the learning issue; until a scene has them, the modes
-that need them fail with a clear error (``no_detector``, ``no_predictor``) instead of guessing.
-Requests are handled statelessly: a :class:`Localizer` only holds the loaded scenes.
+Boxes are cropped from the frame as it was taken (distorted, if the camera has distortion);
+the ellipses, observed or predicted, are undistorted before the pose. A scene without the
+model a mode needs fails with a clear error (``no_detector``, ``no_predictor``) instead of
+guessing. Requests are handled statelessly: a :class:`Localizer` only holds the loaded
+scenes and their models (ONNX sessions are safe to call from several threads).
 """
 
 from __future__ import annotations
@@ -26,6 +28,8 @@ from service.geometry.camera import CameraIntrinsics
 from service.geometry.ellipse import Ellipse
 from service.geometry.rigid import CV_FROM_GL, Rigid3
 from service.geometry.types import FloatArray
+from service.inference.preprocess import to_rgb
+from service.pipeline.models import SceneModels
 from service.pose.estimate import estimate_pose
 from service.pose.types import PoseOptions, PoseProblem, PoseReport
 from service.scene.scene_map import SceneMap
@@ -119,13 +123,20 @@ class LocalizeResult:
 
 
 class Localizer:
-    """Serves queries against a fixed set of loaded scenes (thread-safe: no mutable state)."""
+    """Serves queries against a fixed set of loaded scenes (thread-safe: no mutable state).
 
-    def __init__(self, scenes: Mapping[str, SceneMap], options: PoseOptions | None = None
-                 ) -> None:
+    Args:
+        scenes: scene maps by name.
+        options: pose estimation options.
+        models: the loaded models of the scenes that have some, by scene name.
+    """
+
+    def __init__(self, scenes: Mapping[str, SceneMap], options: PoseOptions | None = None,
+                 models: Mapping[str, SceneModels] | None = None) -> None:
         self.scenes = dict(scenes)
         self.options = options or PoseOptions()
         self.options.validate()
+        self.models = dict(models or {})
 
     def scene(self, name: str | None) -> SceneMap:
         """The scene a query refers to (by name, or the only one)."""
@@ -142,43 +153,99 @@ class Localizer:
     def localize(self, query: LocalizeQuery) -> LocalizeResult:
         """Run the stages the query needs and estimate the pose."""
         scene = self.scene(query.scene)
+        models = self.models.get(scene.name, SceneModels())
         timings: dict[str, float] = {}
+        rgb = None
+        if query.image is not None:
+            try:
+                rgb = to_rgb(query.image)
+            except ValueError as exc:
+                raise LocalizeError("unsupported_image", str(exc)) from exc
+        detections = query.detections
+        if detections is None:
+            detections = self._detect(scene, models, rgb, timings)
         start = time.perf_counter()
-        if query.detections is None:
-            raise LocalizeError("no_detector", f"scene {scene.name!r} has no detector model: "
-                                "send detections (boxes or ellipses) with the request",
-                                "unsupported")
-        ellipses = self._ellipses(scene, query)
+        ellipses = self._ellipses(scene, models, query, detections, rgb)
         timings["ellipses"] = 1e3 * (time.perf_counter() - start)
         start = time.perf_counter()
-        report = self._pose(scene, query, ellipses)
+        report = self._pose(scene, query, detections, ellipses)
         timings["pose"] = 1e3 * (time.perf_counter() - start)
-        return self._result(scene, query, ellipses, report, timings)
+        return self._result(scene, query, detections, ellipses, report, timings)
 
-    def _ellipses(self, scene: SceneMap, query: LocalizeQuery) -> Ellipse:
+    @staticmethod
+    def _detect(scene: SceneMap, models: SceneModels, rgb: np.ndarray | None,
+                timings: dict[str, float]) -> tuple[Detection, ...]:
+        """The scene detector's boxes on the frame."""
+        if rgb is None:
+            raise LocalizeError("image_required", "send an image, or detections (boxes or "
+                                "ellipses)")
+        if models.detector is None:
+            raise LocalizeError("no_detector", f"scene {scene.name!r} has no detector model: "
+                                "send detections (boxes or ellipses) with the image",
+                                "unsupported")
+        start = time.perf_counter()
+        found = models.detector.detect(rgb)
+        timings["detect"] = 1e3 * (time.perf_counter() - start)
+        return tuple(Detection(label, (float(b[0]), float(b[1]), float(b[2]), float(b[3])),
+                               None, float(score))
+                     for b, score, label in zip(found.boxes, found.scores, found.labels,
+                                                strict=True))
+
+    def _ellipses(self, scene: SceneMap, models: SceneModels, query: LocalizeQuery,
+                  detections: tuple[Detection, ...], rgb: np.ndarray | None) -> Ellipse:
         """The observed ellipse of every detection (px, as in the image)."""
-        assert query.detections is not None
-        out = []
-        for i, det in enumerate(query.detections):
+        out: list[Ellipse | None] = []
+        to_predict = []
+        for i, det in enumerate(detections):
             if det.ellipse is not None:
                 out.append(det.ellipse)
             elif det.box is None:
                 raise LocalizeError("invalid_detection", f"detections[{i}]: needs a box or an "
                                     "ellipse")
-            elif query.ellipse_mode is EllipseMode.INSCRIBED:
+            elif query.ellipse_mode is EllipseMode.INSCRIBED or not self._has_head(
+                    scene, models, det.label):
                 out.append(Ellipse.inscribed_in_box(np.array(det.box)))
             else:
-                raise LocalizeError("no_predictor", f"scene {scene.name!r} has no ellipse "
-                                    "predictor: send ellipses, or boxes with ellipse_mode "
-                                    "'inscribed'", "unsupported")
+                out.append(None)
+                to_predict.append(i)
+        if to_predict:
+            predicted = self._predict(scene, models, [detections[i] for i in to_predict], rgb)
+            for k, i in enumerate(to_predict):
+                out[i] = predicted[k]
         if not out:
             return Ellipse(np.zeros((0, 2)), np.ones((0, 2)), np.zeros(0))
-        return Ellipse.stack(out)
+        return Ellipse.stack([e for e in out if e is not None])
 
-    def _pose(self, scene: SceneMap, query: LocalizeQuery, ellipses: Ellipse) -> PoseReport:
-        assert query.detections is not None
+    @staticmethod
+    def _has_head(scene: SceneMap, models: SceneModels, label: str) -> bool:
+        """Whether the predictor can predict for a label (unknown labels are never matched)."""
+        if label not in scene.category_id_to_label.values():
+            return False
+        return models.predictor is None or any(
+            scene.label(o.category_id) == label and o.object_id in models.predictor.heads
+            for o in scene.objects)
+
+    @staticmethod
+    def _predict(scene: SceneMap, models: SceneModels, detections: list[Detection],
+                 rgb: np.ndarray | None) -> Ellipse:
+        """The predictor's ellipses for box detections (one network call)."""
+        if models.predictor is None:
+            raise LocalizeError("no_predictor", f"scene {scene.name!r} has no ellipse "
+                                "predictor: send ellipses, or boxes with ellipse_mode "
+                                "'inscribed'", "unsupported")
+        if rgb is None:
+            raise LocalizeError("image_required", "the ellipse predictor needs the image: "
+                                "send it with the boxes, or send ellipses, or ellipse_mode "
+                                "'inscribed'")
+        heads = [[o.object_id for o in scene.objects if scene.label(o.category_id) == d.label]
+                 for d in detections]
+        boxes = np.array([d.box for d in detections], float)
+        return models.predictor.predict(rgb, boxes, heads)
+
+    def _pose(self, scene: SceneMap, query: LocalizeQuery, detections: tuple[Detection, ...],
+              ellipses: Ellipse) -> PoseReport:
         label_to_category = {label: cid for cid, label in scene.category_id_to_label.items()}
-        labels = np.array([label_to_category.get(d.label, -1) for d in query.detections],
+        labels = np.array([label_to_category.get(d.label, -1) for d in detections],
                           dtype=np.int64)
         camera = query.camera
         ideal = camera.undistort_ellipse(ellipses) if len(ellipses) else ellipses
@@ -189,15 +256,15 @@ class Localizer:
             prior = prior @ CV_FROM_GL
         return estimate_pose(problem, self.options, prior)
 
-    def _result(self, scene: SceneMap, query: LocalizeQuery, ellipses: Ellipse,
-                report: PoseReport, timings: dict[str, float]) -> LocalizeResult:
-        assert query.detections is not None
+    def _result(self, scene: SceneMap, query: LocalizeQuery, detections: tuple[Detection, ...],
+                ellipses: Ellipse, report: PoseReport, timings: dict[str, float]
+                ) -> LocalizeResult:
         world_from_cam = report.cam_from_world.inverse() if report.success else None
         if world_from_cam is not None and query.camera_axes is CameraAxes.OPENGL:
             world_from_cam = Rigid3(world_from_cam.R @ CV_FROM_GL, world_from_cam.t)
         ids = scene.object_ids
         out = []
-        for i, det in enumerate(query.detections):
+        for i, det in enumerate(detections):
             e = ellipses[i]
             box = det.box if det.box is not None else tuple(float(v) for v in e.box())
             match = int(report.matches[i])

@@ -66,7 +66,7 @@ def test_localize_matches_rest(channel: grpc.Channel) -> None:
         (lambda m: m.camera.__setattr__("fx", -1.0), grpc.StatusCode.INVALID_ARGUMENT,
          "invalid_request"),
         (lambda m: m.ClearField("detections") or setattr(m, "has_detections", False),
-         grpc.StatusCode.INVALID_ARGUMENT, "no_detector"),
+         grpc.StatusCode.INVALID_ARGUMENT, "image_required"),
         (lambda m: m.detections.extend([pb.Detection(label="mug", box=[0, 0, 1, 1])] * 21),
          grpc.StatusCode.RESOURCE_EXHAUSTED, "too_many_detections"),
         (lambda m: setattr(m, "image", b"not an image"), grpc.StatusCode.INVALID_ARGUMENT,

@@ -102,8 +102,8 @@ def test_not_localized_is_still_200(client: TestClient) -> None:
     assert r.json()["failure_reason"] == "too_few_correspondences"
 
 
-def png_b64(width: int, height: int) -> str:
-    ok, data = cv2.imencode(".png", np.zeros((height, width, 3), np.uint8))
+def png_b64(width: int, height: int, dtype: type = np.uint8) -> str:
+    ok, data = cv2.imencode(".png", np.zeros((height, width, 3), dtype))
     assert ok
     return base64.b64encode(data.tobytes()).decode()
 
@@ -120,7 +120,10 @@ def png_b64(width: int, height: int) -> str:
         ({"detections": [{"label": "mug"}]}, 422, "invalid_request"),
         ({"detections": [{"label": "mug", "box": [10, 10, 5, 20]}]}, 422, "invalid_request"),
         ({"detections": [{"label": "mug", "box": [10, 10, 50, 60]}]}, 422, "no_predictor"),
-        ({"detections": None}, 422, "no_detector"),
+        ({"detections": None}, 422, "image_required"),
+        ({"detections": None, "image": png_b64(640, 480)}, 422, "no_detector"),
+        ({"detections": None, "image": png_b64(640, 480, np.uint16)}, 422,
+         "unsupported_image"),
         ({"detections": None, "image": png_b64(64, 48)}, 422, "image_size_mismatch"),
         ({"detections": None, "image": base64.b64encode(b"not an image").decode()}, 415,
          "not_an_image"),

@@ -71,16 +71,21 @@ def test_a_short_training_run_learns_and_resumes(annotated: tuple[Path, list[int
                                                  tmp_path: Path) -> None:
     import onnx
 
-    from training.train_predictor import TrainConfig, train
+    from training.train_predictor import PredictorConfig, train_predictor
 
     path, _ = annotated
-    config = TrainConfig(str(path), str(path.parent.parent / "map.json"), epochs=2, size=64,
-                         batch=16, lr=3e-3, width=8, val_every=4)
+    config = PredictorConfig(str(path), str(path.parent.parent / "map.json"), epochs=2,
+                             size=64, batch=16, lr=3e-3, width=8, val_every=4)
     run = tmp_path / "run"
-    first = train(config, run, progress=False)
+    first = train_predictor(config, run, show_progress=False)
     assert first["epoch"] == 2 and np.isfinite(first["loss"]) and first["val_count"] > 0
     assert 0.0 <= first["val_iou"] <= 1.0 and first["val_inscribed_iou"] > 0.5
-    again = train(TrainConfig(**{**config.__dict__, "epochs": 4}), run, progress=False)
+    assert first["val_inscribed_iou_jittered"] < first["val_inscribed_iou"]  # noisy boxes
+    assert (run / "curves.png").stat().st_size > 1000
+    with pytest.raises(ValueError, match="other settings"):
+        train_predictor(PredictorConfig(**{**config.__dict__, "lr": 1e-4}), run)
+    again = train_predictor(PredictorConfig(**{**config.__dict__, "epochs": 4}), run,
+                            show_progress=False)
     lines = (run / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(line)["epoch"] for line in lines] == [1, 2, 3, 4]  # resumed, not redone
     assert again["epoch"] == 4

@@ -44,6 +44,7 @@ class CropTargets:
     corrections: np.ndarray  # (n, 2)
     bin: int
     object_index: int
+    crop_from_image: np.ndarray  # (3, 3) image px -> crop px (augmentation included)
 
 
 def samples(dataset: Path, object_ids: list[int], min_visible: float = 0.6) -> list[Sample]:
@@ -60,13 +61,50 @@ def samples(dataset: Path, object_ids: list[int], min_visible: float = 0.6) -> l
     return out
 
 
+class ImageCache:
+    """Decoded images by path, kept in memory (a training set of a few hundred frames fits)."""
+
+    def __init__(self, max_images: int = 2000) -> None:
+        self.max_images = max_images
+        self._images: dict[Path, np.ndarray] = {}
+
+    def __call__(self, path: Path) -> np.ndarray:
+        """The BGR image at ``path`` (H, W, 3) uint8."""
+        image = self._images.get(path)
+        if image is None:
+            image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            if image is None:
+                raise FileNotFoundError(f"cannot read {path}")
+            if len(self._images) >= self.max_images:
+                self._images.pop(next(iter(self._images)))
+            self._images[path] = image
+        return image
+
+
+_UNCACHED = ImageCache(max_images=1)
+
+
+def jitter_box(box: np.ndarray, rng: np.random.Generator, sigma: float) -> np.ndarray:
+    """A detector-like box: each side moved by N(0, sigma × the box's width or height)."""
+    w, h = box[2] - box[0], box[3] - box[1]
+    noise = rng.normal(0.0, sigma, 4) * np.array([w, h, w, h])
+    out = box + noise
+    if out[2] - out[0] < 2 or out[3] - out[1] < 2:
+        return box
+    return out
+
+
 def make_crop(sample: Sample, size: int, multibin: MultiBin, rng: np.random.Generator | None,
-              augment: AugmentOptions | None = None, margin: float = 0.1) -> CropTargets | None:
-    """The (augmented) crop and targets of a sample; None if augmentation broke the ellipse."""
-    image = cv2.imread(str(sample.image), cv2.IMREAD_COLOR)
-    if image is None:
-        raise FileNotFoundError(f"cannot read {sample.image}")
-    H = crop_from_image(sample.ellipse.box(), size, margin)
+              augment: AugmentOptions | None = None, margin: float = 0.1,
+              box: np.ndarray | None = None, images: ImageCache = _UNCACHED
+              ) -> CropTargets | None:
+    """The (augmented) crop and targets of a sample; None if augmentation broke the ellipse.
+
+    ``box`` is the detection the crop is taken around (default: the box of the ground-truth
+    ellipse, the paper's step vi).
+    """
+    image = images(sample.image)
+    H = crop_from_image(sample.ellipse.box() if box is None else box, size, margin)
     if rng is not None and augment is not None:
         H = random_homography(rng, size, augment) @ H
     target = sample.ellipse.transform(H, strict=False)
@@ -77,4 +115,5 @@ def make_crop(sample: Sample, size: int, multibin: MultiBin, rng: np.random.Gene
         crop = photometric(rng, crop, augment)
     covering, corr, best = multibin.encode(np.asarray(target.angle))
     return CropTargets(np.ascontiguousarray(crop), target.center / size, target.axes / size,
-                       float(target.angle), covering, corr, int(best), sample.object_index)
+                       float(target.angle), covering, corr, int(best), sample.object_index,
+                       np.asarray(H))

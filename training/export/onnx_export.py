@@ -1,4 +1,4 @@
-"""Export of the ellipse predictor to ONNX, with its metadata in the model and beside it.
+"""Export of the ellipse predictor and the detector to ONNX, metadata in and beside the model.
 
 The graph takes ``crops`` (B, 3, S, S) float in [0, 1] (RGB) and returns ``center``, ``axes``,
 ``bin_scores``, ``corrections`` (dynamic batch). The metadata — input size, normalization,
@@ -19,6 +19,7 @@ from typing import Any
 import onnx
 import torch
 
+from training.models.detector import DetectorWithDecoding
 from training.models.ellipse_net import EllipseNet
 
 OUTPUTS = ("center", "axes", "bin_scores", "corrections")
@@ -38,10 +39,39 @@ def export_ellipse_net(model: EllipseNet, folder: Path, metadata: dict[str, Any]
             "normalization": "mean/std inside the graph", "num_bins": model.config.num_bins,
             "num_objects": model.config.num_objects, "backbone": model.config.backbone,
             **metadata}
+    _write(path, folder, meta)
+    return path
+
+
+def _write(path: Path, folder: Path, meta: dict[str, Any]) -> None:
+    """Store ``meta`` as ONNX metadata_props (JSON values) and as ``folder/model.json``."""
     proto = onnx.load(str(path))
     for key, value in meta.items():
         entry = proto.metadata_props.add()
         entry.key, entry.value = key, json.dumps(value)
     onnx.save(proto, str(path))
     (folder / "model.json").write_text(json.dumps(meta, indent=2) + "\n")
+
+
+def export_detector(model: DetectorWithDecoding, folder: Path, metadata: dict[str, Any]
+                    ) -> Path:
+    """Write the detector (with its decoding) as ``folder/model.onnx`` and ``model.json``.
+
+    Input ``images`` (1, 3, H, W) float RGB in [0, 1] (normalization inside the graph);
+    outputs ``boxes`` (1, K, 4), ``scores`` (1, K), ``labels`` (1, K): the
+    ``boxes_scores_labels`` layout of :mod:`service.inference.detector`.
+    """
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "model.onnx"
+    config = model.net.config
+    model.eval()
+    dummy = torch.rand(1, 3, config.input_height, config.input_width)
+    torch.onnx.export(model, (dummy,), str(path), input_names=["images"],
+                      output_names=["boxes", "scores", "labels"], opset_version=17,
+                      dynamo=False)
+    meta = {"kind": "detector", "layout": "boxes_scores_labels",
+            "input_size": [config.input_width, config.input_height], "channels": "RGB",
+            "scale": 1 / 255, "resize": "letterbox", "architecture": "centernet-small",
+            "width": config.width, "max_detections": config.max_detections, **metadata}
+    _write(path, folder, meta)
     return path

@@ -1,0 +1,124 @@
+"""The ellipse predictor at run time: crops → one ONNX call → ellipses in the image frame.
+
+The ONNX graph (``training/export``) takes ``crops`` (B, 3, S, S) float RGB in [0, 1] and
+returns, per crop and per scene object, ``center`` and ``axes`` (B, M, 2) as fractions of S,
+``bin_scores`` (B, M, n) and ``corrections`` (B, M, n, 2). Its metadata (``model.json`` beside
+the file, or the ONNX ``metadata_props``) gives S, the MultiBin layout, the crop margin and
+which object each head predicts.
+
+The ellipse predicted in crop pixels is mapped back to the image exactly through the inverse
+of the crop homography (:func:`service.geometry.crop.crop_from_image`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from service.geometry.crop import crop_from_image
+from service.geometry.ellipse import Ellipse
+from service.geometry.multibin import MultiBin
+from service.geometry.types import FloatArray
+from service.inference.preprocess import warp_crop
+from service.inference.runtime import OnnxModel
+
+OUTPUTS = ("center", "axes", "bin_scores", "corrections")
+
+
+@dataclass(frozen=True)
+class PredictorInfo:
+    """What the server needs to know about a predictor model.
+
+    Attributes:
+        input_size: crop side S (px).
+        multibin: the angle bins it was trained with.
+        margin: relative margin of the square crop around a box.
+        object_ids: the scene object each head predicts, in head order (M,).
+    """
+
+    input_size: int
+    multibin: MultiBin
+    margin: float
+    object_ids: tuple[int, ...]
+
+    @classmethod
+    def from_metadata(cls, meta: dict[str, Any]) -> PredictorInfo:
+        """Read the metadata written by the exporter (raises KeyError/ValueError if wrong)."""
+        if meta.get("kind") != "ellipse_predictor":
+            raise ValueError(f"not an ellipse predictor model (kind {meta.get('kind')!r})")
+        return cls(int(meta["input_size"]), MultiBin(int(meta["num_bins"]),
+                                                     float(meta["overlap"])),
+                   float(meta["margin"]), tuple(int(i) for i in meta["object_ids"]))
+
+
+def decode_ellipses(center: FloatArray, axes: FloatArray, scores: FloatArray,
+                    corrections: FloatArray, crop_from_image: FloatArray, size: int,
+                    multibin: MultiBin) -> Ellipse:
+    """Image-frame ellipses (B,) from one head's outputs and the crop maps.
+
+    Args:
+        center: (B, 2) fraction of the crop side ``size``.
+        axes: (B, 2) fraction of the crop side.
+        scores: (B, n) bin scores.
+        corrections: (B, n, 2) cos/sin per bin.
+        crop_from_image: (B, 3, 3) the maps the crops were resampled with.
+        size: crop side (px).
+        multibin: the bin layout.
+    """
+    angle = multibin.decode(np.asarray(scores, float), np.asarray(corrections, float))
+    in_crop = Ellipse(np.asarray(center, float) * size,
+                      np.maximum(np.asarray(axes, float) * size, 1e-3), angle)
+    return in_crop.transform(np.linalg.inv(np.asarray(crop_from_image, float)), strict=False)
+
+
+class EllipsePredictor:
+    """An ONNX ellipse predictor: one session, shared by every request (thread-safe)."""
+
+    def __init__(self, path: Path, threads: int = 0) -> None:
+        self.model = OnnxModel(path, threads)
+        try:
+            self.info = PredictorInfo.from_metadata(self.model.metadata)
+        except (KeyError, ValueError, TypeError) as exc:
+            raise ValueError(f"{path}: bad predictor metadata: {exc}") from exc
+        missing = set(OUTPUTS) - set(self.model.output_names)
+        if missing:
+            raise ValueError(f"{path}: predictor lacks outputs {sorted(missing)}")
+        self.heads = {oid: i for i, oid in enumerate(self.info.object_ids)}
+
+    def crops(self, image_rgb: np.ndarray, boxes: FloatArray) -> tuple[np.ndarray, FloatArray]:
+        """The network input (B, 3, S, S) float32 and the crop maps (B, 3, 3) of boxes (B, 4)."""
+        s = self.info.input_size
+        H = crop_from_image(np.asarray(boxes, float).reshape(-1, 4), s, self.info.margin)
+        batch = np.empty((len(H), 3, s, s), np.float32)
+        for i, h in enumerate(H):
+            batch[i] = warp_crop(image_rgb, h, s).transpose(2, 0, 1)
+        batch *= 1 / 255
+        return batch, H
+
+    def predict(self, image_rgb: np.ndarray, boxes: FloatArray, heads: list[list[int]]
+                ) -> Ellipse:
+        """One ellipse per box (B,), in image pixels; one network call for the whole frame.
+
+        Args:
+            image_rgb: (H, W, 3) uint8.
+            boxes: (B, 4) ``[x1, y1, x2, y2]`` px.
+            heads: per box, the object ids whose heads apply (those of the box's label).
+                With several, their ellipses are averaged in parameter space (a documented
+                simplification: the pose layer takes one ellipse per detection).
+        """
+        if len(boxes) == 0:
+            return Ellipse(np.zeros((0, 2)), np.ones((0, 2)), np.zeros(0))
+        batch, H = self.crops(image_rgb, boxes)
+        center, axes, scores, corr = self.model.run({"crops": batch}, OUTPUTS)
+        out = []
+        for i, ids in enumerate(heads):
+            idx = [self.heads[o] for o in ids if o in self.heads] or [0]
+            e = decode_ellipses(center[i, idx], axes[i, idx], scores[i, idx], corr[i, idx],
+                                np.broadcast_to(H[i], (len(idx), 3, 3)),
+                                self.info.input_size, self.info.multibin)
+            out.append(e[0] if len(idx) == 1 else Ellipse.from_params(
+                np.mean(e.as_params(), 0)))
+        return Ellipse.stack(out)

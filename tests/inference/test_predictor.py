@@ -1,0 +1,60 @@
+"""The ellipse predictor at run time: exact decoding, and the server path = the training path."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from service.geometry.crop import crop_from_image
+from service.geometry.ellipse import Ellipse
+from service.geometry.multibin import MultiBin
+from service.inference.predictor import EllipsePredictor, decode_ellipses
+from service.inference.preprocess import to_rgb
+from training.data.crops import Sample, make_crop
+from training.export.onnx_export import export_ellipse_net
+from training.models.ellipse_net import EllipseNet, EllipseNetConfig
+from training.train_predictor import predict_in_image
+
+
+def random_ellipses(rng: np.random.Generator, n: int) -> Ellipse:
+    return Ellipse(rng.uniform([100, 80], [540, 400], (n, 2)), rng.uniform(15, 90, (n, 2)),
+                   rng.uniform(-np.pi / 2, np.pi / 2, n))
+
+
+def test_decoding_inverts_the_crop_map_exactly(rng: np.random.Generator) -> None:
+    truth = random_ellipses(rng, 50)
+    size, mb = 96, MultiBin(6, 0.3)
+    H = crop_from_image(truth.box() + rng.normal(0, 3, (50, 4)), size, 0.1)
+    in_crop = truth.transform(H)
+    _, corrections, best = mb.encode(in_crop.angle)
+    scores = np.eye(mb.num_bins)[best]
+    out = decode_ellipses(in_crop.center / size, in_crop.axes / size, scores, corrections, H,
+                          size, mb)
+    np.testing.assert_allclose(out.as_params(), truth.as_params(), atol=1e-8)
+
+
+def test_server_predictions_equal_the_training_path(tmp_path: Path,
+                                                    rng: np.random.Generator) -> None:
+    torch.manual_seed(3)
+    net = EllipseNet(EllipseNetConfig(input_size=64, num_objects=2, num_bins=4, width=8)).eval()
+    path = export_ellipse_net(net, tmp_path / "p", {"object_ids": [11, 12],
+                                                   "labels": ["mug", "duck"],
+                                                   "margin": 0.1, "overlap": 0.2})
+    image = tmp_path / "frame.png"
+    cv2.imwrite(str(image), rng.integers(0, 255, (480, 640, 3), dtype=np.uint8))
+    truth = random_ellipses(rng, 3)
+    boxes = truth.box() + rng.normal(0, 4, (3, 4))
+    heads = [0, 1, 0]
+    crops = [make_crop(Sample(image, truth[i], heads[i]), 64, MultiBin(4, 0.2), None,
+                       margin=0.1, box=boxes[i]) for i in range(3)]
+    expected = predict_in_image(net, [c for c in crops if c is not None], MultiBin(4, 0.2))
+    predictor = EllipsePredictor(path, threads=1)
+    frame = to_rgb(cv2.imread(str(image), cv2.IMREAD_UNCHANGED))
+    got = predictor.predict(frame, boxes, [[11], [12], [11]])
+    np.testing.assert_allclose(got.center, expected.center, atol=1e-2)
+    np.testing.assert_allclose(got.axes, expected.axes, atol=1e-2)
+    np.testing.assert_allclose(np.cos(2 * (got.angle - expected.angle)), 1.0, atol=1e-4)
+    assert predictor.info.object_ids == (11, 12) and predictor.info.input_size == 64

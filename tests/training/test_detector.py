@@ -1,0 +1,88 @@
+"""The detector: targets and decoding agree, it learns, it exports, it counts matches right."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+import torch
+
+from training.data.detections import centernet_targets
+from training.export.onnx_export import export_detector
+from training.models.detector import (
+    CenterDetector,
+    DetectorConfig,
+    DetectorWithDecoding,
+    decode_peaks,
+    detector_loss,
+)
+from training.train_detector import match_counts
+
+
+def random_boxes(rng: np.random.Generator, n: int, size: tuple[int, int]) -> np.ndarray:
+    c = rng.uniform([20, 20], [size[0] - 20, size[1] - 20], (n, 2))
+    wh = rng.uniform(12, 60, (n, 2))
+    return np.concatenate([c - wh / 2, c + wh / 2], 1)
+
+
+def test_perfect_heads_decode_to_the_target_boxes(rng: np.random.Generator) -> None:
+    size = (160, 128)
+    boxes = random_boxes(rng, 5, size)
+    classes = rng.integers(0, 3, 5)
+    t = centernet_targets(np.zeros((128, 160, 3), np.uint8), boxes, classes, size, 3)
+    assert t.mask.sum() == 5
+    logits = torch.logit(torch.tensor(t.heatmap).clamp(1e-6, 1 - 1e-6))[None]
+    out, scores, labels = decode_peaks(logits, torch.tensor(t.size)[None],
+                                       torch.tensor(t.offset)[None], 5)
+    order = np.lexsort(boxes.T[::-1])
+    found = out[0].numpy().astype(float)
+    np.testing.assert_allclose(found[np.lexsort(found.T[::-1])], boxes[order], atol=1e-3)
+    assert sorted(labels[0].tolist()) == sorted(classes.tolist())
+    np.testing.assert_allclose(scores[0].numpy(), 1.0, atol=1e-5)
+
+
+def test_it_learns_a_few_frames_and_exports_the_same_boxes(tmp_path: Path,
+                                                          rng: np.random.Generator) -> None:
+    torch.manual_seed(0)
+    size = (96, 64)
+    images, targets = [], []
+    for _ in range(4):
+        img = np.full((64, 96, 3), 40, np.uint8)
+        boxes = random_boxes(rng, 2, size)
+        for b in boxes.astype(int):
+            img[b[1] : b[3], b[0] : b[2]] = (230, 200, 30)
+        t = centernet_targets(img, boxes, np.zeros(2, np.int64), size, 1)
+        images.append(img)
+        targets.append(t)
+    x = torch.tensor(np.stack(images)).permute(0, 3, 1, 2).float() / 255
+    stacked = [torch.tensor(np.stack([getattr(t, k) for t in targets]))
+               for k in ("heatmap", "size", "offset", "mask")]
+    net = CenterDetector(DetectorConfig(96, 64, 1, width=8, max_detections=10))
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    net.train()
+    first = float(detector_loss(net(x), *stacked)["total"])
+    for _ in range(40):
+        opt.zero_grad()
+        loss = detector_loss(net(x), *stacked)["total"]
+        loss.backward()
+        opt.step()
+    assert float(detector_loss(net(x), *stacked)["total"]) < 0.5 * first
+    model = DetectorWithDecoding(net).eval()
+    path = export_detector(model, tmp_path / "det", {"labels": ["box"]})
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    with torch.no_grad():
+        want = [t.numpy() for t in model(x[:1])]
+    got = session.run(["boxes", "scores", "labels"], {"images": x[:1].numpy()})
+    np.testing.assert_allclose(got[1], want[1], atol=1e-4)
+    strong = want[1][0] > 0.05  # ordering among near-zero scores may differ
+    np.testing.assert_allclose(got[0][0][strong], want[0][0][strong], atol=1e-3)
+
+
+def test_match_counts_is_one_to_one_and_per_class() -> None:
+    truth = np.array([[0, 0, 10, 10], [20, 20, 30, 30]], float)
+    classes = np.array([0, 1])
+    pred = np.array([[0, 0, 10, 11], [0, 0, 10, 10], [20, 20, 30, 30], [50, 50, 60, 60]], float)
+    # the second prediction duplicates a matched box; the third has the wrong class
+    assert match_counts(pred, np.array([0, 0, 0, 0]), truth, classes) == (1, 4, 2)
+    assert match_counts(pred[[0, 2]], np.array([0, 1]), truth, classes) == (2, 2, 2)

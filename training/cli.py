@@ -1,0 +1,154 @@
+"""``reloc train ...``, ``reloc export``, ``reloc eval``: the learning toolchain's commands.
+
+They are added to ``reloc`` through the ``reloc.commands`` entry point (``pyproject.toml``),
+so the server's own code never imports this package. torch is imported only when a command
+that needs it runs (``pip install -e '.[train]'``); ``reloc eval`` runs the ONNX models
+without it.
+
+* ``reloc train predictor`` / ``reloc train detector`` — a resumable run folder
+  (:mod:`training.runs`), ONNX export at the end;
+* ``reloc train demo`` — the whole recipe of the bundled demo scene's default models, from
+  nothing: render, box, map, annotate, train both, evaluate, install under ``models/demo/``
+  and ``scene_maps/demo.json`` (each step skipped when its output exists);
+* ``reloc export RUN --output DIR`` — export a run folder's checkpoint again;
+* ``reloc eval`` — detector recall/precision, ellipse IoU vs the inscribed baseline and the
+  pipeline's pose errors on held-out views (:mod:`training.evaluate`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def register(sub: Any) -> None:
+    """Add this package's commands to the ``reloc`` subparsers."""
+    train = sub.add_parser("train", help="train the ellipse predictor or the detector",
+                           description=__doc__,
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
+    kinds = train.add_subparsers(dest="train_command", required=True)
+    pred = kinds.add_parser("predictor", help="the 3D-aware ellipse predictor (paper §4)")
+    _common(pred)
+    pred.add_argument("--epochs", type=int, default=30)
+    pred.add_argument("--size", type=int, default=128, help="crop side px (default 128)")
+    pred.add_argument("--backbone", choices=("small", "vgg19"), default="small")
+    pred.add_argument("--batch", type=int, default=32)
+    pred.add_argument("--lr", type=float, default=1e-3)
+    pred.set_defaults(func=_train_predictor)
+    det = kinds.add_parser("detector", help="the anchor-free object detector")
+    _common(det)
+    det.add_argument("--epochs", type=int, default=30)
+    det.add_argument("--input-size", default="320x240", help="network input WxH")
+    det.add_argument("--batch", type=int, default=16)
+    det.add_argument("--lr", type=float, default=2e-3)
+    det.set_defaults(func=_train_detector)
+    demo = kinds.add_parser("demo", help="the bundled demo scene's models, from nothing")
+    demo.add_argument("--work", type=Path, default=Path("data/demo"),
+                      help="working folder (renders, runs); resumable (default data/demo)")
+    demo.add_argument("--install", type=Path, default=Path("."),
+                      help="checkout whose models/ and scene_maps/ receive the result")
+    demo.add_argument("--quick", action="store_true",
+                      help="a few views and epochs: checks the recipe, not the models")
+    demo.add_argument("--threads", type=int, default=0, help="torch threads (0: all)")
+    demo.set_defaults(func=_train_demo)
+
+    export = sub.add_parser("export", help="export a training run's checkpoint to ONNX")
+    export.add_argument("run", type=Path, help="run folder of reloc train")
+    export.add_argument("--output", type=Path, required=True, help="folder for model.onnx")
+    export.set_defaults(func=_export)
+
+    ev = sub.add_parser("eval", help="evaluate ONNX models on an annotated dataset")
+    ev.add_argument("--map", type=Path, required=True, help="scene map JSON")
+    ev.add_argument("--dataset", type=Path, required=True, help="annotated dataset JSON")
+    ev.add_argument("--detector", type=Path, help="detector model.onnx")
+    ev.add_argument("--predictor", type=Path, help="predictor model.onnx")
+    ev.add_argument("--val-every", type=int, default=5,
+                    help="evaluate every n-th view (training held these out; default 5)")
+    ev.add_argument("--output", type=Path, help="also write the report (JSON) here")
+    ev.set_defaults(func=_eval)
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--dataset", required=True, help="annotated dataset (reloc map annotate)")
+    p.add_argument("--map", required=True, help="the scene map the annotations come from")
+    p.add_argument("--output", type=Path, required=True, help="run folder (resumed if present)")
+    p.add_argument("--val-every", type=int, default=5, help="hold out every n-th view")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def _threads(n: int) -> None:
+    import torch
+
+    if n > 0:
+        torch.set_num_threads(n)
+
+
+def _train_predictor(args: argparse.Namespace) -> int:
+    from training.train_predictor import PredictorConfig, train_predictor
+
+    _threads(args.threads)
+    config = PredictorConfig(args.dataset, args.map, args.epochs, args.size, args.backbone,
+                             args.batch, args.lr, val_every=args.val_every, seed=args.seed)
+    last = train_predictor(config, args.output, not args.no_progress)
+    json.dump(last, sys.stdout, indent=2)
+    sys.stdout.write("\n")
+    return 0
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError as exc:
+        raise ValueError(f"--input-size must be WxH, got {text!r}") from exc
+    if w % 32 or h % 32:
+        raise ValueError("--input-size: width and height must be multiples of 32")
+    return w, h
+
+
+def _train_detector(args: argparse.Namespace) -> int:
+    from training.train_detector import DetectorTrainConfig, train_detector
+
+    _threads(args.threads)
+    w, h = _size(args.input_size)
+    config = DetectorTrainConfig(args.dataset, args.map, args.epochs, w, h, batch=args.batch,
+                                 lr=args.lr, val_every=args.val_every, seed=args.seed)
+    last = train_detector(config, args.output, not args.no_progress)
+    json.dump(last, sys.stdout, indent=2)
+    sys.stdout.write("\n")
+    return 0
+
+
+def _train_demo(args: argparse.Namespace) -> int:
+    from training.demo import DemoOptions, build_demo
+
+    _threads(args.threads)
+    report = build_demo(DemoOptions.quick() if args.quick else DemoOptions(), args.work,
+                        args.install)
+    json.dump(report, sys.stdout, indent=2)
+    sys.stdout.write("\n")
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from training.export.from_run import export_run
+
+    path = export_run(args.run, args.output)
+    sys.stderr.write(f"wrote {path}\n")
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from training.evaluate import EvalOptions, run_evaluation
+
+    report = run_evaluation(args.map, args.dataset, args.detector, args.predictor,
+                            EvalOptions(val_every=args.val_every))
+    text = json.dumps(report, indent=2) + "\n"
+    if args.output:
+        args.output.write_text(text)
+    sys.stdout.write(text)
+    return 0

@@ -1,0 +1,216 @@
+"""The recipe of the bundled demo scene and its default models (``reloc train demo``).
+
+From nothing, as a user would bring a scene of their own, with the project's commands:
+
+1. render a synthetic tabletop (``reloc synth tabletop``: posed images, masks);
+2. box each object in 4 well-seen views (``reloc synth boxes``, 1 px annotator jitter);
+3. build the ellipsoid cloud from those boxes (``reloc map build``);
+4. annotate every image by reprojection (``reloc map annotate``);
+5. train the ellipse predictor and 6. the detector on the annotations (held-out views:
+   every 5th);
+7. evaluate the exported models on the held-out views (``reloc eval``);
+8. install: ``models/demo/{detector,predictor}/`` (ONNX + ``model.json``), a model card
+   ``models/demo/README.md``, ``scene_maps/demo.json`` naming the models, and a held-out
+   frame with its request as the README's sample (``examples/demo_frame.jpg``,
+   ``examples/localize_demo.json``).
+
+Every step writes into the working folder and is skipped when its output exists, so an
+interrupted recipe resumes (the training runs resume from their checkpoints).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from service.mapping.annotate import annotate_dataset
+from service.mapping.build import BuildOptions, build_scene_map, load_box_annotations
+from service.scene.dataset import load_dataset, save_dataset
+from service.scene.scene_map import load_scene_map, save_scene_map
+from training.evaluate import EvalOptions, held_out, run_evaluation
+
+SCENE = "demo"
+
+
+@dataclass(frozen=True)
+class DemoOptions:
+    """The recipe's parameters (the defaults made the committed models)."""
+
+    views: int = 400
+    seed: int = 7
+    width: int = 640
+    height: int = 480
+    focal: float = 580.0
+    box_jitter_px: float = 1.0
+    predictor_epochs: int = 40
+    predictor_size: int = 128
+    detector_epochs: int = 30
+    sample_view: int = 5  # a held-out view (every 5th is held out)
+
+    @classmethod
+    def quick(cls) -> DemoOptions:
+        """A few views and one epoch each: checks the recipe end to end in a minute."""
+        return cls(views=24, predictor_epochs=1, predictor_size=64, detector_epochs=1)
+
+
+def _step(work: Path, name: str, output: Path, timings: dict[str, float], run: Any) -> None:
+    """Run a step unless its output exists; record its duration."""
+    if output.exists():
+        sys.stderr.write(f"[demo] {name}: {output} exists, skipped\n")
+        return
+    sys.stderr.write(f"[demo] {name} ...\n")
+    start = time.perf_counter()
+    run()
+    timings[name] = round(time.perf_counter() - start, 1)
+    (work / "timings.json").write_text(json.dumps(timings, indent=2) + "\n")
+
+
+def build_demo(options: DemoOptions, work: Path, install: Path) -> dict[str, Any]:
+    """Run the recipe; returns the evaluation report (also ``work/eval.json``)."""
+    from service.synth import tabletop
+    from service.synth.boxes import BoxOptions, pick_boxes
+    from service.synth.world import RenderOptions, generate
+    from training.train_detector import DetectorTrainConfig, train_detector
+    from training.train_predictor import PredictorConfig, train_predictor
+
+    work = work.resolve()
+    work.mkdir(parents=True, exist_ok=True)
+    timings_path = work / "timings.json"
+    timings = json.loads(timings_path.read_text()) if timings_path.exists() else {}
+    dataset, boxes = work / "dataset.json", work / "boxes.json"
+    raw_map, annotated = work / "map.json", work / "annotated.json"
+    o = options
+
+    def render() -> None:
+        t = tabletop.TabletopOptions(o.views, seed=o.seed)
+        generate(tabletop.build_world(t), tabletop.views(t),
+                 RenderOptions(o.width, o.height, o.focal, seed=o.seed), work)
+
+    def box() -> None:
+        picked = pick_boxes(dataset, BoxOptions(jitter_px=o.box_jitter_px, seed=o.seed))
+        boxes.write_text(json.dumps(picked, indent=1) + "\n")
+
+    def build() -> None:
+        scene, _ = build_scene_map(load_dataset(dataset), load_box_annotations(boxes), SCENE,
+                                   BuildOptions())
+        save_scene_map(scene, raw_map)
+
+    def annotate() -> None:
+        save_dataset(annotate_dataset(load_scene_map(raw_map), load_dataset(dataset)),
+                     annotated)
+
+    _step(work, "render", dataset, timings, render)
+    _step(work, "boxes", boxes, timings, box)
+    _step(work, "map build", raw_map, timings, build)
+    _step(work, "annotate", annotated, timings, annotate)
+    runs = work / "runs"
+    pconf = PredictorConfig(str(annotated), str(raw_map), o.predictor_epochs, o.predictor_size)
+    dconf = DetectorTrainConfig(str(annotated), str(raw_map), o.detector_epochs)
+    _step(work, "train predictor", runs / "predictor" / "ellipse_net" / "model.onnx", timings,
+          lambda: train_predictor(pconf, runs / "predictor"))
+    _step(work, "train detector", runs / "detector" / "detector" / "model.onnx", timings,
+          lambda: train_detector(dconf, runs / "detector"))
+    report_path = work / "eval.json"
+
+    def evaluate() -> None:
+        report = run_evaluation(raw_map, annotated, runs / "detector" / "detector" / "model.onnx",
+                                runs / "predictor" / "ellipse_net" / "model.onnx",
+                                EvalOptions())
+        report_path.write_text(json.dumps(report, indent=2) + "\n")
+
+    _step(work, "evaluate", report_path, timings, evaluate)
+    report = json.loads(report_path.read_text())
+    install_demo(options, work, install, report, timings)
+    return report
+
+
+def install_demo(options: DemoOptions, work: Path, install: Path, report: dict[str, Any],
+                 timings: dict[str, float]) -> None:
+    """Copy the models, the map naming them, the sample frame and the model card."""
+    models = install / "models" / SCENE
+    for kind, src in (("detector", work / "runs" / "detector" / "detector"),
+                      ("predictor", work / "runs" / "predictor" / "ellipse_net")):
+        (models / kind).mkdir(parents=True, exist_ok=True)
+        for name in ("model.onnx", "model.json"):
+            shutil.copyfile(src / name, models / kind / name)
+    scene = load_scene_map(work / "map.json")
+    scene = replace(scene, models={"detector": (models / "detector" / "model.onnx").resolve(),
+                                   "predictor": (models / "predictor" / "model.onnx").resolve()})
+    save_scene_map(scene, install / "scene_maps" / f"{SCENE}.json")
+    images = held_out(load_dataset(work / "annotated.json"), 5)
+    sample = images[min(options.sample_view, len(images) - 1)]
+    examples = install / "examples"
+    examples.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(sample.path, examples / "demo_frame.jpg")
+    c = sample.camera
+    pose = sample.cam_from_world
+    (examples / "localize_demo.json").write_text(json.dumps({
+        "scene": SCENE,
+        "camera": {"width": c.width, "height": c.height, "fx": c.fx, "fy": c.fy, "cx": c.cx,
+                   "cy": c.cy},
+        "request_id": "demo-frame"}, indent=2) + "\n")
+    (examples / "demo_frame_truth.json").write_text(json.dumps({
+        "source": sample.file_name, "cam_from_world": {"R": pose.R.tolist(),
+                                                       "t": pose.t.tolist()},
+        "position": pose.inverse().t.tolist()}, indent=2) + "\n")
+    (models / "README.md").write_text(model_card(options, report, timings))
+
+
+def model_card(options: DemoOptions, report: dict[str, Any], timings: dict[str, float]) -> str:
+    """The model card of the demo models (markdown), from the evaluation report."""
+    det = report.get("detector", {})
+    ell = report.get("ellipses", {})
+    pose = report.get("pose", {})
+    lines = [
+        "# Default models of the bundled demo scene",
+        "",
+        "Written by `reloc train demo` (`training/demo.py`); every figure below comes from",
+        "its evaluation of the exported ONNX models on the held-out views (`reloc eval`).",
+        "",
+        "## Data",
+        f"- A synthetic tabletop (`reloc synth tabletop --views {options.views} --seed "
+        f"{options.seed}`), {options.width}x{options.height} px, f = {options.focal} px.",
+        "- Map: boxes in 4 views per object with 1 px annotator jitter → `reloc map build`;",
+        "  ground truth by reprojection (`reloc map annotate`). Every 5th view is held out",
+        f"  ({report.get('views')} views).",
+        "",
+        "## Models",
+        f"- `detector/`: anchor-free CenterNet-style CNN, input 320x240, "
+        f"{options.detector_epochs} epochs.",
+        f"- `predictor/`: 5-conv CNN + per-object MultiBin heads, crops {options.predictor_size}"
+        f" px, {options.predictor_epochs} epochs.",
+        "",
+        "## Held-out results",
+    ]
+    if det:
+        lines.append(f"- Detector at IoU 0.5: recall {det['recall']:.3f}, precision "
+                     f"{det['precision']:.3f} ({det['boxes']} boxes).")
+    for name, what in (("exact", "exact boxes of the ground-truth ellipses"),
+                       ("detector", "the detector's boxes")):
+        e = ell.get(name, {})
+        if e.get("predicted_iou") is not None:
+            lines.append(f"- Ellipse IoU with the ground truth on {what}: predicted "
+                         f"{e['predicted_iou']:.3f}, inscribed {e['inscribed_iou']:.3f} "
+                         f"({e['count']} objects).")
+    if pose:
+        lines += ["", "| pipeline | prior | localized | median position | p90 position | "
+                  "median orientation | median time |", "|---|---|---|---|---|---|---|"]
+        for key, v in pose.items():
+            mode, prior = key.split("_")[0], "exact" if key.endswith("_prior") else "none"
+            pos = "-" if v["median_position_cm"] is None else f"{v['median_position_cm']:.1f} cm"
+            p90 = "-" if v["p90_position_cm"] is None else f"{v['p90_position_cm']:.1f} cm"
+            rot = ("-" if v["median_orientation_deg"] is None
+                   else f"{v['median_orientation_deg']:.2f}°")
+            lines.append(f"| {mode} | {prior} | {100 * v['localized']:.0f} % | {pos} | {p90} | "
+                         f"{rot} | {v['median_ms']:.0f} ms |")
+    if timings:
+        lines += ["", "## Time it took here (2 cores, no GPU)"]
+        lines += [f"- {k}: {v:.0f} s" for k, v in timings.items()]
+    lines += ["", "## Recipe parameters", "```json", json.dumps(asdict(options), indent=2),
+              "```", ""]
+    return "\n".join(lines)

@@ -1,0 +1,182 @@
+"""Training the object detector on an annotated dataset (``reloc train detector``).
+
+Same run folder as the predictor (:mod:`training.runs`): ``config.json``, ``checkpoint.pt``
+(resumable), ``metrics.jsonl``, ``curves.png`` and the ONNX export in ``detector/``. Each
+epoch reports on the held-out views (every ``val_every``-th image) the recall and precision
+at box IoU 0.5 of the decoded detections above the score threshold.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from service.geometry.iou import box_iou
+from service.scene.scene_map import SceneMap, load_scene_map
+from training.data.augment import AugmentOptions
+from training.data.crops import ImageCache
+from training.data.detections import (
+    DetectionSample,
+    DetectionTargets,
+    detection_samples,
+    make_example,
+)
+from training.export.onnx_export import export_detector
+from training.models.detector import (
+    CenterDetector,
+    DetectorConfig,
+    DetectorWithDecoding,
+    detector_loss,
+)
+from training.runs import append_metrics, git_commit, progress, read_metrics, write_config
+
+
+@dataclass(frozen=True)
+class DetectorTrainConfig:
+    """Everything that defines a detector run (saved as ``config.json``)."""
+
+    dataset: str
+    map: str
+    epochs: int = 40
+    input_width: int = 320
+    input_height: int = 240
+    width: int = 16
+    batch: int = 16
+    lr: float = 2e-3
+    val_every: int = 5
+    min_visible: float = 0.3
+    score_threshold: float = 0.3
+    seed: int = 0
+
+
+def _batch(items: list[DetectionTargets]) -> tuple[torch.Tensor, ...]:
+    x = torch.tensor(np.stack([t.image for t in items])).permute(0, 3, 1, 2).float() / 255
+    return (x, *(torch.tensor(np.stack([getattr(t, k) for t in items]))
+                 for k in ("heatmap", "size", "offset", "mask")))
+
+
+def match_counts(pred_boxes: np.ndarray, pred_classes: np.ndarray, true_boxes: np.ndarray,
+                 true_classes: np.ndarray, iou: float = 0.5) -> tuple[int, int, int]:
+    """(true positives, detections, ground-truth boxes) of one frame, greedy by order.
+
+    Predictions must come best first; each ground-truth box is matched once, same class.
+    """
+    used = np.zeros(len(true_boxes), bool)
+    tp = 0
+    for b, c in zip(pred_boxes, pred_classes, strict=True):
+        if not len(true_boxes):
+            break
+        overlap = np.where((true_classes == c) & ~used, box_iou(b[None], true_boxes), 0.0)
+        j = int(np.argmax(overlap))
+        if overlap[j] >= iou:
+            used[j] = True
+            tp += 1
+    return tp, len(pred_boxes), len(true_boxes)
+
+
+def evaluate(model: DetectorWithDecoding, items: list[DetectionSample],
+             config: DetectorTrainConfig, num_classes: int, images: ImageCache
+             ) -> dict[str, float]:
+    """Held-out recall and precision at IoU 0.5 (boxes in network-input px)."""
+    size = (config.input_width, config.input_height)
+    model.eval()
+    tp = n_pred = n_true = 0
+    for s in items:
+        ex = make_example(s, size, num_classes, None, images)
+        with torch.no_grad():
+            boxes, scores, labels = (t[0].numpy() for t in model(_batch([ex])[0]))
+        keep = scores >= config.score_threshold
+        a, b, c = match_counts(boxes[keep], labels[keep], ex.boxes, ex.classes)
+        tp, n_pred, n_true = tp + a, n_pred + b, n_true + c
+    return {"val_recall": tp / max(n_true, 1), "val_precision": tp / max(n_pred, 1),
+            "val_boxes": float(n_true)}
+
+
+def train_detector(config: DetectorTrainConfig, output: Path, show_progress: bool = True
+                   ) -> dict[str, Any]:
+    """Run (or resume) a detector run; returns the last metrics line."""
+    output.mkdir(parents=True, exist_ok=True)
+    write_config(output, asdict(config))
+    scene = load_scene_map(config.map)
+    labels = scene_labels(scene)
+    every = detection_samples(Path(config.dataset), labels, scene.category_id_to_label,
+                              config.min_visible)
+    held = set(sorted(s.image for s in every)[:: config.val_every])
+    train_set = [s for s in every if s.image not in held]
+    val_set = [s for s in every if s.image in held]
+    if not train_set:
+        raise ValueError(f"{config.dataset}: no frames to train on")
+    torch.manual_seed(config.seed)
+    net = build_net(config, len(labels))
+    opt = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(1, config.epochs))
+    start = 0
+    ckpt = output / "checkpoint.pt"
+    if ckpt.exists():
+        state = torch.load(ckpt, weights_only=True)
+        net.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        sched.T_max = max(1, config.epochs)  # the run may have been extended
+        start = int(state["epoch"])
+    size = (config.input_width, config.input_height)
+    augment, images = AugmentOptions(), ImageCache()
+    history = read_metrics(output)
+    last: dict[str, Any] = history[-1] if history else {}
+    for epoch in range(start, config.epochs):
+        rng = np.random.default_rng([config.seed, epoch])
+        order = rng.permutation(len(train_set))
+        net.train()
+        losses, t0 = [], time.perf_counter()
+        starts = range(0, len(order), config.batch)
+        for i in progress(starts, len(starts), f"epoch {epoch + 1}/{config.epochs}",
+                          show_progress):
+            items = [make_example(train_set[j], size, len(labels), rng, images, augment)
+                     for j in order[i : i + config.batch]]
+            x, *targets = _batch(items)
+            terms = detector_loss(net(x), *targets)
+            opt.zero_grad()
+            terms["total"].backward()
+            opt.step()
+            losses.append(terms["total"].item())
+        sched.step()
+        last = {"epoch": epoch + 1, "loss": float(np.mean(losses)),
+                "seconds": round(time.perf_counter() - t0, 2),
+                **evaluate(DetectorWithDecoding(net), val_set, config, len(labels), images)}
+        append_metrics(output, last)
+        torch.save({"model": net.state_dict(), "optimizer": opt.state_dict(),
+                    "scheduler": sched.state_dict(), "epoch": epoch + 1}, ckpt)
+        if show_progress:
+            import sys
+
+            sys.stderr.write(f"epoch {epoch + 1}/{config.epochs}: loss {last['loss']:.3f}  "
+                             f"held-out recall {last['val_recall']:.3f} precision "
+                             f"{last['val_precision']:.3f}  {last['seconds']} s\n")
+    export(net, config, output / "detector", last)
+    return last
+
+
+def scene_labels(scene: SceneMap) -> list[str]:
+    """The detector's classes: the map's labels, sorted."""
+    return sorted(set(scene.category_id_to_label.values()))
+
+
+def build_net(config: DetectorTrainConfig, num_classes: int) -> CenterDetector:
+    """The network a run's configuration describes (fresh weights)."""
+    return CenterDetector(DetectorConfig(config.input_width, config.input_height, num_classes,
+                                         config.width))
+
+
+def export(net: CenterDetector, config: DetectorTrainConfig, folder: Path,
+           metrics: dict[str, Any]) -> Path:
+    """ONNX export (decoding included) with the metadata of the detector contract."""
+    scene = load_scene_map(config.map)
+    return export_detector(DetectorWithDecoding(net), folder, {
+        "labels": scene_labels(scene), "scene": scene.name,
+        "score_threshold": config.score_threshold, "training_commit": git_commit(),
+        "metrics": {k: v for k, v in metrics.items() if k.startswith("val")}})
