@@ -5,12 +5,15 @@ from __future__ import annotations
 import logging
 import signal
 import threading
+from collections.abc import Callable
 from pathlib import Path
+from types import FrameType
 
 import uvicorn
 
 from service.api.grpc.server import create_server, stop_server
-from service.api.rest.app import create_app
+from service.api.metrics import Metrics
+from service.api.rest.app import Lifecycle, create_app
 from service.api.settings import Settings
 from service.pipeline.localizer import Localizer
 from service.pipeline.models import load_scene_models, warm_up
@@ -56,23 +59,48 @@ def build_localizer(settings: Settings) -> Localizer:
     return Localizer(scenes, PoseOptions(min_inlier_iou=settings.min_inlier_iou), models)
 
 
+class _Uvicorn(uvicorn.Server):
+    """uvicorn's server, telling the process to drain as soon as a signal arrives."""
+
+    def __init__(self, config: uvicorn.Config, on_exit: Callable[[], None]) -> None:
+        super().__init__(config)
+        self.on_exit = on_exit
+
+    def handle_exit(self, sig: int, frame: FrameType | None) -> None:
+        """Flip readiness (REST 503, gRPC NOT_SERVING), then let uvicorn drain and stop."""
+        self.on_exit()
+        super().handle_exit(sig, frame)
+
+
 def serve(settings: Settings) -> None:
     """Run REST and/or gRPC until SIGINT/SIGTERM; in-flight requests finish first.
 
-    gRPC health turns NOT_SERVING before its server stops.
+    On the signal, REST ``/health/ready`` answers 503 and gRPC health turns NOT_SERVING
+    before either server stops. Both transports share one :class:`Metrics`.
     """
     if not (settings.rest or settings.grpc):
         raise ValueError("nothing to serve: both REST and gRPC are disabled")
     localizer = build_localizer(settings)
+    metrics, lifecycle = Metrics(), Lifecycle()
     grpc_server = None
     if settings.grpc:
-        grpc_server = create_server(settings, localizer, f"{settings.host}:{settings.grpc_port}")
+        grpc_server = create_server(settings, localizer,
+                                    f"{settings.host}:{settings.grpc_port}", metrics)
+
+    def drain() -> None:
+        lifecycle.draining = True
+        if grpc_server is not None:
+            grpc_server[2].enter_graceful_shutdown()
+
     try:
         if settings.rest:
-            uvicorn.run(create_app(settings, localizer), host=settings.host, port=settings.port,
-                        log_level="info")  # returns after a graceful SIGINT/SIGTERM shutdown
+            app = create_app(settings, localizer, metrics, lifecycle)
+            config = uvicorn.Config(app, host=settings.host, port=settings.port,
+                                    log_level="info")
+            _Uvicorn(config, drain).run()  # returns after a graceful shutdown
         else:
             _wait_for_signal()
+            drain()
     finally:
         if grpc_server is not None:
             stop_server(grpc_server[0], grpc_server[2])

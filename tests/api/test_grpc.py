@@ -135,3 +135,27 @@ def test_generated_stubs_are_fresh(tmp_path: Path) -> None:
     for name in ("relocalizer_pb2.py", "relocalizer_pb2.pyi", "relocalizer_pb2_grpc.py"):
         fresh = (tmp_path / rel / name).read_text()
         assert fresh == (ROOT / rel / name).read_text(), f"{name} is stale: run `make proto`"
+
+
+def test_grpc_requests_are_counted_in_shared_metrics() -> None:
+    from service.api.metrics import Metrics
+
+    metrics = Metrics()
+    server, port, health = create_server(SETTINGS, build_localizer(SETTINGS), "127.0.0.1:0",
+                                         metrics)
+    try:
+        with grpc.insecure_channel(f"127.0.0.1:{port}") as ch:
+            stub = pb_grpc.RelocalizerStub(ch)
+            _, body = frame()
+            stub.Localize(to_message(body))
+            with pytest.raises(grpc.RpcError):
+                stub.Localize(to_message({**body, "scene": "nowhere"}))
+            list(stub.LocalizeStream(iter([to_message(body)] * 3)))
+    finally:
+        stop_server(server, health, grace_s=1.0)
+    text = metrics.render().decode()
+    assert 'reloc_requests_total{method="Localize",status="OK",transport="grpc"} 1.0' in text
+    assert ('reloc_requests_total{method="Localize",status="NOT_FOUND",transport="grpc"} 1.0'
+            in text)
+    assert ('reloc_requests_total{method="LocalizeStream",status="OK",transport="grpc"} 3.0'
+            in text)

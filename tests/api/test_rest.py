@@ -203,3 +203,36 @@ def test_the_readme_example_request_localizes(client: TestClient) -> None:
     assert out["status"] == "localized" and out["quality"]["num_inliers"] == 6
     # The example's ellipses are rounded to 1e-3 px, hence a few µm.
     assert np.linalg.norm(np.array(out["pose"]["position"]) - cam.origin_of_b_in_a) < 1e-4
+
+
+def test_metrics_count_requests_and_outcomes() -> None:
+    app = create_app(SETTINGS, build_localizer(SETTINGS))
+    client = TestClient(app)
+    _, body = frame()
+    assert client.post("/v1/localize", json=body).status_code == 200
+    assert client.post("/v1/localize", json={**body, "scene": "nowhere"}).status_code == 404
+    assert client.post("/v1/localize", json={**body, "scene": "nowhere"}).status_code == 404
+    r = client.get("/metrics")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain")
+    samples = {}
+    for line in r.text.splitlines():
+        if line and not line.startswith("#"):
+            name, value = line.rsplit(" ", 1)
+            samples[name] = float(value)
+    key = 'reloc_requests_total{method="POST /v1/localize",status="%s",transport="rest"}'
+    assert samples[key % "200"] == 1 and samples[key % "404"] == 2
+    assert samples['reloc_localizations_total{scene="tabletop",solver="p3p",'
+                   'status="localized"}'] == 1
+    assert samples['reloc_stage_duration_seconds_count{stage="pose"}'] == 1
+    assert samples["reloc_scenes_loaded"] == len(build_localizer(SETTINGS).scenes)
+    assert samples["reloc_ready"] == 1
+
+
+def test_readiness_turns_503_while_draining() -> None:
+    app = create_app(SETTINGS, build_localizer(SETTINGS))
+    client = TestClient(app)
+    assert client.get("/health/ready").status_code == 200
+    app.state.lifecycle.draining = True
+    r = client.get("/health/ready")
+    assert r.status_code == 503 and r.json()["code"] == "shutting_down"
+    assert client.get("/health/live").status_code == 200

@@ -1,8 +1,11 @@
 """The 3D-aware ellipse predictor (the paper §4): a CNN on square crops, MultiBin angle.
 
 Backbone: the light default fit for CPU (five 3×3 conv blocks with batch norm, ReLU and
-stride 2, global average pooling), or VGG-19's convolutional part (the paper's; from scratch,
-no weights can be fetched here). Heads: four parallel 3-layer MLPs with ReLU, as in the paper
+stride 2), or VGG-19's convolutional part (the paper's; from scratch, no weights can be
+fetched here). Both end on a 4×4 grid of features that the heads see flattened, as the
+paper's fully connected heads see VGG's map: a global average pool would throw away where
+things are in the crop, which is what the centre and axes depend on (measured on the demo
+data: held-out IoU 0.858 after 6 epochs with a global pool). Heads: four parallel 3-layer MLPs with ReLU, as in the paper
 — centre (2), axes (2), bin scores (n) and bin corrections (2n, normalized to unit cos/sin) —
 one set per scene object, so that one batched call predicts, for every crop, the ellipse of
 every object (the pose layer matches them by label, like the reference code's one network per
@@ -16,6 +19,9 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
+
+
+GRID = 4  # the backbone's output grid (GRID × GRID cells)
 
 
 @dataclass(frozen=True)
@@ -36,8 +42,8 @@ def _small_backbone(width: int) -> tuple[nn.Module, int]:
     for cin, cout in itertools.pairwise(channels):
         layers += [nn.Conv2d(cin, cout, 3, stride=2, padding=1, bias=False),
                    nn.BatchNorm2d(cout), nn.ReLU(inplace=True)]
-    layers += [nn.AdaptiveAvgPool2d(1), nn.Flatten()]
-    return nn.Sequential(*layers), channels[-1]
+    layers += [nn.AdaptiveAvgPool2d(GRID), nn.Flatten()]
+    return nn.Sequential(*layers), channels[-1] * GRID * GRID
 
 
 def _vgg19_backbone() -> tuple[nn.Module, int]:
@@ -51,8 +57,8 @@ def _vgg19_backbone() -> tuple[nn.Module, int]:
         else:
             layers += [nn.Conv2d(cin, int(v), 3, padding=1), nn.ReLU(inplace=True)]
             cin = int(v)
-    layers += [nn.AdaptiveAvgPool2d(1), nn.Flatten()]
-    return nn.Sequential(*layers), 512
+    layers += [nn.AdaptiveAvgPool2d(GRID), nn.Flatten()]
+    return nn.Sequential(*layers), 512 * GRID * GRID
 
 
 def _mlp(cin: int, hidden: int, cout: int) -> nn.Sequential:

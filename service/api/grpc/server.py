@@ -10,6 +10,7 @@ status message (``"unknown_scene: no scene named ..."``) and is sent as trailing
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Iterator
 from concurrent import futures
 from typing import Any
@@ -23,6 +24,7 @@ from pydantic import ValidationError
 from service.api.common import ApiError, checked_image
 from service.api.grpc._generated.reloc.v1 import relocalizer_pb2 as pb
 from service.api.grpc._generated.reloc.v1 import relocalizer_pb2_grpc as pb_grpc
+from service.api.metrics import Metrics
 from service.api.rest.convert import to_query, to_response
 from service.api.rest.schemas import LocalizeRequest, LocalizeResponse
 from service.api.settings import Settings
@@ -112,8 +114,11 @@ def scene_message(scene: SceneMap) -> pb.SceneMap:
 class RelocalizerServicer(pb_grpc.RelocalizerServicer):  # type: ignore[misc]
     """Thin adapter: protobuf in, pipeline, protobuf out."""
 
-    def __init__(self, settings: Settings, localizer: Localizer) -> None:
-        self.settings, self.localizer = settings, localizer
+    def __init__(self, settings: Settings, localizer: Localizer, metrics: Metrics) -> None:
+        self.settings, self.localizer, self.metrics = settings, localizer, metrics
+
+    def _count(self, method: str, status: grpc.StatusCode, start: float) -> None:
+        self.metrics.request("grpc", method, status.name, time.perf_counter() - start)
 
     def _serve_one(self, msg: pb.LocalizeRequest) -> pb.LocalizeResponse:
         """Answer one request or raise :class:`ApiError`."""
@@ -129,28 +134,39 @@ class RelocalizerServicer(pb_grpc.RelocalizerServicer):  # type: ignore[misc]
             result = self.localizer.localize(to_query(req, image))
         except LocalizeError as exc:
             raise ApiError.from_localize(exc) from exc
+        self.metrics.localized(result)
         return response_message(to_response(result, req))
 
     def Localize(self, request: pb.LocalizeRequest,
                  context: grpc.ServicerContext) -> pb.LocalizeResponse:
         """One frame."""
+        start = time.perf_counter()
         try:
-            return self._serve_one(request)
+            reply = self._serve_one(request)
         except ApiError as exc:
+            status = GRPC_CODE.get(exc.status, grpc.StatusCode.INVALID_ARGUMENT)
+            self._count("Localize", status, start)
             context.set_trailing_metadata((("problem-code", exc.code),))
-            context.abort(GRPC_CODE.get(exc.status, grpc.StatusCode.INVALID_ARGUMENT),
-                          f"{exc.code}: {exc.detail}")
+            context.abort(status, f"{exc.code}: {exc.detail}")
             raise  # unreachable: abort raises
+        self._count("Localize", grpc.StatusCode.OK, start)
+        return reply
 
     def LocalizeStream(self, request_iterator: Iterator[pb.LocalizeRequest],
                        context: grpc.ServicerContext) -> Iterator[pb.LocalizeStreamResponse]:
         """One answer per frame, in order; a bad frame gets its problem, the stream goes on."""
         for request in request_iterator:
+            start = time.perf_counter()
             try:
-                yield pb.LocalizeStreamResponse(response=self._serve_one(request))
+                reply = pb.LocalizeStreamResponse(response=self._serve_one(request))
+                self._count("LocalizeStream", grpc.StatusCode.OK, start)
             except ApiError as exc:
-                yield pb.LocalizeStreamResponse(problem=pb.Problem(
+                reply = pb.LocalizeStreamResponse(problem=pb.Problem(
                     code=exc.code, status=exc.status, detail=exc.detail))
+                self._count("LocalizeStream", GRPC_CODE.get(exc.status,
+                                                            grpc.StatusCode.INVALID_ARGUMENT),
+                            start)
+            yield reply
 
     def ListScenes(self, request: pb.ListScenesRequest,
                    context: grpc.ServicerContext) -> pb.ListScenesResponse:
@@ -174,17 +190,20 @@ class RelocalizerServicer(pb_grpc.RelocalizerServicer):  # type: ignore[misc]
             raise
 
 
-def create_server(settings: Settings, localizer: Localizer, address: str
+def create_server(settings: Settings, localizer: Localizer, address: str,
+                  metrics: Metrics | None = None
                   ) -> tuple[grpc.Server, int, health.HealthServicer]:
     """A started server bound to ``address`` (``"127.0.0.1:0"`` picks a free port).
 
     Returns the server, the bound port and its health servicer (SERVING once started).
+    ``metrics`` is shared with the REST app in one process (its own otherwise).
     """
     limit = settings.max_body_bytes
     server = grpc.server(futures.ThreadPoolExecutor(max_workers=settings.grpc_workers),
                          options=[("grpc.max_receive_message_length", limit),
                                   ("grpc.max_send_message_length", limit)])
-    pb_grpc.add_RelocalizerServicer_to_server(RelocalizerServicer(settings, localizer), server)
+    pb_grpc.add_RelocalizerServicer_to_server(
+        RelocalizerServicer(settings, localizer, metrics or Metrics()), server)
     health_servicer = health.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     reflection.enable_server_reflection(

@@ -1,5 +1,8 @@
 """The REST application: ``create_app(settings, localizer)``, thin routes, problem responses.
 
+``GET /metrics`` exposes the process's Prometheus metrics (:mod:`service.api.metrics`);
+``/health/ready`` answers 503 once the server is draining (:class:`Lifecycle`).
+
 Errors are ``application/problem+json`` (RFC 9457) with a stable ``code``: 400 malformed body,
 404 unknown scene, 413 too large (checked before the body is parsed), 415 not JSON/multipart or
 not an image, 422 invalid values. Bad input never produces a 500.
@@ -10,17 +13,20 @@ from __future__ import annotations
 import base64
 import binascii
 import logging
+import time
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.api.common import ApiError, checked_image
+from service.api.metrics import Metrics
 from service.api.rest.convert import to_query, to_response
 from service.api.rest.schemas import LocalizeRequest, LocalizeResponse, Problem, SceneSummary
 from service.api.settings import Settings
@@ -137,10 +143,34 @@ async def _parse_multipart(request: Request) -> tuple[LocalizeRequest, bytes | N
     return req, raw
 
 
-def create_app(settings: Settings, localizer: Localizer) -> FastAPI:
-    """The FastAPI app over one localizer (tests inject their own)."""
+@dataclass
+class Lifecycle:
+    """Whether the process still takes work; ``draining`` flips first on shutdown."""
+
+    draining: bool = False
+
+
+def create_app(settings: Settings, localizer: Localizer, metrics: Metrics | None = None,
+               lifecycle: Lifecycle | None = None) -> FastAPI:
+    """The FastAPI app over one localizer (tests inject their own).
+
+    ``metrics`` and ``lifecycle`` are shared with the gRPC server when both run in one
+    process (``reloc serve``); by default the app has its own.
+    """
     app = FastAPI(title="reloc", version="0.1.0",
                   description="Object-based camera relocalization with 3D-aware ellipses.")
+    app.state.metrics = metrics = metrics or Metrics()
+    app.state.lifecycle = lifecycle = lifecycle or Lifecycle()
+    metrics.describe(localizer)
+
+    @app.middleware("http")
+    async def _count(request: Request, call_next: Any) -> Any:
+        start = time.perf_counter()
+        response = await call_next(request)
+        route = request.scope.get("route")
+        method = f"{request.method} {getattr(route, 'path', 'unmatched')}"
+        metrics.request("rest", method, str(response.status_code), time.perf_counter() - start)
+        return response
 
     @app.exception_handler(ApiError)
     async def _api_error(_: Request, exc: ApiError) -> JSONResponse:
@@ -162,12 +192,13 @@ def create_app(settings: Settings, localizer: Localizer) -> FastAPI:
         log.exception("unexpected error on %s %s", request.method, request.url.path)
         return problem(500, "internal_error", "the server failed on this request; it is logged")
 
-    _add_routes(app, settings, localizer)
+    _add_routes(app, settings, localizer, metrics, lifecycle)
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     return app
 
 
-def _add_routes(app: FastAPI, settings: Settings, localizer: Localizer) -> None:
+def _add_routes(app: FastAPI, settings: Settings, localizer: Localizer, metrics: Metrics,
+                lifecycle: Lifecycle) -> None:
     schema_ref = {"requestBody": {"content": {
         "application/json": {"schema": LocalizeRequest.model_json_schema()},
         "multipart/form-data": {"schema": {"type": "object", "properties": {
@@ -180,6 +211,7 @@ def _add_routes(app: FastAPI, settings: Settings, localizer: Localizer) -> None:
         req, image = await _parse(request, settings)
         query = to_query(req, image)
         result = await run_in_threadpool(localizer.localize, query)
+        metrics.localized(result)
         return to_response(result, req)
 
     @app.get("/v1/scenes", response_model=list[SceneSummary])
@@ -202,7 +234,15 @@ def _add_routes(app: FastAPI, settings: Settings, localizer: Localizer) -> None:
 
     @app.get("/health/ready", responses={503: {"model": Problem}})
     async def ready() -> Any:
+        if lifecycle.draining:
+            return problem(503, "shutting_down", "the server is shutting down")
         if not localizer.scenes:
             return problem(503, "no_scenes", "no scene map is loaded")
         return {"status": "ready", "scenes": sorted(localizer.scenes)}
+
+    @app.get("/metrics", response_class=Response,
+             responses={200: {"content": {"text/plain": {}}}})
+    async def prometheus() -> Response:
+        metrics.ready.set(0 if lifecycle.draining else 1)
+        return Response(metrics.render(), media_type=metrics.content_type)
 

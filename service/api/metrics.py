@@ -1,0 +1,74 @@
+"""Prometheus metrics of one server process (REST ``GET /metrics`` shows both transports).
+
+A :class:`Metrics` owns its own registry, so several apps in one process (tests) do not
+collide. Names follow Prometheus conventions (``_total`` counters, ``_seconds`` histograms):
+
+* ``reloc_requests_total{transport, method, status}`` — every request; ``status`` is the
+  HTTP status (REST) or the gRPC status name;
+* ``reloc_request_duration_seconds{transport, method}`` — wall time of answered requests;
+* ``reloc_localizations_total{scene, status, solver}`` — pose outcomes;
+* ``reloc_stage_duration_seconds{stage}`` — detect / ellipses / pose per frame;
+* ``reloc_scenes_loaded``, ``reloc_models_loaded{kind}``, ``reloc_ready``.
+"""
+
+from __future__ import annotations
+
+from prometheus_client import (
+    CONTENT_TYPE_LATEST,
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    Histogram,
+    generate_latest,
+)
+
+from service.pipeline.localizer import Localizer, LocalizeResult
+
+_LATENCY = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0)
+
+
+class Metrics:
+    """The counters, histograms and gauges of one process."""
+
+    content_type = CONTENT_TYPE_LATEST
+
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry()
+        r = self.registry
+        self.requests = Counter("reloc_requests_total", "Requests by transport, method and "
+                                "status", ["transport", "method", "status"], registry=r)
+        self.duration = Histogram("reloc_request_duration_seconds", "Request wall time",
+                                  ["transport", "method"], buckets=_LATENCY, registry=r)
+        self.localizations = Counter("reloc_localizations_total", "Pose outcomes",
+                                     ["scene", "status", "solver"], registry=r)
+        self.stages = Histogram("reloc_stage_duration_seconds", "Pipeline stage wall time",
+                                ["stage"], buckets=_LATENCY, registry=r)
+        self.scenes = Gauge("reloc_scenes_loaded", "Scene maps loaded", registry=r)
+        self.models = Gauge("reloc_models_loaded", "ONNX models loaded", ["kind"], registry=r)
+        self.ready = Gauge("reloc_ready", "1 when serving, 0 while starting or draining",
+                           registry=r)
+
+    def describe(self, localizer: Localizer) -> None:
+        """Set the gauges of what is loaded."""
+        self.scenes.set(len(localizer.scenes))
+        for kind in ("detector", "predictor"):
+            self.models.labels(kind).set(sum(getattr(m, kind) is not None
+                                             for m in localizer.models.values()))
+
+    def request(self, transport: str, method: str, status: str, seconds: float) -> None:
+        """Count a request and its duration."""
+        self.requests.labels(transport, method, status).inc()
+        self.duration.labels(transport, method).observe(seconds)
+
+    def localized(self, result: LocalizeResult) -> None:
+        """Count a pose outcome and observe its stage times."""
+        report = result.report
+        self.localizations.labels(result.scene, "localized" if report.success
+                                  else str(report.failure_reason),
+                                  str(report.solver or "none")).inc()
+        for stage, ms in result.timings_ms.items():
+            self.stages.labels(stage).observe(ms / 1e3)
+
+    def render(self) -> bytes:
+        """The text exposition format."""
+        return bytes(generate_latest(self.registry))
