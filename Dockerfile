@@ -1,4 +1,5 @@
-# Serving image: REST + gRPC with the bundled demo scene. No torch, no training code.
+# Serving image: REST + gRPC with the bundled scenes and the demo's ONNX models.
+# No torch, no training code (the `reloc train` plugin is simply absent).
 # Build: docker build -t reloc .   Run: docker run -p 8000:8000 reloc
 FROM python:3.11-slim AS runtime
 
@@ -12,6 +13,7 @@ COPY service ./service
 RUN pip install . && pip check
 
 COPY scene_maps ./scene_maps
+COPY models ./models
 RUN useradd --create-home --uid 10001 reloc
 USER reloc
 EXPOSE 8000 50051

@@ -7,7 +7,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 DEV    := $(VENV)/.installed-dev
 
-.PHONY: run test lint typecheck unit bench bench-geometry bench-pose proto clean
+.PHONY: run test lint typecheck unit bench bench-geometry bench-pose proto demo-models clean
 
 $(DEV): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -17,6 +17,11 @@ $(DEV): pyproject.toml
 ## run: serve the bundled demo scene: REST on 127.0.0.1:8000, gRPC on 127.0.0.1:50051
 run: $(DEV)
 	$(BIN)/reloc serve --scenes scene_maps --host 127.0.0.1 --port 8000 --grpc-port 50051
+
+## demo-models: the demo scene's default models from nothing (render, map, train, evaluate,
+## install into models/demo/ and scene_maps/demo.json); resumable, about 40 min here
+demo-models: $(DEV)
+	$(BIN)/reloc train demo --work data/demo --install .
 
 ## proto: regenerate the gRPC stubs in service/api/grpc/_generated from proto/
 proto: $(DEV)

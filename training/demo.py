@@ -33,6 +33,7 @@ from service.mapping.build import BuildOptions, build_scene_map, load_box_annota
 from service.scene.dataset import load_dataset, save_dataset
 from service.scene.scene_map import load_scene_map, save_scene_map
 from training.evaluate import EvalOptions, held_out, run_evaluation
+from training.runs import read_metrics
 
 SCENE = "demo"
 
@@ -158,11 +159,18 @@ def install_demo(options: DemoOptions, work: Path, install: Path, report: dict[s
         "source": sample.file_name, "cam_from_world": {"R": pose.R.tolist(),
                                                        "t": pose.t.tolist()},
         "position": pose.inverse().t.tolist()}, indent=2) + "\n")
-    (models / "README.md").write_text(model_card(options, report, timings))
+    shutil.copyfile(work / "eval.json", models / "eval.json")
+    epochs = {kind: read_metrics(work / "runs" / kind) for kind in ("predictor", "detector")}
+    (models / "README.md").write_text(model_card(options, report, timings, epochs))
 
 
-def model_card(options: DemoOptions, report: dict[str, Any], timings: dict[str, float]) -> str:
-    """The model card of the demo models (markdown), from the evaluation report."""
+def model_card(options: DemoOptions, report: dict[str, Any], timings: dict[str, float],
+               epochs: dict[str, list[dict[str, Any]]]) -> str:
+    """The model card of the demo models (markdown), from the evaluation report.
+
+    Training times are the sums of the epoch times the runs logged (``metrics.jsonl``),
+    whichever process ran them.
+    """
     det = report.get("detector", {})
     ell = report.get("ellipses", {})
     pose = report.get("pose", {})
@@ -208,9 +216,13 @@ def model_card(options: DemoOptions, report: dict[str, Any], timings: dict[str, 
                    else f"{v['median_orientation_deg']:.2f}°")
             lines.append(f"| {mode} | {prior} | {100 * v['localized']:.0f} % | {pos} | {p90} | "
                          f"{rot} | {v['median_ms']:.0f} ms |")
-    if timings:
-        lines += ["", "## Time it took here (2 cores, no GPU)"]
-        lines += [f"- {k}: {v:.0f} s" for k, v in timings.items()]
+    lines += ["", "## Time it took here (2 cores, no GPU)"]
+    lines += [f"- {k}: {v:.0f} s" for k, v in timings.items() if not k.startswith("train")]
+    for kind, rows in epochs.items():
+        if rows:
+            total = sum(float(r.get("seconds", 0.0)) for r in rows)
+            lines.append(f"- {kind} training: {len(rows)} epochs, {total / 60:.1f} min "
+                         f"(epoch times in `runs/{kind}/metrics.jsonl`)")
     lines += ["", "## Recipe parameters", "```json", json.dumps(asdict(options), indent=2),
               "```", ""]
     return "\n".join(lines)

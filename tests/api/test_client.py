@@ -56,7 +56,7 @@ def test_same_pose_over_both_transports(servers: tuple[str, str]) -> None:
     assert rest.quality == over_grpc.quality
     assert [e["object_id"] for e in rest.ellipses] == [int(e["object_id"])
                                                         for e in over_grpc.ellipses]
-    assert RestClient(servers[0]).scenes()[0]["name"] == "tabletop"
+    assert {s["name"] for s in RestClient(servers[0]).scenes()} == {"demo", "tabletop"}
 
 
 def test_errors_carry_the_problem_code(servers: tuple[str, str]) -> None:
@@ -82,13 +82,25 @@ def test_reloc_localize_prints_and_draws(servers: tuple[str, str], tmp_path: Pat
     out = tmp_path / "drawn.png"
     for transport in (["--server", servers[0]], ["--grpc", servers[1]]):
         code = main(["localize", str(image), "--intrinsics", f"{c['fx']},{c['fy']},{c['cx']},"
-                     f"{c['cy']}", "--detections", str(dets), "--draw", str(out), *transport])
+                     f"{c['cy']}", "--scene", "tabletop", "--detections", str(dets), "--draw",
+                     str(out), *transport])
         assert code == 0
         printed = json.loads(capsys.readouterr().out)
         np.testing.assert_allclose(printed["position"], cam.origin_of_b_in_a, atol=1e-6)
     drawn = cv2.imread(str(out))
     assert drawn is not None and np.count_nonzero(np.any(drawn != 90, axis=2)) > 500
-    # Without detections the image is sent, and the demo scene has no detector yet.
+    # Without detections the image is sent: the hand-made tabletop map has no detector...
     code = main(["localize", str(image), "--intrinsics", "600,600,319.5,239.5",
-                 "--server", servers[0]])
+                 "--scene", "tabletop", "--server", servers[0]])
     assert code == 1 and "no_detector" in capsys.readouterr().err
+    # ... the demo scene has one, and the README's sample frame localizes over both transports
+    root = Path(__file__).resolve().parents[2]
+    truth = json.loads((root / "examples" / "demo_frame_truth.json").read_text())
+    stated = json.loads((root / "models" / "demo" / "eval.json").read_text())["pose"]
+    for transport in (["--server", servers[0]], ["--grpc", servers[1]]):
+        code = main(["localize", str(root / "examples" / "demo_frame.jpg"), "--intrinsics",
+                     "580,580,319.5,239.5", "--scene", "demo", "--draw", str(out), *transport])
+        assert code == 0
+        printed = json.loads(capsys.readouterr().out)
+        error_cm = 100 * np.linalg.norm(np.array(printed["position"]) - truth["position"])
+        assert error_cm <= stated["predicted"]["p90_position_cm"]

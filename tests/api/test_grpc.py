@@ -104,7 +104,9 @@ def test_stream_answers_in_order_and_survives_a_bad_frame(channel: grpc.Channel)
 def test_scenes_health_and_reflection(channel: grpc.Channel) -> None:
     stub = pb_grpc.RelocalizerStub(channel)
     scenes = stub.ListScenes(pb.ListScenesRequest()).scenes
-    assert [s.name for s in scenes] == ["tabletop"] and scenes[0].num_objects == 6
+    assert [s.name for s in scenes] == ["demo", "tabletop"]
+    assert scenes[1].num_objects == 6 and not scenes[1].has_detector
+    assert scenes[0].has_detector and scenes[0].has_predictor
     scene = stub.GetScene(pb.GetSceneRequest(name="tabletop"))
     assert len(scene.objects) == 6 and dict(scene.category_id_to_label)[4] == "mug"
     with pytest.raises(grpc.RpcError) as exc:

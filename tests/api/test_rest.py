@@ -162,7 +162,7 @@ def test_multipart_with_an_image_part(client: TestClient) -> None:
     assert ok
     r = client.post("/v1/localize", files={"image": ("f.jpg", data.tobytes(), "image/jpeg")},
                     data={"request": json.dumps(body)})
-    # The image decodes and matches the camera; the demo scene has no detector yet.
+    # The image decodes and matches the camera; the hand-made tabletop map has no detector.
     assert r.status_code == 422 and r.json()["code"] == "no_detector"
     r = client.post("/v1/localize", files={"image": ("f.jpg", b"garbage", "image/jpeg")},
                     data={"request": json.dumps(body)})
@@ -173,7 +173,11 @@ def test_multipart_with_an_image_part(client: TestClient) -> None:
 
 def test_scenes_and_health(client: TestClient) -> None:
     scenes = client.get("/v1/scenes").json()
-    assert scenes == [{"name": "tabletop", "num_objects": 6,
+    assert scenes == [{"name": "demo", "num_objects": 8,
+                       "labels": ["ball", "book", "bottle", "bunny", "can", "duck", "lego",
+                                  "mug"],
+                       "has_detector": True, "has_predictor": True},
+                      {"name": "tabletop", "num_objects": 6,
                        "labels": ["book", "bottle", "bowl", "can", "mug"],
                        "has_detector": False, "has_predictor": False}]
     doc = client.get("/v1/scenes/tabletop").json()
