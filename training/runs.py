@@ -9,9 +9,13 @@ from __future__ import annotations
 
 import json
 import subprocess
-from collections.abc import Iterable, Iterator
+import sys
+import time
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any, TypeVar
+
+import numpy as np
 
 T = TypeVar("T")
 
@@ -95,3 +99,64 @@ def write_config(folder: Path, config: dict[str, Any]) -> None:
             raise ValueError(f"{folder} holds a run with other settings ({', '.join(changed)}): "
                              "use a new output folder")
     path.write_text(json.dumps(config, indent=2) + "\n")
+
+
+def held_out_split(items: list[T], image_of: Callable[[T], Path], val_every: int
+                   ) -> tuple[list[T], list[T]]:
+    """Training and held-out items: every ``val_every``-th image (by name) is held out."""
+    held = set(sorted({image_of(i) for i in items})[::val_every])
+    return ([i for i in items if image_of(i) not in held],
+            [i for i in items if image_of(i) in held])
+
+
+def fit(output: Path, net: Any, optimizer: Any, epochs: int, seed: int, num_items: int,
+        batch: int, loss_of: Callable[[np.random.Generator, np.ndarray], Any],
+        evaluate: Callable[[], dict[str, float]], describe: Callable[[dict[str, Any]], str],
+        show_progress: bool = True) -> dict[str, Any]:
+    """The epoch loop both trainers share, resumable from ``output/checkpoint.pt``.
+
+    Each epoch draws a permutation from ``(seed, epoch)``, calls ``loss_of(rng, indices)``
+    per batch (a scalar tensor, or None to skip the batch), steps ``optimizer`` with a
+    cosine learning-rate schedule over ``epochs``, then logs ``evaluate()`` with the mean
+    loss and the epoch time (:func:`append_metrics`) and saves the checkpoint.
+
+    Returns:
+        The last metrics line (the last logged one when nothing was left to do).
+    """
+    import torch
+
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, max(1, epochs))
+    start = 0
+    ckpt = output / "checkpoint.pt"
+    if ckpt.exists():
+        state = torch.load(ckpt, weights_only=True)
+        net.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        sched.T_max = max(1, epochs)  # the run may have been extended
+        start = int(state["epoch"])
+    history = read_metrics(output)
+    last: dict[str, Any] = history[-1] if history else {}
+    for epoch in range(start, epochs):
+        rng = np.random.default_rng([seed, epoch])
+        order = rng.permutation(num_items)
+        net.train()
+        losses, t0 = [], time.perf_counter()
+        starts = range(0, num_items, batch)
+        for i in progress(starts, len(starts), f"epoch {epoch + 1}/{epochs}", show_progress):
+            loss = loss_of(rng, order[i : i + batch])
+            if loss is None:
+                continue
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            losses.append(loss.item())
+        sched.step()
+        last = {"epoch": epoch + 1, "loss": float(np.mean(losses)) if losses else float("nan"),
+                "seconds": round(time.perf_counter() - t0, 2), **evaluate()}
+        append_metrics(output, last)
+        torch.save({"model": net.state_dict(), "optimizer": optimizer.state_dict(),
+                    "scheduler": sched.state_dict(), "epoch": epoch + 1}, ckpt)
+        if show_progress:
+            sys.stderr.write(f"epoch {epoch + 1}/{epochs}: {describe(last)}\n")
+    return last

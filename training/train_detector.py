@@ -8,7 +8,6 @@ at box IoU 0.5 of the decoded detections above the score threshold.
 
 from __future__ import annotations
 
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -33,7 +32,7 @@ from training.models.detector import (
     DetectorWithDecoding,
     detector_loss,
 )
-from training.runs import append_metrics, git_commit, progress, read_metrics, write_config
+from training.runs import fit, git_commit, held_out_split, write_config
 
 
 @dataclass(frozen=True)
@@ -104,59 +103,30 @@ def train_detector(config: DetectorTrainConfig, output: Path, show_progress: boo
     write_config(output, asdict(config))
     scene = load_scene_map(config.map)
     labels = scene_labels(scene)
-    every = detection_samples(Path(config.dataset), labels, scene.category_id_to_label,
-                              config.min_visible)
-    held = set(sorted(s.image for s in every)[:: config.val_every])
-    train_set = [s for s in every if s.image not in held]
-    val_set = [s for s in every if s.image in held]
+    train_set, val_set = held_out_split(
+        detection_samples(Path(config.dataset), labels, scene.category_id_to_label,
+                          config.min_visible), lambda s: s.image, config.val_every)
     if not train_set:
         raise ValueError(f"{config.dataset}: no frames to train on")
     torch.manual_seed(config.seed)
     net = build_net(config, len(labels))
-    opt = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(1, config.epochs))
-    start = 0
-    ckpt = output / "checkpoint.pt"
-    if ckpt.exists():
-        state = torch.load(ckpt, weights_only=True)
-        net.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
-        sched.T_max = max(1, config.epochs)  # the run may have been extended
-        start = int(state["epoch"])
     size = (config.input_width, config.input_height)
     augment, images = AugmentOptions(), ImageCache()
-    history = read_metrics(output)
-    last: dict[str, Any] = history[-1] if history else {}
-    for epoch in range(start, config.epochs):
-        rng = np.random.default_rng([config.seed, epoch])
-        order = rng.permutation(len(train_set))
-        net.train()
-        losses, t0 = [], time.perf_counter()
-        starts = range(0, len(order), config.batch)
-        for i in progress(starts, len(starts), f"epoch {epoch + 1}/{config.epochs}",
-                          show_progress):
-            items = [make_example(train_set[j], size, len(labels), rng, images, augment)
-                     for j in order[i : i + config.batch]]
-            x, *targets = _batch(items)
-            terms = detector_loss(net(x), *targets)
-            opt.zero_grad()
-            terms["total"].backward()
-            opt.step()
-            losses.append(terms["total"].item())
-        sched.step()
-        last = {"epoch": epoch + 1, "loss": float(np.mean(losses)),
-                "seconds": round(time.perf_counter() - t0, 2),
-                **evaluate(DetectorWithDecoding(net), val_set, config, len(labels), images)}
-        append_metrics(output, last)
-        torch.save({"model": net.state_dict(), "optimizer": opt.state_dict(),
-                    "scheduler": sched.state_dict(), "epoch": epoch + 1}, ckpt)
-        if show_progress:
-            import sys
 
-            sys.stderr.write(f"epoch {epoch + 1}/{config.epochs}: loss {last['loss']:.3f}  "
-                             f"held-out recall {last['val_recall']:.3f} precision "
-                             f"{last['val_precision']:.3f}  {last['seconds']} s\n")
+    def loss_of(rng: np.random.Generator, indices: np.ndarray) -> torch.Tensor:
+        items = [make_example(train_set[j], size, len(labels), rng, images, augment)
+                 for j in indices]
+        x, *targets = _batch(items)
+        return detector_loss(net(x), *targets)["total"]
+
+    def describe(line: dict[str, Any]) -> str:
+        return (f"loss {line['loss']:.3f}  held-out recall {line['val_recall']:.3f} "
+                f"precision {line['val_precision']:.3f}  {line['seconds']} s")
+
+    opt = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=1e-4)
+    last = fit(output, net, opt, config.epochs, config.seed, len(train_set), config.batch,
+               loss_of, lambda: evaluate(DetectorWithDecoding(net), val_set, config,
+                                         len(labels), images), describe, show_progress)
     export(net, config, output / "detector", last)
     return last
 

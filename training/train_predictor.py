@@ -12,7 +12,6 @@ N(0, ``val_jitter`` × the box size), fixed draws).
 
 from __future__ import annotations
 
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -30,7 +29,7 @@ from training.data.crops import CropTargets, ImageCache, Sample, jitter_box, mak
 from training.export.onnx_export import export_ellipse_net
 from training.models.ellipse_net import EllipseNet, EllipseNetConfig
 from training.models.loss import multibin_loss
-from training.runs import append_metrics, git_commit, progress, read_metrics, write_config
+from training.runs import fit, git_commit, held_out_split, write_config
 
 
 @dataclass(frozen=True)
@@ -108,13 +107,6 @@ def evaluate(net: EllipseNet, items: list[Sample], config: PredictorConfig,
     return out
 
 
-def split(every: list[Sample], val_every: int) -> tuple[list[Sample], list[Sample]]:
-    """Training and held-out samples: every ``val_every``-th image is held out."""
-    names = sorted({s.image for s in every})
-    held = set(names[::val_every])
-    return ([s for s in every if s.image not in held], [s for s in every if s.image in held])
-
-
 def train_predictor(config: PredictorConfig, output: Path, show_progress: bool = True
                     ) -> dict[str, Any]:
     """Run (or resume) a predictor run; returns the last metrics line."""
@@ -122,56 +114,28 @@ def train_predictor(config: PredictorConfig, output: Path, show_progress: bool =
     write_config(output, asdict(config))
     scene = load_scene_map(config.map)
     ids = scene.object_ids.tolist()
-    train_set, val_set = split(samples(Path(config.dataset), ids), config.val_every)
+    train_set, val_set = held_out_split(samples(Path(config.dataset), ids),
+                                        lambda s: s.image, config.val_every)
     if not train_set:
         raise ValueError(f"{config.dataset}: no usable annotation of the map's objects")
     torch.manual_seed(config.seed)
     net = build_net(config, len(ids))
-    opt = torch.optim.Adam(net.parameters(), lr=config.lr)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(1, config.epochs))
-    start = 0
-    ckpt = output / "checkpoint.pt"
-    if ckpt.exists():
-        state = torch.load(ckpt, weights_only=True)
-        net.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
-        sched.T_max = max(1, config.epochs)  # the run may have been extended
-        start = int(state["epoch"])
     mb = MultiBin(config.num_bins, config.overlap)
-    augment = AugmentOptions()
-    images = ImageCache()
-    history = read_metrics(output)
-    last: dict[str, Any] = history[-1] if history else {}
-    for epoch in range(start, config.epochs):
-        rng = np.random.default_rng([config.seed, epoch])
-        order = rng.permutation(len(train_set))
-        net.train()
-        losses, t0 = [], time.perf_counter()
-        starts = range(0, len(order), config.batch)
-        for i in progress(starts, len(starts), f"epoch {epoch + 1}/{config.epochs}",
-                          show_progress):
-            crops = [c for c in (make_crop(train_set[j], config.size, mb, rng, augment,
-                                           config.margin, images=images)
-                                 for j in order[i : i + config.batch]) if c is not None]
-            if len(crops) < 2:
-                continue
-            x, center, axes, cov, corr, best, obj = _batch(crops)
-            terms = multibin_loss(_pick(net(x), obj), center, axes, cov, corr, best,
-                                  scale=config.size)
-            opt.zero_grad()
-            terms["total"].backward()
-            opt.step()
-            losses.append(terms["total"].item())
-        sched.step()
-        last = {"epoch": epoch + 1, "loss": float(np.mean(losses)) if losses else float("nan"),
-                "seconds": round(time.perf_counter() - t0, 2),
-                **evaluate(net, val_set, config, images)}
-        append_metrics(output, last)
-        torch.save({"model": net.state_dict(), "optimizer": opt.state_dict(),
-                    "scheduler": sched.state_dict(), "epoch": epoch + 1}, ckpt)
-        if show_progress:
-            print_epoch(last, config.epochs)
+    augment, images = AugmentOptions(), ImageCache()
+
+    def loss_of(rng: np.random.Generator, indices: np.ndarray) -> torch.Tensor | None:
+        crops = [c for c in (make_crop(train_set[j], config.size, mb, rng, augment,
+                                       config.margin, images=images) for j in indices)
+                 if c is not None]
+        if len(crops) < 2:  # batch norm needs two
+            return None
+        x, center, axes, cov, corr, best, obj = _batch(crops)
+        return multibin_loss(_pick(net(x), obj), center, axes, cov, corr, best,
+                             scale=config.size)["total"]
+
+    last = fit(output, net, torch.optim.Adam(net.parameters(), lr=config.lr), config.epochs,
+               config.seed, len(train_set), config.batch, loss_of,
+               lambda: evaluate(net, val_set, config, images), describe_epoch, show_progress)
     export_predictor(net, config, output / "ellipse_net", last)
     return last
 
@@ -193,13 +157,10 @@ def export_predictor(net: EllipseNet, config: PredictorConfig, folder: Path,
         "metrics": {k: v for k, v in metrics.items() if k.startswith("val")}})
 
 
-def print_epoch(line: dict[str, Any], epochs: int) -> None:
-    """One line per epoch on stderr."""
-    import sys
-
-    sys.stderr.write(
-        f"epoch {line['epoch']}/{epochs}: loss {line['loss']:.4f}  held-out IoU "
-        f"{line.get('val_iou', float('nan')):.3f} (inscribed "
-        f"{line.get('val_inscribed_iou', float('nan')):.3f}), noisy boxes "
-        f"{line.get('val_iou_jittered', float('nan')):.3f} (inscribed "
-        f"{line.get('val_inscribed_iou_jittered', float('nan')):.3f})  {line['seconds']} s\n")
+def describe_epoch(line: dict[str, Any]) -> str:
+    """One epoch's progress line."""
+    nan = float("nan")
+    return (f"loss {line['loss']:.4f}  held-out IoU {line.get('val_iou', nan):.3f} (inscribed "
+            f"{line.get('val_inscribed_iou', nan):.3f}), noisy boxes "
+            f"{line.get('val_iou_jittered', nan):.3f} (inscribed "
+            f"{line.get('val_inscribed_iou_jittered', nan):.3f})  {line['seconds']} s")

@@ -21,5 +21,5 @@ def test_grey_bgr_and_bgra_become_rgb() -> None:
 @pytest.mark.parametrize("image", [np.zeros((4, 4, 3), np.uint16), np.zeros((4, 4, 2), np.uint8),
                                    np.zeros((4, 4, 3), np.float32)])
 def test_other_pixel_formats_are_refused(image: np.ndarray) -> None:
-    with pytest.raises(ValueError, match="8-bit|shape"):
+    with pytest.raises(ValueError, match=r"8-bit|shape"):
         to_rgb(image)
