@@ -206,16 +206,18 @@ def model_card(options: DemoOptions, report: dict[str, Any], timings: dict[str, 
                          f"{e['predicted_iou']:.3f}, inscribed {e['inscribed_iou']:.3f} "
                          f"({e['count']} objects).")
     if pose:
-        lines += ["", "| pipeline | prior | localized | median position | p90 position | "
-                  "median orientation | median time |", "|---|---|---|---|---|---|---|"]
+        lines += ["", "| ellipses | orientation prior | pose found | within 10 cm, 5° | "
+                  "median position error | p90 | median orientation error | median time |",
+                  "|---|---|---|---|---|---|---|---|"]
         for key, v in pose.items():
             mode, prior = key.split("_")[0], "exact" if key.endswith("_prior") else "none"
             pos = "-" if v["median_position_cm"] is None else f"{v['median_position_cm']:.1f} cm"
             p90 = "-" if v["p90_position_cm"] is None else f"{v['p90_position_cm']:.1f} cm"
             rot = ("-" if v["median_orientation_deg"] is None
                    else f"{v['median_orientation_deg']:.2f}°")
-            lines.append(f"| {mode} | {prior} | {100 * v['localized']:.0f} % | {pos} | {p90} | "
-                         f"{rot} | {v['median_ms']:.0f} ms |")
+            lines.append(f"| {mode} | {prior} | {100 * v['localized']:.0f} % | "
+                         f"{100 * v['within_10cm_5deg']:.0f} % | {pos} | {p90} | {rot} | "
+                         f"{v['median_ms']:.0f} ms |")
     lines += ["", "## Time it took here (2 cores, no GPU)"]
     lines += [f"- {k}: {v:.0f} s" for k, v in timings.items() if not k.startswith("train")]
     for kind, rows in epochs.items():

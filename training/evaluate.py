@@ -11,7 +11,8 @@ client would get:
   ground truth, and the detector's boxes matched to it;
 * pose: the whole pipeline on the image (detector → predictor → pose) and the baseline
   (detector → inscribed ellipses → pose), without and with an exact orientation prior:
-  share of frames localized and median position / orientation errors.
+  share of frames with a pose, share within 10 cm and 5° of the truth, median and p90
+  position errors, median orientation error, median time per frame.
 """
 
 from __future__ import annotations
@@ -155,7 +156,9 @@ def evaluate_pose(scene: SceneMap, images: list[PosedImage], models: SceneModels
                 pos.append(float(np.linalg.norm(est.t - truth.inverse().t)))
                 rot.append(rotation_angle_deg(est.R, truth.inverse().R))
             key = f"{mode.value}{'_prior' if prior else ''}"
+            close = sum(p < 0.10 and r < 5.0 for p, r in zip(pos, rot, strict=True))
             out[key] = {"localized": len(pos) / max(len(images), 1),
+                        "within_10cm_5deg": close / max(len(images), 1),
                         "median_position_cm": 100 * float(np.median(pos)) if pos else None,
                         "median_orientation_deg": float(np.median(rot)) if rot else None,
                         "p90_position_cm": 100 * float(np.percentile(pos, 90)) if pos else None,

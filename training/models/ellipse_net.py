@@ -6,7 +6,8 @@ fetched here). Both reduce the crop 32 times (the side must be a multiple of 32)
 heads see the whole (S/32)² grid of features flattened, as the paper's fully connected heads
 see VGG's 7×7 map at 224 px: a global average pool would throw away where things are in the
 crop, which is what the centre and axes depend on (measured on the demo data: held-out IoU
-0.858 after 6 epochs with a global pool, 0.890 with the grid).
+0.858 after 6 epochs with a global pool, 0.890 with the grid). A 1×1 convolution first
+squeezes the grid to ``squeeze`` channels, which keeps the heads (and the ONNX file) small.
 
 Heads: four parallel 3-layer MLPs with ReLU, as in the paper — centre (2), axes (2), bin
 scores (n) and bin corrections (2n, normalized to unit cos/sin) — one set per scene object,
@@ -34,19 +35,26 @@ class EllipseNetConfig:
     num_objects: int = 1
     width: int = 32
     head_width: int = 128
+    squeeze: int = 64
 
 
-def _small_backbone(width: int, grid: int) -> tuple[nn.Module, int]:
+def _squeeze(cin: int, cout: int, grid: int) -> tuple[list[nn.Module], int]:
+    """1×1 conv to ``cout`` channels, then flatten the grid."""
+    return ([nn.Conv2d(cin, cout, 1), nn.ReLU(inplace=True), nn.Flatten()],
+            cout * grid * grid)
+
+
+def _small_backbone(width: int, grid: int, squeeze: int) -> tuple[nn.Module, int]:
     layers: list[nn.Module] = []
     channels = [3, width, width * 2, width * 4, width * 4, width * 8]
     for cin, cout in itertools.pairwise(channels):
         layers += [nn.Conv2d(cin, cout, 3, stride=2, padding=1, bias=False),
                    nn.BatchNorm2d(cout), nn.ReLU(inplace=True)]
-    layers.append(nn.Flatten())
-    return nn.Sequential(*layers), channels[-1] * grid * grid
+    tail, features = _squeeze(channels[-1], squeeze, grid)
+    return nn.Sequential(*layers, *tail), features
 
 
-def _vgg19_backbone(grid: int) -> tuple[nn.Module, int]:
+def _vgg19_backbone(grid: int, squeeze: int) -> tuple[nn.Module, int]:
     cfg = [64, 64, "M", 128, 128, "M", 256, 256, 256, 256, "M", 512, 512, 512, 512, "M",
            512, 512, 512, 512, "M"]
     layers: list[nn.Module] = []
@@ -57,8 +65,8 @@ def _vgg19_backbone(grid: int) -> tuple[nn.Module, int]:
         else:
             layers += [nn.Conv2d(cin, int(v), 3, padding=1), nn.ReLU(inplace=True)]
             cin = int(v)
-    layers.append(nn.Flatten())
-    return nn.Sequential(*layers), 512 * grid * grid
+    tail, features = _squeeze(512, squeeze, grid)
+    return nn.Sequential(*layers, *tail), features
 
 
 def _mlp(cin: int, hidden: int, cout: int) -> nn.Sequential:
@@ -76,9 +84,9 @@ class EllipseNet(nn.Module):
             raise ValueError(f"input_size must be a multiple of 32, got {config.input_size}")
         grid = config.input_size // 32
         if config.backbone == "vgg19":
-            self.backbone, features = _vgg19_backbone(grid)
+            self.backbone, features = _vgg19_backbone(grid, config.squeeze)
         elif config.backbone == "small":
-            self.backbone, features = _small_backbone(config.width, grid)
+            self.backbone, features = _small_backbone(config.width, grid, config.squeeze)
         else:
             raise ValueError(f"unknown backbone {config.backbone!r}")
         m, n, h = config.num_objects, config.num_bins, config.head_width

@@ -56,14 +56,19 @@ def _polish_depths(s: FloatArray, valid: BoolArray, a2: FloatArray, b2: FloatArr
         F = np.stack([s2 * s2 + s3 * s3 - 2 * s2 * s3 * ca - a2,
                       s1 * s1 + s3 * s3 - 2 * s1 * s3 * cb - b2,
                       s1 * s1 + s2 * s2 - 2 * s1 * s2 * cg - c2], -1)
-        zero = np.zeros_like(s1)
-        J = np.stack([np.stack([zero, 2 * s2 - 2 * s3 * ca, 2 * s3 - 2 * s2 * ca], -1),
-                      np.stack([2 * s1 - 2 * s3 * cb, zero, 2 * s3 - 2 * s1 * cb], -1),
-                      np.stack([2 * s1 - 2 * s2 * cg, 2 * s2 - 2 * s1 * cg, zero], -1)], -2)
-        ok = valid & (np.abs(np.linalg.det(np.where(valid[..., None, None], J, np.eye(3))))
-                      > 1e-12)
-        step = np.linalg.solve(np.where(ok[..., None, None], J, np.eye(3)),
-                               np.where(ok[..., None], F, 0.0)[..., None])[..., 0]
+        # Jacobian [[0, p, q], [r, 0, w], [x, y, 0]], solved by Cramer's rule (batched
+        # np.linalg.solve costs ~10x more on these tiny systems).
+        p, q = 2 * s2 - 2 * s3 * ca, 2 * s3 - 2 * s2 * ca
+        r, w = 2 * s1 - 2 * s3 * cb, 2 * s3 - 2 * s1 * cb
+        x, y = 2 * s1 - 2 * s2 * cg, 2 * s2 - 2 * s1 * cg
+        det = p * w * x + q * r * y
+        ok = valid & (np.abs(det) > 1e-12)
+        safe = np.where(ok, det, 1.0)
+        f1, f2, f3 = F[..., 0], F[..., 1], F[..., 2]
+        d1 = (-w * y * f1 + q * y * f2 + p * w * f3) / safe
+        d2 = (w * x * f1 - q * x * f2 + q * r * f3) / safe
+        d3 = (r * y * f1 + p * x * f2 - p * r * f3) / safe
+        step = np.stack([d1, d2, d3], -1)
         s = s - np.where(ok[..., None], step, 0.0)
     return s
 
