@@ -19,7 +19,7 @@ run: $(DEV)
 	$(BIN)/reloc serve --scenes scene_maps --host 127.0.0.1 --port 8000 --grpc-port 50051
 
 ## demo-models: the demo scene's default models from nothing (render, map, train, evaluate,
-## install into models/demo/ and scene_maps/demo.json); resumable, about 40 min here
+## install into models/demo/ and scene_maps/demo.json); resumable; the trainings take ~40 min here
 demo-models: $(DEV)
 	$(BIN)/reloc train demo --work data/demo --install .
 

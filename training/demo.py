@@ -137,8 +137,8 @@ def install_demo(options: DemoOptions, work: Path, install: Path, report: dict[s
     for kind, src in (("detector", work / "runs" / "detector" / "detector"),
                       ("predictor", work / "runs" / "predictor" / "ellipse_net")):
         (models / kind).mkdir(parents=True, exist_ok=True)
-        for name in ("model.onnx", "model.json"):
-            shutil.copyfile(src / name, models / kind / name)
+        for name in ("model.onnx", "model.json", "../curves.png"):
+            shutil.copyfile(src / name, models / kind / Path(name).name)
     scene = load_scene_map(work / "map.json")
     scene = replace(scene, models={"detector": (models / "detector" / "model.onnx").resolve(),
                                    "predictor": (models / "predictor" / "model.onnx").resolve()})
@@ -224,7 +224,8 @@ def model_card(options: DemoOptions, report: dict[str, Any], timings: dict[str, 
         if rows:
             total = sum(float(r.get("seconds", 0.0)) for r in rows)
             lines.append(f"- {kind} training: {len(rows)} epochs, {total / 60:.1f} min "
-                         f"(epoch times in `runs/{kind}/metrics.jsonl`)")
+                         f"(the training loops' logged epoch times; each epoch's held-out "
+                         f"evaluation comes on top; curves in `{kind}/curves.png`)")
     lines += ["", "## Recipe parameters", "```json", json.dumps(asdict(options), indent=2),
               "```", ""]
     return "\n".join(lines)

@@ -93,7 +93,7 @@ def evaluate(model: DetectorWithDecoding, items: list[DetectionSample],
         a, b, c = match_counts(boxes[keep], labels[keep], ex.boxes, ex.classes)
         tp, n_pred, n_true = tp + a, n_pred + b, n_true + c
     return {"val_recall": tp / max(n_true, 1), "val_precision": tp / max(n_pred, 1),
-            "val_boxes": float(n_true)}
+            "val_count": float(n_true)}
 
 
 def train_detector(config: DetectorTrainConfig, output: Path, show_progress: bool = True

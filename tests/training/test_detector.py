@@ -61,13 +61,13 @@ def test_it_learns_a_few_frames_and_exports_the_same_boxes(tmp_path: Path,
     net = CenterDetector(DetectorConfig(96, 64, 1, width=8, max_detections=10))
     opt = torch.optim.Adam(net.parameters(), lr=3e-3)
     net.train()
-    first = float(detector_loss(net(x), *stacked)["total"])
+    first = detector_loss(net(x), *stacked)["total"].item()
     for _ in range(40):
         opt.zero_grad()
         loss = detector_loss(net(x), *stacked)["total"]
         loss.backward()
         opt.step()
-    assert float(detector_loss(net(x), *stacked)["total"]) < 0.5 * first
+    assert detector_loss(net(x), *stacked)["total"].item() < 0.5 * first
     model = DetectorWithDecoding(net).eval()
     path = export_detector(model, tmp_path / "det", {"labels": ["box"]})
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
