@@ -92,6 +92,9 @@ def serve(settings: Settings) -> None:
         if grpc_server is not None:
             grpc_server[2].enter_graceful_shutdown()
 
+    # uvicorn re-raises the signal it shut down on once its handlers are restored; with the
+    # default handlers that would kill the process before gRPC has drained, so hold these.
+    held = {sig: signal.signal(sig, lambda *_: None) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         if settings.rest:
             app = create_app(settings, localizer, metrics, lifecycle)
@@ -104,6 +107,8 @@ def serve(settings: Settings) -> None:
     finally:
         if grpc_server is not None:
             stop_server(grpc_server[0], grpc_server[2])
+        for sig, handler in held.items():
+            signal.signal(sig, handler)
 
 
 def _wait_for_signal() -> None:
