@@ -123,3 +123,36 @@ def test_a_frame_of_another_place_is_answered_not_localized_or_far(client: TestC
     out = r.json()
     assert out["status"] == "not_localized"
     assert out["failure_reason"] in ("no_objects_detected", "too_few_correspondences")
+
+
+def test_32_concurrent_image_requests_share_the_sessions_safely(client: TestClient) -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
+    expected = multipart(client)["pose"]["position"]
+    with ThreadPoolExecutor(8) as pool:
+        answers = list(pool.map(lambda _: multipart(client), range(32)))
+    for out in answers:
+        np.testing.assert_allclose(out["pose"]["position"], expected, atol=1e-9)
+
+
+def test_image_errors_over_grpc(stub: pb_grpc.RelocalizerStub) -> None:
+    import cv2
+
+    deep = cv2.imencode(".png", np.zeros((480, 640, 3), np.uint16))[1].tobytes()
+    grey = cv2.imencode(".png", np.zeros((480, 640), np.uint8))[1].tobytes()
+    cases = [(pb.LocalizeRequest(scene="demo", camera=pb.Camera(**REQUEST["camera"]),
+                                 image=deep), "unsupported_image"),
+             (pb.LocalizeRequest(scene="tabletop", camera=pb.Camera(**REQUEST["camera"]),
+                                 image=grey), "no_detector"),
+             (pb.LocalizeRequest(scene="demo", camera=pb.Camera(**{**REQUEST["camera"],
+                                                                   "width": 320}),
+                                 image=IMAGE), "image_size_mismatch")]
+    for msg, code in cases:
+        with pytest.raises(grpc.RpcError) as exc:
+            stub.Localize(msg)
+        assert exc.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+        assert exc.value.details().startswith(code + ":")
+    # a grey frame of the right size is a valid request: answered, not localized
+    reply = stub.Localize(pb.LocalizeRequest(scene="demo", camera=pb.Camera(**REQUEST["camera"]),
+                                             image=grey))
+    assert reply.status == "not_localized"

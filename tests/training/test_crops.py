@@ -92,3 +92,14 @@ def test_a_short_training_run_learns_and_resumes(annotated: tuple[Path, list[int
     model = onnx.load(str(run / "ellipse_net" / "model.onnx"))
     meta = {p.key: json.loads(p.value) for p in model.metadata_props}
     assert meta["input_size"] == 64 and len(meta["object_ids"]) == 3
+    # `reloc export` rebuilds the network from the run folder: the same graph outputs
+    import onnxruntime as ort
+
+    assert main(["export", str(run), "--output", str(tmp_path / "again")]) == 0
+    x = np.random.default_rng(0).random((2, 3, 64, 64), dtype=np.float32)
+    first, second = (ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]).run(
+        None, {"crops": x}) for p in (run / "ellipse_net" / "model.onnx",
+                                      tmp_path / "again" / "model.onnx"))
+    for a, b in zip(first, second, strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-6)
+    assert main(["export", str(tmp_path), "--output", str(tmp_path / "x")]) == 2  # no run

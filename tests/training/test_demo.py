@@ -39,6 +39,15 @@ def test_quick_recipe_installs_models_a_map_and_a_sample(tmp_path: Path,
     result = Localizer({"demo": scene}, models={"demo": models}).localize(
         LocalizeQuery(views[truth["source"]].camera, None, request["scene"], image=frame))
     assert {"detect", "ellipses", "pose"} <= set(result.timings_ms)
+    # `reloc eval` on the installed models gives the recipe's own evaluation
+    out = tmp_path / "eval_again.json"
+    assert main(["eval", "--map", str(work / "map.json"), "--dataset",
+                 str(work / "annotated.json"), "--detector",
+                 str(install / "models" / "demo" / "detector" / "model.onnx"), "--predictor",
+                 str(install / "models" / "demo" / "predictor" / "model.onnx"), "--output",
+                 str(out)]) == 0
+    again = json.loads(out.read_text())
+    assert again["detector"] == report["detector"] and again["ellipses"] == report["ellipses"]
     # a second call resumes: every step is skipped
     assert main(["train", "demo", "--quick", "--work", str(work), "--install",
                  str(install)]) == 0

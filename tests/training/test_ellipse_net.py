@@ -49,6 +49,18 @@ def test_shapes_per_object() -> None:
     assert float(center.min()) >= 0 and float(center.max()) <= 1
 
 
+def test_vgg19_backbone_shapes_and_size_rule() -> None:
+    net = EllipseNet(EllipseNetConfig(input_size=64, backbone="vgg19", num_objects=2))
+    with torch.no_grad():
+        center, axes, bins, corr = net(torch.rand(1, 3, 64, 64))
+    assert center.shape == axes.shape == (1, 2, 2)
+    assert bins.shape == (1, 2, 4) and corr.shape == (1, 2, 4, 2)
+    import pytest
+
+    with pytest.raises(ValueError, match="multiple of 32"):
+        EllipseNet(EllipseNetConfig(input_size=100))
+
+
 def test_loss_falls_when_fitting_a_tiny_set(rng: np.random.Generator) -> None:
     torch.manual_seed(0)
     x, c, a, cov, corr, best = tiny_set(rng, 16, 64)
