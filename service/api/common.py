@@ -9,6 +9,7 @@ import numpy as np
 
 from service.api.rest.schemas import LocalizeRequest
 from service.api.settings import Settings
+from service.inference.image_header import image_size
 from service.pipeline.localizer import LocalizeError
 
 #: HTTP status of each pipeline error kind.
@@ -30,7 +31,16 @@ class ApiError(Exception):
 
 
 def decode_image(data: bytes, settings: Settings) -> np.ndarray:
-    """Decode JPEG/PNG bytes (grey, RGB or RGBA; EXIF orientation ignored) or raise ApiError."""
+    """Decode JPEG/PNG bytes (grey, RGB or RGBA; EXIF orientation ignored) or raise ApiError.
+
+    The pixel limit is checked on the header first, so a small file that would decode into a
+    huge bitmap is refused without being decoded.
+    """
+    declared = image_size(data)
+    if declared is not None and declared[0] * declared[1] > settings.max_image_pixels:
+        raise ApiError(413, "image_too_large",
+                       f"image is {declared[0]}x{declared[1]}: more than "
+                       f"{settings.max_image_pixels} pixels")
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
     if image is None:
         raise ApiError(415, "not_an_image", "the image is not a decodable JPEG or PNG")
