@@ -8,6 +8,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import cv2
 import grpc
 import numpy as np
 import pytest
@@ -22,6 +23,8 @@ from service.api.serve import build_localizer
 from tests.api.test_rest import SETTINGS, frame
 
 ROOT = Path(__file__).resolve().parents[2]
+#: 25 Mpx on the wire in a few tens of kB: over the default 4096² pixel limit
+BIG_PNG = cv2.imencode(".png", np.zeros((5000, 5000), np.uint8))[1].tobytes()
 
 
 @pytest.fixture(scope="module")
@@ -71,6 +74,14 @@ def test_localize_matches_rest(channel: grpc.Channel) -> None:
          grpc.StatusCode.RESOURCE_EXHAUSTED, "too_many_detections"),
         (lambda m: setattr(m, "image", b"not an image"), grpc.StatusCode.INVALID_ARGUMENT,
          "not_an_image"),
+        (lambda m: setattr(m, "image", BIG_PNG), grpc.StatusCode.RESOURCE_EXHAUSTED,
+         "image_too_large"),
+        (lambda m: m.ClearField("scene"), grpc.StatusCode.INVALID_ARGUMENT, "scene_required"),
+        (lambda m: m.ClearField("detections") or m.detections.append(
+            pb.Detection(label="mug", box=[10, 10, 50, 60])), grpc.StatusCode.INVALID_ARGUMENT,
+         "no_predictor"),
+        (lambda m: m.detections.append(pb.Detection(label="mug", box=[10, 10, 5, 60])),
+         grpc.StatusCode.INVALID_ARGUMENT, "invalid_request"),
     ],
 )
 def test_errors_map_to_status_codes(channel: grpc.Channel, mutate: Any,
