@@ -99,8 +99,6 @@ def evaluate(model: DetectorWithDecoding, items: list[DetectionSample],
 def train_detector(config: DetectorTrainConfig, output: Path, show_progress: bool = True
                    ) -> dict[str, Any]:
     """Run (or resume) a detector run; returns the last metrics line."""
-    output.mkdir(parents=True, exist_ok=True)
-    write_config(output, asdict(config))
     scene = load_scene_map(config.map)
     labels = scene_labels(scene)
     train_set, val_set = held_out_split(
@@ -108,6 +106,8 @@ def train_detector(config: DetectorTrainConfig, output: Path, show_progress: boo
                           config.min_visible), lambda s: s.image, config.val_every)
     if not train_set:
         raise ValueError(f"{config.dataset}: no frames to train on")
+    output.mkdir(parents=True, exist_ok=True)
+    write_config(output, asdict(config))
     torch.manual_seed(config.seed)
     net = build_net(config, len(labels))
     size = (config.input_width, config.input_height)

@@ -110,14 +110,14 @@ def evaluate(net: EllipseNet, items: list[Sample], config: PredictorConfig,
 def train_predictor(config: PredictorConfig, output: Path, show_progress: bool = True
                     ) -> dict[str, Any]:
     """Run (or resume) a predictor run; returns the last metrics line."""
-    output.mkdir(parents=True, exist_ok=True)
-    write_config(output, asdict(config))
     scene = load_scene_map(config.map)
     ids = scene.object_ids.tolist()
     train_set, val_set = held_out_split(samples(Path(config.dataset), ids),
                                         lambda s: s.image, config.val_every)
     if not train_set:
         raise ValueError(f"{config.dataset}: no usable annotation of the map's objects")
+    output.mkdir(parents=True, exist_ok=True)
+    write_config(output, asdict(config))
     torch.manual_seed(config.seed)
     net = build_net(config, len(ids))
     mb = MultiBin(config.num_bins, config.overlap)
