@@ -16,7 +16,9 @@ Input: one float32 tensor (1, 3, H, W). Layouts:
 * ``boxes_scores_labels`` — three outputs ``boxes`` (1, K, 4) or (K, 4) ``[x1, y1, x2, y2]``
   in input px, ``scores`` (1, K) or (K,), ``labels`` (1, K) or (K,) class indices; boxes are
   final (NMS done in the graph). Our own detector (``training/models/detector.py``) and
-  torchvision-style exports use it.
+  torchvision-style exports use it. The outputs are found by name (``outputs`` in the
+  metadata maps ``boxes``/``scores``/``labels`` to the graph's names; by default the graph's
+  own ``boxes``, ``scores``, ``labels``), else taken in that order.
 * ``yolo`` — one output (1, 4 + C, N) (YOLOv8/YOLO11 exports) or (1, N, 4 + C): per
   candidate ``cx, cy, w, h`` in input px, then C class scores; class-wise NMS runs here.
 
@@ -53,7 +55,7 @@ class DetectorInfo:
     resize: str = "letterbox"
     score_threshold: float = 0.3
     nms_iou: float = 0.5
-    extra: dict[str, Any] = field(default_factory=dict)
+    outputs: dict[str, str] = field(default_factory=dict)
 
     @classmethod
     def from_metadata(cls, meta: dict[str, Any]) -> DetectorInfo:
@@ -74,10 +76,12 @@ class DetectorInfo:
         std = tuple(float(v) for v in meta.get("std", (1.0, 1.0, 1.0)))
         if len(mean) != 3 or len(std) != 3 or min(std) <= 0:
             raise ValueError("mean and std need 3 values, std > 0")
+        outputs = {str(k): str(v) for k, v in dict(meta.get("outputs", {})).items()}
         return cls(layout, (w, h), tuple(str(v) for v in meta["labels"]), channels,
                    float(meta.get("scale", 1 / 255)), (mean[0], mean[1], mean[2]),
                    (std[0], std[1], std[2]), resize,
-                   float(meta.get("score_threshold", 0.3)), float(meta.get("nms_iou", 0.5)))
+                   float(meta.get("score_threshold", 0.3)), float(meta.get("nms_iou", 0.5)),
+                   outputs)
 
 
 @dataclass(frozen=True)
@@ -137,6 +141,24 @@ class Detector:
         want = 3 if self.info.layout == "boxes_scores_labels" else 1
         if len(self.model.output_names) < want:
             raise ValueError(f"{path}: layout {self.info.layout} needs {want} outputs")
+        self.output_order = self._output_order(path)
+
+    def _output_order(self, path: Path) -> tuple[str, ...]:
+        """The graph's output names for boxes, scores, labels (or the one YOLO output)."""
+        names = self.model.output_names
+        if self.info.layout == "yolo":
+            return (self.info.outputs.get("output", names[0]),)
+        roles = ("boxes", "scores", "labels")
+        if self.info.outputs:
+            chosen = tuple(self.info.outputs.get(r, "") for r in roles)
+        elif set(roles) <= set(names):
+            chosen = roles
+        else:
+            chosen = tuple(names[:3])
+        missing = [c for c in chosen if c not in names]
+        if missing:
+            raise ValueError(f"{path}: no output named {missing} (outputs: {names})")
+        return chosen
 
     def input_tensor(self, image_rgb: np.ndarray) -> tuple[np.ndarray, FloatArray]:
         """The network input (1, 3, H, W) float32 of an RGB frame and the frame → input map."""
@@ -153,9 +175,9 @@ class Detector:
     def detect(self, image_rgb: np.ndarray) -> Detections:
         """Detections of one RGB frame (H, W, 3) uint8, in frame pixels, best first."""
         x, A = self.input_tensor(image_rgb)
-        outputs = self.model.run({self.model.input_names[0]: x})
+        outputs = self.model.run({self.model.input_names[0]: x}, self.output_order)
         if self.info.layout == "boxes_scores_labels":
-            boxes, scores, classes = decode_boxes_scores_labels(outputs[:3])
+            boxes, scores, classes = decode_boxes_scores_labels(outputs)
         else:
             boxes, scores, classes = decode_yolo(outputs[0], len(self.info.labels),
                                                  self.info.score_threshold, self.info.nms_iou)

@@ -91,6 +91,23 @@ def test_boxes_scores_labels_layout_and_stretch(tmp_path: Path) -> None:
                                atol=1e-4)
 
 
+def test_outputs_are_found_by_name_whatever_their_order(tmp_path: Path) -> None:
+    # torchvision's exported detectors return boxes, labels, scores (in that order)
+    outputs = {"boxes": np.array([[10, 20, 50, 80]], np.float32),
+               "labels": np.array([1], np.int64), "scores": np.array([0.9], np.float32)}
+    meta = {"kind": "detector", "layout": "boxes_scores_labels", "input_size": [640, 480],
+            "labels": ["can", "book"]}
+    found = Detector(constant_graph(tmp_path / "tv", outputs, (480, 640), meta)).detect(FRAME)
+    assert found.labels == ("book",) and found.scores.tolist() == pytest.approx([0.9])
+    renamed = {"dets": outputs["boxes"], "cls": outputs["labels"], "conf": outputs["scores"]}
+    meta["outputs"] = {"boxes": "dets", "scores": "conf", "labels": "cls"}
+    again = Detector(constant_graph(tmp_path / "named", renamed, (480, 640), meta)).detect(FRAME)
+    np.testing.assert_allclose(again.boxes, found.boxes)
+    meta["outputs"] = {"boxes": "nope", "scores": "conf", "labels": "cls"}
+    with pytest.raises(ValueError, match="no output named"):
+        Detector(constant_graph(tmp_path / "bad", renamed, (480, 640), meta))
+
+
 @pytest.mark.parametrize(("meta", "message"), [
     (None, "kind"),
     ({"kind": "detector", "layout": "ssd", "input_size": [320, 320], "labels": ["a"]},
