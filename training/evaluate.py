@@ -113,7 +113,7 @@ def evaluate_models(scene: SceneMap, images: list[PosedImage], detector: Detecto
             truth = Ellipse.stack([ellipses[x[1]] for x in items])
             iou_insc[name] += ellipse_iou(Ellipse.inscribed_in_box(b), truth).tolist()
             if predictor is not None:
-                pred = predictor.predict(rgb, b, [[ids[x[1]]] for x in items])
+                pred = predictor.predict(rgb, b, [ids[x[1]] for x in items])
                 iou_pred[name] += np.nan_to_num(ellipse_iou(pred, truth)).tolist()
     out: dict[str, Any] = {"views": len(images)}
     if detector is not None:

@@ -98,27 +98,39 @@ class EllipsePredictor:
         batch *= 1 / 255
         return batch, H
 
-    def predict(self, image_rgb: np.ndarray, boxes: FloatArray, heads: list[list[int]]
-                ) -> Ellipse:
-        """One ellipse per box (B,), in image pixels; one network call for the whole frame.
+    def predict_heads(self, image_rgb: np.ndarray, boxes: FloatArray) -> Ellipse:
+        """Every head's ellipse for every box (B, M), image px; one network call per frame.
 
         Args:
             image_rgb: (H, W, 3) uint8.
             boxes: (B, 4) ``[x1, y1, x2, y2]`` px.
-            heads: per box, the object ids whose heads apply (those of the box's label).
-                With several, their ellipses are averaged in parameter space (a documented
-                simplification: the pose layer takes one ellipse per detection).
+
+        Column ``j`` is the ellipse that object ``info.object_ids[j]`` would project to, if
+        the box is that object (the paper's one network per object).
         """
+        m = len(self.info.object_ids)
         if len(boxes) == 0:
-            return Ellipse(np.zeros((0, 2)), np.ones((0, 2)), np.zeros(0))
+            return Ellipse(np.zeros((0, m, 2)), np.ones((0, m, 2)), np.zeros((0, m)))
         batch, H = self.crops(image_rgb, boxes)
         center, axes, scores, corr = self.model.run({"crops": batch}, OUTPUTS)
-        out = []
-        for i, ids in enumerate(heads):
-            idx = [self.heads[o] for o in ids if o in self.heads] or [0]
-            e = decode_ellipses(center[i, idx], axes[i, idx], scores[i, idx], corr[i, idx],
-                                np.broadcast_to(H[i], (len(idx), 3, 3)),
-                                self.info.input_size, self.info.multibin)
-            out.append(e[0] if len(idx) == 1 else Ellipse.from_params(
-                np.mean(e.as_params(), 0)))
-        return Ellipse.stack(out)
+        b = len(H)
+        flat = decode_ellipses(center.reshape(b * m, 2), axes.reshape(b * m, 2),
+                               scores.reshape(b * m, -1), corr.reshape(b * m, -1, 2),
+                               np.repeat(H, m, axis=0), self.info.input_size,
+                               self.info.multibin)
+        return Ellipse.from_params(flat.as_params().reshape(b, m, 5))
+
+    def predict(self, image_rgb: np.ndarray, boxes: FloatArray, object_ids: list[int]
+                ) -> Ellipse:
+        """One ellipse per box (B,): the head of each box's object (``object_ids``, (B,)).
+
+        Raises:
+            ValueError: an object id the model has no head for.
+        """
+        unknown = sorted(set(object_ids) - set(self.heads))
+        if unknown:
+            raise ValueError(f"the predictor has no head for objects {unknown}")
+        every = self.predict_heads(image_rgb, boxes)
+        if len(boxes) == 0:
+            return Ellipse(np.zeros((0, 2)), np.ones((0, 2)), np.zeros(0))
+        return every[np.arange(len(boxes)), np.array([self.heads[o] for o in object_ids])]

@@ -165,11 +165,14 @@ class Localizer:
         if detections is None:
             detections = self._detect(scene, models, rgb, timings)
         start = time.perf_counter()
-        ellipses = self._ellipses(scene, models, query, detections, rgb)
+        ellipses, per_object = self._ellipses(scene, models, query, detections, rgb)
         timings["ellipses"] = 1e3 * (time.perf_counter() - start)
         start = time.perf_counter()
-        report = self._pose(scene, query, detections, ellipses)
+        report = self._pose(scene, query, detections, ellipses, per_object)
         timings["pose"] = 1e3 * (time.perf_counter() - start)
+        if per_object is not None:  # answer with the ellipse of the object each one matched
+            match = np.maximum(report.matches, 0)
+            ellipses = per_object[np.arange(len(match)), match]
         return self._result(scene, query, detections, ellipses, report, timings)
 
     @staticmethod
@@ -192,8 +195,14 @@ class Localizer:
                                                 strict=True))
 
     def _ellipses(self, scene: SceneMap, models: SceneModels, query: LocalizeQuery,
-                  detections: tuple[Detection, ...], rgb: np.ndarray | None) -> Ellipse:
-        """The observed ellipse of every detection (px, as in the image)."""
+                  detections: tuple[Detection, ...], rgb: np.ndarray | None
+                  ) -> tuple[Ellipse, Ellipse | None]:
+        """The observed ellipse of every detection (D,) and, when needed, per object (D, M).
+
+        The per-object ellipses exist when the predictor ran on a label that several objects
+        share: each object's head gives its own 3D-aware ellipse for the box, and the pose
+        layer tries each (the paper's one network per object). Otherwise None.
+        """
         out: list[Ellipse | None] = []
         to_predict = []
         for i, det in enumerate(detections):
@@ -208,13 +217,34 @@ class Localizer:
             else:
                 out.append(None)
                 to_predict.append(i)
-        if to_predict:
-            predicted = self._predict(scene, models, [detections[i] for i in to_predict], rgb)
-            for k, i in enumerate(to_predict):
-                out[i] = predicted[k]
         if not out:
-            return Ellipse(np.zeros((0, 2)), np.ones((0, 2)), np.zeros(0))
-        return Ellipse.stack([e for e in out if e is not None])
+            return Ellipse(np.zeros((0, 2)), np.ones((0, 2)), np.zeros(0)), None
+        if not to_predict:
+            return Ellipse.stack([e for e in out if e is not None]), None
+        heads = self._predict(scene, models, [detections[i] for i in to_predict], rgb)
+        assert models.predictor is not None  # _predict checked it
+        head_of = models.predictor.heads
+        ids = [o.object_id for o in scene.objects]
+        labels = [scene.label(o.category_id) for o in scene.objects]
+        shared = False
+        rows: list[FloatArray] = []
+        for k, i in enumerate(to_predict):
+            mine = [j for j, m in enumerate(ids) if labels[j] == detections[i].label
+                    and m in head_of]
+            shared |= len(mine) > 1
+            first = heads[k, head_of[ids[mine[0]]]]
+            out[i] = first
+            row = np.repeat(first.as_params()[None], len(ids), 0)
+            for j in mine:
+                row[j] = heads[k, head_of[ids[j]]].as_params()
+            rows.append(row)
+        ellipses = Ellipse.stack([e for e in out if e is not None])
+        if not shared:
+            return ellipses, None
+        pairs = np.repeat(ellipses.as_params()[:, None], len(ids), 1)  # (D, M, 5)
+        for k, i in enumerate(to_predict):
+            pairs[i] = rows[k]
+        return ellipses, Ellipse.from_params(pairs)
 
     @staticmethod
     def _has_head(scene: SceneMap, models: SceneModels, label: str) -> bool:
@@ -228,7 +258,7 @@ class Localizer:
     @staticmethod
     def _predict(scene: SceneMap, models: SceneModels, detections: list[Detection],
                  rgb: np.ndarray | None) -> Ellipse:
-        """The predictor's ellipses for box detections (one network call)."""
+        """Every head's ellipse (B, H) for box detections (one network call)."""
         if models.predictor is None:
             raise LocalizeError("no_predictor", f"scene {scene.name!r} has no ellipse "
                                 "predictor: send ellipses, or boxes with ellipse_mode "
@@ -237,20 +267,24 @@ class Localizer:
             raise LocalizeError("image_required", "the ellipse predictor needs the image: "
                                 "send it with the boxes, or send ellipses, or ellipse_mode "
                                 "'inscribed'")
-        heads = [[o.object_id for o in scene.objects if scene.label(o.category_id) == d.label]
-                 for d in detections]
         boxes = np.array([d.box for d in detections], float)
-        return models.predictor.predict(rgb, boxes, heads)
+        return models.predictor.predict_heads(rgb, boxes)
 
     def _pose(self, scene: SceneMap, query: LocalizeQuery, detections: tuple[Detection, ...],
-              ellipses: Ellipse) -> PoseReport:
+              ellipses: Ellipse, per_object: Ellipse | None) -> PoseReport:
         label_to_category = {label: cid for cid, label in scene.category_id_to_label.items()}
         labels = np.array([label_to_category.get(d.label, -1) for d in detections],
                           dtype=np.int64)
         camera = query.camera
         ideal = camera.undistort_ellipse(ellipses) if len(ellipses) else ellipses
+        ideal_pairs = None
+        if per_object is not None:
+            D, M = per_object.shape
+            flat = per_object[np.arange(D * M) // M, np.arange(D * M) % M]
+            ideal_pairs = Ellipse.from_params(
+                camera.undistort_ellipse(flat).as_params().reshape(D, M, 5))
         problem = PoseProblem(ideal, labels, scene.ellipsoids, scene.category_ids, camera.K,
-                              scene.up)
+                              scene.up, pair_ellipses=ideal_pairs)
         prior = query.orientation
         if prior is not None and query.camera_axes is CameraAxes.OPENGL:
             prior = prior @ CV_FROM_GL

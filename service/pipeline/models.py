@@ -61,4 +61,4 @@ def warm_up(models: SceneModels, width: int = 640, height: int = 480) -> None:
         models.detector.detect(frame)
     if models.predictor is not None:
         box = np.array([[width * 0.4, height * 0.4, width * 0.6, height * 0.6]])
-        models.predictor.predict(frame, box, [[models.predictor.info.object_ids[0]]])
+        models.predictor.predict(frame, box, [models.predictor.info.object_ids[0]])

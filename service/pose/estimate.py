@@ -97,7 +97,7 @@ class _PairEstimator:
         assert self.prior_R_wc is not None
         prob = self.problem
         centers, ok = p1e(self.prior_R_wc, prob.ellipsoids[pairs[:, 1]],
-                          prob.ellipses[pairs[:, 0]], prob.K)
+                          prob.pair_ellipse(pairs), prob.K)
         R = np.broadcast_to(self.prior_R_wc.T, (int(ok.sum()), 3, 3)).copy()
         t = -np.einsum("hij,hj->hi", R, centers[ok])
         return Hypotheses(R, t, Solver.P1E)
@@ -105,7 +105,7 @@ class _PairEstimator:
     def _p3p(self, triplets: IntArray) -> Hypotheses:
         prob = self.problem
         K_inv = np.linalg.inv(prob.K)
-        centers = prob.ellipses.center[triplets[..., 0]]  # (B, 3, 2)
+        centers = prob.pair_ellipse(triplets).center  # (B, 3, 2)
         rays = np.concatenate([centers, np.ones((*centers.shape[:-1], 1))], -1) @ K_inv.T
         R, t, valid = p3p(rays, prob.ellipsoids.center[triplets[..., 1]])
         return Hypotheses(R[valid], t[valid], Solver.P3P)
@@ -114,7 +114,7 @@ class _PairEstimator:
         prob = self.problem
         Rs, ts = [], []
         for couple in couples:
-            R_wc, centers = p2e(prob.ellipsoids[couple[:, 1]], prob.ellipses[couple[:, 0]],
+            R_wc, centers = p2e(prob.ellipsoids[couple[:, 1]], prob.pair_ellipse(couple),
                                 prob.K, prob.up)
             Rs.append(np.swapaxes(R_wc, -1, -2))
             ts.append(-np.einsum("hij,hj->hi", np.swapaxes(R_wc, -1, -2), centers))

@@ -60,7 +60,7 @@ class _Residuals:
     def __init__(self, problem: PoseProblem, pairs: IntArray) -> None:
         self.K = problem.K
         self.Q = problem.ellipsoids[pairs[:, 1]].as_dual_quadric()  # (n, 4, 4)
-        pts, levels = level_set_points(problem.ellipses[pairs[:, 0]])
+        pts, levels = level_set_points(problem.pair_ellipse(pairs))
         self.points = pts  # (n, 24, 2)
         self.levels_sq = levels**2
 

@@ -36,7 +36,7 @@ def candidate_pairs(problem: PoseProblem) -> IntArray:
     Sorted by detection (the scoring relies on it).
     """
     same = problem.detection_labels[:, None] == problem.object_labels[None, :]
-    same &= problem.ellipses.valid[:, None]
+    same &= problem.pair_valid()
     return np.argwhere(same).astype(np.int64)
 
 
@@ -116,7 +116,7 @@ def centre_prescore(problem: PoseProblem, pairs: IntArray, R: FloatArray,
     x_cam = problem.ellipsoids.center @ np.swapaxes(R, -1, -2) + t[:, None, :]  # (H, M, 3)
     uv = x_cam[..., :2] / np.where(x_cam[..., 2:] > 0, x_cam[..., 2:], np.nan)
     px = uv * problem.K[[0, 1], [0, 1]] + problem.K[:2, 2]
-    det = problem.ellipses[pairs[:, 0]]
+    det = problem.pair_ellipse(pairs)
     d = px[:, pairs[:, 1]] - det.center  # (H, P, 2)
     Di = det.inverse_shape_matrix()  # (P, 2, 2)
     radius2 = (Di[:, 0, 0] * d[..., 0] ** 2 + 2 * Di[:, 0, 1] * d[..., 0] * d[..., 1]
@@ -152,14 +152,13 @@ def _score_subset(problem: PoseProblem, pairs: IntArray, R: FloatArray, t: Float
     D, M = problem.num_detections, len(problem.ellipsoids)
     H = len(R)
     params = project_all(problem, R, t)  # (H, M, 5)
-    det_params = problem.ellipses.as_params()
+    pair_params_det = problem.pair_ellipse(pairs).as_params()  # (P, 5)
     if H <= top_k:  # every hypothesis gets the exact score: no ranking needed
         matches, ious = -np.ones((H, D), np.int64), np.zeros((H, D))
         score, top = np.zeros(H), np.arange(H)
     else:
         proj_boxes = params_box(params[:, pairs[:, 1]])  # (H, P, 4)
-        box_scores = np.nan_to_num(box_iou(params_box(det_params[pairs[:, 0]])[None],
-                                           proj_boxes))
+        box_scores = np.nan_to_num(box_iou(params_box(pair_params_det)[None], proj_boxes))
         matches, ious = greedy_assignment(box_scores, pairs, D, M, threshold)
         score = ious.sum(1)
         top = np.argsort(-score, kind="stable")[:top_k]
@@ -167,7 +166,7 @@ def _score_subset(problem: PoseProblem, pairs: IntArray, R: FloatArray, t: Float
     exact = np.zeros(H, bool)
     if len(top):
         pair_params = params[top][:, pairs[:, 1]]  # (k, P, 5)
-        exact_ious = params_iou(det_params[pairs[:, 0]], pair_params)
+        exact_ious = params_iou(pair_params_det, pair_params)
         m_top, i_top = greedy_assignment(exact_ious, pairs, D, M, threshold)
         matches[top], ious[top] = m_top, i_top
         score[top] = i_top.sum(1)

@@ -44,6 +44,10 @@ class PoseProblem:
         object_labels: (M,) their labels (same label space as the detections).
         K: (3, 3) intrinsics of the undistorted pixels.
         up: (3,) the scene's vertical (P2E's zero-roll assumption uses it).
+        pair_ellipses: optional (D, M): the ellipse of detection d *as object m* — what a
+            predictor with one head per object gives (the paper's one network per object),
+            so that two objects of one label each get their own 3D-aware ellipse. Without
+            it every pair of a detection uses ``ellipses[d]``.
     """
 
     ellipses: Ellipse
@@ -52,6 +56,7 @@ class PoseProblem:
     object_labels: IntArray
     K: FloatArray
     up: FloatArray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
+    pair_ellipses: Ellipse | None = None
 
     def __post_init__(self) -> None:
         labels = np.asarray(self.detection_labels, dtype=np.int64).reshape(-1)
@@ -60,6 +65,9 @@ class PoseProblem:
             raise ValueError("detection_labels: one label per ellipse")
         if self.ellipsoids.shape != objects.shape:
             raise ValueError("object_labels: one label per ellipsoid")
+        if (self.pair_ellipses is not None
+                and self.pair_ellipses.shape != (*labels.shape, *objects.shape)):
+            raise ValueError("pair_ellipses: need one ellipse per (detection, ellipsoid)")
         up = as_float_array(self.up, (3,), "up")
         if np.linalg.norm(up) < 1e-9:
             raise ValueError("up: must be a non-zero vector")
@@ -72,6 +80,19 @@ class PoseProblem:
     def num_detections(self) -> int:
         """D."""
         return int(self.detection_labels.shape[0])
+
+    def pair_ellipse(self, pairs: IntArray) -> Ellipse:
+        """The observed ellipse (...,) of each pair (..., 2) ``[detection, ellipsoid]``."""
+        if self.pair_ellipses is None:
+            return self.ellipses[pairs[..., 0]]
+        return self.pair_ellipses[pairs[..., 0], pairs[..., 1]]
+
+    def pair_valid(self) -> BoolArray:
+        """(D, M) whether the ellipse of each (detection, ellipsoid) pair is usable."""
+        if self.pair_ellipses is None:
+            return np.broadcast_to(self.ellipses.valid[:, None],
+                                   (self.num_detections, len(self.ellipsoids)))
+        return np.asarray(self.pair_ellipses.valid)
 
 
 @dataclass(frozen=True)

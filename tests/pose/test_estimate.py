@@ -139,3 +139,51 @@ def test_p2e_fallback_is_bounded(rng: np.random.Generator, monkeypatch: pytest.M
     report = estimate_pose(problem, PoseOptions(max_p2e_samples=5))
     assert not report.success and report.failure_reason is FailureReason.NO_CONSISTENT_POSE
     assert 1 <= len(calls) <= 5
+
+
+def per_object_ellipses(scene: Scene) -> Ellipse:
+    """(D, M): what one head per object predicts for each detection.
+
+    The head of the detection's own object gives its exact outline; the head of any other
+    object gives a different shape (scaled by 1.3, turned by 0.4 rad), as a network trained on
+    another object would.
+    """
+    p = scene.problem
+    D, M = p.num_detections, len(p.ellipsoids)
+    params = np.repeat(scene.exact.as_params()[:, None], M, 1)  # (D, M, 5)
+    other = np.arange(M)[None] != scene.true_match[:, None]
+    params[..., 2:4] = np.where(other[..., None], params[..., 2:4] * 1.3, params[..., 2:4])
+    params[..., 4] = np.where(other, params[..., 4] + 0.4, params[..., 4])
+    assert params.shape == (D, M, 5)
+    return Ellipse.from_params(params)
+
+
+def test_per_object_ellipses_of_shared_labels_keep_the_pose_exact(
+        rng: np.random.Generator) -> None:
+    worse = 0
+    for _ in range(4):
+        scene = make_ellipsoid_scene(rng, SceneOptions(num_objects=8, num_labels=3))
+        p = scene.problem
+        pairs = per_object_ellipses(scene)
+        with_pairs = PoseProblem(p.ellipses, p.detection_labels, p.ellipsoids, p.object_labels,
+                                 p.K, p.up, pair_ellipses=pairs)
+        report = estimate_pose(with_pairs)
+        assert report.success
+        assert errors(report, scene)[0] < 1e-7
+        np.testing.assert_array_equal(report.matches, scene.true_match)
+        # one ellipse per detection, the mean of its label's heads: no longer exact
+        labels = p.detection_labels
+        mean = np.stack([pairs[d, np.flatnonzero(p.object_labels == labels[d])].as_params()
+                         .mean(0) for d in range(p.num_detections)])
+        averaged = PoseProblem(Ellipse.from_params(mean), labels, p.ellipsoids,
+                               p.object_labels, p.K, p.up)
+        other = estimate_pose(averaged)
+        worse += (not other.success) or errors(other, scene)[0] > 1e-4
+    assert worse >= 3
+
+
+def test_pair_ellipses_must_cover_every_pair() -> None:
+    e = Ellipse([[1.0, 2.0]], [[3.0, 2.0]], [0.0])
+    ellipsoids = Ellipsoid([[0, 0, 1.0], [0, 1, 1.0]], [[0.1, 0.1, 0.1]] * 2, [np.eye(3)] * 2)
+    with pytest.raises(ValueError, match="pair_ellipses"):
+        PoseProblem(e, [0], ellipsoids, [0, 0], VGA.K, pair_ellipses=e)
