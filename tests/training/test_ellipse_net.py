@@ -74,13 +74,13 @@ def test_loss_falls_when_fitting_a_tiny_set(rng: np.random.Generator) -> None:
         return terms["total"]
 
     net.train()
-    first = float(loss())
+    first = loss().item()
     for _ in range(60):
         opt.zero_grad()
         value = loss()
         value.backward()
         opt.step()
-    assert float(loss()) < 0.5 * first
+    assert loss().item() < 0.5 * first
 
 
 def test_onnx_export_matches_torch_and_carries_metadata(tmp_path: Path) -> None:
