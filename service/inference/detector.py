@@ -131,10 +131,7 @@ class Detector:
 
     def __init__(self, path: Path, threads: int = 0) -> None:
         self.model = OnnxModel(path, threads)
-        try:
-            self.info = DetectorInfo.from_metadata(self.model.metadata)
-        except (KeyError, ValueError, TypeError) as exc:
-            raise ValueError(f"{path}: bad detector metadata: {exc}") from exc
+        self.info = self.model.parse_metadata(DetectorInfo.from_metadata, "detector")
         if len(self.model.input_names) != 1:
             raise ValueError(f"{path}: a detector takes one input, this one takes "
                              f"{len(self.model.input_names)}")

@@ -79,10 +79,7 @@ class EllipsePredictor:
 
     def __init__(self, path: Path, threads: int = 0) -> None:
         self.model = OnnxModel(path, threads)
-        try:
-            self.info = PredictorInfo.from_metadata(self.model.metadata)
-        except (KeyError, ValueError, TypeError) as exc:
-            raise ValueError(f"{path}: bad predictor metadata: {exc}") from exc
+        self.info = self.model.parse_metadata(PredictorInfo.from_metadata, "predictor")
         missing = set(OUTPUTS) - set(self.model.output_names)
         if missing:
             raise ValueError(f"{path}: predictor lacks outputs {sorted(missing)}")

@@ -9,11 +9,14 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import onnxruntime as ort
+
+T = TypeVar("T")
 
 
 def default_threads() -> int:
@@ -58,6 +61,17 @@ class OnnxModel:
             except json.JSONDecodeError:
                 out[key] = value
         return out
+
+    def parse_metadata(self, parse: Callable[[dict[str, Any]], T], what: str) -> T:
+        """``parse(metadata)``, its KeyError/ValueError/TypeError turned into one clear error.
+
+        Raises:
+            ValueError: naming the file and the kind of model (``what``).
+        """
+        try:
+            return parse(self.metadata)
+        except (KeyError, ValueError, TypeError) as exc:
+            raise ValueError(f"{self.path}: bad {what} metadata: {exc}") from exc
 
     def run(self, feeds: dict[str, np.ndarray], outputs: tuple[str, ...] | None = None
             ) -> list[np.ndarray]:
