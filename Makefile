@@ -7,7 +7,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 DEV    := $(VENV)/.installed-dev
 
-.PHONY: run test lint typecheck unit bench bench-geometry bench-pose proto demo-models clean
+.PHONY: run test lint typecheck unit bench bench-geometry bench-pose bench-pipeline proto demo-models clean
 
 $(DEV): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -48,7 +48,11 @@ bench-geometry: $(DEV)
 bench-pose: $(DEV)
 	$(BIN)/python -m bench.pose
 
-bench: bench-geometry bench-pose
+## bench-pipeline: the image pipeline per stage, threads, predictor batching, memory -> bench/results/pipeline.{md,json}
+bench-pipeline: $(DEV)
+	$(BIN)/python -m bench.pipeline
+
+bench: bench-geometry bench-pose bench-pipeline
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache .hypothesis
