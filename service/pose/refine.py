@@ -153,7 +153,7 @@ def _levenberg_marquardt(fun: Callable[[FloatArray], FloatArray], x: FloatArray,
             r_new = fun((x + dx)[None])[0]
             cost_new = r_new @ r_new
             if cost_new <= cost:
-                converged = cost - cost_new <= 1e-14 * cost or np.all(np.abs(dx) <= steps)
+                converged = cost - cost_new <= 1e-10 * cost or np.all(np.abs(dx) <= steps)
                 x, cost, lam, improved = x + dx, cost_new, max(lam / 3, 1e-9), True
                 if converged:
                     return x, it
