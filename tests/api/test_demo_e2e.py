@@ -156,3 +156,22 @@ def test_image_errors_over_grpc(stub: pb_grpc.RelocalizerStub) -> None:
     reply = stub.Localize(pb.LocalizeRequest(scene="demo", camera=pb.Camera(**REQUEST["camera"]),
                                              image=grey))
     assert reply.status == "not_localized"
+
+
+def test_a_stream_of_frames_is_answered_in_order(stub: pb_grpc.RelocalizerStub) -> None:
+    import cv2
+
+    grey = cv2.imencode(".png", np.full((480, 640, 3), 90, np.uint8))[1].tobytes()
+    camera = pb.Camera(**REQUEST["camera"])
+    frames = [pb.LocalizeRequest(scene="demo", camera=camera, image=img, request_id=str(i))
+              for i, img in enumerate([IMAGE, grey, b"junk", IMAGE])]
+    replies = list(stub.LocalizeStream(iter(frames)))
+    assert len(replies) == 4
+    assert [r.WhichOneof("result") for r in replies] == ["response", "response", "problem",
+                                                          "response"]
+    assert [replies[i].response.request_id for i in (0, 1, 3)] == ["0", "1", "3"]
+    assert [replies[i].response.status for i in (0, 1, 3)] == ["localized", "not_localized",
+                                                               "localized"]
+    assert replies[2].problem.code == "not_an_image"
+    np.testing.assert_allclose(replies[0].response.pose.position,
+                               replies[3].response.pose.position, atol=1e-9)
