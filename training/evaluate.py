@@ -17,11 +17,11 @@ client would get:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 from service.geometry.ellipse import Ellipse
@@ -34,6 +34,8 @@ from service.pipeline.localizer import EllipseMode, LocalizeQuery, Localizer
 from service.pipeline.models import SceneModels
 from service.scene.dataset import PosedImage, load_dataset
 from service.scene.scene_map import SceneMap, load_scene_map
+from training.data.crops import ImageCache
+from training.runs import held_out_split
 
 
 @dataclass(frozen=True)
@@ -47,9 +49,8 @@ class EvalOptions:
 
 def held_out(images: list[PosedImage], val_every: int) -> list[PosedImage]:
     """Every ``val_every``-th image by file name: the views training held out."""
-    names = sorted(im.path for im in images)[::val_every]
-    keep = set(names)
-    return sorted((im for im in images if im.path in keep), key=lambda im: im.path)
+    _, held = held_out_split(images, lambda im: im.path, val_every)
+    return sorted(held, key=lambda im: im.path)
 
 
 def _truth(scene: SceneMap, im: PosedImage, min_visible: float
@@ -65,42 +66,44 @@ def _truth(scene: SceneMap, im: PosedImage, min_visible: float
     return np.array(boxes, float).reshape(-1, 4), labels, ellipses, ids
 
 
-def _match(pred: np.ndarray, pred_labels: tuple[str, ...], truth: np.ndarray,
-           truth_labels: list[str], iou: float) -> list[tuple[int, int]]:
-    """Greedy one-to-one matches (prediction, truth) in prediction order (best first)."""
-    used: set[int] = set()
+def match_boxes(pred: np.ndarray, pred_labels: Sequence[Any], truth: np.ndarray,
+                truth_labels: Sequence[Any], iou: float = 0.5) -> list[tuple[int, int]]:
+    """Greedy one-to-one matches ``(prediction, truth)`` at box IoU >= ``iou``, same label.
+
+    Predictions must come best first; each takes the unused truth box it overlaps most.
+    """
+    truth_labels = np.asarray(truth_labels)
+    used = np.zeros(len(truth), bool)
     out = []
     for i, (b, label) in enumerate(zip(pred, pred_labels, strict=True)):
-        best, best_iou = -1, iou
-        for j in range(len(truth)):
-            if j in used or truth_labels[j] != label:
-                continue
-            v = float(box_iou(b, truth[j]))
-            if v >= best_iou:
-                best, best_iou = j, v
-        if best >= 0:
-            used.add(best)
-            out.append((i, best))
+        if not len(truth):
+            break
+        overlap = np.where((truth_labels == label) & ~used, box_iou(b[None], truth), 0.0)
+        j = int(np.argmax(overlap))
+        if overlap[j] >= iou:
+            used[j] = True
+            out.append((i, j))
     return out
 
 
 def evaluate_models(scene: SceneMap, images: list[PosedImage], detector: Detector | None,
                     predictor: EllipsePredictor | None, options: EvalOptions = EvalOptions()
                     ) -> dict[str, Any]:
-    """The figures of the module docstring over ``images``; a JSON-ready dict."""
+    """The figures of the module docstring over ``images``; a JSON-ready dict.
+
+    Each frame is read once (kept in memory for the pose passes).
+    """
+    frames = ImageCache()
     tp = n_pred = n_true = 0
     iou_pred: dict[str, list[float]] = {"exact": [], "detector": []}
     iou_insc: dict[str, list[float]] = {"exact": [], "detector": []}
     for im in images:
-        frame = cv2.imread(str(im.path), cv2.IMREAD_COLOR)
-        if frame is None:
-            raise FileNotFoundError(f"cannot read {im.path}")
-        rgb = to_rgb(frame)
+        rgb = to_rgb(frames(im.path))
         boxes, labels, ellipses, ids = _truth(scene, im, options.min_visible)
         det_pairs: list[tuple[np.ndarray, int]] = []
         if detector is not None:
             found = detector.detect(rgb)
-            pairs = _match(found.boxes, found.labels, boxes, labels, options.match_iou)
+            pairs = match_boxes(found.boxes, found.labels, boxes, labels, options.match_iou)
             tp, n_pred, n_true = tp + len(pairs), n_pred + len(found.boxes), n_true + len(boxes)
             det_pairs = [(found.boxes[i], j) for i, j in pairs]
         if not len(boxes):
@@ -125,7 +128,7 @@ def evaluate_models(scene: SceneMap, images: list[PosedImage], detector: Detecto
                **({"predicted_iou": _mean(iou_pred[name])} if predictor is not None else {})}
         for name in iou_insc}
     if detector is not None:
-        out["pose"] = evaluate_pose(scene, images, SceneModels(detector, predictor))
+        out["pose"] = evaluate_pose(scene, images, SceneModels(detector, predictor), frames)
     return out
 
 
@@ -133,9 +136,10 @@ def _mean(values: list[float]) -> float | None:
     return float(np.mean(values)) if values else None
 
 
-def evaluate_pose(scene: SceneMap, images: list[PosedImage], models: SceneModels
-                  ) -> dict[str, Any]:
+def evaluate_pose(scene: SceneMap, images: list[PosedImage], models: SceneModels,
+                  frames: ImageCache | None = None) -> dict[str, Any]:
     """Pipeline pose accuracy on images, predicted vs inscribed ellipses, without/with prior."""
+    frames = frames or ImageCache()
     localizer = Localizer({scene.name: scene}, models={scene.name: models})
     modes = [EllipseMode.INSCRIBED] + ([EllipseMode.PREDICTED] if models.predictor else [])
     out: dict[str, Any] = {}
@@ -143,7 +147,7 @@ def evaluate_pose(scene: SceneMap, images: list[PosedImage], models: SceneModels
         for prior in (False, True):
             pos, rot, ms = [], [], []
             for im in images:
-                frame = cv2.imread(str(im.path), cv2.IMREAD_COLOR)
+                frame = frames(im.path)
                 truth = im.cam_from_world
                 query = LocalizeQuery(im.camera, None, scene.name,
                                       truth.inverse().R if prior else None,

@@ -15,7 +15,6 @@ from typing import Any
 import numpy as np
 import torch
 
-from service.geometry.iou import box_iou
 from service.scene.scene_map import SceneMap, load_scene_map
 from training.data.augment import AugmentOptions
 from training.data.crops import ImageCache
@@ -25,6 +24,7 @@ from training.data.detections import (
     detection_samples,
     make_example,
 )
+from training.evaluate import match_boxes
 from training.export.onnx_export import export_detector
 from training.models.detector import (
     CenterDetector,
@@ -61,21 +61,9 @@ def _batch(items: list[DetectionTargets]) -> tuple[torch.Tensor, ...]:
 
 def match_counts(pred_boxes: np.ndarray, pred_classes: np.ndarray, true_boxes: np.ndarray,
                  true_classes: np.ndarray, iou: float = 0.5) -> tuple[int, int, int]:
-    """(true positives, detections, ground-truth boxes) of one frame, greedy by order.
-
-    Predictions must come best first; each ground-truth box is matched once, same class.
-    """
-    used = np.zeros(len(true_boxes), bool)
-    tp = 0
-    for b, c in zip(pred_boxes, pred_classes, strict=True):
-        if not len(true_boxes):
-            break
-        overlap = np.where((true_classes == c) & ~used, box_iou(b[None], true_boxes), 0.0)
-        j = int(np.argmax(overlap))
-        if overlap[j] >= iou:
-            used[j] = True
-            tp += 1
-    return tp, len(pred_boxes), len(true_boxes)
+    """(true positives, detections, ground-truth boxes) of one frame (:func:`match_boxes`)."""
+    matches = match_boxes(pred_boxes, pred_classes, true_boxes, true_classes, iou)
+    return len(matches), len(pred_boxes), len(true_boxes)
 
 
 def evaluate(model: DetectorWithDecoding, items: list[DetectionSample],
