@@ -5,28 +5,27 @@ Method (exact up to root finding):
 1. IoU is invariant under affine maps, so each pair is mapped by the affinity that sends the
    "rounder" ellipse (smaller a/b, for conditioning) to the unit circle; the other becomes
    ellipse ``E``.
-2. Points of the circle are ``w = e^{it}``; substituting ``cos t = (w + 1/w)/2`` and
-   ``sin t = (w - 1/w)/2i`` into ``E``'s conic gives a complex quartic in ``w``, solved for all
-   pairs at once as eigenvalues of (N, 4, 4) companion matrices. Roots on the unit circle are
-   the boundary crossings (0 to 4).
+2. Points of the circle are written with the half-angle ``u = tan(t/2)``; ``E``'s conic there
+   is a real quartic in u (:mod:`service.geometry.polynomial`) whose real roots are the
+   boundary crossings (0 to 4).
 3. The intersection's boundary alternates between arcs of the circle and arcs of ``E``. Each
    arc between consecutive crossings belongs to it iff its midpoint lies inside the other
    curve; Green's theorem gives each arc's share of the area in closed form. With fewer than
    two crossings the ellipses are nested or disjoint, decided from their centres.
 
-Accuracy against a 4096-gon polygon clipping reference and its cost are in the tests and in
-``bench/``.
+Each pair is one call of the compiled scalar kernel :func:`iou_one` (which the pose scoring
+calls directly); :func:`params_iou` is the batched front. Accuracy against a polygon-clipping
+reference is in the tests, the cost in ``bench/results/geometry.md``.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from service.geometry.ellipse import Ellipse, params_box, params_from_shape, rotation_2d
-from service.geometry.polynomial import polish_roots, quartic_roots
-from service.geometry.types import BoolArray, ComplexArray, FloatArray
-
-_ROOT_TOL = 1e-6  # |w| within this of 1 counts as a crossing of the unit circle
+from service.geometry.ellipse import Ellipse
+from service.geometry.jit import kernel
+from service.geometry.polynomial import quartic_real_roots
+from service.geometry.types import FloatArray
 
 
 def box_iou(a: FloatArray, b: FloatArray) -> FloatArray:
@@ -60,14 +59,9 @@ def params_iou(params1: FloatArray, params2: FloatArray) -> FloatArray:
     Rows must be canonical ellipses or all-NaN placeholders (as ``Ellipse.as_params`` gives).
     """
     shape = np.broadcast_shapes(params1.shape[:-1], params2.shape[:-1])
-    p1 = np.broadcast_to(params1, (*shape, 5)).reshape(-1, 5)
-    p2 = np.broadcast_to(params2, (*shape, 5)).reshape(-1, 5)
-    out = np.zeros(len(p1))
-    b1, b2 = params_box(p1), params_box(p2)  # NaN boxes of placeholders never overlap
-    overlap = np.all((b1[:, :2] < b2[:, 2:]) & (b2[:, :2] < b1[:, 2:]), 1)
-    idx = np.flatnonzero(overlap)
-    out[idx] = _iou_pairs(p1[idx], p2[idx])
-    return out.reshape(shape)
+    p1 = np.ascontiguousarray(np.broadcast_to(params1, (*shape, 5)).reshape(-1, 5), float)
+    p2 = np.ascontiguousarray(np.broadcast_to(params2, (*shape, 5)).reshape(-1, 5), float)
+    return _iou_batch(p1, p2).reshape(shape)
 
 
 def ellipse_iou_matrix(e1: Ellipse, e2: Ellipse) -> FloatArray:
@@ -75,135 +69,153 @@ def ellipse_iou_matrix(e1: Ellipse, e2: Ellipse) -> FloatArray:
     return ellipse_iou(e1[:, None], e2[None, :])
 
 
-def _iou_pairs(p1: FloatArray, p2: FloatArray) -> FloatArray:
-    """IoU of K pairs of valid ellipses given as params rows (K, 5)."""
-    # The rounder ellipse becomes the unit circle.
-    swap = p1[:, 2] / p1[:, 3] > p2[:, 2] / p2[:, 3]
-    ref = np.where(swap[:, None], p2, p1)
-    other = np.where(swap[:, None], p1, p2)
-    center, S = _to_unit_circle_frame(ref, other)
-    axes, angle, _ = params_from_shape(S)
-    inter = _intersection_area(center, axes, angle)
-    area_other = np.pi * axes[:, 0] * axes[:, 1]
-    return np.asarray(np.clip(inter / (np.pi + area_other - inter), 0.0, 1.0))
+@kernel
+def _iou_batch(p1: FloatArray, p2: FloatArray) -> FloatArray:
+    out = np.empty(p1.shape[0])
+    for k in range(p1.shape[0]):
+        out[k] = iou_one(p1[k], p2[k])
+    return out
 
 
-def _to_unit_circle_frame(ref: FloatArray, other: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Centre (K, 2) and shape (K, 2, 2) of ``other`` where ``ref`` becomes the unit circle.
+@kernel
+def half_extents(a: float, b: float, angle: float) -> tuple[float, float]:
+    """Half width and height of the box of an ellipse (see ``ellipse.params_box``)."""
+    c, s = np.cos(angle), np.sin(angle)
+    return np.sqrt(a * a * c * c + b * b * s * s), np.sqrt(a * a * s * s + b * b * c * c)
 
-    The map is ``p' = L (p - c_ref)`` with ``L = diag(1/a, 1/b) R(θ)ᵀ``.
+
+@kernel
+def shape_params(s11: float, s12: float, s22: float) -> tuple[float, float, float]:
+    """Semi-axes ``a >= b`` and canonical angle of ``S = [[s11, s12], [s12, s22]]``.
+
+    The scalar twin of ``ellipse.params_from_shape``; NaNs when S is not positive definite.
     """
-    L = rotation_2d(ref[:, 4]).transpose(0, 2, 1) / ref[:, 2:4, None]
-    center = np.einsum("kij,kj->ki", L, other[:, :2] - ref[:, :2])
-    R = rotation_2d(other[:, 4])
-    S = (R * (other[:, None, 2:4] ** 2)) @ R.transpose(0, 2, 1)
-    return center, L @ S @ L.transpose(0, 2, 1)
+    mean = (s11 + s22) / 2
+    disc = np.hypot((s11 - s22) / 2, s12)
+    lam1, lam2 = mean + disc, mean - disc
+    if not (np.isfinite(lam2) and lam2 > 1e-300 + 1e-14 * abs(lam1)):
+        return np.nan, np.nan, np.nan
+    angle = 0.5 * np.arctan2(2 * s12, s11 - s22)
+    angle -= np.pi * np.floor((angle + np.pi / 2) / np.pi)
+    return np.sqrt(lam1), np.sqrt(lam2), angle
 
 
-def _intersection_area(center: FloatArray, axes: FloatArray, angle: FloatArray) -> FloatArray:
-    """Area (K,) of the unit disc ∩ the ellipse ``(center, axes, angle)`` (K, ·)."""
-    R = rotation_2d(angle)
-    D = (R / axes[:, None, :] ** 2) @ R.transpose(0, 2, 1)  # inverse shape matrix
-    t, n_cross = _circle_crossings(center, D)
-    area = np.empty(len(center))
-    nested = n_cross < 2
-    area[nested] = _nested_area(center[nested], axes[nested], D[nested])
-    cut = ~nested
-    if np.any(cut):
-        area[cut] = _arcs_area(t[cut], n_cross[cut], center[cut], axes[cut], R[cut], D[cut])
+@kernel
+def iou_one(p1: FloatArray, p2: FloatArray) -> float:
+    """Exact IoU of two ellipses given as rows ``[cx, cy, a, b, angle]`` (0 for NaN rows)."""
+    w1, h1 = half_extents(p1[2], p1[3], p1[4])
+    w2, h2 = half_extents(p2[2], p2[3], p2[4])
+    # NaN boxes of placeholders never overlap.
+    if not (abs(p1[0] - p2[0]) < w1 + w2 and abs(p1[1] - p2[1]) < h1 + h2):
+        return 0.0
+    ref, other = (p2, p1) if p1[2] / p1[3] > p2[2] / p2[3] else (p1, p2)  # rounder = circle
+    # Map p' = L (p - c_ref), L = diag(1/a, 1/b) R(θ)ᵀ, sending ref to the unit circle.
+    cr, sr = np.cos(ref[4]), np.sin(ref[4])
+    l11, l12, l21, l22 = cr / ref[2], sr / ref[2], -sr / ref[3], cr / ref[3]
+    dx, dy = other[0] - ref[0], other[1] - ref[1]
+    cx, cy = l11 * dx + l12 * dy, l21 * dx + l22 * dy
+    # Shape of `other` there: L S Lᵀ with S = R diag(a², b²) Rᵀ, i.e. (L R) diag(a², b²) (L R)ᵀ.
+    co, so = np.cos(other[4]), np.sin(other[4])
+    g11, g12 = (l11 * co + l12 * so) * other[2], (-l11 * so + l12 * co) * other[3]
+    g21, g22 = (l21 * co + l22 * so) * other[2], (-l21 * so + l22 * co) * other[3]
+    a, b, angle = shape_params(g11 * g11 + g12 * g12, g11 * g21 + g12 * g22,
+                               g21 * g21 + g22 * g22)
+    inter = _disc_intersection(cx, cy, a, b, angle)
+    return min(max(inter / (np.pi + np.pi * a * b - inter), 0.0), 1.0)
+
+
+@kernel
+def _disc_intersection(cx: float, cy: float, a: float, b: float, angle: float) -> float:
+    """Area of the unit disc ∩ the ellipse with centre (cx, cy), semi-axes a, b, angle."""
+    c, s = np.cos(angle), np.sin(angle)
+    # Inverse shape matrix D = R diag(1/a², 1/b²) Rᵀ.
+    d11 = c * c / a**2 + s * s / b**2
+    d22 = s * s / a**2 + c * c / b**2
+    d12 = c * s * (1 / a**2 - 1 / b**2)
+    t, n = _circle_crossings(cx, cy, d11, d12, d22)
+    if n < 2:  # nested or disjoint: decided from the centres
+        area_e = np.pi * a * b
+        if area_e <= np.pi and cx * cx + cy * cy < 1.0:
+            return area_e
+        inside = d11 * cx * cx + 2 * d12 * cx * cy + d22 * cy * cy < 1.0  # origin in E
+        return np.pi if area_e >= np.pi and inside else 0.0
+    return _arcs_area(t, n, cx, cy, a, b, c, s, d11, d12, d22)
+
+
+@kernel
+def _circle_crossings(cx: float, cy: float, d11: float, d12: float, d22: float
+                      ) -> tuple[FloatArray, int]:
+    """Sorted parameters t (4,) of the unit circle's crossings with ellipse (c, D), and n.
+
+    Unused slots hold +inf. The conic of the ellipse, ``F(x, y) = d11 x² + 2 d12 x y +
+    d22 y² + 2 m1 x + 2 m2 y + f`` with ``m = -D c`` and ``f = cᵀ D c - 1``, is evaluated on
+    the circle point ``e^{i(t + ψ)}`` written with ``u = tan(t / 2)``; times ``(1 + u²)²`` it
+    is a real quartic in u whose leading coefficient is ``F`` at the point ``t = π``. The
+    offset ψ is the one of eight directions where ``|F|`` is largest, so that no crossing is
+    near ``t = π`` (``u`` infinite) and the quartic keeps its degree.
+    """
+    m1, m2 = -(d11 * cx + d12 * cy), -(d12 * cx + d22 * cy)
+    f = -(cx * m1 + cy * m2) - 1.0
+    t = np.full(4, np.inf)
+    best, psi = -1.0, 0.0
+    for k in range(8):  # F at the circle point opposite to the offset ψ
+        x, y = -np.cos(k * np.pi / 4), -np.sin(k * np.pi / 4)
+        value = abs(d11 * x * x + 2 * d12 * x * y + d22 * y * y + 2 * m1 * x + 2 * m2 * y + f)
+        if value > best:
+            best, psi = value, k * np.pi / 4
+    # The conic in coordinates rotated by ψ (the circle point at t maps to angle t + ψ).
+    cp, sp = np.cos(psi), np.sin(psi)
+    e11 = d11 * cp * cp + 2 * d12 * cp * sp + d22 * sp * sp
+    e22 = d11 * sp * sp - 2 * d12 * cp * sp + d22 * cp * cp
+    e12 = (d22 - d11) * cp * sp + d12 * (cp * cp - sp * sp)
+    n1, n2 = m1 * cp + m2 * sp, -m1 * sp + m2 * cp
+    coeffs = np.empty(5)
+    coeffs[0] = e11 - 2 * n1 + f
+    coeffs[1] = 4 * (n2 - e12)
+    coeffs[2] = 4 * e22 - 2 * e11 + 2 * f
+    coeffs[3] = 4 * (e12 + n2)
+    coeffs[4] = e11 + 2 * n1 + f
+    size = np.abs(coeffs).max()
+    if size < 1e-12 or abs(coeffs[0]) < 1e-9 * size:  # identical to the circle: "nested"
+        return t, 0
+    u, n = quartic_real_roots(coeffs)
+    for k in range(n):
+        t[k] = 2 * np.arctan(u[k]) + psi
+        t[k] -= 2 * np.pi * np.floor((t[k] + np.pi) / (2 * np.pi))
+    t.sort()
+    return t, n
+
+
+@kernel
+def _arcs_area(t: FloatArray, n: int, cx: float, cy: float, a: float, b: float, c: float,
+               s: float, d11: float, d12: float, d22: float) -> float:
+    """Green's-theorem area of disc ∩ ellipse from the n sorted circle crossings t (4,).
+
+    The boundary alternates between arcs of the circle and arcs of the ellipse; an arc belongs
+    to it iff its midpoint lies inside the other curve. A circle arc contributes ½ Δt; an
+    ellipse arc [s0, s1] contributes ½ [a b Δs + c × (u(s1) - u(s0))], u(s) = p(s) - c.
+    """
+    area = 0.0
+    for k in range(n):
+        dt = (t[k + 1] if k + 1 < n else t[0] + 2 * np.pi) - t[k]
+        mx, my = np.cos(t[k] + dt / 2) - cx, np.sin(t[k] + dt / 2) - cy
+        if d11 * mx * mx + 2 * d12 * mx * my + d22 * my * my < 1.0:
+            area += 0.5 * dt
+    # The same crossings as parameters of the ellipse c + R diag(a, b) (cos σ, sin σ).
+    sig = np.full(4, np.inf)
+    for k in range(n):
+        px, py = np.cos(t[k]) - cx, np.sin(t[k]) - cy
+        sig[k] = np.arctan2((-s * px + c * py) / b, (c * px + s * py) / a)
+    sig.sort()
+    for k in range(n):
+        ds = (sig[k + 1] if k + 1 < n else sig[0] + 2 * np.pi) - sig[k]
+        mid = sig[k] + ds / 2
+        ux, uy = a * np.cos(mid), b * np.sin(mid)
+        qx, qy = cx + c * ux - s * uy, cy + s * ux + c * uy
+        if qx * qx + qy * qy < 1.0:
+            u0x, u0y = a * np.cos(sig[k]), b * np.sin(sig[k])
+            u1x, u1y = a * np.cos(sig[k] + ds), b * np.sin(sig[k] + ds)
+            dux = c * (u1x - u0x) - s * (u1y - u0y)
+            duy = s * (u1x - u0x) + c * (u1y - u0y)
+            area += 0.5 * (a * b * ds + cx * duy - cy * dux)
     return area
-
-
-def _circle_crossings(center: FloatArray, D: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Parameters t (K, 4) of the unit circle's crossings with ellipse (center, D), sorted.
-
-    Unused slots hold +inf; also returns the number of crossings (K,).
-    """
-    # Conic of the ellipse: pᵀ D p - 2 (D c)ᵀ p + cᵀ D c - 1 = 0, written as
-    # M11 x² + 2 M12 x y + M22 y² + 2 m1 x + 2 m2 y + f = 0.
-    m = -np.einsum("kij,kj->ki", D, center)
-    f = np.einsum("ki,ki->k", center, -m) - 1.0
-    d11, d12, d22 = D[:, 0, 0], D[:, 0, 1], D[:, 1, 1]
-    # 4 w² × conic(cos t, sin t) = c4 w⁴ + c3 w³ + c2 w² + c1 w + c0 (self-inversive).
-    c4 = (d11 - d22) - 2j * d12
-    c3 = 4 * (m[:, 0] - 1j * m[:, 1])
-    c2 = (2 * (d11 + d22) + 4 * f).astype(complex)
-    coeffs: ComplexArray = np.stack([c4, c3, c2, np.conj(c3), np.conj(c4)], 1).astype(complex)
-    scale = np.abs(coeffs).max(1)
-    identical = scale < 1e-12
-    coeffs = coeffs / np.where(identical, 1.0, scale)[:, None]
-    # A vanishing leading term (ellipse also a circle here) drops the degree; perturbing c4
-    # and c0 equally moves the lost roots to ~0 and ~inf, far from the unit circle, and the
-    # polishing below runs on the unperturbed polynomial.
-    stable = coeffs.copy()
-    tiny = np.abs(stable[:, 0]) < 1e-9
-    stable[tiny, 0] = stable[tiny, 4] = 1e-9
-    roots = quartic_roots(stable)
-    if np.any(tiny):
-        roots[tiny] = polish_roots(coeffs[tiny], roots[tiny])
-    on_circle = (np.abs(np.abs(roots) - 1.0) < _ROOT_TOL) & ~identical[:, None]
-    t = np.where(on_circle, np.angle(roots), np.inf)
-    t.sort(1)
-    # Identical ellipses: mark as "nested" (n < 2) and let _nested_area return the full disc.
-    return t, on_circle.sum(1)
-
-
-def _inside(points: FloatArray, center: FloatArray, D: FloatArray) -> BoolArray:
-    """Whether points (K, P, 2) lie inside ellipses (center (K, 2), D (K, 2, 2))."""
-    d = points - center[:, None, :]
-    return np.asarray(np.einsum("kpi,kij,kpj->kp", d, D, d) < 1.0)
-
-
-def _nested_area(center: FloatArray, axes: FloatArray, D: FloatArray) -> FloatArray:
-    """Intersection area of the unit disc and an ellipse whose boundaries do not cross.
-
-    They are nested (the smaller one's centre lies inside the larger) or disjoint.
-    """
-    area_e = np.pi * axes[:, 0] * axes[:, 1]
-    e_in_disc = (area_e <= np.pi) & (np.sum(center**2, 1) < 1.0)
-    origin = np.zeros((len(center), 1, 2))
-    disc_in_e = (area_e >= np.pi) & _inside(origin, center, D)[:, 0]
-    return np.where(e_in_disc, area_e, np.where(disc_in_e, np.pi, 0.0))
-
-
-def _next_cyclic(t: FloatArray, n: FloatArray) -> FloatArray:
-    """For sorted parameters t (K, 4) with n valid (K,), the next one cyclically (+2π wrap)."""
-    k = np.arange(4)[None, :]
-    nxt = np.take_along_axis(t, np.minimum(k + 1, 3).repeat(len(t), 0), 1)
-    first = t[:, :1] + 2 * np.pi
-    return np.where(k + 1 < n[:, None], nxt, first)
-
-
-def _arcs_area(t: FloatArray, n: FloatArray, center: FloatArray, axes: FloatArray,
-               R: FloatArray, D: FloatArray) -> FloatArray:
-    """Green's-theorem area of disc ∩ ellipse from the sorted circle crossings t (K, 4)."""
-    used = np.arange(4)[None, :] < n[:, None]
-    t = np.where(used, t, 0.0)
-    # Arcs of the unit circle (area term ½ Δt about the origin).
-    dt = np.where(used, _next_cyclic(t, n) - t, 0.0)
-    mid = t + dt / 2
-    mid_in = _inside(np.stack([np.cos(mid), np.sin(mid)], -1), center, D)
-    area = 0.5 * np.sum(np.where(used & mid_in, dt, 0.0), 1)
-    # The same crossings as parameters s of the ellipse c + R diag(a, b) (cos s, sin s).
-    pts = np.stack([np.cos(t), np.sin(t)], -1)
-    local = np.einsum("kji,kpj->kpi", R, pts - center[:, None, :]) / axes[:, None, :]
-    s = np.where(used, np.arctan2(local[..., 1], local[..., 0]), np.inf)
-    s.sort(1)
-    s = np.where(used, s, 0.0)
-    ds = np.where(used, _next_cyclic(s, n) - s, 0.0)
-    s_mid = s + ds / 2
-    mid_pts = _ellipse_points(s_mid, center, axes, R)
-    in_disc = np.sum(mid_pts**2, -1) < 1.0
-    # Arc [s0, s1] contributes ½ [a b Δs + c × (u(s1) - u(s0))], u(s) = p(s) - c.
-    du = _ellipse_points(s + ds, center, axes, R) - _ellipse_points(s, center, axes, R)
-    cross = center[:, None, 0] * du[..., 1] - center[:, None, 1] * du[..., 0]
-    ab = axes[:, 0] * axes[:, 1]
-    area += 0.5 * np.sum(np.where(used & in_disc, ab[:, None] * ds + cross, 0.0), 1)
-    return np.asarray(area)
-
-
-def _ellipse_points(s: FloatArray, center: FloatArray, axes: FloatArray,
-                    R: FloatArray) -> FloatArray:
-    """Points (K, P, 2) of ellipses at parameters s (K, P)."""
-    unit = np.stack([np.cos(s), np.sin(s)], -1) * axes[:, None, :]
-    return np.asarray(np.einsum("kij,kpj->kpi", R, unit) + center[:, None, :])

@@ -1,127 +1,195 @@
-"""Vectorized roots of complex quartics (Ferrari's closed form, polished by Newton steps).
+"""Real roots of real quartics and cubics (Ferrari and Cardano in real arithmetic, compiled).
 
-LAPACK's eigen-solver on companion matrices costs ~12 µs per 4×4 matrix here, which dominates
-the ellipse IoU of large batches. Ferrari's method costs a few dozen array operations for any
-number of quartics (small batches go to the eigen-solver directly); each root is then
-polished by Newton steps on the original polynomial, and the few rows where the result is
-still poor (clustered roots, cancellations) are recomputed with the eigen-solver, so the
-answer is as accurate as ``numpy.roots`` in every case.
+Both the exact ellipse IoU (circle crossings, in the half-angle parameter) and P3P (Grunert's
+quartic) need only the *real* roots of a real quartic, a few hundred times per frame, so this
+solver avoids complex arithmetic altogether:
 
-Ferrari (for the depressed quartic ``y⁴ + p y² + q y + r``, ``w = y - a/4``): with ``m`` a
-root of the resolvent cubic ``m³ + p m² + (p²/4 - r) m - q²/8 = 0`` and ``s = sqrt(2m)``,
-the quartic factors as ``(y² - s y + p/2 + m + q/(2s)) (y² + s y + p/2 + m - q/(2s))``.
+1. normalize and depress: ``w = y - a/4`` gives ``y⁴ + p y² + q y + r``;
+2. the resolvent cubic ``m³ + p m² + (p²/4 - r) m - q²/8 = 0`` always has a real root
+   ``m >= 0`` (its value is ``-q²/8 <= 0`` at 0); with its largest real root and
+   ``s = sqrt(2m)`` the quartic factors into ``(y² - s y + p/2 + m + q/(2s))
+   (y² + s y + p/2 + m - q/(2s))`` (for ``q = 0`` it is a quadratic in ``y²``);
+3. each quadratic contributes its real roots; a discriminant within rounding of zero counts as
+   a double root (tangency);
+4. every root is polished by Newton steps on the original polynomial while they lower
+   ``|p(w)|`` (Ferrari alone loses the small roots of a quartic whose roots span many orders
+   of magnitude; Newton restores them in a few steps).
+
+Roots that fail a check (backward error, two starts polished onto one root, a mean much
+larger than the smallest root) are recomputed from the companion matrix's eigenvalues.
+The largest root of the cubic comes from Cardano's formula (one real root) or the
+trigonometric form (three), polished by Newton steps. Callers must keep the leading
+coefficient away from zero (the IoU kernel rotates its problem so that it is).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from service.geometry.types import BoolArray, ComplexArray
-
-_CUBE_ROOTS_OF_UNITY = np.exp(2j * np.pi * np.arange(3) / 3)
-#: Below this many quartics the eigen-solver's per-matrix cost is smaller than Ferrari's
-#: fixed cost of ~60 array operations (measured with ``make bench-geometry``'s machine).
-_EIGEN_BELOW = 24
+from service.geometry.jit import kernel
+from service.geometry.types import FloatArray
 
 
-def _cubic_largest_root(b: ComplexArray, c: ComplexArray, d: ComplexArray) -> ComplexArray:
-    """The root of largest modulus of ``m³ + b m² + c m + d`` (K,) by Cardano."""
-    P = c - b * b / 3
-    Q = 2 * b**3 / 27 - b * c / 3 + d
-    disc = np.sqrt(Q * Q / 4 + P**3 / 27)
-    # The sign that avoids cancellation in u³.
-    u3 = np.where(np.abs(-Q / 2 + disc) >= np.abs(-Q / 2 - disc), -Q / 2 + disc, -Q / 2 - disc)
-    u = u3 ** (1 / 3)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        us = u[:, None] * _CUBE_ROOTS_OF_UNITY
-        xs = np.where(np.abs(us) > 0, us - P[:, None] / (3 * us), 0.0)
-    ms = xs - b[:, None] / 3
-    return np.asarray(np.take_along_axis(ms, np.argmax(np.abs(ms), 1)[:, None], 1)[:, 0])
-
-
-def _ferrari(coeffs: ComplexArray) -> ComplexArray:
-    """Roots (K, 4) of monic-normalized quartics given as (K, 5) coefficients, highest first."""
-    a, b, c, d = (coeffs[:, k] / coeffs[:, 0] for k in range(1, 5))
-    p = b - 3 * a * a / 8
-    q = c - a * b / 2 + a**3 / 8
-    r = d - a * c / 4 + a * a * b / 16 - 3 * a**4 / 256
-    m = _cubic_largest_root(p, p * p / 4 - r, -q * q / 8)
-    s = np.sqrt(2 * m)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        half_q_over_s = np.where(np.abs(s) > 0, q / (2 * s), 0.0)
-    roots = []
-    for sign in (1.0, -1.0):  # y² ∓ s y + (p/2 + m ± q/(2s)) = 0
-        lin = -sign * s
-        const = p / 2 + m + sign * half_q_over_s
-        root_disc = np.sqrt(lin * lin - 4 * const)
-        roots += [(-lin + root_disc) / 2, (-lin - root_disc) / 2]
-    return np.stack(roots, 1) - a[:, None] / 4
-
-
-def _evaluate(coeffs: ComplexArray, w: ComplexArray) -> tuple[ComplexArray, ComplexArray]:
-    """Values and derivatives (K, R) of quartics (K, 5) at points w (K, R) by Horner."""
-    p = np.broadcast_to(coeffs[:, :1], w.shape).astype(complex)
-    dp = np.zeros_like(p)
+@kernel
+def _eval_quartic(c: FloatArray, w: float) -> tuple[float, float]:
+    """Value and derivative of the quartic ``c`` (5,, highest first) at ``w`` (Horner)."""
+    p, dp = c[0], 0.0
     for k in range(1, 5):
         dp = dp * w + p
-        p = p * w + coeffs[:, k : k + 1]
+        p = p * w + c[k]
     return p, dp
 
 
-def polish_roots(coeffs: ComplexArray, roots: ComplexArray, steps: int = 2) -> ComplexArray:
-    """Newton steps on roots (K, R) of quartics (K, 5), kept only where they lower ``|p(w)|``."""
-    for _ in range(steps):
-        p, dp = _evaluate(coeffs, roots)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            candidate = roots - p / dp
-        p_new, _ = _evaluate(coeffs, candidate)
-        better = np.isfinite(candidate) & (np.abs(p_new) < np.abs(p))
-        roots = np.where(better, candidate, roots)
-    return roots
+@kernel
+def cubic_largest_root(b: float, c: float, d: float) -> float:
+    """The largest real root of ``m³ + b m² + c m + d``."""
+    shift = b / 3
+    P = c - b * shift
+    Q = 2 * shift**3 - shift * c + d
+    disc = Q * Q / 4 + P**3 / 27
+    if disc > 0:  # one real root; the sign choice avoids cancellation in u³
+        u = np.cbrt(-Q / 2 - np.copysign(np.sqrt(disc), Q))
+        x = u - P / (3 * u) if u != 0 else 0.0
+    elif P < 0:  # three real roots, the largest at k = 0
+        rho = np.sqrt(-P / 3)
+        cos3 = min(max(-Q / (2 * rho**3), -1.0), 1.0)
+        x = 2 * rho * np.cos(np.arccos(cos3) / 3)
+    else:  # P = Q = 0: a triple root
+        x = 0.0
+    m = x - shift
+    for _ in range(2):  # Newton polish on the cubic itself
+        f = ((m + b) * m + c) * m + d
+        df = (3 * m + 2 * b) * m + c
+        if df == 0:
+            break
+        step = f / df
+        if not np.isfinite(step):
+            break
+        m -= step
+    return m
 
 
-def _poor(coeffs: ComplexArray, roots: ComplexArray, tol: float) -> BoolArray:
-    """Rows whose roots do not reproduce the polynomial (backward error above ``tol``)."""
-    p, _ = _evaluate(coeffs, roots)
-    powers = np.abs(roots)[..., None] ** np.arange(4, -1, -1)
-    size = np.sum(np.abs(coeffs)[:, None, :] * powers, -1)
-    with np.errstate(invalid="ignore"):
-        bad = ~(np.abs(p) <= tol * size)
-    # Vieta: the roots must also sum to -c3/c4 (catches a root found twice, another missed).
-    total = -coeffs[:, 1] / coeffs[:, 0]
-    scale = np.maximum(np.abs(roots).max(1), 1.0)
-    return np.asarray(bad.any(1) | ~(np.abs(roots.sum(1) - total) <= 1e3 * tol * 4 * scale))
+@kernel
+def _quadratic_real_roots(b: float, c: float, out: FloatArray, n: int, tol: float) -> int:
+    """Append the real roots of ``y² + b y + c`` to ``out`` from index n; returns the new n."""
+    disc = b * b - 4 * c
+    if disc < 0:
+        if disc < -tol * (b * b + 4 * abs(c)):
+            return n
+        disc = 0.0
+    root = np.sqrt(disc)
+    # Stable form: the root of larger modulus first, the other by Vieta.
+    big = -(b + np.copysign(root, b)) / 2
+    out[n] = big
+    out[n + 1] = c / big if big != 0 else 0.0
+    return n + 2
 
 
-def quartic_roots(coeffs: ComplexArray, polish_steps: int = 2, tol: float = 1e-12) -> ComplexArray:
-    """All four complex roots of each quartic ``c4 w⁴ + c3 w³ + c2 w² + c1 w + c0``.
+@kernel
+def _newton(c: FloatArray, w: float, max_steps: int) -> float:
+    """Newton steps on the quartic ``c`` from ``w`` while they lower ``|p(w)|``."""
+    f, df = _eval_quartic(c, w)
+    for _ in range(max_steps):
+        if df == 0:
+            break
+        candidate = w - f / df
+        f_new, df_new = _eval_quartic(c, candidate)
+        if not (np.isfinite(candidate) and abs(f_new) < abs(f)):
+            break
+        done = abs(candidate - w) <= 1e-15 * abs(w)
+        w, f, df = candidate, f_new, df_new
+        if done:
+            break
+    return w
 
-    Args:
-        coeffs: (K, 5) complex coefficients, highest degree first, ``c4 != 0``.
-        polish_steps: Newton steps applied to every root.
-        tol: backward-error bound; rows above it are recomputed by the eigen-solver.
+
+@kernel
+def _trustworthy(c: FloatArray, roots: FloatArray, n: int, tol: float) -> bool:
+    """Whether n polished roots are distinct roots of ``c`` (backward error below ``tol``)."""
+    for i in range(n):
+        w = roots[i]
+        size, power = 0.0, 1.0
+        for k in range(4, -1, -1):
+            size += abs(c[k]) * power
+            power *= abs(w)
+        if not abs(_eval_quartic(c, w)[0]) <= tol * size:
+            return False
+        for j in range(i):  # two starts polished onto one root: one of them was not real
+            if abs(roots[j] - w) <= 1e-9 * max(1.0, abs(w)):
+                return False
+    return True
+
+
+@kernel
+def _companion_real_roots(c: FloatArray, roots: FloatArray, max_polish: int) -> int:
+    """Real roots of ``c`` from the companion matrix's eigenvalues (the slow, sure path)."""
+    companion = np.zeros((4, 4), np.complex128)
+    for i in range(3):
+        companion[i + 1, i] = 1.0
+    for i in range(4):
+        companion[i, 3] = -c[4 - i] / c[0]
+    n = 0
+    for z in np.linalg.eigvals(companion):
+        if abs(z.imag) <= 1e-7 * max(1.0, abs(z)):
+            roots[n] = _newton(c, z.real, max_polish)
+            n += 1
+    return n
+
+
+@kernel
+def quartic_real_roots(c: FloatArray, max_polish: int = 8) -> tuple[FloatArray, int]:
+    """Real roots of ``c[0] w⁴ + c[1] w³ + c[2] w² + c[3] w + c[4]`` (``c[0] != 0``).
 
     Returns:
-        (K, 4) roots, in no particular order.
-
-    >>> r = quartic_roots(np.array([[1, 0, -5, 0, 4]], dtype=complex))  # (w²-1)(w²-4)
-    >>> np.sort(r.real).round(12).tolist()
-    [[-2.0, -1.0, 1.0, 2.0]]
+        roots (4,) whose first n are the real roots in ascending order (the rest NaN), and n.
     """
-    coeffs = np.asarray(coeffs, dtype=complex)
-    if len(coeffs) <= _EIGEN_BELOW:
-        return _companion_roots(coeffs, polish_steps)
-    with np.errstate(all="ignore"):
-        roots = polish_roots(coeffs, _ferrari(coeffs), polish_steps)
-        poor = _poor(coeffs, roots, tol)
-    if np.any(poor):
-        roots[poor] = _companion_roots(coeffs[poor], polish_steps)
-    return roots
+    roots = np.full(4, np.nan)
+    a, b, cc, d = c[1] / c[0], c[2] / c[0], c[3] / c[0], c[4] / c[0]
+    p = b - 3 * a * a / 8
+    q = cc - a * b / 2 + a**3 / 8
+    r = d - a * cc / 4 + a * a * b / 16 - 3 * a**4 / 256
+    tol = 1e-10
+    scale = max(abs(p), np.sqrt(abs(r)), abs(q) ** (2 / 3), 1e-300)
+    m = cubic_largest_root(p, p * p / 4 - r, -q * q / 8)
+    n = 0
+    if m > 1e-14 * scale:
+        s = np.sqrt(2 * m)
+        n = _quadratic_real_roots(-s, p / 2 + m + q / (2 * s), roots, n, tol)
+        n = _quadratic_real_roots(s, p / 2 + m - q / (2 * s), roots, n, tol)
+    else:  # q ≈ 0: y⁴ + p y² + r, a quadratic in z = y²
+        z = np.full(2, np.nan)
+        nz = _quadratic_real_roots(p, r, z, 0, tol)
+        for k in range(nz):
+            if z[k] >= 0:
+                roots[n], roots[n + 1] = np.sqrt(z[k]), -np.sqrt(z[k])
+                n += 2
+    for k in range(n):
+        roots[k] = _newton(c, roots[k] - a / 4, max_polish)
+    # Depressing by a/4 cancels digits of roots much smaller than the roots' mean (and can
+    # turn a complex pair into two spurious real roots): then ask the eigen-solver.
+    smallest = np.inf
+    for k in range(n):
+        smallest = min(smallest, abs(roots[k]))
+    if abs(a) / 4 > 1e4 * max(smallest, 1e-300) or not _trustworthy(c, roots, n, 1e-12):
+        roots[:] = np.nan
+        n = _companion_real_roots(c, roots, max_polish)
+    roots[:n].sort()
+    return roots, n
 
 
-def _companion_roots(coeffs: ComplexArray, polish_steps: int) -> ComplexArray:
-    """Roots (K, 4) as eigenvalues of companion matrices, polished."""
-    companion = np.zeros((len(coeffs), 4, 4), dtype=complex)
-    companion[:, 1:, :3] = np.eye(3)
-    companion[:, :, 3] = -coeffs[:, :0:-1] / coeffs[:, :1]
-    return polish_roots(coeffs, np.linalg.eigvals(companion).astype(complex), polish_steps)
+@kernel
+def _quartic_real_roots_batch(coeffs: FloatArray, max_polish: int) -> FloatArray:
+    out = np.empty((coeffs.shape[0], 4))
+    for k in range(coeffs.shape[0]):
+        out[k] = quartic_real_roots(coeffs[k], max_polish)[0]
+    return out
+
+
+def real_roots(coeffs: FloatArray, max_polish: int = 8) -> FloatArray:
+    """Real roots (K, 4) of K real quartics (K, 5) (highest degree first), ascending, NaN-padded.
+
+    >>> real_roots(np.array([[1.0, 0.0, -5.0, 0.0, 4.0]]))  # (w²-1)(w²-4)
+    array([[-2., -1.,  1.,  2.]])
+    """
+    coeffs = np.ascontiguousarray(coeffs, dtype=np.float64).reshape(-1, 5)
+    return _quartic_real_roots_batch(coeffs, max_polish)

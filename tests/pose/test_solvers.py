@@ -10,10 +10,9 @@ from scipy.spatial.transform import Rotation
 from service.geometry.ellipse import Ellipse
 from service.geometry.ellipsoid import project_ellipsoids
 from service.geometry.rigid import Rigid3, rotation_angle_deg
-from service.pose.solvers.absolute_orientation import rigid_from_triplets
 from service.pose.solvers.p1e import p1e
 from service.pose.solvers.p2e import p2e, zero_roll_rotation
-from service.pose.solvers.p3p import p3p
+from service.pose.solvers.p3p import p3p, rigid_from_triplet
 from tests.fixtures.geometry import VGA, random_camera_looking_at, random_ellipsoids
 
 seeds = st.integers(0, 2**32 - 1)
@@ -93,9 +92,10 @@ def test_rigid_alignment_recovers_transforms(rng: np.random.Generator) -> None:
     t = rng.normal(size=(10, 3))
     x_a = rng.normal(size=(10, 5, 3))
     x_b = x_a @ np.swapaxes(R, -1, -2) + t[:, None]
-    R_tri, t_tri = rigid_from_triplets(x_a[:, :3], x_b[:, :3])
-    np.testing.assert_allclose(R_tri, R, atol=1e-10)
-    np.testing.assert_allclose(t_tri, t, atol=1e-10)
+    for k in range(10):
+        R_tri, t_tri = rigid_from_triplet(x_a[k, :3], x_b[k, :3])
+        np.testing.assert_allclose(R_tri, R[k], atol=1e-10)
+        np.testing.assert_allclose(t_tri, t[k], atol=1e-10)
 
 
 def test_zero_roll_rotation_convention() -> None:

@@ -15,62 +15,138 @@ and depths along the rays ``s₂ = u s₁, s₃ = v s₁``, the law of cosines g
 camera-frame points ``s_i j_i`` and the pose by rigid alignment.
 
 Preconditions: the three world points are not collinear; the bearings are distinct. Up to four
-solutions per triplet; invalid slots are flagged.
+solutions per triplet; invalid slots are flagged. Compiled: one triplet per kernel call
+(:func:`p3p_one`), batched by :func:`p3p`.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from service.geometry.polynomial import quartic_roots
+from service.geometry.jit import kernel
+from service.geometry.polynomial import quartic_real_roots
 from service.geometry.types import BoolArray, FloatArray
-from service.pose.solvers.absolute_orientation import rigid_from_triplets
 
 
-def _grunert_quartic(a2: FloatArray, b2: FloatArray, c2: FloatArray, ca: FloatArray,
-                     cb: FloatArray, cg: FloatArray) -> FloatArray:
-    """Coefficients (T, 5), highest first, of Grunert's quartic in ``v``."""
-    k1 = (a2 - c2) / b2
-    k2 = (a2 + c2) / b2
-    A4 = (k1 - 1) ** 2 - 4 * c2 / b2 * ca**2
-    A3 = 4 * (k1 * (1 - k1) * cb - (1 - k2) * ca * cg + 2 * c2 / b2 * ca**2 * cb)
-    A2 = 2 * (k1**2 - 1 + 2 * k1**2 * cb**2 + 2 * (b2 - c2) / b2 * ca**2
-              - 4 * k2 * ca * cb * cg + 2 * (b2 - a2) / b2 * cg**2)
-    A1 = 4 * (-k1 * (1 + k1) * cb + 2 * a2 / b2 * cg**2 * cb - (1 - k2) * ca * cg)
-    A0 = (1 + k1) ** 2 - 4 * a2 / b2 * cg**2
-    return np.stack([A4, A3, A2, A1, A0], -1)
-
-
-def _polish_depths(s: FloatArray, valid: BoolArray, a2: FloatArray, b2: FloatArray,
-                   c2: FloatArray, ca: FloatArray, cb: FloatArray, cg: FloatArray,
-                   steps: int = 3) -> FloatArray:
-    """Newton steps on the three law-of-cosines equations for the depths (T, 4, 3).
+@kernel
+def _polish_depths(s: FloatArray, a2: float, b2: float, c2: float, ca: float, cb: float,
+                   cg: float, steps: int = 3) -> None:
+    """Newton steps in place on the three law-of-cosines equations for the depths s (3,).
 
     Grunert's elimination can lose digits near degenerate triplets (~1e-5 seen); the
     equations themselves are well conditioned there, so a few steps restore full precision.
+    The Jacobian ``[[0, p, q], [r, 0, w], [x, y, 0]]`` is solved by Cramer's rule.
     """
-    ca, cb, cg = ca[:, None], cb[:, None], cg[:, None]
-    a2, b2, c2 = a2[:, None], b2[:, None], c2[:, None]
     for _ in range(steps):
-        s1, s2, s3 = s[..., 0], s[..., 1], s[..., 2]
-        F = np.stack([s2 * s2 + s3 * s3 - 2 * s2 * s3 * ca - a2,
-                      s1 * s1 + s3 * s3 - 2 * s1 * s3 * cb - b2,
-                      s1 * s1 + s2 * s2 - 2 * s1 * s2 * cg - c2], -1)
-        # Jacobian [[0, p, q], [r, 0, w], [x, y, 0]], solved by Cramer's rule (batched
-        # np.linalg.solve costs ~10x more on these tiny systems).
+        s1, s2, s3 = s[0], s[1], s[2]
+        f1 = s2 * s2 + s3 * s3 - 2 * s2 * s3 * ca - a2
+        f2 = s1 * s1 + s3 * s3 - 2 * s1 * s3 * cb - b2
+        f3 = s1 * s1 + s2 * s2 - 2 * s1 * s2 * cg - c2
         p, q = 2 * s2 - 2 * s3 * ca, 2 * s3 - 2 * s2 * ca
         r, w = 2 * s1 - 2 * s3 * cb, 2 * s3 - 2 * s1 * cb
         x, y = 2 * s1 - 2 * s2 * cg, 2 * s2 - 2 * s1 * cg
         det = p * w * x + q * r * y
-        ok = valid & (np.abs(det) > 1e-12)
-        safe = np.where(ok, det, 1.0)
-        f1, f2, f3 = F[..., 0], F[..., 1], F[..., 2]
-        d1 = (-w * y * f1 + q * y * f2 + p * w * f3) / safe
-        d2 = (w * x * f1 - q * x * f2 + q * r * f3) / safe
-        d3 = (r * y * f1 + p * x * f2 - p * r * f3) / safe
-        step = np.stack([d1, d2, d3], -1)
-        s = s - np.where(ok[..., None], step, 0.0)
-    return s
+        if not abs(det) > 1e-12:
+            return
+        s[0] -= (-w * y * f1 + q * y * f2 + p * w * f3) / det
+        s[1] -= (w * x * f1 - q * x * f2 + q * r * f3) / det
+        s[2] -= (r * y * f1 + p * x * f2 - p * r * f3) / det
+
+
+@kernel
+def _triad(x: FloatArray) -> FloatArray:
+    """Orthonormal frame (3, 3) (columns: first edge, in-plane normal, plane normal) of x."""
+    F = np.empty((3, 3))
+    e1 = x[1] - x[0]
+    e1 /= np.sqrt(e1 @ e1)
+    n = np.cross(e1, x[2] - x[0])
+    n /= np.sqrt(n @ n)
+    F[:, 0], F[:, 1], F[:, 2] = e1, np.cross(n, e1), n
+    return F
+
+
+@kernel
+def rigid_from_triplet(x_in_a: FloatArray, x_in_b: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """``b_from_a`` (R, t) mapping congruent, non-collinear point triplets (3, 3) (rows).
+
+    The triad method: the same orthonormal frame is built on both triplets, ``R = F_b F_aᵀ``,
+    ``t = x_b0 - R x_a0``; exact for congruent triplets (as P3P's are).
+    """
+    Fa, Fb = _triad(x_in_a), _triad(x_in_b)
+    R = np.zeros((3, 3))
+    for i in range(3):
+        for j in range(3):
+            for k in range(3):
+                R[i, j] += Fb[i, k] * Fa[j, k]
+    t = x_in_b[0] - R @ x_in_a[0]
+    return R, t
+
+
+@kernel
+def p3p_one(bearings: FloatArray, X: FloatArray, R_out: FloatArray, t_out: FloatArray,
+            valid: BoolArray) -> None:
+    """All P3P solutions of one triplet, written into the output slots.
+
+    Args:
+        bearings: (3, 3) rays of the three image points (rows), any length.
+        X: (3, 3) the three world points (rows).
+        R_out: (4, 3, 3) rotations of ``cam_from_world``, one slot per root.
+        t_out: (4, 3) their translations.
+        valid: (4,) set where a slot holds a solution.
+    """
+    valid[:] = False
+    j = np.empty((3, 3))
+    for k in range(3):
+        j[k] = bearings[k] / np.sqrt(bearings[k] @ bearings[k])
+    a2 = np.sum((X[1] - X[2]) ** 2)
+    b2 = np.sum((X[0] - X[2]) ** 2)
+    c2 = np.sum((X[0] - X[1]) ** 2)
+    ca, cb, cg = j[1] @ j[2], j[0] @ j[2], j[0] @ j[1]
+    # Grunert's quartic in v = s3 / s1 (Haralick et al. 1994).
+    k1, k2 = (a2 - c2) / b2, (a2 + c2) / b2
+    coeffs = np.empty(5)
+    coeffs[0] = (k1 - 1) ** 2 - 4 * c2 / b2 * ca**2
+    coeffs[1] = 4 * (k1 * (1 - k1) * cb - (1 - k2) * ca * cg + 2 * c2 / b2 * ca**2 * cb)
+    coeffs[2] = 2 * (k1**2 - 1 + 2 * k1**2 * cb**2 + 2 * (b2 - c2) / b2 * ca**2
+                     - 4 * k2 * ca * cb * cg + 2 * (b2 - a2) / b2 * cg**2)
+    coeffs[3] = 4 * (-k1 * (1 + k1) * cb + 2 * a2 / b2 * cg**2 * cb - (1 - k2) * ca * cg)
+    coeffs[4] = (1 + k1) ** 2 - 4 * a2 / b2 * cg**2
+    if not (np.all(np.isfinite(coeffs)) and abs(coeffs[0]) > 1e-12):
+        return
+    roots, n = quartic_real_roots(coeffs)
+    scale = np.sqrt(max(a2, b2, c2))
+    depths = np.empty(3)
+    x_cam = np.empty((3, 3))
+    for slot in range(n):
+        v = roots[slot]
+        u = ((k1 - 1) * v**2 - 2 * k1 * cb * v + 1 + k1) / (2 * (cg - v * ca))
+        s1 = np.sqrt(b2 / (1 + v**2 - 2 * v * cb))
+        if not (v > 0 and u > 0 and np.isfinite(u) and np.isfinite(s1)):
+            continue
+        depths[0], depths[1], depths[2] = s1, u * s1, v * s1
+        _polish_depths(depths, a2, b2, c2, ca, cb, cg)
+        for k in range(3):
+            x_cam[k] = depths[k] * j[k]
+        R, t = rigid_from_triplet(X, x_cam)
+        # Alignment of exact depths reproduces the points; drop spurious roots that do not.
+        fits = True  # (NaN-safe: collinear triplets give NaN frames)
+        for k in range(3):
+            d = R @ X[k] + t - x_cam[k]
+            fits &= np.sqrt(d @ d) < 1e-6 * scale
+        if fits:
+            R_out[slot], t_out[slot], valid[slot] = R, t, True
+
+
+@kernel
+def _p3p_batch(bearings: FloatArray, X: FloatArray
+               ) -> tuple[FloatArray, FloatArray, BoolArray]:
+    T = bearings.shape[0]
+    R = np.zeros((T, 4, 3, 3))
+    t = np.zeros((T, 4, 3))
+    valid = np.zeros((T, 4), np.bool_)
+    for k in range(T):
+        p3p_one(bearings[k], X[k], R[k], t[k], valid[k])
+    return R, t, valid
 
 
 def p3p(bearings: FloatArray, x_in_world: FloatArray
@@ -82,39 +158,8 @@ def p3p(bearings: FloatArray, x_in_world: FloatArray
         x_in_world: (T, 3, 3) the three world points (rows).
 
     Returns:
-        R (T, 4, 3, 3) and t (T, 4, 3) of ``cam_from_world`` candidates, and valid (T, 4).
+        R (T, 4, 3, 3) and t (T, 4, 3) of ``cam_from_world`` candidates, and valid (T, 4)
+        (invalid slots hold zeros).
     """
-    j = bearings / np.linalg.norm(bearings, axis=-1, keepdims=True)
-    X = np.asarray(x_in_world, dtype=float)
-    a2 = np.sum((X[:, 1] - X[:, 2]) ** 2, -1)
-    b2 = np.sum((X[:, 0] - X[:, 2]) ** 2, -1)
-    c2 = np.sum((X[:, 0] - X[:, 1]) ** 2, -1)
-    ca = np.sum(j[:, 1] * j[:, 2], -1)
-    cb = np.sum(j[:, 0] * j[:, 2], -1)
-    cg = np.sum(j[:, 0] * j[:, 1], -1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        coeffs = _grunert_quartic(a2, b2, c2, ca, cb, cg)
-        ok_poly = np.all(np.isfinite(coeffs), -1) & (np.abs(coeffs[:, 0]) > 1e-12)
-        safe = np.where(ok_poly[:, None], coeffs, [1.0, 0.0, 0.0, 0.0, -1.0])
-        roots = quartic_roots(safe.astype(complex))
-        v = roots.real
-        real = np.abs(roots.imag) <= 1e-7 * np.maximum(1.0, np.abs(roots))
-        k1 = ((a2 - c2) / b2)[:, None]
-        u = (((k1 - 1) * v**2 - 2 * k1 * cb[:, None] * v + 1 + k1)
-             / (2 * (cg[:, None] - v * ca[:, None])))
-        s1 = np.sqrt(b2[:, None] / (1 + v**2 - 2 * v * cb[:, None]))
-    valid = ok_poly[:, None] & real & (v > 0) & (u > 0) & np.isfinite(s1) & np.isfinite(u)
-    depths = np.stack([s1, u * s1, v * s1], -1)  # (T, 4, 3)
-    depths = _polish_depths(depths, valid, a2, b2, c2, ca, cb, cg)
-    tri, slot = np.nonzero(valid)
-    x_in_cam = depths[tri, slot][..., None] * j[tri]  # (V, 3, 3) for the V valid roots
-    R_v, t_v = rigid_from_triplets(X[tri], x_in_cam)
-    # Alignment of exact depths reproduces the points; drop spurious roots that do not.
-    fit = X[tri] @ np.swapaxes(R_v, -1, -2) + t_v[:, None, :]
-    scale = np.sqrt(np.maximum(np.maximum(a2, b2), c2))[tri]
-    good = np.max(np.linalg.norm(fit - x_in_cam, axis=-1), -1) < 1e-6 * scale
-    R = np.tile(np.eye(3), (*valid.shape, 1, 1))
-    t = np.zeros((*valid.shape, 3))
-    R[tri, slot], t[tri, slot] = R_v, t_v
-    valid[tri, slot] = good
-    return R, t, valid
+    return _p3p_batch(np.ascontiguousarray(bearings, dtype=float),
+                      np.ascontiguousarray(x_in_world, dtype=float))
