@@ -21,3 +21,11 @@ def rng(request: pytest.FixtureRequest) -> np.random.Generator:
     """A generator whose seed depends only on the test's node id, so failures reproduce."""
     digest = hashlib.sha256(request.node.nodeid.encode()).digest()
     return np.random.default_rng(int.from_bytes(digest[:8], "little"))
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Compile the pose kernels once, before any test: numba's cache then serves every later
+    process (the servers some tests start must not spend their readiness timeout compiling)."""
+    from service.pose.estimate import warm_up
+
+    warm_up()

@@ -17,6 +17,7 @@ from service.api.rest.app import Lifecycle, create_app
 from service.api.settings import Settings
 from service.pipeline.localizer import Localizer
 from service.pipeline.models import load_scene_models, warm_up
+from service.pose.estimate import warm_up as pose_warm_up
 from service.pose.types import PoseOptions
 from service.scene.scene_map import SceneMap, load_scene_map
 
@@ -42,10 +43,12 @@ def load_scenes(folder: Path) -> dict[str, SceneMap]:
 def build_localizer(settings: Settings) -> Localizer:
     """The localizer over the settings' scene folder, with every scene's models loaded.
 
-    Each model gets one ONNX Runtime session, warmed up here (before any transport reports
-    ready) unless ``settings.warm_up`` is off.
+    Each model gets one ONNX Runtime session; the models and the compiled pose kernels are
+    warmed up here (before any transport reports ready) unless ``settings.warm_up`` is off.
     """
     scenes = load_scenes(settings.scenes_dir)
+    if settings.warm_up:
+        log.info("pose kernels ready in %.1f s", pose_warm_up())
     models = {}
     for name, scene in scenes.items():
         if not scene.models:

@@ -20,7 +20,7 @@ import numpy as np
 
 from service.geometry.camera import projection_matrix
 from service.geometry.ellipse import Ellipse
-from service.geometry.rigid import Rigid3
+from service.geometry.rigid import Rigid3, is_rotation
 from service.geometry.types import BoolArray, FloatArray, as_float_array
 
 
@@ -45,9 +45,7 @@ class Ellipsoid:
         shape = np.broadcast_shapes(center.shape[:-1], axes.shape[:-1], R.shape[:-2])
         if np.any(axes <= 0):
             raise ValueError("axes: semi-axes must be > 0")
-        eye = np.eye(3)
-        if not np.allclose(R @ np.swapaxes(R, -1, -2), eye, atol=1e-6) or np.any(
-                np.linalg.det(R) < 0):
+        if not is_rotation(R):
             raise ValueError("R: must be orthonormal with det +1")
         object.__setattr__(self, "center", np.broadcast_to(center, (*shape, 3)).copy())
         object.__setattr__(self, "axes", np.broadcast_to(axes, (*shape, 3)).copy())
@@ -64,7 +62,11 @@ class Ellipsoid:
         return self.shape[0]
 
     def __getitem__(self, index: Any) -> Ellipsoid:
-        return Ellipsoid(self.center[index], self.axes[index], self.R[index])
+        # Parts of a valid batch are valid: no second check (this is on the pose path).
+        out = object.__new__(Ellipsoid)
+        for name in ("center", "axes", "R"):
+            object.__setattr__(out, name, np.asarray(getattr(self, name)[index]))
+        return out
 
     @classmethod
     def stack(cls, ellipsoids: list[Ellipsoid]) -> Ellipsoid:

@@ -23,9 +23,13 @@ from __future__ import annotations
 import numpy as np
 
 from service.geometry.ellipse import Ellipse
-from service.geometry.jit import kernel
+from service.geometry.jit import inline_kernel, kernel
 from service.geometry.polynomial import quartic_real_roots
+from service.geometry.small import sort_prefix
 from service.geometry.types import FloatArray
+
+_COS8 = (1.0, np.sqrt(0.5), 0.0, -np.sqrt(0.5), -1.0, -np.sqrt(0.5), 0.0, np.sqrt(0.5))
+_SIN8 = (0.0, np.sqrt(0.5), 1.0, np.sqrt(0.5), 0.0, -np.sqrt(0.5), -1.0, -np.sqrt(0.5))
 
 
 def box_iou(a: FloatArray, b: FloatArray) -> FloatArray:
@@ -77,14 +81,14 @@ def _iou_batch(p1: FloatArray, p2: FloatArray) -> FloatArray:
     return out
 
 
-@kernel
+@inline_kernel
 def half_extents(a: float, b: float, angle: float) -> tuple[float, float]:
     """Half width and height of the box of an ellipse (see ``ellipse.params_box``)."""
     c, s = np.cos(angle), np.sin(angle)
     return np.sqrt(a * a * c * c + b * b * s * s), np.sqrt(a * a * s * s + b * b * c * c)
 
 
-@kernel
+@inline_kernel
 def shape_params(s11: float, s12: float, s22: float) -> tuple[float, float, float]:
     """Semi-axes ``a >= b`` and canonical angle of ``S = [[s11, s12], [s12, s22]]``.
 
@@ -157,14 +161,14 @@ def _circle_crossings(cx: float, cy: float, d11: float, d12: float, d22: float
     m1, m2 = -(d11 * cx + d12 * cy), -(d12 * cx + d22 * cy)
     f = -(cx * m1 + cy * m2) - 1.0
     t = np.full(4, np.inf)
-    best, psi = -1.0, 0.0
-    for k in range(8):  # F at the circle point opposite to the offset ψ
-        x, y = -np.cos(k * np.pi / 4), -np.sin(k * np.pi / 4)
+    best, pick = -1.0, 0
+    for k in range(8):  # F at the circle point opposite to the offset ψ = k π/4
+        x, y = -_COS8[k], -_SIN8[k]
         value = abs(d11 * x * x + 2 * d12 * x * y + d22 * y * y + 2 * m1 * x + 2 * m2 * y + f)
         if value > best:
-            best, psi = value, k * np.pi / 4
+            best, pick = value, k
     # The conic in coordinates rotated by ψ (the circle point at t maps to angle t + ψ).
-    cp, sp = np.cos(psi), np.sin(psi)
+    psi, cp, sp = pick * np.pi / 4, _COS8[pick], _SIN8[pick]
     e11 = d11 * cp * cp + 2 * d12 * cp * sp + d22 * sp * sp
     e22 = d11 * sp * sp - 2 * d12 * cp * sp + d22 * cp * cp
     e12 = (d22 - d11) * cp * sp + d12 * (cp * cp - sp * sp)
@@ -182,7 +186,7 @@ def _circle_crossings(cx: float, cy: float, d11: float, d12: float, d22: float
     for k in range(n):
         t[k] = 2 * np.arctan(u[k]) + psi
         t[k] -= 2 * np.pi * np.floor((t[k] + np.pi) / (2 * np.pi))
-    t.sort()
+    sort_prefix(t, n)
     return t, n
 
 
@@ -206,7 +210,7 @@ def _arcs_area(t: FloatArray, n: int, cx: float, cy: float, a: float, b: float, 
     for k in range(n):
         px, py = np.cos(t[k]) - cx, np.sin(t[k]) - cy
         sig[k] = np.arctan2((-s * px + c * py) / b, (c * px + s * py) / a)
-    sig.sort()
+    sort_prefix(sig, n)
     for k in range(n):
         ds = (sig[k + 1] if k + 1 < n else sig[0] + 2 * np.pi) - sig[k]
         mid = sig[k] + ds / 2

@@ -32,3 +32,13 @@ F = TypeVar("F", bound=Callable[..., Any])
 def kernel(fn: F) -> F:
     """Compile ``fn`` with the project's numba settings (see the module docstring)."""
     return cast(F, numba.njit(cache=True, nogil=True, error_model="numpy")(fn))
+
+
+def inline_kernel(fn: F) -> F:
+    """:func:`kernel` for small helpers, inlined into every compiled caller.
+
+    A call between compiled functions that passes arrays costs ~10–20 ns (argument structs,
+    reference counts), more than a 3×3 product: helpers called in inner loops are inlined.
+    """
+    return cast(F, numba.njit(cache=True, nogil=True, error_model="numpy",
+                              inline="always")(fn))

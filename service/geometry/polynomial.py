@@ -26,12 +26,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from service.geometry.jit import kernel
+from service.geometry.jit import inline_kernel, kernel
+from service.geometry.small import sort_prefix
 from service.geometry.types import FloatArray
 
+#: Quartic coefficients (5,), highest degree first: an array or a tuple (kernels pass tuples).
+Coeffs = FloatArray | tuple[float, ...]
 
-@kernel
-def _eval_quartic(c: FloatArray, w: float) -> tuple[float, float]:
+
+@inline_kernel
+def _eval_quartic(c: Coeffs, w: float) -> tuple[float, float]:
     """Value and derivative of the quartic ``c`` (5,, highest first) at ``w`` (Horner)."""
     p, dp = c[0], 0.0
     for k in range(1, 5):
@@ -69,7 +73,7 @@ def cubic_largest_root(b: float, c: float, d: float) -> float:
     return m
 
 
-@kernel
+@inline_kernel
 def _quadratic_real_roots(b: float, c: float, out: FloatArray, n: int, tol: float) -> int:
     """Append the real roots of ``y² + b y + c`` to ``out`` from index n; returns the new n."""
     disc = b * b - 4 * c
@@ -85,8 +89,8 @@ def _quadratic_real_roots(b: float, c: float, out: FloatArray, n: int, tol: floa
     return n + 2
 
 
-@kernel
-def _newton(c: FloatArray, w: float, max_steps: int) -> float:
+@inline_kernel
+def _newton(c: Coeffs, w: float, max_steps: int) -> float:
     """Newton steps on the quartic ``c`` from ``w`` while they lower ``|p(w)|``."""
     f, df = _eval_quartic(c, w)
     for _ in range(max_steps):
@@ -94,9 +98,9 @@ def _newton(c: FloatArray, w: float, max_steps: int) -> float:
             break
         candidate = w - f / df
         f_new, df_new = _eval_quartic(c, candidate)
-        if not (np.isfinite(candidate) and abs(f_new) < abs(f)):
+        if not abs(f_new) < abs(f):  # also stops on NaN
             break
-        done = abs(candidate - w) <= 1e-15 * abs(w)
+        done = abs(candidate - w) <= 1e-14 * abs(w)
         w, f, df = candidate, f_new, df_new
         if done:
             break
@@ -104,7 +108,7 @@ def _newton(c: FloatArray, w: float, max_steps: int) -> float:
 
 
 @kernel
-def _trustworthy(c: FloatArray, roots: FloatArray, n: int, tol: float) -> bool:
+def _trustworthy(c: Coeffs, roots: FloatArray, n: int, tol: float) -> bool:
     """Whether n polished roots are distinct roots of ``c`` (backward error below ``tol``)."""
     for i in range(n):
         w = roots[i]
@@ -121,7 +125,7 @@ def _trustworthy(c: FloatArray, roots: FloatArray, n: int, tol: float) -> bool:
 
 
 @kernel
-def _companion_real_roots(c: FloatArray, roots: FloatArray, max_polish: int) -> int:
+def _companion_real_roots(c: Coeffs, roots: FloatArray, max_polish: int) -> int:
     """Real roots of ``c`` from the companion matrix's eigenvalues (the slow, sure path)."""
     companion = np.zeros((4, 4), np.complex128)
     for i in range(3):
@@ -137,7 +141,7 @@ def _companion_real_roots(c: FloatArray, roots: FloatArray, max_polish: int) -> 
 
 
 @kernel
-def quartic_real_roots(c: FloatArray, max_polish: int = 8) -> tuple[FloatArray, int]:
+def quartic_real_roots(c: Coeffs, max_polish: int = 8) -> tuple[FloatArray, int]:
     """Real roots of ``c[0] w⁴ + c[1] w³ + c[2] w² + c[3] w + c[4]`` (``c[0] != 0``).
 
     Returns:
@@ -149,7 +153,7 @@ def quartic_real_roots(c: FloatArray, max_polish: int = 8) -> tuple[FloatArray, 
     q = cc - a * b / 2 + a**3 / 8
     r = d - a * cc / 4 + a * a * b / 16 - 3 * a**4 / 256
     tol = 1e-10
-    scale = max(abs(p), np.sqrt(abs(r)), abs(q) ** (2 / 3), 1e-300)
+    scale = max(abs(p), np.sqrt(abs(r)), np.cbrt(q * q), 1e-300)
     m = cubic_largest_root(p, p * p / 4 - r, -q * q / 8)
     n = 0
     if m > 1e-14 * scale:
@@ -173,7 +177,7 @@ def quartic_real_roots(c: FloatArray, max_polish: int = 8) -> tuple[FloatArray, 
     if abs(a) / 4 > 1e4 * max(smallest, 1e-300) or not _trustworthy(c, roots, n, 1e-12):
         roots[:] = np.nan
         n = _companion_real_roots(c, roots, max_polish)
-    roots[:n].sort()
+    sort_prefix(roots, n)
     return roots, n
 
 

@@ -67,10 +67,20 @@ class Quaternion:
         return np.asarray(Rotation.from_quat([self.x, self.y, self.z, self.w]).as_matrix())
 
 
+def is_rotation(R: FloatArray, atol: float = 1e-6) -> bool:
+    """Whether every matrix of R (..., 3, 3) is orthonormal (to ``atol``) with det +1.
+
+    The tolerance is ``np.allclose``'s (``atol`` plus 1e-5 on the unit diagonal), written
+    out: this runs on every pose and ``np.allclose`` costs ~50 µs.
+    """
+    err = np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3))
+    return bool(np.all(err <= atol + 1e-5 * np.eye(3)) and np.all(np.linalg.det(R) > 0))
+
+
 def _check_rotation(R: FloatArray, atol: float = 1e-6) -> FloatArray:
     """Return ``R`` as a float (3, 3) array after checking it is a proper rotation."""
     R = as_float_array(R, (3, 3), "R")
-    if not np.allclose(R @ R.T, np.eye(3), atol=atol) or np.linalg.det(R) < 0:
+    if not is_rotation(R, atol):
         raise ValueError("R must be orthonormal with det +1")
     return R
 

@@ -15,6 +15,7 @@ assignment (:mod:`service.pose.scoring`), the best is refined on its inliers
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -24,7 +25,7 @@ from service.geometry.rigid import Quaternion, Rigid3
 from service.geometry.types import FloatArray
 from service.pose.ransac import RansacOptions, ransac
 from service.pose.refine import refine_pose
-from service.pose.scoring import Scores, candidate_pairs, score_poses
+from service.pose.scoring import FrameScorer, Scores, candidate_pairs
 from service.pose.solvers.p1e import p1e
 from service.pose.solvers.p2e import p2e
 from service.pose.solvers.p3p import p3p
@@ -61,9 +62,10 @@ class Hypotheses:
 class _PairEstimator:
     """Adapts a minimal solver to :class:`service.pose.ransac.Estimator` (data = pairs)."""
 
-    def __init__(self, problem: PoseProblem, pairs: IntArray, options: PoseOptions,
+    def __init__(self, problem: PoseProblem, scorer: FrameScorer, options: PoseOptions,
                  solver: Solver, prior_R_wc: FloatArray | None) -> None:
-        self.problem, self.pairs, self.options = problem, pairs, options
+        self.problem, self.scorer, self.options = problem, scorer, options
+        self.pairs = scorer.pairs
         self.solver, self.prior_R_wc = solver, prior_R_wc
         self._last: tuple[Hypotheses, Scores] | None = None
 
@@ -123,12 +125,10 @@ class _PairEstimator:
     def score(self, models: Hypotheses) -> tuple[np.ndarray, np.ndarray]:
         if len(models) == 0:
             return np.zeros(0), np.zeros(0, np.int64)
-        scores = score_poses(self.problem, self.pairs, models.R, models.t,
-                             self.options.min_inlier_iou, self.options.rescore_top_k)
+        scores = self.scorer.score(models.R, models.t, self.options.min_inlier_iou,
+                                   self.options.rescore_top_k)
         # A pose that does not even explain the pairs it was solved from is not consistent.
-        consistent = scores.num_inliers >= self.sample_size
-        scores = Scores(np.where(consistent, scores.score, -np.inf), scores.num_inliers,
-                        scores.matches, scores.ious, scores.exact)
+        scores.score[scores.num_inliers < self.sample_size] = -np.inf
         self._last = (models, scores)
         return scores.score, scores.num_inliers
 
@@ -136,9 +136,7 @@ class _PairEstimator:
         picked = slice(index, index + 1)
         scores = None
         if self._last is not None and self._last[0] is models:
-            s = self._last[1]
-            scores = Scores(s.score[picked], s.num_inliers[picked], s.matches[picked],
-                            s.ious[picked], s.exact[picked])
+            scores = self._last[1].take(picked)
         return Hypotheses(models.R[picked], models.t[picked], models.solver, scores)
 
 
@@ -158,9 +156,9 @@ def _prior_matrix(orientation_prior: Any) -> FloatArray | None:
     return Rigid3(np.asarray(orientation_prior, dtype=float), np.zeros(3)).R
 
 
-def _search(problem: PoseProblem, pairs: IntArray, options: PoseOptions, solver: Solver,
+def _search(problem: PoseProblem, scorer: FrameScorer, options: PoseOptions, solver: Solver,
             prior_R_wc: FloatArray | None) -> tuple[Hypotheses | None, int]:
-    estimator = _PairEstimator(problem, pairs, options, solver, prior_R_wc)
+    estimator = _PairEstimator(problem, scorer, options, solver, prior_R_wc)
     if solver is Solver.P2E:  # expensive per sample: bounded
         limits = RansacOptions(max_exhaustive=options.max_p2e_samples,
                                max_iterations=options.max_p2e_samples,
@@ -200,22 +198,23 @@ def estimate_pose(problem: PoseProblem, options: PoseOptions | None = None,
         plan = [Solver.P3P, Solver.P2E] if n_dets >= 3 else [Solver.P2E] if n_dets == 2 else []
     if not plan:
         return PoseReport.failure(FailureReason.TOO_FEW_CORRESPONDENCES, D)
+    scorer = FrameScorer.for_problem(problem, pairs)
     best, tried = None, 0
     for solver in plan:
-        best, count = _search(problem, pairs, options, solver, prior)
+        best, count = _search(problem, scorer, options, solver, prior)
         tried += count
         if best is not None:
             break
     if best is None:
         return PoseReport.failure(FailureReason.NO_CONSISTENT_POSE, D, tried)
-    return _finish(problem, pairs, options, best, prior, tried)
+    return _finish(problem, scorer, options, best, prior, tried)
 
 
-def _finish(problem: PoseProblem, pairs: IntArray, options: PoseOptions, best: Hypotheses,
+def _finish(problem: PoseProblem, scorer: FrameScorer, options: PoseOptions, best: Hypotheses,
             prior: FloatArray | None, tried: int) -> PoseReport:
     """Refine the winner on its inliers and build the report."""
     R, t = best.R[0], best.t[0]
-    scores = best.scores or score_poses(problem, pairs, best.R, best.t, options.min_inlier_iou, 1)
+    scores = best.scores or scorer.score(best.R, best.t, options.min_inlier_iou, 1)
     matches, ious = scores.matches[0], scores.ious[0]
     refined = False
     if options.refine and np.any(matches >= 0):
@@ -227,8 +226,7 @@ def _finish(problem: PoseProblem, pairs: IntArray, options: PoseOptions, best: H
                              prior_R=None if prior is None else prior.T,
                              prior_sigma_rad=np.radians(options.orientation_prior_sigma_deg),
                              residual_sigma=options.levelset_sigma)
-        again = score_poses(problem, pairs, result.R[None], result.t[None],
-                            options.min_inlier_iou, 1)
+        again = scorer.score(result.R[None], result.t[None], options.min_inlier_iou, 1)
         if again.score[0] >= scores.score[0] - 1e-9:
             R, t, refined = result.R, result.t, True
             matches, ious = again.matches[0], again.ious[0]
@@ -238,3 +236,29 @@ def _finish(problem: PoseProblem, pairs: IntArray, options: PoseOptions, best: H
     return PoseReport(True, Rigid3(R, t), best.solver, inlier, matches, ious,
                       float(ious[inlier].sum()), tried, refined, None)
 
+
+
+def warm_up() -> float:
+    """Compile (or load from numba's cache) every pose kernel; returns the seconds it took.
+
+    Runs P1E, P3P and P2E with refinement on a small generated frame (four ellipsoids seen
+    from 2 m), with the argument types the service uses. Without a cache this takes tens of
+    seconds; with one, well under a second.
+    """
+    from service.geometry.ellipse import Ellipse
+    from service.geometry.ellipsoid import Ellipsoid, project_ellipsoids
+
+    start = time.perf_counter()
+    centers = np.array([[0.3, 0.0, 0.0], [-0.3, 0.1, 0.0], [0.0, 0.35, 0.1], [0.1, -0.3, -0.1]])
+    ellipsoids = Ellipsoid(centers, np.array([0.12, 0.08, 0.05]), np.eye(3))
+    K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
+    R_cw = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])  # looking down -z
+    cam_from_world = Rigid3(R_cw, -R_cw @ np.array([0.05, 0.02, 2.0]))
+    ellipses: Ellipse = project_ellipsoids(ellipsoids, K, cam_from_world).ellipses
+    labels = np.arange(4)
+    problem = PoseProblem(ellipses, labels, ellipsoids, labels, K)
+    estimate_pose(problem, orientation_prior=R_cw.T)
+    estimate_pose(problem, PoseOptions(orientation_prior_sigma_deg=2.0), R_cw.T)
+    estimate_pose(problem)
+    estimate_pose(PoseProblem(ellipses[:2], labels[:2], ellipsoids, labels, K))
+    return time.perf_counter() - start

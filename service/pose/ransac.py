@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
+from functools import lru_cache
 from itertools import combinations
 from typing import Generic, Protocol, TypeVar
 
@@ -115,13 +116,18 @@ def required_iterations(inlier_ratio: float, sample_size: int, confidence: float
     return math.log(1 - confidence) / math.log(1 - p_good)
 
 
+@lru_cache(maxsize=16)
+def _combinations(n: int, s: int) -> IntArray:
+    """Every s-subset of range(n) (C(n, s), s), lexicographic; cached (frames repeat sizes)."""
+    out = np.array(list(combinations(range(n), s)), dtype=np.int64).reshape(-1, s)
+    out.setflags(write=False)
+    return out
+
+
 def _all_samples(n: int, s: int, batch: int) -> Iterator[IntArray]:
-    combos = combinations(range(n), s)
-    while True:
-        chunk = [c for _, c in zip(range(batch), combos, strict=False)]
-        if not chunk:
-            return
-        yield np.array(chunk, dtype=np.int64).reshape(-1, s)
+    combos = _combinations(n, s)
+    for start in range(0, len(combos), batch):
+        yield combos[start:start + batch]
 
 
 def _random_samples(n: int, s: int, batch: int, rng: np.random.Generator) -> IntArray:

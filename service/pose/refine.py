@@ -10,18 +10,19 @@ Parameters: the camera centre ``E`` and, unless the orientation is held fixed, a
 vector ``ω`` acting on the initial orientation in the camera frame,
 ``R_cw = exp([ω]×) R_cw⁰`` and ``t = -R_cw E``. An optional prior residual
 (``sin θ k`` of the rotation from the prior, over σ) keeps the orientation within the prior's
-spread. Solved by Levenberg–Marquardt with a forward-difference Jacobian that costs one
-batched residual evaluation (the 3 or 6 perturbed poses at once).
+spread. Solved by Levenberg–Marquardt (Marquardt's diagonal scaling) with a forward-difference
+Jacobian, the whole loop in one compiled kernel call.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from service.geometry.distance import level_set_points
+from service.geometry.jit import kernel
+from service.geometry.small import project_dual_quadric
 from service.geometry.types import FloatArray
 from service.pose.types import IntArray, PoseProblem
 
@@ -29,19 +30,26 @@ from service.pose.types import IntArray, PoseProblem
 INVALID_RESIDUAL = 10.0
 
 
+@kernel
 def rodrigues(omega: FloatArray) -> FloatArray:
-    """Rotation matrices (..., 3, 3) of rotation vectors (..., 3) (closed form, batched)."""
-    omega = np.asarray(omega, dtype=float)
-    theta = np.linalg.norm(omega, axis=-1)
-    small = theta < 1e-12
-    k = omega / np.where(small, 1.0, theta)[..., None]
-    W = np.zeros((*theta.shape, 3, 3))
-    W[..., 0, 1], W[..., 0, 2], W[..., 1, 2] = -k[..., 2], k[..., 1], -k[..., 0]
-    W[..., 1, 0], W[..., 2, 0], W[..., 2, 1] = k[..., 2], -k[..., 1], k[..., 0]
-    sin = np.where(small, 1.0, np.sin(theta))[..., None, None]
-    cos1 = np.where(small, 0.0, 1 - np.cos(theta))[..., None, None]
-    # For tiny angles: I + [ω]× (k holds ω itself then, since theta was replaced by 1).
-    return np.asarray(np.eye(3) + sin * W + cos1 * (W @ W))
+    """Rotation matrix (3, 3) of a rotation vector (3,) (closed form; ``I + [ω]×`` if tiny).
+
+    ``R = I + sin θ [k]× + (1 - cos θ) [k]×²`` with ``[k]×² = k kᵀ - I``.
+    """
+    theta = np.sqrt(omega[0] ** 2 + omega[1] ** 2 + omega[2] ** 2)
+    if theta < 1e-12:
+        kx, ky, kz, sin, cos1 = omega[0], omega[1], omega[2], 1.0, 0.0
+    else:
+        kx, ky, kz = omega[0] / theta, omega[1] / theta, omega[2] / theta
+        sin, cos1 = np.sin(theta), 1 - np.cos(theta)
+    R = np.empty((3, 3))
+    R[0, 0] = 1 + cos1 * (kx * kx - 1)
+    R[1, 1] = 1 + cos1 * (ky * ky - 1)
+    R[2, 2] = 1 + cos1 * (kz * kz - 1)
+    R[0, 1], R[1, 0] = cos1 * kx * ky - sin * kz, cos1 * kx * ky + sin * kz
+    R[0, 2], R[2, 0] = cos1 * kx * kz + sin * ky, cos1 * kx * kz - sin * ky
+    R[1, 2], R[2, 1] = cos1 * ky * kz - sin * kx, cos1 * ky * kz + sin * kx
+    return R
 
 
 @dataclass(frozen=True)
@@ -54,34 +62,126 @@ class RefineResult:
     iterations: int
 
 
-class _Residuals:
-    """Level-set residuals of (detection, ellipsoid) pairs, batched over trial poses."""
+@kernel
+def _pose(x: FloatArray, R0: FloatArray, fix_rotation: bool) -> tuple[FloatArray, FloatArray]:
+    """``cam_from_world`` (R, t) of parameters x = [camera centre E, rotation vector ω]."""
+    if fix_rotation:
+        R = R0.copy()
+    else:
+        W, R = rodrigues(x[3:6]), np.empty((3, 3))
+        for i in range(3):
+            for j in range(3):
+                R[i, j] = W[i, 0] * R0[0, j] + W[i, 1] * R0[1, j] + W[i, 2] * R0[2, j]
+    t = np.empty(3)
+    for i in range(3):
+        t[i] = -(R[i, 0] * x[0] + R[i, 1] * x[1] + R[i, 2] * x[2])
+    return R, t
 
-    def __init__(self, problem: PoseProblem, pairs: IntArray) -> None:
-        self.K = problem.K
-        self.Q = problem.ellipsoids[pairs[:, 1]].as_dual_quadric()  # (n, 4, 4)
-        pts, levels = level_set_points(problem.pair_ellipse(pairs))
-        self.points = pts  # (n, 24, 2)
-        self.levels_sq = levels**2
 
-    def __call__(self, R: FloatArray, t: FloatArray) -> FloatArray:
-        """Residuals (B, n·24) for poses R (B, 3, 3), t (B, 3)."""
-        P = self.K @ np.concatenate([R, t[:, :, None]], -1)  # (B, 3, 4)
-        dual = (P[:, None] @ self.Q[None]) @ np.swapaxes(P, -1, -2)[:, None]  # (B, n, 3, 3)
-        scale = -dual[..., 2, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            Cn = dual / scale[..., None, None]
-            c = -Cn[..., :2, 2]
-            S = Cn[..., :2, :2] + c[..., :, None] * c[..., None, :]
-            det = S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] ** 2
-            ok = (scale > 0) & (det > 0) & (S[..., 0, 0] > 0)
-            d = self.points[None] - c[..., None, :]  # (B, n, 24, 2)
+@kernel
+def _residuals(x: FloatArray, K: FloatArray, duals: FloatArray, points: FloatArray,
+               levels_sq: FloatArray, R0: FloatArray, fix_rotation: bool,
+               prior_R: FloatArray, prior_weight: float, out: FloatArray) -> None:
+    """Level-set residuals (n·L, then 3 prior terms if weighted) of parameters x, into out."""
+    R, t = _pose(x, R0, fix_rotation)
+    P = np.empty((3, 4))
+    for i in range(3):
+        for j in range(3):
+            P[i, j] = K[i, 0] * R[0, j] + K[i, 1] * R[1, j] + K[i, 2] * R[2, j]
+        P[i, 3] = K[i, 0] * t[0] + K[i, 1] * t[1] + K[i, 2] * t[2]
+    L = levels_sq.shape[0]
+    for n in range(duals.shape[0]):
+        c00, c01, c02, c11, c12, c22 = project_dual_quadric(P, duals[n])
+        scale = -c22
+        cx, cy = c02 / -scale, c12 / -scale
+        s11 = c00 / scale + cx * cx
+        s12 = c01 / scale + cx * cy
+        s22 = c11 / scale + cy * cy
+        det = s11 * s22 - s12 * s12
+        ok = scale > 0 and det > 0 and s11 > 0
+        for k in range(L):
+            dx, dy = points[n, k, 0] - cx, points[n, k, 1] - cy
             # (p - c)ᵀ S⁻¹ (p - c) with the 2×2 inverse written out.
-            q = (S[..., 1, 1, None] * d[..., 0] ** 2 - 2 * S[..., 0, 1, None] * d[..., 0]
-                 * d[..., 1] + S[..., 0, 0, None] * d[..., 1] ** 2) / det[..., None]
-        r = np.where(ok[..., None], q - self.levels_sq, INVALID_RESIDUAL)
-        r = np.nan_to_num(r, nan=INVALID_RESIDUAL)
-        return np.asarray(r.reshape(len(R), -1))
+            r = (s22 * dx * dx - 2 * s12 * dx * dy + s11 * dy * dy) / det - levels_sq[k]
+            out[n * L + k] = r if ok and np.isfinite(r) else INVALID_RESIDUAL
+    if prior_weight > 0:
+        # sin(θ) k of dR = R prior_Rᵀ: smooth, ≈ the rotation vector for small θ.
+        dR = np.empty((3, 3))
+        for i in range(3):
+            for j in range(3):
+                dR[i, j] = R[i, 0] * prior_R[j, 0] + R[i, 1] * prior_R[j, 1] \
+                    + R[i, 2] * prior_R[j, 2]
+        base = duals.shape[0] * L
+        out[base] = 0.5 * (dR[2, 1] - dR[1, 2]) * prior_weight
+        out[base + 1] = 0.5 * (dR[0, 2] - dR[2, 0]) * prior_weight
+        out[base + 2] = 0.5 * (dR[1, 0] - dR[0, 1]) * prior_weight
+
+
+@kernel
+def _solve_small(A: FloatArray, b: FloatArray) -> tuple[FloatArray, bool]:
+    """``A x = b`` for a small square system by Gaussian elimination with partial pivoting."""
+    n = b.shape[0]
+    M = np.empty((n, n + 1))
+    M[:, :n], M[:, n] = A, b
+    for col in range(n):
+        pivot = col + np.argmax(np.abs(M[col:, col]))
+        if not abs(M[pivot, col]) > 1e-300:
+            return b, False
+        for j in range(n + 1):
+            M[col, j], M[pivot, j] = M[pivot, j], M[col, j]
+        for row in range(col + 1, n):
+            M[row] -= M[row, col] / M[col, col] * M[col]
+    x = np.empty(n)
+    for row in range(n - 1, -1, -1):
+        acc = M[row, n]
+        for j in range(row + 1, n):
+            acc -= M[row, j] * x[j]
+        x[row] = acc / M[row, row]
+    return x, bool(np.all(np.isfinite(x)))
+
+
+@kernel
+def _levenberg_marquardt(x: FloatArray, steps: FloatArray, max_iterations: int,
+                         K: FloatArray, duals: FloatArray, points: FloatArray,
+                         levels_sq: FloatArray, R0: FloatArray, fix_rotation: bool,
+                         prior_R: FloatArray, prior_weight: float
+                         ) -> tuple[FloatArray, int, float]:
+    """Minimize ½‖r(x)‖² from x (3 or 6,); returns x, the iterations run and the final cost."""
+    n = x.shape[0]
+    N = duals.shape[0] * levels_sq.shape[0] + (3 if prior_weight > 0 else 0)
+    r, trial = np.empty(N), np.empty(N)
+    J = np.empty((N, n))
+    args = (K, duals, points, levels_sq, R0, fix_rotation, prior_R, prior_weight)
+    _residuals(x, *args, r)
+    cost = float(r @ r)
+    lam = 1e-3
+    for it in range(1, max_iterations + 1):
+        for k in range(n):  # forward differences
+            xk = x.copy()
+            xk[k] += steps[k]
+            _residuals(xk, *args, trial)
+            J[:, k] = (trial - r) / steps[k]
+        JtJ, g = J.T @ J, J.T @ r
+        improved = False
+        for _ in range(10):
+            A = JtJ + lam * np.diag(np.diag(JtJ) + 1e-12)
+            dx, ok = _solve_small(A, -g)
+            if not ok:
+                lam *= 10
+                continue
+            _residuals(x + dx, *args, trial)
+            cost_new = float(trial @ trial)
+            if cost_new <= cost:
+                converged = cost - cost_new <= 1e-10 * cost or np.all(np.abs(dx) <= steps)
+                x, cost, lam, improved = x + dx, cost_new, max(lam / 3, 1e-9), True
+                r[:] = trial
+                if converged:
+                    return x, it, cost
+                break
+            lam *= 4
+        if not improved or cost < 1e-28:
+            return x, it, cost
+    return x, max_iterations, cost
 
 
 def refine_pose(problem: PoseProblem, pairs: IntArray, R0: FloatArray, t0: FloatArray,
@@ -89,9 +189,6 @@ def refine_pose(problem: PoseProblem, pairs: IntArray, R0: FloatArray, t0: Float
                 prior_sigma_rad: float = 0.0, residual_sigma: float = 0.05,
                 max_iterations: int = 50) -> RefineResult:
     """Refine ``cam_from_world = (R0, t0)`` on the matched pairs (n, 2) ``[det, ellipsoid]``.
-
-    Levenberg–Marquardt (Marquardt's diagonal scaling) whose forward-difference Jacobian is
-    evaluated for all perturbed poses in one batched residual call.
 
     Args:
         problem: the frame.
@@ -104,61 +201,20 @@ def refine_pose(problem: PoseProblem, pairs: IntArray, R0: FloatArray, t0: Float
         residual_sigma: expected noise of one level-set residual (weighs the prior).
         max_iterations: cap on LM iterations.
     """
-    residuals = _Residuals(problem, pairs)
+    R0 = np.ascontiguousarray(R0, dtype=float)
+    duals = np.ascontiguousarray(problem.ellipsoids.as_dual_quadric()[pairs[:, 1]])
+    points, levels = level_set_points(problem.pair_ellipse(pairs))
     E0 = -R0.T @ t0
     use_prior = prior_R is not None and prior_sigma_rad > 0 and not fix_rotation
+    weight = residual_sigma / prior_sigma_rad if use_prior else 0.0
     n_params = 3 if fix_rotation else 6
     scale = max(float(np.linalg.norm(E0 - problem.ellipsoids.center[pairs[:, 1]].mean(0))), 1e-3)
-
-    def fun(X: FloatArray) -> FloatArray:
-        """Residuals (B, N) of parameter rows X (B, n_params): camera centre, rotation vector."""
-        R = np.broadcast_to(R0, (len(X), 3, 3)) if fix_rotation else rodrigues(X[:, 3:]) @ R0
-        t = -(R @ X[:, :3, None])[..., 0]
-        r = residuals(R, t)
-        if use_prior and prior_R is not None:
-            dR = R @ prior_R.T  # sin(θ) k, smooth, ≈ the rotation vector for small θ
-            axis = 0.5 * np.stack([dR[:, 2, 1] - dR[:, 1, 2], dR[:, 0, 2] - dR[:, 2, 0],
-                                   dR[:, 1, 0] - dR[:, 0, 1]], -1)
-            r = np.concatenate([r, axis / prior_sigma_rad * residual_sigma], 1)
-        return r
-
-    x, iterations = _levenberg_marquardt(fun, np.r_[E0, np.zeros(n_params - 3)],
-                                         np.r_[np.full(3, 1e-7 * scale),
-                                               np.full(n_params - 3, 1e-7)], max_iterations)
-    R = R0 if fix_rotation else rodrigues(x[3:]) @ R0
-    r = fun(x[None])[0]
-    return RefineResult(R, -R @ x[:3], 0.5 * float(r @ r), iterations)
-
-
-def _levenberg_marquardt(fun: Callable[[FloatArray], FloatArray], x: FloatArray,
-                         steps: FloatArray, max_iterations: int) -> tuple[FloatArray, int]:
-    """Minimize ½‖fun(x)‖²; ``fun`` maps rows (B, n) to residual rows (B, N)."""
-    eye = np.eye(len(x))
-    lam = 1e-3
-    r = fun(x[None])[0]
-    cost = r @ r
-    for it in range(1, max_iterations + 1):
-        F = fun(np.vstack([x, x + eye * steps]))
-        r = F[0]
-        J = ((F[1:] - r) / steps[:, None]).T  # (N, n)
-        JtJ, g = J.T @ J, J.T @ r
-        improved = False
-        for _ in range(10):
-            A = JtJ + lam * np.diag(np.diag(JtJ) + 1e-12)
-            try:
-                dx = -np.linalg.solve(A, g)
-            except np.linalg.LinAlgError:
-                lam *= 10
-                continue
-            r_new = fun((x + dx)[None])[0]
-            cost_new = r_new @ r_new
-            if cost_new <= cost:
-                converged = cost - cost_new <= 1e-10 * cost or np.all(np.abs(dx) <= steps)
-                x, cost, lam, improved = x + dx, cost_new, max(lam / 3, 1e-9), True
-                if converged:
-                    return x, it
-                break
-            lam *= 4
-        if not improved or cost < 1e-28:
-            return x, it
-    return x, max_iterations
+    steps = np.r_[np.full(3, 1e-7 * scale), np.full(n_params - 3, 1e-7)]
+    x0 = np.r_[E0, np.zeros(n_params - 3)]
+    prior = np.ascontiguousarray(prior_R if prior_R is not None else np.eye(3), dtype=float)
+    x, iterations, cost = _levenberg_marquardt(
+        x0, steps, max_iterations, np.ascontiguousarray(problem.K), duals,
+        np.ascontiguousarray(points), np.ascontiguousarray(levels**2), R0, fix_rotation, prior,
+        weight)
+    R, t = _pose(np.r_[x, np.zeros(6 - n_params)], R0, fix_rotation)
+    return RefineResult(R, t, 0.5 * cost, iterations)

@@ -1,21 +1,24 @@
-"""Scoring pose hypotheses by ellipse IoU with a one-to-one assignment (batched).
+"""Scoring pose hypotheses by ellipse IoU with a one-to-one assignment (compiled).
 
-For H candidate poses, every ellipsoid is projected under every pose at once. A detection can
-only match an ellipsoid of its label (the candidate pairs). Each hypothesis then gets the
-greedy one-to-one assignment: pairs in decreasing IoU, each detection and each ellipsoid used
-once, a pair kept when its IoU reaches the inlier threshold; the score is the sum of the kept
-IoUs (equivalently, ``Σ_detections (1 - IoU)`` with unmatched detections costing 1, as in the
+For H candidate poses, the ellipsoids are projected under every pose. A detection can only
+match an ellipsoid of its label (the candidate pairs). Each hypothesis then gets the greedy
+one-to-one assignment: pairs in decreasing IoU, each detection and each ellipsoid used once, a
+pair kept when its IoU reaches the inlier threshold; the score is the sum of the kept IoUs
+(equivalently, ``Σ_detections (1 - IoU)`` with unmatched detections costing 1, as in the
 authors' code).
 
 Scoring is a cascade, each stage cheaper per hypothesis than the next (``algorithms.md`` §5.2):
 
-1. when there are many hypotheses, the ellipsoid centres alone are projected and each
-   detection counts as explained when a projected centre of its label falls inside its
-   ellipse; the ``8 × top_k`` best hypotheses go on;
-2. every ellipsoid is projected (dual quadrics) and the pairs are scored by the IoU of the
-   boxes, with the one-to-one assignment;
-3. the ``top_k`` best are re-scored with the exact ellipse IoU (~7 µs a pair here); only
-   those can win.
+1. when there are more than ``8 × top_k`` hypotheses, the ellipsoid centres alone are
+   projected and each detection counts as explained when a projected centre of its label
+   falls inside its ellipse (ties broken by closeness); the ``8 × top_k`` best go on;
+2. the ellipsoids are projected (dual quadrics) and the pairs scored by the IoU of the boxes,
+   with the one-to-one assignment;
+3. the ``top_k`` best are re-scored with the exact ellipse IoU
+   (:func:`service.geometry.iou.iou_one`); only those can win.
+
+:class:`FrameScorer` holds what one frame needs (pair ellipses, dual quadrics, ...) so that
+the RANSAC batches and the final re-score share it; the cascade runs in one kernel call.
 """
 
 from __future__ import annotations
@@ -24,9 +27,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.geometry.ellipse import Ellipse, params_box
-from service.geometry.iou import box_iou, params_iou
-from service.geometry.types import FloatArray
+from service.geometry.ellipse import params_box
+from service.geometry.iou import iou_one, shape_params
+from service.geometry.jit import inline_kernel, kernel
+from service.geometry.small import argsort_descending, project_dual_quadric
+from service.geometry.types import BoolArray, FloatArray
 from service.pose.types import IntArray, PoseProblem
 
 
@@ -40,60 +45,12 @@ def candidate_pairs(problem: PoseProblem) -> IntArray:
     return np.argwhere(same).astype(np.int64)
 
 
-def project_all(problem: PoseProblem, R: FloatArray, t: FloatArray) -> FloatArray:
-    """Params (H, M, 5) of every ellipsoid under H poses ``cam_from_world = (R, t)``.
-
-    Entries are NaN where the outline is not a real ellipse (ellipsoid not entirely in front
-    or camera inside it).
-    """
-    P = problem.K @ np.concatenate([R, t[:, :, None]], -1)  # (H, 3, 4)
-    Q = problem.ellipsoids.as_dual_quadric()  # (M, 4, 4)
-    dual = (P[:, None] @ Q[None]) @ np.swapaxes(P, -1, -2)[:, None]  # (H, M, 3, 3)
-    centers = problem.ellipsoids.center
-    centers_cam = centers @ np.swapaxes(R, -1, -2) + t[:, None, :]  # (H, M, 3)
-    camera = -(np.swapaxes(R, -1, -2) @ t[:, :, None])[..., 0]  # camera centres (H, 3)
-    d = camera[:, None, :] - centers[None]
-    Re = problem.ellipsoids.R
-    local = (d[:, :, None, :] @ Re[None])[:, :, 0, :] / problem.ellipsoids.axes[None]
-    ok = (dual[..., 2, 2] < 0) & (centers_cam[..., 2] > 0) & (np.sum(local**2, -1) > 1.0)
-    params = Ellipse.from_dual(dual, strict=False).as_params()
-    return np.where(ok[..., None], params, np.nan)
-
-
-def greedy_assignment(ious: FloatArray, pairs: IntArray, num_detections: int,
-                      num_objects: int, threshold: float) -> tuple[IntArray, FloatArray]:
-    """One-to-one matches per hypothesis from pair IoUs (H, P).
-
-    Returns:
-        matches (H, D): ellipsoid index per detection or -1; match_iou (H, D).
-    """
-    H = ious.shape[0]
-    order = np.argsort(-ious, axis=1, kind="stable")
-    rows = np.arange(H)
-    det_used = np.zeros((H, num_detections), bool)
-    obj_used = np.zeros((H, num_objects), bool)
-    matches = -np.ones((H, num_detections), np.int64)
-    match_iou = np.zeros((H, num_detections))
-    for k in range(ious.shape[1]):
-        p = order[:, k]
-        iou = ious[rows, p]
-        if not np.any(iou >= threshold):
-            break  # each row is sorted: nothing further can pass
-        d, m = pairs[p, 0], pairs[p, 1]
-        ok = (iou >= threshold) & ~det_used[rows, d] & ~obj_used[rows, m]
-        matches[rows[ok], d[ok]] = m[ok]
-        match_iou[rows[ok], d[ok]] = iou[ok]
-        det_used[rows[ok], d[ok]] = True
-        obj_used[rows[ok], m[ok]] = True
-    return matches, match_iou
-
-
 @dataclass(frozen=True)
 class Scores:
     """Scores of H hypotheses (exact for the re-scored ones, box-based for the others).
 
     Attributes:
-        score: (H,) sum of inlier IoUs.
+        score: (H,) sum of inlier IoUs; ``-inf`` for rows never scored exactly.
         num_inliers: (H,).
         matches: (H, D) matched ellipsoid per detection or -1.
         ious: (H, D) IoU of each detection with its match.
@@ -104,73 +61,287 @@ class Scores:
     num_inliers: IntArray
     matches: IntArray
     ious: FloatArray
-    exact: np.ndarray
+    exact: BoolArray
+
+    def take(self, rows: IntArray | slice) -> Scores:
+        """The scores of some rows."""
+        return Scores(self.score[rows], self.num_inliers[rows], self.matches[rows],
+                      self.ious[rows], self.exact[rows])
 
 
-def centre_prescore(problem: PoseProblem, pairs: IntArray, R: FloatArray,
-                    t: FloatArray) -> FloatArray:
+@dataclass(frozen=True, eq=False)
+class FrameScorer:
+    """One frame's scoring data, prepared once (see :meth:`for_problem`).
+
+    Attributes:
+        pairs: (P, 2) candidate pairs ``[detection, ellipsoid]``, grouped by detection.
+        num_detections, num_objects: D and M.
+        K: (3, 3) intrinsics.
+        det_params: (P, 5) the observed ellipse of each pair ``[cx, cy, a, b, angle]``.
+        det_inv_shape: (P, 3) its inverse shape matrix ``[d11, d12, d22]``.
+        det_box: (P, 4) its box.
+        centers: (M, 3) ellipsoid centres (world).
+        duals: (M, 4, 4) dual quadrics (world).
+        frames: (M, 3, 3) ellipsoid axes as rows, each divided by its semi-axis (so that
+            ``|frames @ (x - centre)| < 1`` inside).
+    """
+
+    pairs: IntArray
+    num_detections: int
+    num_objects: int
+    K: FloatArray
+    det_params: FloatArray
+    det_inv_shape: FloatArray
+    det_box: FloatArray
+    centers: FloatArray
+    duals: FloatArray
+    frames: FloatArray
+
+    @classmethod
+    def for_problem(cls, problem: PoseProblem, pairs: IntArray) -> FrameScorer:
+        """Prepare the scoring of hypotheses for ``problem``'s candidate ``pairs``."""
+        det = problem.pair_ellipse(pairs)
+        Di = det.inverse_shape_matrix().reshape(-1, 2, 2)
+        params = det.as_params().reshape(-1, 5)
+        ell = problem.ellipsoids
+        frames = np.swapaxes(ell.R, -1, -2) / ell.axes[..., :, None]
+        c = np.ascontiguousarray
+        return cls(c(pairs, np.int64).reshape(-1, 2), problem.num_detections, len(ell),
+                   c(problem.K), c(params), c(np.stack([Di[:, 0, 0], Di[:, 0, 1], Di[:, 1, 1]], 1)),
+                   c(params_box(params)), c(ell.center), c(ell.as_dual_quadric()), c(frames))
+
+    def score(self, R: FloatArray, t: FloatArray, threshold: float, top_k: int) -> Scores:
+        """Score H poses ``cam_from_world`` (R (H, 3, 3), t (H, 3)) through the cascade."""
+        out = _score_cascade(np.ascontiguousarray(R, dtype=float),
+                             np.ascontiguousarray(t, dtype=float), self.K, self.pairs,
+                             self.num_detections, self.num_objects, self.det_params,
+                             self.det_inv_shape, self.det_box, self.centers, self.duals,
+                             self.frames, float(threshold), int(top_k))
+        return Scores(*out)
+
+    def project(self, R: FloatArray, t: FloatArray) -> FloatArray:
+        """Params (H, M, 5) of every ellipsoid under H poses; NaN rows where not an ellipse."""
+        return _project_batch(np.ascontiguousarray(R, dtype=float),
+                              np.ascontiguousarray(t, dtype=float), self.K, self.centers,
+                              self.duals, self.frames)
+
+
+@inline_kernel
+def project_params(P: FloatArray, R: FloatArray, t: FloatArray, center: FloatArray,
+                   dual: FloatArray, frame: FloatArray, out: FloatArray) -> None:
+    """Params ``[cx, cy, a, b, angle]`` and box half-extents of one outline into out (7,).
+
+    Args:
+        P: (3, 4) camera matrix ``K [R | t]``.
+        R: (3, 3) rotation of the pose ``cam_from_world``.
+        t: (3,) its translation.
+        center: (3,) the ellipsoid's centre (world).
+        dual: (4, 4) its dual quadric.
+        frame: (3, 3) its normalized axes (see :class:`FrameScorer`).
+        out: (7,) written: the params, then the box half width and height.
+
+    NaN when the outline is not a real ellipse: the ellipsoid not entirely in front, or the
+    camera inside it.
+    """
+    out[:] = np.nan
+    z = R[2, 0] * center[0] + R[2, 1] * center[1] + R[2, 2] * center[2] + t[2]
+    # Camera centre E = -Rᵀ t, tested against the ellipsoid in its own normalized frame.
+    inside = 0.0
+    for i in range(3):
+        acc = 0.0
+        for j in range(3):
+            acc += frame[i, j] * (-(R[0, j] * t[0] + R[1, j] * t[1] + R[2, j] * t[2])
+                                  - center[j])
+        inside += acc * acc
+    if not (z > 0 and inside > 1.0):
+        return
+    c00, c01, c02, c11, c12, c22 = project_dual_quadric(P, dual)
+    scale = -c22
+    biggest = max(abs(c00), abs(c01), abs(c02), abs(c11), abs(c12), abs(c22))
+    if not (scale > 1e-12 * biggest):
+        return
+    cx, cy = -c02 / scale, -c12 / scale
+    s11, s12, s22 = c00 / scale + cx * cx, c01 / scale + cx * cy, c11 / scale + cy * cy
+    a, b, angle = shape_params(s11, s12, s22)
+    if np.isfinite(a):
+        out[0], out[1], out[2], out[3], out[4] = cx, cy, a, b, angle
+        out[5], out[6] = np.sqrt(s11), np.sqrt(s22)  # half width and height of the box
+
+
+@inline_kernel
+def _camera_matrix(K: FloatArray, R: FloatArray, t: FloatArray) -> FloatArray:
+    P = np.empty((3, 4))
+    for i in range(3):
+        for j in range(3):
+            P[i, j] = K[i, 0] * R[0, j] + K[i, 1] * R[1, j] + K[i, 2] * R[2, j]
+        P[i, 3] = K[i, 0] * t[0] + K[i, 1] * t[1] + K[i, 2] * t[2]
+    return P
+
+
+@kernel
+def _project_batch(R: FloatArray, t: FloatArray, K: FloatArray, centers: FloatArray,
+                   duals: FloatArray, frames: FloatArray) -> FloatArray:
+    H, M = R.shape[0], centers.shape[0]
+    out = np.empty((H, M, 7))
+    for h in range(H):
+        P = _camera_matrix(K, R[h], t[h])
+        for m in range(M):
+            project_params(P, R[h], t[h], centers[m], duals[m], frames[m], out[h, m])
+    return out[..., :5].copy()
+
+
+@kernel
+def greedy_assignment_one(ious: FloatArray, pairs: IntArray, threshold: float,
+                          det_used: BoolArray, obj_used: BoolArray, order: IntArray,
+                          matches: IntArray, match_iou: FloatArray) -> float:
+    """One-to-one matches of one hypothesis from its pair IoUs (P,); returns the score.
+
+    Pairs are taken in decreasing IoU (ties in pair order); ``matches`` (D,) and
+    ``match_iou`` (D,) are written; ``det_used`` (D,), ``obj_used`` (M,) and ``order`` (P,)
+    are scratch space.
+    """
+    det_used[:] = False
+    obj_used[:] = False
+    matches[:] = -1
+    match_iou[:] = 0.0
+    total = 0.0
+    argsort_descending(ious, order)
+    for p in order:
+        iou = ious[p]
+        if not iou >= threshold:
+            break
+        d, m = pairs[p, 0], pairs[p, 1]
+        if det_used[d] or obj_used[m]:
+            continue
+        det_used[d] = obj_used[m] = True
+        matches[d], match_iou[d] = m, iou
+        total += iou
+    return total
+
+
+def greedy_assignment(ious: FloatArray, pairs: IntArray, num_detections: int,
+                      num_objects: int, threshold: float) -> tuple[IntArray, FloatArray]:
+    """One-to-one matches per hypothesis from pair IoUs (H, P).
+
+    Returns:
+        matches (H, D): ellipsoid index per detection or -1; match_iou (H, D).
+    """
+    ious = np.ascontiguousarray(ious, dtype=float)
+    H = ious.shape[0]
+    matches = -np.ones((H, num_detections), np.int64)
+    match_iou = np.zeros((H, num_detections))
+    det_used, obj_used = np.zeros(num_detections, bool), np.zeros(num_objects, bool)
+    order = np.zeros(ious.shape[1], np.int64)
+    pairs = np.ascontiguousarray(pairs, dtype=np.int64)
+    for h in range(H):
+        greedy_assignment_one(ious[h], pairs, threshold, det_used, obj_used, order, matches[h],
+                              match_iou[h])
+    return matches, match_iou
+
+
+@kernel
+def _centre_prescore(R: FloatArray, t: FloatArray, K: FloatArray, pairs: IntArray,
+                     num_detections: int, det_params: FloatArray, det_inv_shape: FloatArray,
+                     centers: FloatArray) -> FloatArray:
     """Stage 1: per hypothesis, how many detections contain a projected centre of their label.
 
-    Ties are broken by closeness (normalized radius). Returns (H,) scores.
+    Ties are broken by closeness (``1 -`` the normalized radius², averaged over detections).
     """
-    x_cam = problem.ellipsoids.center @ np.swapaxes(R, -1, -2) + t[:, None, :]  # (H, M, 3)
-    uv = x_cam[..., :2] / np.where(x_cam[..., 2:] > 0, x_cam[..., 2:], np.nan)
-    px = uv * problem.K[[0, 1], [0, 1]] + problem.K[:2, 2]
-    det = problem.pair_ellipse(pairs)
-    d = px[:, pairs[:, 1]] - det.center  # (H, P, 2)
-    Di = det.inverse_shape_matrix()  # (P, 2, 2)
-    radius2 = (Di[:, 0, 0] * d[..., 0] ** 2 + 2 * Di[:, 0, 1] * d[..., 0] * d[..., 1]
-               + Di[:, 1, 1] * d[..., 1] ** 2)
-    closeness = np.nan_to_num(np.maximum(0.0, 1.0 - radius2), nan=0.0)  # > 0 iff inside
-    # Best pair of each detection: pairs come grouped by detection (candidate_pairs).
-    starts = np.flatnonzero(np.r_[True, pairs[1:, 0] != pairs[:-1, 0]])
-    per_det = np.maximum.reduceat(closeness, starts, axis=1)
-    return np.asarray(np.count_nonzero(per_det > 0, 1) + per_det.mean(1))
+    H, M, P = R.shape[0], centers.shape[0], pairs.shape[0]
+    pre = np.zeros(H)
+    px = np.empty((M, 2))
+    best = np.empty(num_detections)
+    for h in range(H):
+        Rh, th = R[h], t[h]
+        for m in range(M):
+            c = centers[m]
+            x = Rh[0, 0] * c[0] + Rh[0, 1] * c[1] + Rh[0, 2] * c[2] + th[0]
+            y = Rh[1, 0] * c[0] + Rh[1, 1] * c[1] + Rh[1, 2] * c[2] + th[1]
+            z = Rh[2, 0] * c[0] + Rh[2, 1] * c[1] + Rh[2, 2] * c[2] + th[2]
+            if z > 0:
+                px[m, 0] = K[0, 0] * x / z + K[0, 1] * y / z + K[0, 2]
+                px[m, 1] = K[1, 1] * y / z + K[1, 2]
+            else:
+                px[m, 0] = px[m, 1] = np.nan
+        best[:] = 0.0
+        for p in range(P):
+            d, m = pairs[p, 0], pairs[p, 1]
+            dx, dy = px[m, 0] - det_params[p, 0], px[m, 1] - det_params[p, 1]
+            r2 = (det_inv_shape[p, 0] * dx * dx + 2 * det_inv_shape[p, 1] * dx * dy
+                  + det_inv_shape[p, 2] * dy * dy)
+            closeness = 1.0 - r2
+            if closeness > best[d]:  # NaN (centre behind the camera) never counts
+                best[d] = closeness
+        count = 0
+        for d in range(num_detections):
+            count += best[d] > 0
+        pre[h] = count + best.mean()
+    return pre
 
 
-def score_poses(problem: PoseProblem, pairs: IntArray, R: FloatArray, t: FloatArray,
-                threshold: float, top_k: int) -> Scores:
-    """Score H poses (R (H, 3, 3), t (H, 3)) against the frame's detections."""
-    D, H = problem.num_detections, len(R)
-    keep = np.arange(H)
+@inline_kernel
+def _box_iou_one(a: FloatArray, b: FloatArray) -> float:
+    w = min(a[2], b[2]) - max(a[0], b[0])
+    h = min(a[3], b[3]) - max(a[1], b[1])
+    if not (w > 0 and h > 0):
+        return 0.0
+    inter = w * h
+    return float(inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter))
+
+
+@kernel
+def _score_cascade(R: FloatArray, t: FloatArray, K: FloatArray, pairs: IntArray,
+                   num_detections: int, num_objects: int, det_params: FloatArray,
+                   det_inv_shape: FloatArray, det_box: FloatArray, centers: FloatArray,
+                   duals: FloatArray, frames: FloatArray, threshold: float, top_k: int
+                   ) -> tuple[FloatArray, IntArray, IntArray, FloatArray, BoolArray]:
+    """The three stages (module docstring) on H poses; outputs as :class:`Scores`."""
+    H, M, P, D = R.shape[0], centers.shape[0], pairs.shape[0], num_detections
+    score = np.full(H, -np.inf)
+    num_inliers = np.zeros(H, np.int64)
+    matches = -np.ones((H, D), np.int64)
+    ious = np.zeros((H, D))
+    exact = np.zeros(H, np.bool_)
+    if H == 0:
+        return score, num_inliers, matches, ious, exact
     if H > 8 * top_k:
-        pre = centre_prescore(problem, pairs, R, t)
-        keep = np.sort(np.argsort(-pre, kind="stable")[: 8 * top_k])
-    out = _score_subset(problem, pairs, R[keep], t[keep], threshold, top_k)
-    if len(keep) == H:
-        return out
-    full = Scores(np.full(H, -np.inf), np.zeros(H, np.int64), -np.ones((H, D), np.int64),
-                  np.zeros((H, D)), np.zeros(H, bool))
-    for name in ("score", "num_inliers", "matches", "ious", "exact"):
-        getattr(full, name)[keep] = getattr(out, name)
-    return full
-
-
-def _score_subset(problem: PoseProblem, pairs: IntArray, R: FloatArray, t: FloatArray,
-                  threshold: float, top_k: int) -> Scores:
-    """Stages 2 and 3 of the cascade on H poses."""
-    D, M = problem.num_detections, len(problem.ellipsoids)
-    H = len(R)
-    params = project_all(problem, R, t)  # (H, M, 5)
-    pair_params_det = problem.pair_ellipse(pairs).as_params()  # (P, 5)
-    if H <= top_k:  # every hypothesis gets the exact score: no ranking needed
-        matches, ious = -np.ones((H, D), np.int64), np.zeros((H, D))
-        score, top = np.zeros(H), np.arange(H)
+        pre = _centre_prescore(R, t, K, pairs, D, det_params, det_inv_shape, centers)
+        keep = np.sort(np.argsort(-pre, kind="mergesort")[: 8 * top_k])
     else:
-        proj_boxes = params_box(params[:, pairs[:, 1]])  # (H, P, 4)
-        box_scores = np.nan_to_num(box_iou(params_box(pair_params_det)[None], proj_boxes))
-        matches, ious = greedy_assignment(box_scores, pairs, D, M, threshold)
-        score = ious.sum(1)
-        top = np.argsort(-score, kind="stable")[:top_k]
-        top = top[score[top] > 0]
-    exact = np.zeros(H, bool)
-    if len(top):
-        pair_params = params[top][:, pairs[:, 1]]  # (k, P, 5)
-        exact_ious = params_iou(pair_params_det, pair_params)
-        m_top, i_top = greedy_assignment(exact_ious, pairs, D, M, threshold)
-        matches[top], ious[top] = m_top, i_top
-        score[top] = i_top.sum(1)
-        exact[top] = True
-    # Box scores are only a ranking: a hypothesis never scored exactly cannot win.
-    score = np.where(exact, score, -np.inf)
-    return Scores(score, np.count_nonzero(matches >= 0, 1), matches, ious, exact)
+        keep = np.arange(H)
+    params = np.empty((len(keep), M, 7))
+    for i in range(len(keep)):
+        h = keep[i]
+        Pm = _camera_matrix(K, R[h], t[h])
+        for m in range(M):
+            project_params(Pm, R[h], t[h], centers[m], duals[m], frames[m], params[i, m])
+    det_used, obj_used = np.zeros(D, np.bool_), np.zeros(num_objects, np.bool_)
+    order = np.zeros(P, np.int64)
+    pair_iou = np.empty(P)
+    box = np.empty(4)
+    # Stage 2: box IoU ranking (skipped when every kept hypothesis gets the exact score).
+    if len(keep) > top_k:
+        box_score = np.empty(len(keep))
+        for i in range(len(keep)):
+            for p in range(P):
+                q = params[i, pairs[p, 1]]
+                box[0], box[1], box[2], box[3] = q[0] - q[5], q[1] - q[6], q[0] + q[5], q[1] + q[6]
+                pair_iou[p] = _box_iou_one(det_box[p], box)
+            h = keep[i]
+            box_score[i] = greedy_assignment_one(pair_iou, pairs, threshold, det_used,
+                                                 obj_used, order, matches[h], ious[h])
+        top = np.argsort(-box_score, kind="mergesort")[:top_k]
+        top = top[box_score[top] > 0]
+    else:
+        top = np.arange(len(keep))
+    # Stage 3: the exact ellipse IoU.
+    for i in top:
+        for p in range(P):
+            pair_iou[p] = iou_one(det_params[p], params[i, pairs[p, 1]])
+        h = keep[i]
+        score[h] = greedy_assignment_one(pair_iou, pairs, threshold, det_used, obj_used,
+                                         order, matches[h], ious[h])
+        exact[h] = True
+    for h in range(H):
+        num_inliers[h] = np.sum(matches[h] >= 0)
+    return score, num_inliers, matches, ious, exact

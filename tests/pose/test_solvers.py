@@ -93,7 +93,8 @@ def test_rigid_alignment_recovers_transforms(rng: np.random.Generator) -> None:
     x_a = rng.normal(size=(10, 5, 3))
     x_b = x_a @ np.swapaxes(R, -1, -2) + t[:, None]
     for k in range(10):
-        R_tri, t_tri = rigid_from_triplet(x_a[k, :3], x_b[k, :3])
+        R_tri, t_tri = np.empty((3, 3)), np.empty(3)
+        rigid_from_triplet(x_a[k, :3].copy(), x_b[k, :3].copy(), R_tri, t_tri)
         np.testing.assert_allclose(R_tri, R[k], atol=1e-10)
         np.testing.assert_allclose(t_tri, t[k], atol=1e-10)
 

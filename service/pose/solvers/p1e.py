@@ -18,6 +18,7 @@ puts the ellipsoid in front (``δ_z > 0``), and the camera centre is ``E = c_w -
 solution per pair. With noise the two "equal" eigenvalues differ; their mean is used.
 
 Preconditions: the camera is outside the ellipsoid and the ellipse is a real ellipse.
+Compiled, one pair per kernel call (the 3×3 eigen-decomposition is LAPACK's).
 """
 
 from __future__ import annotations
@@ -26,7 +27,60 @@ import numpy as np
 
 from service.geometry.ellipse import Ellipse
 from service.geometry.ellipsoid import Ellipsoid
+from service.geometry.jit import kernel
 from service.geometry.types import BoolArray, FloatArray
+
+
+@kernel
+def _p1e_one(R_wc: FloatArray, center: FloatArray, R_e: FloatArray, axes: FloatArray,
+             conic: FloatArray, K: FloatArray, out: FloatArray) -> bool:
+    """Camera centre (3,) of one pair into out; returns whether the pair gave one."""
+    # A^(-1/2) in camera axes: Re diag(axes) Reᵀ with Re = R_cw R_e (no factorization).
+    Re = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            Re[i, j] = R_wc[0, i] * R_e[0, j] + R_wc[1, i] * R_e[1, j] + R_wc[2, i] * R_e[2, j]
+    half_inv = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            half_inv[i, j] = (Re[i, 0] * axes[0] * Re[j, 0] + Re[i, 1] * axes[1] * Re[j, 1]
+                              + Re[i, 2] * axes[2] * Re[j, 2])
+    B = K.T @ conic @ K
+    mu, w = np.linalg.eigh(half_inv @ B @ half_inv)  # μ = 1/σ, same signs
+    n_pos = np.sum(mu > 0)
+    if n_pos != 1 and n_pos != 2:
+        return False
+    idx1 = 0  # the eigenvalue alone in its sign
+    for k in range(3):
+        if (mu[k] > 0) == (n_pos == 1):
+            idx1 = k
+    if np.any(mu == 0):
+        return False
+    sigma2 = (np.sum(1.0 / mu) - 1.0 / mu[idx1]) / 2
+    norm2 = np.trace(half_inv @ half_inv) - np.trace(np.linalg.inv(B)) / sigma2
+    if not (np.isfinite(norm2) and norm2 > 0):
+        return False
+    v = half_inv @ w[:, idx1].copy()
+    delta = v / np.sqrt(np.sum(v * v)) * np.sqrt(norm2)
+    if delta[2] < 0:
+        delta = -delta
+    for i in range(3):
+        out[i] = center[i] - (R_wc[i, 0] * delta[0] + R_wc[i, 1] * delta[1]
+                              + R_wc[i, 2] * delta[2])
+    return True
+
+
+@kernel
+def _p1e_batch(R_wc: FloatArray, centers: FloatArray, R_e: FloatArray, axes: FloatArray,
+               conics: FloatArray, K: FloatArray) -> tuple[FloatArray, BoolArray]:
+    N = centers.shape[0]
+    out = np.full((N, 3), np.nan)
+    valid = np.zeros(N, np.bool_)
+    for k in range(N):
+        valid[k] = _p1e_one(R_wc[k], centers[k], R_e[k], axes[k], conics[k], K, out[k])
+        if not valid[k]:
+            out[k] = np.nan
+    return out, valid
 
 
 def p1e(R_world_from_cam: FloatArray, ellipsoids: Ellipsoid, ellipses: Ellipse,
@@ -40,28 +94,12 @@ def p1e(R_world_from_cam: FloatArray, ellipsoids: Ellipsoid, ellipses: Ellipse,
         K: (3, 3) intrinsics.
 
     Returns:
-        camera centres (N, 3) in the world, and a mask (N,) of the pairs that gave one.
+        camera centres (N, 3) in the world (NaN where none), and a mask (N,) of the pairs
+        that gave one.
     """
-    R_wc = np.broadcast_to(R_world_from_cam, (len(ellipsoids), 3, 3))
-    R_cw = np.swapaxes(R_wc, -1, -2)
-    # A^(-1/2) in camera axes: R_cw R_e diag(axes) R_eᵀ R_wc (closed form, no factorization).
-    Re = R_cw @ ellipsoids.R
-    half_inv = (Re * ellipsoids.axes[:, None, :]) @ np.swapaxes(Re, -1, -2)
-    A_inv = half_inv @ half_inv
-    B = K.T @ ellipses.as_conic() @ K
-    mu, w = np.linalg.eigh(half_inv @ B @ half_inv)  # μ = 1/σ, same signs
-    positive = mu > 0
-    n_pos = positive.sum(-1)
-    odd = np.where((n_pos == 1)[:, None], positive, ~positive)  # the eigenvalue alone in its sign
-    valid = (n_pos == 1) | (n_pos == 2)
-    idx1 = np.argmax(odd, -1)
-    sigma = 1.0 / np.where(mu == 0, np.nan, mu)
-    sigma2 = (np.sum(sigma, -1) - np.take_along_axis(sigma, idx1[:, None], -1)[:, 0]) / 2
-    B_inv = np.linalg.inv(B)
-    norm2 = np.trace(A_inv, axis1=-2, axis2=-1) - np.trace(B_inv, axis1=-2, axis2=-1) / sigma2
-    valid &= np.isfinite(norm2) & (norm2 > 0)
-    v = np.einsum("nij,nj->ni", half_inv, np.take_along_axis(w, idx1[:, None, None], -1)[..., 0])
-    delta = v / np.linalg.norm(v, axis=-1, keepdims=True) * np.sqrt(np.abs(norm2))[:, None]
-    delta *= np.where(delta[:, 2] < 0, -1.0, 1.0)[:, None]
-    centers = ellipsoids.center - np.einsum("nij,nj->ni", R_wc, delta)
-    return np.where(valid[:, None], centers, np.nan), valid
+    N = len(ellipsoids)
+    c = np.ascontiguousarray
+    return _p1e_batch(c(np.broadcast_to(R_world_from_cam, (N, 3, 3)), dtype=float),
+                      c(ellipsoids.center, dtype=float), c(ellipsoids.R, dtype=float),
+                      c(ellipsoids.axes, dtype=float), c(ellipses.as_conic(), dtype=float),
+                      c(K, dtype=float))

@@ -23,12 +23,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from service.geometry.jit import kernel
+from service.geometry.jit import inline_kernel, kernel
 from service.geometry.polynomial import quartic_real_roots
+from service.geometry.small import Vec3, cross3, dot3, normalized, sub3
 from service.geometry.types import BoolArray, FloatArray
 
 
-@kernel
+@inline_kernel
 def _polish_depths(s: FloatArray, a2: float, b2: float, c2: float, ca: float, cb: float,
                    cg: float, steps: int = 3) -> None:
     """Newton steps in place on the three law-of-cosines equations for the depths s (3,).
@@ -53,38 +54,34 @@ def _polish_depths(s: FloatArray, a2: float, b2: float, c2: float, ca: float, cb
         s[2] -= (r * y * f1 + p * x * f2 - p * r * f3) / det
 
 
-@kernel
-def _triad(x: FloatArray) -> FloatArray:
-    """Orthonormal frame (3, 3) (columns: first edge, in-plane normal, plane normal) of x."""
-    F = np.empty((3, 3))
-    e1 = x[1] - x[0]
-    e1 /= np.sqrt(e1 @ e1)
-    n = np.cross(e1, x[2] - x[0])
-    n /= np.sqrt(n @ n)
-    F[:, 0], F[:, 1], F[:, 2] = e1, np.cross(n, e1), n
-    return F
+@inline_kernel
+def _triad(x: FloatArray) -> tuple[Vec3, Vec3, Vec3]:
+    """Orthonormal frame (columns: first edge, in-plane normal, plane normal) of points x (3, 3)."""
+    e1 = normalized(sub3(x[1], x[0]))
+    n = normalized(cross3(e1, sub3(x[2], x[0])))
+    return e1, cross3(n, e1), n
 
 
 @kernel
-def rigid_from_triplet(x_in_a: FloatArray, x_in_b: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """``b_from_a`` (R, t) mapping congruent, non-collinear point triplets (3, 3) (rows).
+def rigid_from_triplet(x_in_a: FloatArray, x_in_b: FloatArray, R: FloatArray, t: FloatArray
+                       ) -> None:
+    """``b_from_a`` (R (3, 3), t (3,), written) mapping congruent point triplets (3, 3) (rows).
 
     The triad method: the same orthonormal frame is built on both triplets, ``R = F_b F_aᵀ``,
-    ``t = x_b0 - R x_a0``; exact for congruent triplets (as P3P's are).
+    ``t = x_b0 - R x_a0``; exact for congruent, non-collinear triplets (as P3P's are).
     """
-    Fa, Fb = _triad(x_in_a), _triad(x_in_b)
-    R = np.zeros((3, 3))
+    fa, fb = _triad(x_in_a), _triad(x_in_b)
     for i in range(3):
         for j in range(3):
-            for k in range(3):
-                R[i, j] += Fb[i, k] * Fa[j, k]
-    t = x_in_b[0] - R @ x_in_a[0]
-    return R, t
+            R[i, j] = fb[0][i] * fa[0][j] + fb[1][i] * fa[1][j] + fb[2][i] * fa[2][j]
+    for i in range(3):
+        t[i] = x_in_b[0, i] - (R[i, 0] * x_in_a[0, 0] + R[i, 1] * x_in_a[0, 1]
+                               + R[i, 2] * x_in_a[0, 2])
 
 
 @kernel
 def p3p_one(bearings: FloatArray, X: FloatArray, R_out: FloatArray, t_out: FloatArray,
-            valid: BoolArray) -> None:
+            valid: BoolArray, scratch: FloatArray) -> None:
     """All P3P solutions of one triplet, written into the output slots.
 
     Args:
@@ -93,30 +90,27 @@ def p3p_one(bearings: FloatArray, X: FloatArray, R_out: FloatArray, t_out: Float
         R_out: (4, 3, 3) rotations of ``cam_from_world``, one slot per root.
         t_out: (4, 3) their translations.
         valid: (4,) set where a slot holds a solution.
+        scratch: (4, 3) work space (depths, camera-frame points).
     """
     valid[:] = False
-    j = np.empty((3, 3))
-    for k in range(3):
-        j[k] = bearings[k] / np.sqrt(bearings[k] @ bearings[k])
-    a2 = np.sum((X[1] - X[2]) ** 2)
-    b2 = np.sum((X[0] - X[2]) ** 2)
-    c2 = np.sum((X[0] - X[1]) ** 2)
-    ca, cb, cg = j[1] @ j[2], j[0] @ j[2], j[0] @ j[1]
+    j0, j1, j2 = normalized(bearings[0]), normalized(bearings[1]), normalized(bearings[2])
+    a2 = dot3(sub3(X[1], X[2]), sub3(X[1], X[2]))
+    b2 = dot3(sub3(X[0], X[2]), sub3(X[0], X[2]))
+    c2 = dot3(sub3(X[0], X[1]), sub3(X[0], X[1]))
+    ca, cb, cg = dot3(j1, j2), dot3(j0, j2), dot3(j0, j1)
     # Grunert's quartic in v = s3 / s1 (Haralick et al. 1994).
     k1, k2 = (a2 - c2) / b2, (a2 + c2) / b2
-    coeffs = np.empty(5)
-    coeffs[0] = (k1 - 1) ** 2 - 4 * c2 / b2 * ca**2
-    coeffs[1] = 4 * (k1 * (1 - k1) * cb - (1 - k2) * ca * cg + 2 * c2 / b2 * ca**2 * cb)
-    coeffs[2] = 2 * (k1**2 - 1 + 2 * k1**2 * cb**2 + 2 * (b2 - c2) / b2 * ca**2
-                     - 4 * k2 * ca * cb * cg + 2 * (b2 - a2) / b2 * cg**2)
-    coeffs[3] = 4 * (-k1 * (1 + k1) * cb + 2 * a2 / b2 * cg**2 * cb - (1 - k2) * ca * cg)
-    coeffs[4] = (1 + k1) ** 2 - 4 * a2 / b2 * cg**2
-    if not (np.all(np.isfinite(coeffs)) and abs(coeffs[0]) > 1e-12):
+    A4 = (k1 - 1) ** 2 - 4 * c2 / b2 * ca**2
+    A3 = 4 * (k1 * (1 - k1) * cb - (1 - k2) * ca * cg + 2 * c2 / b2 * ca**2 * cb)
+    A2 = 2 * (k1**2 - 1 + 2 * k1**2 * cb**2 + 2 * (b2 - c2) / b2 * ca**2
+              - 4 * k2 * ca * cb * cg + 2 * (b2 - a2) / b2 * cg**2)
+    A1 = 4 * (-k1 * (1 + k1) * cb + 2 * a2 / b2 * cg**2 * cb - (1 - k2) * ca * cg)
+    A0 = (1 + k1) ** 2 - 4 * a2 / b2 * cg**2
+    if not (np.isfinite(A4 + A3 + A2 + A1 + A0) and abs(A4) > 1e-12):
         return
-    roots, n = quartic_real_roots(coeffs)
+    roots, n = quartic_real_roots((A4, A3, A2, A1, A0))
     scale = np.sqrt(max(a2, b2, c2))
-    depths = np.empty(3)
-    x_cam = np.empty((3, 3))
+    depths, x_cam = scratch[0], scratch[1:]
     for slot in range(n):
         v = roots[slot]
         u = ((k1 - 1) * v**2 - 2 * k1 * cb * v + 1 + k1) / (2 * (cg - v * ca))
@@ -126,15 +120,19 @@ def p3p_one(bearings: FloatArray, X: FloatArray, R_out: FloatArray, t_out: Float
         depths[0], depths[1], depths[2] = s1, u * s1, v * s1
         _polish_depths(depths, a2, b2, c2, ca, cb, cg)
         for k in range(3):
-            x_cam[k] = depths[k] * j[k]
-        R, t = rigid_from_triplet(X, x_cam)
+            x_cam[0, k], x_cam[1, k], x_cam[2, k] = (depths[0] * j0[k], depths[1] * j1[k],
+                                                     depths[2] * j2[k])
+        R, t = R_out[slot], t_out[slot]
+        rigid_from_triplet(X, x_cam, R, t)
         # Alignment of exact depths reproduces the points; drop spurious roots that do not.
         fits = True  # (NaN-safe: collinear triplets give NaN frames)
         for k in range(3):
-            d = R @ X[k] + t - x_cam[k]
-            fits &= np.sqrt(d @ d) < 1e-6 * scale
-        if fits:
-            R_out[slot], t_out[slot], valid[slot] = R, t, True
+            err = 0.0
+            for i in range(3):
+                e = R[i, 0] * X[k, 0] + R[i, 1] * X[k, 1] + R[i, 2] * X[k, 2] + t[i] - x_cam[k, i]
+                err += e * e
+            fits &= np.sqrt(err) < 1e-6 * scale
+        valid[slot] = fits
 
 
 @kernel
@@ -144,8 +142,9 @@ def _p3p_batch(bearings: FloatArray, X: FloatArray
     R = np.zeros((T, 4, 3, 3))
     t = np.zeros((T, 4, 3))
     valid = np.zeros((T, 4), np.bool_)
+    scratch = np.empty((4, 3))
     for k in range(T):
-        p3p_one(bearings[k], X[k], R[k], t[k], valid[k])
+        p3p_one(bearings[k], X[k], R[k], t[k], valid[k], scratch)
     return R, t, valid
 
 

@@ -1,0 +1,99 @@
+"""Fixed-size linear algebra for compiled kernels, on tuples (no heap allocation, no BLAS).
+
+Inside numba every new array is a heap allocation (~0.1 µs here) and ``A @ B`` calls BLAS
+(~1 µs whatever the size), which is more than the arithmetic of a 3×3 product. 3-vectors are
+therefore passed as tuples (values on the stack); functions accept arrays or tuples alike.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from service.geometry.jit import inline_kernel
+
+Vec3 = tuple[float, float, float]
+
+
+@inline_kernel
+def sub3(a: Any, b: Any) -> Vec3:
+    """``a - b`` for 3-vectors."""
+    return a[0] - b[0], a[1] - b[1], a[2] - b[2]
+
+
+@inline_kernel
+def dot3(a: Any, b: Any) -> float:
+    """``a · b`` for 3-vectors."""
+    return float(a[0] * b[0] + a[1] * b[1] + a[2] * b[2])
+
+
+@inline_kernel
+def cross3(a: Any, b: Any) -> Vec3:
+    """``a × b`` for 3-vectors."""
+    return a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]
+
+
+@inline_kernel
+def normalized(a: Any) -> Vec3:
+    """``a / |a|`` for a 3-vector (NaN for the zero vector)."""
+    n = np.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+    return a[0] / n, a[1] / n, a[2] / n
+
+
+@inline_kernel
+def _row_times(P: Any, Q: Any, i: int) -> tuple[float, float, float, float]:
+    """Row i of ``P Q`` for P (3, 4), Q (4, 4)."""
+    return (P[i, 0] * Q[0, 0] + P[i, 1] * Q[1, 0] + P[i, 2] * Q[2, 0] + P[i, 3] * Q[3, 0],
+            P[i, 0] * Q[0, 1] + P[i, 1] * Q[1, 1] + P[i, 2] * Q[2, 1] + P[i, 3] * Q[3, 1],
+            P[i, 0] * Q[0, 2] + P[i, 1] * Q[1, 2] + P[i, 2] * Q[2, 2] + P[i, 3] * Q[3, 2],
+            P[i, 0] * Q[0, 3] + P[i, 1] * Q[1, 3] + P[i, 2] * Q[2, 3] + P[i, 3] * Q[3, 3])
+
+
+@inline_kernel
+def _dot4(a: Any, P: Any, j: int) -> float:
+    return float(a[0] * P[j, 0] + a[1] * P[j, 1] + a[2] * P[j, 2] + a[3] * P[j, 3])
+
+
+@inline_kernel
+def project_dual_quadric(P: Any, Q: Any) -> tuple[float, float, float, float, float, float]:
+    """The dual conic ``P Q Pᵀ`` of a dual quadric Q (4, 4) under a camera P (3, 4).
+
+    Returned as its six distinct entries ``(C00, C01, C02, C11, C12, C22)`` (it is symmetric).
+    """
+    r0, r1, r2 = _row_times(P, Q, 0), _row_times(P, Q, 1), _row_times(P, Q, 2)
+    return (_dot4(r0, P, 0), _dot4(r0, P, 1), _dot4(r0, P, 2), _dot4(r1, P, 1),
+            _dot4(r1, P, 2), _dot4(r2, P, 2))
+
+
+@inline_kernel
+def sort_prefix(a: Any, n: int) -> None:
+    """Sort ``a[:n]`` in place, ascending (insertion sort: numba's ``sort`` costs ~0.4 µs)."""
+    for i in range(1, n):
+        v = a[i]
+        j = i - 1
+        while j >= 0 and a[j] > v:
+            a[j + 1] = a[j]
+            j -= 1
+        a[j + 1] = v
+
+
+@inline_kernel
+def argsort_descending(values: Any, order: Any) -> None:
+    """Indices of ``values`` (n,) by decreasing value, into ``order`` (n,).
+
+    Stable (ties keep index order), NaN last; an insertion sort, for one frame's short arrays.
+    """
+    n = values.shape[0]
+    for i in range(n):
+        order[i] = i
+    for i in range(1, n):
+        k = order[i]
+        v = values[k]
+        j = i - 1
+        # Move right while the element before ranks below v (smaller, or NaN when v is not).
+        while j >= 0 and (values[order[j]] < v or (np.isnan(values[order[j]])
+                                                    and not np.isnan(v))):
+            order[j + 1] = order[j]
+            j -= 1
+        order[j + 1] = k
