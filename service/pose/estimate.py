@@ -21,8 +21,9 @@ from typing import Any
 
 import numpy as np
 
+from service.geometry.jit import kernel
 from service.geometry.rigid import Quaternion, Rigid3
-from service.geometry.types import FloatArray
+from service.geometry.types import BoolArray, FloatArray
 from service.pose.ransac import RansacOptions, ransac
 from service.pose.refine import refine_pose
 from service.pose.scoring import FrameScorer, Scores, candidate_pairs
@@ -79,20 +80,14 @@ class _PairEstimator:
 
     def valid_samples(self, samples: IntArray) -> np.ndarray:
         """Samples whose pairs use distinct detections and distinct ellipsoids."""
-        chosen = self.pairs[samples]  # (B, s, 2)
-        ok = np.ones(len(samples), bool)
-        s = samples.shape[1]
-        for i in range(s):
-            for j in range(i + 1, s):
-                ok &= np.all(chosen[:, i] != chosen[:, j], -1)
-        return ok
+        return _distinct_pairs(self.pairs, np.ascontiguousarray(samples, dtype=np.int64))
 
     def generate(self, samples: IntArray) -> Hypotheses:
+        if self.solver is Solver.P3P:
+            return self._p3p(samples)
         chosen = self.pairs[samples]
         if self.solver is Solver.P1E:
             return self._p1e(chosen[:, 0])
-        if self.solver is Solver.P3P:
-            return self._p3p(chosen)
         return self._p2e(chosen)
 
     def _p1e(self, pairs: IntArray) -> Hypotheses:
@@ -104,12 +99,10 @@ class _PairEstimator:
         t = -np.einsum("hij,hj->hi", R, centers[ok])
         return Hypotheses(R, t, Solver.P1E)
 
-    def _p3p(self, triplets: IntArray) -> Hypotheses:
-        prob = self.problem
-        K_inv = np.linalg.inv(prob.K)
-        centers = prob.pair_ellipse(triplets).center  # (B, 3, 2)
-        rays = np.concatenate([centers, np.ones((*centers.shape[:-1], 1))], -1) @ K_inv.T
-        R, t, valid = p3p(rays, prob.ellipsoids.center[triplets[..., 1]])
+    def _p3p(self, samples: IntArray) -> Hypotheses:
+        """P3P on the ellipse centres of each sample's three pairs (rays precomputed)."""
+        scorer = self.scorer
+        R, t, valid = p3p(scorer.pair_rays[samples], scorer.centers[self.pairs[samples, 1]])
         return Hypotheses(R[valid], t[valid], Solver.P3P)
 
     def _p2e(self, couples: IntArray) -> Hypotheses:
@@ -138,6 +131,19 @@ class _PairEstimator:
         if self._last is not None and self._last[0] is models:
             scores = self._last[1].take(picked)
         return Hypotheses(models.R[picked], models.t[picked], models.solver, scores)
+
+
+@kernel
+def _distinct_pairs(pairs: IntArray, samples: IntArray) -> BoolArray:
+    """Mask (B,) of the samples (B, s) of pairs (P, 2) with no detection or ellipsoid twice."""
+    ok = np.ones(samples.shape[0], np.bool_)
+    for b in range(samples.shape[0]):
+        for i in range(samples.shape[1]):
+            for j in range(i + 1, samples.shape[1]):
+                p, q = samples[b, i], samples[b, j]
+                if pairs[p, 0] == pairs[q, 0] or pairs[p, 1] == pairs[q, 1]:
+                    ok[b] = False
+    return ok
 
 
 def _prior_matrix(orientation_prior: Any) -> FloatArray | None:

@@ -84,6 +84,7 @@ class FrameScorer:
         duals: (M, 4, 4) dual quadrics (world).
         frames: (M, 3, 3) ellipsoid axes as rows, each divided by its semi-axis (so that
             ``|frames @ (x - centre)| < 1`` inside).
+        pair_rays: (P, 3) ``K⁻¹ [u, v, 1]`` of each pair's ellipse centre (P3P's bearings).
     """
 
     pairs: IntArray
@@ -96,6 +97,7 @@ class FrameScorer:
     centers: FloatArray
     duals: FloatArray
     frames: FloatArray
+    pair_rays: FloatArray
 
     @classmethod
     def for_problem(cls, problem: PoseProblem, pairs: IntArray) -> FrameScorer:
@@ -105,10 +107,13 @@ class FrameScorer:
         params = det.as_params().reshape(-1, 5)
         ell = problem.ellipsoids
         frames = np.swapaxes(ell.R, -1, -2) / ell.axes[..., :, None]
+        rays = np.concatenate([params[:, :2], np.ones((len(params), 1))], 1) @ np.linalg.inv(
+            problem.K).T
         c = np.ascontiguousarray
         return cls(c(pairs, np.int64).reshape(-1, 2), problem.num_detections, len(ell),
                    c(problem.K), c(params), c(np.stack([Di[:, 0, 0], Di[:, 0, 1], Di[:, 1, 1]], 1)),
-                   c(params_box(params)), c(ell.center), c(ell.as_dual_quadric()), c(frames))
+                   c(params_box(params)), c(ell.center), c(ell.as_dual_quadric()), c(frames),
+                   c(rays))
 
     def score(self, R: FloatArray, t: FloatArray, threshold: float, top_k: int) -> Scores:
         """Score H poses ``cam_from_world`` (R (H, 3, 3), t (H, 3)) through the cascade."""
