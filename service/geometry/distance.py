@@ -21,6 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from service.geometry.ellipse import Ellipse
+from service.geometry.jit import kernel
 from service.geometry.types import FloatArray
 
 
@@ -71,13 +72,31 @@ def bhattacharyya(e1: Ellipse, e2: Ellipse) -> FloatArray:
 def level_set_points(observed: Ellipse, levels: tuple[float, ...] = (0.25, 0.5, 0.75, 1.0),
                      n_azimuths: int = 6) -> tuple[FloatArray, FloatArray]:
     """Sample points on scaled copies of ``observed``: (..., L·A, 2), and their levels (L·A,)."""
-    t = np.linspace(0, 2 * np.pi, n_azimuths, endpoint=False)
     lv = np.repeat(np.asarray(levels, dtype=float), n_azimuths)
-    tt = np.tile(t, len(levels))
-    unit = np.stack([np.cos(tt), np.sin(tt)], -1) * lv[:, None]
-    local = unit * observed.axes[..., None, :]
-    pts = local @ np.swapaxes(observed.rotation(), -1, -2) + observed.center[..., None, :]
-    return np.asarray(pts), lv
+    params = np.ascontiguousarray(observed.as_params().reshape(-1, 5))
+    pts = level_set_points_kernel(params, lv, n_azimuths)
+    return pts.reshape(*observed.shape, len(lv), 2), lv
+
+
+@kernel
+def level_set_points_kernel(params: FloatArray, levels: FloatArray, n_azimuths: int
+                            ) -> FloatArray:
+    """Points (n, L·A, 2) on ellipses params (n, 5) scaled by levels (L·A,), A azimuths each.
+
+    Point k of ellipse i is ``c + R(θ) diag(a, b) s_k (cos φ_k, sin φ_k)`` with
+    ``φ_k = 2π (k mod A) / A``.
+    """
+    n, N = params.shape[0], levels.shape[0]
+    out = np.empty((n, N, 2))
+    for i in range(n):
+        cx, cy, a, b, angle = params[i, 0], params[i, 1], params[i, 2], params[i, 3], params[i, 4]
+        c, s = np.cos(angle), np.sin(angle)
+        for k in range(N):
+            phi = 2 * np.pi * (k % n_azimuths) / n_azimuths
+            u, v = levels[k] * a * np.cos(phi), levels[k] * b * np.sin(phi)
+            out[i, k, 0] = cx + c * u - s * v
+            out[i, k, 1] = cy + s * u + c * v
+    return out
 
 
 def level_set_residuals(observed: Ellipse, predicted: Ellipse,

@@ -225,10 +225,11 @@ def _finish(problem: PoseProblem, scorer: FrameScorer, options: PoseOptions, bes
     refined = False
     if options.refine and np.any(matches >= 0):
         inliers = np.flatnonzero(matches >= 0)
-        inlier_pairs = np.stack([inliers, matches[inliers]], 1)
         exact_prior = prior is not None and options.orientation_prior_sigma_deg == 0
         fix = exact_prior or len(inliers) < 2
-        result = refine_pose(problem, inlier_pairs, R, t, fix_rotation=fix,
+        rows = scorer.pair_row[inliers, matches[inliers]]
+        result = refine_pose(scorer.K, scorer.duals[matches[inliers]], scorer.det_params[rows],
+                             R, t, fix_rotation=fix,
                              prior_R=None if prior is None else prior.T,
                              prior_sigma_rad=np.radians(options.orientation_prior_sigma_deg),
                              residual_sigma=options.levelset_sigma)

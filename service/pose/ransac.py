@@ -127,7 +127,7 @@ def _combinations(n: int, s: int) -> IntArray:
 def _all_samples(n: int, s: int, batch: int) -> Iterator[IntArray]:
     combos = _combinations(n, s)
     for start in range(0, len(combos), batch):
-        yield combos[start:start + batch]
+        yield combos[start:start + batch].copy()  # writable: numba dispatches read-only slowly
 
 
 def _random_samples(n: int, s: int, batch: int, rng: np.random.Generator) -> IntArray:

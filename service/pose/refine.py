@@ -20,11 +20,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.geometry.distance import level_set_points
+from service.geometry.distance import level_set_points_kernel
 from service.geometry.jit import kernel
 from service.geometry.small import project_dual_quadric
 from service.geometry.types import FloatArray
-from service.pose.types import IntArray, PoseProblem
 
 #: Residual given to an ellipsoid whose projection is not an ellipse under a trial pose.
 INVALID_RESIDUAL = 10.0
@@ -184,15 +183,45 @@ def _levenberg_marquardt(x: FloatArray, steps: FloatArray, max_iterations: int,
     return x, max_iterations, cost
 
 
-def refine_pose(problem: PoseProblem, pairs: IntArray, R0: FloatArray, t0: FloatArray,
-                *, fix_rotation: bool = False, prior_R: FloatArray | None = None,
+@kernel
+def _refine(K: FloatArray, duals: FloatArray, observed: FloatArray, R0: FloatArray,
+            t0: FloatArray, fix_rotation: bool, prior_R: FloatArray, prior_weight: float,
+            max_iterations: int) -> tuple[FloatArray, FloatArray, float, int]:
+    """The whole refinement in one call (see :func:`refine_pose`)."""
+    levels = np.repeat(np.array([0.25, 0.5, 0.75, 1.0]), 6)
+    points = level_set_points_kernel(observed, levels, 6)
+    E0 = np.empty(3)
+    for i in range(3):
+        E0[i] = -(R0[0, i] * t0[0] + R0[1, i] * t0[1] + R0[2, i] * t0[2])
+    # Finite-difference steps relative to the distance to the objects (centre = -Q*[:3, 3]).
+    mean = np.zeros(3)
+    for n in range(duals.shape[0]):
+        mean -= duals[n, :3, 3] / duals.shape[0]
+    scale = max(np.sqrt(np.sum((E0 - mean) ** 2)), 1e-3)
+    n_params = 3 if fix_rotation else 6
+    x0, steps = np.zeros(n_params), np.full(n_params, 1e-7)
+    x0[:3], steps[:3] = E0, 1e-7 * scale
+    x, iterations, cost = _levenberg_marquardt(x0, steps, max_iterations, K, duals, points,
+                                               levels**2, R0, fix_rotation, prior_R,
+                                               prior_weight)
+    full = np.zeros(6)
+    full[:n_params] = x
+    R, t = _pose(full, R0, fix_rotation)
+    return R, t, 0.5 * cost, iterations
+
+
+def refine_pose(K: FloatArray, duals: FloatArray, observed: FloatArray, R0: FloatArray,
+                t0: FloatArray, *, fix_rotation: bool = False, prior_R: FloatArray | None = None,
                 prior_sigma_rad: float = 0.0, residual_sigma: float = 0.05,
                 max_iterations: int = 50) -> RefineResult:
-    """Refine ``cam_from_world = (R0, t0)`` on the matched pairs (n, 2) ``[det, ellipsoid]``.
+    """Refine ``cam_from_world = (R0, t0)`` on n matched (ellipsoid, ellipse) pairs.
 
     Args:
-        problem: the frame.
-        pairs: inlier pairs; at least one, and at least two to refine the orientation.
+        K: (3, 3) intrinsics.
+        duals: (n, 4, 4) dual quadrics of the matched ellipsoids, normalized
+            (``Q*[3, 3] = -1``, as ``Ellipsoid.as_dual_quadric`` gives).
+        observed: (n, 5) the detected ellipses ``[cx, cy, a, b, angle]``; at least one pair,
+            and at least two to refine the orientation.
         R0: initial rotation ``R_cw`` (3, 3).
         t0: initial translation (3,).
         fix_rotation: refine the camera centre only (exact orientation prior).
@@ -201,20 +230,11 @@ def refine_pose(problem: PoseProblem, pairs: IntArray, R0: FloatArray, t0: Float
         residual_sigma: expected noise of one level-set residual (weighs the prior).
         max_iterations: cap on LM iterations.
     """
-    R0 = np.ascontiguousarray(R0, dtype=float)
-    duals = np.ascontiguousarray(problem.ellipsoids.as_dual_quadric()[pairs[:, 1]])
-    points, levels = level_set_points(problem.pair_ellipse(pairs))
-    E0 = -R0.T @ t0
     use_prior = prior_R is not None and prior_sigma_rad > 0 and not fix_rotation
-    weight = residual_sigma / prior_sigma_rad if use_prior else 0.0
-    n_params = 3 if fix_rotation else 6
-    scale = max(float(np.linalg.norm(E0 - problem.ellipsoids.center[pairs[:, 1]].mean(0))), 1e-3)
-    steps = np.r_[np.full(3, 1e-7 * scale), np.full(n_params - 3, 1e-7)]
-    x0 = np.r_[E0, np.zeros(n_params - 3)]
-    prior = np.ascontiguousarray(prior_R if prior_R is not None else np.eye(3), dtype=float)
-    x, iterations, cost = _levenberg_marquardt(
-        x0, steps, max_iterations, np.ascontiguousarray(problem.K), duals,
-        np.ascontiguousarray(points), np.ascontiguousarray(levels**2), R0, fix_rotation, prior,
-        weight)
-    R, t = _pose(np.r_[x, np.zeros(6 - n_params)], R0, fix_rotation)
-    return RefineResult(R, t, 0.5 * cost, iterations)
+    c = np.ascontiguousarray
+    R, t, cost, iterations = _refine(
+        c(K, dtype=float), c(duals, dtype=float), c(observed, dtype=float), c(R0, dtype=float),
+        c(t0, dtype=float), bool(fix_rotation), c(np.eye(3) if prior_R is None else prior_R,
+                                                  dtype=float),
+        residual_sigma / prior_sigma_rad if use_prior else 0.0, int(max_iterations))
+    return RefineResult(R, t, cost, iterations)

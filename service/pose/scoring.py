@@ -85,6 +85,7 @@ class FrameScorer:
         frames: (M, 3, 3) ellipsoid axes as rows, each divided by its semi-axis (so that
             ``|frames @ (x - centre)| < 1`` inside).
         pair_rays: (P, 3) ``K⁻¹ [u, v, 1]`` of each pair's ellipse centre (P3P's bearings).
+        pair_row: (D, M) the row in ``pairs`` of each (detection, ellipsoid), -1 if none.
     """
 
     pairs: IntArray
@@ -98,6 +99,7 @@ class FrameScorer:
     duals: FloatArray
     frames: FloatArray
     pair_rays: FloatArray
+    pair_row: IntArray
 
     @classmethod
     def for_problem(cls, problem: PoseProblem, pairs: IntArray) -> FrameScorer:
@@ -109,11 +111,13 @@ class FrameScorer:
         frames = np.swapaxes(ell.R, -1, -2) / ell.axes[..., :, None]
         rays = np.concatenate([params[:, :2], np.ones((len(params), 1))], 1) @ np.linalg.inv(
             problem.K).T
+        pair_row = -np.ones((problem.num_detections, len(ell)), np.int64)
+        pair_row[pairs[:, 0], pairs[:, 1]] = np.arange(len(pairs))
         c = np.ascontiguousarray
         return cls(c(pairs, np.int64).reshape(-1, 2), problem.num_detections, len(ell),
                    c(problem.K), c(params), c(np.stack([Di[:, 0, 0], Di[:, 0, 1], Di[:, 1, 1]], 1)),
                    c(params_box(params)), c(ell.center), c(ell.as_dual_quadric()), c(frames),
-                   c(rays))
+                   c(rays), pair_row)
 
     def score(self, R: FloatArray, t: FloatArray, threshold: float, top_k: int) -> Scores:
         """Score H poses ``cam_from_world`` (R (H, 3, 3), t (H, 3)) through the cascade."""
