@@ -27,40 +27,52 @@ import numpy as np
 
 from service.geometry.ellipse import Ellipse
 from service.geometry.ellipsoid import Ellipsoid
-from service.geometry.jit import kernel
+from service.geometry.jit import inline_kernel, kernel
+from service.geometry.small import inverse3, matmul3
 from service.geometry.types import BoolArray, FloatArray
+
+
+@inline_kernel
+def _half_inverse(R_wc: FloatArray, R_e: FloatArray, axes: FloatArray) -> FloatArray:
+    """``A^(-1/2)`` in camera axes: ``Re diag(axes) Reᵀ`` with ``Re = R_cw R_e`` (3, 3)."""
+    Re = matmul3(R_wc.T, R_e)
+    half_inv = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            half_inv[i, j] = (Re[i, 0] * axes[0] * Re[j, 0] + Re[i, 1] * axes[1] * Re[j, 1]
+                              + Re[i, 2] * axes[2] * Re[j, 2])
+    return half_inv
+
+
+@inline_kernel
+def _odd_one(mu: FloatArray) -> int:
+    """Index of the eigenvalue alone in its sign among three non-zero ones, or -1."""
+    n_pos = np.sum(mu > 0)
+    if (n_pos != 1 and n_pos != 2) or np.any(mu == 0):
+        return -1
+    for k in range(3):
+        if (mu[k] > 0) == (n_pos == 1):
+            return k
+    return -1
 
 
 @kernel
 def _p1e_one(R_wc: FloatArray, center: FloatArray, R_e: FloatArray, axes: FloatArray,
              conic: FloatArray, K: FloatArray, out: FloatArray) -> bool:
     """Camera centre (3,) of one pair into out; returns whether the pair gave one."""
-    # A^(-1/2) in camera axes: Re diag(axes) Reᵀ with Re = R_cw R_e (no factorization).
-    Re = np.empty((3, 3))
-    for i in range(3):
-        for j in range(3):
-            Re[i, j] = R_wc[0, i] * R_e[0, j] + R_wc[1, i] * R_e[1, j] + R_wc[2, i] * R_e[2, j]
-    half_inv = np.empty((3, 3))
-    for i in range(3):
-        for j in range(3):
-            half_inv[i, j] = (Re[i, 0] * axes[0] * Re[j, 0] + Re[i, 1] * axes[1] * Re[j, 1]
-                              + Re[i, 2] * axes[2] * Re[j, 2])
-    B = K.T @ conic @ K
-    mu, w = np.linalg.eigh(half_inv @ B @ half_inv)  # μ = 1/σ, same signs
-    n_pos = np.sum(mu > 0)
-    if n_pos != 1 and n_pos != 2:
+    half_inv = _half_inverse(R_wc, R_e, axes)
+    B = matmul3(matmul3(K.T, conic), K)
+    mu, w = np.linalg.eigh(matmul3(matmul3(half_inv, B), half_inv))  # μ = 1/σ, same signs
+    odd = _odd_one(mu)
+    if odd < 0:
         return False
-    idx1 = 0  # the eigenvalue alone in its sign
-    for k in range(3):
-        if (mu[k] > 0) == (n_pos == 1):
-            idx1 = k
-    if np.any(mu == 0):
-        return False
-    sigma2 = (np.sum(1.0 / mu) - 1.0 / mu[idx1]) / 2
-    norm2 = np.trace(half_inv @ half_inv) - np.trace(np.linalg.inv(B)) / sigma2
+    sigma2 = (np.sum(1.0 / mu) - 1.0 / mu[odd]) / 2
+    norm2 = np.trace(matmul3(half_inv, half_inv)) - np.trace(inverse3(B)) / sigma2
     if not (np.isfinite(norm2) and norm2 > 0):
         return False
-    v = half_inv @ w[:, idx1].copy()
+    v = np.empty(3)
+    for i in range(3):
+        v[i] = half_inv[i, 0] * w[0, odd] + half_inv[i, 1] * w[1, odd] + half_inv[i, 2] * w[2, odd]
     delta = v / np.sqrt(np.sum(v * v)) * np.sqrt(norm2)
     if delta[2] < 0:
         delta = -delta
