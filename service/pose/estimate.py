@@ -27,7 +27,7 @@ from service.geometry.types import BoolArray, FloatArray
 from service.pose.ransac import RansacOptions, ransac
 from service.pose.refine import refine_pose
 from service.pose.scoring import FrameScorer, Scores, candidate_pairs
-from service.pose.solvers.p1e import p1e
+from service.pose.solvers.p1e import p1e_arrays
 from service.pose.solvers.p2e import p2e
 from service.pose.solvers.p3p import p3p
 from service.pose.types import (
@@ -92,9 +92,10 @@ class _PairEstimator:
 
     def _p1e(self, pairs: IntArray) -> Hypotheses:
         assert self.prior_R_wc is not None
-        prob = self.problem
-        centers, ok = p1e(self.prior_R_wc, prob.ellipsoids[pairs[:, 1]],
-                          prob.pair_ellipse(pairs), prob.K)
+        ell, m = self.problem.ellipsoids, pairs[:, 1]
+        rows = self.scorer.pair_row[pairs[:, 0], m]
+        centers, ok = p1e_arrays(self.prior_R_wc, ell.center[m], ell.R[m], ell.axes[m],
+                                 self.scorer.det_params[rows], self.scorer.K)
         R = np.broadcast_to(self.prior_R_wc.T, (int(ok.sum()), 3, 3)).copy()
         t = -np.einsum("hij,hj->hi", R, centers[ok])
         return Hypotheses(R, t, Solver.P1E)

@@ -27,8 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.geometry.ellipse import params_box
-from service.geometry.iou import iou_one, shape_params
+from service.geometry.iou import half_extents, iou_one, shape_params
 from service.geometry.jit import inline_kernel, kernel
 from service.geometry.small import argsort_descending, project_dual_quadric
 from service.geometry.types import BoolArray, FloatArray
@@ -104,20 +103,16 @@ class FrameScorer:
     @classmethod
     def for_problem(cls, problem: PoseProblem, pairs: IntArray) -> FrameScorer:
         """Prepare the scoring of hypotheses for ``problem``'s candidate ``pairs``."""
-        det = problem.pair_ellipse(pairs)
-        Di = det.inverse_shape_matrix().reshape(-1, 2, 2)
-        params = det.as_params().reshape(-1, 5)
         ell = problem.ellipsoids
-        frames = np.swapaxes(ell.R, -1, -2) / ell.axes[..., :, None]
-        rays = np.concatenate([params[:, :2], np.ones((len(params), 1))], 1) @ np.linalg.inv(
-            problem.K).T
+        params = np.ascontiguousarray(problem.pair_params(pairs).reshape(-1, 5))
+        inv_shape, box, rays = _pair_arrays(params, np.ascontiguousarray(problem.K))
+        duals, frames = _object_arrays(np.ascontiguousarray(ell.center),
+                                       np.ascontiguousarray(ell.axes), np.ascontiguousarray(ell.R))
         pair_row = -np.ones((problem.num_detections, len(ell)), np.int64)
         pair_row[pairs[:, 0], pairs[:, 1]] = np.arange(len(pairs))
-        c = np.ascontiguousarray
-        return cls(c(pairs, np.int64).reshape(-1, 2), problem.num_detections, len(ell),
-                   c(problem.K), c(params), c(np.stack([Di[:, 0, 0], Di[:, 0, 1], Di[:, 1, 1]], 1)),
-                   c(params_box(params)), c(ell.center), c(ell.as_dual_quadric()), c(frames),
-                   c(rays), pair_row)
+        return cls(np.ascontiguousarray(pairs, np.int64).reshape(-1, 2), problem.num_detections,
+                   len(ell), problem.K, params, inv_shape, box, ell.center, duals, frames, rays,
+                   pair_row)
 
     def score(self, R: FloatArray, t: FloatArray, threshold: float, top_k: int) -> Scores:
         """Score H poses ``cam_from_world`` (R (H, 3, 3), t (H, 3)) through the cascade."""
@@ -133,6 +128,54 @@ class FrameScorer:
         return _project_batch(np.ascontiguousarray(R, dtype=float),
                               np.ascontiguousarray(t, dtype=float), self.K, self.centers,
                               self.duals, self.frames)
+
+
+@kernel
+def _pair_arrays(params: FloatArray, K: FloatArray
+                 ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Per-pair arrays of ellipse params (P, 5).
+
+    Returns the inverse shape ``[d11, d12, d22]`` (P, 3), the box (P, 4) and the centre's ray
+    ``K⁻¹ [u, v, 1]`` (P, 3).
+    """
+    P = params.shape[0]
+    inv_shape, box, rays = np.empty((P, 3)), np.empty((P, 4)), np.empty((P, 3))
+    K_inv = np.linalg.inv(K)
+    for p in range(P):
+        cx, cy, a, b, angle = params[p, 0], params[p, 1], params[p, 2], params[p, 3], params[p, 4]
+        c, s = np.cos(angle), np.sin(angle)
+        ia, ib = 1 / a**2, 1 / b**2
+        inv_shape[p, 0], inv_shape[p, 1], inv_shape[p, 2] = (c * c * ia + s * s * ib,
+                                                             c * s * (ia - ib),
+                                                             s * s * ia + c * c * ib)
+        hw, hh = half_extents(a, b, angle)
+        box[p, 0], box[p, 1], box[p, 2], box[p, 3] = cx - hw, cy - hh, cx + hw, cy + hh
+        for i in range(3):
+            rays[p, i] = K_inv[i, 0] * cx + K_inv[i, 1] * cy + K_inv[i, 2]
+    return inv_shape, box, rays
+
+
+@kernel
+def _object_arrays(centers: FloatArray, axes: FloatArray, R: FloatArray
+                   ) -> tuple[FloatArray, FloatArray]:
+    """Dual quadrics (M, 4, 4) and normalized frames (M, 3, 3) of M ellipsoids.
+
+    ``Q* = [[S - c cᵀ, -c], [-cᵀ, -1]]`` with ``S = R diag(axes²) Rᵀ``;
+    ``frame[i] = R[:, i] / axes[i]``.
+    """
+    M = centers.shape[0]
+    duals, frames = np.empty((M, 4, 4)), np.empty((M, 3, 3))
+    for m in range(M):
+        c = centers[m]
+        for i in range(3):
+            for j in range(3):
+                S = (R[m, i, 0] * axes[m, 0] ** 2 * R[m, j, 0] + R[m, i, 1] * axes[m, 1] ** 2
+                     * R[m, j, 1] + R[m, i, 2] * axes[m, 2] ** 2 * R[m, j, 2])
+                duals[m, i, j] = S - c[i] * c[j]
+                frames[m, i, j] = R[m, j, i] / axes[m, i]
+            duals[m, i, 3] = duals[m, 3, i] = -c[i]
+        duals[m, 3, 3] = -1.0
+    return duals, frames
 
 
 @inline_kernel

@@ -87,6 +87,12 @@ class PoseProblem:
             return self.ellipses[pairs[..., 0]]
         return self.pair_ellipses[pairs[..., 0], pairs[..., 1]]
 
+    def pair_params(self, pairs: IntArray) -> FloatArray:
+        """:meth:`pair_ellipse` as params rows (..., 5) ``[cx, cy, a, b, angle]`` (cheaper)."""
+        if self.pair_ellipses is None:
+            return self.ellipses.as_params()[pairs[..., 0]]
+        return self.pair_ellipses.as_params()[pairs[..., 0], pairs[..., 1]]
+
     def pair_valid(self) -> BoolArray:
         """(D, M) whether the ellipse of each (detection, ellipsoid) pair is usable."""
         if self.pair_ellipses is None:

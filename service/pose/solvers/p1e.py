@@ -18,7 +18,7 @@ puts the ellipsoid in front (``δ_z > 0``), and the camera centre is ``E = c_w -
 solution per pair. With noise the two "equal" eigenvalues differ; their mean is used.
 
 Preconditions: the camera is outside the ellipsoid and the ellipse is a real ellipse.
-Compiled, one pair per kernel call (the 3×3 eigen-decomposition is LAPACK's).
+Compiled, one pair per kernel call (the 3×3 eigen-decomposition by Jacobi rotations).
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ import numpy as np
 from service.geometry.ellipse import Ellipse
 from service.geometry.ellipsoid import Ellipsoid
 from service.geometry.jit import inline_kernel, kernel
-from service.geometry.small import inverse3, matmul3
+from service.geometry.small import eigh3, inverse3, matmul3
 from service.geometry.types import BoolArray, FloatArray
 
 
@@ -56,13 +56,29 @@ def _odd_one(mu: FloatArray) -> int:
     return -1
 
 
+@inline_kernel
+def _conic(params: FloatArray) -> FloatArray:
+    """Primal conic (3, 3) ``[[D, -D c], [-cᵀ D, cᵀ D c - 1]]`` of ``[cx, cy, a, b, angle]``."""
+    c, s = np.cos(params[4]), np.sin(params[4])
+    ia, ib = 1 / params[2] ** 2, 1 / params[3] ** 2
+    d11, d12, d22 = c * c * ia + s * s * ib, c * s * (ia - ib), s * s * ia + c * c * ib
+    cx, cy = params[0], params[1]
+    g1, g2 = d11 * cx + d12 * cy, d12 * cx + d22 * cy
+    C = np.empty((3, 3))
+    C[0, 0], C[0, 1], C[1, 1] = d11, d12, d22
+    C[1, 0] = d12
+    C[0, 2], C[1, 2] = C[2, 0], C[2, 1] = -g1, -g2
+    C[2, 2] = cx * g1 + cy * g2 - 1
+    return C
+
+
 @kernel
 def _p1e_one(R_wc: FloatArray, center: FloatArray, R_e: FloatArray, axes: FloatArray,
-             conic: FloatArray, K: FloatArray, out: FloatArray) -> bool:
+             params: FloatArray, K: FloatArray, out: FloatArray) -> bool:
     """Camera centre (3,) of one pair into out; returns whether the pair gave one."""
     half_inv = _half_inverse(R_wc, R_e, axes)
-    B = matmul3(matmul3(K.T, conic), K)
-    mu, w = np.linalg.eigh(matmul3(matmul3(half_inv, B), half_inv))  # μ = 1/σ, same signs
+    B = matmul3(matmul3(K.T, _conic(params)), K)
+    mu, w = eigh3(matmul3(matmul3(half_inv, B), half_inv))  # μ = 1/σ, same signs
     odd = _odd_one(mu)
     if odd < 0:
         return False
@@ -84,15 +100,30 @@ def _p1e_one(R_wc: FloatArray, center: FloatArray, R_e: FloatArray, axes: FloatA
 
 @kernel
 def _p1e_batch(R_wc: FloatArray, centers: FloatArray, R_e: FloatArray, axes: FloatArray,
-               conics: FloatArray, K: FloatArray) -> tuple[FloatArray, BoolArray]:
+               params: FloatArray, K: FloatArray) -> tuple[FloatArray, BoolArray]:
     N = centers.shape[0]
     out = np.full((N, 3), np.nan)
     valid = np.zeros(N, np.bool_)
     for k in range(N):
-        valid[k] = _p1e_one(R_wc[k], centers[k], R_e[k], axes[k], conics[k], K, out[k])
+        valid[k] = _p1e_one(R_wc[k], centers[k], R_e[k], axes[k], params[k], K, out[k])
         if not valid[k]:
             out[k] = np.nan
     return out, valid
+
+
+def p1e_arrays(R_world_from_cam: FloatArray, centers: FloatArray, R_e: FloatArray,
+               axes: FloatArray, params: FloatArray, K: FloatArray
+               ) -> tuple[FloatArray, BoolArray]:
+    """:func:`p1e` on plain arrays.
+
+    The N ellipsoids come as centres (N, 3), rotations (N, 3, 3) and semi-axes (N, 3), the
+    ellipses as params (N, 5) ``[cx, cy, a, b, angle]``.
+    """
+    N = len(centers)
+    c = np.ascontiguousarray
+    return _p1e_batch(c(np.broadcast_to(R_world_from_cam, (N, 3, 3)), dtype=float),
+                      c(centers, dtype=float), c(R_e, dtype=float), c(axes, dtype=float),
+                      c(params, dtype=float).reshape(N, 5), c(K, dtype=float))
 
 
 def p1e(R_world_from_cam: FloatArray, ellipsoids: Ellipsoid, ellipses: Ellipse,
@@ -109,9 +140,5 @@ def p1e(R_world_from_cam: FloatArray, ellipsoids: Ellipsoid, ellipses: Ellipse,
         camera centres (N, 3) in the world (NaN where none), and a mask (N,) of the pairs
         that gave one.
     """
-    N = len(ellipsoids)
-    c = np.ascontiguousarray
-    return _p1e_batch(c(np.broadcast_to(R_world_from_cam, (N, 3, 3)), dtype=float),
-                      c(ellipsoids.center, dtype=float), c(ellipsoids.R, dtype=float),
-                      c(ellipsoids.axes, dtype=float), c(ellipses.as_conic(), dtype=float),
-                      c(K, dtype=float))
+    return p1e_arrays(R_world_from_cam, ellipsoids.center, ellipsoids.R, ellipsoids.axes,
+                      ellipses.as_params(), K)
