@@ -108,6 +108,14 @@ class Rigid3:
         object.__setattr__(self, "t", as_float_array(self.t, (3,), "t"))
 
     @classmethod
+    def trusted(cls, R: FloatArray, t: FloatArray) -> Rigid3:
+        """A transform from a rotation known to be one (a solver's output): no checks."""
+        out = object.__new__(cls)
+        object.__setattr__(out, "R", R)
+        object.__setattr__(out, "t", t)
+        return out
+
+    @classmethod
     def identity(cls) -> Rigid3:
         """The identity transform."""
         return cls(np.eye(3), np.zeros(3))

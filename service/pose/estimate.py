@@ -29,7 +29,7 @@ from service.pose.refine import refine_pose
 from service.pose.scoring import FrameScorer, Scores, candidate_pairs
 from service.pose.solvers.p1e import p1e_arrays
 from service.pose.solvers.p2e import p2e
-from service.pose.solvers.p3p import p3p
+from service.pose.solvers.p3p import p3p_solutions
 from service.pose.types import (
     FailureReason,
     IntArray,
@@ -103,8 +103,8 @@ class _PairEstimator:
     def _p3p(self, samples: IntArray) -> Hypotheses:
         """P3P on the ellipse centres of each sample's three pairs (rays precomputed)."""
         scorer = self.scorer
-        R, t, valid = p3p(scorer.pair_rays[samples], scorer.centers[self.pairs[samples, 1]])
-        return Hypotheses(R[valid], t[valid], Solver.P3P)
+        R, t = p3p_solutions(scorer.pair_rays[samples], scorer.centers[self.pairs[samples, 1]])
+        return Hypotheses(R, t, Solver.P3P)
 
     def _p2e(self, couples: IntArray) -> Hypotheses:
         prob = self.problem
@@ -241,7 +241,7 @@ def _finish(problem: PoseProblem, scorer: FrameScorer, options: PoseOptions, bes
     inlier = matches >= 0
     if np.count_nonzero(inlier) < MIN_INLIERS[best.solver]:
         return PoseReport.failure(FailureReason.NO_CONSISTENT_POSE, problem.num_detections, tried)
-    return PoseReport(True, Rigid3(R, t), best.solver, inlier, matches, ious,
+    return PoseReport(True, Rigid3.trusted(R, t), best.solver, inlier, matches, ious,
                       float(ious[inlier].sum()), tried, refined, None)
 
 

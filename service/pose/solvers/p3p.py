@@ -148,6 +148,25 @@ def _p3p_batch(bearings: FloatArray, X: FloatArray
     return R, t, valid
 
 
+@kernel
+def _p3p_compact(bearings: FloatArray, X: FloatArray) -> tuple[FloatArray, FloatArray]:
+    R, t, valid = _p3p_batch(bearings, X)
+    n = 0
+    for k in range(R.shape[0]):
+        for slot in range(4):
+            if valid[k, slot]:
+                R[n // 4, n % 4], t[n // 4, n % 4] = R[k, slot], t[k, slot]
+                n += 1
+    return R.reshape(-1, 3, 3)[:n].copy(), t.reshape(-1, 3)[:n].copy()
+
+
+def p3p_solutions(bearings: FloatArray, x_in_world: FloatArray
+                  ) -> tuple[FloatArray, FloatArray]:
+    """:func:`p3p`'s valid solutions only, concatenated: R (V, 3, 3) and t (V, 3)."""
+    return _p3p_compact(np.ascontiguousarray(bearings, dtype=float),
+                        np.ascontiguousarray(x_in_world, dtype=float))
+
+
 def p3p(bearings: FloatArray, x_in_world: FloatArray
         ) -> tuple[FloatArray, FloatArray, BoolArray]:
     """All P3P solutions for T triplets.
