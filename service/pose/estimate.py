@@ -198,7 +198,7 @@ def estimate_pose(problem: PoseProblem, options: PoseOptions | None = None,
     if D == 0:
         return PoseReport.failure(FailureReason.NO_OBJECTS_DETECTED, D)
     pairs = candidate_pairs(problem)
-    n_dets = len(np.unique(pairs[:, 0])) if len(pairs) else 0
+    n_dets = len(set(pairs[:, 0].tolist()))
     if prior is not None:
         plan = [Solver.P1E] if n_dets >= 1 else []
     else:

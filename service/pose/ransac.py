@@ -144,7 +144,7 @@ def ransac(estimator: Estimator[ModelBatch], options: RansacOptions) -> RansacRe
     exhaustive = math.comb(n, s) <= options.max_exhaustive
     best: tuple[float, int, ModelBatch | None] = (-math.inf, 0, None)
     drawn = scored = 0
-    rng = np.random.default_rng(options.seed)
+    rng = None if exhaustive else np.random.default_rng(options.seed)
     batches = (_all_samples(n, s, options.batch_size) if exhaustive else None)
     while True:
         if batches is not None:
@@ -152,6 +152,7 @@ def ransac(estimator: Estimator[ModelBatch], options: RansacOptions) -> RansacRe
             if samples is None:
                 break
         else:
+            assert rng is not None
             limit = max(options.min_iterations, min(
                 options.max_iterations, required_iterations(best[1] / n, s, options.confidence)))
             if drawn >= limit:

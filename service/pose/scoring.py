@@ -39,9 +39,20 @@ def candidate_pairs(problem: PoseProblem) -> IntArray:
 
     Sorted by detection (the scoring relies on it).
     """
-    same = problem.detection_labels[:, None] == problem.object_labels[None, :]
-    same &= problem.pair_valid()
-    return np.argwhere(same).astype(np.int64)
+    return _label_pairs(problem.detection_labels, problem.object_labels,
+                        np.ascontiguousarray(problem.pair_valid()))
+
+
+@kernel
+def _label_pairs(det_labels: IntArray, obj_labels: IntArray, valid: BoolArray) -> IntArray:
+    out = np.empty((det_labels.shape[0] * obj_labels.shape[0], 2), np.int64)
+    n = 0
+    for d in range(det_labels.shape[0]):
+        for m in range(obj_labels.shape[0]):
+            if det_labels[d] == obj_labels[m] and valid[d, m]:
+                out[n, 0], out[n, 1] = d, m
+                n += 1
+    return out[:n].copy()
 
 
 @dataclass(frozen=True)

@@ -132,7 +132,7 @@ class PoseOptions:
     max_exhaustive: int = 20000
     max_iterations: int = 5000
     confidence: float = 0.999
-    rescore_top_k: int = 8
+    rescore_top_k: int = 4
     max_p2e_samples: int = 12
     seed: int = 0
 
