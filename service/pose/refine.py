@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from service.geometry.distance import level_set_points_kernel
-from service.geometry.jit import kernel
+from service.geometry.jit import inline_kernel, kernel
 from service.geometry.small import project_dual_quadric
 from service.geometry.types import FloatArray
 
@@ -29,26 +29,21 @@ from service.geometry.types import FloatArray
 INVALID_RESIDUAL = 10.0
 
 
-@kernel
-def rodrigues(omega: FloatArray) -> FloatArray:
-    """Rotation matrix (3, 3) of a rotation vector (3,) (closed form; ``I + [ω]×`` if tiny).
+@inline_kernel
+def rodrigues(wx: float, wy: float, wz: float) -> tuple[float, ...]:
+    """Row-major entries (9,) of the rotation of vector ω (closed form; ``I + [ω]×`` if tiny).
 
     ``R = I + sin θ [k]× + (1 - cos θ) [k]×²`` with ``[k]×² = k kᵀ - I``.
     """
-    theta = np.sqrt(omega[0] ** 2 + omega[1] ** 2 + omega[2] ** 2)
+    theta = np.sqrt(wx * wx + wy * wy + wz * wz)
     if theta < 1e-12:
-        kx, ky, kz, sin, cos1 = omega[0], omega[1], omega[2], 1.0, 0.0
+        kx, ky, kz, sin, cos1 = wx, wy, wz, 1.0, 0.0
     else:
-        kx, ky, kz = omega[0] / theta, omega[1] / theta, omega[2] / theta
+        kx, ky, kz = wx / theta, wy / theta, wz / theta
         sin, cos1 = np.sin(theta), 1 - np.cos(theta)
-    R = np.empty((3, 3))
-    R[0, 0] = 1 + cos1 * (kx * kx - 1)
-    R[1, 1] = 1 + cos1 * (ky * ky - 1)
-    R[2, 2] = 1 + cos1 * (kz * kz - 1)
-    R[0, 1], R[1, 0] = cos1 * kx * ky - sin * kz, cos1 * kx * ky + sin * kz
-    R[0, 2], R[2, 0] = cos1 * kx * kz + sin * ky, cos1 * kx * kz - sin * ky
-    R[1, 2], R[2, 1] = cos1 * ky * kz - sin * kx, cos1 * ky * kz + sin * kx
-    return R
+    return (1 + cos1 * (kx * kx - 1), cos1 * kx * ky - sin * kz, cos1 * kx * kz + sin * ky,
+            cos1 * kx * ky + sin * kz, 1 + cos1 * (ky * ky - 1), cos1 * ky * kz - sin * kx,
+            cos1 * kx * kz - sin * ky, cos1 * ky * kz + sin * kx, 1 + cos1 * (kz * kz - 1))
 
 
 @dataclass(frozen=True)
@@ -61,29 +56,31 @@ class RefineResult:
     iterations: int
 
 
-@kernel
-def _pose(x: FloatArray, R0: FloatArray, fix_rotation: bool) -> tuple[FloatArray, FloatArray]:
-    """``cam_from_world`` (R, t) of parameters x = [camera centre E, rotation vector ω]."""
+@inline_kernel
+def _pose(x: FloatArray, R0: FloatArray, fix_rotation: bool, R: FloatArray,
+          t: FloatArray) -> None:
+    """``cam_from_world`` (R, t), written, of parameters x = [camera centre E, rotation ω]."""
     if fix_rotation:
-        R = R0.copy()
+        R[:, :] = R0
     else:
-        W, R = rodrigues(x[3:6]), np.empty((3, 3))
+        W = rodrigues(x[3], x[4], x[5])
         for i in range(3):
             for j in range(3):
-                R[i, j] = W[i, 0] * R0[0, j] + W[i, 1] * R0[1, j] + W[i, 2] * R0[2, j]
-    t = np.empty(3)
+                R[i, j] = W[3 * i] * R0[0, j] + W[3 * i + 1] * R0[1, j] + W[3 * i + 2] * R0[2, j]
     for i in range(3):
         t[i] = -(R[i, 0] * x[0] + R[i, 1] * x[1] + R[i, 2] * x[2])
-    return R, t
 
 
 @kernel
 def _residuals(x: FloatArray, K: FloatArray, duals: FloatArray, points: FloatArray,
                levels_sq: FloatArray, R0: FloatArray, fix_rotation: bool,
-               prior_R: FloatArray, prior_weight: float, out: FloatArray) -> None:
-    """Level-set residuals (n·L, then 3 prior terms if weighted) of parameters x, into out."""
-    R, t = _pose(x, R0, fix_rotation)
-    P = np.empty((3, 4))
+               prior_R: FloatArray, prior_weight: float, out: FloatArray,
+               R: FloatArray, t: FloatArray, P: FloatArray) -> None:
+    """Level-set residuals (n·L, then 3 prior terms if weighted) of parameters x, into out.
+
+    R (3, 3), t (3,) and P (3, 4) are scratch space (the trial pose and its camera matrix).
+    """
+    _pose(x, R0, fix_rotation, R, t)
     for i in range(3):
         for j in range(3):
             P[i, j] = K[i, 0] * R[0, j] + K[i, 1] * R[1, j] + K[i, 2] * R[2, j]
@@ -105,15 +102,13 @@ def _residuals(x: FloatArray, K: FloatArray, duals: FloatArray, points: FloatArr
             out[n * L + k] = r if ok and np.isfinite(r) else INVALID_RESIDUAL
     if prior_weight > 0:
         # sin(θ) k of dR = R prior_Rᵀ: smooth, ≈ the rotation vector for small θ.
-        dR = np.empty((3, 3))
-        for i in range(3):
-            for j in range(3):
-                dR[i, j] = R[i, 0] * prior_R[j, 0] + R[i, 1] * prior_R[j, 1] \
-                    + R[i, 2] * prior_R[j, 2]
+        def dR(i: int, j: int) -> float:
+            return float(R[i, 0] * prior_R[j, 0] + R[i, 1] * prior_R[j, 1]
+                         + R[i, 2] * prior_R[j, 2])
         base = duals.shape[0] * L
-        out[base] = 0.5 * (dR[2, 1] - dR[1, 2]) * prior_weight
-        out[base + 1] = 0.5 * (dR[0, 2] - dR[2, 0]) * prior_weight
-        out[base + 2] = 0.5 * (dR[1, 0] - dR[0, 1]) * prior_weight
+        out[base] = 0.5 * (dR(2, 1) - dR(1, 2)) * prior_weight
+        out[base + 1] = 0.5 * (dR(0, 2) - dR(2, 0)) * prior_weight
+        out[base + 2] = 0.5 * (dR(1, 0) - dR(0, 1)) * prior_weight
 
 
 @kernel
@@ -150,29 +145,35 @@ def _levenberg_marquardt(x: FloatArray, steps: FloatArray, max_iterations: int,
     N = duals.shape[0] * levels_sq.shape[0] + (3 if prior_weight > 0 else 0)
     r, trial = np.empty(N), np.empty(N)
     J = np.empty((N, n))
+    xk = np.empty(n)
+    R, t, P = np.empty((3, 3)), np.empty(3), np.empty((3, 4))
     args = (K, duals, points, levels_sq, R0, fix_rotation, prior_R, prior_weight)
-    _residuals(x, *args, r)
+    _residuals(x, *args, r, R, t, P)
     cost = float(r @ r)
     lam = 1e-3
     for it in range(1, max_iterations + 1):
         for k in range(n):  # forward differences
-            xk = x.copy()
+            xk[:] = x
             xk[k] += steps[k]
-            _residuals(xk, *args, trial)
-            J[:, k] = (trial - r) / steps[k]
+            _residuals(xk, *args, trial, R, t, P)
+            for i in range(N):
+                J[i, k] = (trial[i] - r[i]) / steps[k]
         JtJ, g = J.T @ J, J.T @ r
         improved = False
         for _ in range(10):
-            A = JtJ + lam * np.diag(np.diag(JtJ) + 1e-12)
+            A = JtJ.copy()
+            for k in range(n):
+                A[k, k] += lam * (JtJ[k, k] + 1e-12)
             dx, ok = _solve_small(A, -g)
             if not ok:
                 lam *= 10
                 continue
-            _residuals(x + dx, *args, trial)
+            xk[:] = x + dx
+            _residuals(xk, *args, trial, R, t, P)
             cost_new = float(trial @ trial)
             if cost_new <= cost:
                 converged = cost - cost_new <= 1e-10 * cost or np.all(np.abs(dx) <= steps)
-                x, cost, lam, improved = x + dx, cost_new, max(lam / 3, 1e-9), True
+                x, cost, lam, improved = xk.copy(), cost_new, max(lam / 3, 1e-9), True
                 r[:] = trial
                 if converged:
                     return x, it, cost
@@ -206,7 +207,8 @@ def _refine(K: FloatArray, duals: FloatArray, observed: FloatArray, R0: FloatArr
                                                prior_weight)
     full = np.zeros(6)
     full[:n_params] = x
-    R, t = _pose(full, R0, fix_rotation)
+    R, t = np.empty((3, 3)), np.empty(3)
+    _pose(full, R0, fix_rotation, R, t)
     return R, t, 0.5 * cost, iterations
 
 
