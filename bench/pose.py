@@ -135,8 +135,13 @@ def accuracy_table(n: int, seed: int) -> list[dict[str, Any]]:
     return rows
 
 
-def timing_table(n: int, seed: int) -> list[dict[str, Any]]:
-    """8 detections, 2 of them spurious, 2 px noise, cameras at 0.5–3 m."""
+def timing_table(n: int, seed: int, repeats: int = 3) -> list[dict[str, Any]]:
+    """8 detections, 2 of them spurious, 2 px noise, cameras at 0.5–3 m.
+
+    The methods take turns on each frame (``repeats`` rounds over all frames), so that the
+    machine's drift affects them alike; per method, the median time and the median of the
+    per-call ratios to OpenCV on the same frame and round.
+    """
     rng = np.random.default_rng(seed + 1)
     scenes = []
     while len(scenes) < n:
@@ -146,8 +151,21 @@ def timing_table(n: int, seed: int) -> list[dict[str, Any]]:
         if len(real) >= 6:
             keep = np.sort(np.r_[real[:6], np.flatnonzero(scene.true_match < 0)])
             scenes.append(subset(scene, keep))
-    return [{"method": name, "refine": True, **run_cell(m, True, scenes, seed)}
-            for name, m in METHODS.items()]
+    times: dict[str, list[float]] = {name: [] for name in METHODS}
+    for _ in range(repeats):
+        for scene in scenes:
+            for name, method in METHODS.items():
+                start = time.perf_counter()
+                method(scene, True, np.random.default_rng(seed))
+                times[name].append(time.perf_counter() - start)
+    rows = []
+    for name, method in METHODS.items():
+        cell = run_cell(method, True, scenes, seed)  # accuracy (and a time we do not report)
+        ratio = np.array(times[name]) / np.array(times["opencv"])
+        rows.append({"method": name, "refine": True, **cell,
+                     "median_ms": 1e3 * statistics.median(times[name]),
+                     "median_ratio_to_opencv": float(np.median(ratio))})
+    return rows
 
 
 def markdown(acc: list[dict[str, Any]], timing: list[dict[str, Any]], n: int) -> str:
@@ -168,11 +186,14 @@ def markdown(acc: list[dict[str, Any]], timing: list[dict[str, Any]], n: int) ->
                                  f"{100 * row['localized']:.0f}")
             lines.append(f"| {noise:g} | {outliers} | " + " | ".join(cells) + " |")
     lines += ["", "## Time per frame (8 detections, 2 spurious, 2 px noise, 0.5–3 m, refined)",
-              "", "| method | median ms | localized % | median position mm |",
-              "|---|---:|---:|---:|"]
+              "", "Methods take turns on each frame, 3 rounds; the ratio is the median of the "
+              "per-call ratios to OpenCV on the same frame and round.", "",
+              "| method | median ms | × OpenCV | localized % | median position mm |",
+              "|---|---:|---:|---:|---:|"]
     for row in timing:
         lines.append(f"| {row['method']} | {row['median_ms']:.2f} | "
-                     f"{100 * row['localized']:.0f} | {1e3 * row['median_position_m']:.3g} |")
+                     f"{row['median_ratio_to_opencv']:.2f} | {100 * row['localized']:.0f} | "
+                     f"{1e3 * row['median_position_m']:.3g} |")
     return "\n".join(lines) + "\n"
 
 

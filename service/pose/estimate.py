@@ -172,8 +172,9 @@ def _search(problem: PoseProblem, scorer: FrameScorer, options: PoseOptions, sol
                                confidence=options.confidence, seed=options.seed, batch_size=4)
     else:
         limits = RansacOptions(max_exhaustive=options.max_exhaustive,
+                               max_enumerated=options.max_enumerated,
                                max_iterations=options.max_iterations,
-                               confidence=options.confidence, seed=options.seed, batch_size=512)
+                               confidence=options.confidence, seed=options.seed, batch_size=256)
     report = ransac(estimator, limits)
     return (report.model if report.success else None), report.num_models
 

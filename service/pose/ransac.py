@@ -3,11 +3,17 @@
 Knows nothing about ellipses: an estimator turns minimal samples of data indices into a batch
 of models and scores them. Samples are processed in batches so that estimators can vectorize.
 
-Exhaustive enumeration replaces random sampling when the number of minimal samples is small
-(the usual case here: a frame has a handful of detections), which is both faster and
-deterministic. Otherwise samples are drawn at random until the adaptive stopping rule is met:
-after the best model so far explains a fraction ``ε`` of the data, ``N = log(1 - p) /
-log(1 - ε^s)`` samples make the chance of never drawing an all-inlier sample at most ``1 - p``.
+Three ways to draw minimal samples, by how many there are (``C(n, s)``):
+
+* at most ``max_exhaustive``: every sample, in lexicographic order (deterministic, and the
+  usual case for a handful of detections);
+* at most ``max_enumerated``: every sample in a seeded random order (sampling without
+  replacement), stopped by the adaptive rule below, at the latest when all were drawn;
+* more: samples drawn at random with replacement, stopped by the rule.
+
+The rule: once the best model explains ``I`` of the ``n`` data, a sample is all-inlier with
+probability ``w = C(I, s) / C(n, s)`` without replacement (``(I / n)^s`` with), and
+``N = log(1 - p) / log(1 - w)`` samples make the chance of never drawing one at most ``1 - p``.
 """
 
 from __future__ import annotations
@@ -67,6 +73,7 @@ class RansacOptions:
     """Loop options; see the module docstring for the stopping rule."""
 
     max_exhaustive: int = 20000
+    max_enumerated: int = 20000
     max_iterations: int = 5000
     min_iterations: int = 0
     confidence: float = 0.999
@@ -105,12 +112,30 @@ class RansacReport(Generic[ModelBatch]):
 def required_iterations(inlier_ratio: float, sample_size: int, confidence: float) -> float:
     """Samples needed so that one is all-inlier with probability ``confidence``.
 
+    Samples drawn with replacement, a share ``inlier_ratio`` of the data being inliers.
+
     >>> round(required_iterations(0.5, 3, 0.99))
     35
     """
-    if inlier_ratio <= 0:
+    return _samples_for(inlier_ratio**sample_size if inlier_ratio > 0 else 0.0, confidence)
+
+
+def required_samples_without_replacement(num_inliers: int, num_data: int, sample_size: int,
+                                         confidence: float) -> float:
+    """:func:`required_iterations` for distinct samples (drawn without replacement).
+
+    The share of all-inlier samples is then ``C(I, s) / C(n, s)``.
+
+    >>> round(required_samples_without_replacement(6, 13, 3, 0.999))
+    95
+    """
+    good = math.comb(num_inliers, sample_size) / math.comb(num_data, sample_size)
+    return _samples_for(good, confidence)
+
+
+def _samples_for(p_good: float, confidence: float) -> float:
+    if p_good <= 0:
         return math.inf
-    p_good = inlier_ratio**sample_size
     if p_good >= 1:
         return 1.0
     return math.log(1 - confidence) / math.log(1 - p_good)
@@ -130,6 +155,20 @@ def _all_samples(n: int, s: int, batch: int) -> Iterator[IntArray]:
         yield combos[start:start + batch].copy()  # writable: numba dispatches read-only slowly
 
 
+@lru_cache(maxsize=16)
+def _shuffled_combinations(n: int, s: int, seed: int) -> IntArray:
+    """:func:`_combinations` in a random order fixed by ``seed`` (cached like it)."""
+    out = _combinations(n, s)[np.random.default_rng(seed).permutation(math.comb(n, s))]
+    out.setflags(write=False)
+    return out
+
+
+def _shuffled_samples(n: int, s: int, batch: int, seed: int) -> Iterator[IntArray]:
+    combos = _shuffled_combinations(n, s, seed)
+    for start in range(0, len(combos), batch):
+        yield combos[start:start + batch].copy()
+
+
 def _random_samples(n: int, s: int, batch: int, rng: np.random.Generator) -> IntArray:
     keys = rng.random((batch, n))
     return np.argsort(keys, 1)[:, :s].astype(np.int64)
@@ -141,16 +180,28 @@ def ransac(estimator: Estimator[ModelBatch], options: RansacOptions) -> RansacRe
     n, s = estimator.num_data, estimator.sample_size
     if n < s:
         return RansacReport(False, None, -math.inf, 0, 0, 0, False)
-    exhaustive = math.comb(n, s) <= options.max_exhaustive
+    total = math.comb(n, s)
+    exhaustive = total <= options.max_exhaustive
     best: tuple[float, int, ModelBatch | None] = (-math.inf, 0, None)
     drawn = scored = 0
-    rng = None if exhaustive else np.random.default_rng(options.seed)
-    batches = (_all_samples(n, s, options.batch_size) if exhaustive else None)
+    rng = None
+    if exhaustive:
+        batches = _all_samples(n, s, options.batch_size)
+    elif total <= options.max_enumerated:
+        batches = _shuffled_samples(n, s, options.batch_size, options.seed)
+    else:
+        batches, rng = None, np.random.default_rng(options.seed)
     while True:
         if batches is not None:
+            if not exhaustive and drawn >= max(options.min_iterations, min(
+                    options.max_iterations, required_samples_without_replacement(
+                        best[1], n, s, options.confidence))):
+                break
             samples = next(batches, None)
             if samples is None:
                 break
+            if not exhaustive:
+                samples = samples[: options.max_iterations - drawn]
         else:
             assert rng is not None
             limit = max(options.min_iterations, min(

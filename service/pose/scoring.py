@@ -397,10 +397,20 @@ def _score_cascade(R: FloatArray, t: FloatArray, K: FloatArray, pairs: IntArray,
         top = top[box_score[top] > 0]
     else:
         top = np.arange(len(keep))
-    # Stage 3: the exact ellipse IoU.
+    # Stage 3: the exact ellipse IoU. Only IoUs reaching the threshold count, and the IoU of
+    # two ellipses is at most (their boxes' intersection) / (the larger ellipse's area): pairs
+    # below that bound are 0 without the exact computation (same result, fewer crossings).
     for i in top:
         for p in range(P):
-            pair_iou[p] = iou_one(det_params[p], params[i, pairs[p, 1]])
+            q = params[i, pairs[p, 1]]
+            b = det_box[p]
+            bw = min(b[2], q[0] + q[5]) - max(b[0], q[0] - q[5])
+            bh = min(b[3], q[1] + q[6]) - max(b[1], q[1] - q[6])
+            larger = np.pi * max(det_params[p, 2] * det_params[p, 3], q[2] * q[3])
+            if bw > 0 and bh > 0 and bw * bh >= threshold * larger:
+                pair_iou[p] = iou_one(det_params[p], q)
+            else:
+                pair_iou[p] = 0.0
         h = keep[i]
         score[h] = greedy_assignment_one(pair_iou, pairs, threshold, det_used, obj_used,
                                          order, matches[h], ious[h])

@@ -114,8 +114,10 @@ class PoseOptions:
             within about that spread.
         levelset_sigma: expected noise of one level-set residual; weighs the orientation
             prior against the image evidence.
-        max_exhaustive: enumerate every minimal sample when there are at most this many,
-            otherwise sample at random with the adaptive stopping rule.
+        max_exhaustive: visit every minimal sample when there are at most this many.
+        max_enumerated: above ``max_exhaustive`` and up to this many, visit them in a
+            seeded random order until the adaptive stopping rule is met (sampling without
+            replacement); above, sample at random with replacement.
         max_iterations: cap on random samples.
         confidence: RANSAC stopping confidence.
         rescore_top_k: hypotheses re-scored with the exact ellipse IoU after the box-IoU
@@ -129,7 +131,8 @@ class PoseOptions:
     refine: bool = True
     orientation_prior_sigma_deg: float = 0.0
     levelset_sigma: float = 0.05
-    max_exhaustive: int = 20000
+    max_exhaustive: int = 100
+    max_enumerated: int = 20000
     max_iterations: int = 5000
     confidence: float = 0.999
     rescore_top_k: int = 4
@@ -143,6 +146,7 @@ class PoseOptions:
             (self.orientation_prior_sigma_deg >= 0, "orientation_prior_sigma_deg must be >= 0"),
             (self.levelset_sigma > 0, "levelset_sigma must be > 0"),
             (self.max_exhaustive >= 0, "max_exhaustive must be >= 0"),
+            (self.max_enumerated >= 0, "max_enumerated must be >= 0"),
             (self.max_iterations >= 1, "max_iterations must be >= 1"),
             (0.0 < self.confidence < 1.0, "confidence must be in (0, 1)"),
             (self.rescore_top_k >= 1, "rescore_top_k must be >= 1"),

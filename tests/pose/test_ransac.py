@@ -9,7 +9,12 @@ from itertools import combinations
 import numpy as np
 import pytest
 
-from service.pose.ransac import RansacOptions, ransac, required_iterations
+from service.pose.ransac import (
+    RansacOptions,
+    ransac,
+    required_iterations,
+    required_samples_without_replacement,
+)
 
 
 @dataclass
@@ -65,7 +70,8 @@ def test_random_sampling_stops_by_the_rule() -> None:
     inliers = rng.normal(scale=0.01, size=60)
     values = np.concatenate([inliers, rng.uniform(10, 100, 40)])  # 60 % inliers
     est = LineEstimator(values)
-    options = RansacOptions(max_exhaustive=0, batch_size=1, confidence=0.999, seed=3)
+    options = RansacOptions(max_exhaustive=0, max_enumerated=0, batch_size=1, confidence=0.999,
+                            seed=3)
     report = ransac(est, options)
     assert not report.exhaustive and report.success and report.num_inliers == 60
     # Once a 60 %-inlier model is known, the rule asks for log(0.001)/log(1 - 0.36) ≈ 16
@@ -74,6 +80,24 @@ def test_random_sampling_stops_by_the_rule() -> None:
     first_good = next(i for i, s in enumerate(est.seen) if max(s) < 60)
     expected = max(first_good + 1, math.ceil(required_iterations(0.6, 2, 0.999)))
     assert report.num_samples == expected
+
+
+def test_shuffled_enumeration_draws_distinct_samples_and_stops_by_the_rule() -> None:
+    rng = np.random.default_rng(2)
+    values = np.concatenate([rng.normal(scale=0.01, size=12), rng.uniform(10, 100, 8)])
+    est = LineEstimator(values)  # 12 inliers of 20: 66 of the 190 pairs are all-inlier
+    options = RansacOptions(max_exhaustive=0, max_enumerated=1000, batch_size=1, seed=5)
+    report = ransac(est, options)
+    assert not report.exhaustive and report.success and report.num_inliers == 12
+    assert len(set(est.seen)) == len(est.seen)  # without replacement
+    first_good = next(i for i, s in enumerate(est.seen) if max(s) < 12)
+    rule = required_samples_without_replacement(12, 20, 2, 0.999)
+    assert rule == pytest.approx(math.log(0.001) / math.log(1 - 66 / 190))
+    assert report.num_samples == max(first_good + 1, math.ceil(rule))
+    # Without a consistent model it visits every sample once, then stops.
+    est = LineEstimator(np.arange(12, dtype=float) * 10, tol=0.01)
+    report = ransac(est, RansacOptions(max_exhaustive=0, max_enumerated=1000, batch_size=7))
+    assert report.num_samples == 66 and sorted(est.seen) == list(combinations(range(12), 2))
 
 
 def test_random_sampling_respects_max_iterations_without_inliers() -> None:
