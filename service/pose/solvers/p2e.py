@@ -30,12 +30,19 @@ from service.geometry.ellipse import Ellipse
 from service.geometry.ellipsoid import Ellipsoid, project_ellipsoids
 from service.geometry.rigid import Rigid3
 from service.geometry.types import FloatArray
-from service.pose.solvers.p1e import p1e
+from service.pose.solvers.p1e import p1e_arrays
 
 #: Pitch grid of the first scan (radians): -85° to 85° every 0.5°.
 PITCH_GRID = np.radians(np.arange(-85.0, 85.0 + 1e-9, 0.5))
 #: The re-scans after a centre correction look ±10° around the candidate's pitch, every 0.25°.
 LOCAL_WINDOW = np.radians(np.arange(-10.0, 10.0 + 1e-9, 0.25))
+
+
+def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
+    """``a × b`` over the last axis (3,), written out: ``np.cross`` costs ~20 µs a call."""
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], -1)
 
 
 def _world_basis(up: FloatArray) -> FloatArray:
@@ -44,7 +51,7 @@ def _world_basis(up: FloatArray) -> FloatArray:
     helper = np.array([1.0, 0.0, 0.0]) if abs(u[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     e1 = helper - (helper @ u) * u
     e1 /= np.linalg.norm(e1)
-    return np.stack([e1, np.cross(u, e1), u])
+    return np.stack([e1, _cross(u, e1), u])
 
 
 def zero_roll_rotation(yaw: FloatArray, pitch: FloatArray, up: FloatArray) -> FloatArray:
@@ -57,7 +64,7 @@ def zero_roll_rotation(yaw: FloatArray, pitch: FloatArray, up: FloatArray) -> Fl
     cp, sp = np.cos(pitch), np.sin(pitch)
     forward_local = np.stack([cp * np.cos(yaw), cp * np.sin(yaw), sp * np.ones_like(yaw)], -1)
     right_local = np.stack([np.sin(yaw), -np.cos(yaw), np.zeros_like(yaw)], -1)
-    down_local = np.cross(forward_local, right_local)
+    down_local = _cross(forward_local, right_local)
     local = np.stack([right_local, down_local, forward_local], -1)  # columns, local coords
     return np.asarray(np.einsum("ji,...jk->...ik", basis, local))
 
@@ -141,7 +148,7 @@ def _search(ellipsoids: Ellipsoid, ellipses: Ellipse, ray_centers: FloatArray, K
     """
     K_inv = np.linalg.inv(K)
     rays = np.c_[ray_centers, np.ones(2)] @ K_inv.T
-    normal = np.cross(rays[0], rays[1])
+    normal = _cross(rays[0], rays[1])
     normal /= np.linalg.norm(normal)
     yaw = _yaws(normal, ellipsoids.center[1] - ellipsoids.center[0], up, grid)  # (P, 2)
     P = len(grid)
@@ -149,11 +156,10 @@ def _search(ellipsoids: Ellipsoid, ellipses: Ellipse, ray_centers: FloatArray, K
     ok = np.isfinite(yaw)
     R = zero_roll_rotation(np.where(ok, yaw, 0.0), pitch, up)  # (P, 2, 3, 3)
     flat_R = R.reshape(-1, 3, 3)
-    pairs = Ellipsoid(np.repeat(ellipsoids.center[None], P * 2, 0).reshape(-1, 3),
-                      np.repeat(ellipsoids.axes[None], P * 2, 0).reshape(-1, 3),
-                      np.repeat(ellipsoids.R[None], P * 2, 0).reshape(-1, 3, 3))
-    obs = Ellipse.from_params(np.repeat(ellipses.as_params()[None], P * 2, 0).reshape(-1, 5))
-    centers, valid = p1e(np.repeat(flat_R, 2, 0), pairs, obs, K)
+    n = P * 2  # every (pitch, yaw branch) with both pairs
+    centers, valid = p1e_arrays(np.repeat(flat_R, 2, 0), np.tile(ellipsoids.center, (n, 1)),
+                                np.tile(ellipsoids.R, (n, 1, 1)), np.tile(ellipsoids.axes, (n, 1)),
+                                np.tile(ellipses.as_params(), (n, 1)), K)
     centers = centers.reshape(P, 2, 2, 3)
     valid = valid.reshape(P, 2, 2).all(-1) & ok
     cost = np.where(valid, np.linalg.norm(centers[:, :, 0] - centers[:, :, 1], axis=-1), np.inf)
