@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from service.geometry.ellipse import Ellipse
 from service.geometry.ellipsoid import Ellipsoid
+from service.geometry.iou import params_iou
 from service.geometry.rigid import Quaternion, rotation_angle_deg
 from service.pose.estimate import estimate_pose
-from service.pose.scoring import greedy_assignment
+from service.pose.scoring import FrameScorer, candidate_pairs, greedy_assignment
 from service.pose.types import FailureReason, PoseOptions, PoseProblem, PoseReport, Solver
 from tests.fixtures.geometry import VGA
 from tests.fixtures.scenes import Scene, SceneOptions, make_ellipsoid_scene, subset
@@ -187,3 +189,32 @@ def test_pair_ellipses_must_cover_every_pair() -> None:
     ellipsoids = Ellipsoid([[0, 0, 1.0], [0, 1, 1.0]], [[0.1, 0.1, 0.1]] * 2, [np.eye(3)] * 2)
     with pytest.raises(ValueError, match="pair_ellipses"):
         PoseProblem(e, [0], ellipsoids, [0, 0], VGA.K, pair_ellipses=e)
+
+
+def test_scoring_cascade_matches_brute_force(rng: np.random.Generator) -> None:
+    """Rows scored exactly equal the exact IoU of every pair + the greedy assignment."""
+    scene = make_ellipsoid_scene(rng, SceneOptions(noise_px=2.0, num_outliers=2))
+    problem = scene.problem
+    pairs = candidate_pairs(problem)
+    scorer = FrameScorer.for_problem(problem, pairs)
+    # Hypotheses around the truth: some explain the frame, some do not.
+    R0, t0 = scene.cam_from_world.R, scene.cam_from_world.t
+    tilt = Rotation.from_rotvec(rng.normal(scale=0.03, size=(60, 3))).as_matrix()
+    R = tilt @ R0
+    t = t0 + rng.normal(scale=0.05, size=(60, 3))
+    scores = scorer.score(R, t, threshold=0.5, top_k=4)
+    assert scores.exact.sum() == 4 and np.all(np.isinf(scores.score[~scores.exact]))
+    projected = scorer.project(R, t)  # (H, M, 5)
+    for h in np.flatnonzero(scores.exact):
+        ious = np.nan_to_num(params_iou(scorer.det_params, projected[h, pairs[:, 1]]))
+        matches, match_iou = greedy_assignment(ious[None], pairs, problem.num_detections,
+                                               len(problem.ellipsoids), 0.5)
+        np.testing.assert_array_equal(scores.matches[h], matches[0])
+        np.testing.assert_allclose(scores.ious[h], match_iou[0], atol=1e-12)
+        assert scores.score[h] == pytest.approx(match_iou[0].sum(), abs=1e-12)
+    # The best exact row is at least as good as any other hypothesis scored brute force.
+    brute = [greedy_assignment(np.nan_to_num(params_iou(scorer.det_params,
+                                                        projected[h, pairs[:, 1]]))[None],
+                               pairs, problem.num_detections, len(problem.ellipsoids),
+                               0.5)[1].sum() for h in range(60)]
+    assert np.max(scores.score) >= np.sort(brute)[-4] - 1e-12
