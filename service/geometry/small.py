@@ -170,3 +170,11 @@ def eigh3(S: Any) -> tuple[Any, Any]:
     for k in range(3):
         vectors[k, 0], vectors[k, 1], vectors[k, 2] = V[k, i0], V[k, i1], V[k, i2]
     return values, vectors
+
+
+@inline_kernel
+def matvec3(A: Any, x: Any) -> Vec3:
+    """``A @ x`` for a 3×3 matrix and a 3-vector (a tuple; no BLAS call)."""
+    return (A[0, 0] * x[0] + A[0, 1] * x[1] + A[0, 2] * x[2],
+            A[1, 0] * x[0] + A[1, 1] * x[1] + A[1, 2] * x[2],
+            A[2, 0] * x[0] + A[2, 1] * x[1] + A[2, 2] * x[2])

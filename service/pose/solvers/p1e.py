@@ -73,7 +73,7 @@ def _conic(params: FloatArray) -> FloatArray:
 
 
 @kernel
-def _p1e_one(R_wc: FloatArray, center: FloatArray, R_e: FloatArray, axes: FloatArray,
+def p1e_one(R_wc: FloatArray, center: FloatArray, R_e: FloatArray, axes: FloatArray,
              params: FloatArray, K: FloatArray, out: FloatArray) -> bool:
     """Camera centre (3,) of one pair into out; returns whether the pair gave one."""
     half_inv = _half_inverse(R_wc, R_e, axes)
@@ -105,7 +105,7 @@ def _p1e_batch(R_wc: FloatArray, centers: FloatArray, R_e: FloatArray, axes: Flo
     out = np.full((N, 3), np.nan)
     valid = np.zeros(N, np.bool_)
     for k in range(N):
-        valid[k] = _p1e_one(R_wc[k], centers[k], R_e[k], axes[k], params[k], K, out[k])
+        valid[k] = p1e_one(R_wc[k], centers[k], R_e[k], axes[k], params[k], K, out[k])
         if not valid[k]:
             out[k] = np.nan
     return out, valid

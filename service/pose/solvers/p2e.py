@@ -28,9 +28,11 @@ import numpy as np
 
 from service.geometry.ellipse import Ellipse
 from service.geometry.ellipsoid import Ellipsoid, project_ellipsoids
+from service.geometry.jit import inline_kernel, kernel
 from service.geometry.rigid import Rigid3
+from service.geometry.small import matvec3
 from service.geometry.types import FloatArray
-from service.pose.solvers.p1e import p1e_arrays
+from service.pose.solvers.p1e import p1e_one
 
 #: Pitch grid of the first scan (radians): -85° to 85° every 0.5°.
 PITCH_GRID = np.radians(np.arange(-85.0, 85.0 + 1e-9, 0.5))
@@ -60,30 +62,66 @@ def zero_roll_rotation(yaw: FloatArray, pitch: FloatArray, up: FloatArray) -> Fl
     Forward ``z = cos φ (cos ψ e₁ + sin ψ e₂) + sin φ up``; right ``x = (z × up) / |z × up|``;
     down ``y = z × x``. The columns of ``R_wc`` are x, y, z in world coordinates.
     """
+    yaw, pitch = np.broadcast_arrays(np.asarray(yaw, dtype=float), np.asarray(pitch, dtype=float))
+    out = np.empty((yaw.size, 3, 3))
     basis = _world_basis(up)
+    for k, (psi, phi) in enumerate(zip(yaw.ravel().tolist(), pitch.ravel().tolist(), strict=True)):
+        _zero_roll(psi, phi, basis, out[k])
+    return out.reshape(*yaw.shape, 3, 3)
+
+
+@inline_kernel
+def _zero_roll(yaw: float, pitch: float, basis: FloatArray, out: FloatArray) -> None:
+    """:func:`zero_roll_rotation` of one yaw and pitch into out (3, 3).
+
+    ``basis`` comes from :func:`_world_basis`. In it, right is ``(sin ψ, -cos ψ, 0)``, down
+    ``(sin φ cos ψ, sin φ sin ψ, -cos φ)`` and forward ``(cos φ cos ψ, cos φ sin ψ, sin φ)``.
+    """
+    c, s = np.cos(yaw), np.sin(yaw)
     cp, sp = np.cos(pitch), np.sin(pitch)
-    forward_local = np.stack([cp * np.cos(yaw), cp * np.sin(yaw), sp * np.ones_like(yaw)], -1)
-    right_local = np.stack([np.sin(yaw), -np.cos(yaw), np.zeros_like(yaw)], -1)
-    down_local = _cross(forward_local, right_local)
-    local = np.stack([right_local, down_local, forward_local], -1)  # columns, local coords
-    return np.asarray(np.einsum("ji,...jk->...ik", basis, local))
+    for i in range(3):
+        out[i, 0] = basis[0, i] * s - basis[1, i] * c
+        out[i, 1] = basis[0, i] * sp * c + basis[1, i] * sp * s - basis[2, i] * cp
+        out[i, 2] = basis[0, i] * cp * c + basis[1, i] * cp * s + basis[2, i] * sp
 
 
-def _yaws(normal_cam: FloatArray, segment: FloatArray, up: FloatArray,
-          grid: FloatArray) -> FloatArray:
-    """The two yaw branches (P, 2) solving ``α cos ψ + β sin ψ + γ = 0`` per pitch (NaN: none)."""
-    basis = _world_basis(up)
-    R0 = zero_roll_rotation(np.zeros_like(grid), grid, up)
-    n0 = basis @ np.einsum("pij,j->pi", R0, normal_cam).T  # (3, P) in the local basis
-    L = basis @ segment
-    alpha = L[0] * n0[0] + L[1] * n0[1]
-    beta = L[1] * n0[0] - L[0] * n0[1]
-    gamma = L[2] * n0[2]
-    amp = np.hypot(alpha, beta)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        spread = np.where(np.abs(gamma) <= amp, np.arccos(np.clip(-gamma / amp, -1, 1)), np.nan)
-    base = np.arctan2(beta, alpha)
-    return np.stack([base + spread, base - spread], -1)
+@kernel
+def _scan(grid: FloatArray, basis: FloatArray, normal: FloatArray, segment: FloatArray,
+          centers: FloatArray, R_e: FloatArray, axes: FloatArray, params: FloatArray,
+          K: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Costs (G, 2), yaws (G, 2) and P1E camera centres (G, 2, 2, 3) along a pitch grid (G,).
+
+    For each pitch φ, A2 reads ``α cos ψ + β sin ψ + γ = 0`` (the two yaw branches
+    ``atan2(β, α) ± acos(-γ / hypot(α, β))``, none when ``|γ| > hypot(α, β)``), with the
+    camera-frame normal of the rays' plane and the segment between the ellipsoid centres
+    written in the world basis; each branch's two P1E centres give the cost ``|E₁ - E₂|``.
+    """
+    G = grid.shape[0]
+    cost, yaw = np.full((G, 2), np.inf), np.full((G, 2), np.nan)
+    out = np.full((G, 2, 2, 3), np.nan)
+    L = matvec3(basis, segment)
+    R = np.empty((3, 3))
+    for g in range(G):
+        _zero_roll(0.0, grid[g], basis, R)
+        n0 = matvec3(basis, matvec3(R, normal))
+        alpha = L[0] * n0[0] + L[1] * n0[1]
+        beta = L[1] * n0[0] - L[0] * n0[1]
+        gamma = L[2] * n0[2]
+        amp = np.hypot(alpha, beta)
+        if not abs(gamma) <= amp or amp == 0:
+            continue
+        spread = np.arccos(min(max(-gamma / amp, -1.0), 1.0))
+        base = np.arctan2(beta, alpha)
+        for b in range(2):
+            yaw[g, b] = base + spread if b == 0 else base - spread
+            _zero_roll(yaw[g, b], grid[g], basis, R)
+            ok = True
+            for k in range(2):
+                ok &= p1e_one(R, centers[k], R_e[k], axes[k], params[k], K, out[g, b, k])
+            if ok:
+                d = out[g, b, 0] - out[g, b, 1]
+                cost[g, b] = np.sqrt(np.sum(d * d))
+    return cost, yaw, out
 
 
 def p2e(ellipsoids: Ellipsoid, ellipses: Ellipse, K: FloatArray, up: FloatArray,
@@ -150,19 +188,11 @@ def _search(ellipsoids: Ellipsoid, ellipses: Ellipse, ray_centers: FloatArray, K
     rays = np.c_[ray_centers, np.ones(2)] @ K_inv.T
     normal = _cross(rays[0], rays[1])
     normal /= np.linalg.norm(normal)
-    yaw = _yaws(normal, ellipsoids.center[1] - ellipsoids.center[0], up, grid)  # (P, 2)
-    P = len(grid)
-    pitch = np.repeat(grid[:, None], 2, 1)
-    ok = np.isfinite(yaw)
-    R = zero_roll_rotation(np.where(ok, yaw, 0.0), pitch, up)  # (P, 2, 3, 3)
-    flat_R = R.reshape(-1, 3, 3)
-    n = P * 2  # every (pitch, yaw branch) with both pairs
-    centers, valid = p1e_arrays(np.repeat(flat_R, 2, 0), np.tile(ellipsoids.center, (n, 1)),
-                                np.tile(ellipsoids.R, (n, 1, 1)), np.tile(ellipsoids.axes, (n, 1)),
-                                np.tile(ellipses.as_params(), (n, 1)), K)
-    centers = centers.reshape(P, 2, 2, 3)
-    valid = valid.reshape(P, 2, 2).all(-1) & ok
-    cost = np.where(valid, np.linalg.norm(centers[:, :, 0] - centers[:, :, 1], axis=-1), np.inf)
+    c = np.ascontiguousarray
+    cost, yaw, centers = _scan(c(grid, dtype=float), _world_basis(up), c(normal),
+                               c(ellipsoids.center[1] - ellipsoids.center[0]),
+                               c(ellipsoids.center), c(ellipsoids.R), c(ellipsoids.axes),
+                               c(ellipses.as_params()), c(K, dtype=float))
     return _minima(cost, yaw, centers, up, max_candidates, grid)
 
 
