@@ -9,7 +9,8 @@ batch inside compiled code.
 Every kernel is compiled with:
 
 * ``cache=True``: machine code is written next to the module (or under ``NUMBA_CACHE_DIR``,
-  which the serving image sets to a writable directory), so only the first process compiles;
+  which the serving image sets to a writable directory), so only the first process compiles
+  (where no location is writable, every process compiles on its first call instead);
 * ``nogil=True``: the server's worker threads run kernels concurrently;
 * ``error_model="numpy"``: division by zero gives inf/NaN as in numpy instead of raising.
 
@@ -29,9 +30,16 @@ import numba
 F = TypeVar("F", bound=Callable[..., Any])
 
 
+def _compile(fn: F, **options: Any) -> F:
+    try:
+        return cast(F, numba.njit(cache=True, nogil=True, error_model="numpy", **options)(fn))
+    except RuntimeError:  # no writable cache location (read-only file system): no cache,
+        return cast(F, numba.njit(nogil=True, error_model="numpy", **options)(fn))  # recompile
+
+
 def kernel(fn: F) -> F:
     """Compile ``fn`` with the project's numba settings (see the module docstring)."""
-    return cast(F, numba.njit(cache=True, nogil=True, error_model="numpy")(fn))
+    return _compile(fn)
 
 
 def inline_kernel(fn: F) -> F:
@@ -40,5 +48,4 @@ def inline_kernel(fn: F) -> F:
     A call between compiled functions that passes arrays costs ~10–20 ns (argument structs,
     reference counts), more than a 3×3 product: helpers called in inner loops are inlined.
     """
-    return cast(F, numba.njit(cache=True, nogil=True, error_model="numpy",
-                              inline="always")(fn))
+    return _compile(fn, inline="always")
