@@ -28,6 +28,7 @@ from service.geometry.polynomial import quartic_real_roots
 from service.geometry.small import sort_prefix
 from service.geometry.types import FloatArray
 
+# Cosines and sines of k π/4, k = 0..7: the candidate offsets of the crossing search.
 _COS8 = (1.0, np.sqrt(0.5), 0.0, -np.sqrt(0.5), -1.0, -np.sqrt(0.5), 0.0, np.sqrt(0.5))
 _SIN8 = (0.0, np.sqrt(0.5), 1.0, np.sqrt(0.5), 0.0, -np.sqrt(0.5), -1.0, -np.sqrt(0.5))
 
