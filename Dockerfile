@@ -18,9 +18,11 @@ RUN useradd --create-home --uid 10001 reloc && mkdir -p /app/.numba-cache \
     && chown reloc /app/.numba-cache
 USER reloc
 # The pose kernels are compiled here, once (~1 min), into a cache the server loads at start
-# (numba recompiles only if the host's CPU model differs from the build machine's).
+# (numba recompiles only if the host's CPU model differs from the build machine's). The cache
+# is keyed by source path: -P imports the installed package, as `reloc serve` does, not the
+# copy in the working directory.
 ENV NUMBA_CACHE_DIR=/app/.numba-cache
-RUN python -c "from service.pose.estimate import warm_up; print(f'pose kernels compiled in {warm_up():.0f} s')"
+RUN python -P -c "from service.pose.estimate import warm_up; print(f'pose kernels compiled in {warm_up():.0f} s')"
 EXPOSE 8000 50051
 HEALTHCHECK --interval=10s --timeout=3s CMD python -c "import urllib.request, sys; urllib.request.urlopen('http://127.0.0.1:8000/health/ready'); sys.exit(0)"
 CMD ["reloc", "serve"]
