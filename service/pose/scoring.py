@@ -117,7 +117,7 @@ class FrameScorer:
         ell = problem.ellipsoids
         params = np.ascontiguousarray(problem.pair_params(pairs).reshape(-1, 5))
         inv_shape, box, rays = _pair_arrays(params, np.ascontiguousarray(problem.K))
-        duals, frames = _object_arrays(np.ascontiguousarray(ell.center),
+        duals, frames = object_arrays(np.ascontiguousarray(ell.center),
                                        np.ascontiguousarray(ell.axes), np.ascontiguousarray(ell.R))
         pair_row = -np.ones((problem.num_detections, len(ell)), np.int64)
         pair_row[pairs[:, 0], pairs[:, 1]] = np.arange(len(pairs))
@@ -167,7 +167,7 @@ def _pair_arrays(params: FloatArray, K: FloatArray
 
 
 @kernel
-def _object_arrays(centers: FloatArray, axes: FloatArray, R: FloatArray
+def object_arrays(centers: FloatArray, axes: FloatArray, R: FloatArray
                    ) -> tuple[FloatArray, FloatArray]:
     """Dual quadrics (M, 4, 4) and normalized frames (M, 3, 3) of M ellipsoids.
 
@@ -232,7 +232,8 @@ def project_params(P: FloatArray, R: FloatArray, t: FloatArray, center: FloatArr
 
 
 @inline_kernel
-def _camera_matrix(K: FloatArray, R: FloatArray, t: FloatArray) -> FloatArray:
+def camera_matrix(K: FloatArray, R: FloatArray, t: FloatArray) -> FloatArray:
+    """``P = K [R | t]`` (3, 4) of a pose ``cam_from_world`` (R (3, 3), t (3,))."""
     P = np.empty((3, 4))
     for i in range(3):
         for j in range(3):
@@ -247,7 +248,7 @@ def _project_batch(R: FloatArray, t: FloatArray, K: FloatArray, centers: FloatAr
     H, M = R.shape[0], centers.shape[0]
     out = np.empty((H, M, 7))
     for h in range(H):
-        P = _camera_matrix(K, R[h], t[h])
+        P = camera_matrix(K, R[h], t[h])
         for m in range(M):
             project_params(P, R[h], t[h], centers[m], duals[m], frames[m], out[h, m])
     return out[..., :5].copy()
@@ -375,7 +376,7 @@ def _score_cascade(R: FloatArray, t: FloatArray, K: FloatArray, pairs: IntArray,
     params = np.empty((len(keep), M, 7))
     for i in range(len(keep)):
         h = keep[i]
-        Pm = _camera_matrix(K, R[h], t[h])
+        Pm = camera_matrix(K, R[h], t[h])
         for m in range(M):
             project_params(Pm, R[h], t[h], centers[m], duals[m], frames[m], params[i, m])
     det_used, obj_used = np.zeros(D, np.bool_), np.zeros(num_objects, np.bool_)

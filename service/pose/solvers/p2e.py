@@ -27,11 +27,11 @@ from __future__ import annotations
 import numpy as np
 
 from service.geometry.ellipse import Ellipse
-from service.geometry.ellipsoid import Ellipsoid, project_ellipsoids
+from service.geometry.ellipsoid import Ellipsoid
 from service.geometry.jit import inline_kernel, kernel
-from service.geometry.rigid import Rigid3
-from service.geometry.small import matvec3
+from service.geometry.small import cross3, inverse3, matvec3, normalized
 from service.geometry.types import FloatArray
+from service.pose.scoring import camera_matrix, object_arrays, project_params
 from service.pose.solvers.p1e import p1e_one
 
 #: Pitch grid of the first scan (radians): -85° to 85° every 0.5°.
@@ -124,14 +124,131 @@ def _scan(grid: FloatArray, basis: FloatArray, normal: FloatArray, segment: Floa
     return cost, yaw, out
 
 
+@kernel
+def _minima(cost: FloatArray, yaw: FloatArray, centers: FloatArray, grid: FloatArray,
+            basis: FloatArray, max_candidates: int
+            ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Local minima of cost (G, 2) along the pitch grid, refined by parabolic interpolation.
+
+    Returns costs (n,), ``R_wc`` (n, 3, 3) and camera centres (n, 3) of at most
+    ``max_candidates`` minima, best first (ties in grid order).
+    """
+    G = grid.shape[0]
+    step = grid[1] - grid[0] if G > 1 else 0.0
+    f_cost, f_R, f_C = np.empty(2 * G), np.empty((2 * G, 3, 3)), np.empty((2 * G, 3))
+    n = 0
+    for b in range(2):
+        c = cost[:, b]
+        for i in range(1, G - 1):
+            if not (np.isfinite(c[i]) and c[i] <= c[i - 1] and c[i] <= c[i + 1]):
+                continue
+            denom = c[i - 1] - 2 * c[i] + c[i + 1]
+            shift = 0.5 * (c[i - 1] - c[i + 1]) / denom if np.isfinite(denom) and denom > 0 \
+                else 0.0
+            shift = min(max(shift, -1.0), 1.0)
+            j = i + 1 if shift > 0 else i - 1
+            frac = abs(shift) if np.isfinite(yaw[j, b]) and np.isfinite(c[j]) else 0.0
+            mean_i = (centers[i, b, 0] + centers[i, b, 1]) / 2
+            if frac == 0.0:
+                yaw_i, pitch_i, center = yaw[i, b], grid[i], mean_i
+            else:
+                d = yaw[j, b] - yaw[i, b]
+                yaw_i = yaw[i, b] + frac * np.arctan2(np.sin(d), np.cos(d))
+                pitch_i = grid[i] + shift * step
+                center = (1 - frac) * mean_i + frac * (centers[j, b, 0] + centers[j, b, 1]) / 2
+            _zero_roll(yaw_i, pitch_i, basis, f_R[n])
+            f_cost[n], f_C[n] = c[i], center
+            n += 1
+    order = np.argsort(f_cost[:n], kind="mergesort")[:max_candidates]
+    return f_cost[order], f_R[order], f_C[order]
+
+
+@kernel
+def _search(ray_centers: FloatArray, grid: FloatArray, centers: FloatArray, R_e: FloatArray,
+            axes: FloatArray, params: FloatArray, K: FloatArray, K_inv: FloatArray,
+            basis: FloatArray, max_candidates: int
+            ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """One scan over the pitch ``grid`` (G,) with the rays through ``ray_centers`` (2, 2).
+
+    Returns the costs, ``R_wc`` and camera centres of the local minima, best first.
+    """
+    r0 = matvec3(K_inv, (ray_centers[0, 0], ray_centers[0, 1], 1.0))
+    r1 = matvec3(K_inv, (ray_centers[1, 0], ray_centers[1, 1], 1.0))
+    normal = np.array(normalized(cross3(r0, r1)))
+    cost, yaw, out = _scan(grid, basis, normal, centers[1] - centers[0], centers, R_e, axes,
+                           params, K)
+    return _minima(cost, yaw, out, grid, basis, max_candidates)
+
+
+@kernel
+def _centre_offsets(R_wc: FloatArray, center: FloatArray, K: FloatArray, centers: FloatArray,
+                    duals: FloatArray, frames: FloatArray) -> tuple[FloatArray, bool]:
+    """Projected ellipse centres minus projected ellipsoid centres (2, 2) px at a pose.
+
+    Also returns whether both outlines are real ellipses there.
+    """
+    R = R_wc.T.copy()
+    t = np.empty(3)
+    for i in range(3):
+        t[i] = -(R[i, 0] * center[0] + R[i, 1] * center[1] + R[i, 2] * center[2])
+    P = camera_matrix(K, R, t)
+    offsets = np.empty((2, 2))
+    q = np.empty(7)
+    for k in range(2):
+        project_params(P, R, t, centers[k], duals[k], frames[k], q)
+        if not np.isfinite(q[0]):
+            return offsets, False
+        x = matvec3(P, centers[k])  # P [X; 1] = P[:, :3] X + P[:, 3]
+        z = x[2] + P[2, 3]
+        offsets[k, 0] = q[0] - (x[0] + P[0, 3]) / z
+        offsets[k, 1] = q[1] - (x[1] + P[1, 3]) / z
+    return offsets, True
+
+
+@kernel
+def _p2e(centers: FloatArray, R_e: FloatArray, axes: FloatArray, params: FloatArray,
+         K: FloatArray, basis: FloatArray, grid: FloatArray, window: FloatArray,
+         max_candidates: int, iterations: int) -> tuple[FloatArray, FloatArray]:
+    """The whole solver (see :func:`p2e`); returns ``R_wc`` (C, 3, 3) and centres (C, 3)."""
+    K_inv = inverse3(K)
+    duals, frames = object_arrays(centers, axes, R_e)
+    observed = params[:, :2].copy()
+    costs, Rs, Cs = _search(observed, grid, centers, R_e, axes, params, K, K_inv, basis,
+                            max_candidates)
+    n = costs.shape[0]
+    for k in range(n):
+        R, C = Rs[k].copy(), Cs[k].copy()
+        for _ in range(iterations):
+            offsets, ok = _centre_offsets(R, C, K, centers, duals, frames)
+            if not ok:
+                break
+            # Pitch of the forward axis (R's third column) above the horizontal (basis[2] = up).
+            sin_pitch = R[0, 2] * basis[2, 0] + R[1, 2] * basis[2, 1] + R[2, 2] * basis[2, 2]
+            pitch = np.arcsin(min(max(sin_pitch, -1.0), 1.0))
+            c2, R2, C2 = _search(observed - offsets, pitch + window, centers, R_e, axes, params,
+                                 K, K_inv, basis, max_candidates)
+            if c2.shape[0] == 0:
+                break
+            best, j = np.inf, 0
+            for m in range(c2.shape[0]):
+                d = np.sqrt(np.sum((R2[m] - R) ** 2))
+                if d < best:
+                    best, j = d, m
+            costs[k], R, C = c2[j], R2[j].copy(), C2[j].copy()
+        Rs[k], Cs[k] = R, C
+    order = np.argsort(costs, kind="mergesort")
+    return Rs[order], Cs[order]
+
+
 def p2e(ellipsoids: Ellipsoid, ellipses: Ellipse, K: FloatArray, up: FloatArray,
         max_candidates: int = 4, iterations: int = 3) -> tuple[FloatArray, FloatArray]:
     """Candidate poses from two pairs (ellipsoid i ↔ ellipse i, i = 0, 1).
 
     A2 is corrected iteratively: at each candidate pose, the offsets between the projected
     ellipse centres and the projected ellipsoid centres are removed from the detected centres
-    and the search is run again, keeping the minimum closest to the candidate. At the true
-    pose the corrected centres are exact, so the iteration has the truth as a fixed point.
+    and the search is run again (±10° around the candidate's pitch), keeping the minimum
+    closest to the candidate. At the true pose the corrected centres are exact, so the
+    iteration has the truth as a fixed point. Compiled: one kernel call.
 
     Args:
         ellipsoids: (2,) world ellipsoids.
@@ -144,83 +261,8 @@ def p2e(ellipsoids: Ellipsoid, ellipses: Ellipse, K: FloatArray, up: FloatArray,
     Returns:
         ``R_world_from_cam`` (C, 3, 3) and camera centres (C, 3), C <= ``max_candidates``.
     """
-    costs, Rs, Cs = _search(ellipsoids, ellipses, ellipses.center, K, up, max_candidates,
-                            PITCH_GRID)
-    out = []
-    for cost, R, C in zip(costs, Rs, Cs, strict=True):
-        for _ in range(iterations):
-            offsets = _centre_offsets(ellipsoids, K, R, C)
-            if offsets is None:
-                break
-            pitch = np.arcsin(np.clip(R[:, 2] @ (up / np.linalg.norm(up)), -1.0, 1.0))
-            c2, R2, C2 = _search(ellipsoids, ellipses, ellipses.center - offsets, K, up,
-                                 max_candidates, pitch + LOCAL_WINDOW)
-            if len(R2) == 0:
-                break
-            j = int(np.argmin(np.linalg.norm(R2 - R, axis=(1, 2))))
-            cost, R, C = c2[j], R2[j], C2[j]
-        out.append((cost, R, C))
-    out.sort(key=lambda f: f[0])
-    if not out:
-        return np.zeros((0, 3, 3)), np.zeros((0, 3))
-    return np.stack([f[1] for f in out]), np.stack([f[2] for f in out])
-
-
-def _centre_offsets(ellipsoids: Ellipsoid, K: FloatArray, R_wc: FloatArray,
-                    center: FloatArray) -> FloatArray | None:
-    """Projected ellipse centres minus projected ellipsoid centres (2, 2) px at a pose."""
-    cam_from_world = Rigid3(R_wc.T, -R_wc.T @ center)
-    proj = project_ellipsoids(ellipsoids, K, cam_from_world)
-    if not proj.valid.all():
-        return None
-    x = cam_from_world.apply(ellipsoids.center) @ K.T
-    return np.asarray(proj.ellipses.center - x[:, :2] / x[:, 2:])
-
-
-def _search(ellipsoids: Ellipsoid, ellipses: Ellipse, ray_centers: FloatArray, K: FloatArray,
-            up: FloatArray, max_candidates: int, grid: FloatArray
-            ) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """One scan over the pitch ``grid`` (G,) with the rays through ``ray_centers`` (2, 2).
-
-    Returns the costs, ``R_wc`` and camera centres of the local minima, best first.
-    """
-    K_inv = np.linalg.inv(K)
-    rays = np.c_[ray_centers, np.ones(2)] @ K_inv.T
-    normal = _cross(rays[0], rays[1])
-    normal /= np.linalg.norm(normal)
     c = np.ascontiguousarray
-    cost, yaw, centers = _scan(c(grid, dtype=float), _world_basis(up), c(normal),
-                               c(ellipsoids.center[1] - ellipsoids.center[0]),
-                               c(ellipsoids.center), c(ellipsoids.R), c(ellipsoids.axes),
-                               c(ellipses.as_params()), c(K, dtype=float))
-    return _minima(cost, yaw, centers, up, max_candidates, grid)
-
-
-def _minima(cost: FloatArray, yaw: FloatArray, centers: FloatArray, up: FloatArray,
-            max_candidates: int, grid: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Local minima of cost (P, 2) along the pitch grid, refined by parabolic interpolation."""
-    found: list[tuple[float, FloatArray, FloatArray]] = []
-    step = grid[1] - grid[0]
-    for b in range(2):
-        c = cost[:, b]
-        inner = np.flatnonzero(np.isfinite(c[1:-1]) & (c[1:-1] <= c[:-2]) & (c[1:-1] <= c[2:])) + 1
-        for i in inner:
-            denom = c[i - 1] - 2 * c[i] + c[i + 1]
-            shift = 0.5 * (c[i - 1] - c[i + 1]) / denom if np.isfinite(denom) and denom > 0 else 0.0
-            shift = float(np.clip(shift, -1.0, 1.0))
-            j = i + (1 if shift > 0 else -1)
-            frac = abs(shift) if np.isfinite(yaw[j, b]) and np.isfinite(c[j]) else 0.0
-            if frac == 0.0:
-                yaw_i, pitch_i, center = yaw[i, b], grid[i], centers[i, b].mean(0)
-            else:
-                yaw_i = yaw[i, b] + frac * np.angle(np.exp(1j * (yaw[j, b] - yaw[i, b])))
-                pitch_i = grid[i] + shift * step
-                center = (1 - frac) * centers[i, b].mean(0) + frac * centers[j, b].mean(0)
-            R = zero_roll_rotation(np.array(yaw_i), np.array(pitch_i), up)
-            found.append((float(c[i]), R, center))
-    found.sort(key=lambda f: f[0])
-    found = found[:max_candidates]
-    if not found:
-        return np.zeros(0), np.zeros((0, 3, 3)), np.zeros((0, 3))
-    return (np.array([f[0] for f in found]), np.stack([f[1] for f in found]),
-            np.stack([f[2] for f in found]))
+    return _p2e(c(ellipsoids.center, dtype=float), c(ellipsoids.R, dtype=float),
+                c(ellipsoids.axes, dtype=float), c(ellipses.as_params(), dtype=float),
+                c(K, dtype=float), _world_basis(up), PITCH_GRID, LOCAL_WINDOW,
+                int(max_candidates), int(iterations))
