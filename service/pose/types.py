@@ -122,8 +122,9 @@ class PoseOptions:
         confidence: RANSAC stopping confidence.
         rescore_top_k: hypotheses re-scored with the exact ellipse IoU after the box-IoU
             pre-score.
-        max_p2e_samples: P2E costs ~40 ms a sample here (a 1-D search with re-scans), so
-            at most this many pairs of pairs are tried (all of them when there are fewer).
+        max_p2e_samples: P2E costs ~9 ms a sample here (a 1-D search with re-scans; median
+            of 30 bench frames), so at most this many pairs of pairs are tried (all of them
+            when there are fewer).
         seed: random seed of the sampler.
     """
 
