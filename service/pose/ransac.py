@@ -149,10 +149,13 @@ def _combinations(n: int, s: int) -> IntArray:
     return out
 
 
-def _all_samples(n: int, s: int, batch: int) -> Iterator[IntArray]:
-    combos = _combinations(n, s)
+def _batches(combos: IntArray, batch: int) -> Iterator[IntArray]:
+    """Consecutive batches of the rows of a cached array, as writable copies.
+
+    (numba dispatches read-only arrays slowly.)
+    """
     for start in range(0, len(combos), batch):
-        yield combos[start:start + batch].copy()  # writable: numba dispatches read-only slowly
+        yield combos[start:start + batch].copy()
 
 
 @lru_cache(maxsize=16)
@@ -161,12 +164,6 @@ def _shuffled_combinations(n: int, s: int, seed: int) -> IntArray:
     out = _combinations(n, s)[np.random.default_rng(seed).permutation(math.comb(n, s))]
     out.setflags(write=False)
     return out
-
-
-def _shuffled_samples(n: int, s: int, batch: int, seed: int) -> Iterator[IntArray]:
-    combos = _shuffled_combinations(n, s, seed)
-    for start in range(0, len(combos), batch):
-        yield combos[start:start + batch].copy()
 
 
 def _random_samples(n: int, s: int, batch: int, rng: np.random.Generator) -> IntArray:
@@ -186,9 +183,9 @@ def ransac(estimator: Estimator[ModelBatch], options: RansacOptions) -> RansacRe
     drawn = scored = 0
     rng = None
     if exhaustive:
-        batches = _all_samples(n, s, options.batch_size)
+        batches = _batches(_combinations(n, s), options.batch_size)
     elif total <= options.max_enumerated:
-        batches = _shuffled_samples(n, s, options.batch_size, options.seed)
+        batches = _batches(_shuffled_combinations(n, s, options.seed), options.batch_size)
     else:
         batches, rng = None, np.random.default_rng(options.seed)
     while True:

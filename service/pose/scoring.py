@@ -136,9 +136,10 @@ class FrameScorer:
 
     def project(self, R: FloatArray, t: FloatArray) -> FloatArray:
         """Params (H, M, 5) of every ellipsoid under H poses; NaN rows where not an ellipse."""
-        return _project_batch(np.ascontiguousarray(R, dtype=float),
-                              np.ascontiguousarray(t, dtype=float), self.K, self.centers,
-                              self.duals, self.frames)
+        out = _project_rows(np.ascontiguousarray(R, dtype=float),
+                            np.ascontiguousarray(t, dtype=float), np.arange(len(R)), self.K,
+                            self.centers, self.duals, self.frames)
+        return np.ascontiguousarray(out[..., :5])
 
 
 @kernel
@@ -243,15 +244,16 @@ def camera_matrix(K: FloatArray, R: FloatArray, t: FloatArray) -> FloatArray:
 
 
 @kernel
-def _project_batch(R: FloatArray, t: FloatArray, K: FloatArray, centers: FloatArray,
-                   duals: FloatArray, frames: FloatArray) -> FloatArray:
-    H, M = R.shape[0], centers.shape[0]
-    out = np.empty((H, M, 7))
-    for h in range(H):
+def _project_rows(R: FloatArray, t: FloatArray, rows: IntArray, K: FloatArray,
+                  centers: FloatArray, duals: FloatArray, frames: FloatArray) -> FloatArray:
+    """:func:`project_params` (len(rows), M, 7) of every ellipsoid under the poses ``rows``."""
+    out = np.empty((rows.shape[0], centers.shape[0], 7))
+    for i in range(rows.shape[0]):
+        h = rows[i]
         P = camera_matrix(K, R[h], t[h])
-        for m in range(M):
-            project_params(P, R[h], t[h], centers[m], duals[m], frames[m], out[h, m])
-    return out[..., :5].copy()
+        for m in range(centers.shape[0]):
+            project_params(P, R[h], t[h], centers[m], duals[m], frames[m], out[i, m])
+    return out
 
 
 @kernel
@@ -360,7 +362,7 @@ def _score_cascade(R: FloatArray, t: FloatArray, K: FloatArray, pairs: IntArray,
                    duals: FloatArray, frames: FloatArray, threshold: float, top_k: int
                    ) -> tuple[FloatArray, IntArray, IntArray, FloatArray, BoolArray]:
     """The three stages (module docstring) on H poses; outputs as :class:`Scores`."""
-    H, M, P, D = R.shape[0], centers.shape[0], pairs.shape[0], num_detections
+    H, P, D = R.shape[0], pairs.shape[0], num_detections
     score = np.full(H, -np.inf)
     num_inliers = np.zeros(H, np.int64)
     matches = -np.ones((H, D), np.int64)
@@ -373,12 +375,7 @@ def _score_cascade(R: FloatArray, t: FloatArray, K: FloatArray, pairs: IntArray,
         keep = np.sort(np.argsort(-pre, kind="mergesort")[: 8 * top_k])
     else:
         keep = np.arange(H)
-    params = np.empty((len(keep), M, 7))
-    for i in range(len(keep)):
-        h = keep[i]
-        Pm = camera_matrix(K, R[h], t[h])
-        for m in range(M):
-            project_params(Pm, R[h], t[h], centers[m], duals[m], frames[m], params[i, m])
+    params = _project_rows(R, t, keep, K, centers, duals, frames)
     det_used, obj_used = np.zeros(D, np.bool_), np.zeros(num_objects, np.bool_)
     order = np.zeros(P, np.int64)
     pair_iou = np.empty(P)

@@ -40,20 +40,13 @@ PITCH_GRID = np.radians(np.arange(-85.0, 85.0 + 1e-9, 0.5))
 LOCAL_WINDOW = np.radians(np.arange(-10.0, 10.0 + 1e-9, 0.25))
 
 
-def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
-    """``a × b`` over the last axis (3,), written out: ``np.cross`` costs ~20 µs a call."""
-    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
-                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], -1)
-
-
 def _world_basis(up: FloatArray) -> FloatArray:
     """Rows e₁, e₂, up: a right-handed orthonormal basis of the world with ``up`` last."""
     u = np.asarray(up, dtype=float) / np.linalg.norm(up)
     helper = np.array([1.0, 0.0, 0.0]) if abs(u[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     e1 = helper - (helper @ u) * u
     e1 /= np.linalg.norm(e1)
-    return np.stack([e1, _cross(u, e1), u])
+    return np.stack([e1, np.cross(u, e1), u])
 
 
 def zero_roll_rotation(yaw: FloatArray, pitch: FloatArray, up: FloatArray) -> FloatArray:
@@ -63,11 +56,17 @@ def zero_roll_rotation(yaw: FloatArray, pitch: FloatArray, up: FloatArray) -> Fl
     down ``y = z × x``. The columns of ``R_wc`` are x, y, z in world coordinates.
     """
     yaw, pitch = np.broadcast_arrays(np.asarray(yaw, dtype=float), np.asarray(pitch, dtype=float))
-    out = np.empty((yaw.size, 3, 3))
-    basis = _world_basis(up)
-    for k, (psi, phi) in enumerate(zip(yaw.ravel().tolist(), pitch.ravel().tolist(), strict=True)):
-        _zero_roll(psi, phi, basis, out[k])
+    out = _zero_roll_batch(np.ascontiguousarray(yaw.ravel()), np.ascontiguousarray(pitch.ravel()),
+                           _world_basis(up))
     return out.reshape(*yaw.shape, 3, 3)
+
+
+@kernel
+def _zero_roll_batch(yaw: FloatArray, pitch: FloatArray, basis: FloatArray) -> FloatArray:
+    out = np.empty((yaw.shape[0], 3, 3))
+    for k in range(yaw.shape[0]):
+        _zero_roll(yaw[k], pitch[k], basis, out[k])
+    return out
 
 
 @inline_kernel
