@@ -3,43 +3,21 @@
 from __future__ import annotations
 
 import json
-import socket
-import threading
-import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
-import uvicorn
 
-from service.api.grpc.server import create_server, stop_server
-from service.api.rest.app import create_app
-from service.api.serve import build_localizer
 from service.cli import main
 from service.client import GrpcClient, RestClient, ServiceError
-from tests.api.test_rest import SETTINGS, frame
+from tests.api.conftest import Live
+from tests.api.test_rest import frame
 
 
 @pytest.fixture(scope="module")
-def servers() -> Iterator[tuple[str, str]]:
-    localizer = build_localizer(SETTINGS)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    rest = uvicorn.Server(uvicorn.Config(create_app(SETTINGS, localizer), host="127.0.0.1",
-                                         port=port, log_level="warning"))
-    thread = threading.Thread(target=rest.run, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 10
-    while not rest.started and time.monotonic() < deadline:
-        time.sleep(0.05)
-    grpc_server, grpc_port, health = create_server(SETTINGS, localizer, "127.0.0.1:0")
-    yield f"http://127.0.0.1:{port}", f"127.0.0.1:{grpc_port}"
-    rest.should_exit = True
-    thread.join(5)
-    stop_server(grpc_server, health, grace_s=0.5)
+def servers(live: Live) -> tuple[str, str]:
+    return live.rest, live.grpc
 
 
 def test_same_pose_over_both_transports(servers: tuple[str, str]) -> None:

@@ -16,7 +16,7 @@ from concurrent import futures
 from typing import Any
 
 import grpc
-from google.protobuf.json_format import MessageToDict
+from google.protobuf.json_format import MessageToDict, ParseDict
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 from pydantic import ValidationError
@@ -41,32 +41,44 @@ GRPC_CODE = {400: grpc.StatusCode.INVALID_ARGUMENT, 404: grpc.StatusCode.NOT_FOU
 
 
 def request_model(msg: pb.LocalizeRequest) -> LocalizeRequest:
-    """The REST request model of a protobuf request (validated the same way)."""
-    d = MessageToDict(msg, preserving_proto_field_name=True)
-    fields: dict[str, Any] = {k: d[k] for k in ("scene", "request_id", "capture_timestamp")
-                              if k in d}
-    fields["camera"] = d.get("camera", {})
-    for key in ("width", "height"):  # proto3 omits zeros: let validation see them
-        fields["camera"].setdefault(key, 0)
-    if "orientation" in d:
-        fields["orientation"] = {k: d["orientation"].get(k, 0.0) for k in "xyzw"}
-    fields["camera_axes"] = msg.camera_axes or "opencv"
-    fields["ellipse_mode"] = msg.ellipse_mode or "predicted"
-    if msg.has_detections:
-        fields["detections"] = [_detection(det) for det in d.get("detections", [])]
+    """The REST request model of a protobuf request (validated the same way).
+
+    Presence follows ``conventions.md``: non-empty ``detections`` were sent whatever
+    ``has_detections`` says (a client that builds the message with ``json_format.ParseDict``
+    from the REST JSON never sets it); ``has_detections`` only marks an explicitly empty
+    list. The camera's scalars are read as sent, so ``cx = 0`` is a value, not a missing field.
+    """
+    fields: dict[str, Any] = {"camera_axes": msg.camera_axes or "opencv",
+                              "ellipse_mode": msg.ellipse_mode or "predicted"}
+    for key in ("scene", "request_id"):
+        if msg.HasField(key):
+            fields[key] = getattr(msg, key)
+    if msg.HasField("capture_timestamp"):
+        fields["capture_timestamp"] = MessageToDict(msg.capture_timestamp)
+    if msg.HasField("camera"):
+        c = msg.camera
+        fields["camera"] = {"width": c.width, "height": c.height, "fx": c.fx, "fy": c.fy,
+                            "cx": c.cx, "cy": c.cy}
+        if len(c.distortion):
+            fields["camera"]["distortion"] = list(c.distortion)
+    if msg.HasField("orientation"):
+        q = msg.orientation
+        fields["orientation"] = {"x": q.x, "y": q.y, "z": q.z, "w": q.w}
+    if len(msg.detections) or msg.has_detections:
+        fields["detections"] = [_detection(det) for det in msg.detections]
     return LocalizeRequest.model_validate(fields)
 
 
-def _detection(d: dict[str, Any]) -> dict[str, Any]:
-    out: dict[str, Any] = {"label": d.get("label", "")}
-    if d.get("box"):
-        out["box"] = d["box"]
-    if "ellipse" in d:
-        e = d["ellipse"]
-        out["ellipse"] = {"center": e.get("center", []), "axes": e.get("axes", []),
-                          "angle": e.get("angle", 0.0)}
-    if "score" in d:
-        out["score"] = d["score"]
+def _detection(det: pb.Detection) -> dict[str, Any]:
+    """The REST fields of one protobuf detection (an empty ``box`` is no box)."""
+    out: dict[str, Any] = {"label": det.label}
+    if len(det.box):
+        out["box"] = list(det.box)
+    if det.HasField("ellipse"):
+        e = det.ellipse
+        out["ellipse"] = {"center": list(e.center), "axes": list(e.axes), "angle": e.angle}
+    if det.HasField("score"):
+        out["score"] = det.score
     return out
 
 
@@ -79,7 +91,7 @@ def response_message(r: LocalizeResponse) -> pb.LocalizeResponse:
     if r.request_id is not None:
         msg.request_id = r.request_id
     if r.capture_timestamp is not None:
-        msg.capture_timestamp = str(r.capture_timestamp)
+        ParseDict(r.capture_timestamp, msg.capture_timestamp)
     if r.pose is not None:
         msg.pose.CopyFrom(pb.Pose(
             position=list(r.pose.position),

@@ -22,9 +22,10 @@ _runtime_version.ValidateProtobufRuntimeVersion(
 _sym_db = _symbol_database.Default()
 
 
+from google.protobuf import struct_pb2 as google_dot_protobuf_dot_struct__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n6service/api/grpc/_generated/reloc/v1/relocalizer.proto\x12\x08reloc.v1\"k\n\x06\x43\x61mera\x12\r\n\x05width\x18\x01 \x01(\x05\x12\x0e\n\x06height\x18\x02 \x01(\x05\x12\n\n\x02\x66x\x18\x03 \x01(\x01\x12\n\n\x02\x66y\x18\x04 \x01(\x01\x12\n\n\x02\x63x\x18\x05 \x01(\x01\x12\n\n\x02\x63y\x18\x06 \x01(\x01\x12\x12\n\ndistortion\x18\x07 \x03(\x01\"8\n\nQuaternion\x12\t\n\x01x\x18\x01 \x01(\x01\x12\t\n\x01y\x18\x02 \x01(\x01\x12\t\n\x01z\x18\x03 \x01(\x01\x12\t\n\x01w\x18\x04 \x01(\x01\"6\n\x07\x45llipse\x12\x0e\n\x06\x63\x65nter\x18\x01 \x03(\x01\x12\x0c\n\x04\x61xes\x18\x02 \x03(\x01\x12\r\n\x05\x61ngle\x18\x03 \x01(\x01\"i\n\tDetection\x12\r\n\x05label\x18\x01 \x01(\t\x12\x0b\n\x03\x62ox\x18\x02 \x03(\x01\x12\"\n\x07\x65llipse\x18\x03 \x01(\x0b\x32\x11.reloc.v1.Ellipse\x12\x12\n\x05score\x18\x04 \x01(\x01H\x00\x88\x01\x01\x42\x08\n\x06_score\"\xd5\x02\n\x0fLocalizeRequest\x12\x12\n\x05scene\x18\x01 \x01(\tH\x00\x88\x01\x01\x12 \n\x06\x63\x61mera\x18\x02 \x01(\x0b\x32\x10.reloc.v1.Camera\x12)\n\x0borientation\x18\x03 \x01(\x0b\x32\x14.reloc.v1.Quaternion\x12\x13\n\x0b\x63\x61mera_axes\x18\x04 \x01(\t\x12\x16\n\x0ehas_detections\x18\x05 \x01(\x08\x12\'\n\ndetections\x18\x06 \x03(\x0b\x32\x13.reloc.v1.Detection\x12\x14\n\x0c\x65llipse_mode\x18\x07 \x01(\t\x12\r\n\x05image\x18\x08 \x01(\x0c\x12\x17\n\nrequest_id\x18\t \x01(\tH\x01\x88\x01\x01\x12\x1e\n\x11\x63\x61pture_timestamp\x18\n \x01(\tH\x02\x88\x01\x01\x42\x08\n\x06_sceneB\r\n\x0b_request_idB\x14\n\x12_capture_timestamp\"s\n\x04Pose\x12\x10\n\x08position\x18\x01 \x03(\x01\x12)\n\x0borientation\x18\x02 \x01(\x0b\x32\x14.reloc.v1.Quaternion\x12\x16\n\x0eworld_from_cam\x18\x03 \x03(\x01\x12\x16\n\x0e\x63\x61m_from_world\x18\x04 \x03(\x01\"\xa3\x01\n\rEllipseResult\x12\r\n\x05label\x18\x01 \x01(\t\x12\x12\n\x05score\x18\x02 \x01(\x01H\x00\x88\x01\x01\x12\x0b\n\x03\x62ox\x18\x03 \x03(\x01\x12\"\n\x07\x65llipse\x18\x04 \x01(\x0b\x32\x11.reloc.v1.Ellipse\x12\x16\n\tobject_id\x18\x05 \x01(\x03H\x01\x88\x01\x01\x12\x0e\n\x06inlier\x18\x06 \x01(\x08\x42\x08\n\x06_scoreB\x0c\n\n_object_id\"X\n\x07Quality\x12\x16\n\x0enum_detections\x18\x01 \x01(\x05\x12\x13\n\x0bnum_inliers\x18\x02 \x01(\x05\x12\x0e\n\x06solver\x18\x03 \x01(\t\x12\x10\n\x08mean_iou\x18\x04 \x01(\x01\"U\n\x0b\x43onventions\x12\x13\n\x0b\x63\x61mera_axes\x18\x01 \x01(\t\x12\x12\n\nquaternion\x18\x02 \x01(\t\x12\r\n\x05units\x18\x03 \x01(\t\x12\x0e\n\x06pixels\x18\x04 \x01(\t\"\xb1\x03\n\x10LocalizeResponse\x12\x0e\n\x06status\x18\x01 \x01(\t\x12\x16\n\x0e\x66\x61ilure_reason\x18\x02 \x01(\t\x12\x1c\n\x04pose\x18\x03 \x01(\x0b\x32\x0e.reloc.v1.Pose\x12)\n\x08\x65llipses\x18\x04 \x03(\x0b\x32\x17.reloc.v1.EllipseResult\x12\"\n\x07quality\x18\x05 \x01(\x0b\x32\x11.reloc.v1.Quality\x12=\n\ntimings_ms\x18\x06 \x03(\x0b\x32).reloc.v1.LocalizeResponse.TimingsMsEntry\x12\r\n\x05scene\x18\x07 \x01(\t\x12\x17\n\nrequest_id\x18\x08 \x01(\tH\x00\x88\x01\x01\x12\x1e\n\x11\x63\x61pture_timestamp\x18\t \x01(\tH\x01\x88\x01\x01\x12*\n\x0b\x63onventions\x18\n \x01(\x0b\x32\x15.reloc.v1.Conventions\x1a\x30\n\x0eTimingsMsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\x42\r\n\x0b_request_idB\x14\n\x12_capture_timestamp\"7\n\x07Problem\x12\x0c\n\x04\x63ode\x18\x01 \x01(\t\x12\x0e\n\x06status\x18\x02 \x01(\x05\x12\x0e\n\x06\x64\x65tail\x18\x03 \x01(\t\"x\n\x16LocalizeStreamResponse\x12.\n\x08response\x18\x01 \x01(\x0b\x32\x1a.reloc.v1.LocalizeResponseH\x00\x12$\n\x07problem\x18\x02 \x01(\x0b\x32\x11.reloc.v1.ProblemH\x00\x42\x08\n\x06result\"\x13\n\x11ListScenesRequest\"n\n\x0cSceneSummary\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x13\n\x0bnum_objects\x18\x02 \x01(\x05\x12\x0e\n\x06labels\x18\x03 \x03(\t\x12\x14\n\x0chas_detector\x18\x04 \x01(\x08\x12\x15\n\rhas_predictor\x18\x05 \x01(\x08\"<\n\x12ListScenesResponse\x12&\n\x06scenes\x18\x01 \x03(\x0b\x32\x16.reloc.v1.SceneSummary\"\x1f\n\x0fGetSceneRequest\x12\x0c\n\x04name\x18\x01 \x01(\t\"4\n\tEllipsoid\x12\x0e\n\x06\x63\x65nter\x18\x01 \x03(\x01\x12\x0c\n\x04\x61xes\x18\x02 \x03(\x01\x12\t\n\x01R\x18\x03 \x03(\x01\"]\n\x0bSceneObject\x12\x11\n\tobject_id\x18\x01 \x01(\x03\x12\x13\n\x0b\x63\x61tegory_id\x18\x02 \x01(\x03\x12&\n\tellipsoid\x18\x03 \x01(\x0b\x32\x13.reloc.v1.Ellipsoid\"\xde\x01\n\x08SceneMap\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\r\n\x05units\x18\x02 \x01(\t\x12\n\n\x02up\x18\x03 \x03(\x01\x12G\n\x14\x63\x61tegory_id_to_label\x18\x04 \x03(\x0b\x32).reloc.v1.SceneMap.CategoryIdToLabelEntry\x12&\n\x07objects\x18\x05 \x03(\x0b\x32\x15.reloc.v1.SceneObject\x1a\x38\n\x16\x43\x61tegoryIdToLabelEntry\x12\x0b\n\x03key\x18\x01 \x01(\x03\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\x32\xa7\x02\n\x0bRelocalizer\x12\x41\n\x08Localize\x12\x19.reloc.v1.LocalizeRequest\x1a\x1a.reloc.v1.LocalizeResponse\x12Q\n\x0eLocalizeStream\x12\x19.reloc.v1.LocalizeRequest\x1a .reloc.v1.LocalizeStreamResponse(\x01\x30\x01\x12G\n\nListScenes\x12\x1b.reloc.v1.ListScenesRequest\x1a\x1c.reloc.v1.ListScenesResponse\x12\x39\n\x08GetScene\x12\x19.reloc.v1.GetSceneRequest\x1a\x12.reloc.v1.SceneMapb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n6service/api/grpc/_generated/reloc/v1/relocalizer.proto\x12\x08reloc.v1\x1a\x1cgoogle/protobuf/struct.proto\"k\n\x06\x43\x61mera\x12\r\n\x05width\x18\x01 \x01(\x05\x12\x0e\n\x06height\x18\x02 \x01(\x05\x12\n\n\x02\x66x\x18\x03 \x01(\x01\x12\n\n\x02\x66y\x18\x04 \x01(\x01\x12\n\n\x02\x63x\x18\x05 \x01(\x01\x12\n\n\x02\x63y\x18\x06 \x01(\x01\x12\x12\n\ndistortion\x18\x07 \x03(\x01\"8\n\nQuaternion\x12\t\n\x01x\x18\x01 \x01(\x01\x12\t\n\x01y\x18\x02 \x01(\x01\x12\t\n\x01z\x18\x03 \x01(\x01\x12\t\n\x01w\x18\x04 \x01(\x01\"6\n\x07\x45llipse\x12\x0e\n\x06\x63\x65nter\x18\x01 \x03(\x01\x12\x0c\n\x04\x61xes\x18\x02 \x03(\x01\x12\r\n\x05\x61ngle\x18\x03 \x01(\x01\"i\n\tDetection\x12\r\n\x05label\x18\x01 \x01(\t\x12\x0b\n\x03\x62ox\x18\x02 \x03(\x01\x12\"\n\x07\x65llipse\x18\x03 \x01(\x0b\x32\x11.reloc.v1.Ellipse\x12\x12\n\x05score\x18\x04 \x01(\x01H\x00\x88\x01\x01\x42\x08\n\x06_score\"\xd8\x02\n\x0fLocalizeRequest\x12\x12\n\x05scene\x18\x01 \x01(\tH\x00\x88\x01\x01\x12 \n\x06\x63\x61mera\x18\x02 \x01(\x0b\x32\x10.reloc.v1.Camera\x12)\n\x0borientation\x18\x03 \x01(\x0b\x32\x14.reloc.v1.Quaternion\x12\x13\n\x0b\x63\x61mera_axes\x18\x04 \x01(\t\x12\x16\n\x0ehas_detections\x18\x05 \x01(\x08\x12\'\n\ndetections\x18\x06 \x03(\x0b\x32\x13.reloc.v1.Detection\x12\x14\n\x0c\x65llipse_mode\x18\x07 \x01(\t\x12\r\n\x05image\x18\x08 \x01(\x0c\x12\x17\n\nrequest_id\x18\t \x01(\tH\x01\x88\x01\x01\x12\x31\n\x11\x63\x61pture_timestamp\x18\x0b \x01(\x0b\x32\x16.google.protobuf.ValueB\x08\n\x06_sceneB\r\n\x0b_request_idJ\x04\x08\n\x10\x0b\"s\n\x04Pose\x12\x10\n\x08position\x18\x01 \x03(\x01\x12)\n\x0borientation\x18\x02 \x01(\x0b\x32\x14.reloc.v1.Quaternion\x12\x16\n\x0eworld_from_cam\x18\x03 \x03(\x01\x12\x16\n\x0e\x63\x61m_from_world\x18\x04 \x03(\x01\"\xa3\x01\n\rEllipseResult\x12\r\n\x05label\x18\x01 \x01(\t\x12\x12\n\x05score\x18\x02 \x01(\x01H\x00\x88\x01\x01\x12\x0b\n\x03\x62ox\x18\x03 \x03(\x01\x12\"\n\x07\x65llipse\x18\x04 \x01(\x0b\x32\x11.reloc.v1.Ellipse\x12\x16\n\tobject_id\x18\x05 \x01(\x03H\x01\x88\x01\x01\x12\x0e\n\x06inlier\x18\x06 \x01(\x08\x42\x08\n\x06_scoreB\x0c\n\n_object_id\"X\n\x07Quality\x12\x16\n\x0enum_detections\x18\x01 \x01(\x05\x12\x13\n\x0bnum_inliers\x18\x02 \x01(\x05\x12\x0e\n\x06solver\x18\x03 \x01(\t\x12\x10\n\x08mean_iou\x18\x04 \x01(\x01\"U\n\x0b\x43onventions\x12\x13\n\x0b\x63\x61mera_axes\x18\x01 \x01(\t\x12\x12\n\nquaternion\x18\x02 \x01(\t\x12\r\n\x05units\x18\x03 \x01(\t\x12\x0e\n\x06pixels\x18\x04 \x01(\t\"\xb4\x03\n\x10LocalizeResponse\x12\x0e\n\x06status\x18\x01 \x01(\t\x12\x16\n\x0e\x66\x61ilure_reason\x18\x02 \x01(\t\x12\x1c\n\x04pose\x18\x03 \x01(\x0b\x32\x0e.reloc.v1.Pose\x12)\n\x08\x65llipses\x18\x04 \x03(\x0b\x32\x17.reloc.v1.EllipseResult\x12\"\n\x07quality\x18\x05 \x01(\x0b\x32\x11.reloc.v1.Quality\x12=\n\ntimings_ms\x18\x06 \x03(\x0b\x32).reloc.v1.LocalizeResponse.TimingsMsEntry\x12\r\n\x05scene\x18\x07 \x01(\t\x12\x17\n\nrequest_id\x18\x08 \x01(\tH\x00\x88\x01\x01\x12*\n\x0b\x63onventions\x18\n \x01(\x0b\x32\x15.reloc.v1.Conventions\x12\x31\n\x11\x63\x61pture_timestamp\x18\x0b \x01(\x0b\x32\x16.google.protobuf.Value\x1a\x30\n\x0eTimingsMsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\x42\r\n\x0b_request_idJ\x04\x08\t\x10\n\"7\n\x07Problem\x12\x0c\n\x04\x63ode\x18\x01 \x01(\t\x12\x0e\n\x06status\x18\x02 \x01(\x05\x12\x0e\n\x06\x64\x65tail\x18\x03 \x01(\t\"x\n\x16LocalizeStreamResponse\x12.\n\x08response\x18\x01 \x01(\x0b\x32\x1a.reloc.v1.LocalizeResponseH\x00\x12$\n\x07problem\x18\x02 \x01(\x0b\x32\x11.reloc.v1.ProblemH\x00\x42\x08\n\x06result\"\x13\n\x11ListScenesRequest\"n\n\x0cSceneSummary\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x13\n\x0bnum_objects\x18\x02 \x01(\x05\x12\x0e\n\x06labels\x18\x03 \x03(\t\x12\x14\n\x0chas_detector\x18\x04 \x01(\x08\x12\x15\n\rhas_predictor\x18\x05 \x01(\x08\"<\n\x12ListScenesResponse\x12&\n\x06scenes\x18\x01 \x03(\x0b\x32\x16.reloc.v1.SceneSummary\"\x1f\n\x0fGetSceneRequest\x12\x0c\n\x04name\x18\x01 \x01(\t\"4\n\tEllipsoid\x12\x0e\n\x06\x63\x65nter\x18\x01 \x03(\x01\x12\x0c\n\x04\x61xes\x18\x02 \x03(\x01\x12\t\n\x01R\x18\x03 \x03(\x01\"]\n\x0bSceneObject\x12\x11\n\tobject_id\x18\x01 \x01(\x03\x12\x13\n\x0b\x63\x61tegory_id\x18\x02 \x01(\x03\x12&\n\tellipsoid\x18\x03 \x01(\x0b\x32\x13.reloc.v1.Ellipsoid\"\xde\x01\n\x08SceneMap\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\r\n\x05units\x18\x02 \x01(\t\x12\n\n\x02up\x18\x03 \x03(\x01\x12G\n\x14\x63\x61tegory_id_to_label\x18\x04 \x03(\x0b\x32).reloc.v1.SceneMap.CategoryIdToLabelEntry\x12&\n\x07objects\x18\x05 \x03(\x0b\x32\x15.reloc.v1.SceneObject\x1a\x38\n\x16\x43\x61tegoryIdToLabelEntry\x12\x0b\n\x03key\x18\x01 \x01(\x03\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\x32\xa7\x02\n\x0bRelocalizer\x12\x41\n\x08Localize\x12\x19.reloc.v1.LocalizeRequest\x1a\x1a.reloc.v1.LocalizeResponse\x12Q\n\x0eLocalizeStream\x12\x19.reloc.v1.LocalizeRequest\x1a .reloc.v1.LocalizeStreamResponse(\x01\x30\x01\x12G\n\nListScenes\x12\x1b.reloc.v1.ListScenesRequest\x1a\x1c.reloc.v1.ListScenesResponse\x12\x39\n\x08GetScene\x12\x19.reloc.v1.GetSceneRequest\x1a\x12.reloc.v1.SceneMapb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -35,48 +36,48 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_LOCALIZERESPONSE_TIMINGSMSENTRY']._serialized_options = b'8\001'
   _globals['_SCENEMAP_CATEGORYIDTOLABELENTRY']._loaded_options = None
   _globals['_SCENEMAP_CATEGORYIDTOLABELENTRY']._serialized_options = b'8\001'
-  _globals['_CAMERA']._serialized_start=68
-  _globals['_CAMERA']._serialized_end=175
-  _globals['_QUATERNION']._serialized_start=177
-  _globals['_QUATERNION']._serialized_end=233
-  _globals['_ELLIPSE']._serialized_start=235
-  _globals['_ELLIPSE']._serialized_end=289
-  _globals['_DETECTION']._serialized_start=291
-  _globals['_DETECTION']._serialized_end=396
-  _globals['_LOCALIZEREQUEST']._serialized_start=399
-  _globals['_LOCALIZEREQUEST']._serialized_end=740
-  _globals['_POSE']._serialized_start=742
-  _globals['_POSE']._serialized_end=857
-  _globals['_ELLIPSERESULT']._serialized_start=860
-  _globals['_ELLIPSERESULT']._serialized_end=1023
-  _globals['_QUALITY']._serialized_start=1025
-  _globals['_QUALITY']._serialized_end=1113
-  _globals['_CONVENTIONS']._serialized_start=1115
-  _globals['_CONVENTIONS']._serialized_end=1200
-  _globals['_LOCALIZERESPONSE']._serialized_start=1203
-  _globals['_LOCALIZERESPONSE']._serialized_end=1636
-  _globals['_LOCALIZERESPONSE_TIMINGSMSENTRY']._serialized_start=1551
-  _globals['_LOCALIZERESPONSE_TIMINGSMSENTRY']._serialized_end=1599
-  _globals['_PROBLEM']._serialized_start=1638
-  _globals['_PROBLEM']._serialized_end=1693
-  _globals['_LOCALIZESTREAMRESPONSE']._serialized_start=1695
-  _globals['_LOCALIZESTREAMRESPONSE']._serialized_end=1815
-  _globals['_LISTSCENESREQUEST']._serialized_start=1817
-  _globals['_LISTSCENESREQUEST']._serialized_end=1836
-  _globals['_SCENESUMMARY']._serialized_start=1838
-  _globals['_SCENESUMMARY']._serialized_end=1948
-  _globals['_LISTSCENESRESPONSE']._serialized_start=1950
-  _globals['_LISTSCENESRESPONSE']._serialized_end=2010
-  _globals['_GETSCENEREQUEST']._serialized_start=2012
-  _globals['_GETSCENEREQUEST']._serialized_end=2043
-  _globals['_ELLIPSOID']._serialized_start=2045
-  _globals['_ELLIPSOID']._serialized_end=2097
-  _globals['_SCENEOBJECT']._serialized_start=2099
-  _globals['_SCENEOBJECT']._serialized_end=2192
-  _globals['_SCENEMAP']._serialized_start=2195
-  _globals['_SCENEMAP']._serialized_end=2417
-  _globals['_SCENEMAP_CATEGORYIDTOLABELENTRY']._serialized_start=2361
-  _globals['_SCENEMAP_CATEGORYIDTOLABELENTRY']._serialized_end=2417
-  _globals['_RELOCALIZER']._serialized_start=2420
-  _globals['_RELOCALIZER']._serialized_end=2715
+  _globals['_CAMERA']._serialized_start=98
+  _globals['_CAMERA']._serialized_end=205
+  _globals['_QUATERNION']._serialized_start=207
+  _globals['_QUATERNION']._serialized_end=263
+  _globals['_ELLIPSE']._serialized_start=265
+  _globals['_ELLIPSE']._serialized_end=319
+  _globals['_DETECTION']._serialized_start=321
+  _globals['_DETECTION']._serialized_end=426
+  _globals['_LOCALIZEREQUEST']._serialized_start=429
+  _globals['_LOCALIZEREQUEST']._serialized_end=773
+  _globals['_POSE']._serialized_start=775
+  _globals['_POSE']._serialized_end=890
+  _globals['_ELLIPSERESULT']._serialized_start=893
+  _globals['_ELLIPSERESULT']._serialized_end=1056
+  _globals['_QUALITY']._serialized_start=1058
+  _globals['_QUALITY']._serialized_end=1146
+  _globals['_CONVENTIONS']._serialized_start=1148
+  _globals['_CONVENTIONS']._serialized_end=1233
+  _globals['_LOCALIZERESPONSE']._serialized_start=1236
+  _globals['_LOCALIZERESPONSE']._serialized_end=1672
+  _globals['_LOCALIZERESPONSE_TIMINGSMSENTRY']._serialized_start=1603
+  _globals['_LOCALIZERESPONSE_TIMINGSMSENTRY']._serialized_end=1651
+  _globals['_PROBLEM']._serialized_start=1674
+  _globals['_PROBLEM']._serialized_end=1729
+  _globals['_LOCALIZESTREAMRESPONSE']._serialized_start=1731
+  _globals['_LOCALIZESTREAMRESPONSE']._serialized_end=1851
+  _globals['_LISTSCENESREQUEST']._serialized_start=1853
+  _globals['_LISTSCENESREQUEST']._serialized_end=1872
+  _globals['_SCENESUMMARY']._serialized_start=1874
+  _globals['_SCENESUMMARY']._serialized_end=1984
+  _globals['_LISTSCENESRESPONSE']._serialized_start=1986
+  _globals['_LISTSCENESRESPONSE']._serialized_end=2046
+  _globals['_GETSCENEREQUEST']._serialized_start=2048
+  _globals['_GETSCENEREQUEST']._serialized_end=2079
+  _globals['_ELLIPSOID']._serialized_start=2081
+  _globals['_ELLIPSOID']._serialized_end=2133
+  _globals['_SCENEOBJECT']._serialized_start=2135
+  _globals['_SCENEOBJECT']._serialized_end=2228
+  _globals['_SCENEMAP']._serialized_start=2231
+  _globals['_SCENEMAP']._serialized_end=2453
+  _globals['_SCENEMAP_CATEGORYIDTOLABELENTRY']._serialized_start=2397
+  _globals['_SCENEMAP_CATEGORYIDTOLABELENTRY']._serialized_end=2453
+  _globals['_RELOCALIZER']._serialized_start=2456
+  _globals['_RELOCALIZER']._serialized_end=2751
 # @@protoc_insertion_point(module_scope)

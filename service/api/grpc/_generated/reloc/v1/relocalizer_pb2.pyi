@@ -1,3 +1,4 @@
+from google.protobuf import struct_pb2 as _struct_pb2
 from google.protobuf.internal import containers as _containers
 from google.protobuf import descriptor as _descriptor
 from google.protobuf import message as _message
@@ -79,8 +80,8 @@ class LocalizeRequest(_message.Message):
     ellipse_mode: str
     image: bytes
     request_id: str
-    capture_timestamp: str
-    def __init__(self, scene: _Optional[str] = ..., camera: _Optional[_Union[Camera, _Mapping]] = ..., orientation: _Optional[_Union[Quaternion, _Mapping]] = ..., camera_axes: _Optional[str] = ..., has_detections: _Optional[bool] = ..., detections: _Optional[_Iterable[_Union[Detection, _Mapping]]] = ..., ellipse_mode: _Optional[str] = ..., image: _Optional[bytes] = ..., request_id: _Optional[str] = ..., capture_timestamp: _Optional[str] = ...) -> None: ...
+    capture_timestamp: _struct_pb2.Value
+    def __init__(self, scene: _Optional[str] = ..., camera: _Optional[_Union[Camera, _Mapping]] = ..., orientation: _Optional[_Union[Quaternion, _Mapping]] = ..., camera_axes: _Optional[str] = ..., has_detections: _Optional[bool] = ..., detections: _Optional[_Iterable[_Union[Detection, _Mapping]]] = ..., ellipse_mode: _Optional[str] = ..., image: _Optional[bytes] = ..., request_id: _Optional[str] = ..., capture_timestamp: _Optional[_Union[_struct_pb2.Value, _Mapping]] = ...) -> None: ...
 
 class Pose(_message.Message):
     __slots__ = ("position", "orientation", "world_from_cam", "cam_from_world")
@@ -135,7 +136,7 @@ class Conventions(_message.Message):
     def __init__(self, camera_axes: _Optional[str] = ..., quaternion: _Optional[str] = ..., units: _Optional[str] = ..., pixels: _Optional[str] = ...) -> None: ...
 
 class LocalizeResponse(_message.Message):
-    __slots__ = ("status", "failure_reason", "pose", "ellipses", "quality", "timings_ms", "scene", "request_id", "capture_timestamp", "conventions")
+    __slots__ = ("status", "failure_reason", "pose", "ellipses", "quality", "timings_ms", "scene", "request_id", "conventions", "capture_timestamp")
     class TimingsMsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -151,8 +152,8 @@ class LocalizeResponse(_message.Message):
     TIMINGS_MS_FIELD_NUMBER: _ClassVar[int]
     SCENE_FIELD_NUMBER: _ClassVar[int]
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
-    CAPTURE_TIMESTAMP_FIELD_NUMBER: _ClassVar[int]
     CONVENTIONS_FIELD_NUMBER: _ClassVar[int]
+    CAPTURE_TIMESTAMP_FIELD_NUMBER: _ClassVar[int]
     status: str
     failure_reason: str
     pose: Pose
@@ -161,9 +162,9 @@ class LocalizeResponse(_message.Message):
     timings_ms: _containers.ScalarMap[str, float]
     scene: str
     request_id: str
-    capture_timestamp: str
     conventions: Conventions
-    def __init__(self, status: _Optional[str] = ..., failure_reason: _Optional[str] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., ellipses: _Optional[_Iterable[_Union[EllipseResult, _Mapping]]] = ..., quality: _Optional[_Union[Quality, _Mapping]] = ..., timings_ms: _Optional[_Mapping[str, float]] = ..., scene: _Optional[str] = ..., request_id: _Optional[str] = ..., capture_timestamp: _Optional[str] = ..., conventions: _Optional[_Union[Conventions, _Mapping]] = ...) -> None: ...
+    capture_timestamp: _struct_pb2.Value
+    def __init__(self, status: _Optional[str] = ..., failure_reason: _Optional[str] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., ellipses: _Optional[_Iterable[_Union[EllipseResult, _Mapping]]] = ..., quality: _Optional[_Union[Quality, _Mapping]] = ..., timings_ms: _Optional[_Mapping[str, float]] = ..., scene: _Optional[str] = ..., request_id: _Optional[str] = ..., conventions: _Optional[_Union[Conventions, _Mapping]] = ..., capture_timestamp: _Optional[_Union[_struct_pb2.Value, _Mapping]] = ...) -> None: ...
 
 class Problem(_message.Message):
     __slots__ = ("code", "status", "detail")
