@@ -14,6 +14,9 @@ RUN pip install . && pip check
 
 COPY scene_maps ./scene_maps
 COPY models ./models
+# The frame the demo page (GET /demo) sends when no file is chosen.
+COPY examples/demo_frame.jpg ./examples/demo_frame.jpg
+ENV RELOC_DEMO_SAMPLE=/app/examples/demo_frame.jpg
 RUN useradd --create-home --uid 10001 reloc && mkdir -p /app/.numba-cache \
     && chown reloc /app/.numba-cache
 USER reloc

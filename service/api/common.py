@@ -7,7 +7,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from service.api.rest.schemas import LocalizeRequest
+from service.api.rest.schemas import LocalizeFields
 from service.api.settings import Settings
 from service.inference.image_header import image_size
 from service.pipeline.localizer import LocalizeError
@@ -50,7 +50,7 @@ def decode_image(data: bytes, settings: Settings) -> np.ndarray:
     return np.asarray(image)
 
 
-def checked_image(req: LocalizeRequest, raw_image: bytes | None,
+def checked_image(req: LocalizeFields, raw_image: bytes | None,
                   settings: Settings) -> np.ndarray | None:
     """Enforce the per-request limits and decode the image, if any."""
     if req.detections is not None and len(req.detections) > settings.max_detections:

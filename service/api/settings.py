@@ -8,6 +8,7 @@ from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 DEFAULT_SCENES = Path(__file__).resolve().parents[2] / "scene_maps"
+DEFAULT_SAMPLE = Path(__file__).resolve().parents[2] / "examples" / "demo_frame.jpg"
 
 
 class Settings(BaseSettings):
@@ -25,6 +26,8 @@ class Settings(BaseSettings):
         onnx_threads: intra-op threads of each ONNX Runtime session (0: the CPUs this
             process may use).
         warm_up: run every model once before reporting ready.
+        demo_sample: the JPEG the demo page (``GET /demo``) sends when no file is chosen,
+            served at ``/demo/sample.jpg`` (absent file: the page asks for one).
     """
 
     model_config = SettingsConfigDict(env_prefix="RELOC_", frozen=True)
@@ -42,3 +45,4 @@ class Settings(BaseSettings):
     min_inlier_iou: float = Field(0.5, gt=0, le=1)
     onnx_threads: int = Field(0, ge=0)
     warm_up: bool = True
+    demo_sample: Path = DEFAULT_SAMPLE

@@ -26,7 +26,7 @@ from service.api.grpc._generated.reloc.v1 import relocalizer_pb2 as pb
 from service.api.grpc._generated.reloc.v1 import relocalizer_pb2_grpc as pb_grpc
 from service.api.metrics import Metrics
 from service.api.rest.convert import to_query, to_response
-from service.api.rest.schemas import LocalizeRequest, LocalizeResponse
+from service.api.rest.schemas import LocalizeFields, LocalizeResponse
 from service.api.settings import Settings
 from service.pipeline.localizer import LocalizeError, Localizer
 from service.scene.scene_map import SceneMap
@@ -40,7 +40,7 @@ GRPC_CODE = {400: grpc.StatusCode.INVALID_ARGUMENT, 404: grpc.StatusCode.NOT_FOU
              422: grpc.StatusCode.INVALID_ARGUMENT, 500: grpc.StatusCode.INTERNAL}
 
 
-def request_model(msg: pb.LocalizeRequest) -> LocalizeRequest:
+def request_model(msg: pb.LocalizeRequest) -> LocalizeFields:
     """The REST request model of a protobuf request (validated the same way).
 
     Presence follows ``conventions.md``: non-empty ``detections`` were sent whatever
@@ -66,7 +66,7 @@ def request_model(msg: pb.LocalizeRequest) -> LocalizeRequest:
         fields["orientation"] = {"x": q.x, "y": q.y, "z": q.z, "w": q.w}
     if len(msg.detections) or msg.has_detections:
         fields["detections"] = [_detection(det) for det in msg.detections]
-    return LocalizeRequest.model_validate(fields)
+    return LocalizeFields.model_validate(fields)
 
 
 def _detection(det: pb.Detection) -> dict[str, Any]:

@@ -15,32 +15,44 @@ import binascii
 import logging
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import FileResponse, JSONResponse, Response
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
+from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.api.common import ApiError, checked_image
 from service.api.metrics import Metrics
 from service.api.rest.convert import to_query, to_response
-from service.api.rest.schemas import LocalizeRequest, LocalizeResponse, Problem, SceneSummary
+from service.api.rest.openapi import PROBLEM, install_openapi, problem_responses
+from service.api.rest.schemas import (
+    Live,
+    LocalizeFields,
+    LocalizeRequest,
+    LocalizeResponse,
+    Problem,
+    Ready,
+    SceneDocument,
+    SceneSummary,
+)
 from service.api.settings import Settings
 from service.pipeline.localizer import LocalizeError, Localizer
 from service.scene.scene_map import scene_map_to_dict
 
-PROBLEM = "application/problem+json"
 log = logging.getLogger(__name__)
 
 
 def problem(status: int, code: str, detail: str,
             errors: list[dict[str, Any]] | None = None) -> JSONResponse:
     """A problem+json response."""
-    titles = {400: "Bad Request", 404: "Not Found", 413: "Content Too Large",
+    titles = {400: "Bad Request", 401: "Unauthorized", 404: "Not Found",
+              405: "Method Not Allowed", 413: "Content Too Large",
               415: "Unsupported Media Type", 422: "Unprocessable Content",
               500: "Internal Server Error", 503: "Service Unavailable"}
     body = Problem(title=titles.get(status, "Error"), status=status, detail=detail, code=code,
@@ -100,10 +112,12 @@ def _validation_problem(exc: ValidationError) -> ApiError:
     return ApiError(422, "invalid_request", "the request has invalid values", errors)
 
 
-async def _parse(request: Request, settings: Settings) -> tuple[LocalizeRequest, np.ndarray | None]:
+async def _parse(request: Request, settings: Settings
+                 ) -> tuple[LocalizeFields, np.ndarray | None]:
     """The request model and image from a JSON or multipart body."""
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
     raw_image: bytes | None = None
+    req: LocalizeFields
     if ctype == "application/json":
         body = await request.body()
         try:
@@ -123,7 +137,7 @@ async def _parse(request: Request, settings: Settings) -> tuple[LocalizeRequest,
     return req, checked_image(req, raw_image, settings)
 
 
-async def _parse_multipart(request: Request) -> tuple[LocalizeRequest, bytes | None]:
+async def _parse_multipart(request: Request) -> tuple[LocalizeFields, bytes | None]:
     try:
         form = await request.form()
     except Exception as exc:  # the multipart parser's own errors
@@ -133,11 +147,9 @@ async def _parse_multipart(request: Request) -> tuple[LocalizeRequest, bytes | N
     if text is None:
         raise ApiError(422, "invalid_request", "multipart body needs a 'request' part (JSON)")
     try:
-        req = LocalizeRequest.model_validate_json(text)
+        req = LocalizeFields.model_validate_json(text)
     except ValidationError as exc:
         raise _validation_problem(exc) from exc
-    if req.image is not None:
-        raise ApiError(422, "invalid_request", "send the image as the 'image' file part")
     upload = form.get("image")
     raw = None if upload is None or isinstance(upload, str) else await upload.read()
     return req, raw
@@ -159,6 +171,7 @@ def create_app(settings: Settings, localizer: Localizer, metrics: Metrics | None
     """
     app = FastAPI(title="reloc", version="0.1.0",
                   description="Object-based camera relocalization with 3D-aware ellipses.")
+    install_openapi(app, settings)
     app.state.metrics = metrics = metrics or Metrics()
     app.state.lifecycle = lifecycle = lifecycle or Lifecycle()
     metrics.describe(localizer)
@@ -181,6 +194,14 @@ def create_app(settings: Settings, localizer: Localizer, metrics: Metrics | None
         err = ApiError.from_localize(exc)
         return problem(err.status, err.code, err.detail)
 
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(_: Request, exc: StarletteHTTPException) -> Response:
+        codes = {404: "not_found", 405: "method_not_allowed"}
+        response = problem(exc.status_code, codes.get(exc.status_code, "http_error"),
+                           str(exc.detail))
+        response.headers.update(exc.headers or {})
+        return response
+
     @app.exception_handler(RequestValidationError)
     async def _request_invalid(_: Request, exc: RequestValidationError) -> JSONResponse:
         errors = [{"loc": ".".join(str(p) for p in e["loc"]), "msg": e["msg"]}
@@ -199,14 +220,12 @@ def create_app(settings: Settings, localizer: Localizer, metrics: Metrics | None
 
 def _add_routes(app: FastAPI, settings: Settings, localizer: Localizer, metrics: Metrics,
                 lifecycle: Lifecycle) -> None:
-    schema_ref = {"requestBody": {"content": {
-        "application/json": {"schema": LocalizeRequest.model_json_schema()},
-        "multipart/form-data": {"schema": {"type": "object", "properties": {
-            "request": {"type": "string", "description": "LocalizeRequest JSON without image"},
-            "image": {"type": "string", "format": "binary"}}}}}, "required": True}}
-
-    @app.post("/v1/localize", response_model=LocalizeResponse, openapi_extra=schema_ref,
-              responses={code: {"model": Problem} for code in (400, 404, 413, 415, 422)})
+    @app.post("/v1/localize", response_model=LocalizeResponse,
+              responses=problem_responses(400, 404, 413, 415, 422),
+              summary="Localize one frame", operation_id="localize",
+              description="JSON (`LocalizeRequest`, the image as base64) or multipart "
+              "(`request` JSON part + `image` file part). HTTP 200 whether or not it "
+              "localized: see `status` and `failure_reason`.")
     async def localize(request: Request) -> LocalizeResponse:
         req, image = await _parse(request, settings)
         query = to_query(req, image)
@@ -214,7 +233,7 @@ def _add_routes(app: FastAPI, settings: Settings, localizer: Localizer, metrics:
         metrics.localized(result)
         return to_response(result, req)
 
-    @app.get("/v1/scenes", response_model=list[SceneSummary])
+    @app.get("/v1/scenes", response_model=list[SceneSummary], operation_id="list_scenes")
     async def scenes() -> list[SceneSummary]:
         return [SceneSummary(name=s.name, num_objects=len(s.objects),
                              labels=sorted(set(s.category_id_to_label.values())),
@@ -222,27 +241,53 @@ def _add_routes(app: FastAPI, settings: Settings, localizer: Localizer, metrics:
                              has_predictor="predictor" in s.models)
                 for s in localizer.scenes.values()]
 
-    @app.get("/v1/scenes/{name}", responses={404: {"model": Problem}})
-    async def scene(name: str) -> dict[str, Any]:
+    @app.get("/v1/scenes/{name}", response_model=SceneDocument,
+             responses=problem_responses(404), operation_id="get_scene")
+    async def scene(name: str) -> SceneDocument:
         doc = scene_map_to_dict(localizer.scene(name))
         doc.pop("models", None)  # server file paths are not the client's business
-        return doc
+        return SceneDocument.model_validate(doc)
 
-    @app.get("/health/live")
-    async def live() -> dict[str, str]:
-        return {"status": "ok"}
+    @app.get("/health/live", response_model=Live, operation_id="live")
+    async def live() -> Live:
+        return Live(status="ok")
 
-    @app.get("/health/ready", responses={503: {"model": Problem}})
+    @app.get("/health/ready", response_model=Ready, responses=problem_responses(503),
+             operation_id="ready")
     async def ready() -> Any:
         if lifecycle.draining:
             return problem(503, "shutting_down", "the server is shutting down")
         if not localizer.scenes:
             return problem(503, "no_scenes", "no scene map is loaded")
-        return {"status": "ready", "scenes": sorted(localizer.scenes)}
+        return Ready(status="ready", scenes=sorted(localizer.scenes))
 
-    @app.get("/metrics", response_class=Response,
+    _add_demo(app, settings)
+
+    @app.get("/metrics", response_class=Response, operation_id="metrics",
              responses={200: {"content": {"text/plain": {}}}})
     async def prometheus() -> Response:
         metrics.ready.set(0 if lifecycle.draining else 1)
         return Response(metrics.render(), media_type=metrics.content_type)
 
+
+
+#: The demo page may load nothing from elsewhere (``conventions.md``, Demo page).
+DEMO_POLICY = ("default-src 'none'; script-src 'unsafe-inline'; style-src 'unsafe-inline'; "
+               "img-src 'self' blob: data:; connect-src 'self'; base-uri 'none'; "
+               "form-action 'none'; frame-ancestors 'none'")
+
+
+def _add_demo(app: FastAPI, settings: Settings) -> None:
+    """``GET /demo`` (one self-contained page) and the sample frame it sends by default."""
+    page = (Path(__file__).parent / "static" / "demo.html").read_bytes()
+
+    @app.get("/demo", include_in_schema=False)
+    async def demo() -> Response:
+        return Response(page, media_type="text/html; charset=utf-8",
+                        headers={"Content-Security-Policy": DEMO_POLICY})
+
+    @app.get("/demo/sample.jpg", include_in_schema=False)
+    async def sample() -> Response:
+        if not settings.demo_sample.is_file():
+            return problem(404, "not_found", "this server has no demo sample frame")
+        return FileResponse(settings.demo_sample, media_type="image/jpeg")

@@ -8,7 +8,7 @@ from service.api.rest.schemas import (
     Conventions,
     EllipseIO,
     EllipseOut,
-    LocalizeRequest,
+    LocalizeFields,
     LocalizeResponse,
     PoseOut,
     Quality,
@@ -26,7 +26,7 @@ from service.pipeline.localizer import (
 )
 
 
-def to_query(req: LocalizeRequest, image: np.ndarray | None) -> LocalizeQuery:
+def to_query(req: LocalizeFields, image: np.ndarray | None) -> LocalizeQuery:
     """A pipeline query from a validated request (and its decoded image, if any)."""
     c = req.camera
     camera = CameraIntrinsics(c.width, c.height, c.fx, c.fy, c.cx, c.cy,
@@ -46,7 +46,7 @@ def to_query(req: LocalizeRequest, image: np.ndarray | None) -> LocalizeQuery:
                          EllipseMode(req.ellipse_mode), image)
 
 
-def to_response(result: LocalizeResult, req: LocalizeRequest) -> LocalizeResponse:
+def to_response(result: LocalizeResult, req: LocalizeFields) -> LocalizeResponse:
     """The response body of a pipeline result."""
     report = result.report
     pose = None

@@ -7,13 +7,17 @@ into pipeline types and back.
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 Vec2 = tuple[float, float]
 Vec3 = tuple[float, float, float]
 Box = tuple[float, float, float, float]
+Positive = Annotated[float, Field(gt=0)]
+UnitComponent = Annotated[float, Field(ge=-1, le=1)]
+#: Standard base64 with padding (what ``base64.b64decode(validate=True)`` accepts).
+BASE64 = r"^(?:[A-Za-z0-9+/]{4})*(?:[A-Za-z0-9+/]{2}==|[A-Za-z0-9+/]{3}=)?$"
 
 
 class Strict(BaseModel):
@@ -32,23 +36,17 @@ class CameraIn(Strict):
     cx: float = Field(examples=[319.5])
     cy: float = Field(examples=[239.5])
     distortion: list[float] | None = Field(
-        None, description="OpenCV k1, k2, p1, p2[, k3]", examples=[[0.01, -0.02, 0.0, 0.0]])
-
-    @field_validator("distortion")
-    @classmethod
-    def _four_or_five(cls, v: list[float] | None) -> list[float] | None:
-        if v is not None and len(v) not in (4, 5):
-            raise ValueError("distortion must have 4 or 5 coefficients (k1, k2, p1, p2[, k3])")
-        return v
+        None, min_length=4, max_length=5, description="OpenCV k1, k2, p1, p2[, k3]",
+        examples=[[0.01, -0.02, 0.0, 0.0]])
 
 
 class QuaternionIO(Strict):
     """A unit quaternion with named fields, scalar last."""
 
-    x: float
-    y: float
-    z: float
-    w: float
+    x: UnitComponent
+    y: UnitComponent
+    z: UnitComponent
+    w: UnitComponent
 
     @model_validator(mode="after")
     def _unit(self) -> QuaternionIO:
@@ -62,21 +60,15 @@ class EllipseIO(Strict):
     """An ellipse: centre px, semi-axes px, angle of the first axis from +x towards +y (rad)."""
 
     center: Vec2 = Field(examples=[[320.0, 240.0]])
-    axes: Vec2 = Field(examples=[[40.0, 25.0]])
+    axes: tuple[Positive, Positive] = Field(description="semi-axes (px), both > 0",
+                                            examples=[[40.0, 25.0]])
     angle: float = Field(examples=[0.3])
-
-    @field_validator("axes")
-    @classmethod
-    def _positive(cls, v: Vec2) -> Vec2:
-        if min(v) <= 0:
-            raise ValueError("semi-axes must be > 0")
-        return v
 
 
 class DetectionIn(Strict):
     """A detection from the client: a label with a box (xyxy px) and/or a ready ellipse."""
 
-    label: str = Field(min_length=1, examples=["mug"])
+    label: str = Field(min_length=1, max_length=200, examples=["mug"])
     box: Box | None = Field(None, examples=[[280.0, 215.0, 360.0, 265.0]])
     ellipse: EllipseIO | None = None
     score: float | None = Field(None, ge=0, le=1)
@@ -90,19 +82,38 @@ class DetectionIn(Strict):
         return self
 
 
-class LocalizeRequest(Strict):
-    """``POST /v1/localize``: a frame's camera and its detections (or image)."""
+class LocalizeFields(Strict):
+    """A frame's camera and its detections: the ``request`` part of a multipart request."""
 
-    scene: str | None = Field(None, examples=["tabletop"])
+    scene: str | None = Field(None, max_length=200, examples=["tabletop"],
+                              description="may be omitted when exactly one scene is loaded")
     camera: CameraIn
     orientation: QuaternionIO | None = Field(
         None, description="world_from_cam rotation prior (e.g. from an IMU), in camera_axes")
     camera_axes: Literal["opencv", "opengl"] = "opencv"
-    detections: list[DetectionIn] | None = None
+    detections: list[DetectionIn] | None = Field(
+        None, description="boxes (then only the ellipse predictor runs) or ready ellipses "
+        "(then only the pose runs); omitted: the scene's detector runs on the image")
     ellipse_mode: Literal["predicted", "inscribed"] = "predicted"
-    image: str | None = Field(None, description="base64 JPEG or PNG (JSON requests only)")
     request_id: str | None = Field(None, max_length=200)
-    capture_timestamp: float | str | None = None
+    capture_timestamp: float | Annotated[str, Field(max_length=200)] | None = Field(
+        None, description="echoed back as sent")
+
+
+class LocalizeRequest(LocalizeFields):
+    """``POST /v1/localize`` as JSON: the fields, and the image as base64 if there is one."""
+
+    image: str | None = Field(
+        None, description="base64 JPEG or PNG (JSON requests only); not base64: 400 "
+        "`malformed_image`", json_schema_extra={"contentEncoding": "base64", "pattern": BASE64})
+
+
+class LocalizeMultipart(BaseModel):
+    """``POST /v1/localize`` as ``multipart/form-data`` (documentation only)."""
+
+    request: LocalizeFields = Field(description="the request as a JSON part")
+    image: bytes | None = Field(None, description="the frame: a JPEG or PNG file part",
+                                json_schema_extra={"format": "binary"})
 
 
 class PoseOut(BaseModel):
@@ -168,6 +179,46 @@ class SceneSummary(BaseModel):
     has_predictor: bool
 
 
+class SceneEllipsoid(BaseModel):
+    """An object's ellipsoid: centre (m), semi-axes (m), R whose columns are its axes."""
+
+    center: Vec3
+    axes: Vec3
+    R: list[list[float]] = Field(description="3x3, row-major")
+
+
+class SceneObject(BaseModel):
+    """One object of a scene map."""
+
+    object_id: int
+    category_id: int
+    ellipsoid: SceneEllipsoid
+
+
+class SceneDocument(BaseModel):
+    """``GET /v1/scenes/{name}``: the scene-map document (without server paths)."""
+
+    format_version: int
+    name: str
+    units: str
+    up: Vec3
+    category_id_to_label: dict[str, str]
+    objects: list[SceneObject]
+
+
+class Live(BaseModel):
+    """``GET /health/live``."""
+
+    status: Literal["ok"]
+
+
+class Ready(BaseModel):
+    """``GET /health/ready`` when ready."""
+
+    status: Literal["ready"]
+    scenes: list[str]
+
+
 class Problem(BaseModel):
     """RFC 9457 problem details, with a stable ``code``."""
 
@@ -176,4 +227,4 @@ class Problem(BaseModel):
     status: int
     detail: str
     code: str
-    errors: list[dict[str, object]] | None = None
+    errors: list[dict[str, Any]] | None = None

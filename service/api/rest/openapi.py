@@ -1,0 +1,153 @@
+"""The OpenAPI 3.1 document of the REST API, in a form that generators and fuzzers can use.
+
+FastAPI documents what a route declares; ``POST /v1/localize`` reads its body itself (JSON or
+multipart), so its request body is described here: every schema is a named entry of
+``components.schemas`` with resolvable ``$ref`` values, both media types are documented (the
+multipart ``request`` part required), and the three entry modes have examples. Every error
+answer is documented as ``application/problem+json`` with the :class:`Problem` schema, and
+limits that are settings (``max_detections``) are written into the served schema.
+"""
+
+from __future__ import annotations
+
+import base64
+from typing import Any
+
+import cv2
+import numpy as np
+from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
+from pydantic.json_schema import models_json_schema
+
+from service.api.rest.schemas import LocalizeMultipart, LocalizeRequest, Problem
+from service.api.settings import Settings
+
+PROBLEM = "application/problem+json"
+REF = "#/components/schemas/{model}"
+
+#: What each error status means on this API (the stable codes are in the problem's ``code``).
+ERROR_DESCRIPTIONS = {
+    400: "malformed body: `malformed_json`, `malformed_image`, `malformed_multipart`",
+    401: "missing or unknown API key: `unauthorized`",
+    404: "`unknown_scene` (or an unknown route)",
+    405: "method not allowed on this route",
+    413: "over a limit: `body_too_large`, `image_too_large`, `too_many_detections`",
+    415: "`unsupported_media_type` (not JSON or multipart), `not_an_image`",
+    422: "invalid values: `invalid_request` (with the failing fields), `image_size_mismatch`, "
+         "`unsupported_image`, `image_required`, `scene_required`, `no_detector`, "
+         "`no_predictor`",
+    503: "`shutting_down`, `no_scenes`, `overloaded`",
+}
+
+
+def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
+    """FastAPI ``responses=`` entries documenting ``statuses`` as problem documents."""
+    return {s: {"description": ERROR_DESCRIPTIONS[s],
+                "content": {PROBLEM: {"schema": {"$ref": REF.format(model="Problem")}}}}
+            for s in statuses}
+
+
+def _tiny_png_b64() -> str:
+    """A 64×48 grey PNG (a few hundred bytes): the image entry mode's example."""
+    ok, data = cv2.imencode(".png", np.full((48, 64), 128, np.uint8))
+    assert ok
+    return base64.b64encode(data.tobytes()).decode()
+
+
+_CAMERA = {"width": 640, "height": 480, "fx": 600.0, "fy": 600.0, "cx": 319.5, "cy": 239.5}
+
+#: The examples of the three entry modes (the first is ``examples/localize_tabletop.json``).
+EXAMPLES: dict[str, dict[str, Any]] = {
+    "ellipses": {
+        "summary": "Ready ellipses: only the pose runs",
+        "value": {"scene": "tabletop", "camera": _CAMERA, "detections": [
+            {"label": "mug", "ellipse": {"center": [291.392, 300.356],
+                                         "axes": [36.121, 31.141], "angle": -1.1434}},
+            {"label": "mug", "ellipse": {"center": [453.938, 223.616],
+                                         "axes": [32.884, 29.84], "angle": -0.98718}},
+            {"label": "bowl", "ellipse": {"center": [250.303, 187.284],
+                                          "axes": [53.758, 41.363], "angle": -0.11537}},
+            {"label": "bottle", "ellipse": {"center": [144.728, 239.565],
+                                            "axes": [66.755, 29.394], "angle": 1.18825}},
+            {"label": "book", "ellipse": {"center": [336.512, 179.384],
+                                          "axes": [64.587, 51.121], "angle": -0.55033}},
+            {"label": "can", "ellipse": {"center": [443.031, 309.857],
+                                         "axes": [33.16, 26.885], "angle": -1.31303}}],
+                  "request_id": "example-1"},
+    },
+    "boxes": {
+        "summary": "Boxes with the inscribed-ellipse baseline (no image needed)",
+        "value": {"scene": "tabletop", "camera": _CAMERA, "ellipse_mode": "inscribed",
+                  "detections": [  # the boxes of the outlines above
+                      {"label": "mug", "box": [259.3, 265.0, 323.4, 335.7]},
+                      {"label": "mug", "box": [423.1, 191.6, 484.7, 255.6]},
+                      {"label": "bowl", "box": [196.7, 145.7, 303.9, 228.8]},
+                      {"label": "bottle", "box": [107.8, 176.7, 181.7, 302.5]},
+                      {"label": "book", "box": [275.3, 124.3, 397.7, 234.5]},
+                      {"label": "can", "box": [415.7, 277.1, 470.4, 342.6]}]},
+    },
+    "image": {
+        "summary": "An image alone: the scene's detector, then its ellipse predictor",
+        "value": {"scene": "demo", "image": _tiny_png_b64(),
+                  "camera": {"width": 64, "height": 48, "fx": 60.0, "fy": 60.0, "cx": 31.5,
+                             "cy": 23.5}},
+    },
+}
+
+
+def _request_body(max_detections: int) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The localize request body and the component schemas it references."""
+    _, top = models_json_schema([(LocalizeRequest, "validation"),
+                                 (LocalizeMultipart, "validation"),
+                                 (Problem, "serialization")], ref_template=REF)
+    schemas: dict[str, Any] = top["$defs"]
+    for name in ("LocalizeRequest", "LocalizeFields"):
+        detections = schemas[name]["properties"]["detections"]
+        for option in detections["anyOf"]:
+            if option.get("type") == "array":
+                option["maxItems"] = max_detections
+    body = {"required": True, "content": {
+        "application/json": {"schema": {"$ref": REF.format(model="LocalizeRequest")},
+                             "examples": EXAMPLES},
+        "multipart/form-data": {
+            "schema": {"$ref": REF.format(model="LocalizeMultipart")},
+            "encoding": {"request": {"contentType": "application/json"},
+                         "image": {"contentType": "image/jpeg, image/png"}}}}}
+    return body, schemas
+
+
+def build_openapi(app: FastAPI, settings: Settings) -> dict[str, Any]:
+    """The served document: FastAPI's, with the localize body and problem answers filled in.
+
+    Raises:
+        ValueError: when two models would publish different schemas under one name.
+    """
+    doc = get_openapi(title=app.title, version=app.version, description=app.description,
+                      routes=app.routes)
+    schemas = doc.setdefault("components", {}).setdefault("schemas", {})
+    body, request_schemas = _request_body(settings.max_detections)
+    for name, schema in request_schemas.items():
+        if name in schemas and schemas[name] != schema:
+            raise ValueError(f"OpenAPI schema {name!r} differs between request and response")
+        schemas[name] = schema
+    doc["paths"]["/v1/localize"]["post"]["requestBody"] = body
+    for path in doc["paths"].values():
+        for operation in path.values():
+            responses = operation["responses"]
+            if "HTTPValidationError" in str(responses.get("422")):
+                del responses["422"]  # FastAPI's default; our 422s are problems, declared
+    for unused in ("HTTPValidationError", "ValidationError"):
+        schemas.pop(unused, None)
+    return doc
+
+
+def install_openapi(app: FastAPI, settings: Settings) -> None:
+    """Serve :func:`build_openapi`'s document at ``/openapi.json`` (built once)."""
+    cache: dict[str, Any] = {}
+
+    def openapi() -> dict[str, Any]:
+        if not cache:
+            cache.update(build_openapi(app, settings))
+        return cache
+
+    app.openapi = openapi  # type: ignore[method-assign]
