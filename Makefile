@@ -7,7 +7,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 DEV    := $(VENV)/.installed-dev
 
-.PHONY: run test lint typecheck unit bench bench-geometry bench-pose bench-pipeline proto demo-models clean
+.PHONY: run test lint typecheck unit browser bench bench-geometry bench-pose bench-pipeline proto demo-models clean
 
 $(DEV): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -37,8 +37,14 @@ lint: $(DEV)
 typecheck: $(DEV)
 	$(BIN)/mypy
 
-unit: $(DEV)
+unit: $(DEV) browser
 	$(BIN)/pytest
+
+## browser: Debian's chromium + chromium-driver for the demo page's test (apt-get, as root)
+browser:
+	@command -v chromedriver >/dev/null || { [ "$$(id -u)" = 0 ] && \
+		apt-get update -qq && apt-get install -y -qq chromium chromium-driver >/dev/null; } || \
+		echo "chromium-driver missing and not root: the demo page test will be skipped"
 
 ## bench-geometry: IoU and projection throughput -> bench/results/geometry.{md,json}
 bench-geometry: $(DEV)
