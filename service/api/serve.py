@@ -93,7 +93,7 @@ def serve(settings: Settings) -> None:
     def drain() -> None:
         lifecycle.draining = True
         if grpc_server is not None:
-            grpc_server[2].enter_graceful_shutdown()
+            grpc_server[0].enter_graceful_shutdown()
 
     # uvicorn re-raises the signal it shut down on once its handlers are restored; with the
     # default handlers that would kill the process before gRPC has drained, so hold these.

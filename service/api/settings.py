@@ -18,7 +18,9 @@ class Settings(BaseSettings):
         scenes_dir: folder whose ``*.json`` scene maps are served.
         host, port: REST bind address; grpc_port: gRPC port on the same host.
         rest, grpc: serve that transport.
-        grpc_workers: threads of the gRPC server.
+        grpc_workers: threads computing gRPC frames (calls beyond them wait their turn).
+        max_streams: open ``LocalizeStream`` calls at once; more: RESOURCE_EXHAUSTED.
+        stream_idle_s: a stream without a frame for this long ends (DEADLINE_EXCEEDED).
         max_body_bytes: request bodies above this get 413 before they are parsed.
         max_image_pixels: images above this many pixels get 413.
         max_detections: requests with more detections get 413.
@@ -39,6 +41,8 @@ class Settings(BaseSettings):
     rest: bool = True
     grpc: bool = True
     grpc_workers: int = Field(8, gt=0)
+    max_streams: int = Field(64, gt=0)
+    stream_idle_s: float = Field(60.0, gt=0)
     max_body_bytes: int = Field(20 * 1024 * 1024, gt=0)
     max_image_pixels: int = Field(4096 * 4096, gt=0)
     max_detections: int = Field(256, gt=0)

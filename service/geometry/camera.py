@@ -119,6 +119,40 @@ class CameraIntrinsics:
             xy = xy - np.linalg.solve(J, r[..., None])[..., 0]
         return self._to_pixels(xy)
 
+    def distortion_problem(self, n_border: int = 32, n_steps: int = 32) -> str | None:
+        """Why the distortion cannot be inverted over the frame, or None when it can.
+
+        The model must map ideal to observed pixels one-to-one over the whole image: every
+        border pixel must undistort (Newton converging, the round trip back within 1e-3 px)
+        and the Jacobian of the distortion must stay positive (no fold) on every ray from the
+        principal point to the border's ideal position. Coefficients past that (k1 ≤ −1.5
+        for a 90° lens, |p1| ≥ 1, ±1e300...) describe no lens this frame can come from.
+        """
+        if not self.has_distortion:
+            return None
+        w, h = self.width - 1.0, self.height - 1.0
+        t = np.linspace(0.0, 1.0, n_border, endpoint=False)
+        border = np.concatenate([np.stack([t * w, 0 * t], -1), np.stack([w + 0 * t, t * h], -1),
+                                 np.stack([w - t * w, h + 0 * t], -1),
+                                 np.stack([0 * t, h - t * h], -1)])
+        with np.errstate(all="ignore"):
+            ideal = self.undistort_points(border, iterations=50)
+            back = self.distort_points(ideal)
+            if not (np.isfinite(ideal).all() and np.isfinite(back).all()):
+                return "distortion cannot be inverted at the image border"
+            if np.max(np.abs(back - border)) > 1e-3:
+                return "distortion cannot be inverted at the image border (no convergence)"
+            rays = self._to_normalized(ideal)[None] * np.linspace(0, 1, n_steps)[:, None, None]
+            step = 1e-6
+            jx = (self._distort_normalized(rays + [step, 0])
+                  - self._distort_normalized(rays - [step, 0])) / (2 * step)
+            jy = (self._distort_normalized(rays + [0, step])
+                  - self._distort_normalized(rays - [0, step])) / (2 * step)
+            det = jx[..., 0] * jy[..., 1] - jx[..., 1] * jy[..., 0]
+        if not (np.isfinite(det).all() and det.min() > 0):
+            return "distortion folds the image (not one-to-one inside the frame)"
+        return None
+
     def undistort_ellipse(self, ellipse: Ellipse, n_samples: int = 64) -> Ellipse:
         """An observed image ellipse expressed in ideal pinhole pixels (approximation).
 

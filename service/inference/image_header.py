@@ -1,9 +1,10 @@
-"""Image dimensions read from the PNG or JPEG header, before anything is decoded.
+"""Image format and dimensions read from the PNG or JPEG header, before anything is decoded.
 
 The server checks a frame's pixel count against its limit with these, so that a small file
 that decompresses into a huge bitmap (a "decompression bomb") is refused without being
-decoded. Anything that is not a well-formed PNG or JPEG header gives None (the decoder then
-decides).
+decoded; a file whose size these cannot read is not decoded either. The JPEG reader walks the
+markers as libjpeg does, including its tolerance of junk bytes between markers (libjpeg skips
+them with a warning), so that the size it reads is the size libjpeg would decode.
 """
 
 from __future__ import annotations
@@ -14,6 +15,15 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 #: JPEG start-of-frame markers (baseline, progressive, lossless, arithmetic...): not DHT
 #: (C4), JPG (C8) or DAC (CC), which share the range.
 SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+
+
+def image_format(data: bytes) -> str | None:
+    """``"PNG"`` or ``"JPEG"`` from the file's signature, else None."""
+    if data.startswith(PNG_SIGNATURE):
+        return "PNG"
+    if data.startswith(b"\xff\xd8\xff"):
+        return "JPEG"
+    return None
 
 
 def image_size(data: bytes) -> tuple[int, int] | None:
@@ -31,11 +41,17 @@ def image_size(data: bytes) -> tuple[int, int] | None:
 def _jpeg_size(data: bytes) -> tuple[int, int] | None:
     i = 2
     while i + 4 <= len(data):
-        if data[i] != 0xFF:
-            return None
+        if data[i] != 0xFF:  # junk before a marker: libjpeg skips to the next 0xFF
+            i = data.find(b"\xff", i)
+            if i < 0:
+                return None
+            continue
         marker = data[i + 1]
         if marker == 0xFF:  # fill byte
             i += 1
+            continue
+        if marker == 0x00:  # not a marker: junk, as libjpeg treats it
+            i += 2
             continue
         if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:  # no length
             i += 2

@@ -211,8 +211,9 @@ class Localizer:
             elif det.box is None:
                 raise LocalizeError("invalid_detection", f"detections[{i}]: needs a box or an "
                                     "ellipse")
-            elif query.ellipse_mode is EllipseMode.INSCRIBED or not self._has_head(
-                    scene, models, det.label):
+            elif (query.ellipse_mode is EllipseMode.INSCRIBED
+                  or not self._has_head(scene, models, det.label)
+                  or not predictable(det.box, query.camera)):
                 out.append(Ellipse.inscribed_in_box(np.array(det.box)))
             else:
                 out.append(None)
@@ -222,6 +223,7 @@ class Localizer:
         if not to_predict:
             return Ellipse.stack([e for e in out if e is not None]), None
         heads = self._predict(scene, models, [detections[i] for i in to_predict], rgb)
+        heads = _inscribed_where_invalid(heads, [detections[i] for i in to_predict])
         assert models.predictor is not None  # _predict checked it
         head_of = models.predictor.heads
         ids = [o.object_id for o in scene.objects]
@@ -276,13 +278,15 @@ class Localizer:
         labels = np.array([label_to_category.get(d.label, -1) for d in detections],
                           dtype=np.int64)
         camera = query.camera
-        ideal = camera.undistort_ellipse(ellipses) if len(ellipses) else ellipses
+        ideal, usable = _undistorted(camera, ellipses)
+        labels[~usable] = -1  # an outline the lens model cannot undistort matches nothing
         ideal_pairs = None
         if per_object is not None:
             D, M = per_object.shape
             flat = per_object[np.arange(D * M) // M, np.arange(D * M) % M]
-            ideal_pairs = Ellipse.from_params(
-                camera.undistort_ellipse(flat).as_params().reshape(D, M, 5))
+            pairs, pair_usable = _undistorted(camera, flat)
+            labels[~pair_usable.reshape(D, M).all(axis=1)] = -1
+            ideal_pairs = Ellipse.from_params(pairs.as_params().reshape(D, M, 5))
         problem = PoseProblem(ideal, labels, scene.ellipsoids, scene.category_ids, camera.K,
                               scene.up, pair_ellipses=ideal_pairs)
         prior = query.orientation
@@ -306,3 +310,58 @@ class Localizer:
                                         e, int(ids[match]) if match >= 0 else None,
                                         bool(report.inlier_mask[i])))
         return LocalizeResult(scene.name, report, world_from_cam, tuple(out), timings)
+
+
+def predictable(box: tuple[float, float, float, float], camera: CameraIntrinsics) -> bool:
+    """Whether the predictor can see a box.
+
+    It must overlap the image by a pixel or more in both directions and be at most four
+    times the image's size; otherwise the crop holds nothing of the object and the network's
+    output means nothing.
+    """
+    x1, y1, x2, y2 = box
+    overlap_x = min(x2, camera.width) - max(x1, 0.0)
+    overlap_y = min(y2, camera.height) - max(y1, 0.0)
+    return (overlap_x >= 1 and overlap_y >= 1 and x2 - x1 <= 4 * camera.width
+            and y2 - y1 <= 4 * camera.height)
+
+
+def _inscribed_where_invalid(heads: Ellipse, detections: list[Detection]) -> Ellipse:
+    """Heads (B, M) with every non-finite or degenerate prediction replaced.
+
+    The replacement is the ellipse inscribed in the box (the baseline), so that no NaN
+    reaches the pose or the answer.
+    """
+    params = heads.as_params()
+    ok = np.isfinite(params).all(axis=-1) & (params[..., 2:4] > 0).all(axis=-1)
+    bad = np.logical_not(np.asarray(ok, bool))
+    if not bad.any():
+        return heads
+    for i in np.flatnonzero(bad.any(axis=1)):
+        box = detections[i].box
+        assert box is not None  # only boxes are predicted
+        params[i, bad[i]] = Ellipse.inscribed_in_box(np.array(box)).as_params()
+    return Ellipse.from_params(params)
+
+
+def _undistorted(camera: CameraIntrinsics, ellipses: Ellipse) -> tuple[Ellipse, np.ndarray]:
+    """Ideal-pinhole ellipses (N,) and which ones could be undistorted (N,) bool.
+
+    An outline reaching far outside the frame, where the lens model is not invertible, has
+    no ideal ellipse; it keeps its observed one and is marked unusable.
+    """
+    usable = np.ones(len(ellipses), bool)
+    if not camera.has_distortion or len(ellipses) == 0:
+        return ellipses, usable
+    params = ellipses.as_params().copy()
+    for i in range(len(ellipses)):
+        try:
+            fixed = camera.undistort_ellipse(ellipses[i]).as_params()
+        except (ValueError, np.linalg.LinAlgError):
+            usable[i] = False
+            continue
+        if np.isfinite(fixed).all():
+            params[i] = fixed
+        else:
+            usable[i] = False
+    return Ellipse.from_params(params), usable

@@ -112,7 +112,7 @@ def test_a_generated_client_localizes_ready_ellipses(live: Live,
         scene="tabletop",
         camera=models.CameraIn(width=c["width"], height=c["height"], fx=c["fx"], fy=c["fy"],
                                cx=c["cx"], cy=c["cy"]),
-        detections=[models.DetectionIn(label=d["label"], ellipse=models.EllipseIO(
+        detections=[models.DetectionIn(label=d["label"], ellipse=models.EllipseIn(
             center=d["ellipse"]["center"], axes=d["ellipse"]["axes"],
             angle=d["ellipse"]["angle"])) for d in TABLETOP["detections"]],
         request_id="generated")

@@ -1,31 +1,40 @@
-"""The gRPC server: ``Relocalizer`` (reloc.v1), ``grpc.health.v1`` and server reflection.
+"""The gRPC server on ``grpc.aio``: ``Relocalizer`` (reloc.v1), ``grpc.health.v1``, reflection.
 
 Requests are validated by the same request model as REST (the protobuf message is turned into
 that model's fields), so both transports accept and reject exactly the same things; REST
-problem statuses map to gRPC codes (:data:`GRPC_CODE`) and the stable problem code leads the
+problem statuses map to gRPC codes (:data:`GRPC_CODE`), the stable problem code leads the
 status message (``"unknown_scene: no scene named ..."``) and is sent as trailing metadata
 ``problem-code``.
+
+The server runs an asyncio event loop on a thread of its own. Handlers receive raw bytes and
+parse them themselves (random bytes are ``INVALID_ARGUMENT malformed_message``, not a logged
+``INTERNAL``); the blocking part of a frame (:func:`service.api.common.serve`) runs on a pool
+of ``grpc_workers`` threads. An open stream costs a coroutine, not a thread: idle streams
+cannot starve unary calls, health or reflection. Open streams are limited to ``max_streams``
+and each ends after ``stream_idle_s`` without a frame. Every call is counted in
+``reloc_requests_total`` with its final status, failures included.
 """
 
 from __future__ import annotations
 
+import asyncio
 import logging
+import threading
 import time
-from collections.abc import Iterator
-from concurrent import futures
+from collections.abc import AsyncIterator, Awaitable, Callable
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import grpc
 from google.protobuf.json_format import MessageToDict, ParseDict
+from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 from pydantic import ValidationError
 
-from service.api.common import ApiError, checked_image
+from service.api.common import ApiError, check_detection_count, serve
 from service.api.grpc._generated.reloc.v1 import relocalizer_pb2 as pb
-from service.api.grpc._generated.reloc.v1 import relocalizer_pb2_grpc as pb_grpc
 from service.api.metrics import Metrics
-from service.api.rest.convert import to_query, to_response
 from service.api.rest.schemas import LocalizeFields, LocalizeResponse
 from service.api.settings import Settings
 from service.pipeline.localizer import LocalizeError, Localizer
@@ -35,19 +44,24 @@ log = logging.getLogger(__name__)
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Relocalizer"].full_name
 
 #: gRPC status of each HTTP problem status.
-GRPC_CODE = {400: grpc.StatusCode.INVALID_ARGUMENT, 404: grpc.StatusCode.NOT_FOUND,
-             413: grpc.StatusCode.RESOURCE_EXHAUSTED, 415: grpc.StatusCode.INVALID_ARGUMENT,
-             422: grpc.StatusCode.INVALID_ARGUMENT, 500: grpc.StatusCode.INTERNAL}
+GRPC_CODE = {400: grpc.StatusCode.INVALID_ARGUMENT, 401: grpc.StatusCode.UNAUTHENTICATED,
+             404: grpc.StatusCode.NOT_FOUND, 413: grpc.StatusCode.RESOURCE_EXHAUSTED,
+             415: grpc.StatusCode.INVALID_ARGUMENT, 422: grpc.StatusCode.INVALID_ARGUMENT,
+             500: grpc.StatusCode.INTERNAL, 503: grpc.StatusCode.UNAVAILABLE}
+INTERNAL = ApiError(500, "internal_error", "the server failed on this request; it is logged")
 
 
-def request_model(msg: pb.LocalizeRequest) -> LocalizeFields:
+def request_model(msg: pb.LocalizeRequest, settings: Settings) -> LocalizeFields:
     """The REST request model of a protobuf request (validated the same way).
+
+    Detections are counted before any is converted (413 ``too_many_detections``).
 
     Presence follows ``conventions.md``: non-empty ``detections`` were sent whatever
     ``has_detections`` says (a client that builds the message with ``json_format.ParseDict``
     from the REST JSON never sets it); ``has_detections`` only marks an explicitly empty
     list. The camera's scalars are read as sent, so ``cx = 0`` is a value, not a missing field.
     """
+    check_detection_count(len(msg.detections), settings)
     fields: dict[str, Any] = {"camera_axes": msg.camera_axes or "opencv",
                               "ellipse_mode": msg.ellipse_mode or "predicted"}
     for key in ("scene", "request_id"):
@@ -66,7 +80,10 @@ def request_model(msg: pb.LocalizeRequest) -> LocalizeFields:
         fields["orientation"] = {"x": q.x, "y": q.y, "z": q.z, "w": q.w}
     if len(msg.detections) or msg.has_detections:
         fields["detections"] = [_detection(det) for det in msg.detections]
-    return LocalizeFields.model_validate(fields)
+    try:
+        return LocalizeFields.model_validate(fields)
+    except ValidationError as exc:
+        raise ApiError.from_validation(exc) from exc
 
 
 def _detection(det: pb.Detection) -> dict[str, Any]:
@@ -123,65 +140,109 @@ def scene_message(scene: SceneMap) -> pb.SceneMap:
                  for o in scene.objects])
 
 
-class RelocalizerServicer(pb_grpc.RelocalizerServicer):  # type: ignore[misc]
-    """Thin adapter: protobuf in, pipeline, protobuf out."""
+def parse_request(data: bytes, settings: Settings) -> tuple[LocalizeFields, bytes | None]:
+    """A ``LocalizeRequest``'s request model and image from its wire bytes."""
+    try:
+        msg = pb.LocalizeRequest.FromString(data)
+    except DecodeError as exc:
+        raise ApiError(400, "malformed_message", "the bytes are not a reloc.v1.LocalizeRequest"
+                       ) from exc
+    return request_model(msg, settings), msg.image or None
 
-    def __init__(self, settings: Settings, localizer: Localizer, metrics: Metrics) -> None:
-        self.settings, self.localizer, self.metrics = settings, localizer, metrics
+
+class Relocalizer:
+    """The ``reloc.v1.Relocalizer`` handlers: bytes in, pipeline on the pool, bytes out."""
+
+    def __init__(self, settings: Settings, localizer: Localizer, metrics: Metrics,
+                 pool: ThreadPoolExecutor) -> None:
+        self.settings, self.localizer, self.metrics, self.pool = (settings, localizer, metrics,
+                                                                  pool)
+        self.open_streams = 0
+
+    def handlers(self) -> grpc.GenericRpcHandler:
+        """The generic handler of the service (raw bytes in, serialized messages out)."""
+        out = {"Localize": grpc.unary_unary_rpc_method_handler(
+                   self._counted("Localize", self.localize), response_serializer=_bytes),
+               "LocalizeStream": grpc.stream_stream_rpc_method_handler(
+                   self.localize_stream, response_serializer=_bytes),
+               "ListScenes": grpc.unary_unary_rpc_method_handler(
+                   self._counted("ListScenes", self.list_scenes), response_serializer=_bytes),
+               "GetScene": grpc.unary_unary_rpc_method_handler(
+                   self._counted("GetScene", self.get_scene), response_serializer=_bytes)}
+        return grpc.method_handlers_generic_handler(SERVICE_NAME, out)
+
+    def _counted(self, method: str, handler: Callable[[bytes], Awaitable[Any]]
+                 ) -> Callable[[bytes, grpc.aio.ServicerContext], Awaitable[Any]]:
+        """A unary behaviour: problems become statuses, and every outcome is counted."""
+
+        async def behaviour(data: bytes, context: grpc.aio.ServicerContext) -> Any:
+            start = time.perf_counter()
+            try:
+                reply = await handler(data)
+            except Exception as exc:  # every failure ends in a status, counted
+                err = _problem(exc, method)
+                status = GRPC_CODE.get(err.status, grpc.StatusCode.INVALID_ARGUMENT)
+                self._count(method, status, start)
+                context.set_trailing_metadata((("problem-code", err.code),))
+                await context.abort(status, err.message)
+            self._count(method, grpc.StatusCode.OK, start)
+            return reply
+
+        return behaviour
 
     def _count(self, method: str, status: grpc.StatusCode, start: float) -> None:
         self.metrics.request("grpc", method, status.name, time.perf_counter() - start)
 
-    def _serve_one(self, msg: pb.LocalizeRequest) -> pb.LocalizeResponse:
-        """Answer one request or raise :class:`ApiError`."""
-        try:
-            req = request_model(msg)
-        except ValidationError as exc:
-            errors = [{"loc": ".".join(str(p) for p in e["loc"]), "msg": e["msg"]}
-                      for e in exc.errors(include_url=False, include_input=False)]
-            detail = "; ".join(f"{e['loc']}: {e['msg']}" for e in errors)
-            raise ApiError(422, "invalid_request", detail, errors) from exc
-        image = checked_image(req, msg.image or None, self.settings)
-        try:
-            result = self.localizer.localize(to_query(req, image))
-        except LocalizeError as exc:
-            raise ApiError.from_localize(exc) from exc
-        self.metrics.localized(result)
-        return response_message(to_response(result, req))
+    async def _frame(self, data: bytes) -> pb.LocalizeResponse:
+        """One frame: parse and serve on the pool (the loop only waits)."""
+        loop = asyncio.get_running_loop()
+        return await loop.run_in_executor(self.pool, self._frame_blocking, data)
 
-    def Localize(self, request: pb.LocalizeRequest,
-                 context: grpc.ServicerContext) -> pb.LocalizeResponse:
+    def _frame_blocking(self, data: bytes) -> pb.LocalizeResponse:
+        req, image = parse_request(data, self.settings)
+        return response_message(serve(req, image, self.settings, self.localizer,
+                                      self.metrics))
+
+    async def localize(self, data: bytes) -> pb.LocalizeResponse:
         """One frame."""
-        start = time.perf_counter()
-        try:
-            reply = self._serve_one(request)
-        except ApiError as exc:
-            status = GRPC_CODE.get(exc.status, grpc.StatusCode.INVALID_ARGUMENT)
-            self._count("Localize", status, start)
-            context.set_trailing_metadata((("problem-code", exc.code),))
-            context.abort(status, f"{exc.code}: {exc.detail}")
-            raise  # unreachable: abort raises
-        self._count("Localize", grpc.StatusCode.OK, start)
-        return reply
+        return await self._frame(data)
 
-    def LocalizeStream(self, request_iterator: Iterator[pb.LocalizeRequest],
-                       context: grpc.ServicerContext) -> Iterator[pb.LocalizeStreamResponse]:
+    async def localize_stream(self, requests: AsyncIterator[bytes],
+                              context: grpc.aio.ServicerContext
+                              ) -> AsyncIterator[pb.LocalizeStreamResponse]:
         """One answer per frame, in order; a bad frame gets its problem, the stream goes on."""
-        for request in request_iterator:
-            start = time.perf_counter()
-            try:
-                reply = pb.LocalizeStreamResponse(response=self._serve_one(request))
-                self._count("LocalizeStream", grpc.StatusCode.OK, start)
-            except ApiError as exc:
-                reply = pb.LocalizeStreamResponse(problem=pb.Problem(
-                    code=exc.code, status=exc.status, detail=exc.detail))
-                self._count("LocalizeStream", GRPC_CODE.get(exc.status,
-                                                            grpc.StatusCode.INVALID_ARGUMENT),
-                            start)
-            yield reply
+        if self.open_streams >= self.settings.max_streams:
+            self._count("LocalizeStream", grpc.StatusCode.RESOURCE_EXHAUSTED, time.perf_counter())
+            context.set_trailing_metadata((("problem-code", "too_many_streams"),))
+            await context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, "too_many_streams: "
+                                f"{self.settings.max_streams} streams are open")
+        self.open_streams += 1
+        try:
+            while True:
+                try:
+                    data = await asyncio.wait_for(anext(requests),
+                                                  self.settings.stream_idle_s)
+                except StopAsyncIteration:
+                    return
+                except TimeoutError:
+                    context.set_trailing_metadata((("problem-code", "stream_idle"),))
+                    await context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, "stream_idle: no "
+                                        f"frame for {self.settings.stream_idle_s} s")
+                start = time.perf_counter()
+                try:
+                    reply = pb.LocalizeStreamResponse(response=await self._frame(data))
+                    self._count("LocalizeStream", grpc.StatusCode.OK, start)
+                except Exception as exc:  # the frame's problem; the stream goes on
+                    err = _problem(exc, "LocalizeStream")
+                    reply = pb.LocalizeStreamResponse(problem=pb.Problem(
+                        code=err.code, status=err.status, detail=err.detail))
+                    self._count("LocalizeStream", GRPC_CODE.get(
+                        err.status, grpc.StatusCode.INVALID_ARGUMENT), start)
+                yield reply
+        finally:
+            self.open_streams -= 1
 
-    def ListScenes(self, request: pb.ListScenesRequest,
-                   context: grpc.ServicerContext) -> pb.ListScenesResponse:
+    async def list_scenes(self, data: bytes) -> pb.ListScenesResponse:
         """The loaded scenes."""
         return pb.ListScenesResponse(scenes=[
             pb.SceneSummary(name=s.name, num_objects=len(s.objects),
@@ -190,48 +251,94 @@ class RelocalizerServicer(pb_grpc.RelocalizerServicer):  # type: ignore[misc]
                             has_predictor="predictor" in s.models)
             for s in self.localizer.scenes.values()])
 
-    def GetScene(self, request: pb.GetSceneRequest,
-                 context: grpc.ServicerContext) -> pb.SceneMap:
+    async def get_scene(self, data: bytes) -> pb.SceneMap:
         """One scene map."""
         try:
-            return scene_message(self.localizer.scene(request.name or None))
-        except LocalizeError as exc:
-            err = ApiError.from_localize(exc)
-            context.set_trailing_metadata((("problem-code", err.code),))
-            context.abort(GRPC_CODE[err.status], f"{err.code}: {err.detail}")
-            raise
+            request = pb.GetSceneRequest.FromString(data)
+        except DecodeError as exc:
+            raise ApiError(400, "malformed_message", "the bytes are not a "
+                           "reloc.v1.GetSceneRequest") from exc
+        return scene_message(self.localizer.scene(request.name or None))
+
+
+def _bytes(message: Any) -> bytes:
+    return bytes(message.SerializeToString())
+
+
+def _problem(exc: Exception, method: str) -> ApiError:
+    """The problem of a failed call; an unexpected exception is logged and INTERNAL."""
+    if isinstance(exc, ApiError):
+        return exc
+    if isinstance(exc, LocalizeError):
+        return ApiError.from_localize(exc)
+    log.error("unexpected error in gRPC %s", method, exc_info=exc)
+    return INTERNAL
+
+
+class GrpcServer:
+    """A started ``grpc.aio`` server on an event loop thread of its own.
+
+    Attributes:
+        port: the bound port.
+    """
+
+    def __init__(self, settings: Settings, localizer: Localizer, address: str,
+                 metrics: Metrics) -> None:
+        self.pool = ThreadPoolExecutor(settings.grpc_workers, thread_name_prefix="grpc-frame")
+        self.loop = asyncio.new_event_loop()
+        self.thread = threading.Thread(target=self.loop.run_forever, name="grpc-loop",
+                                       daemon=True)
+        self.thread.start()
+        self.relocalizer = Relocalizer(settings, localizer, metrics, self.pool)
+        self.port = self._run(self._start(settings, address))
+
+    def _run(self, coroutine: Awaitable[Any], timeout: float = 30.0) -> Any:
+        return asyncio.run_coroutine_threadsafe(coroutine, self.loop).result(timeout)  # type: ignore[arg-type]
+
+    async def _start(self, settings: Settings, address: str) -> int:
+        limit = settings.max_body_bytes
+        self.server = grpc.aio.server(options=[("grpc.max_receive_message_length", limit),
+                                               ("grpc.max_send_message_length", limit)])
+        self.server.add_generic_rpc_handlers((self.relocalizer.handlers(),))
+        self.health = health.aio.HealthServicer()
+        health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
+        reflection.enable_server_reflection(
+            (SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), self.server)
+        port = self.server.add_insecure_port(address)
+        if port == 0:
+            raise OSError(f"could not bind gRPC to {address}")
+        await self.server.start()
+        for name in ("", SERVICE_NAME):
+            await self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
+        log.info("gRPC listening on %s (port %d)", address, port)
+        return int(port)
+
+    def enter_graceful_shutdown(self) -> None:
+        """Health turns NOT_SERVING (and stays so); calls are still answered."""
+        self._run(self.health.enter_graceful_shutdown())
+
+    def stop(self, grace_s: float) -> None:
+        """NOT_SERVING, then stop, letting in-flight calls finish within ``grace_s``."""
+        self.enter_graceful_shutdown()
+        self._run(self.server.stop(grace_s), timeout=grace_s + 30)
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self.thread.join(10)
+        self.pool.shutdown(wait=True)
 
 
 def create_server(settings: Settings, localizer: Localizer, address: str,
-                  metrics: Metrics | None = None
-                  ) -> tuple[grpc.Server, int, health.HealthServicer]:
+                  metrics: Metrics | None = None) -> tuple[GrpcServer, int, GrpcServer]:
     """A started server bound to ``address`` (``"127.0.0.1:0"`` picks a free port).
 
-    Returns the server, the bound port and its health servicer (SERVING once started).
-    ``metrics`` is shared with the REST app in one process (its own otherwise).
+    Returns the server, the bound port and the server again as the health handle
+    (``enter_graceful_shutdown()``). ``metrics`` is shared with the REST app in one process
+    (its own otherwise).
     """
-    limit = settings.max_body_bytes
-    server = grpc.server(futures.ThreadPoolExecutor(max_workers=settings.grpc_workers),
-                         options=[("grpc.max_receive_message_length", limit),
-                                  ("grpc.max_send_message_length", limit)])
-    pb_grpc.add_RelocalizerServicer_to_server(
-        RelocalizerServicer(settings, localizer, metrics or Metrics()), server)
-    health_servicer = health.HealthServicer()
-    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
-    reflection.enable_server_reflection(
-        (SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), server)
-    port = server.add_insecure_port(address)
-    if port == 0:
-        raise OSError(f"could not bind gRPC to {address}")
-    server.start()
-    for name in ("", SERVICE_NAME):
-        health_servicer.set(name, health_pb2.HealthCheckResponse.SERVING)
-    log.info("gRPC listening on %s (port %d)", address, port)
-    return server, port, health_servicer
+    server = GrpcServer(settings, localizer, address, metrics or Metrics())
+    return server, server.port, server
 
 
-def stop_server(server: grpc.Server, health_servicer: health.HealthServicer,
+def stop_server(server: GrpcServer, health_handle: GrpcServer | None = None,
                 grace_s: float = 5.0) -> None:
     """Report NOT_SERVING first, then stop, letting in-flight calls finish."""
-    health_servicer.enter_graceful_shutdown()
-    server.stop(grace_s).wait()
+    server.stop(grace_s)

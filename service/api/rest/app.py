@@ -4,8 +4,11 @@
 ``/health/ready`` answers 503 once the server is draining (:class:`Lifecycle`).
 
 Errors are ``application/problem+json`` (RFC 9457) with a stable ``code``: 400 malformed body,
-404 unknown scene, 413 too large (checked before the body is parsed), 415 not JSON/multipart or
-not an image, 422 invalid values. Bad input never produces a 500.
+404 unknown scene or route, 405 method, 413 too large (checked before the body is parsed),
+415 not JSON/multipart or not an image, 422 invalid values. Bad input never produces a 500.
+
+The event loop only moves bytes: the body is read (at most ``max_body_bytes``, whatever its
+framing), then parsing, validation, image decoding and the pipeline run on a worker thread.
 """
 
 from __future__ import annotations
@@ -18,18 +21,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, Response
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
+from starlette.datastructures import UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.api.common import ApiError, checked_image
+from service.api.common import ApiError, check_detection_count, serve
 from service.api.metrics import Metrics
-from service.api.rest.convert import to_query, to_response
 from service.api.rest.openapi import PROBLEM, install_openapi, problem_responses
 from service.api.rest.schemas import (
     Live,
@@ -46,32 +48,43 @@ from service.pipeline.localizer import LocalizeError, Localizer
 from service.scene.scene_map import scene_map_to_dict
 
 log = logging.getLogger(__name__)
+#: A JSON body may hold at most this many commas per allowed detection (plus a margin): a
+#: cheap count that refuses a million tiny detections before anything parses them. A real
+#: detection needs fewer than ten.
+COMMAS_PER_DETECTION = 64
 
 
-def problem(status: int, code: str, detail: str,
-            errors: list[dict[str, Any]] | None = None) -> JSONResponse:
+def problem(status: int, code: str, detail: str, errors: list[dict[str, Any]] | None = None,
+            error_count: int | None = None) -> JSONResponse:
     """A problem+json response."""
     titles = {400: "Bad Request", 401: "Unauthorized", 404: "Not Found",
               405: "Method Not Allowed", 413: "Content Too Large",
               415: "Unsupported Media Type", 422: "Unprocessable Content",
               500: "Internal Server Error", 503: "Service Unavailable"}
     body = Problem(title=titles.get(status, "Error"), status=status, detail=detail, code=code,
-                   errors=errors)
+                   errors=errors, error_count=error_count)
     return JSONResponse(body.model_dump(exclude_none=True), status_code=status,
                         media_type=PROBLEM)
 
 
-class BodyLimit:
-    """ASGI middleware: 413 for bodies over ``limit`` bytes, before anything parses them.
+def error_response(exc: ApiError) -> JSONResponse:
+    """The problem response of an :class:`ApiError`."""
+    return problem(exc.status, exc.code, exc.detail, exc.errors, exc.error_count)
 
-    Checks ``Content-Length`` first, then counts the bytes of chunked bodies as they arrive.
+
+class BodyLimit:
+    """ASGI middleware: reads the whole body first, 413 beyond ``limit`` bytes.
+
+    ``Content-Length`` is checked before anything is read; a chunked body is counted as it
+    arrives. The app then sees the complete body at once, so no parser ever meets a body cut
+    short by the limit.
     """
 
     def __init__(self, app: ASGIApp, limit: int) -> None:
         self.app, self.limit = app, limit
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        """Pass the request on, or answer 413."""
+        """Pass the request on with its buffered body, or answer 413."""
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
@@ -79,80 +92,121 @@ class BodyLimit:
         if length is not None and length.isdigit() and int(length) > self.limit:
             await self._reject(scope, receive, send)
             return
-        seen = 0
-
-        async def counting() -> Message:
-            nonlocal seen
+        chunks, seen = [], 0
+        while True:
             message = await receive()
-            if message["type"] == "http.request":
-                seen += len(message.get("body", b""))
-                if seen > self.limit:
-                    raise _TooLarge
-            return message
+            if message["type"] != "http.request":  # the client went away
+                return
+            chunk = message.get("body", b"")
+            seen += len(chunk)
+            if seen > self.limit:
+                await self._reject(scope, receive, send)
+                return
+            chunks.append(chunk)
+            if not message.get("more_body", False):
+                break
+        replayed = False
 
-        try:
-            await self.app(scope, counting, send)
-        except _TooLarge:
-            await self._reject(scope, receive, send)
+        async def replay() -> Message:
+            nonlocal replayed
+            if replayed:
+                return await receive()
+            replayed = True
+            return {"type": "http.request", "body": b"".join(chunks), "more_body": False}
+
+        await self.app(scope, replay, send)
 
     async def _reject(self, scope: Scope, receive: Receive, send: Send) -> None:
         response = problem(413, "body_too_large", f"request body exceeds {self.limit} bytes")
         await response(scope, receive, send)
 
 
-class _TooLarge(Exception):
-    pass
+class Counting:
+    """Outermost ASGI middleware: every answer counted in ``reloc_requests_total``.
 
+    Early 413s, unknown routes and unexpected failures (counted as 500, then re-raised to
+    the server-error handler) included.
+    """
 
-def _validation_problem(exc: ValidationError) -> ApiError:
-    errors = [{"loc": ".".join(str(p) for p in e["loc"]), "msg": e["msg"], "type": e["type"]}
-              for e in exc.errors(include_url=False, include_context=False, include_input=False)]
-    if any(e["type"] in ("json_invalid", "json_type") for e in errors):
-        return ApiError(400, "malformed_json", "the body is not valid JSON", errors)
-    return ApiError(422, "invalid_request", "the request has invalid values", errors)
+    def __init__(self, app: ASGIApp, metrics: Metrics) -> None:
+        self.app, self.metrics = app, metrics
 
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        """Pass the request on; count its status and duration."""
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        start, status = time.perf_counter(), 500
 
-async def _parse(request: Request, settings: Settings
-                 ) -> tuple[LocalizeFields, np.ndarray | None]:
-    """The request model and image from a JSON or multipart body."""
-    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
-    raw_image: bytes | None = None
-    req: LocalizeFields
-    if ctype == "application/json":
-        body = await request.body()
+        async def watch(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = int(message["status"])
+            await send(message)
+
         try:
-            req = LocalizeRequest.model_validate_json(body)
-        except ValidationError as exc:
-            raise _validation_problem(exc) from exc
-        if req.image is not None:
-            try:
-                raw_image = base64.b64decode(req.image, validate=True)
-            except (binascii.Error, ValueError) as exc:
-                raise ApiError(400, "malformed_image", "image is not valid base64") from exc
-    elif ctype == "multipart/form-data":
-        req, raw_image = await _parse_multipart(request)
-    else:
-        raise ApiError(415, "unsupported_media_type",
-                       "send application/json or multipart/form-data")
-    return req, checked_image(req, raw_image, settings)
+            await self.app(scope, receive, watch)
+        finally:
+            route = scope.get("route")
+            method = f"{scope['method']} {getattr(route, 'path', 'unmatched')}"
+            self.metrics.request("rest", method, str(status), time.perf_counter() - start)
 
 
-async def _parse_multipart(request: Request) -> tuple[LocalizeFields, bytes | None]:
+def parse_json(body: bytes, settings: Settings) -> tuple[LocalizeFields, bytes | None]:
+    """The request model and raw image of a JSON body (blocking)."""
+    if body.count(b",") > COMMAS_PER_DETECTION * settings.max_detections + 1000:
+        raise ApiError(413, "too_many_detections", "the body holds more values than "
+                       f"{settings.max_detections} detections can")
     try:
-        form = await request.form()
-    except Exception as exc:  # the multipart parser's own errors
-        raise ApiError(400, "malformed_multipart", f"unreadable multipart body: {exc}") from exc
-    part = form.get("request")
-    text = part if isinstance(part, str) else (await part.read()).decode() if part else None
-    if text is None:
-        raise ApiError(422, "invalid_request", "multipart body needs a 'request' part (JSON)")
-    try:
-        req = LocalizeFields.model_validate_json(text)
+        req = LocalizeRequest.model_validate_json(body)
     except ValidationError as exc:
-        raise _validation_problem(exc) from exc
+        raise ApiError.from_validation(exc) from exc
+    raw_image = None
+    if req.image is not None:
+        try:
+            raw_image = base64.b64decode(req.image, validate=True)
+        except (binascii.Error, ValueError) as exc:
+            raise ApiError(400, "malformed_image", "image is not valid base64") from exc
+    return req, raw_image
+
+
+def parse_request_part(data: bytes, settings: Settings) -> LocalizeFields:
+    """The multipart ``request`` part: UTF-8 JSON of the fields (blocking)."""
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ApiError(400, "malformed_json", "the 'request' part is not UTF-8") from exc
+    if text.count(",") > COMMAS_PER_DETECTION * settings.max_detections + 1000:
+        raise ApiError(413, "too_many_detections", "the request part holds more values than "
+                       f"{settings.max_detections} detections can")
+    try:
+        return LocalizeFields.model_validate_json(text)
+    except ValidationError as exc:
+        raise ApiError.from_validation(exc) from exc
+
+
+async def _multipart(request: Request) -> tuple[bytes, bytes | None]:
+    """The raw ``request`` part and ``image`` file of a multipart body."""
+    try:
+        form = await request.form(max_files=2, max_fields=4)
+    except Exception as exc:  # the multipart parser's own errors
+        raise ApiError(400, "malformed_multipart", "unreadable multipart body") from exc
+    unknown = sorted(set(form.keys()) - {"request", "image"})
+    if unknown:
+        raise ApiError(400, "malformed_multipart", f"unknown parts {unknown}: send 'request' "
+                       "(JSON) and optionally 'image' (a file part)")
+    for name in ("request", "image"):
+        if len(form.getlist(name)) > 1:
+            raise ApiError(400, "malformed_multipart", f"more than one {name!r} part")
+    part = form.get("request")
+    if part is None:
+        raise ApiError(422, "invalid_request", "multipart body needs a 'request' part (JSON)")
+    text = await part.read() if isinstance(part, UploadFile) else part.encode()
     upload = form.get("image")
-    raw = None if upload is None or isinstance(upload, str) else await upload.read()
-    return req, raw
+    if isinstance(upload, str):
+        raise ApiError(400, "malformed_multipart", "'image' must be a file part (with a "
+                       "filename), not a text field")
+    return text, None if upload is None else await upload.read()
 
 
 @dataclass
@@ -176,23 +230,13 @@ def create_app(settings: Settings, localizer: Localizer, metrics: Metrics | None
     app.state.lifecycle = lifecycle = lifecycle or Lifecycle()
     metrics.describe(localizer)
 
-    @app.middleware("http")
-    async def _count(request: Request, call_next: Any) -> Any:
-        start = time.perf_counter()
-        response = await call_next(request)
-        route = request.scope.get("route")
-        method = f"{request.method} {getattr(route, 'path', 'unmatched')}"
-        metrics.request("rest", method, str(response.status_code), time.perf_counter() - start)
-        return response
-
     @app.exception_handler(ApiError)
     async def _api_error(_: Request, exc: ApiError) -> JSONResponse:
-        return problem(exc.status, exc.code, exc.detail, exc.errors)
+        return error_response(exc)
 
     @app.exception_handler(LocalizeError)
     async def _localize_error(_: Request, exc: LocalizeError) -> JSONResponse:
-        err = ApiError.from_localize(exc)
-        return problem(err.status, err.code, err.detail)
+        return error_response(ApiError.from_localize(exc))
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(_: Request, exc: StarletteHTTPException) -> Response:
@@ -206,7 +250,8 @@ def create_app(settings: Settings, localizer: Localizer, metrics: Metrics | None
     async def _request_invalid(_: Request, exc: RequestValidationError) -> JSONResponse:
         errors = [{"loc": ".".join(str(p) for p in e["loc"]), "msg": e["msg"]}
                   for e in exc.errors()]
-        return problem(422, "invalid_request", "the request has invalid values", errors)
+        return error_response(ApiError(422, "invalid_request",
+                                       "the request has invalid values", errors))
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
@@ -215,6 +260,7 @@ def create_app(settings: Settings, localizer: Localizer, metrics: Metrics | None
 
     _add_routes(app, settings, localizer, metrics, lifecycle)
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
+    app.add_middleware(Counting, metrics=metrics)  # outermost: sees every answer
     return app
 
 
@@ -227,11 +273,19 @@ def _add_routes(app: FastAPI, settings: Settings, localizer: Localizer, metrics:
               "(`request` JSON part + `image` file part). HTTP 200 whether or not it "
               "localized: see `status` and `failure_reason`.")
     async def localize(request: Request) -> LocalizeResponse:
-        req, image = await _parse(request, settings)
-        query = to_query(req, image)
-        result = await run_in_threadpool(localizer.localize, query)
-        metrics.localized(result)
-        return to_response(result, req)
+        ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+        if ctype == "application/json":
+            body = await request.body()
+            req, image = await run_in_threadpool(parse_json, body, settings)
+        elif ctype == "multipart/form-data":
+            text, image = await _multipart(request)
+            req = await run_in_threadpool(parse_request_part, text, settings)
+        else:
+            raise ApiError(415, "unsupported_media_type",
+                           "send application/json or multipart/form-data")
+        if req.detections is not None:
+            check_detection_count(len(req.detections), settings)
+        return await run_in_threadpool(serve, req, image, settings, localizer, metrics)
 
     @app.get("/v1/scenes", response_model=list[SceneSummary], operation_id="list_scenes")
     async def scenes() -> list[SceneSummary]:

@@ -11,11 +11,16 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-Vec2 = tuple[float, float]
-Vec3 = tuple[float, float, float]
-Box = tuple[float, float, float, float]
-Positive = Annotated[float, Field(gt=0)]
+from service.geometry.camera import CameraIntrinsics
+
+#: Pixel quantities are bounded (far beyond any camera) so that derived sizes stay finite.
+PX = 1e6
+Pixel = Annotated[float, Field(ge=-PX, le=PX)]
+SemiAxis = Annotated[float, Field(ge=0.5, le=PX)]
 UnitComponent = Annotated[float, Field(ge=-1, le=1)]
+Vec2 = tuple[Pixel, Pixel]
+Vec3 = tuple[float, float, float]
+Box = tuple[Pixel, Pixel, Pixel, Pixel]
 #: Standard base64 with padding (what ``base64.b64decode(validate=True)`` accepts).
 BASE64 = r"^(?:[A-Za-z0-9+/]{4})*(?:[A-Za-z0-9+/]{2}==|[A-Za-z0-9+/]{3}=)?$"
 
@@ -29,15 +34,26 @@ class Strict(BaseModel):
 class CameraIn(Strict):
     """Pinhole intrinsics of the frame (px), optional OpenCV distortion."""
 
-    width: int = Field(gt=0, examples=[640])
-    height: int = Field(gt=0, examples=[480])
-    fx: float = Field(gt=0, examples=[600.0])
-    fy: float = Field(gt=0, examples=[600.0])
-    cx: float = Field(examples=[319.5])
-    cy: float = Field(examples=[239.5])
-    distortion: list[float] | None = Field(
-        None, min_length=4, max_length=5, description="OpenCV k1, k2, p1, p2[, k3]",
+    width: int = Field(gt=0, le=100_000, examples=[640])
+    height: int = Field(gt=0, le=100_000, examples=[480])
+    fx: float = Field(gt=0, le=PX, examples=[600.0])
+    fy: float = Field(gt=0, le=PX, examples=[600.0])
+    cx: Pixel = Field(examples=[319.5])
+    cy: Pixel = Field(examples=[239.5])
+    distortion: list[Annotated[float, Field(ge=-1000, le=1000)]] | None = Field(
+        None, min_length=4, max_length=5,
+        description="OpenCV k1, k2, p1, p2[, k3]; must be invertible over the image",
         examples=[[0.01, -0.02, 0.0, 0.0]])
+
+    @model_validator(mode="after")
+    def _invertible(self) -> CameraIn:
+        if self.distortion:
+            camera = CameraIntrinsics(self.width, self.height, self.fx, self.fy, self.cx,
+                                      self.cy, tuple(self.distortion))
+            problem = camera.distortion_problem()
+            if problem is not None:
+                raise ValueError(problem)
+        return self
 
 
 class QuaternionIO(Strict):
@@ -56,29 +72,40 @@ class QuaternionIO(Strict):
         return self
 
 
-class EllipseIO(Strict):
+class EllipseIn(Strict):
     """An ellipse: centre px, semi-axes px, angle of the first axis from +x towards +y (rad)."""
 
     center: Vec2 = Field(examples=[[320.0, 240.0]])
-    axes: tuple[Positive, Positive] = Field(description="semi-axes (px), both > 0",
+    axes: tuple[SemiAxis, SemiAxis] = Field(description="semi-axes (px), both >= 0.5",
                                             examples=[[40.0, 25.0]])
-    angle: float = Field(examples=[0.3])
+    angle: float = Field(ge=-1000, le=1000, examples=[0.3])
+
+
+class EllipseIO(BaseModel):
+    """An ellipse of the answer: centre px, semi-axes px (a >= b), angle in [-pi/2, pi/2)."""
+
+    center: tuple[float, float]
+    axes: tuple[float, float]
+    angle: float
 
 
 class DetectionIn(Strict):
     """A detection from the client: a label with a box (xyxy px) and/or a ready ellipse."""
 
     label: str = Field(min_length=1, max_length=200, examples=["mug"])
-    box: Box | None = Field(None, examples=[[280.0, 215.0, 360.0, 265.0]])
-    ellipse: EllipseIO | None = None
+    box: Box | None = Field(None, description="[x1, y1, x2, y2] px, at least 1 px wide and "
+                            "high", examples=[[280.0, 215.0, 360.0, 265.0]])
+    ellipse: EllipseIn | None = None
     score: float | None = Field(None, ge=0, le=1)
 
     @model_validator(mode="after")
     def _box_or_ellipse(self) -> DetectionIn:
         if self.box is None and self.ellipse is None:
             raise ValueError("a detection needs a box or an ellipse")
-        if self.box is not None and (self.box[2] <= self.box[0] or self.box[3] <= self.box[1]):
-            raise ValueError("box must be [x1, y1, x2, y2] with x2 > x1 and y2 > y1")
+        if self.box is not None and (self.box[2] - self.box[0] < 1
+                                     or self.box[3] - self.box[1] < 1):
+            raise ValueError("box must be [x1, y1, x2, y2] with x2 >= x1 + 1 and "
+                             "y2 >= y1 + 1 (px)")
         return self
 
 
@@ -130,7 +157,7 @@ class EllipseOut(BaseModel):
 
     label: str
     score: float | None
-    box: Box
+    box: tuple[float, float, float, float]
     ellipse: EllipseIO
     object_id: int | None
     inlier: bool
@@ -227,4 +254,6 @@ class Problem(BaseModel):
     status: int
     detail: str
     code: str
-    errors: list[dict[str, Any]] | None = None
+    errors: list[dict[str, Any]] | None = Field(
+        None, description="the failing fields (at most 20; error_count has the total)")
+    error_count: int | None = None
