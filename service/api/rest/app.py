@@ -28,6 +28,7 @@ from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.api.common import ApiError, check_detection_count, serve
@@ -147,9 +148,21 @@ class Counting:
         try:
             await self.app(scope, receive, watch)
         finally:
-            route = scope.get("route")
-            method = f"{scope['method']} {getattr(route, 'path', 'unmatched')}"
+            method = f"{scope['method']} {_route_path(scope)}"
             self.metrics.request("rest", method, str(status), time.perf_counter() - start)
+
+
+def _route_path(scope: Scope) -> str:
+    """The path template of the request's route, or ``unmatched``.
+
+    Also for answers given before routing (an early 413). Never the raw path, whose values
+    are unbounded.
+    """
+    route = scope.get("route")
+    if route is None and "app" in scope:
+        route = next((r for r in scope["app"].router.routes
+                      if r.matches(scope)[0] is not Match.NONE), None)
+    return str(getattr(route, "path", "unmatched"))
 
 
 def parse_json(body: bytes, settings: Settings) -> tuple[LocalizeFields, bytes | None]:
