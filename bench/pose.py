@@ -17,6 +17,12 @@ The methods compared:
   spurious ones — more than our methods get, which must find the association themselves.
 
 Each with and without refinement. "Localized" means within 10 cm and 5° of the truth.
+
+The significance table (:mod:`service.pose.significance`) puts, side by side with the test
+on (``max_log10_nfa`` -2, the default) and off, how often frames with only 3–5 true
+detections among as many spurious ones are answered and right, and how often frames of
+random ellipses with the scene's labels (20–256 of them, no prior; with a random prior for
+P1E) are answered at all — every such answer is false.
 """
 
 from __future__ import annotations
@@ -33,6 +39,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from bench.common import write_results
+from service.geometry.ellipse import Ellipse
 from service.geometry.rigid import Rigid3, rotation_angle_deg
 from service.pose.estimate import estimate_pose
 from service.pose.types import PoseOptions, PoseProblem
@@ -168,7 +175,59 @@ def timing_table(n: int, seed: int, repeats: int = 3) -> list[dict[str, Any]]:
     return rows
 
 
-def markdown(acc: list[dict[str, Any]], timing: list[dict[str, Any]], n: int) -> str:
+def _answered(problem: PoseProblem, scene: Scene | None, nfa: float, prior: Any = None
+              ) -> tuple[bool, bool]:
+    """(answered, right) for one frame with the significance threshold ``nfa``."""
+    report = estimate_pose(problem, PoseOptions(max_log10_nfa=nfa), prior)
+    if not report.success or scene is None:
+        return report.success, False
+    pose, truth = report.cam_from_world, scene.cam_from_world
+    right = (np.linalg.norm(pose.origin_of_b_in_a - truth.origin_of_b_in_a) < 0.10
+             and rotation_angle_deg(pose.R, truth.R) < 5.0)
+    return True, right
+
+
+def significance_table(n: int, seed: int) -> list[dict[str, Any]]:
+    """Answered / right rates with the a-contrario test on (-2) and off (inf)."""
+    thresholds = {"test on": PoseOptions().max_log10_nfa, "test off": float("inf")}
+    rows: list[dict[str, Any]] = []
+    for k in (3, 4, 5):
+        rng = np.random.default_rng(seed + 10 + k)
+        frames = []
+        for _ in range(n):
+            scene = make_ellipsoid_scene(rng, SceneOptions(noise_px=2.0, num_outliers=k,
+                                                           min_visible=k))
+            real = np.flatnonzero(scene.true_match >= 0)[:k]
+            frames.append(subset(scene, np.r_[real, np.flatnonzero(scene.true_match < 0)]))
+        for label, nfa in thresholds.items():
+            out = [_answered(f.problem, f, nfa) for f in frames]
+            rows.append({"frames": f"{k} true + {k} spurious, 2 px", "solver": "no prior",
+                         "test": label, "answered": float(np.mean([a for a, _ in out])),
+                         "right": float(np.mean([r for _, r in out]))})
+    for count, prior in ((20, False), (64, False), (256, False), (20, True)):
+        rng = np.random.default_rng(seed + count + prior)
+        problems, priors = [], []
+        for _ in range(n if count < 256 else max(n // 4, 5)):
+            scene = make_ellipsoid_scene(rng, SceneOptions())
+            p = scene.problem
+            ellipses = Ellipse(rng.uniform([0, 0], [640, 480], (count, 2)),
+                               rng.uniform(8, 60, (count, 2)),
+                               rng.uniform(-np.pi / 2, np.pi / 2, count))
+            problems.append(PoseProblem(ellipses, rng.integers(0, 6, count), p.ellipsoids,
+                                        p.object_labels, p.K))
+            priors.append(Rotation.random(random_state=rng).as_matrix() if prior else None)
+        for label, nfa in thresholds.items():
+            answered = [_answered(q, None, nfa, r)[0] for q, r in zip(problems, priors,
+                                                                         strict=True)]
+            rows.append({"frames": f"{count} random ellipses", "solver":
+                         "random prior (P1E)" if prior else "no prior", "test": label,
+                         "answered": float(np.mean(answered)), "right": 0.0,
+                         "num_frames": len(problems)})
+    return rows
+
+
+def markdown(acc: list[dict[str, Any]], timing: list[dict[str, Any]], n: int,
+             significance: list[dict[str, Any]]) -> str:
     lines = [f"## Accuracy ({n} frames per cell, objects 1–2 m away)", "",
              "median position error (mm) / median rotation error (deg) / localized (%)", "",
              "| noise px | outliers | " + " | ".join(
@@ -194,6 +253,13 @@ def markdown(acc: list[dict[str, Any]], timing: list[dict[str, Any]], n: int) ->
         lines.append(f"| {row['method']} | {row['median_ms']:.2f} | "
                      f"{row['median_ratio_to_opencv']:.2f} | {100 * row['localized']:.0f} | "
                      f"{1e3 * row['median_position_m']:.3g} |")
+    lines += ["", "## Significance: answers on weak and on random evidence", "",
+              "Answered = the pose was returned as localized; right = within 10 cm and 5° "
+              "(random frames have no right answer). Test on = `max_log10_nfa` -2 (default).",
+              "", "| frames | prior | test | answered % | right % |", "|---|---|---|---:|---:|"]
+    for row in significance:
+        lines.append(f"| {row['frames']} | {row['solver']} | {row['test']} | "
+                     f"{100 * row['answered']:.0f} | {100 * row['right']:.0f} |")
     return "\n".join(lines) + "\n"
 
 
@@ -205,9 +271,11 @@ def main(argv: list[str] | None = None) -> None:
     n = 10 if args.quick else 40
     acc = accuracy_table(n, args.seed)
     timing = timing_table(2 * n, args.seed)
-    text = markdown(acc, timing, n)
+    significance = significance_table(n, args.seed)
+    text = markdown(acc, timing, n, significance)
     path = write_results("pose", COMMAND + (" --quick" if args.quick else ""),
-                         {"accuracy": acc, "timing": timing, "frames_per_cell": n}, text)
+                         {"accuracy": acc, "timing": timing, "significance": significance,
+                          "frames_per_cell": n}, text)
     print(text)
     print(f"written to {path}")
 

@@ -224,3 +224,32 @@ def _arcs_area(t: FloatArray, n: int, cx: float, cy: float, a: float, b: float, 
             duy = s * (u1x - u0x) + c * (u1y - u0y)
             area += 0.5 * (a * b * ds + cx * duy - cy * dux)
     return area
+
+
+def concentric_iou(params1: FloatArray, params2: FloatArray) -> FloatArray:
+    """IoU of ellipses moved to a common centre (the best a translation allows), closed form.
+
+    Rows ``[cx, cy, a, b, angle]`` (..., 5), broadcast together; the centres are ignored.
+    The affinity sending the first ellipse to the unit circle sends the second to a centred
+    ellipse of semi-axes ``s1 >= s2``; with ``s2 < 1 < s1`` the boundaries cross at the polar
+    angle ``tan² θ0 = (1 - 1/s1²) / (1/s2² - 1)``, and the intersection is four times the
+    circle's sector below ``θ0`` plus the ellipse's sector above it.
+    """
+    p1, p2 = np.broadcast_arrays(np.asarray(params1, float), np.asarray(params2, float))
+    a1, b1, t1 = p1[..., 2], p1[..., 3], p1[..., 4]
+    a2, b2, t2 = p2[..., 2], p2[..., 3], p2[..., 4]
+    d = t2 - t1  # the second ellipse in the first one's axes, then scaled by 1/a1, 1/b1
+    c, s = np.cos(d), np.sin(d)
+    m11 = (a2 * a2 * c * c + b2 * b2 * s * s) / (a1 * a1)
+    m22 = (a2 * a2 * s * s + b2 * b2 * c * c) / (b1 * b1)
+    m12 = (a2 * a2 - b2 * b2) * c * s / (a1 * b1)
+    half, diff = (m11 + m22) / 2, np.sqrt(((m11 - m22) / 2) ** 2 + m12 * m12)
+    s1 = np.sqrt(half + diff)
+    s2 = np.sqrt(np.maximum(half - diff, 0.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tan0 = np.sqrt(np.clip((1 - 1 / (s1 * s1)) / (1 / (s2 * s2) - 1), 0.0, None))
+        crossing = 2 * np.arctan(tan0) + 2 * s1 * s2 * (np.pi / 2 - np.arctan(s1 / s2 * tan0))
+    inter = np.where(s2 >= 1, np.pi, np.where(s1 <= 1, np.pi * s1 * s2, crossing))  # unit disc
+    inter = inter * a1 * b1
+    union = np.pi * a1 * b1 + np.pi * a2 * b2 - inter
+    return np.asarray(inter / union)

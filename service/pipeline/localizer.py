@@ -288,7 +288,8 @@ class Localizer:
             labels[~pair_usable.reshape(D, M).all(axis=1)] = -1
             ideal_pairs = Ellipse.from_params(pairs.as_params().reshape(D, M, 5))
         problem = PoseProblem(ideal, labels, scene.ellipsoids, scene.category_ids, camera.K,
-                              scene.up, pair_ellipses=ideal_pairs)
+                              scene.up, pair_ellipses=ideal_pairs,
+                              image_size=(camera.width, camera.height))
         prior = query.orientation
         if prior is not None and query.camera_axes is CameraAxes.OPENGL:
             prior = prior @ CV_FROM_GL

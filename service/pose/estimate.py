@@ -10,7 +10,9 @@ What the frame offers decides the solver (the paper, §3, and the authors' later
 Association is by label: a detection may match every ellipsoid of its label, so objects that
 share a label only add candidate pairs. Hypotheses are scored by ellipse IoU with a one-to-one
 assignment (:mod:`service.pose.scoring`), the best is refined on its inliers
-(:mod:`service.pose.refine`) and kept if it scores at least as well.
+(:mod:`service.pose.refine`) and kept if it scores at least as well. The pose is answered only
+if its inliers are more than chance would give (an a-contrario test) and it is plausible
+(:mod:`service.pose.significance`).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from service.geometry.types import BoolArray, FloatArray
 from service.pose.ransac import RansacOptions, ransac
 from service.pose.refine import refine_pose
 from service.pose.scoring import FrameScorer, Scores, candidate_pairs
+from service.pose.significance import implausible, log10_nfa, shape_table
 from service.pose.solvers.p1e import p1e_arrays
 from service.pose.solvers.p2e import p2e
 from service.pose.solvers.p3p import p3p_solutions
@@ -240,10 +243,26 @@ def _finish(problem: PoseProblem, scorer: FrameScorer, options: PoseOptions, bes
             R, t, refined = result.R, result.t, True
             matches, ious = again.matches[0], again.ious[0]
     inlier = matches >= 0
+    D = problem.num_detections
     if np.count_nonzero(inlier) < MIN_INLIERS[best.solver]:
-        return PoseReport.failure(FailureReason.NO_CONSISTENT_POSE, problem.num_detections, tried)
+        return PoseReport.failure(FailureReason.NO_CONSISTENT_POSE, D, tried)
+    nfa = _log10_nfa(problem, scorer, R, t, inlier, ious, best.solver)
+    if nfa > options.max_log10_nfa:
+        return PoseReport.failure(FailureReason.INSUFFICIENT_EVIDENCE, D, tried, nfa)
+    if implausible(R, t, scorer.centers, scorer.frames, matches[inlier]) is not None:
+        return PoseReport.failure(FailureReason.IMPLAUSIBLE_POSE, D, tried, nfa)
     return PoseReport(True, Rigid3.trusted(R, t), best.solver, inlier, matches, ious,
-                      float(ious[inlier].sum()), tried, refined, None)
+                      float(ious[inlier].sum()), tried, refined, None, nfa)
+
+
+def _log10_nfa(problem: PoseProblem, scorer: FrameScorer, R: FloatArray, t: FloatArray,
+               inlier: BoolArray, ious: FloatArray, solver: Solver) -> float:
+    """The pose's a-contrario score (:func:`service.pose.significance.log10_nfa`)."""
+    K = scorer.K
+    size = problem.image_size or (2 * K[0, 2] + 1, 2 * K[1, 2] + 1)
+    projected = scorer.project(R[None], t[None])[0]
+    return log10_nfa(scorer.pairs, projected, inlier, ious, size, MIN_INLIERS[solver],
+                     scale_fitted=solver in (Solver.P1E, Solver.P2E))
 
 
 
@@ -251,13 +270,14 @@ def warm_up() -> float:
     """Compile (or load from numba's cache) every pose kernel; returns the seconds it took.
 
     Runs P1E, P3P and P2E with refinement on a small generated frame (four ellipsoids seen
-    from 2 m), with the argument types the service uses. Without a cache this takes tens of
-    seconds; with one, well under a second.
+    from 2 m), with the argument types the service uses, and builds the significance test's
+    shape tables (~1 s). Without numba's cache this takes tens of seconds.
     """
     from service.geometry.ellipse import Ellipse
     from service.geometry.ellipsoid import Ellipsoid, project_ellipsoids
 
     start = time.perf_counter()
+    shape_table(False), shape_table(True)
     centers = np.array([[0.3, 0.0, 0.0], [-0.3, 0.1, 0.0], [0.0, 0.35, 0.1], [0.1, -0.3, -0.1]])
     ellipsoids = Ellipsoid(centers, np.array([0.12, 0.08, 0.05]), np.eye(3))
     K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from enum import StrEnum
 
@@ -22,6 +23,8 @@ class FailureReason(StrEnum):
     NO_OBJECTS_DETECTED = "no_objects_detected"
     TOO_FEW_CORRESPONDENCES = "too_few_correspondences"
     NO_CONSISTENT_POSE = "no_consistent_pose"
+    INSUFFICIENT_EVIDENCE = "insufficient_evidence"  # the inliers could be chance
+    IMPLAUSIBLE_POSE = "implausible_pose"  # inliers behind the camera, camera in an object
     INVALID_INPUT = "invalid_input"
 
 
@@ -48,6 +51,8 @@ class PoseProblem:
             predictor with one head per object gives (the paper's one network per object),
             so that two objects of one label each get their own 3D-aware ellipse. Without
             it every pair of a detection uses ``ellipses[d]``.
+        image_size: (width, height) px of the frame, for the significance test's null
+            model; None: twice the principal point.
     """
 
     ellipses: Ellipse
@@ -57,6 +62,7 @@ class PoseProblem:
     K: FloatArray
     up: FloatArray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
     pair_ellipses: Ellipse | None = None
+    image_size: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         labels = np.asarray(self.detection_labels, dtype=np.int64).reshape(-1)
@@ -126,6 +132,12 @@ class PoseOptions:
             of 30 bench frames), so at most this many pairs of pairs are tried (all of them
             when there are fewer).
         seed: random seed of the sampler.
+        max_log10_nfa: a pose is kept only when the expected number of poses at least as
+            well supported by chance (:mod:`service.pose.significance`) is at most
+            ``10 ** max_log10_nfa``; ``inf`` keeps every consistent pose. -2 was calibrated
+            in ``make bench-pose``: no random-detection frame (20-256 of them) passes it,
+            while frames with 3-5 true detections among as many spurious ones keep
+            their localization rate (see ``bench/results/pose.md``).
     """
 
     min_inlier_iou: float = 0.5
@@ -139,6 +151,7 @@ class PoseOptions:
     rescore_top_k: int = 4
     max_p2e_samples: int = 12
     seed: int = 0
+    max_log10_nfa: float = -2.0
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first option out of range."""
@@ -152,6 +165,7 @@ class PoseOptions:
             (0.0 < self.confidence < 1.0, "confidence must be in (0, 1)"),
             (self.rescore_top_k >= 1, "rescore_top_k must be >= 1"),
             (self.max_p2e_samples >= 1, "max_p2e_samples must be >= 1"),
+            (not math.isnan(self.max_log10_nfa), "max_log10_nfa must not be NaN"),
         ]
         for ok, message in checks:
             if not ok:
@@ -173,6 +187,8 @@ class PoseReport:
         num_hypotheses: how many poses were scored.
         refined: whether the refinement ran and was kept.
         failure_reason: why not, when not successful.
+        log10_nfa: log10 of the number of false alarms of the pose (how many poses this
+            well supported chance would give); NaN when no pose was tested.
     """
 
     success: bool
@@ -185,6 +201,7 @@ class PoseReport:
     num_hypotheses: int
     refined: bool
     failure_reason: FailureReason | None
+    log10_nfa: float = float("nan")
 
     @property
     def num_inliers(self) -> int:
@@ -198,8 +215,8 @@ class PoseReport:
 
     @classmethod
     def failure(cls, reason: FailureReason, num_detections: int,
-                num_hypotheses: int = 0) -> PoseReport:
+                num_hypotheses: int = 0, log10_nfa: float = float("nan")) -> PoseReport:
         """A report that did not localize."""
         return cls(False, Rigid3.identity(), None, np.zeros(num_detections, bool),
                    -np.ones(num_detections, np.int64), np.zeros(num_detections), 0.0,
-                   num_hypotheses, False, reason)
+                   num_hypotheses, False, reason, log10_nfa)

@@ -434,3 +434,22 @@ def test_every_answer_is_counted(servers: Live, channel: grpc.Channel) -> None:
     httpx.get(f"{servers.rest}/nowhere", timeout=10)
     for key, value in before.items():
         assert counted(servers, *key) == value + 1, key
+
+
+# --- confident wrong poses -----------------------------------------------------------------
+
+@pytest.mark.parametrize("count", [20, 64, 256])
+def test_random_detections_of_the_scene_labels_are_not_localized(servers: Live,
+                                                                 count: int) -> None:
+    rng = np.random.default_rng(count)
+    labels = ["mug", "bowl", "bottle", "book", "can"]
+    for _ in range(4):
+        dets = [{"label": str(rng.choice(labels)),
+                 "ellipse": {"center": rng.uniform([0, 0], [640, 480]).tolist(),
+                             "axes": rng.uniform(8, 60, 2).tolist(),
+                             "angle": float(rng.uniform(-1.5, 1.5))}} for _ in range(count)]
+        out = post(servers, {**TABLETOP, "detections": dets}).json()
+        assert out["status"] == "not_localized", out["quality"]
+        assert out["failure_reason"] in ("insufficient_evidence", "no_consistent_pose")
+    real = post(servers, TABLETOP).json()  # the six exact outlines: overwhelming evidence
+    assert real["status"] == "localized" and real["quality"]["log10_nfa"] < -10

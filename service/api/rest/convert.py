@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from service.api.rest.schemas import (
@@ -70,7 +72,9 @@ def to_response(result: LocalizeResult, req: LocalizeFields) -> LocalizeResponse
         pose=pose, ellipses=ellipses,
         quality=Quality(num_detections=len(result.ellipses), num_inliers=report.num_inliers,
                         solver=None if report.solver is None else str(report.solver),
-                        mean_iou=report.mean_iou),
+                        mean_iou=report.mean_iou,
+                        log10_nfa=None if math.isnan(report.log10_nfa)
+                        else round(report.log10_nfa, 3)),
         timings_ms={k: round(v, 3) for k, v in result.timings_ms.items()},
         scene=result.scene, request_id=req.request_id,
         capture_timestamp=req.capture_timestamp,

@@ -138,6 +138,8 @@ class LocalizeRequest(LocalizeFields):
 class LocalizeMultipart(BaseModel):
     """``POST /v1/localize`` as ``multipart/form-data`` (documentation only)."""
 
+    model_config = ConfigDict(extra="forbid")
+
     request: LocalizeFields = Field(description="the request as a JSON part")
     image: bytes | None = Field(None, description="the frame: a JPEG or PNG file part",
                                 json_schema_extra={"format": "binary"})
@@ -170,6 +172,10 @@ class Quality(BaseModel):
     num_inliers: int
     solver: str | None
     mean_iou: float
+    log10_nfa: float | None = Field(
+        None, description="log10 of the number of false alarms: how many poses this well "
+        "supported chance would give per frame (a pose is answered only below -2); null when "
+        "no pose was tested")
 
 
 class Conventions(BaseModel):

@@ -112,16 +112,18 @@ class EllipseResult(_message.Message):
     def __init__(self, label: _Optional[str] = ..., score: _Optional[float] = ..., box: _Optional[_Iterable[float]] = ..., ellipse: _Optional[_Union[Ellipse, _Mapping]] = ..., object_id: _Optional[int] = ..., inlier: _Optional[bool] = ...) -> None: ...
 
 class Quality(_message.Message):
-    __slots__ = ("num_detections", "num_inliers", "solver", "mean_iou")
+    __slots__ = ("num_detections", "num_inliers", "solver", "mean_iou", "log10_nfa")
     NUM_DETECTIONS_FIELD_NUMBER: _ClassVar[int]
     NUM_INLIERS_FIELD_NUMBER: _ClassVar[int]
     SOLVER_FIELD_NUMBER: _ClassVar[int]
     MEAN_IOU_FIELD_NUMBER: _ClassVar[int]
+    LOG10_NFA_FIELD_NUMBER: _ClassVar[int]
     num_detections: int
     num_inliers: int
     solver: str
     mean_iou: float
-    def __init__(self, num_detections: _Optional[int] = ..., num_inliers: _Optional[int] = ..., solver: _Optional[str] = ..., mean_iou: _Optional[float] = ...) -> None: ...
+    log10_nfa: float
+    def __init__(self, num_detections: _Optional[int] = ..., num_inliers: _Optional[int] = ..., solver: _Optional[str] = ..., mean_iou: _Optional[float] = ..., log10_nfa: _Optional[float] = ...) -> None: ...
 
 class Conventions(_message.Message):
     __slots__ = ("camera_axes", "quaternion", "units", "pixels")
