@@ -18,10 +18,10 @@ projection ``E_j`` of an object ``j`` under the pose:
   can do) reaches ``u`` — counted on 512 seeded shapes as ``(hits + 1) / 513`` (it never
   claims more than the sample can show), tabulated once per process over size, axis ratio
   and IoU level (:func:`shape_table`) and read conservatively;
-* ``pos_j = rho(u) |E_j| v_j / |image|``, the chance that the centre lands where the IoU can
-  still reach ``u``: ``rho(u)`` is that region's share of the area for two identical ellipses
-  (0.28 for u = 0.5; any difference of shape only shrinks it) and ``v_j`` the share of
-  ``E_j``'s box inside the image.
+* ``pos_j = rho(u) |E_j| v_j / |image|`` (``u`` rounded down to 0.01), the chance that the
+  centre lands where the IoU can still reach ``u``: ``rho(u)`` is that region's share of the
+  area for two identical ellipses (0.28 for u = 0.5; any difference of shape only shrinks
+  it) and ``v_j`` the share of ``E_j``'s box inside the image.
 
 A detection of a given label is then an inlier with probability at most
 ``p_d = min(1, sum_j pos_j shape_j)`` over the objects of its label, and — when it belongs to
@@ -115,9 +115,14 @@ def shape_table(scale_fitted: bool) -> FloatArray:
     below = np.stack([np.searchsorted(row, GRID_U, side="left")
                       for row in ious.reshape(-1, ious.shape[-1])]).reshape(
         len(GRID_X), len(GRID_R), len(GRID_U))
-    table = (ious.shape[-1] - below + 1) / (ious.shape[-1] + 1)
-    table.setflags(write=False)
-    return np.asarray(table)
+    # writable on purpose: numba's dispatch of read-only arrays costs tens of microseconds
+    return np.asarray((ious.shape[-1] - below + 1) / (ious.shape[-1] + 1))
+
+
+def _floor_level(u: float) -> float:
+    """``u`` rounded down to the table's IoU grid (a lower level only widens the chance)."""
+    n = len(GRID_U) - 1
+    return float(GRID_U[min(max(math.floor(u * n + 1e-9), 0), n)])
 
 
 def shape_probability(params: FloatArray, smaller_side: float, u: float,
@@ -163,7 +168,8 @@ def chance_probabilities(pairs: IntArray, projected: FloatArray, num_detections:
         shape[ok] = shape_probability(proj, side, u, False)
         sample_shape[ok] = shape_probability(proj, side, u, True) if scale_fitted else shape[ok]
         area = np.pi * proj[:, 2] * proj[:, 3]
-        pos[ok] = offset_share(u) * area * _box_inside(proj, width, height) / (width * height)
+        pos[ok] = (offset_share(_floor_level(u)) * area * _box_inside(proj, width, height)
+                   / (width * height))
     p, q = np.zeros(num_detections), np.zeros(num_detections)
     np.add.at(p, pairs[:, 0], (pos * shape)[pairs[:, 1]])
     np.add.at(q, pairs[:, 0], sample_shape[pairs[:, 1]])
@@ -224,7 +230,7 @@ def log10_nfa(pairs: IntArray, projected: FloatArray, inliers: BoolArray, ious: 
     return log10_tests(len(pairs), sample_size) + _nfa_kernel(
         np.ascontiguousarray(pairs, np.int64), np.ascontiguousarray(projected, float),
         np.ascontiguousarray(inliers, np.bool_), float(image_size[0]), float(image_size[1]),
-        u, offset_share(round(u, 12)), int(sample_size), shape_table(False),
+        u, offset_share(_floor_level(u)), int(sample_size), shape_table(False),
         shape_table(True) if scale_fitted else shape_table(False), GRID_X, GRID_R)
 
 
@@ -304,11 +310,28 @@ def implausible(R: FloatArray, t: FloatArray, centers: FloatArray, frames: Float
             < 1`` inside).
         inlier_objects: indices of the objects the inliers matched.
     """
-    depth = (centers[inlier_objects] @ R.T + t)[:, 2]
-    if np.any(depth <= 0):
-        return "an inlier object is behind the camera"
-    eye = -R.T @ t
-    inside = np.einsum("mij,mj->mi", frames, eye[None] - centers)
-    if np.any(np.einsum("mi,mi->m", inside, inside) < 1.0):
-        return "the camera is inside an object"
-    return None
+    code = _implausible_kernel(np.ascontiguousarray(R, float), np.ascontiguousarray(t, float),
+                               centers, frames, np.ascontiguousarray(inlier_objects, np.int64))
+    return (None, "an inlier object is behind the camera", "the camera is inside an object")[code]
+
+
+@kernel
+def _implausible_kernel(R: FloatArray, t: FloatArray, centers: FloatArray, frames: FloatArray,
+                        inlier_objects: IntArray) -> int:
+    """0: plausible; 1: an inlier object behind the camera; 2: the camera inside an object."""
+    for j in inlier_objects:
+        c = centers[j]
+        if R[2, 0] * c[0] + R[2, 1] * c[1] + R[2, 2] * c[2] + t[2] <= 0:
+            return 1
+    eye = np.zeros(3)
+    for i in range(3):  # -R^T t
+        eye[i] = -(R[0, i] * t[0] + R[1, i] * t[1] + R[2, i] * t[2])
+    for m in range(centers.shape[0]):
+        norm = 0.0
+        for i in range(3):
+            v = (frames[m, i, 0] * (eye[0] - centers[m, 0]) + frames[m, i, 1]
+                 * (eye[1] - centers[m, 1]) + frames[m, i, 2] * (eye[2] - centers[m, 2]))
+            norm += v * v
+        if norm < 1.0:
+            return 2
+    return 0
