@@ -249,7 +249,8 @@ def _finish(problem: PoseProblem, scorer: FrameScorer, options: PoseOptions, bes
     nfa = _log10_nfa(problem, scorer, R, t, inlier, ious, best.solver)
     if nfa > options.max_log10_nfa:
         return PoseReport.failure(FailureReason.INSUFFICIENT_EVIDENCE, D, tried, nfa)
-    if implausible(R, t, scorer.centers, scorer.frames, matches[inlier]) is not None:
+    if implausible(R, t, scorer.centers, scorer.frames, matches[inlier], problem.up,
+                   problem.floor) is not None:
         return PoseReport.failure(FailureReason.IMPLAUSIBLE_POSE, D, tried, nfa)
     return PoseReport(True, Rigid3.trusted(R, t), best.solver, inlier, matches, ious,
                       float(ious[inlier].sum()), tried, refined, None, nfa)

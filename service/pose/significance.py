@@ -40,8 +40,8 @@ pose)::
 ``NFA <= 10 ** max_log10_nfa`` (1 by default: less than one pose this well supported is
 expected from chance per frame).
 
-**Plausibility.** Every inlier object must be in front of the camera, and the camera outside
-every ellipsoid of the map.
+**Plausibility.** Every inlier object must be in front of the camera, the camera outside
+every ellipsoid of the map, and above its floor where the map has one.
 """
 
 from __future__ import annotations
@@ -299,7 +299,8 @@ def _nfa_kernel(pairs: IntArray, projected: FloatArray, inliers: BoolArray, widt
 
 
 def implausible(R: FloatArray, t: FloatArray, centers: FloatArray, frames: FloatArray,
-                inlier_objects: IntArray) -> str | None:
+                inlier_objects: IntArray, up: FloatArray | None = None,
+                floor: float | None = None) -> str | None:
     """Why a pose ``cam_from_world = (R, t)`` cannot be, or None.
 
     Args:
@@ -309,9 +310,13 @@ def implausible(R: FloatArray, t: FloatArray, centers: FloatArray, frames: Float
         frames: (M, 3, 3) their axes as rows divided by the semi-axes (``|frames @ (x - c)|
             < 1`` inside).
         inlier_objects: indices of the objects the inliers matched.
+        up: (3,) the world's unit vertical.
+        floor: the floor's height along ``up`` (m), if the map has one.
     """
     code = _implausible_kernel(np.ascontiguousarray(R, float), np.ascontiguousarray(t, float),
                                centers, frames, np.ascontiguousarray(inlier_objects, np.int64))
+    if code == 0 and floor is not None and up is not None and float(-(R.T @ t) @ up) < floor:
+        return "the camera is below the floor"
     return (None, "an inlier object is behind the camera", "the camera is inside an object")[code]
 
 

@@ -53,6 +53,8 @@ class PoseProblem:
             it every pair of a detection uses ``ellipses[d]``.
         image_size: (width, height) px of the frame, for the significance test's null
             model; None: twice the principal point.
+        floor: height along ``up`` of the scene's floor (m), if it has one: a pose with the
+            camera below it is implausible.
     """
 
     ellipses: Ellipse
@@ -63,6 +65,7 @@ class PoseProblem:
     up: FloatArray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
     pair_ellipses: Ellipse | None = None
     image_size: tuple[float, float] | None = None
+    floor: float | None = None
 
     def __post_init__(self) -> None:
         labels = np.asarray(self.detection_labels, dtype=np.int64).reshape(-1)

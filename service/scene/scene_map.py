@@ -2,7 +2,7 @@
 
 The format is ``conventions.md``'s, a superset of the reference implementation's scene model::
 
-    {"format_version": 1, "name": "tabletop", "units": "m", "up": [0, 0, 1],
+    {"format_version": 1, "name": "tabletop", "units": "m", "up": [0, 0, 1], "floor": -0.75,
      "category_id_to_label": {"0": "mug"},
      "objects": [{"object_id": 7, "category_id": 0,
                   "ellipsoid": {"center": [..3], "axes": [..3], "R": [[..3] x 3]}}],
@@ -10,7 +10,10 @@ The format is ``conventions.md``'s, a superset of the reference implementation's
 
 A file without ``format_version`` is the reference format: ``name`` defaults to the file
 stem, ``up`` to ``[0, 0, 1]`` and there are no models. Model paths are relative to the map
-file. Loading validates everything and reports each problem with its JSON path.
+file. ``floor`` (optional, an extension of ``conventions.md``'s format) is the height along
+``up`` of the floor plane, metres: no camera is below it, and a pose that puts one there is
+refused as implausible. Loading validates everything and reports each problem with its JSON
+path.
 """
 
 from __future__ import annotations
@@ -51,6 +54,7 @@ class SceneMap:
         up: (3,) unit vertical of the world.
         units: length unit of the world (always ``"m"`` today).
         models: optional model paths (``detector``, ``predictor``), absolute once loaded.
+        floor: optional height along ``up`` of the floor plane (m); cameras are above it.
     """
 
     name: str
@@ -59,6 +63,7 @@ class SceneMap:
     up: FloatArray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
     units: str = "m"
     models: dict[str, Path] = field(default_factory=dict)
+    floor: float | None = None
 
     @property
     def ellipsoids(self) -> Ellipsoid:
@@ -109,8 +114,20 @@ def parse_scene_map(data: Any, *, default_name: str, base_dir: Path | None = Non
     labels = _labels(check, data)
     objects = _objects(check, data, labels)
     models = {} if reference else _models(check, data, base_dir)
+    floor = _floor(check, data)
     check.raise_if_any("scene map")
-    return SceneMap(name, tuple(objects), labels, up, units, models)
+    return SceneMap(name, tuple(objects), labels, up, units, models, floor)
+
+
+def _floor(check: Checker, data: dict[str, Any]) -> float | None:
+    floor = data.get("floor")
+    if floor is None:
+        return None
+    if isinstance(floor, bool) or not isinstance(floor, int | float) or not np.isfinite(floor):
+        with check.at("floor"):
+            check.fail("must be a finite number (m along up)")
+        return None
+    return float(floor)
 
 
 def _name(check: Checker, data: dict[str, Any], default: str) -> str:
@@ -270,6 +287,8 @@ def scene_map_to_dict(scene: SceneMap, base_dir: Path | None = None) -> dict[str
                                    "axes": o.ellipsoid.axes.tolist(),
                                    "R": o.ellipsoid.R.tolist()}} for o in scene.objects],
     }
+    if scene.floor is not None:
+        doc["floor"] = scene.floor
     if models:
         doc["models"] = models
     return doc

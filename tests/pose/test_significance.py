@@ -134,3 +134,37 @@ def test_the_compiled_nfa_is_the_numpy_one(rng: np.random.Generator, fitted: boo
         got = log10_nfa(pairs, projected, inliers, ious, (640, 480), 3, fitted)
         want = numpy_log10_nfa(pairs, projected, inliers, ious, (640, 480), 3, fitted)
         assert got == pytest.approx(want, abs=1e-9)
+
+
+def test_a_camera_below_the_floor_is_implausible() -> None:
+    centers, frames = np.array([[0.0, 0.0, 0.0]]), np.eye(3)[None] / 0.1
+    pose = Rigid3(np.eye(3), np.array([0.0, 0.0, 2.0]))  # camera at z = -2 (up = +z)
+    up = np.array([0.0, 0.0, 1.0])
+    assert implausible(pose.R, pose.t, centers, frames, np.array([0]), up, -1.0) == \
+        "the camera is below the floor"
+    assert implausible(pose.R, pose.t, centers, frames, np.array([0]), up, -3.0) is None
+
+
+def test_the_map_floor_reaches_the_pose_through_the_service() -> None:
+    import dataclasses
+    import json
+    from pathlib import Path
+
+    from service.api.rest.convert import to_query
+    from service.api.rest.schemas import LocalizeRequest
+    from service.pipeline.localizer import Localizer
+    from service.scene.scene_map import load_scene_map, parse_scene_map, scene_map_to_dict
+
+    root = Path(__file__).resolve().parents[2]
+    scene = load_scene_map(root / "scene_maps" / "tabletop.json")
+    body = json.loads((root / "examples" / "localize_tabletop.json").read_text())
+    query = to_query(LocalizeRequest.model_validate(body), None)
+    eye_height = 0.723  # the example view's camera centre is (0.358, 0.358, 0.723)
+    ok = Localizer({"tabletop": dataclasses.replace(scene, floor=0.0)}).localize(query)
+    assert ok.localized
+    high = dataclasses.replace(scene, floor=eye_height + 0.1)
+    refused = Localizer({"tabletop": high}).localize(query)
+    assert not refused.localized
+    assert refused.report.failure_reason == FailureReason.IMPLAUSIBLE_POSE
+    again = parse_scene_map(scene_map_to_dict(high), default_name="x")  # the file keeps it
+    assert again.floor == pytest.approx(eye_height + 0.1)

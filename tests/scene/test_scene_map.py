@@ -105,6 +105,8 @@ DELETE = object()
         ("format_version", 9, "format_version", "unsupported version 9"),
         ("name", "", "name", "non-empty string"),
         ("models", {"tracker": "x.onnx"}, "models.tracker", "unknown model kind"),
+        ("floor", "low", "floor", "finite number"),
+        ("floor", float("inf"), "floor", "finite number"),
     ],
 )
 def test_each_validation_error_names_its_path(path: str, value: Any, where: str,

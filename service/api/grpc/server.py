@@ -130,7 +130,7 @@ def response_message(r: LocalizeResponse) -> pb.LocalizeResponse:
 
 def scene_message(scene: SceneMap) -> pb.SceneMap:
     """The protobuf form of a scene map (no server paths)."""
-    return pb.SceneMap(
+    message = pb.SceneMap(
         name=scene.name, units=scene.units, up=scene.up.tolist(),
         category_id_to_label=scene.category_id_to_label,
         objects=[pb.SceneObject(object_id=o.object_id, category_id=o.category_id,
@@ -138,6 +138,9 @@ def scene_message(scene: SceneMap) -> pb.SceneMap:
                                                        axes=o.ellipsoid.axes.tolist(),
                                                        R=o.ellipsoid.R.ravel().tolist()))
                  for o in scene.objects])
+    if scene.floor is not None:
+        message.floor = scene.floor
+    return message
 
 
 def parse_request(data: bytes, settings: Settings) -> tuple[LocalizeFields, bytes | None]:

@@ -234,7 +234,8 @@ class SceneDocument(BaseModel):
     format_version: int
     name: str
     units: str
-    up: Vec3
+    up: tuple[float, float, float]
+    floor: float | None = Field(None, description="height along up of the floor plane (m)")
     category_id_to_label: dict[str, str]
     objects: list[SceneObject]
 
