@@ -184,6 +184,7 @@ def test_decoding_leaves_the_event_loop_alive(servers: Live) -> None:
     finally:
         stop.set()
         prober.join()
+    print(f"liveness while decoding: max {max(latencies) * 1e3:.0f} ms over {len(latencies)}")
     assert len(latencies) > 5 and max(latencies) < 0.25, max(latencies)
 
 
