@@ -33,6 +33,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from service.api.access import new_key
 from service.api.serve import serve
 from service.api.settings import Settings
 from service.client import GrpcClient, LocalizeAnswer, RestClient, ServiceError
@@ -156,12 +157,19 @@ def _serve(args: argparse.Namespace) -> int:
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     overrides: dict[str, Any] = {k: v for k, v in (
         ("scenes_dir", args.scenes), ("host", args.host), ("port", args.port),
-        ("grpc_port", args.grpc_port)) if v is not None}
+        ("grpc_port", args.grpc_port), ("api_keys_file", args.api_keys)) if v is not None}
     if args.no_rest:
         overrides["rest"] = False
     if args.no_grpc:
         overrides["grpc"] = False
     serve(Settings(**overrides))
+    return 0
+
+
+def _keys_new(args: argparse.Namespace) -> int:
+    key, line = new_key(args.name, (args.scenes or "").split(","))
+    sys.stdout.write(f"key (give it to the client; it is not stored anywhere): {key}\n"
+                     f"line for the keys file:\n{line}\n")
     return 0
 
 
@@ -310,7 +318,15 @@ def build_parser() -> argparse.ArgumentParser:
     srv.add_argument("--grpc-port", type=int, help="gRPC port (default 50051)")
     srv.add_argument("--no-rest", action="store_true", help="do not serve REST")
     srv.add_argument("--no-grpc", action="store_true", help="do not serve gRPC")
+    srv.add_argument("--api-keys", type=Path, metavar="FILE",
+                     help="require API keys: NAME:SHA256HEX[:scene,...] lines (reloc keys new)")
     srv.set_defaults(func=_serve)
+    keys = sub.add_parser("keys", help="API keys for reloc serve --api-keys")
+    keys_cmds = keys.add_subparsers(dest="keys_command", required=True)
+    new = keys_cmds.add_parser("new", help="print a fresh random key and its keys-file line")
+    new.add_argument("name", help="who the key is for (letters, digits, _.@-)")
+    new.add_argument("--scenes", help="comma-separated scenes the key may use (default: all)")
+    new.set_defaults(func=_keys_new)
     loc = sub.add_parser("localize", help="send a frame to a running server, print the pose")
     loc.add_argument("image", type=Path, help="the frame (JPEG or PNG); its size is the camera's")
     loc.add_argument("--intrinsics", required=True, metavar="FX,FY,CX,CY", help="px")

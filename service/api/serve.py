@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import ipaddress
 import logging
 import signal
+import socket
 import threading
 from collections.abc import Callable
 from pathlib import Path
@@ -11,6 +13,7 @@ from types import FrameType
 
 import uvicorn
 
+from service.api.access import Keys
 from service.api.grpc.server import create_server, stop_server
 from service.api.metrics import Metrics
 from service.api.rest.app import Lifecycle, create_app
@@ -84,6 +87,7 @@ def serve(settings: Settings) -> None:
     if not (settings.rest or settings.grpc):
         raise ValueError("nothing to serve: both REST and gRPC are disabled")
     localizer = build_localizer(settings)
+    _say_who_may_call(settings)
     metrics, lifecycle = Metrics(), Lifecycle()
     grpc_server = None
     if settings.grpc:
@@ -112,6 +116,27 @@ def serve(settings: Settings) -> None:
             stop_server(grpc_server[0], grpc_server[2])
         for sig, handler in held.items():
             signal.signal(sig, handler)
+
+
+def _say_who_may_call(settings: Settings) -> None:
+    """Log whether keys are required (key names only).
+
+    An open service that listens beyond loopback says so with a warning.
+    """
+    keys = Keys.load(settings.api_keys_file)
+    if keys.enabled:
+        log.info("API keys required: %d keys (%s)", len(keys.keys),
+                 ", ".join(k.name for k in keys.keys))
+    elif not ipaddress.ip_address(_resolve(settings.host)).is_loopback:
+        log.warning("no API keys (--api-keys): anyone who reaches %s may localize against "
+                    "every scene", settings.host)
+
+
+def _resolve(host: str) -> str:
+    try:
+        return socket.gethostbyname(host)
+    except OSError:
+        return "0.0.0.0"  # unresolvable: assume the worst
 
 
 def _wait_for_signal() -> None:

@@ -28,6 +28,8 @@ class Settings(BaseSettings):
         onnx_threads: intra-op threads of each ONNX Runtime session (0: the CPUs this
             process may use).
         warm_up: run every model once before reporting ready.
+        api_keys_file: the keys file (``NAME:SHA256HEX[:scenes]`` lines); None: no keys, the
+            service is open.
         demo_sample: the JPEG the demo page (``GET /demo``) sends when no file is chosen,
             served at ``/demo/sample.jpg`` (absent file: the page asks for one).
     """
@@ -49,4 +51,5 @@ class Settings(BaseSettings):
     min_inlier_iou: float = Field(0.5, gt=0, le=1)
     onnx_threads: int = Field(0, ge=0)
     warm_up: bool = True
+    api_keys_file: Path | None = None
     demo_sample: Path = DEFAULT_SAMPLE

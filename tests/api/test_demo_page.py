@@ -112,3 +112,30 @@ def test_the_page_loads_nothing_from_elsewhere(live: Live) -> None:
     assert "default-src 'none'" in policy and "connect-src 'self'" in policy
     assert "http://" not in r.text and "https://" not in r.text
     assert httpx.get(f"{live.rest}/demo/sample.jpg", timeout=10).content == SAMPLE.read_bytes()
+
+
+def test_the_page_works_with_api_keys(browser: webdriver.Chrome, tmp_path: Path) -> None:
+    from service.api.access import new_key
+    from service.api.settings import Settings
+    from tests.api.conftest import running
+
+    key, line = new_key("demo-user", ["demo"])
+    (tmp_path / "keys.txt").write_text(line + "\n")
+    settings = Settings(scenes_dir=ROOT / "scene_maps", onnx_threads=1,
+                        api_keys_file=tmp_path / "keys.txt")
+    with running(settings) as live:
+        browser.get(f"{live.rest}/demo")
+        wait = WebDriverWait(browser, 30)
+        wait.until(lambda d: by_id(d, "status").text == "error")  # no key: the list is refused
+        assert "unauthorized" in browser.find_element(By.ID, "reason").text
+        field = by_id(browser, "api-key")
+        field.send_keys(key)
+        field.send_keys("\t")  # change event: the scenes load with the key
+        wait.until(lambda d: len(Select(by_id(d, "scene-select")).options) == 1)
+        assert Select(by_id(browser, "scene-select")).options[0].get_attribute("value") == "demo"
+        by_id(browser, "localize-button").click()
+        wait.until(lambda d: by_id(d, "status").text in ("localized", "not_localized", "error"))
+        assert by_id(browser, "status").text == "localized"
+        errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"
+                  and "401" not in e["message"]]  # the refused list before the key, by design
+        assert not errors, errors

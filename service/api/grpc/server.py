@@ -32,6 +32,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 from pydantic import ValidationError
 
+from service.api.access import Keys, Principal
 from service.api.common import ApiError, check_detection_count, serve
 from service.api.grpc._generated.reloc.v1 import relocalizer_pb2 as pb
 from service.api.metrics import Metrics
@@ -160,7 +161,14 @@ class Relocalizer:
                  pool: ThreadPoolExecutor) -> None:
         self.settings, self.localizer, self.metrics, self.pool = (settings, localizer, metrics,
                                                                   pool)
+        self.keys = Keys.load(settings.api_keys_file)
         self.open_streams = 0
+
+    def _caller(self, context: grpc.aio.ServicerContext) -> Principal:
+        """The caller named by the call's metadata (``authorization`` or ``x-api-key``)."""
+        metadata = {k.lower(): v for k, v in context.invocation_metadata() or ()
+                    if isinstance(v, str)}
+        return self.keys.authenticate(metadata)
 
     def handlers(self) -> grpc.GenericRpcHandler:
         """The generic handler of the service (raw bytes in, serialized messages out)."""
@@ -174,14 +182,17 @@ class Relocalizer:
                    self._counted("GetScene", self.get_scene), response_serializer=_bytes)}
         return grpc.method_handlers_generic_handler(SERVICE_NAME, out)
 
-    def _counted(self, method: str, handler: Callable[[bytes], Awaitable[Any]]
+    def _counted(self, method: str, handler: Callable[[bytes, Principal], Awaitable[Any]]
                  ) -> Callable[[bytes, grpc.aio.ServicerContext], Awaitable[Any]]:
-        """A unary behaviour: problems become statuses, and every outcome is counted."""
+        """A unary behaviour: the caller authenticated, every outcome counted.
+
+        Problems become statuses with their ``problem-code``.
+        """
 
         async def behaviour(data: bytes, context: grpc.aio.ServicerContext) -> Any:
             start = time.perf_counter()
             try:
-                reply = await handler(data)
+                reply = await handler(data, self._caller(context))
             except Exception as exc:  # every failure ends in a status, counted
                 err = _problem(exc, method)
                 status = GRPC_CODE.get(err.status, grpc.StatusCode.INVALID_ARGUMENT)
@@ -196,24 +207,31 @@ class Relocalizer:
     def _count(self, method: str, status: grpc.StatusCode, start: float) -> None:
         self.metrics.request("grpc", method, status.name, time.perf_counter() - start)
 
-    async def _frame(self, data: bytes) -> pb.LocalizeResponse:
+    async def _frame(self, data: bytes, caller: Principal) -> pb.LocalizeResponse:
         """One frame: parse and serve on the pool (the loop only waits)."""
         loop = asyncio.get_running_loop()
-        return await loop.run_in_executor(self.pool, self._frame_blocking, data)
+        return await loop.run_in_executor(self.pool, self._frame_blocking, data, caller)
 
-    def _frame_blocking(self, data: bytes) -> pb.LocalizeResponse:
+    def _frame_blocking(self, data: bytes, caller: Principal) -> pb.LocalizeResponse:
         req, image = parse_request(data, self.settings)
+        req = req.model_copy(update={"scene": caller.scene(req.scene, self.localizer.scenes)})
         return response_message(serve(req, image, self.settings, self.localizer,
                                       self.metrics))
 
-    async def localize(self, data: bytes) -> pb.LocalizeResponse:
+    async def localize(self, data: bytes, caller: Principal) -> pb.LocalizeResponse:
         """One frame."""
-        return await self._frame(data)
+        return await self._frame(data, caller)
 
     async def localize_stream(self, requests: AsyncIterator[bytes],
                               context: grpc.aio.ServicerContext
                               ) -> AsyncIterator[pb.LocalizeStreamResponse]:
         """One answer per frame, in order; a bad frame gets its problem, the stream goes on."""
+        try:
+            caller = self._caller(context)
+        except ApiError as exc:
+            self._count("LocalizeStream", grpc.StatusCode.UNAUTHENTICATED, time.perf_counter())
+            context.set_trailing_metadata((("problem-code", exc.code),))
+            await context.abort(grpc.StatusCode.UNAUTHENTICATED, exc.message)
         if self.open_streams >= self.settings.max_streams:
             self._count("LocalizeStream", grpc.StatusCode.RESOURCE_EXHAUSTED, time.perf_counter())
             context.set_trailing_metadata((("problem-code", "too_many_streams"),))
@@ -233,7 +251,7 @@ class Relocalizer:
                                         f"frame for {self.settings.stream_idle_s} s")
                 start = time.perf_counter()
                 try:
-                    reply = pb.LocalizeStreamResponse(response=await self._frame(data))
+                    reply = pb.LocalizeStreamResponse(response=await self._frame(data, caller))
                     self._count("LocalizeStream", grpc.StatusCode.OK, start)
                 except Exception as exc:  # the frame's problem; the stream goes on
                     err = _problem(exc, "LocalizeStream")
@@ -245,23 +263,24 @@ class Relocalizer:
         finally:
             self.open_streams -= 1
 
-    async def list_scenes(self, data: bytes) -> pb.ListScenesResponse:
-        """The loaded scenes."""
+    async def list_scenes(self, data: bytes, caller: Principal) -> pb.ListScenesResponse:
+        """The loaded scenes (those the caller may use)."""
         return pb.ListScenesResponse(scenes=[
             pb.SceneSummary(name=s.name, num_objects=len(s.objects),
                             labels=sorted(set(s.category_id_to_label.values())),
                             has_detector="detector" in s.models,
                             has_predictor="predictor" in s.models)
-            for s in self.localizer.scenes.values()])
+            for s in self.localizer.scenes.values() if caller.may_use(s.name)])
 
-    async def get_scene(self, data: bytes) -> pb.SceneMap:
+    async def get_scene(self, data: bytes, caller: Principal) -> pb.SceneMap:
         """One scene map."""
         try:
             request = pb.GetSceneRequest.FromString(data)
         except DecodeError as exc:
             raise ApiError(400, "malformed_message", "the bytes are not a "
                            "reloc.v1.GetSceneRequest") from exc
-        return scene_message(self.localizer.scene(request.name or None))
+        name = caller.scene(request.name or None, self.localizer.scenes)
+        return scene_message(self.localizer.scene(name))
 
 
 def _bytes(message: Any) -> bytes:

@@ -31,6 +31,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service.api.access import Keys
 from service.api.common import ApiError, check_detection_count, serve
 from service.api.metrics import Metrics
 from service.api.rest.openapi import PROBLEM, install_openapi, problem_responses
@@ -69,8 +70,11 @@ def problem(status: int, code: str, detail: str, errors: list[dict[str, Any]] | 
 
 
 def error_response(exc: ApiError) -> JSONResponse:
-    """The problem response of an :class:`ApiError`."""
-    return problem(exc.status, exc.code, exc.detail, exc.errors, exc.error_count)
+    """The problem response of an :class:`ApiError` (401s say how to authenticate)."""
+    response = problem(exc.status, exc.code, exc.detail, exc.errors, exc.error_count)
+    if exc.status == 401:
+        response.headers["WWW-Authenticate"] = "Bearer"
+    return response
 
 
 class BodyLimit:
@@ -238,7 +242,8 @@ def create_app(settings: Settings, localizer: Localizer, metrics: Metrics | None
     """
     app = FastAPI(title="reloc", version="0.1.0",
                   description="Object-based camera relocalization with 3D-aware ellipses.")
-    install_openapi(app, settings)
+    keys = Keys.load(settings.api_keys_file)
+    install_openapi(app, settings, secured=keys.enabled)
     app.state.metrics = metrics = metrics or Metrics()
     app.state.lifecycle = lifecycle = lifecycle or Lifecycle()
     metrics.describe(localizer)
@@ -271,21 +276,22 @@ def create_app(settings: Settings, localizer: Localizer, metrics: Metrics | None
         log.exception("unexpected error on %s %s", request.method, request.url.path)
         return problem(500, "internal_error", "the server failed on this request; it is logged")
 
-    _add_routes(app, settings, localizer, metrics, lifecycle)
+    _add_routes(app, settings, localizer, metrics, lifecycle, keys)
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     app.add_middleware(Counting, metrics=metrics)  # outermost: sees every answer
     return app
 
 
 def _add_routes(app: FastAPI, settings: Settings, localizer: Localizer, metrics: Metrics,
-                lifecycle: Lifecycle) -> None:
+                lifecycle: Lifecycle, keys: Keys) -> None:
     @app.post("/v1/localize", response_model=LocalizeResponse,
-              responses=problem_responses(400, 404, 413, 415, 422),
+              responses=problem_responses(400, 401, 404, 413, 415, 422),
               summary="Localize one frame", operation_id="localize",
               description="JSON (`LocalizeRequest`, the image as base64) or multipart "
               "(`request` JSON part + `image` file part). HTTP 200 whether or not it "
               "localized: see `status` and `failure_reason`.")
     async def localize(request: Request) -> LocalizeResponse:
+        caller = keys.authenticate(request.headers)  # before the body is even parsed
         ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
         if ctype == "application/json":
             body = await request.body()
@@ -298,20 +304,24 @@ def _add_routes(app: FastAPI, settings: Settings, localizer: Localizer, metrics:
                            "send application/json or multipart/form-data")
         if req.detections is not None:
             check_detection_count(len(req.detections), settings)
+        req = req.model_copy(update={"scene": caller.scene(req.scene, localizer.scenes)})
         return await run_in_threadpool(serve, req, image, settings, localizer, metrics)
 
-    @app.get("/v1/scenes", response_model=list[SceneSummary], operation_id="list_scenes")
-    async def scenes() -> list[SceneSummary]:
+    @app.get("/v1/scenes", response_model=list[SceneSummary], operation_id="list_scenes",
+             responses=problem_responses(401))
+    async def scenes(request: Request) -> list[SceneSummary]:
+        caller = keys.authenticate(request.headers)
         return [SceneSummary(name=s.name, num_objects=len(s.objects),
                              labels=sorted(set(s.category_id_to_label.values())),
                              has_detector="detector" in s.models,
                              has_predictor="predictor" in s.models)
-                for s in localizer.scenes.values()]
+                for s in localizer.scenes.values() if caller.may_use(s.name)]
 
     @app.get("/v1/scenes/{name}", response_model=SceneDocument,
-             responses=problem_responses(404), operation_id="get_scene")
-    async def scene(name: str) -> SceneDocument:
-        doc = scene_map_to_dict(localizer.scene(name))
+             responses=problem_responses(401, 404), operation_id="get_scene")
+    async def scene(name: str, request: Request) -> SceneDocument:
+        caller = keys.authenticate(request.headers)
+        doc = scene_map_to_dict(localizer.scene(caller.scene(name, localizer.scenes)))
         doc.pop("models", None)  # server file paths are not the client's business
         return SceneDocument.model_validate(doc)
 

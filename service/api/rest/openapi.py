@@ -116,8 +116,15 @@ def _request_body(max_detections: int) -> tuple[dict[str, Any], dict[str, Any]]:
     return body, schemas
 
 
-def build_openapi(app: FastAPI, settings: Settings) -> dict[str, Any]:
+#: The operations that need an API key when keys are on.
+SECURED = (("/v1/localize", "post"), ("/v1/scenes", "get"), ("/v1/scenes/{name}", "get"))
+
+
+def build_openapi(app: FastAPI, settings: Settings, secured: bool = False) -> dict[str, Any]:
     """The served document: FastAPI's, with the localize body and problem answers filled in.
+
+    With ``secured`` (API keys on), the key schemes (``Authorization: Bearer`` or
+    ``X-API-Key``) are declared and required by the localize and scene operations.
 
     Raises:
         ValueError: when two models would publish different schemas under one name.
@@ -138,16 +145,22 @@ def build_openapi(app: FastAPI, settings: Settings) -> dict[str, Any]:
                 del responses["422"]  # FastAPI's default; our 422s are problems, declared
     for unused in ("HTTPValidationError", "ValidationError"):
         schemas.pop(unused, None)
+    if secured:
+        doc["components"]["securitySchemes"] = {
+            "bearer": {"type": "http", "scheme": "bearer", "description": "the API key"},
+            "apiKey": {"type": "apiKey", "in": "header", "name": "X-API-Key"}}
+        for path, method in SECURED:
+            doc["paths"][path][method]["security"] = [{"bearer": []}, {"apiKey": []}]
     return doc
 
 
-def install_openapi(app: FastAPI, settings: Settings) -> None:
+def install_openapi(app: FastAPI, settings: Settings, secured: bool = False) -> None:
     """Serve :func:`build_openapi`'s document at ``/openapi.json`` (built once)."""
     cache: dict[str, Any] = {}
 
     def openapi() -> dict[str, Any]:
         if not cache:
-            cache.update(build_openapi(app, settings))
+            cache.update(build_openapi(app, settings, secured))
         return cache
 
     app.openapi = openapi  # type: ignore[method-assign]
