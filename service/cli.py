@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import re
 import sys
 from collections.abc import Sequence
 from importlib.metadata import PackageNotFoundError, entry_points, version
@@ -113,10 +114,22 @@ def _project(args: argparse.Namespace) -> int:
 def _map_build(args: argparse.Namespace) -> int:
     images = load_dataset(args.dataset)
     boxes = load_box_annotations(args.boxes)
-    scene, reports = build_scene_map(images, boxes, args.name or Path(args.output).stem,
-                                     BuildOptions(refine=not args.no_refine))
+    scene, reports, skipped = build_scene_map(
+        images, boxes, args.name or Path(args.output).stem,
+        BuildOptions(refine=not args.no_refine, skip_bad=args.skip_bad,
+                     border_tolerance_px=args.border_tolerance))
     save_scene_map(scene, args.output)
-    doc = {"map": str(args.output), "objects": [r.as_dict() for r in reports]}
+    fixed: list[dict[str, Any]] = [
+        {"file_name": im.file_name, "max_change": float(f"{im.rotation_fix:.3g}")}
+        for im in images if im.rotation_fix > 0]
+    doc = {"map": str(args.output), "objects": [r.as_dict() for r in reports],
+           "skipped": skipped, "reorthonormalized": fixed}
+    for problem in skipped:
+        sys.stderr.write(f"skipped: {problem}\n")
+    if fixed:
+        worst = max(float(f["max_change"]) for f in fixed)
+        sys.stderr.write(f"{len(fixed)} rotations re-orthonormalised (entries moved by at most "
+                         f"{worst:.2g})\n")
     if args.report:
         Path(args.report).write_text(json.dumps(doc, indent=2) + "\n")
     for r in reports:
@@ -268,6 +281,11 @@ def _add_map_commands(sub: Any) -> None:
     build.add_argument("--report", help="also write the per-object report (JSON) here")
     build.add_argument("--no-refine", action="store_true",
                        help="keep Rubino's closed form, skip the box refinement")
+    build.add_argument("--skip-bad", action="store_true",
+                       help="build the objects that can be built; report the others")
+    build.add_argument("--border-tolerance", type=float, default=1.0, metavar="PX",
+                       help="box sides this close to the image border (or past it) are "
+                            "truncated: clipped, and only a lower bound on the extent")
     build.set_defaults(func=_map_build)
     annotate = cmds.add_parser("annotate", help="reproject a map into every image of a dataset")
     annotate.add_argument("--map", required=True, help="scene map JSON")
@@ -383,21 +401,44 @@ def _add_plugin_commands(sub: Any) -> None:
         register(sub)
 
 
+#: Exit statuses: a usage error (argparse's own) and bad data (files, values, a failed build).
+USAGE_ERROR, DATA_ERROR = 2, 1
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``reloc`` console script.
 
-    Bad input files end with a message on stderr and exit status 2, not a traceback.
+    Exit status 0 on success, 1 (:data:`DATA_ERROR`) for bad input files or values, with a
+    message on stderr and no traceback, and 2 (:data:`USAGE_ERROR`, argparse's) for a
+    command line that does not parse.
     """
-    args = build_parser().parse_args(argv)
+    args = build_parser().parse_args(_negative_values(sys.argv[1:] if argv is None else argv))
     try:
         return int(args.func(args))
     except (ValueError, OSError, argparse.ArgumentTypeError) as exc:  # DocumentError too
         sys.stderr.write(f"reloc: error: {exc}\n")
-        return 2
+        return DATA_ERROR
     except ImportError as exc:  # an optional extra that this command needs
         sys.stderr.write(f"reloc: error: {exc}: this command needs an optional extra "
                          "(pip install -e '.[train]' or '.[synth]')\n")
-        return 2
+        return USAGE_ERROR
+
+
+_NUMBER_LIST = re.compile(r"^-\d*\.?\d+(e[-+]?\d+)?(,[-+]?[\d.e+-]*)*$", re.IGNORECASE)
+
+
+def _negative_values(argv: Sequence[str]) -> list[str]:
+    """``--opt -0.04,0,1`` as ``--opt=-0.04,0,1``.
+
+    Argparse takes a value that starts with a minus sign and holds commas for an option.
+    """
+    out: list[str] = []
+    for arg in argv:
+        if out and out[-1].startswith("--") and "=" not in out[-1] and _NUMBER_LIST.match(arg):
+            out[-1] = f"{out[-1]}={arg}"
+        else:
+            out.append(arg)
+    return out
 
 
 if __name__ == "__main__":

@@ -42,3 +42,12 @@ def test_bad_arguments_are_reported(args: list[str], message: str,
         main(argv)
     assert exc.value.code == 2
     assert message in capsys.readouterr().err
+
+
+def test_negative_numbers_in_comma_lists(capsys: pytest.CaptureFixture[str]) -> None:
+    # `--ellipsoid -0.04,...` once failed with "expected one argument"
+    code = main(["project", "--ellipsoid", "-0.04,0,0,0.3,0.2,0.1", "--camera",
+                 "600,600,319.5,239.5,640,480", "--cam-from-world", "0,0,0,1,-0.1,0,2"])
+    assert code == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["ellipses"][0]["projected"]

@@ -97,7 +97,7 @@ def build_demo(options: DemoOptions, work: Path, install: Path) -> dict[str, Any
         boxes.write_text(json.dumps(picked, indent=1) + "\n")
 
     def build() -> None:
-        scene, _ = build_scene_map(load_dataset(dataset), load_box_annotations(boxes), SCENE,
+        scene, _, _ = build_scene_map(load_dataset(dataset), load_box_annotations(boxes), SCENE,
                                    BuildOptions())
         save_scene_map(scene, raw_map)
 

@@ -59,11 +59,15 @@ class BuildOptions:
         min_views: views needed per object (Rubino's closed form needs 3).
         min_view_angle_deg: the largest angle between two viewing rays of an object must
             reach this, otherwise the views are too nearly parallel to triangulate it.
-        border_tolerance_px: how far a box may extend past the image border.
+        border_tolerance_px: a box side this close to the image border (or past it) is
+            *truncated*: the box is clipped to the image, and that side only says the object
+            reaches at least the border (a one-sided constraint, not an extent).
         refine: fit the projected boxes to the annotated ones after the closed form.
         min_box_iou: every annotated box must be reproduced at least this well by the
             ellipsoid's projected box; below it the boxes disagree (wrong object id, wrong
             pose, a box of another object) and the build fails naming the view.
+        skip_bad: build the objects that can be built and report the others, instead of
+            failing (every problem of every object is reported either way).
     """
 
     min_views: int = 3
@@ -71,6 +75,7 @@ class BuildOptions:
     border_tolerance_px: float = 1.0
     refine: bool = True
     min_box_iou: float = 0.5
+    skip_bad: bool = False
 
 
 @dataclass(frozen=True)
@@ -83,10 +88,12 @@ class ObjectReport:
     box_iou: tuple[float, ...]
     closed_form_box_iou: tuple[float, ...]
     max_view_angle_deg: float
+    truncated_views: tuple[str, ...] = ()
 
     def as_dict(self) -> dict[str, Any]:
         """JSON form."""
         return {"object_id": self.object_id, "label": self.label, "views": list(self.views),
+                "truncated_views": list(self.truncated_views),
                 "box_iou": [round(v, 6) for v in self.box_iou],
                 "closed_form_box_iou": [round(v, 6) for v in self.closed_form_box_iou],
                 "mean_box_iou": round(float(np.mean(self.box_iou)), 6),
@@ -171,11 +178,18 @@ def _projected_boxes(ellipsoid: Ellipsoid, images: list[PosedImage]) -> np.ndarr
     return np.stack(out)
 
 
-def _refine(e0: Ellipsoid, boxes: np.ndarray, images: list[PosedImage]) -> Ellipsoid:
-    """Fit centre, log-axes and rotation so the projected boxes match the annotated ones."""
+def _refine(e0: Ellipsoid, boxes: np.ndarray, images: list[PosedImage],
+            truncated: np.ndarray | None = None) -> Ellipsoid:
+    """Fit centre, log-axes and rotation so the projected boxes match the annotated ones.
+
+    ``truncated`` (n, 4) marks box sides at the image border: there the projected side need
+    only reach the border (a residual only when it falls short of it).
+    """
     P = np.stack([projection_matrix(im.camera.K, im.cam_from_world) for im in images])
     size = np.maximum(boxes[:, 2:] - boxes[:, :2], 1.0)
     scale = np.concatenate([size, size], 1)  # residuals relative to each box's size
+    cut = np.zeros(boxes.shape, bool) if truncated is None else truncated
+    outward = np.array([-1.0, -1.0, 1.0, 1.0])  # x1, y1 may lie further left/up, x2, y2 on
 
     def unpack(x: np.ndarray) -> Ellipsoid:
         return Ellipsoid(x[:3], np.exp(x[3:6]), Rotation.from_rotvec(x[6:]).as_matrix() @ e0.R)
@@ -185,6 +199,7 @@ def _refine(e0: Ellipsoid, boxes: np.ndarray, images: list[PosedImage]) -> Ellip
         dual = P @ Q @ np.swapaxes(P, -1, -2)
         e = Ellipse.from_dual(dual, strict=False)
         r = (e.box() - boxes) / scale
+        r = np.where(cut, np.minimum(r * outward, 0.0), r)  # past the border costs nothing
         return np.asarray(np.nan_to_num(r, nan=10.0).ravel())
 
     x0 = np.r_[e0.center, np.log(e0.axes), np.zeros(3)]
@@ -201,34 +216,32 @@ def _build_object(oid: int, label: str, anns: list[BoxAnnotation], by_name: dict
         views = len({a.file_name for a in anns})
         raise MapBuildError(f"object {oid} ({label}): boxed in {views} view(s); at least "
                             f"{options.min_views} are needed")
-    for a, im in zip(anns, images, strict=True):
-        tol = options.border_tolerance_px
-        x1, y1, x2, y2 = a.box
-        if x1 < -0.5 - tol or y1 < -0.5 - tol or x2 > im.camera.width - 0.5 + tol or (
-                y2 > im.camera.height - 0.5 + tol):
-            box = [round(float(v), 1) for v in a.box]
-            raise MapBuildError(f"object {oid} ({label}): box {box} lies outside image "
-                                f"{a.file_name} ({im.camera.width}x{im.camera.height})")
+    boxes, truncated = _clip_to_images(oid, label, anns, images, options.border_tolerance_px)
     inscribed = Ellipse.inscribed_in_box(boxes)
     angle = _view_angle_deg(inscribed, images)
     if angle < options.min_view_angle_deg:
         raise MapBuildError(f"object {oid} ({label}): viewing directions span only {angle:.1f}°"
                             f" (< {options.min_view_angle_deg}°): views too nearly parallel")
+    # The closed form takes inscribed ellipses as outlines: truncated boxes would shrink the
+    # object, so it uses the whole boxes only, when there are enough of them.
+    whole = ~truncated.any(axis=1)
+    use = whole if whole.sum() >= options.min_views else np.ones(len(anns), bool)
     P = np.stack([projection_matrix(im.camera.K, im.cam_from_world) for im in images])
     try:
-        closed = ellipsoid_from_ellipses(inscribed, P)
+        closed = ellipsoid_from_ellipses(inscribed[np.flatnonzero(use)], P[use])
     except ValueError as exc:
         if not options.refine:
             raise MapBuildError(f"object {oid} ({label}): no real ellipsoid fits the boxes "
                                 f"({exc})") from exc
         closed = _sphere_from_boxes(inscribed, images)  # a start the refinement can use
-    closed_iou = np.nan_to_num(box_iou(_projected_boxes(closed, images), boxes))
-    ellipsoid = _refine(closed, boxes, images) if options.refine else closed
+    closed_iou = np.nan_to_num(box_iou(_clipped(_projected_boxes(closed, images), images),
+                                       boxes))
+    ellipsoid = _refine(closed, boxes, images, truncated) if options.refine else closed
     projected = _projected_boxes(ellipsoid, images)
     if np.any(np.isnan(projected)):
         raise MapBuildError(f"object {oid} ({label}): the ellipsoid is not entirely in front of "
                             f"every annotating camera")
-    ious = box_iou(projected, boxes)
+    ious = box_iou(_clipped(projected, images), boxes)
     worst = int(np.argmin(ious))
     if ious[worst] < options.min_box_iou:
         raise MapBuildError(f"object {oid} ({label}): its box in {anns[worst].file_name} is "
@@ -236,14 +249,52 @@ def _build_object(oid: int, label: str, anns: list[BoxAnnotation], by_name: dict
                             f"{options.min_box_iou}): the boxes of this object disagree")
     report = ObjectReport(oid, label, tuple(a.file_name for a in anns),
                           tuple(float(v) for v in ious), tuple(float(v) for v in closed_iou),
-                          angle)
+                          angle, tuple(a.file_name for a, t in zip(anns, truncated, strict=True)
+                                       if t.any()))
     return ellipsoid, report
+
+
+def _clip_to_images(oid: int, label: str, anns: list[BoxAnnotation], images: list[PosedImage],
+                    tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes (n, 4) clipped to their images and which sides (n, 4) are truncated.
+
+    Raises:
+        MapBuildError: a box that does not overlap its image at all.
+    """
+    boxes, truncated = [], []
+    for a, im in zip(anns, images, strict=True):
+        lo, hi = np.array([-0.5, -0.5]), np.array([im.camera.width, im.camera.height]) - 0.5
+        box = np.asarray(a.box, float)
+        clipped = np.r_[np.maximum(box[:2], lo), np.minimum(box[2:], hi)]
+        if np.any(clipped[2:] - clipped[:2] < 1.0):
+            shown = [round(float(v), 1) for v in a.box]
+            raise MapBuildError(f"object {oid} ({label}): box {shown} lies outside image "
+                                f"{a.file_name} ({im.camera.width}x{im.camera.height})")
+        boxes.append(clipped)
+        truncated.append(np.r_[clipped[:2] <= lo + tolerance, clipped[2:] >= hi - tolerance])
+    return np.array(boxes), np.array(truncated)
+
+
+def _clipped(boxes: np.ndarray, images: list[PosedImage]) -> np.ndarray:
+    """Projected boxes (n, 4) clipped to their images, as annotated boxes are."""
+    out = boxes.copy()
+    for i, im in enumerate(images):
+        out[i, :2] = np.maximum(out[i, :2], -0.5)
+        out[i, 2:] = np.minimum(out[i, 2:], [im.camera.width - 0.5, im.camera.height - 0.5])
+    return out
 
 
 def build_scene_map(images: list[PosedImage], annotations: list[BoxAnnotation], name: str,
                     options: BuildOptions | None = None
-                    ) -> tuple[SceneMap, list[ObjectReport]]:
-    """Build the map and a report per object; raises :class:`MapBuildError` with a reason."""
+                    ) -> tuple[SceneMap, list[ObjectReport], list[str]]:
+    """Build the map, a report per built object and the problems of the skipped ones.
+
+    Every object is tried; the problems of all that fail are reported together.
+
+    Raises:
+        MapBuildError: listing every object that cannot be built (unless
+        ``options.skip_bad``, which builds the others; it still raises when none can be).
+    """
     options = options or BuildOptions()
     by_name = {im.file_name: im for im in images}
     unknown = sorted({a.file_name for a in annotations} - by_name.keys())
@@ -256,15 +307,24 @@ def build_scene_map(images: list[PosedImage], annotations: list[BoxAnnotation], 
     groups: dict[int, list[BoxAnnotation]] = {}
     for a in annotations:
         groups.setdefault(a.object_id, []).append(a)
-    objects, reports = [], []
+    objects, reports, problems = [], [], []
     for oid in sorted(groups):
         anns = groups[oid]
         obj_labels = {a.label for a in anns}
-        if len(obj_labels) > 1:
-            raise MapBuildError(f"object {oid}: boxes carry several labels {sorted(obj_labels)}")
-        label = anns[0].label
-        ellipsoid, report = _build_object(oid, label, anns, by_name, options)
+        try:
+            if len(obj_labels) > 1:
+                raise MapBuildError(f"object {oid}: boxes carry several labels "
+                                    f"{sorted(obj_labels)}")
+            label = anns[0].label
+            ellipsoid, report = _build_object(oid, label, anns, by_name, options)
+        except MapBuildError as exc:
+            problems.append(str(exc))
+            continue
         objects.append(SceneObject(oid, category[label], ellipsoid))
         reports.append(report)
-    scene = SceneMap(name, tuple(objects), {i: label for label, i in category.items()})
-    return scene, reports
+    if problems and (not options.skip_bad or not objects):
+        raise MapBuildError(f"{len(problems)} of {len(groups)} objects cannot be built:\n  "
+                            + "\n  ".join(problems))
+    used = sorted({category[anns[0].label] for anns in (groups[o.object_id] for o in objects)})
+    scene = SceneMap(name, tuple(objects), {i: labels[i] for i in used})
+    return scene, reports, problems

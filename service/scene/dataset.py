@@ -29,6 +29,11 @@ from service.geometry.ellipse import Ellipse
 from service.geometry.rigid import Rigid3
 from service.scene.validation import Checker
 
+#: How far from orthonormal a pose's rotation may be (max |R Rᵀ - I|) and still be accepted:
+#: it is then replaced by the nearest rotation (SVD) and the change is recorded. Calibration
+#: rigs, SLAM and ARKit give rotations orthonormal to ~1e-5.
+ROTATION_TOLERANCE = 1e-3
+
 #: Extra per-annotation fields kept verbatim (flags written by ``reloc map annotate``).
 EXTRA_FIELDS = ("behind_camera", "truncated", "visible_fraction", "score", "mask_pixels")
 
@@ -53,6 +58,7 @@ class PosedImage:
     camera: CameraIntrinsics
     cam_from_world: Rigid3
     annotations: tuple[Annotation, ...] = ()
+    rotation_fix: float = 0.0  # max |change| of an entry of the file's R, made a rotation
 
 
 def parse_dataset(data: Any, base_dir: Path) -> list[PosedImage]:
@@ -92,20 +98,40 @@ def _image(check: Checker, entry: Any, base_dir: Path) -> PosedImage | None:
     with check.at("t"):
         t = check.vector(entry.get("t"), 3)
     camera = pose = None
+    fix = 0.0
     if K is not None and size[0] is not None and size[1] is not None:
         with check.at("K"):
             camera = _camera(check, np.asarray(K), size[0], size[1])
     if R is not None and t is not None:
         with check.at("R"):
-            try:
-                pose = Rigid3(np.asarray(R), np.asarray(t))
-            except ValueError:
-                check.fail("must be a rotation (orthonormal, det +1)")
+            rotation, fix = nearest_rotation(check, np.asarray(R, float))
+            if rotation is not None:
+                pose = Rigid3(rotation, np.asarray(t, float))
     annotations = _annotations(check, entry.get("annotations", []))
     if name is None or camera is None or pose is None or annotations is None:
         return None
     path = Path(name) if Path(name).is_absolute() else base_dir / name
-    return PosedImage(name, path, camera, pose, tuple(annotations))
+    return PosedImage(name, path, camera, pose, tuple(annotations), fix)
+
+
+def nearest_rotation(check: Checker, R: np.ndarray) -> tuple[np.ndarray | None, float]:
+    """``R`` (3, 3) as a rotation and how far it moved (max |change| of an entry).
+
+    Within :data:`ROTATION_TOLERANCE` of orthonormal (and det > 0), ``R`` is replaced by the
+    nearest rotation (``U Vᵀ`` of its SVD); beyond, the problem states the error and the
+    tolerance.
+    """
+    error = float(np.max(np.abs(R @ R.T - np.eye(3))))
+    det = float(np.linalg.det(R))
+    if error > ROTATION_TOLERANCE or det <= 0:
+        check.fail(f"must be a rotation (orthonormal, det +1): max |R Rᵀ - I| = {error:.2g} "
+                   f"(tolerance {ROTATION_TOLERANCE:g}), det = {det:.4g}")
+        return None, 0.0
+    if error <= 1e-9:  # a rotation already: kept bit for bit
+        return R, 0.0
+    U, _, Vt = np.linalg.svd(R)
+    fixed = U @ Vt
+    return fixed, float(np.max(np.abs(fixed - R)))
 
 
 def _camera(check: Checker, K: np.ndarray, width: int, height: int) -> CameraIntrinsics | None:

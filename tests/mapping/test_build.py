@@ -54,7 +54,7 @@ def test_nearly_parallel_views_are_rejected() -> None:
 
 def test_boxes_outside_the_image_and_unknown_images(rng: np.random.Generator) -> None:
     _, images, boxes = boxed_scene(rng, 3)
-    bad = [replace(boxes[0], box=(600.0, 10.0, 700.0, 50.0)), *boxes[1:]]
+    bad = [replace(boxes[0], box=(700.0, 10.0, 800.0, 50.0)), *boxes[1:]]
     with pytest.raises(MapBuildError, match=r"outside image 0\.jpg"):
         build_scene_map(images, bad, "t")
     stranger = [*boxes, replace(boxes[0], file_name="nowhere.jpg")]
@@ -148,5 +148,64 @@ def test_cli_annotate_and_errors(tmp_path: Path, capsys: pytest.CaptureFixture[s
                                                "ellipsoid": {"center": [0, 0, 0],
                                                              "axes": [1, -1, 1],
                                                              "R": np.eye(3).tolist()}}]}))
-    assert main(["map", "show", "--map", str(broken), "--output", str(tmp_path / "x.png")]) == 2
+    assert main(["map", "show", "--map", str(broken), "--output", str(tmp_path / "x.png")]) == 1
     assert "objects[0].ellipsoid.axes[1]: must be > 0" in capsys.readouterr().err
+
+
+def test_near_orthonormal_poses_are_fixed_and_reported(tmp_path: Path,
+                                                       rng: np.random.Generator) -> None:
+    # Real poses (rigs, SLAM, ARKit) are orthonormal to ~1e-5, not 1e-6.
+    from service.scene.dataset import ROTATION_TOLERANCE, parse_dataset
+
+    entry = {"file_name": "a.jpg", "width": 640, "height": 480, "t": [0, 0, 1],
+             "K": [[600, 0, 319.5], [0, 600, 239.5], [0, 0, 1]]}
+    R = np.eye(3) + rng.normal(scale=3e-5, size=(3, 3))
+    image = parse_dataset([{**entry, "R": R.tolist()}], tmp_path)[0]
+    assert 0 < image.rotation_fix < 1e-4
+    np.testing.assert_allclose(image.cam_from_world.R @ image.cam_from_world.R.T, np.eye(3),
+                               atol=1e-12)
+    far = np.eye(3) + np.diag([0.0, 0.0, 0.02])
+    with pytest.raises(DocumentError) as exc:
+        parse_dataset([{**entry, "R": far.tolist()}], tmp_path)
+    text = str(exc.value)
+    assert f"tolerance {ROTATION_TOLERANCE:g}" in text and "0.04" in text  # the error's size
+
+
+def test_boxes_past_the_border_are_truncated_not_fatal(rng: np.random.Generator) -> None:
+    truth, images, boxes = boxed_scene(rng, 5)
+    # The object is cut by the border in one view: its box there ends at the border, and
+    # the annotator's box even goes 5 px past it.
+    b = boxes[0].box
+    cut = (b[0], b[1], b[0] + 0.6 * (b[2] - b[0]), b[3])
+    shifted = replace(images[0], camera=replace(images[0].camera, width=int(cut[2] + 0.5)))
+    past = replace(boxes[0], box=(cut[0], cut[1], cut[2] + 5.0, cut[3]))
+    scene, reports, skipped = build_scene_map([shifted, *images[1:]], [past, *boxes[1:]], "t")
+    assert not skipped and reports[0].truncated_views == ("0.jpg",)
+    built = scene.objects[0].ellipsoid
+    assert np.linalg.norm(built.center - truth.center) < 0.05 * truth.axes.max()
+
+
+def test_every_problem_of_every_object_is_reported_and_skip_bad_builds_the_rest(
+        rng: np.random.Generator, tmp_path: Path) -> None:
+    _, images, boxes = boxed_scene(rng, 4)
+    other = [replace(b, object_id=1, label="other") for b in boxes[:2]]  # 2 views only
+    third = [replace(b, object_id=2, label="third", box=(700.0, 10.0, 800.0, 50.0))
+             for b in boxes[:3]]  # outside the image
+    annotations = [*boxes, *other, *third]
+    with pytest.raises(MapBuildError) as exc:
+        build_scene_map(images, annotations, "t")
+    text = str(exc.value)
+    assert "2 of 3 objects" in text and "object 1 (other)" in text and "object 2 (third)" in text
+    from service.mapping.build import BuildOptions
+
+    scene, _, skipped = build_scene_map(images, annotations, "t", BuildOptions(skip_bad=True))
+    assert [o.object_id for o in scene.objects] == [0] and len(skipped) == 2
+    assert set(scene.category_id_to_label.values()) == {"thing"}
+
+
+def test_data_errors_and_usage_errors_exit_differently(tmp_path: Path) -> None:
+    assert main(["map", "show", "--map", str(tmp_path / "none.json"), "--output",
+                 str(tmp_path / "x.png")]) == 1
+    with pytest.raises(SystemExit) as exc:
+        main(["map", "show", "--output", "x.png"])  # --map missing: usage
+    assert exc.value.code == 2

@@ -70,8 +70,8 @@ def test_from_boxes_closed_form_is_close_and_refinement_is_exact(
     # (centre error 1e-12 of the size, volume IoU 1.0 every time).
     for _ in range(4):
         truth, images, boxes = boxed_scene(rng, 4)
-        closed_map, closed_rep = build_scene_map(images, boxes, "t", BuildOptions(refine=False))
-        refined_map, refined_rep = build_scene_map(images, boxes, "t")
+        closed_map, closed_rep, _ = build_scene_map(images, boxes, "t", BuildOptions(refine=False))
+        refined_map, refined_rep, _ = build_scene_map(images, boxes, "t")
         assert min(closed_rep[0].box_iou) < 0.9999  # the closed form alone does not fit
         c, r = closed_map.objects[0].ellipsoid, refined_map.objects[0].ellipsoid
         scale = float(truth.axes.max())

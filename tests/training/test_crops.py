@@ -102,4 +102,4 @@ def test_a_short_training_run_learns_and_resumes(annotated: tuple[Path, list[int
                                       tmp_path / "again" / "model.onnx"))
     for a, b in zip(first, second, strict=True):
         np.testing.assert_allclose(a, b, atol=1e-6)
-    assert main(["export", str(tmp_path), "--output", str(tmp_path / "x")]) == 2  # no run
+    assert main(["export", str(tmp_path), "--output", str(tmp_path / "x")]) == 1  # no run
