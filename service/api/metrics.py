@@ -8,7 +8,9 @@ collide. Names follow Prometheus conventions (``_total`` counters, ``_seconds`` 
 * ``reloc_request_duration_seconds{transport, method}`` — wall time of answered requests;
 * ``reloc_localizations_total{scene, status, solver}`` — pose outcomes;
 * ``reloc_stage_duration_seconds{stage}`` — detect / ellipses / pose per frame;
-* ``reloc_scenes_loaded``, ``reloc_models_loaded{kind}``, ``reloc_ready``.
+* ``reloc_scenes_loaded``, ``reloc_models_loaded{kind}``, ``reloc_ready``;
+* ``reloc_frames_in_flight``, ``reloc_frames_queued``, ``reloc_frames_shed_total{transport}``
+  — admission control (:mod:`service.api.admission`).
 """
 
 from __future__ import annotations
@@ -47,6 +49,11 @@ class Metrics:
         self.models = Gauge("reloc_models_loaded", "ONNX models loaded", ["kind"], registry=r)
         self.ready = Gauge("reloc_ready", "1 when serving, 0 while starting or draining",
                            registry=r)
+        self.in_flight = Gauge("reloc_frames_in_flight", "Frames being computed", registry=r)
+        self.queued = Gauge("reloc_frames_queued", "Frames admitted, waiting for a slot",
+                            registry=r)
+        self.shed = Counter("reloc_frames_shed_total", "Frames refused as overloaded",
+                            ["transport"], registry=r)
 
     def describe(self, localizer: Localizer) -> None:
         """Set the gauges of what is loaded."""

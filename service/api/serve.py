@@ -14,6 +14,7 @@ from types import FrameType
 import uvicorn
 
 from service.api.access import Keys
+from service.api.admission import Admission
 from service.api.grpc.server import create_server, stop_server
 from service.api.metrics import Metrics
 from service.api.rest.app import Lifecycle, create_app
@@ -89,10 +90,11 @@ def serve(settings: Settings) -> None:
     localizer = build_localizer(settings)
     _say_who_may_call(settings)
     metrics, lifecycle = Metrics(), Lifecycle()
+    admission = Admission(settings.max_concurrency, settings.max_queue, metrics)  # both share
     grpc_server = None
     if settings.grpc:
         grpc_server = create_server(settings, localizer,
-                                    f"{settings.host}:{settings.grpc_port}", metrics)
+                                    f"{settings.host}:{settings.grpc_port}", metrics, admission)
 
     def drain() -> None:
         lifecycle.draining = True
@@ -104,7 +106,7 @@ def serve(settings: Settings) -> None:
     held = {sig: signal.signal(sig, lambda *_: None) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         if settings.rest:
-            app = create_app(settings, localizer, metrics, lifecycle)
+            app = create_app(settings, localizer, metrics, lifecycle, admission)
             config = uvicorn.Config(app, host=settings.host, port=settings.port,
                                     log_level="info")
             _Uvicorn(config, drain).run()  # returns after a graceful shutdown

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 from pydantic import Field
@@ -9,6 +10,14 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 DEFAULT_SCENES = Path(__file__).resolve().parents[2] / "scene_maps"
 DEFAULT_SAMPLE = Path(__file__).resolve().parents[2] / "examples" / "demo_frame.jpg"
+
+
+def available_cpus() -> int:
+    """The CPUs this process may run on."""
+    try:
+        return max(len(os.sched_getaffinity(0)), 1)
+    except AttributeError:  # not on Linux
+        return max(os.cpu_count() or 1, 1)
 
 
 class Settings(BaseSettings):
@@ -19,6 +28,10 @@ class Settings(BaseSettings):
         host, port: REST bind address; grpc_port: gRPC port on the same host.
         rest, grpc: serve that transport.
         grpc_workers: threads computing gRPC frames (calls beyond them wait their turn).
+        max_concurrency: frames computed at once, both transports together (default: the
+            CPUs this process may use).
+        max_queue: frames that may wait for a slot (default: four per computing slot);
+            beyond, 503 ``overloaded`` / UNAVAILABLE at once.
         max_streams: open ``LocalizeStream`` calls at once; more: RESOURCE_EXHAUSTED.
         stream_idle_s: a stream without a frame for this long ends (DEADLINE_EXCEEDED).
         max_body_bytes: request bodies above this get 413 before they are parsed.
@@ -43,6 +56,8 @@ class Settings(BaseSettings):
     rest: bool = True
     grpc: bool = True
     grpc_workers: int = Field(8, gt=0)
+    max_concurrency: int = Field(default_factory=lambda: available_cpus(), gt=0)
+    max_queue: int = Field(default_factory=lambda: 4 * available_cpus(), ge=0)
     max_streams: int = Field(64, gt=0)
     stream_idle_s: float = Field(60.0, gt=0)
     max_body_bytes: int = Field(20 * 1024 * 1024, gt=0)

@@ -33,6 +33,7 @@ from grpc_reflection.v1alpha import reflection
 from pydantic import ValidationError
 
 from service.api.access import Keys, Principal
+from service.api.admission import Admission, Ticket
 from service.api.common import ApiError, check_detection_count, serve
 from service.api.grpc._generated.reloc.v1 import relocalizer_pb2 as pb
 from service.api.metrics import Metrics
@@ -48,7 +49,8 @@ SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Relocalizer"].full_name
 GRPC_CODE = {400: grpc.StatusCode.INVALID_ARGUMENT, 401: grpc.StatusCode.UNAUTHENTICATED,
              404: grpc.StatusCode.NOT_FOUND, 413: grpc.StatusCode.RESOURCE_EXHAUSTED,
              415: grpc.StatusCode.INVALID_ARGUMENT, 422: grpc.StatusCode.INVALID_ARGUMENT,
-             500: grpc.StatusCode.INTERNAL, 503: grpc.StatusCode.UNAVAILABLE}
+             500: grpc.StatusCode.INTERNAL, 503: grpc.StatusCode.UNAVAILABLE,
+             504: grpc.StatusCode.DEADLINE_EXCEEDED}
 INTERNAL = ApiError(500, "internal_error", "the server failed on this request; it is logged")
 
 
@@ -158,9 +160,10 @@ class Relocalizer:
     """The ``reloc.v1.Relocalizer`` handlers: bytes in, pipeline on the pool, bytes out."""
 
     def __init__(self, settings: Settings, localizer: Localizer, metrics: Metrics,
-                 pool: ThreadPoolExecutor) -> None:
+                 pool: ThreadPoolExecutor, admission: Admission) -> None:
         self.settings, self.localizer, self.metrics, self.pool = (settings, localizer, metrics,
                                                                   pool)
+        self.admission = admission
         self.keys = Keys.load(settings.api_keys_file)
         self.open_streams = 0
 
@@ -182,7 +185,8 @@ class Relocalizer:
                    self._counted("GetScene", self.get_scene), response_serializer=_bytes)}
         return grpc.method_handlers_generic_handler(SERVICE_NAME, out)
 
-    def _counted(self, method: str, handler: Callable[[bytes, Principal], Awaitable[Any]]
+    def _counted(self, method: str,
+                 handler: Callable[[bytes, Principal, grpc.aio.ServicerContext], Awaitable[Any]]
                  ) -> Callable[[bytes, grpc.aio.ServicerContext], Awaitable[Any]]:
         """A unary behaviour: the caller authenticated, every outcome counted.
 
@@ -192,7 +196,7 @@ class Relocalizer:
         async def behaviour(data: bytes, context: grpc.aio.ServicerContext) -> Any:
             start = time.perf_counter()
             try:
-                reply = await handler(data, self._caller(context))
+                reply = await handler(data, self._caller(context), context)
             except Exception as exc:  # every failure ends in a status, counted
                 err = _problem(exc, method)
                 status = GRPC_CODE.get(err.status, grpc.StatusCode.INVALID_ARGUMENT)
@@ -207,20 +211,32 @@ class Relocalizer:
     def _count(self, method: str, status: grpc.StatusCode, start: float) -> None:
         self.metrics.request("grpc", method, status.name, time.perf_counter() - start)
 
-    async def _frame(self, data: bytes, caller: Principal) -> pb.LocalizeResponse:
-        """One frame: parse and serve on the pool (the loop only waits)."""
-        loop = asyncio.get_running_loop()
-        return await loop.run_in_executor(self.pool, self._frame_blocking, data, caller)
+    async def _frame(self, data: bytes, caller: Principal,
+                     deadline: float | None = None) -> pb.LocalizeResponse:
+        """One frame: admitted (or refused) at once, then parsed and served on the pool."""
+        ticket = self.admission.admit("grpc")
+        try:
+            loop = asyncio.get_running_loop()
+            return await loop.run_in_executor(self.pool, self._frame_blocking, ticket, data,
+                                              caller, deadline)
+        finally:
+            ticket.leave()
 
-    def _frame_blocking(self, data: bytes, caller: Principal) -> pb.LocalizeResponse:
-        req, image = parse_request(data, self.settings)
-        req = req.model_copy(update={"scene": caller.scene(req.scene, self.localizer.scenes)})
-        return response_message(serve(req, image, self.settings, self.localizer,
-                                      self.metrics))
+    def _frame_blocking(self, ticket: Ticket, data: bytes, caller: Principal,
+                        deadline: float | None) -> pb.LocalizeResponse:
+        with ticket.slot(deadline):  # a frame whose deadline passes waiting is dropped
+            req, image = parse_request(data, self.settings)
+            req = req.model_copy(update={"scene": caller.scene(req.scene,
+                                                               self.localizer.scenes)})
+            return response_message(serve(req, image, self.settings, self.localizer,
+                                          self.metrics))
 
-    async def localize(self, data: bytes, caller: Principal) -> pb.LocalizeResponse:
+    async def localize(self, data: bytes, caller: Principal,
+                       context: grpc.aio.ServicerContext) -> pb.LocalizeResponse:
         """One frame."""
-        return await self._frame(data, caller)
+        remaining = context.time_remaining()
+        deadline = None if remaining is None else time.monotonic() + remaining
+        return await self._frame(data, caller, deadline)
 
     async def localize_stream(self, requests: AsyncIterator[bytes],
                               context: grpc.aio.ServicerContext
@@ -263,7 +279,8 @@ class Relocalizer:
         finally:
             self.open_streams -= 1
 
-    async def list_scenes(self, data: bytes, caller: Principal) -> pb.ListScenesResponse:
+    async def list_scenes(self, data: bytes, caller: Principal,
+                          context: grpc.aio.ServicerContext) -> pb.ListScenesResponse:
         """The loaded scenes (those the caller may use)."""
         return pb.ListScenesResponse(scenes=[
             pb.SceneSummary(name=s.name, num_objects=len(s.objects),
@@ -272,7 +289,8 @@ class Relocalizer:
                             has_predictor="predictor" in s.models)
             for s in self.localizer.scenes.values() if caller.may_use(s.name)])
 
-    async def get_scene(self, data: bytes, caller: Principal) -> pb.SceneMap:
+    async def get_scene(self, data: bytes, caller: Principal,
+                        context: grpc.aio.ServicerContext) -> pb.SceneMap:
         """One scene map."""
         try:
             request = pb.GetSceneRequest.FromString(data)
@@ -305,13 +323,15 @@ class GrpcServer:
     """
 
     def __init__(self, settings: Settings, localizer: Localizer, address: str,
-                 metrics: Metrics) -> None:
+                 metrics: Metrics, admission: Admission | None = None) -> None:
         self.pool = ThreadPoolExecutor(settings.grpc_workers, thread_name_prefix="grpc-frame")
+        admission = admission or Admission(settings.max_concurrency, settings.max_queue,
+                                           metrics)
         self.loop = asyncio.new_event_loop()
         self.thread = threading.Thread(target=self.loop.run_forever, name="grpc-loop",
                                        daemon=True)
         self.thread.start()
-        self.relocalizer = Relocalizer(settings, localizer, metrics, self.pool)
+        self.relocalizer = Relocalizer(settings, localizer, metrics, self.pool, admission)
         self.port = self._run(self._start(settings, address))
 
     def _run(self, coroutine: Awaitable[Any], timeout: float = 30.0) -> Any:
@@ -349,14 +369,15 @@ class GrpcServer:
 
 
 def create_server(settings: Settings, localizer: Localizer, address: str,
-                  metrics: Metrics | None = None) -> tuple[GrpcServer, int, GrpcServer]:
+                  metrics: Metrics | None = None, admission: Admission | None = None
+                  ) -> tuple[GrpcServer, int, GrpcServer]:
     """A started server bound to ``address`` (``"127.0.0.1:0"`` picks a free port).
 
     Returns the server, the bound port and the server again as the health handle
     (``enter_graceful_shutdown()``). ``metrics`` is shared with the REST app in one process
     (its own otherwise).
     """
-    server = GrpcServer(settings, localizer, address, metrics or Metrics())
+    server = GrpcServer(settings, localizer, address, metrics or Metrics(), admission)
     return server, server.port, server
 
 

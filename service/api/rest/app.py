@@ -32,6 +32,7 @@ from starlette.routing import Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.api.access import Keys
+from service.api.admission import Admission, OverloadedError, Ticket
 from service.api.common import ApiError, check_detection_count, serve
 from service.api.metrics import Metrics
 from service.api.rest.openapi import PROBLEM, install_openapi, problem_responses
@@ -74,6 +75,8 @@ def error_response(exc: ApiError) -> JSONResponse:
     response = problem(exc.status, exc.code, exc.detail, exc.errors, exc.error_count)
     if exc.status == 401:
         response.headers["WWW-Authenticate"] = "Bearer"
+    if isinstance(exc, OverloadedError):
+        response.headers["Retry-After"] = str(exc.retry_after_s)
     return response
 
 
@@ -169,6 +172,31 @@ def _route_path(scope: Scope) -> str:
     return str(getattr(route, "path", "unmatched"))
 
 
+async def _read(request: Request, settings: Settings
+                ) -> tuple[LocalizeFields, bytes | None]:
+    """The request model and raw image of a JSON or multipart body (parsing on a worker)."""
+    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if ctype == "application/json":
+        body = await request.body()
+        req, image = await run_in_threadpool(parse_json, body, settings)
+    elif ctype == "multipart/form-data":
+        text, image = await _multipart(request)
+        req = await run_in_threadpool(parse_request_part, text, settings)
+    else:
+        raise ApiError(415, "unsupported_media_type",
+                       "send application/json or multipart/form-data")
+    if req.detections is not None:
+        check_detection_count(len(req.detections), settings)
+    return req, image
+
+
+def _compute(ticket: Ticket, req: LocalizeFields, image: bytes | None, settings: Settings,
+             localizer: Localizer, metrics: Metrics) -> LocalizeResponse:
+    """The frame on a worker thread, once a computing slot is free."""
+    with ticket.slot():
+        return serve(req, image, settings, localizer, metrics)
+
+
 def parse_json(body: bytes, settings: Settings) -> tuple[LocalizeFields, bytes | None]:
     """The request model and raw image of a JSON body (blocking)."""
     if body.count(b",") > COMMAS_PER_DETECTION * settings.max_detections + 1000:
@@ -234,11 +262,12 @@ class Lifecycle:
 
 
 def create_app(settings: Settings, localizer: Localizer, metrics: Metrics | None = None,
-               lifecycle: Lifecycle | None = None) -> FastAPI:
+               lifecycle: Lifecycle | None = None,
+               admission: Admission | None = None) -> FastAPI:
     """The FastAPI app over one localizer (tests inject their own).
 
-    ``metrics`` and ``lifecycle`` are shared with the gRPC server when both run in one
-    process (``reloc serve``); by default the app has its own.
+    ``metrics``, ``lifecycle`` and ``admission`` are shared with the gRPC server when both
+    run in one process (``reloc serve``); by default the app has its own.
     """
     app = FastAPI(title="reloc", version="0.1.0",
                   description="Object-based camera relocalization with 3D-aware ellipses.")
@@ -246,6 +275,7 @@ def create_app(settings: Settings, localizer: Localizer, metrics: Metrics | None
     install_openapi(app, settings, secured=keys.enabled)
     app.state.metrics = metrics = metrics or Metrics()
     app.state.lifecycle = lifecycle = lifecycle or Lifecycle()
+    admission = admission or Admission(settings.max_concurrency, settings.max_queue, metrics)
     metrics.describe(localizer)
 
     @app.exception_handler(ApiError)
@@ -276,36 +306,30 @@ def create_app(settings: Settings, localizer: Localizer, metrics: Metrics | None
         log.exception("unexpected error on %s %s", request.method, request.url.path)
         return problem(500, "internal_error", "the server failed on this request; it is logged")
 
-    _add_routes(app, settings, localizer, metrics, lifecycle, keys)
+    _add_routes(app, settings, localizer, metrics, lifecycle, keys, admission)
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     app.add_middleware(Counting, metrics=metrics)  # outermost: sees every answer
     return app
 
 
 def _add_routes(app: FastAPI, settings: Settings, localizer: Localizer, metrics: Metrics,
-                lifecycle: Lifecycle, keys: Keys) -> None:
+                lifecycle: Lifecycle, keys: Keys, admission: Admission) -> None:
     @app.post("/v1/localize", response_model=LocalizeResponse,
-              responses=problem_responses(400, 401, 404, 413, 415, 422),
+              responses=problem_responses(400, 401, 404, 413, 415, 422, 503),
               summary="Localize one frame", operation_id="localize",
               description="JSON (`LocalizeRequest`, the image as base64) or multipart "
               "(`request` JSON part + `image` file part). HTTP 200 whether or not it "
               "localized: see `status` and `failure_reason`.")
     async def localize(request: Request) -> LocalizeResponse:
         caller = keys.authenticate(request.headers)  # before the body is even parsed
-        ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
-        if ctype == "application/json":
-            body = await request.body()
-            req, image = await run_in_threadpool(parse_json, body, settings)
-        elif ctype == "multipart/form-data":
-            text, image = await _multipart(request)
-            req = await run_in_threadpool(parse_request_part, text, settings)
-        else:
-            raise ApiError(415, "unsupported_media_type",
-                           "send application/json or multipart/form-data")
-        if req.detections is not None:
-            check_detection_count(len(req.detections), settings)
-        req = req.model_copy(update={"scene": caller.scene(req.scene, localizer.scenes)})
-        return await run_in_threadpool(serve, req, image, settings, localizer, metrics)
+        ticket = admission.admit("rest")  # 503 at once when computing and waiting are full
+        try:
+            req, image = await _read(request, settings)
+            req = req.model_copy(update={"scene": caller.scene(req.scene, localizer.scenes)})
+            return await run_in_threadpool(_compute, ticket, req, image, settings, localizer,
+                                           metrics)
+        finally:
+            ticket.leave()
 
     @app.get("/v1/scenes", response_model=list[SceneSummary], operation_id="list_scenes",
              responses=problem_responses(401))

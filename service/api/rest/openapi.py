@@ -36,7 +36,7 @@ ERROR_DESCRIPTIONS = {
     422: "invalid values: `invalid_request` (with the failing fields), `image_size_mismatch`, "
          "`unsupported_image`, `image_required`, `scene_required`, `no_detector`, "
          "`no_predictor`",
-    503: "`shutting_down`, `no_scenes`, `overloaded`",
+    503: "`overloaded` (with `Retry-After`), `shutting_down`, `no_scenes`",
 }
 
 

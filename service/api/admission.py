@@ -1,0 +1,108 @@
+"""Admission control (``conventions.md``, Overload), shared by both transports.
+
+At most ``max_concurrency`` frames are computed at once and ``max_queue`` more may wait for
+a slot; a frame beyond them is refused at once — 503 ``overloaded`` with ``Retry-After``
+(gRPC UNAVAILABLE, ``problem-code: overloaded``) — instead of queueing without bound. A frame
+whose deadline passes while it waits is dropped without being computed. The admission
+decision is taken on the event loop, before the body is parsed (a refused frame costs almost
+nothing); the wait for a slot happens on the worker thread that will compute the frame.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+from service.api.common import ApiError
+from service.api.metrics import Metrics
+
+
+class Admission:
+    """Counts of the frames computing and waiting, and the slots they wait for.
+
+    Args:
+        concurrency: frames computed at once.
+        queue: frames that may wait for a slot.
+        metrics: where in-flight, queued and shed frames are shown.
+    """
+
+    def __init__(self, concurrency: int, queue: int, metrics: Metrics | None = None) -> None:
+        self.concurrency, self.queue = concurrency, queue
+        self._lock = threading.Lock()
+        self._slots = threading.Semaphore(concurrency)
+        self.admitted = 0  # computing + waiting
+        self.metrics = metrics
+
+    def admit(self, transport: str) -> Ticket:
+        """A ticket for one frame, or 503 ``overloaded`` when computing and waiting are full.
+
+        Raises:
+            ApiError: 503 ``overloaded`` (``retry_after_s`` set).
+        """
+        with self._lock:
+            if self.admitted >= self.concurrency + self.queue:
+                if self.metrics is not None:
+                    self.metrics.shed.labels(transport).inc()
+                raise OverloadedError(self.concurrency, self.queue)
+            self.admitted += 1
+            self._show()
+        return Ticket(self)
+
+    def _show(self) -> None:
+        if self.metrics is not None:
+            self.metrics.queued.set(max(self.admitted - self.concurrency, 0))
+
+    def _leave(self) -> None:
+        with self._lock:
+            self.admitted -= 1
+            self._show()
+
+
+class OverloadedError(ApiError):
+    """503 ``overloaded``: come back after ``retry_after_s`` seconds."""
+
+    def __init__(self, concurrency: int, queue: int) -> None:
+        super().__init__(503, "overloaded", f"{concurrency} frames are computing and {queue} "
+                         "waiting: try again shortly")
+        self.retry_after_s = 1
+
+
+class Ticket:
+    """One admitted frame: wait for a slot (on the worker thread), compute, leave."""
+
+    def __init__(self, admission: Admission) -> None:
+        self.admission = admission
+        self._done = False
+
+    @contextmanager
+    def slot(self, deadline: float | None = None) -> Iterator[None]:
+        """Hold a computing slot; ``deadline`` (``time.monotonic()``) bounds the wait.
+
+        Raises:
+            ApiError: 504 ``deadline_exceeded`` when the deadline passes while waiting (the
+            frame is dropped without being computed).
+        """
+        admission = self.admission
+        timeout = None if deadline is None else max(deadline - time.monotonic(), 0.0)
+        if not admission._slots.acquire(timeout=timeout):
+            self.leave()
+            raise ApiError(504, "deadline_exceeded", "the deadline passed while the frame "
+                           "waited for a slot; it was not computed")
+        metrics = admission.metrics
+        if metrics is not None:
+            metrics.in_flight.inc()
+        try:
+            yield
+        finally:
+            admission._slots.release()
+            if metrics is not None:
+                metrics.in_flight.dec()
+            self.leave()
+
+    def leave(self) -> None:
+        """Give the admission back (idempotent)."""
+        if not self._done:
+            self._done = True
+            self.admission._leave()

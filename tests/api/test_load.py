@@ -1,0 +1,114 @@
+"""Overload, as a load test: three times more clients than the service can hold.
+
+A real ``reloc serve`` process (default admission: as many computing slots as CPUs, four
+waiting frames per slot) receives the bundled sample frame (image mode: detector, predictor,
+pose) from 3 × (slots + queue) closed-loop clients on loopback for a few seconds, while a
+prober asks ``/health/live``. Every request must get an HTTP answer (200, or 503
+``overloaded`` with ``Retry-After``), no connection may fail, the answered frames' p99 stays
+bounded, and liveness answers within 100 ms (p99). Bounded in time and count; stops by itself.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from service.api.settings import Settings
+from tests.api.test_serve import free_port
+
+ROOT = Path(__file__).resolve().parents[2]
+IMAGE = (ROOT / "examples" / "demo_frame.jpg").read_bytes()
+REQUEST = json.dumps(json.loads((ROOT / "examples" / "localize_demo.json").read_text()))
+DURATION_S = 6.0
+
+
+@pytest.fixture(scope="module")
+def server() -> Iterator[str]:
+    port, grpc_port = free_port(), free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(port),
+                             "--grpc-port", str(grpc_port)], cwd=ROOT, env=dict(os.environ),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            try:
+                if httpx.get(f"{url}/health/ready", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.2)
+        else:
+            pytest.fail("the server did not become ready")
+        yield url
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
+def test_three_times_the_capacity_is_answered_and_liveness_holds(server: str) -> None:
+    settings = Settings()
+    capacity = settings.max_concurrency + settings.max_queue
+    clients = 3 * capacity
+    stop = time.monotonic() + DURATION_S
+    answered: list[tuple[int, float]] = []
+    failures: list[str] = []
+    live: list[float] = []
+    lock = threading.Lock()
+
+    def client() -> None:
+        with httpx.Client(base_url=server, timeout=30) as http:
+            while time.monotonic() < stop:
+                start = time.perf_counter()
+                try:
+                    r = http.post("/v1/localize", files={"image": ("f.jpg", IMAGE)},
+                                  data={"request": REQUEST})
+                except httpx.HTTPError as exc:  # a reset or hung connection
+                    with lock:
+                        failures.append(repr(exc))
+                    continue
+                elapsed = time.perf_counter() - start
+                if r.status_code == 503:
+                    assert r.json()["code"] == "overloaded" and int(r.headers["retry-after"]) >= 1
+                    time.sleep(float(r.headers["retry-after"]))  # as the answer asks
+                else:
+                    assert r.status_code == 200, r.text[:300]
+                with lock:
+                    answered.append((r.status_code, elapsed))
+
+    def prober() -> None:
+        with httpx.Client(base_url=server, timeout=10) as http:
+            while time.monotonic() < stop:
+                start = time.perf_counter()
+                assert http.get("/health/live").status_code == 200
+                live.append(time.perf_counter() - start)
+                time.sleep(0.05)
+
+    threads = [threading.Thread(target=client) for _ in range(clients)]
+    threads.append(threading.Thread(target=prober))
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(DURATION_S + 60)
+    ok = np.array([s for code, s in answered if code == 200])
+    shed = sum(code == 503 for code, _ in answered)
+    metrics = httpx.get(f"{server}/metrics", timeout=10).text
+    print(f"{clients} clients, {DURATION_S:.0f} s: {len(ok)} frames answered "
+          f"({len(ok) / DURATION_S:.1f}/s, p50 {np.median(ok) * 1e3:.0f} ms, p99 "
+          f"{np.percentile(ok, 99) * 1e3:.0f} ms), {shed} shed "
+          f"({shed / max(len(answered), 1):.0%}); liveness p50 {np.median(live) * 1e3:.1f} ms, "
+          f"p99 {np.percentile(live, 99) * 1e3:.1f} ms, max {max(live) * 1e3:.1f} ms")
+    assert not failures, failures[:5]
+    assert len(ok) > 0 and shed > 0  # saturated: some frames had to be refused
+    assert np.percentile(ok, 99) < 3.0  # waiting is bounded by the queue, not the crowd
+    assert np.percentile(live, 99) < 0.1
+    assert "reloc_frames_shed_total" in metrics and 'transport="rest"' in metrics
