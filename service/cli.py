@@ -35,6 +35,7 @@ import cv2
 import numpy as np
 
 from service.api.access import new_key
+from service.api.logs import configure as configure_logs
 from service.api.serve import serve
 from service.api.settings import Settings
 from service.client import GrpcClient, LocalizeAnswer, RestClient, ServiceError
@@ -166,8 +167,6 @@ def _map_show(args: argparse.Namespace) -> int:
 
 
 def _serve(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=logging.INFO,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     overrides: dict[str, Any] = {k: v for k, v in (
         ("scenes_dir", args.scenes), ("host", args.host), ("port", args.port),
         ("grpc_port", args.grpc_port), ("api_keys_file", args.api_keys)) if v is not None}
@@ -175,7 +174,9 @@ def _serve(args: argparse.Namespace) -> int:
         overrides["rest"] = False
     if args.no_grpc:
         overrides["grpc"] = False
-    serve(Settings(**overrides))
+    settings = Settings(**overrides)
+    configure_logs(settings.log_format)
+    serve(settings)
     return 0
 
 

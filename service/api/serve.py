@@ -108,7 +108,8 @@ def serve(settings: Settings) -> None:
         if settings.rest:
             app = create_app(settings, localizer, metrics, lifecycle, admission)
             config = uvicorn.Config(app, host=settings.host, port=settings.port,
-                                    log_level="info")
+                                    log_level="info", log_config=None,
+                                    access_log=False)  # reloc.access writes one line each
             _Uvicorn(config, drain).run()  # returns after a graceful shutdown
         else:
             _wait_for_signal()

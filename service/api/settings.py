@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -41,6 +42,7 @@ class Settings(BaseSettings):
         onnx_threads: intra-op threads of each ONNX Runtime session (0: the CPUs this
             process may use).
         warm_up: run every model once before reporting ready.
+        log_format: ``json`` (one object per line, an access line per request) or ``text``.
         api_keys_file: the keys file (``NAME:SHA256HEX[:scenes]`` lines); None: no keys, the
             service is open.
         demo_sample: the JPEG the demo page (``GET /demo``) sends when no file is chosen,
@@ -67,4 +69,5 @@ class Settings(BaseSettings):
     onnx_threads: int = Field(0, ge=0)
     warm_up: bool = True
     api_keys_file: Path | None = None
+    log_format: Literal["json", "text"] = "json"
     demo_sample: Path = DEFAULT_SAMPLE

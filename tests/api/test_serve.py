@@ -52,8 +52,23 @@ def test_serve_answers_then_exits_cleanly_on_sigterm(tmp_path: Path) -> None:
             except OSError:
                 time.sleep(0.2)
         assert ready == {"status": "ready", "scenes": ["tabletop"]}
+        body = json.loads((ROOT / "examples" / "localize_tabletop.json").read_text())
+        request = urllib.request.Request(
+            f"http://127.0.0.1:{port}/v1/localize", data=json.dumps(body).encode(),
+            headers={"content-type": "application/json"})
+        with urllib.request.urlopen(request) as r:
+            assert json.loads(r.read())["status"] == "localized"
         proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=20) == 0
+        out, _ = proc.communicate(timeout=20)
+        assert proc.returncode == 0
+        # Structured logs: every line one JSON object, one access line for the request.
+        records = [json.loads(line) for line in out.decode().splitlines() if line.strip()]
+        access = [r for r in records if r["logger"] == "reloc.access"
+                  and r["method"] == "POST /v1/localize"]
+        assert len(access) == 1 and access[0]["status"] == "200"
+        assert access[0]["request_id"] == "example-1" and access[0]["scene"] == "tabletop"
+        assert access[0]["outcome"] == "localized" and access[0]["solver"] == "p3p"
+        assert set(access[0]["timings_ms"]) == {"ellipses", "pose"} and access[0]["ms"] > 0
     finally:
         if proc.poll() is None:
             proc.kill()

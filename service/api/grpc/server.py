@@ -32,6 +32,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 from pydantic import ValidationError
 
+from service.api import logs
 from service.api.access import Keys, Principal
 from service.api.admission import Admission, Ticket
 from service.api.common import ApiError, check_detection_count, serve
@@ -200,16 +201,25 @@ class Relocalizer:
             except Exception as exc:  # every failure ends in a status, counted
                 err = _problem(exc, method)
                 status = GRPC_CODE.get(err.status, grpc.StatusCode.INVALID_ARGUMENT)
-                self._count(method, status, start)
+                self._count(method, status, start, problem=err.code)
                 context.set_trailing_metadata((("problem-code", err.code),))
                 await context.abort(status, err.message)
-            self._count(method, grpc.StatusCode.OK, start)
+            self._count(method, grpc.StatusCode.OK, start, reply)
             return reply
 
         return behaviour
 
-    def _count(self, method: str, status: grpc.StatusCode, start: float) -> None:
-        self.metrics.request("grpc", method, status.name, time.perf_counter() - start)
+    def _count(self, method: str, status: grpc.StatusCode, start: float, reply: Any = None,
+               problem: str | None = None) -> None:
+        """Count the call in the metrics and write its access-log line."""
+        seconds = time.perf_counter() - start
+        self.metrics.request("grpc", method, status.name, seconds)
+        answer = None
+        if isinstance(reply, pb.LocalizeResponse):
+            answer = logs.summary(reply.request_id if reply.HasField("request_id") else None,
+                                  reply.scene, reply.status, reply.quality.solver or None,
+                                  reply.quality.num_inliers, dict(reply.timings_ms))
+        logs.access("grpc", method, status.name, seconds, answer, problem)
 
     async def _frame(self, data: bytes, caller: Principal,
                      deadline: float | None = None) -> pb.LocalizeResponse:
@@ -267,14 +277,15 @@ class Relocalizer:
                                         f"frame for {self.settings.stream_idle_s} s")
                 start = time.perf_counter()
                 try:
-                    reply = pb.LocalizeStreamResponse(response=await self._frame(data, caller))
-                    self._count("LocalizeStream", grpc.StatusCode.OK, start)
+                    answer = await self._frame(data, caller)
+                    reply = pb.LocalizeStreamResponse(response=answer)
+                    self._count("LocalizeStream", grpc.StatusCode.OK, start, answer)
                 except Exception as exc:  # the frame's problem; the stream goes on
                     err = _problem(exc, "LocalizeStream")
                     reply = pb.LocalizeStreamResponse(problem=pb.Problem(
                         code=err.code, status=err.status, detail=err.detail))
                     self._count("LocalizeStream", GRPC_CODE.get(
-                        err.status, grpc.StatusCode.INVALID_ARGUMENT), start)
+                        err.status, grpc.StatusCode.INVALID_ARGUMENT), start, problem=err.code)
                 yield reply
         finally:
             self.open_streams -= 1

@@ -31,6 +31,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service.api import logs
 from service.api.access import Keys
 from service.api.admission import Admission, OverloadedError, Ticket
 from service.api.common import ApiError, check_detection_count, serve
@@ -156,7 +157,11 @@ class Counting:
             await self.app(scope, receive, watch)
         finally:
             method = f"{scope['method']} {_route_path(scope)}"
-            self.metrics.request("rest", method, str(status), time.perf_counter() - start)
+            seconds = time.perf_counter() - start
+            self.metrics.request("rest", method, str(status), seconds)
+            state = scope.get("state") or {}
+            logs.access("rest", method, str(status), seconds, state.get("access"),
+                        state.get("problem"))
 
 
 def _route_path(scope: Scope) -> str:
@@ -279,11 +284,13 @@ def create_app(settings: Settings, localizer: Localizer, metrics: Metrics | None
     metrics.describe(localizer)
 
     @app.exception_handler(ApiError)
-    async def _api_error(_: Request, exc: ApiError) -> JSONResponse:
+    async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
+        request.state.problem = exc.code
         return error_response(exc)
 
     @app.exception_handler(LocalizeError)
-    async def _localize_error(_: Request, exc: LocalizeError) -> JSONResponse:
+    async def _localize_error(request: Request, exc: LocalizeError) -> JSONResponse:
+        request.state.problem = exc.code
         return error_response(ApiError.from_localize(exc))
 
     @app.exception_handler(StarletteHTTPException)
@@ -326,10 +333,14 @@ def _add_routes(app: FastAPI, settings: Settings, localizer: Localizer, metrics:
         try:
             req, image = await _read(request, settings)
             req = req.model_copy(update={"scene": caller.scene(req.scene, localizer.scenes)})
-            return await run_in_threadpool(_compute, ticket, req, image, settings, localizer,
-                                           metrics)
+            answer = await run_in_threadpool(_compute, ticket, req, image, settings, localizer,
+                                             metrics)
         finally:
             ticket.leave()
+        request.state.access = logs.summary(answer.request_id, answer.scene, answer.status,
+                                            answer.quality.solver, answer.quality.num_inliers,
+                                            answer.timings_ms)
+        return answer
 
     @app.get("/v1/scenes", response_model=list[SceneSummary], operation_id="list_scenes",
              responses=problem_responses(401))
