@@ -7,7 +7,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 DEV    := $(VENV)/.installed-dev
 
-.PHONY: run test lint typecheck unit browser bench bench-geometry bench-pose bench-pipeline proto demo-models clean
+.PHONY: run test lint typecheck unit browser image image-test bench bench-geometry bench-pose bench-pipeline proto demo-models clean
 
 $(DEV): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -22,6 +22,23 @@ run: $(DEV)
 ## install into models/demo/ and scene_maps/demo.json); resumable; the trainings take ~40 min here
 demo-models: $(DEV)
 	$(BIN)/reloc train demo --work data/demo --install .
+
+## image: the serving image reloc:latest (docker, else buildah); BASE_IMAGE=... to change the base
+IMAGE      ?= reloc:latest
+BASE_IMAGE ?= python:3.11-slim
+CA_BUNDLE  ?= $(shell python3 -c "import ssl; print(ssl.get_default_verify_paths().cafile)")
+image:
+	@if docker info >/dev/null 2>&1; then \
+		docker build --build-arg BASE_IMAGE=$(BASE_IMAGE) -t $(IMAGE) . ; \
+	else \
+		buildah --storage-driver vfs bud --isolation chroot --layers=false \
+			--build-arg BASE_IMAGE=$(BASE_IMAGE) -v $(CA_BUNDLE):$(CA_BUNDLE):ro \
+			-t $(IMAGE) . ; \
+	fi
+
+## image-test: run the image, post the bundled sample frame, check the pose
+image-test:
+	IMAGE=$(IMAGE) python3 deploy/image_test.py
 
 ## proto: regenerate the gRPC stubs in service/api/grpc/_generated from proto/
 proto: $(DEV)
