@@ -53,7 +53,8 @@ def check_sample(url: str) -> dict[str, object]:
     truth = json.loads((ROOT / "examples" / "demo_frame_truth.json").read_text())["position"]
     if answer["status"] != "localized":
         raise SystemExit(f"image-test: the sample did not localize: {answer}")
-    error = sum((a - b) ** 2 for a, b in zip(answer["pose"]["position"], truth)) ** 0.5
+    error = sum((a - b) ** 2 for a, b in zip(answer["pose"]["position"], truth,
+                                                            strict=True)) ** 0.5
     if error > 0.05:
         raise SystemExit(f"image-test: position {answer['pose']['position']} is {error:.3f} m "
                          "from the truth")
