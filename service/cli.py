@@ -174,6 +174,8 @@ def _serve(args: argparse.Namespace) -> int:
         overrides["rest"] = False
     if args.no_grpc:
         overrides["grpc"] = False
+    if args.watch:
+        overrides["watch"] = True
     settings = Settings(**overrides)
     configure_logs(settings.log_format)
     serve(settings)
@@ -337,6 +339,9 @@ def build_parser() -> argparse.ArgumentParser:
     srv.add_argument("--grpc-port", type=int, help="gRPC port (default 50051)")
     srv.add_argument("--no-rest", action="store_true", help="do not serve REST")
     srv.add_argument("--no-grpc", action="store_true", help="do not serve gRPC")
+    srv.add_argument("--watch", action="store_true",
+                     help="reload maps, models and keys when their files change (also: kill "
+                          "-HUP)")
     srv.add_argument("--api-keys", type=Path, metavar="FILE",
                      help="require API keys: NAME:SHA256HEX[:scene,...] lines (reloc keys new)")
     srv.set_defaults(func=_serve)

@@ -10,7 +10,8 @@ collide. Names follow Prometheus conventions (``_total`` counters, ``_seconds`` 
 * ``reloc_stage_duration_seconds{stage}`` — detect / ellipses / pose per frame;
 * ``reloc_scenes_loaded``, ``reloc_models_loaded{kind}``, ``reloc_ready``;
 * ``reloc_frames_in_flight``, ``reloc_frames_queued``, ``reloc_frames_shed_total{transport}``
-  — admission control (:mod:`service.api.admission`).
+  — admission control (:mod:`service.api.admission`);
+* ``reloc_reload_errors_total{file}`` — files a reload kept the previous version of.
 """
 
 from __future__ import annotations
@@ -54,6 +55,9 @@ class Metrics:
                             registry=r)
         self.shed = Counter("reloc_frames_shed_total", "Frames refused as overloaded",
                             ["transport"], registry=r)
+        self.reload_errors = Counter("reloc_reload_errors_total", "Files a reload could not "
+                                     "load (their previous version is kept)", ["file"],
+                                     registry=r)
 
     def describe(self, localizer: Localizer) -> None:
         """Set the gauges of what is loaded."""

@@ -7,8 +7,8 @@ import logging
 import signal
 import socket
 import threading
+import time
 from collections.abc import Callable
-from pathlib import Path
 from types import FrameType
 
 import uvicorn
@@ -17,53 +17,32 @@ from service.api.access import Keys
 from service.api.admission import Admission
 from service.api.grpc.server import create_server, stop_server
 from service.api.metrics import Metrics
+from service.api.registry import Registry, build_registry
 from service.api.rest.app import Lifecycle, create_app
 from service.api.settings import Settings
 from service.pipeline.localizer import Localizer
-from service.pipeline.models import load_scene_models, warm_up
 from service.pose.estimate import warm_up as pose_warm_up
 from service.pose.types import PoseOptions
-from service.scene.scene_map import SceneMap, load_scene_map
 
 log = logging.getLogger(__name__)
-
-
-def load_scenes(folder: Path) -> dict[str, SceneMap]:
-    """Every ``*.json`` scene map directly in ``folder``, by name; invalid files are errors."""
-    if not folder.is_dir():
-        raise ValueError(f"scene folder {folder} does not exist")
-    scenes: dict[str, SceneMap] = {}
-    for path in sorted(folder.glob("*.json")):
-        scene = load_scene_map(path)
-        if scene.name in scenes:
-            raise ValueError(f"{path}: scene name {scene.name!r} is used twice")
-        scenes[scene.name] = scene
-        log.info("loaded scene %s (%d objects) from %s", scene.name, len(scene.objects), path)
-    if not scenes:
-        raise ValueError(f"no scene map (*.json) in {folder}")
-    return scenes
 
 
 def build_localizer(settings: Settings) -> Localizer:
     """The localizer over the settings' scene folder, with every scene's models loaded.
 
-    Each model gets one ONNX Runtime session; the models and the compiled pose kernels are
-    warmed up here (before any transport reports ready) unless ``settings.warm_up`` is off.
+    Loaded as :func:`service.api.registry.build_registry` loads (the one way scenes are
+    loaded); the compiled pose kernels and the models are warmed up here (before any
+    transport reports ready) unless ``settings.warm_up`` is off.
     """
-    scenes = load_scenes(settings.scenes_dir)
     if settings.warm_up:
         log.info("pose kernels ready in %.1f s", pose_warm_up())
-    models = {}
-    for name, scene in scenes.items():
-        if not scene.models:
-            continue
-        loaded = load_scene_models(scene, settings.onnx_threads)
-        if settings.warm_up:
-            warm_up(loaded)
-        models[name] = loaded
-        log.info("scene %s: detector %s, predictor %s", name,
-                 "yes" if loaded.detector else "no", "yes" if loaded.predictor else "no")
-    return Localizer(scenes, PoseOptions(min_inlier_iou=settings.min_inlier_iou), models)
+    return _registry(settings).now.localizer
+
+
+def _registry(settings: Settings, metrics: Metrics | None = None) -> Registry:
+    return build_registry(settings.scenes_dir, settings.api_keys_file,
+                          PoseOptions(min_inlier_iou=settings.min_inlier_iou),
+                          settings.onnx_threads, settings.warm_up, metrics)
 
 
 class _Uvicorn(uvicorn.Server):
@@ -87,9 +66,14 @@ def serve(settings: Settings) -> None:
     """
     if not (settings.rest or settings.grpc):
         raise ValueError("nothing to serve: both REST and gRPC are disabled")
-    localizer = build_localizer(settings)
-    _say_who_may_call(settings)
     metrics, lifecycle = Metrics(), Lifecycle()
+    if settings.warm_up:
+        log.info("pose kernels ready in %.1f s", pose_warm_up())
+    localizer = _registry(settings, metrics)
+    _say_who_may_call(settings)
+    _reload_on_sighup(localizer)
+    if settings.watch:
+        _watch(localizer, settings)
     admission = Admission(settings.max_concurrency, settings.max_queue, metrics)  # both share
     grpc_server = None
     if settings.grpc:
@@ -119,6 +103,51 @@ def serve(settings: Settings) -> None:
             stop_server(grpc_server[0], grpc_server[2])
         for sig, handler in held.items():
             signal.signal(sig, handler)
+
+
+def _reload_on_sighup(registry: Registry) -> None:
+    """``kill -HUP`` reloads maps, models and keys.
+
+    On a thread: the signal handler returns at once, and a second HUP waits for the first.
+    """
+    def handler(*_: object) -> None:
+        threading.Thread(target=registry.reload, name="reload", daemon=True).start()
+
+    signal.signal(signal.SIGHUP, handler)
+
+
+def _watch(registry: Registry, settings: Settings, period_s: float = 1.0) -> None:
+    """``--watch``: reload whenever a file of the scenes folder or the keys file changes.
+
+    Polled every ``period_s``; a change is taken once it has stood still for a period.
+    """
+    def snapshot() -> dict[str, tuple[int, int]]:
+        paths = list(settings.scenes_dir.glob("*.json"))
+        if settings.api_keys_file is not None:
+            paths.append(settings.api_keys_file)
+        for scene in registry.now.localizer.scenes.values():
+            paths.extend(scene.models.values())
+        out = {}
+        for p in paths:
+            try:
+                st = p.stat()
+            except OSError:
+                continue
+            out[str(p)] = (st.st_size, st.st_mtime_ns)
+        return out
+
+    def loop() -> None:
+        seen = snapshot()
+        while True:
+            time.sleep(period_s)
+            now = snapshot()
+            if now != seen:
+                time.sleep(period_s)  # let a writer finish
+                if snapshot() == now:
+                    registry.reload()
+                    seen = snapshot()
+
+    threading.Thread(target=loop, name="watch", daemon=True).start()
 
 
 def _say_who_may_call(settings: Settings) -> None:

@@ -42,6 +42,7 @@ class Settings(BaseSettings):
         onnx_threads: intra-op threads of each ONNX Runtime session (0: the CPUs this
             process may use).
         warm_up: run every model once before reporting ready.
+        watch: reload whenever a map, a model or the keys file changes (also on SIGHUP).
         log_format: ``json`` (one object per line, an access line per request) or ``text``.
         api_keys_file: the keys file (``NAME:SHA256HEX[:scenes]`` lines); None: no keys, the
             service is open.
@@ -70,4 +71,5 @@ class Settings(BaseSettings):
     warm_up: bool = True
     api_keys_file: Path | None = None
     log_format: Literal["json", "text"] = "json"
+    watch: bool = False
     demo_sample: Path = DEFAULT_SAMPLE

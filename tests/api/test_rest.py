@@ -14,10 +14,11 @@ import pytest
 from fastapi.testclient import TestClient
 
 from service.api.rest.app import create_app
-from service.api.serve import build_localizer, load_scenes
+from service.api.serve import build_localizer
 from service.api.settings import Settings
 from service.geometry.ellipsoid import project_ellipsoids, visibility
 from service.geometry.rigid import CV_FROM_GL, Quaternion, Rigid3, rotation_angle_deg
+from service.scene.scene_map import load_scene_map
 from tests.fixtures import tabletop
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -31,7 +32,7 @@ def client() -> TestClient:
 
 def frame(view: int = 3) -> tuple[Rigid3, dict[str, Any]]:
     """A request for tabletop view ``view`` with the exact outlines of the bundled map."""
-    scene = load_scenes(ROOT / "scene_maps")["tabletop"]
+    scene = load_scene_map(ROOT / "scene_maps" / "tabletop.json")
     cam = tabletop.views()[view]
     K = tabletop.CAMERA
     proj = project_ellipsoids(scene.ellipsoids, K.K, cam)

@@ -38,6 +38,7 @@ from service.api.admission import Admission, Ticket
 from service.api.common import ApiError, check_detection_count, serve
 from service.api.grpc._generated.reloc.v1 import relocalizer_pb2 as pb
 from service.api.metrics import Metrics
+from service.api.registry import Registry, fixed
 from service.api.rest.schemas import LocalizeFields, LocalizeResponse
 from service.api.settings import Settings
 from service.pipeline.localizer import LocalizeError, Localizer
@@ -160,19 +161,18 @@ def parse_request(data: bytes, settings: Settings) -> tuple[LocalizeFields, byte
 class Relocalizer:
     """The ``reloc.v1.Relocalizer`` handlers: bytes in, pipeline on the pool, bytes out."""
 
-    def __init__(self, settings: Settings, localizer: Localizer, metrics: Metrics,
+    def __init__(self, settings: Settings, registry: Registry, metrics: Metrics,
                  pool: ThreadPoolExecutor, admission: Admission) -> None:
-        self.settings, self.localizer, self.metrics, self.pool = (settings, localizer, metrics,
-                                                                  pool)
+        self.settings, self.registry, self.metrics, self.pool = (settings, registry, metrics,
+                                                                 pool)
         self.admission = admission
-        self.keys = Keys.load(settings.api_keys_file)
         self.open_streams = 0
 
     def _caller(self, context: grpc.aio.ServicerContext) -> Principal:
         """The caller named by the call's metadata (``authorization`` or ``x-api-key``)."""
         metadata = {k.lower(): v for k, v in context.invocation_metadata() or ()
                     if isinstance(v, str)}
-        return self.keys.authenticate(metadata)
+        return self.registry.now.keys.authenticate(metadata)
 
     def handlers(self) -> grpc.GenericRpcHandler:
         """The generic handler of the service (raw bytes in, serialized messages out)."""
@@ -235,10 +235,10 @@ class Relocalizer:
     def _frame_blocking(self, ticket: Ticket, data: bytes, caller: Principal,
                         deadline: float | None) -> pb.LocalizeResponse:
         with ticket.slot(deadline):  # a frame whose deadline passes waiting is dropped
+            localizer = self.registry.now.localizer  # this frame's, whatever reloads
             req, image = parse_request(data, self.settings)
-            req = req.model_copy(update={"scene": caller.scene(req.scene,
-                                                               self.localizer.scenes)})
-            return response_message(serve(req, image, self.settings, self.localizer,
+            req = req.model_copy(update={"scene": caller.scene(req.scene, localizer.scenes)})
+            return response_message(serve(req, image, self.settings, localizer,
                                           self.metrics))
 
     async def localize(self, data: bytes, caller: Principal,
@@ -298,7 +298,7 @@ class Relocalizer:
                             labels=sorted(set(s.category_id_to_label.values())),
                             has_detector="detector" in s.models,
                             has_predictor="predictor" in s.models)
-            for s in self.localizer.scenes.values() if caller.may_use(s.name)])
+            for s in self.registry.now.localizer.scenes.values() if caller.may_use(s.name)])
 
     async def get_scene(self, data: bytes, caller: Principal,
                         context: grpc.aio.ServicerContext) -> pb.SceneMap:
@@ -308,8 +308,9 @@ class Relocalizer:
         except DecodeError as exc:
             raise ApiError(400, "malformed_message", "the bytes are not a "
                            "reloc.v1.GetSceneRequest") from exc
-        name = caller.scene(request.name or None, self.localizer.scenes)
-        return scene_message(self.localizer.scene(name))
+        localizer = self.registry.now.localizer
+        name = caller.scene(request.name or None, localizer.scenes)
+        return scene_message(localizer.scene(name))
 
 
 def _bytes(message: Any) -> bytes:
@@ -333,7 +334,7 @@ class GrpcServer:
         port: the bound port.
     """
 
-    def __init__(self, settings: Settings, localizer: Localizer, address: str,
+    def __init__(self, settings: Settings, localizer: Localizer | Registry, address: str,
                  metrics: Metrics, admission: Admission | None = None) -> None:
         self.pool = ThreadPoolExecutor(settings.grpc_workers, thread_name_prefix="grpc-frame")
         admission = admission or Admission(settings.max_concurrency, settings.max_queue,
@@ -342,7 +343,9 @@ class GrpcServer:
         self.thread = threading.Thread(target=self.loop.run_forever, name="grpc-loop",
                                        daemon=True)
         self.thread.start()
-        self.relocalizer = Relocalizer(settings, localizer, metrics, self.pool, admission)
+        registry = localizer if isinstance(localizer, Registry) else fixed(
+            localizer, Keys.load(settings.api_keys_file))
+        self.relocalizer = Relocalizer(settings, registry, metrics, self.pool, admission)
         self.port = self._run(self._start(settings, address))
 
     def _run(self, coroutine: Awaitable[Any], timeout: float = 30.0) -> Any:
@@ -379,7 +382,7 @@ class GrpcServer:
         self.pool.shutdown(wait=True)
 
 
-def create_server(settings: Settings, localizer: Localizer, address: str,
+def create_server(settings: Settings, localizer: Localizer | Registry, address: str,
                   metrics: Metrics | None = None, admission: Admission | None = None
                   ) -> tuple[GrpcServer, int, GrpcServer]:
     """A started server bound to ``address`` (``"127.0.0.1:0"`` picks a free port).

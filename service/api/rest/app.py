@@ -36,6 +36,7 @@ from service.api.access import Keys
 from service.api.admission import Admission, OverloadedError, Ticket
 from service.api.common import ApiError, check_detection_count, serve
 from service.api.metrics import Metrics
+from service.api.registry import Registry, fixed
 from service.api.rest.openapi import PROBLEM, install_openapi, problem_responses
 from service.api.rest.schemas import (
     Live,
@@ -266,22 +267,24 @@ class Lifecycle:
     draining: bool = False
 
 
-def create_app(settings: Settings, localizer: Localizer, metrics: Metrics | None = None,
-               lifecycle: Lifecycle | None = None,
+def create_app(settings: Settings, localizer: Localizer | Registry,
+               metrics: Metrics | None = None, lifecycle: Lifecycle | None = None,
                admission: Admission | None = None) -> FastAPI:
-    """The FastAPI app over one localizer (tests inject their own).
+    """The FastAPI app over a registry (reloadable), or one fixed localizer (tests).
 
     ``metrics``, ``lifecycle`` and ``admission`` are shared with the gRPC server when both
-    run in one process (``reloc serve``); by default the app has its own.
+    run in one process (``reloc serve``); by default the app has its own. Every request
+    takes the registry's state once, when it starts.
     """
     app = FastAPI(title="reloc", version="0.1.0",
                   description="Object-based camera relocalization with 3D-aware ellipses.")
-    keys = Keys.load(settings.api_keys_file)
-    install_openapi(app, settings, secured=keys.enabled)
+    registry = localizer if isinstance(localizer, Registry) else fixed(
+        localizer, Keys.load(settings.api_keys_file))
+    install_openapi(app, settings, secured=registry.now.keys.enabled)
     app.state.metrics = metrics = metrics or Metrics()
     app.state.lifecycle = lifecycle = lifecycle or Lifecycle()
     admission = admission or Admission(settings.max_concurrency, settings.max_queue, metrics)
-    metrics.describe(localizer)
+    metrics.describe(registry.now.localizer)
 
     @app.exception_handler(ApiError)
     async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
@@ -313,14 +316,14 @@ def create_app(settings: Settings, localizer: Localizer, metrics: Metrics | None
         log.exception("unexpected error on %s %s", request.method, request.url.path)
         return problem(500, "internal_error", "the server failed on this request; it is logged")
 
-    _add_routes(app, settings, localizer, metrics, lifecycle, keys, admission)
+    _add_routes(app, settings, registry, metrics, lifecycle, admission)
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     app.add_middleware(Counting, metrics=metrics)  # outermost: sees every answer
     return app
 
 
-def _add_routes(app: FastAPI, settings: Settings, localizer: Localizer, metrics: Metrics,
-                lifecycle: Lifecycle, keys: Keys, admission: Admission) -> None:
+def _add_routes(app: FastAPI, settings: Settings, registry: Registry, metrics: Metrics,
+                lifecycle: Lifecycle, admission: Admission) -> None:
     @app.post("/v1/localize", response_model=LocalizeResponse,
               responses=problem_responses(400, 401, 404, 413, 415, 422, 503),
               summary="Localize one frame", operation_id="localize",
@@ -328,7 +331,9 @@ def _add_routes(app: FastAPI, settings: Settings, localizer: Localizer, metrics:
               "(`request` JSON part + `image` file part). HTTP 200 whether or not it "
               "localized: see `status` and `failure_reason`.")
     async def localize(request: Request) -> LocalizeResponse:
-        caller = keys.authenticate(request.headers)  # before the body is even parsed
+        now = registry.now  # this request's scenes and keys, whatever reloads meanwhile
+        localizer = now.localizer
+        caller = now.keys.authenticate(request.headers)  # before the body is even parsed
         ticket = admission.admit("rest")  # 503 at once when computing and waiting are full
         try:
             req, image = await _read(request, settings)
@@ -345,7 +350,9 @@ def _add_routes(app: FastAPI, settings: Settings, localizer: Localizer, metrics:
     @app.get("/v1/scenes", response_model=list[SceneSummary], operation_id="list_scenes",
              responses=problem_responses(401))
     async def scenes(request: Request) -> list[SceneSummary]:
-        caller = keys.authenticate(request.headers)
+        now = registry.now
+        localizer = now.localizer
+        caller = now.keys.authenticate(request.headers)
         return [SceneSummary(name=s.name, num_objects=len(s.objects),
                              labels=sorted(set(s.category_id_to_label.values())),
                              has_detector="detector" in s.models,
@@ -355,7 +362,9 @@ def _add_routes(app: FastAPI, settings: Settings, localizer: Localizer, metrics:
     @app.get("/v1/scenes/{name}", response_model=SceneDocument,
              responses=problem_responses(401, 404), operation_id="get_scene")
     async def scene(name: str, request: Request) -> SceneDocument:
-        caller = keys.authenticate(request.headers)
+        now = registry.now
+        localizer = now.localizer
+        caller = now.keys.authenticate(request.headers)
         doc = scene_map_to_dict(localizer.scene(caller.scene(name, localizer.scenes)))
         doc.pop("models", None)  # server file paths are not the client's business
         return SceneDocument.model_validate(doc)
@@ -369,9 +378,10 @@ def _add_routes(app: FastAPI, settings: Settings, localizer: Localizer, metrics:
     async def ready() -> Any:
         if lifecycle.draining:
             return problem(503, "shutting_down", "the server is shutting down")
-        if not localizer.scenes:
+        scenes = registry.now.localizer.scenes
+        if not scenes:
             return problem(503, "no_scenes", "no scene map is loaded")
-        return Ready(status="ready", scenes=sorted(localizer.scenes))
+        return Ready(status="ready", scenes=sorted(scenes))
 
     _add_demo(app, settings)
 

@@ -1,0 +1,175 @@
+"""Reload (``conventions.md``, Reload): under load, across add / change / broken / delete.
+
+Frames keep coming over REST and gRPC while scene files are added, changed, broken and
+deleted and the registry reloads: not one request to the scene that stays may fail, a broken
+file keeps its previous version (error in the log and in ``/metrics``), a deleted file
+unloads its scene. And ``reloc serve`` reloads on ``SIGHUP`` (it used to end) and with
+``--watch``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import grpc
+import httpx
+import pytest
+from google.protobuf.json_format import ParseDict
+
+from service.api.grpc._generated.reloc.v1 import relocalizer_pb2 as pb
+from service.api.grpc._generated.reloc.v1 import relocalizer_pb2_grpc as pb_grpc
+from service.api.metrics import Metrics
+from service.api.registry import build_registry
+from service.api.settings import Settings
+from service.pose.types import PoseOptions
+from tests.api.conftest import running
+from tests.api.test_serve import free_port
+
+ROOT = Path(__file__).resolve().parents[2]
+TABLETOP = json.loads((ROOT / "examples" / "localize_tabletop.json").read_text())
+MAP = json.loads((ROOT / "scene_maps" / "tabletop.json").read_text())
+
+
+def write_map(path: Path, name: str, scale: float = 1.0) -> None:
+    doc = json.loads(json.dumps(MAP))
+    doc["name"] = name
+    for obj in doc["objects"]:
+        obj["ellipsoid"]["axes"] = [a * scale for a in obj["ellipsoid"]["axes"]]
+    path.write_text(json.dumps(doc))
+
+
+@pytest.fixture()
+def scenes(tmp_path: Path) -> Path:
+    folder = tmp_path / "scenes"
+    folder.mkdir()
+    write_map(folder / "tabletop.json", "tabletop")
+    return folder
+
+
+def test_reloads_under_load_fail_no_request(scenes: Path,
+                                            caplog: pytest.LogCaptureFixture) -> None:
+    metrics = Metrics()
+    registry = build_registry(scenes, None, PoseOptions(), 1, False, metrics)
+    settings = Settings(scenes_dir=scenes, onnx_threads=1, warm_up=False)
+    stop, failures, counts = threading.Event(), [], [0]
+    with running(settings, registry) as live, grpc.insecure_channel(live.grpc) as channel:
+        stub = pb_grpc.RelocalizerStub(channel)
+
+        def load() -> None:
+            message = ParseDict(TABLETOP, pb.LocalizeRequest())
+            with httpx.Client(base_url=live.rest, timeout=30) as http:
+                while not stop.is_set():
+                    r = http.post("/v1/localize", json=TABLETOP)
+                    if r.status_code != 200 or r.json()["status"] != "localized":
+                        failures.append(("rest", r.status_code, r.text[:200]))
+                    try:
+                        if stub.Localize(message, timeout=30).status != "localized":
+                            failures.append(("grpc", "not localized"))
+                    except grpc.RpcError as exc:
+                        failures.append(("grpc", exc.code(), exc.details()))
+                    counts[0] += 2
+
+        clients = [threading.Thread(target=load) for _ in range(3)]
+        for c in clients:
+            c.start()
+        try:
+            time.sleep(0.3)
+            write_map(scenes / "second.json", "second")  # add
+            report = registry.reload()
+            assert report.loaded == ["second"] and report.unchanged == ["tabletop"]
+            second = {**TABLETOP, "scene": "second"}
+            assert httpx.post(f"{live.rest}/v1/localize", json=second,
+                              timeout=30).json()["status"] == "localized"
+            time.sleep(0.3)
+            write_map(scenes / "tabletop.json", "tabletop", scale=1.001)  # change
+            os.utime(scenes / "tabletop.json", ns=(time.time_ns(), time.time_ns() + 10**9))
+            assert registry.reload().loaded == ["tabletop"]
+            axes = httpx.get(f"{live.rest}/v1/scenes/tabletop", timeout=10).json()
+            assert axes["objects"][0]["ellipsoid"]["axes"][0] == pytest.approx(
+                MAP["objects"][0]["ellipsoid"]["axes"][0] * 1.001)
+            time.sleep(0.3)
+            (scenes / "tabletop.json").write_text("{ broken")  # broken: the previous stays
+            report = registry.reload()
+            assert "tabletop.json" in report.failed
+            assert sorted(registry.now.localizer.scenes) == ["second", "tabletop"]
+            time.sleep(0.3)
+            (scenes / "second.json").unlink()  # delete
+            assert registry.reload().unloaded == ["second"]
+            r = httpx.post(f"{live.rest}/v1/localize", json=second, timeout=30)
+            assert r.status_code == 404 and r.json()["code"] == "unknown_scene"
+            time.sleep(0.3)
+        finally:
+            stop.set()
+            for c in clients:
+                c.join(30)
+    assert not failures, failures[:5]
+    assert counts[0] > 20  # the load ran across every reload
+    text = metrics.render().decode()  # the registry's metrics (reloc serve shares them)
+    # the broken file failed twice: at the reload that met it and at the next one
+    assert 'reloc_reload_errors_total{file="tabletop.json"} 2.0' in text
+    assert "reloc_scenes_loaded 1.0" in text
+    assert any("tabletop.json failed" in r.getMessage() for r in caplog.records)
+
+
+def wait_for(url: str, check: object, seconds: float = 30) -> dict[str, object]:
+    deadline = time.monotonic() + seconds
+    last: dict[str, object] = {}
+    while time.monotonic() < deadline:
+        try:
+            last = httpx.get(url, timeout=2).json()
+            if check(last):  # type: ignore[operator]
+                return last
+        except (httpx.HTTPError, ValueError):
+            pass
+        time.sleep(0.2)
+    raise AssertionError(f"{url}: still {last}")
+
+
+@pytest.mark.parametrize("how", ["sighup", "watch"])
+def test_reloc_serve_reloads_on_sighup_and_with_watch(scenes: Path, how: str) -> None:
+    port, grpc_port = free_port(), free_port()
+    argv = [sys.executable, "-m", "service.cli", "serve", "--scenes", str(scenes), "--port",
+            str(port), "--grpc-port", str(grpc_port)] + (["--watch"] if how == "watch" else [])
+    proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    ready = f"http://127.0.0.1:{port}/health/ready"
+    try:
+        wait_for(ready, lambda d: d.get("scenes") == ["tabletop"])
+        write_map(scenes / "second.json", "second")
+        if how == "sighup":
+            proc.send_signal(signal.SIGHUP)  # used to end the server
+        wait_for(ready, lambda d: d.get("scenes") == ["second", "tabletop"])
+        (scenes / "second.json").unlink()
+        if how == "sighup":
+            proc.send_signal(signal.SIGHUP)
+        wait_for(ready, lambda d: d.get("scenes") == ["tabletop"])
+        assert proc.poll() is None
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
+def test_the_keys_file_is_reread_and_a_broken_one_keeps_the_old_keys(scenes: Path,
+                                                                      tmp_path: Path) -> None:
+    from service.api.access import new_key
+
+    first, line1 = new_key("first")
+    second, line2 = new_key("second")
+    keys = tmp_path / "keys.txt"
+    keys.write_text(line1 + "\n")
+    registry = build_registry(scenes, keys, PoseOptions(), 1, False)
+    assert registry.now.keys.authenticate({"x-api-key": first}).name == "first"
+    keys.write_text(f"{line1}\n{line2}\n")
+    registry.reload()
+    assert registry.now.keys.authenticate({"x-api-key": second}).name == "second"
+    keys.write_text("garbage\n")
+    report = registry.reload()
+    assert str(keys) in report.failed
+    assert registry.now.keys.authenticate({"x-api-key": second}).name == "second"
