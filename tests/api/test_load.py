@@ -5,7 +5,8 @@ waiting frames per slot) receives the bundled sample frame (image mode: detector
 pose) from 3 × (slots + queue) closed-loop clients on loopback for a few seconds, while a
 prober asks ``/health/live``. Every request must get an HTTP answer (200, or 503
 ``overloaded`` with ``Retry-After``), no connection may fail, the answered frames' p99 stays
-bounded, and liveness answers within 100 ms (p99). Bounded in time and count; stops by itself.
+bounded, and liveness answers within 100 ms (p99, probed from a process of its own). Bounded
+in time and count; stops by itself.
 """
 
 from __future__ import annotations
@@ -30,6 +31,18 @@ ROOT = Path(__file__).resolve().parents[2]
 IMAGE = (ROOT / "examples" / "demo_frame.jpg").read_bytes()
 REQUEST = json.dumps(json.loads((ROOT / "examples" / "localize_demo.json").read_text()))
 DURATION_S = 6.0
+PROBER = """
+import json, sys, time, urllib.request
+url, duration = sys.argv[1], float(sys.argv[2])
+stop, out = time.monotonic() + duration, []
+while time.monotonic() < stop:
+    start = time.perf_counter()
+    with urllib.request.urlopen(url + "/health/live", timeout=10) as r:
+        assert r.status == 200
+    out.append(time.perf_counter() - start)
+    time.sleep(0.05)
+print(json.dumps(out))
+"""
 
 
 @pytest.fixture(scope="module")
@@ -66,6 +79,9 @@ def test_three_times_the_capacity_is_answered_and_liveness_holds(server: str) ->
     lock = threading.Lock()
 
     def client() -> None:
+        # The load generator shares the two cores with the server; at nice 10 its threads
+        # take what the server leaves, as load from other machines would.
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
         with httpx.Client(base_url=server, timeout=30) as http:
             while time.monotonic() < stop:
                 start = time.perf_counter()
@@ -85,20 +101,16 @@ def test_three_times_the_capacity_is_answered_and_liveness_holds(server: str) ->
                 with lock:
                     answered.append((r.status_code, elapsed))
 
-    def prober() -> None:
-        with httpx.Client(base_url=server, timeout=10) as http:
-            while time.monotonic() < stop:
-                start = time.perf_counter()
-                assert http.get("/health/live").status_code == 200
-                live.append(time.perf_counter() - start)
-                time.sleep(0.05)
-
+    # The prober is a process of its own: in this one it would also wait for the GIL that
+    # the thirty client threads share, and measure them rather than the server.
+    prober = subprocess.Popen([sys.executable, "-c", PROBER, server, str(DURATION_S)],
+                              stdout=subprocess.PIPE, text=True)
     threads = [threading.Thread(target=client) for _ in range(clients)]
-    threads.append(threading.Thread(target=prober))
     for t in threads:
         t.start()
     for t in threads:
         t.join(DURATION_S + 60)
+    live.extend(json.loads(prober.communicate(timeout=60)[0]))
     ok = np.array([s for code, s in answered if code == 200])
     shed = sum(code == 503 for code, _ in answered)
     metrics = httpx.get(f"{server}/metrics", timeout=10).text
