@@ -124,3 +124,48 @@ def test_three_times_the_capacity_is_answered_and_liveness_holds(server: str) ->
     assert np.percentile(ok, 99) < 3.0  # waiting is bounded by the queue, not the crowd
     assert np.percentile(live, 99) < 0.1
     assert "reloc_frames_shed_total" in metrics and 'transport="rest"' in metrics
+
+
+def test_a_grpc_frame_whose_deadline_passes_while_waiting_is_not_computed(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    import grpc
+    from google.protobuf.json_format import ParseDict
+
+    from service.api.grpc._generated.reloc.v1 import relocalizer_pb2 as pb
+    from service.api.grpc._generated.reloc.v1 import relocalizer_pb2_grpc as pb_grpc
+    from tests.api.conftest import running
+
+    tabletop = json.loads((ROOT / "examples" / "localize_tabletop.json").read_text())
+    settings = Settings(scenes_dir=ROOT / "scene_maps", onnx_threads=1, max_concurrency=1,
+                        max_queue=4, warm_up=False)
+    with running(settings) as live, grpc.insecure_channel(live.grpc) as channel:
+        calls: list[float] = []
+        original = live.localizer.localize
+
+        def slow(query: object) -> object:
+            calls.append(time.monotonic())
+            time.sleep(1.0)
+            return original(query)  # type: ignore[arg-type]
+
+        monkeypatch.setattr(live.localizer, "localize", slow)
+        stub = pb_grpc.RelocalizerStub(channel)
+        message = ParseDict(tabletop, pb.LocalizeRequest())
+        first = stub.Localize.future(message, timeout=30)  # takes the only slot for 1 s
+        time.sleep(0.2)
+        with pytest.raises(grpc.RpcError) as exc:
+            stub.Localize(message, timeout=0.3)  # waits behind it; its deadline passes
+        assert exc.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
+        assert first.result().status == "localized"
+        time.sleep(0.3)
+        assert len(calls) == 1  # the second frame was dropped, never computed
+        with pytest.raises(grpc.RpcError) as exc:  # and overload is UNAVAILABLE at once
+            futures = [stub.Localize.future(message, timeout=30) for _ in range(8)]
+            for f in futures:
+                f.result()
+        assert exc.value.code() == grpc.StatusCode.UNAVAILABLE
+        assert ("problem-code", "overloaded") in tuple(exc.value.trailing_metadata())
+        for f in futures:
+            try:
+                f.result()
+            except grpc.RpcError:
+                pass
