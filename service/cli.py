@@ -45,7 +45,8 @@ from service.geometry.ellipsoid import Ellipsoid, project_ellipsoids, visibility
 from service.geometry.rigid import Quaternion, Rigid3
 from service.mapping import build as map_build
 from service.mapping.annotate import annotate_dataset
-from service.mapping.build import BuildOptions, build_scene_map, load_box_annotations
+from service.mapping.build import BuildOptions, build_scene_map
+from service.mapping.formats import load_boxes
 from service.mapping.show import draw_ellipses, show_map
 from service.scene.dataset import load_dataset, save_dataset
 from service.scene.scene_map import load_scene_map, save_scene_map
@@ -114,7 +115,7 @@ def _project(args: argparse.Namespace) -> int:
 
 def _map_build(args: argparse.Namespace) -> int:
     images = load_dataset(args.dataset)
-    boxes = load_box_annotations(args.boxes)
+    boxes = load_boxes(args.boxes, [im.file_name for im in images])
     scene, reports, skipped = build_scene_map(
         images, boxes, args.name or Path(args.output).stem,
         BuildOptions(refine=not args.no_refine, skip_bad=args.skip_bad,
@@ -278,7 +279,9 @@ def _add_map_commands(sub: Any) -> None:
                             description=map_build.__doc__,
                             formatter_class=argparse.RawDescriptionHelpFormatter)
     build.add_argument("--dataset", required=True, help="posed-image dataset JSON")
-    build.add_argument("--boxes", required=True, help="box annotations JSON (see above)")
+    build.add_argument("--boxes", required=True,
+                       help="box annotations: the project's JSON list, a COCO JSON file "
+                            "(CVAT, Label Studio, FiftyOne) or a folder of LabelMe files")
     build.add_argument("--output", required=True, help="scene map to write")
     build.add_argument("--name", help="scene name (default: the output file's stem)")
     build.add_argument("--report", help="also write the per-object report (JSON) here")
