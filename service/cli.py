@@ -48,6 +48,7 @@ from service.mapping.annotate import annotate_dataset
 from service.mapping.build import BuildOptions, build_scene_map
 from service.mapping.formats import load_boxes
 from service.mapping.show import draw_ellipses, show_map
+from service.scene.ar_poses import load_ar_poses
 from service.scene.dataset import load_dataset, save_dataset
 from service.scene.scene_map import load_scene_map, save_scene_map
 
@@ -180,6 +181,14 @@ def _serve(args: argparse.Namespace) -> int:
     settings = Settings(**overrides)
     configure_logs(settings.log_format)
     serve(settings)
+    return 0
+
+
+def _capture_ar(args: argparse.Namespace) -> int:
+    images = load_ar_poses(args.poses)
+    save_dataset(images, args.output)
+    sys.stderr.write(f"wrote {args.output}: {len(images)} posed images (OpenCV axes, z-up "
+                     "world)\n")
     return 0
 
 
@@ -348,6 +357,16 @@ def build_parser() -> argparse.ArgumentParser:
     srv.add_argument("--api-keys", type=Path, metavar="FILE",
                      help="require API keys: NAME:SHA256HEX[:scene,...] lines (reloc keys new)")
     srv.set_defaults(func=_serve)
+    capture = sub.add_parser("capture", help="posed-image datasets from captures")
+    capture_cmds = capture.add_subparsers(dest="capture_command", required=True)
+    ar = capture_cmds.add_parser(
+        "ar", help="ARKit/ARCore poses (OpenGL world_from_cam, y-up world) to a dataset",
+        description="Convert a JSON list of {file_name, width, height, intrinsics [fx, fy, "
+                    "cx, cy] or K, world_from_cam 4x4 [, column_major]} from an AR session "
+                    "into a posed-image dataset: OpenCV camera axes, z-up world.")
+    ar.add_argument("--poses", required=True, help="the AR pose list (JSON)")
+    ar.add_argument("--output", required=True, help="the dataset to write")
+    ar.set_defaults(func=_capture_ar)
     keys = sub.add_parser("keys", help="API keys for reloc serve --api-keys")
     keys_cmds = keys.add_subparsers(dest="keys_command", required=True)
     new = keys_cmds.add_parser("new", help="print a fresh random key and its keys-file line")
