@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import StrEnum
 
 import numpy as np
@@ -83,6 +83,8 @@ class LocalizeQuery:
         camera_axes: axes of the prior and of the returned pose.
         ellipse_mode: predicted or inscribed ellipses for box detections.
         image: decoded frame (H, W[, C]) uint8, when the client sent one.
+        orientation_sigma_deg: spread of the prior; 0 holds it exact, > 0 lets the pose
+            refine the rotation within about that spread.
     """
 
     camera: CameraIntrinsics
@@ -92,6 +94,7 @@ class LocalizeQuery:
     camera_axes: CameraAxes = CameraAxes.OPENCV
     ellipse_mode: EllipseMode = EllipseMode.PREDICTED
     image: np.ndarray | None = None
+    orientation_sigma_deg: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -293,7 +296,10 @@ class Localizer:
         prior = query.orientation
         if prior is not None and query.camera_axes is CameraAxes.OPENGL:
             prior = prior @ CV_FROM_GL
-        return estimate_pose(problem, self.options, prior)
+        options = self.options
+        if prior is not None and query.orientation_sigma_deg > 0:
+            options = replace(options, orientation_prior_sigma_deg=query.orientation_sigma_deg)
+        return estimate_pose(problem, options, prior)
 
     def _result(self, scene: SceneMap, query: LocalizeQuery, detections: tuple[Detection, ...],
                 ellipses: Ellipse, report: PoseReport, timings: dict[str, float]

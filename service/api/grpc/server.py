@@ -68,7 +68,8 @@ def request_model(msg: pb.LocalizeRequest, settings: Settings) -> LocalizeFields
     """
     check_detection_count(len(msg.detections), settings)
     fields: dict[str, Any] = {"camera_axes": msg.camera_axes or "opencv",
-                              "ellipse_mode": msg.ellipse_mode or "predicted"}
+                              "ellipse_mode": msg.ellipse_mode or "predicted",
+                              "orientation_sigma_deg": msg.orientation_sigma_deg}
     for key in ("scene", "request_id"):
         if msg.HasField(key):
             fields[key] = getattr(msg, key)

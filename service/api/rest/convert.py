@@ -45,7 +45,7 @@ def to_query(req: LocalizeFields, image: np.ndarray | None) -> LocalizeQuery:
         q = req.orientation
         prior = Quaternion.from_dict({"x": q.x, "y": q.y, "z": q.z, "w": q.w}).as_matrix()
     return LocalizeQuery(camera, detections, req.scene, prior, CameraAxes(req.camera_axes),
-                         EllipseMode(req.ellipse_mode), image)
+                         EllipseMode(req.ellipse_mode), image, req.orientation_sigma_deg)
 
 
 def to_response(result: LocalizeResult, req: LocalizeFields) -> LocalizeResponse:

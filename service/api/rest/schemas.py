@@ -117,6 +117,9 @@ class LocalizeFields(Strict):
     camera: CameraIn
     orientation: QuaternionIO | None = Field(
         None, description="world_from_cam rotation prior (e.g. from an IMU), in camera_axes")
+    orientation_sigma_deg: float = Field(
+        0.0, ge=0, le=90, description="spread of the orientation prior (deg): 0 holds it "
+        "exact (P1E); > 0 lets the pose refine the rotation within about that spread")
     camera_axes: Literal["opencv", "opengl"] = "opencv"
     detections: list[DetectionIn] | None = Field(
         None, description="boxes (then only the ellipse predictor runs) or ready ellipses "

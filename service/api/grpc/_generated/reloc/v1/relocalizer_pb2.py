@@ -25,7 +25,7 @@ _sym_db = _symbol_database.Default()
 from google.protobuf import struct_pb2 as google_dot_protobuf_dot_struct__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n6service/api/grpc/_generated/reloc/v1/relocalizer.proto\x12\x08reloc.v1\x1a\x1cgoogle/protobuf/struct.proto\"k\n\x06\x43\x61mera\x12\r\n\x05width\x18\x01 \x01(\x05\x12\x0e\n\x06height\x18\x02 \x01(\x05\x12\n\n\x02\x66x\x18\x03 \x01(\x01\x12\n\n\x02\x66y\x18\x04 \x01(\x01\x12\n\n\x02\x63x\x18\x05 \x01(\x01\x12\n\n\x02\x63y\x18\x06 \x01(\x01\x12\x12\n\ndistortion\x18\x07 \x03(\x01\"8\n\nQuaternion\x12\t\n\x01x\x18\x01 \x01(\x01\x12\t\n\x01y\x18\x02 \x01(\x01\x12\t\n\x01z\x18\x03 \x01(\x01\x12\t\n\x01w\x18\x04 \x01(\x01\"6\n\x07\x45llipse\x12\x0e\n\x06\x63\x65nter\x18\x01 \x03(\x01\x12\x0c\n\x04\x61xes\x18\x02 \x03(\x01\x12\r\n\x05\x61ngle\x18\x03 \x01(\x01\"i\n\tDetection\x12\r\n\x05label\x18\x01 \x01(\t\x12\x0b\n\x03\x62ox\x18\x02 \x03(\x01\x12\"\n\x07\x65llipse\x18\x03 \x01(\x0b\x32\x11.reloc.v1.Ellipse\x12\x12\n\x05score\x18\x04 \x01(\x01H\x00\x88\x01\x01\x42\x08\n\x06_score\"\xd8\x02\n\x0fLocalizeRequest\x12\x12\n\x05scene\x18\x01 \x01(\tH\x00\x88\x01\x01\x12 \n\x06\x63\x61mera\x18\x02 \x01(\x0b\x32\x10.reloc.v1.Camera\x12)\n\x0borientation\x18\x03 \x01(\x0b\x32\x14.reloc.v1.Quaternion\x12\x13\n\x0b\x63\x61mera_axes\x18\x04 \x01(\t\x12\x16\n\x0ehas_detections\x18\x05 \x01(\x08\x12\'\n\ndetections\x18\x06 \x03(\x0b\x32\x13.reloc.v1.Detection\x12\x14\n\x0c\x65llipse_mode\x18\x07 \x01(\t\x12\r\n\x05image\x18\x08 \x01(\x0c\x12\x17\n\nrequest_id\x18\t \x01(\tH\x01\x88\x01\x01\x12\x31\n\x11\x63\x61pture_timestamp\x18\x0b \x01(\x0b\x32\x16.google.protobuf.ValueB\x08\n\x06_sceneB\r\n\x0b_request_idJ\x04\x08\n\x10\x0b\"s\n\x04Pose\x12\x10\n\x08position\x18\x01 \x03(\x01\x12)\n\x0borientation\x18\x02 \x01(\x0b\x32\x14.reloc.v1.Quaternion\x12\x16\n\x0eworld_from_cam\x18\x03 \x03(\x01\x12\x16\n\x0e\x63\x61m_from_world\x18\x04 \x03(\x01\"\xa3\x01\n\rEllipseResult\x12\r\n\x05label\x18\x01 \x01(\t\x12\x12\n\x05score\x18\x02 \x01(\x01H\x00\x88\x01\x01\x12\x0b\n\x03\x62ox\x18\x03 \x03(\x01\x12\"\n\x07\x65llipse\x18\x04 \x01(\x0b\x32\x11.reloc.v1.Ellipse\x12\x16\n\tobject_id\x18\x05 \x01(\x03H\x01\x88\x01\x01\x12\x0e\n\x06inlier\x18\x06 \x01(\x08\x42\x08\n\x06_scoreB\x0c\n\n_object_id\"~\n\x07Quality\x12\x16\n\x0enum_detections\x18\x01 \x01(\x05\x12\x13\n\x0bnum_inliers\x18\x02 \x01(\x05\x12\x0e\n\x06solver\x18\x03 \x01(\t\x12\x10\n\x08mean_iou\x18\x04 \x01(\x01\x12\x16\n\tlog10_nfa\x18\x05 \x01(\x01H\x00\x88\x01\x01\x42\x0c\n\n_log10_nfa\"U\n\x0b\x43onventions\x12\x13\n\x0b\x63\x61mera_axes\x18\x01 \x01(\t\x12\x12\n\nquaternion\x18\x02 \x01(\t\x12\r\n\x05units\x18\x03 \x01(\t\x12\x0e\n\x06pixels\x18\x04 \x01(\t\"\xb4\x03\n\x10LocalizeResponse\x12\x0e\n\x06status\x18\x01 \x01(\t\x12\x16\n\x0e\x66\x61ilure_reason\x18\x02 \x01(\t\x12\x1c\n\x04pose\x18\x03 \x01(\x0b\x32\x0e.reloc.v1.Pose\x12)\n\x08\x65llipses\x18\x04 \x03(\x0b\x32\x17.reloc.v1.EllipseResult\x12\"\n\x07quality\x18\x05 \x01(\x0b\x32\x11.reloc.v1.Quality\x12=\n\ntimings_ms\x18\x06 \x03(\x0b\x32).reloc.v1.LocalizeResponse.TimingsMsEntry\x12\r\n\x05scene\x18\x07 \x01(\t\x12\x17\n\nrequest_id\x18\x08 \x01(\tH\x00\x88\x01\x01\x12*\n\x0b\x63onventions\x18\n \x01(\x0b\x32\x15.reloc.v1.Conventions\x12\x31\n\x11\x63\x61pture_timestamp\x18\x0b \x01(\x0b\x32\x16.google.protobuf.Value\x1a\x30\n\x0eTimingsMsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\x42\r\n\x0b_request_idJ\x04\x08\t\x10\n\"7\n\x07Problem\x12\x0c\n\x04\x63ode\x18\x01 \x01(\t\x12\x0e\n\x06status\x18\x02 \x01(\x05\x12\x0e\n\x06\x64\x65tail\x18\x03 \x01(\t\"x\n\x16LocalizeStreamResponse\x12.\n\x08response\x18\x01 \x01(\x0b\x32\x1a.reloc.v1.LocalizeResponseH\x00\x12$\n\x07problem\x18\x02 \x01(\x0b\x32\x11.reloc.v1.ProblemH\x00\x42\x08\n\x06result\"\x13\n\x11ListScenesRequest\"n\n\x0cSceneSummary\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x13\n\x0bnum_objects\x18\x02 \x01(\x05\x12\x0e\n\x06labels\x18\x03 \x03(\t\x12\x14\n\x0chas_detector\x18\x04 \x01(\x08\x12\x15\n\rhas_predictor\x18\x05 \x01(\x08\"<\n\x12ListScenesResponse\x12&\n\x06scenes\x18\x01 \x03(\x0b\x32\x16.reloc.v1.SceneSummary\"\x1f\n\x0fGetSceneRequest\x12\x0c\n\x04name\x18\x01 \x01(\t\"4\n\tEllipsoid\x12\x0e\n\x06\x63\x65nter\x18\x01 \x03(\x01\x12\x0c\n\x04\x61xes\x18\x02 \x03(\x01\x12\t\n\x01R\x18\x03 \x03(\x01\"]\n\x0bSceneObject\x12\x11\n\tobject_id\x18\x01 \x01(\x03\x12\x13\n\x0b\x63\x61tegory_id\x18\x02 \x01(\x03\x12&\n\tellipsoid\x18\x03 \x01(\x0b\x32\x13.reloc.v1.Ellipsoid\"\xfc\x01\n\x08SceneMap\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\r\n\x05units\x18\x02 \x01(\t\x12\n\n\x02up\x18\x03 \x03(\x01\x12G\n\x14\x63\x61tegory_id_to_label\x18\x04 \x03(\x0b\x32).reloc.v1.SceneMap.CategoryIdToLabelEntry\x12&\n\x07objects\x18\x05 \x03(\x0b\x32\x15.reloc.v1.SceneObject\x12\x12\n\x05\x66loor\x18\x06 \x01(\x01H\x00\x88\x01\x01\x1a\x38\n\x16\x43\x61tegoryIdToLabelEntry\x12\x0b\n\x03key\x18\x01 \x01(\x03\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\x42\x08\n\x06_floor2\xa7\x02\n\x0bRelocalizer\x12\x41\n\x08Localize\x12\x19.reloc.v1.LocalizeRequest\x1a\x1a.reloc.v1.LocalizeResponse\x12Q\n\x0eLocalizeStream\x12\x19.reloc.v1.LocalizeRequest\x1a .reloc.v1.LocalizeStreamResponse(\x01\x30\x01\x12G\n\nListScenes\x12\x1b.reloc.v1.ListScenesRequest\x1a\x1c.reloc.v1.ListScenesResponse\x12\x39\n\x08GetScene\x12\x19.reloc.v1.GetSceneRequest\x1a\x12.reloc.v1.SceneMapb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n6service/api/grpc/_generated/reloc/v1/relocalizer.proto\x12\x08reloc.v1\x1a\x1cgoogle/protobuf/struct.proto\"k\n\x06\x43\x61mera\x12\r\n\x05width\x18\x01 \x01(\x05\x12\x0e\n\x06height\x18\x02 \x01(\x05\x12\n\n\x02\x66x\x18\x03 \x01(\x01\x12\n\n\x02\x66y\x18\x04 \x01(\x01\x12\n\n\x02\x63x\x18\x05 \x01(\x01\x12\n\n\x02\x63y\x18\x06 \x01(\x01\x12\x12\n\ndistortion\x18\x07 \x03(\x01\"8\n\nQuaternion\x12\t\n\x01x\x18\x01 \x01(\x01\x12\t\n\x01y\x18\x02 \x01(\x01\x12\t\n\x01z\x18\x03 \x01(\x01\x12\t\n\x01w\x18\x04 \x01(\x01\"6\n\x07\x45llipse\x12\x0e\n\x06\x63\x65nter\x18\x01 \x03(\x01\x12\x0c\n\x04\x61xes\x18\x02 \x03(\x01\x12\r\n\x05\x61ngle\x18\x03 \x01(\x01\"i\n\tDetection\x12\r\n\x05label\x18\x01 \x01(\t\x12\x0b\n\x03\x62ox\x18\x02 \x03(\x01\x12\"\n\x07\x65llipse\x18\x03 \x01(\x0b\x32\x11.reloc.v1.Ellipse\x12\x12\n\x05score\x18\x04 \x01(\x01H\x00\x88\x01\x01\x42\x08\n\x06_score\"\xf7\x02\n\x0fLocalizeRequest\x12\x12\n\x05scene\x18\x01 \x01(\tH\x00\x88\x01\x01\x12 \n\x06\x63\x61mera\x18\x02 \x01(\x0b\x32\x10.reloc.v1.Camera\x12)\n\x0borientation\x18\x03 \x01(\x0b\x32\x14.reloc.v1.Quaternion\x12\x13\n\x0b\x63\x61mera_axes\x18\x04 \x01(\t\x12\x16\n\x0ehas_detections\x18\x05 \x01(\x08\x12\'\n\ndetections\x18\x06 \x03(\x0b\x32\x13.reloc.v1.Detection\x12\x14\n\x0c\x65llipse_mode\x18\x07 \x01(\t\x12\r\n\x05image\x18\x08 \x01(\x0c\x12\x17\n\nrequest_id\x18\t \x01(\tH\x01\x88\x01\x01\x12\x31\n\x11\x63\x61pture_timestamp\x18\x0b \x01(\x0b\x32\x16.google.protobuf.Value\x12\x1d\n\x15orientation_sigma_deg\x18\x0c \x01(\x01\x42\x08\n\x06_sceneB\r\n\x0b_request_idJ\x04\x08\n\x10\x0b\"s\n\x04Pose\x12\x10\n\x08position\x18\x01 \x03(\x01\x12)\n\x0borientation\x18\x02 \x01(\x0b\x32\x14.reloc.v1.Quaternion\x12\x16\n\x0eworld_from_cam\x18\x03 \x03(\x01\x12\x16\n\x0e\x63\x61m_from_world\x18\x04 \x03(\x01\"\xa3\x01\n\rEllipseResult\x12\r\n\x05label\x18\x01 \x01(\t\x12\x12\n\x05score\x18\x02 \x01(\x01H\x00\x88\x01\x01\x12\x0b\n\x03\x62ox\x18\x03 \x03(\x01\x12\"\n\x07\x65llipse\x18\x04 \x01(\x0b\x32\x11.reloc.v1.Ellipse\x12\x16\n\tobject_id\x18\x05 \x01(\x03H\x01\x88\x01\x01\x12\x0e\n\x06inlier\x18\x06 \x01(\x08\x42\x08\n\x06_scoreB\x0c\n\n_object_id\"~\n\x07Quality\x12\x16\n\x0enum_detections\x18\x01 \x01(\x05\x12\x13\n\x0bnum_inliers\x18\x02 \x01(\x05\x12\x0e\n\x06solver\x18\x03 \x01(\t\x12\x10\n\x08mean_iou\x18\x04 \x01(\x01\x12\x16\n\tlog10_nfa\x18\x05 \x01(\x01H\x00\x88\x01\x01\x42\x0c\n\n_log10_nfa\"U\n\x0b\x43onventions\x12\x13\n\x0b\x63\x61mera_axes\x18\x01 \x01(\t\x12\x12\n\nquaternion\x18\x02 \x01(\t\x12\r\n\x05units\x18\x03 \x01(\t\x12\x0e\n\x06pixels\x18\x04 \x01(\t\"\xb4\x03\n\x10LocalizeResponse\x12\x0e\n\x06status\x18\x01 \x01(\t\x12\x16\n\x0e\x66\x61ilure_reason\x18\x02 \x01(\t\x12\x1c\n\x04pose\x18\x03 \x01(\x0b\x32\x0e.reloc.v1.Pose\x12)\n\x08\x65llipses\x18\x04 \x03(\x0b\x32\x17.reloc.v1.EllipseResult\x12\"\n\x07quality\x18\x05 \x01(\x0b\x32\x11.reloc.v1.Quality\x12=\n\ntimings_ms\x18\x06 \x03(\x0b\x32).reloc.v1.LocalizeResponse.TimingsMsEntry\x12\r\n\x05scene\x18\x07 \x01(\t\x12\x17\n\nrequest_id\x18\x08 \x01(\tH\x00\x88\x01\x01\x12*\n\x0b\x63onventions\x18\n \x01(\x0b\x32\x15.reloc.v1.Conventions\x12\x31\n\x11\x63\x61pture_timestamp\x18\x0b \x01(\x0b\x32\x16.google.protobuf.Value\x1a\x30\n\x0eTimingsMsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\x42\r\n\x0b_request_idJ\x04\x08\t\x10\n\"7\n\x07Problem\x12\x0c\n\x04\x63ode\x18\x01 \x01(\t\x12\x0e\n\x06status\x18\x02 \x01(\x05\x12\x0e\n\x06\x64\x65tail\x18\x03 \x01(\t\"x\n\x16LocalizeStreamResponse\x12.\n\x08response\x18\x01 \x01(\x0b\x32\x1a.reloc.v1.LocalizeResponseH\x00\x12$\n\x07problem\x18\x02 \x01(\x0b\x32\x11.reloc.v1.ProblemH\x00\x42\x08\n\x06result\"\x13\n\x11ListScenesRequest\"n\n\x0cSceneSummary\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x13\n\x0bnum_objects\x18\x02 \x01(\x05\x12\x0e\n\x06labels\x18\x03 \x03(\t\x12\x14\n\x0chas_detector\x18\x04 \x01(\x08\x12\x15\n\rhas_predictor\x18\x05 \x01(\x08\"<\n\x12ListScenesResponse\x12&\n\x06scenes\x18\x01 \x03(\x0b\x32\x16.reloc.v1.SceneSummary\"\x1f\n\x0fGetSceneRequest\x12\x0c\n\x04name\x18\x01 \x01(\t\"4\n\tEllipsoid\x12\x0e\n\x06\x63\x65nter\x18\x01 \x03(\x01\x12\x0c\n\x04\x61xes\x18\x02 \x03(\x01\x12\t\n\x01R\x18\x03 \x03(\x01\"]\n\x0bSceneObject\x12\x11\n\tobject_id\x18\x01 \x01(\x03\x12\x13\n\x0b\x63\x61tegory_id\x18\x02 \x01(\x03\x12&\n\tellipsoid\x18\x03 \x01(\x0b\x32\x13.reloc.v1.Ellipsoid\"\xfc\x01\n\x08SceneMap\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\r\n\x05units\x18\x02 \x01(\t\x12\n\n\x02up\x18\x03 \x03(\x01\x12G\n\x14\x63\x61tegory_id_to_label\x18\x04 \x03(\x0b\x32).reloc.v1.SceneMap.CategoryIdToLabelEntry\x12&\n\x07objects\x18\x05 \x03(\x0b\x32\x15.reloc.v1.SceneObject\x12\x12\n\x05\x66loor\x18\x06 \x01(\x01H\x00\x88\x01\x01\x1a\x38\n\x16\x43\x61tegoryIdToLabelEntry\x12\x0b\n\x03key\x18\x01 \x01(\x03\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\x42\x08\n\x06_floor2\xa7\x02\n\x0bRelocalizer\x12\x41\n\x08Localize\x12\x19.reloc.v1.LocalizeRequest\x1a\x1a.reloc.v1.LocalizeResponse\x12Q\n\x0eLocalizeStream\x12\x19.reloc.v1.LocalizeRequest\x1a .reloc.v1.LocalizeStreamResponse(\x01\x30\x01\x12G\n\nListScenes\x12\x1b.reloc.v1.ListScenesRequest\x1a\x1c.reloc.v1.ListScenesResponse\x12\x39\n\x08GetScene\x12\x19.reloc.v1.GetSceneRequest\x1a\x12.reloc.v1.SceneMapb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -45,39 +45,39 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_DETECTION']._serialized_start=321
   _globals['_DETECTION']._serialized_end=426
   _globals['_LOCALIZEREQUEST']._serialized_start=429
-  _globals['_LOCALIZEREQUEST']._serialized_end=773
-  _globals['_POSE']._serialized_start=775
-  _globals['_POSE']._serialized_end=890
-  _globals['_ELLIPSERESULT']._serialized_start=893
-  _globals['_ELLIPSERESULT']._serialized_end=1056
-  _globals['_QUALITY']._serialized_start=1058
-  _globals['_QUALITY']._serialized_end=1184
-  _globals['_CONVENTIONS']._serialized_start=1186
-  _globals['_CONVENTIONS']._serialized_end=1271
-  _globals['_LOCALIZERESPONSE']._serialized_start=1274
-  _globals['_LOCALIZERESPONSE']._serialized_end=1710
-  _globals['_LOCALIZERESPONSE_TIMINGSMSENTRY']._serialized_start=1641
-  _globals['_LOCALIZERESPONSE_TIMINGSMSENTRY']._serialized_end=1689
-  _globals['_PROBLEM']._serialized_start=1712
-  _globals['_PROBLEM']._serialized_end=1767
-  _globals['_LOCALIZESTREAMRESPONSE']._serialized_start=1769
-  _globals['_LOCALIZESTREAMRESPONSE']._serialized_end=1889
-  _globals['_LISTSCENESREQUEST']._serialized_start=1891
-  _globals['_LISTSCENESREQUEST']._serialized_end=1910
-  _globals['_SCENESUMMARY']._serialized_start=1912
-  _globals['_SCENESUMMARY']._serialized_end=2022
-  _globals['_LISTSCENESRESPONSE']._serialized_start=2024
-  _globals['_LISTSCENESRESPONSE']._serialized_end=2084
-  _globals['_GETSCENEREQUEST']._serialized_start=2086
-  _globals['_GETSCENEREQUEST']._serialized_end=2117
-  _globals['_ELLIPSOID']._serialized_start=2119
-  _globals['_ELLIPSOID']._serialized_end=2171
-  _globals['_SCENEOBJECT']._serialized_start=2173
-  _globals['_SCENEOBJECT']._serialized_end=2266
-  _globals['_SCENEMAP']._serialized_start=2269
-  _globals['_SCENEMAP']._serialized_end=2521
-  _globals['_SCENEMAP_CATEGORYIDTOLABELENTRY']._serialized_start=2455
-  _globals['_SCENEMAP_CATEGORYIDTOLABELENTRY']._serialized_end=2511
-  _globals['_RELOCALIZER']._serialized_start=2524
-  _globals['_RELOCALIZER']._serialized_end=2819
+  _globals['_LOCALIZEREQUEST']._serialized_end=804
+  _globals['_POSE']._serialized_start=806
+  _globals['_POSE']._serialized_end=921
+  _globals['_ELLIPSERESULT']._serialized_start=924
+  _globals['_ELLIPSERESULT']._serialized_end=1087
+  _globals['_QUALITY']._serialized_start=1089
+  _globals['_QUALITY']._serialized_end=1215
+  _globals['_CONVENTIONS']._serialized_start=1217
+  _globals['_CONVENTIONS']._serialized_end=1302
+  _globals['_LOCALIZERESPONSE']._serialized_start=1305
+  _globals['_LOCALIZERESPONSE']._serialized_end=1741
+  _globals['_LOCALIZERESPONSE_TIMINGSMSENTRY']._serialized_start=1672
+  _globals['_LOCALIZERESPONSE_TIMINGSMSENTRY']._serialized_end=1720
+  _globals['_PROBLEM']._serialized_start=1743
+  _globals['_PROBLEM']._serialized_end=1798
+  _globals['_LOCALIZESTREAMRESPONSE']._serialized_start=1800
+  _globals['_LOCALIZESTREAMRESPONSE']._serialized_end=1920
+  _globals['_LISTSCENESREQUEST']._serialized_start=1922
+  _globals['_LISTSCENESREQUEST']._serialized_end=1941
+  _globals['_SCENESUMMARY']._serialized_start=1943
+  _globals['_SCENESUMMARY']._serialized_end=2053
+  _globals['_LISTSCENESRESPONSE']._serialized_start=2055
+  _globals['_LISTSCENESRESPONSE']._serialized_end=2115
+  _globals['_GETSCENEREQUEST']._serialized_start=2117
+  _globals['_GETSCENEREQUEST']._serialized_end=2148
+  _globals['_ELLIPSOID']._serialized_start=2150
+  _globals['_ELLIPSOID']._serialized_end=2202
+  _globals['_SCENEOBJECT']._serialized_start=2204
+  _globals['_SCENEOBJECT']._serialized_end=2297
+  _globals['_SCENEMAP']._serialized_start=2300
+  _globals['_SCENEMAP']._serialized_end=2552
+  _globals['_SCENEMAP_CATEGORYIDTOLABELENTRY']._serialized_start=2486
+  _globals['_SCENEMAP_CATEGORYIDTOLABELENTRY']._serialized_end=2542
+  _globals['_RELOCALIZER']._serialized_start=2555
+  _globals['_RELOCALIZER']._serialized_end=2850
 # @@protoc_insertion_point(module_scope)
