@@ -9,7 +9,6 @@ the answer); the transports run it on worker threads, never on an event loop.
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import cv2
@@ -135,18 +134,4 @@ def serve(req: LocalizeFields, raw_image: bytes | None, settings: Settings,
     except LocalizeError as exc:
         raise ApiError.from_localize(exc) from exc
     metrics.localized(result)
-    response = to_response(result, req)
-    if not _finite(response.model_dump()):
-        raise RuntimeError("the answer has a non-finite number")  # a bug: answered as 500
-    return response
-
-
-def _finite(value: Any) -> bool:
-    """Whether every float in a nested structure of dicts and lists is finite."""
-    if isinstance(value, float):
-        return math.isfinite(value)
-    if isinstance(value, dict):
-        return all(_finite(v) for v in value.values())
-    if isinstance(value, list | tuple):
-        return all(_finite(v) for v in value)
-    return True
+    return to_response(result, req)  # a non-finite number fails here: a 500, a bug

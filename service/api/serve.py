@@ -70,7 +70,7 @@ def serve(settings: Settings) -> None:
     if settings.warm_up:
         log.info("pose kernels ready in %.1f s", pose_warm_up())
     localizer = _registry(settings, metrics)
-    _say_who_may_call(settings)
+    _say_who_may_call(settings.host, localizer.now.keys)
     _reload_on_sighup(localizer)
     if settings.watch:
         _watch(localizer, settings)
@@ -150,18 +150,17 @@ def _watch(registry: Registry, settings: Settings, period_s: float = 1.0) -> Non
     threading.Thread(target=loop, name="watch", daemon=True).start()
 
 
-def _say_who_may_call(settings: Settings) -> None:
+def _say_who_may_call(host: str, keys: Keys) -> None:
     """Log whether keys are required (key names only).
 
     An open service that listens beyond loopback says so with a warning.
     """
-    keys = Keys.load(settings.api_keys_file)
     if keys.enabled:
         log.info("API keys required: %d keys (%s)", len(keys.keys),
                  ", ".join(k.name for k in keys.keys))
-    elif not ipaddress.ip_address(_resolve(settings.host)).is_loopback:
+    elif not ipaddress.ip_address(_resolve(host)).is_loopback:
         log.warning("no API keys (--api-keys): anyone who reaches %s may localize against "
-                    "every scene", settings.host)
+                    "every scene", host)
 
 
 def _resolve(host: str) -> str:

@@ -59,19 +59,8 @@ def _corner_box(x1: float, y1: float, x2: float, y2: float) -> tuple[float, ...]
 def parse_coco(data: dict[str, Any]) -> list[BoxAnnotation]:
     """A COCO document's boxes (see the module for the conversion)."""
     check = Checker()
-    images, labels = {}, {}
-    for i, im in enumerate(data.get("images") or []):
-        with check.at("images"), check.at(i):
-            if isinstance(im, dict) and isinstance(im.get("file_name"), str) and "id" in im:
-                images[im["id"]] = im["file_name"]
-            else:
-                check.fail("needs an id and a file_name")
-    for i, cat in enumerate(data.get("categories") or []):
-        with check.at("categories"), check.at(i):
-            if isinstance(cat, dict) and isinstance(cat.get("name"), str) and "id" in cat:
-                labels[cat["id"]] = cat["name"]
-            else:
-                check.fail("needs an id and a name")
+    images = _by_id(check, data, "images", "file_name")
+    labels = _by_id(check, data, "categories", "name")
     out = []
     for i, ann in enumerate(data.get("annotations") or []):
         with check.at("annotations"), check.at(i):
@@ -102,6 +91,18 @@ def parse_coco(data: dict[str, Any]) -> list[BoxAnnotation]:
             out.append(BoxAnnotation(images[image], labels[category], oid,
                                      (box[0], box[1], box[2], box[3])))
     check.raise_if_any("COCO annotations")
+    return out
+
+
+def _by_id(check: Checker, data: dict[str, Any], section: str, field: str) -> dict[Any, str]:
+    """``{id: entry[field]}`` of a COCO section (``images``, ``categories``)."""
+    out = {}
+    for i, entry in enumerate(data.get(section) or []):
+        with check.at(section), check.at(i):
+            if isinstance(entry, dict) and isinstance(entry.get(field), str) and "id" in entry:
+                out[entry["id"]] = entry[field]
+            else:
+                check.fail(f"needs an id and a {field}")
     return out
 
 

@@ -25,7 +25,13 @@ import numpy as np
 
 from service.geometry.camera import CameraIntrinsics
 from service.geometry.rigid import CV_FROM_GL, Rigid3
-from service.scene.dataset import PosedImage, nearest_rotation
+from service.scene.dataset import (
+    PosedImage,
+    camera_from_K,
+    image_header,
+    image_path,
+    nearest_rotation,
+)
 from service.scene.validation import Checker
 
 #: ``x_zup = ZUP_FROM_YUP @ x_yup``: the y-up world turned so that its up is +z.
@@ -61,17 +67,9 @@ def _frame(check: Checker, entry: Any, base_dir: Path) -> PosedImage | None:
     if not isinstance(entry, dict):
         check.fail("must be an object")
         return None
-    name = entry.get("file_name")
-    if not isinstance(name, str) or not name:
-        with check.at("file_name"):
-            check.fail("must be a non-empty string")
-        name = None
-    size = []
-    for key in ("width", "height"):
-        value = check.field(entry, key)
-        with check.at(key):
-            size.append(None if value is None else check.integer(value, positive=True))
-    camera = _intrinsics(check, entry, size)
+    name, width, height = image_header(check, entry)
+    camera = None if width is None or height is None else _intrinsics(check, entry, width,
+                                                                        height)
     with check.at("world_from_cam"):
         matrix = check.matrix(entry.get("world_from_cam"), 4, 4)
     pose = None
@@ -89,32 +87,22 @@ def _frame(check: Checker, entry: Any, base_dir: Path) -> PosedImage | None:
                     pose = ar_pose_to_cam_from_world(M, R)
     if name is None or camera is None or pose is None:
         return None
-    path = Path(name) if Path(name).is_absolute() else base_dir / name
-    return PosedImage(name, path, camera, pose)
+    return PosedImage(name, image_path(name, base_dir), camera, pose)
 
 
-def _intrinsics(check: Checker, entry: dict[str, Any], size: list[int | None]
+def _intrinsics(check: Checker, entry: dict[str, Any], width: int, height: int
                 ) -> CameraIntrinsics | None:
-    if size[0] is None or size[1] is None:
-        return None
-    if "K" in entry:
-        with check.at("K"):
+    """The frame's intrinsics, from ``K`` or ``intrinsics [fx, fy, cx, cy]``."""
+    key = "K" if "K" in entry else "intrinsics"
+    with check.at(key):
+        if key == "K":
             K = check.matrix(entry["K"], 3, 3)
-            if K is None:
-                return None
-            fx, fy, cx, cy = K[0][0], K[1][1], K[0][2], K[1][2]
-    else:
-        with check.at("intrinsics"):
+        else:
             values = check.vector(entry.get("intrinsics"), 4)
-            if values is None:
-                return None
-            fx, fy, cx, cy = values
-    try:
-        return CameraIntrinsics(size[0], size[1], fx, fy, cx, cy)
-    except ValueError as exc:
-        with check.at("intrinsics"):
-            check.fail(str(exc))
-        return None
+            K = None if values is None else [[values[0], 0.0, values[2]],
+                                             [0.0, values[1], values[3]], [0.0, 0.0, 1.0]]
+        return None if K is None else camera_from_K(check, np.asarray(K, float), width,
+                                                     height)
 
 
 def load_ar_poses(path: str | Path) -> list[PosedImage]:

@@ -77,10 +77,12 @@ def parse_dataset(data: Any, base_dir: Path) -> list[PosedImage]:
     return images
 
 
-def _image(check: Checker, entry: Any, base_dir: Path) -> PosedImage | None:
-    if not isinstance(entry, dict):
-        check.fail("must be an object")
-        return None
+def image_header(check: Checker, entry: dict[str, Any]
+                 ) -> tuple[str | None, int | None, int | None]:
+    """An image entry's ``file_name``, ``width`` and ``height`` (None where reported bad).
+
+    Shared by every format that lists posed images (this one, AR poses).
+    """
     name = check.field(entry, "file_name")
     if name is not None and (not isinstance(name, str) or not name):
         with check.at("file_name"):
@@ -91,6 +93,29 @@ def _image(check: Checker, entry: Any, base_dir: Path) -> PosedImage | None:
         value = check.field(entry, key)
         with check.at(key):
             size.append(None if value is None else check.integer(value, positive=True))
+    return name, size[0], size[1]
+
+
+def image_path(name: str, base_dir: Path) -> Path:
+    """Where an entry's image is: ``file_name`` relative to the file's folder, or absolute."""
+    return Path(name) if Path(name).is_absolute() else base_dir / name
+
+
+def camera_from_K(check: Checker, K: np.ndarray, width: int, height: int
+                  ) -> CameraIntrinsics | None:
+    """The intrinsics of a (3, 3) ``K`` and an image size, or a reported problem."""
+    try:
+        return CameraIntrinsics.from_K(K, width, height)
+    except ValueError as exc:
+        check.fail(str(exc))
+        return None
+
+
+def _image(check: Checker, entry: Any, base_dir: Path) -> PosedImage | None:
+    if not isinstance(entry, dict):
+        check.fail("must be an object")
+        return None
+    name, width, height = image_header(check, entry)
     with check.at("K"):
         K = check.matrix(entry.get("K"), 3, 3)
     with check.at("R"):
@@ -99,9 +124,9 @@ def _image(check: Checker, entry: Any, base_dir: Path) -> PosedImage | None:
         t = check.vector(entry.get("t"), 3)
     camera = pose = None
     fix = 0.0
-    if K is not None and size[0] is not None and size[1] is not None:
+    if K is not None and width is not None and height is not None:
         with check.at("K"):
-            camera = _camera(check, np.asarray(K), size[0], size[1])
+            camera = camera_from_K(check, np.asarray(K), width, height)
     if R is not None and t is not None:
         with check.at("R"):
             rotation, fix = nearest_rotation(check, np.asarray(R, float))
@@ -110,8 +135,7 @@ def _image(check: Checker, entry: Any, base_dir: Path) -> PosedImage | None:
     annotations = _annotations(check, entry.get("annotations", []))
     if name is None or camera is None or pose is None or annotations is None:
         return None
-    path = Path(name) if Path(name).is_absolute() else base_dir / name
-    return PosedImage(name, path, camera, pose, tuple(annotations), fix)
+    return PosedImage(name, image_path(name, base_dir), camera, pose, tuple(annotations), fix)
 
 
 def nearest_rotation(check: Checker, R: np.ndarray) -> tuple[np.ndarray | None, float]:
@@ -132,14 +156,6 @@ def nearest_rotation(check: Checker, R: np.ndarray) -> tuple[np.ndarray | None, 
     U, _, Vt = np.linalg.svd(R)
     fixed = U @ Vt
     return fixed, float(np.max(np.abs(fixed - R)))
-
-
-def _camera(check: Checker, K: np.ndarray, width: int, height: int) -> CameraIntrinsics | None:
-    try:
-        return CameraIntrinsics.from_K(K, width, height)
-    except ValueError as exc:
-        check.fail(str(exc))
-        return None
 
 
 def _annotations(check: Checker, raw: Any) -> list[Annotation] | None:

@@ -155,7 +155,7 @@ def test_grpc_requires_a_known_key(servers: Live) -> None:
 def test_no_key_or_hash_reaches_a_log_line(servers: Live, keys_file: Path,
                                            caplog: pytest.LogCaptureFixture) -> None:
     with caplog.at_level(logging.DEBUG):
-        _say_who_may_call(Settings(api_keys_file=keys_file, host="0.0.0.0"))
+        _say_who_may_call("0.0.0.0", Keys.load(keys_file))
         for key in (ALL_KEY, TABLE_KEY, "wrong-key"):
             post(servers, TABLETOP, authorization=f"Bearer {key}")
             with grpc.insecure_channel(servers.grpc) as channel:
@@ -178,7 +178,7 @@ def test_no_key_or_hash_reaches_a_log_line(servers: Live, keys_file: Path,
 
 def test_an_open_service_beyond_loopback_says_so(caplog: pytest.LogCaptureFixture) -> None:
     with caplog.at_level(logging.WARNING):
-        _say_who_may_call(Settings(host="127.0.0.1"))
+        _say_who_may_call("127.0.0.1", Keys.load(None))
         assert not caplog.records
-        _say_who_may_call(Settings(host="0.0.0.0"))
+        _say_who_may_call("0.0.0.0", Keys.load(None))
     assert any("no API keys" in r.getMessage() for r in caplog.records)

@@ -191,7 +191,7 @@ async def _read(request: Request, settings: Settings
     else:
         raise ApiError(415, "unsupported_media_type",
                        "send application/json or multipart/form-data")
-    if req.detections is not None:
+    if req.detections is not None:  # before the scene is resolved, as gRPC counts
         check_detection_count(len(req.detections), settings)
     return req, image
 
@@ -203,11 +203,20 @@ def _compute(ticket: Ticket, req: LocalizeFields, image: bytes | None, settings:
         return serve(req, image, settings, localizer, metrics)
 
 
+def _check_value_budget(commas: int, settings: Settings) -> None:
+    """413 ``too_many_detections`` before anything parses the JSON.
+
+    Refuses JSON with more values than the detections allowed could hold
+    (:data:`COMMAS_PER_DETECTION`).
+    """
+    if commas > COMMAS_PER_DETECTION * settings.max_detections + 1000:
+        raise ApiError(413, "too_many_detections", "the request holds more values than "
+                       f"{settings.max_detections} detections can")
+
+
 def parse_json(body: bytes, settings: Settings) -> tuple[LocalizeFields, bytes | None]:
     """The request model and raw image of a JSON body (blocking)."""
-    if body.count(b",") > COMMAS_PER_DETECTION * settings.max_detections + 1000:
-        raise ApiError(413, "too_many_detections", "the body holds more values than "
-                       f"{settings.max_detections} detections can")
+    _check_value_budget(body.count(b","), settings)
     try:
         req = LocalizeRequest.model_validate_json(body)
     except ValidationError as exc:
@@ -227,9 +236,7 @@ def parse_request_part(data: bytes, settings: Settings) -> LocalizeFields:
         text = data.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise ApiError(400, "malformed_json", "the 'request' part is not UTF-8") from exc
-    if text.count(",") > COMMAS_PER_DETECTION * settings.max_detections + 1000:
-        raise ApiError(413, "too_many_detections", "the request part holds more values than "
-                       f"{settings.max_detections} detections can")
+    _check_value_budget(text.count(","), settings)
     try:
         return LocalizeFields.model_validate_json(text)
     except ValidationError as exc:

@@ -31,6 +31,12 @@ class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
+class Answer(BaseModel):
+    """A part of an answer: a non-finite number in it is a bug, refused when it is built."""
+
+    model_config = ConfigDict(allow_inf_nan=False)
+
+
 class CameraIn(Strict):
     """Pinhole intrinsics of the frame (px), optional OpenCV distortion."""
 
@@ -81,7 +87,7 @@ class EllipseIn(Strict):
     angle: float = Field(ge=-1000, le=1000, examples=[0.3])
 
 
-class EllipseIO(BaseModel):
+class EllipseIO(Answer):
     """An ellipse of the answer: centre px, semi-axes px (a >= b), angle in [-pi/2, pi/2)."""
 
     center: tuple[float, float]
@@ -148,7 +154,7 @@ class LocalizeMultipart(BaseModel):
                                 json_schema_extra={"format": "binary"})
 
 
-class PoseOut(BaseModel):
+class PoseOut(Answer):
     """The camera pose in the scene's world frame."""
 
     position: Vec3 = Field(description="camera centre in the world (m)")
@@ -157,7 +163,7 @@ class PoseOut(BaseModel):
     cam_from_world: list[list[float]] = Field(description="4x4, row-major")
 
 
-class EllipseOut(BaseModel):
+class EllipseOut(Answer):
     """A detection of the answer: the ellipse used, its match and whether it is an inlier."""
 
     label: str
@@ -168,7 +174,7 @@ class EllipseOut(BaseModel):
     inlier: bool
 
 
-class Quality(BaseModel):
+class Quality(Answer):
     """How well the pose is supported."""
 
     num_detections: int
@@ -190,7 +196,7 @@ class Conventions(BaseModel):
     pixels: str = "x right, y down, top-left pixel centre at (0, 0)"
 
 
-class LocalizeResponse(BaseModel):
+class LocalizeResponse(Answer):
     """The answer; HTTP 200 whether or not the frame was localized."""
 
     status: Literal["localized", "not_localized"]
