@@ -23,6 +23,17 @@ on (``max_log10_nfa`` -2, the default) and off, how often frames with only 3–5
 detections among as many spurious ones are answered and right, and how often frames of
 random ellipses with the scene's labels (20–256 of them, no prior; with a random prior for
 P1E) are answered at all — every such answer is false.
+
+The AR-priors table compares, on the same frames (camera roll up to ±30°, 1 px), what an AR
+client can send: nothing, an exact orientation, a compass-noisy one (±2° per Euler angle)
+held exact or with its spread (``orientation_sigma_deg`` 3), and gravity alone (exact, or
+with 0.5° of noise per axis, the default ``gravity_sigma_deg``). Frames with two objects
+compare P2E (zero roll assumed) with gravity; frames with one object show what the
+one-object gravity scan answers.
+
+The uncertainty table checks the reported spread (``quality.position_std_m``,
+``orientation_std_deg``) against the observed errors over many frames: the ratio of the RMS
+error to the RMS reported spread (1 = calibrated; the target is within 1/1.5–1.5).
 """
 
 from __future__ import annotations
@@ -41,6 +52,7 @@ from scipy.spatial.transform import Rotation
 from bench.common import write_results
 from service.geometry.ellipse import Ellipse
 from service.geometry.rigid import Rigid3, rotation_angle_deg
+from service.geometry.types import FloatArray
 from service.pose.estimate import estimate_pose
 from service.pose.types import PoseOptions, PoseProblem
 from tests.fixtures.scenes import Scene, SceneOptions, make_ellipsoid_scene, subset
@@ -226,8 +238,128 @@ def significance_table(n: int, seed: int) -> list[dict[str, Any]]:
     return rows
 
 
+def _tilt(rng: np.random.Generator, sigma_deg: float) -> FloatArray:
+    """A random rotation (3, 3) with N(0, sigma) degrees about each axis."""
+    return Rotation.from_rotvec(np.radians(sigma_deg) * rng.normal(size=3)).as_matrix()
+
+
+def _compass(rng: np.random.Generator) -> FloatArray:
+    """A compass-like error (3, 3): uniform ±2° on each Euler angle."""
+    return Rotation.from_euler("xyz", rng.uniform(-2, 2, 3), degrees=True).as_matrix()
+
+
+def _ar_frames(n: int, count: int | None, seed: int) -> list[Scene]:
+    """Frames (n), roll ±30°, 1 px; keep the first ``count`` true detections (None: all)."""
+    rng = np.random.default_rng(seed)
+    frames: list[Scene] = []
+    while len(frames) < n:
+        scene = make_ellipsoid_scene(rng, SceneOptions(roll_deg=30.0, noise_px=1.0,
+                                                       min_visible=count or 4))
+        if count is not None:
+            real = np.flatnonzero(scene.true_match >= 0)[:count]
+            scene = subset(scene, real)
+            if len(set(scene.problem.detection_labels.tolist())) < count:
+                continue  # distinct labels: the table is about the solvers
+        frames.append(scene)
+    return frames
+
+
+#: AR clients' inputs: name -> (orientation prior, its spread, gravity) of a frame.
+ArInput = Callable[[Scene, np.random.Generator], tuple[Any, float, Any]]
+DOWN = np.array([0.0, 0.0, -1.0])
+AR_INPUTS: dict[str, ArInput] = {
+    "nothing": lambda s, rng: (None, 0.0, None),
+    "exact orientation": lambda s, rng: (s.cam_from_world.R.T, 0.0, None),
+    "compass ±2°, held": lambda s, rng: (s.cam_from_world.R.T @ _compass(rng), 0.0, None),
+    "compass ±2°, sigma 3°": lambda s, rng: (s.cam_from_world.R.T @ _compass(rng), 3.0, None),
+    "gravity": lambda s, rng: (None, 0.0, s.cam_from_world.R @ DOWN),
+    "gravity, 0.5° noise": lambda s, rng: (None, 0.0, _tilt(rng, 0.5)
+                                        @ s.cam_from_world.R @ DOWN),
+}
+
+
+def _run_ar(frames: list[Scene], make: ArInput, seed: int) -> dict[str, Any]:
+    """Median errors, localized rate, median time and the solvers used over the frames."""
+    rng = np.random.default_rng(seed)
+    pos, rot, times, solvers = [], [], [], set()
+    for scene in frames:
+        prior, sigma, gravity = make(scene, rng)
+        start = time.perf_counter()
+        report = estimate_pose(scene.problem, PoseOptions(orientation_prior_sigma_deg=sigma),
+                               prior, gravity)
+        times.append(time.perf_counter() - start)
+        if not report.success:
+            pos.append(np.inf)
+            rot.append(np.inf)
+            continue
+        solvers.add(str(report.solver))
+        pose, truth = report.cam_from_world, scene.cam_from_world
+        pos.append(float(np.linalg.norm(pose.origin_of_b_in_a - truth.origin_of_b_in_a)))
+        rot.append(rotation_angle_deg(pose.R, truth.R))
+    pos_a, rot_a = np.array(pos), np.array(rot)
+    return {"median_position_m": float(np.median(pos_a)),
+            "median_rotation_deg": float(np.median(rot_a)),
+            "answered": float(np.mean(np.isfinite(pos_a))),
+            "localized": float(np.mean((pos_a < 0.10) & (rot_a < 5.0))),
+            "median_ms": 1e3 * statistics.median(times), "solvers": sorted(solvers)}
+
+
+def ar_priors_table(n: int, seed: int) -> list[dict[str, Any]]:
+    """Each AR input on the same frames: >= 4 objects, exactly 2, exactly 1."""
+    rows = []
+    groups = {">= 4 objects": (None, list(AR_INPUTS)),
+              "2 objects": (2, ["nothing", "gravity", "gravity, 0.5° noise"]),
+              "1 object": (1, ["exact orientation", "gravity", "gravity, 0.5° noise"])}
+    for g, (frames_name, (count, inputs)) in enumerate(groups.items()):
+        frames = _ar_frames(n, count, seed + 100 + g)
+        for name in inputs:
+            rows.append({"frames": frames_name, "input": name,
+                         **_run_ar(frames, AR_INPUTS[name], seed)})
+    return rows
+
+
+def uncertainty_table(n: int, seed: int) -> list[dict[str, Any]]:
+    """RMS error over RMS reported spread, per input and noise (localized frames only)."""
+    rows = []
+    cases = {"nothing (p3p)": (None, "nothing"), "exact orientation (p1e)":
+             (None, "exact orientation"), "compass ±2°, sigma 3°": (None, "compass ±2°, sigma 3°"),
+             "gravity, 0.5° noise": (None, "gravity, 0.5° noise"),
+             "gravity, 0.5° noise, 2 objects": (2, "gravity, 0.5° noise")}
+    for noise in (0.5, 2.0):
+        for name, (count, key) in cases.items():
+            rng = np.random.default_rng(seed + 200)
+            err_p, err_r, std_p, std_r = [], [], [], []
+            for _ in range(n):
+                scene = make_ellipsoid_scene(rng, SceneOptions(roll_deg=30.0, noise_px=noise,
+                                                               min_visible=count or 4))
+                if count is not None:
+                    scene = subset(scene, np.flatnonzero(scene.true_match >= 0)[:count])
+                prior, sigma, gravity = AR_INPUTS[key](scene, rng)
+                report = estimate_pose(scene.problem,
+                                       PoseOptions(orientation_prior_sigma_deg=sigma), prior,
+                                       gravity)
+                if not report.success or report.covariance is None:
+                    continue
+                pose, truth = report.cam_from_world, scene.cam_from_world
+                e = float(np.linalg.norm(pose.origin_of_b_in_a - truth.origin_of_b_in_a))
+                if e > 0.10:
+                    continue  # a wrong association, not noise
+                err_p.append(e)
+                err_r.append(rotation_angle_deg(pose.R, truth.R))
+                std_p.append(report.covariance.position_std_m)
+                std_r.append(report.covariance.orientation_std_deg)
+            rms = [float(np.sqrt(np.mean(np.square(v)))) for v in (err_p, std_p, err_r, std_r)]
+            rows.append({"input": name, "noise_px": noise, "frames": len(err_p),
+                         "rms_position_error_m": rms[0], "rms_position_std_m": rms[1],
+                         "position_ratio": rms[0] / rms[1],
+                         "rms_rotation_error_deg": rms[2], "rms_orientation_std_deg": rms[3],
+                         "rotation_ratio": rms[2] / rms[3] if rms[3] > 0 else None})
+    return rows
+
+
 def markdown(acc: list[dict[str, Any]], timing: list[dict[str, Any]], n: int,
-             significance: list[dict[str, Any]]) -> str:
+             significance: list[dict[str, Any]], ar: list[dict[str, Any]],
+             uncertainty: list[dict[str, Any]]) -> str:
     lines = [f"## Accuracy ({n} frames per cell, objects 1–2 m away)", "",
              "median position error (mm) / median rotation error (deg) / localized (%)", "",
              "| noise px | outliers | " + " | ".join(
@@ -260,6 +392,30 @@ def markdown(acc: list[dict[str, Any]], timing: list[dict[str, Any]], n: int,
     for row in significance:
         lines.append(f"| {row['frames']} | {row['solver']} | {row['test']} | "
                      f"{100 * row['answered']:.0f} | {100 * row['right']:.0f} |")
+    lines += ["", f"## AR priors ({n} frames per group, roll ±30°, 1 px)", "",
+              "Every input on the same frames. Localized = within 10 cm and 5°.", "",
+              "| frames | input | median position mm | median rotation deg | answered % | "
+              "localized % | median ms | solvers |", "|---|---|---:|---:|---:|---:|---:|---|"]
+    for row in ar:
+        lines.append(f"| {row['frames']} | {row['input']} | "
+                     f"{1e3 * row['median_position_m']:.3g} | {row['median_rotation_deg']:.2g} "
+                     f"| {100 * row['answered']:.0f} | {100 * row['localized']:.0f} | "
+                     f"{row['median_ms']:.2f} | {', '.join(row['solvers'])} |")
+    lines += ["", f"## Uncertainty calibration ({n} frames per row, roll ±30°)", "",
+              "RMS of the observed error over RMS of the reported 1-sigma spread "
+              "(`quality.position_std_m`, `orientation_std_deg`); 1 = calibrated. An exact "
+              "orientation prior reports 0° (the rotation is the prior's).", "",
+              "| input | noise px | frames | RMS position error mm | RMS position std mm | "
+              "ratio | RMS rotation error deg | RMS orientation std deg | ratio |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for row in uncertainty:
+        ratio = row["rotation_ratio"]
+        lines.append(f"| {row['input']} | {row['noise_px']:g} | {row['frames']} | "
+                     f"{1e3 * row['rms_position_error_m']:.3g} | "
+                     f"{1e3 * row['rms_position_std_m']:.3g} | {row['position_ratio']:.2f} | "
+                     f"{row['rms_rotation_error_deg']:.2g} | "
+                     f"{row['rms_orientation_std_deg']:.2g} | "
+                     f"{'—' if ratio is None else f'{ratio:.2f}'} |")
     return "\n".join(lines) + "\n"
 
 
@@ -272,9 +428,12 @@ def main(argv: list[str] | None = None) -> None:
     acc = accuracy_table(n, args.seed)
     timing = timing_table(2 * n, args.seed)
     significance = significance_table(n, args.seed)
-    text = markdown(acc, timing, n, significance)
+    ar = ar_priors_table(n, args.seed)
+    uncertainty = uncertainty_table(4 * n, args.seed)
+    text = markdown(acc, timing, n, significance, ar, uncertainty)
     path = write_results("pose", COMMAND + (" --quick" if args.quick else ""),
                          {"accuracy": acc, "timing": timing, "significance": significance,
+                          "ar_priors": ar, "uncertainty": uncertainty,
                           "frames_per_cell": n}, text)
     print(text)
     print(f"written to {path}")

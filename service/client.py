@@ -40,6 +40,8 @@ class Quality:
     num_inliers: int
     solver: str | None
     mean_iou: float
+    position_std_m: float | None = None
+    orientation_std_deg: float | None = None
 
 
 @dataclass(frozen=True)
@@ -69,8 +71,10 @@ class LocalizeAnswer:
         return cls(d["status"], d.get("failure_reason"),
                    tuple(pose["position"]) if pose else None,
                    pose["orientation"] if pose else None, pose["world_from_cam"] if pose else None,
-                   d["ellipses"], Quality(q["num_detections"], q["num_inliers"], q["solver"],
-                                          q["mean_iou"]), d["scene"], d["timings_ms"])
+                   d["ellipses"],
+                   Quality(q["num_detections"], q["num_inliers"], q["solver"], q["mean_iou"],
+                           q.get("position_std_m"), q.get("orientation_std_deg")),
+                   d["scene"], d["timings_ms"])
 
 
 def _request_body(camera: dict[str, Any], detections: list[dict[str, Any]] | None,
@@ -137,6 +141,10 @@ class GrpcClient:
                 setattr(msg, key, fields[key])
         if fields.get("orientation") is not None:
             msg.orientation.CopyFrom(pb.Quaternion(**fields["orientation"]))
+        if fields.get("orientation_sigma_deg") is not None:
+            msg.orientation_sigma_deg = fields["orientation_sigma_deg"]
+        if fields.get("gravity") is not None:
+            msg.gravity.extend(fields["gravity"])
         if detections is not None:
             msg.has_detections = True
             for d in detections:
@@ -168,5 +176,9 @@ def _answer_from_message(r: pb.LocalizeResponse) -> LocalizeAnswer:
             "ellipses": d.get("ellipses", []), "scene": r.scene,
             "timings_ms": dict(r.timings_ms),
             "quality": {"num_detections": q.num_detections, "num_inliers": q.num_inliers,
-                        "solver": q.solver or None, "mean_iou": q.mean_iou}}
+                        "solver": q.solver or None, "mean_iou": q.mean_iou,
+                        "position_std_m": q.position_std_m if q.HasField("position_std_m")
+                        else None,
+                        "orientation_std_deg": q.orientation_std_deg
+                        if q.HasField("orientation_std_deg") else None}}
     return LocalizeAnswer.from_json(body)

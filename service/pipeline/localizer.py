@@ -85,6 +85,7 @@ class LocalizeQuery:
         image: decoded frame (H, W[, C]) uint8, when the client sent one.
         orientation_sigma_deg: spread of the prior; 0 holds it exact, > 0 lets the pose
             refine the rotation within about that spread.
+        gravity: (3,) gravity (down) in the camera frame of ``camera_axes``, any norm.
     """
 
     camera: CameraIntrinsics
@@ -95,6 +96,7 @@ class LocalizeQuery:
     ellipse_mode: EllipseMode = EllipseMode.PREDICTED
     image: np.ndarray | None = None
     orientation_sigma_deg: float = 0.0
+    gravity: FloatArray | None = None
 
 
 @dataclass(frozen=True)
@@ -299,7 +301,10 @@ class Localizer:
         options = self.options
         if prior is not None and query.orientation_sigma_deg > 0:
             options = replace(options, orientation_prior_sigma_deg=query.orientation_sigma_deg)
-        return estimate_pose(problem, options, prior)
+        gravity = query.gravity
+        if gravity is not None and query.camera_axes is CameraAxes.OPENGL:
+            gravity = CV_FROM_GL.T @ gravity  # the same vector in OpenCV axes
+        return estimate_pose(problem, options, prior, gravity)
 
     def _result(self, scene: SceneMap, query: LocalizeQuery, detections: tuple[Detection, ...],
                 ellipses: Ellipse, report: PoseReport, timings: dict[str, float]

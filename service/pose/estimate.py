@@ -5,14 +5,18 @@ What the frame offers decides the solver (the paper, §3, and the authors' later
 * an orientation prior and >= 1 candidate pair: P1E, one pair per hypothesis;
 * no prior, >= 3 detections with candidates: P3P on ellipse centres, three pairs per
   hypothesis; P2E is tried as well when P3P finds nothing consistent;
-* no prior and 2 detections: P2E (zero-roll, scene ``up``).
+* no prior and 2 detections: P2E (zero-roll, scene ``up``);
+* gravity known (and no orientation prior): the two-point gravity solver with >= 2
+  detections, whatever the camera roll, and the one-object yaw scan when it finds nothing
+  or only one detection has candidates (:mod:`service.pose.solvers.gravity`).
 
 Association is by label: a detection may match every ellipsoid of its label, so objects that
 share a label only add candidate pairs. Hypotheses are scored by ellipse IoU with a one-to-one
 assignment (:mod:`service.pose.scoring`), the best is refined on its inliers
 (:mod:`service.pose.refine`) and kept if it scores at least as well. The pose is answered only
 if its inliers are more than chance would give (an a-contrario test) and it is plausible
-(:mod:`service.pose.significance`).
+(:mod:`service.pose.significance`). Every answer carries its first-order covariance
+(:func:`service.pose.refine.pose_covariance`).
 """
 
 from __future__ import annotations
@@ -27,9 +31,10 @@ from service.geometry.jit import kernel
 from service.geometry.rigid import Quaternion, Rigid3
 from service.geometry.types import BoolArray, FloatArray
 from service.pose.ransac import RansacOptions, ransac
-from service.pose.refine import refine_pose
+from service.pose.refine import Priors, pose_covariance, refine_pose
 from service.pose.scoring import FrameScorer, Scores, candidate_pairs
 from service.pose.significance import implausible, log10_nfa, shape_table
+from service.pose.solvers.gravity import YAW_GRID, gravity_one_ellipse, gravity_two_point
 from service.pose.solvers.p1e import p1e_arrays
 from service.pose.solvers.p2e import p2e
 from service.pose.solvers.p3p import p3p_solutions
@@ -43,7 +48,11 @@ from service.pose.types import (
 )
 
 #: Pairs per minimal sample, which is also the fewest inliers a pose must explain.
-MIN_INLIERS = {Solver.P1E: 1, Solver.P2E: 2, Solver.P3P: 3}
+MIN_INLIERS = {Solver.P1E: 1, Solver.P2E: 2, Solver.P3P: 3, Solver.GRAVITY: 2,
+               Solver.GRAVITY_1E: 1}
+#: Poses each minimal sample tries beyond the solver's own roots (the yaw scan's grid); the
+#: significance test counts them as tests.
+SEARCHED = {Solver.GRAVITY_1E: len(YAW_GRID)}
 
 
 @dataclass(frozen=True)
@@ -67,10 +76,11 @@ class _PairEstimator:
     """Adapts a minimal solver to :class:`service.pose.ransac.Estimator` (data = pairs)."""
 
     def __init__(self, problem: PoseProblem, scorer: FrameScorer, options: PoseOptions,
-                 solver: Solver, prior_R_wc: FloatArray | None) -> None:
+                 solver: Solver, prior_R_wc: FloatArray | None,
+                 down_cam: FloatArray | None = None) -> None:
         self.problem, self.scorer, self.options = problem, scorer, options
         self.pairs = scorer.pairs
-        self.solver, self.prior_R_wc = solver, prior_R_wc
+        self.solver, self.prior_R_wc, self.down_cam = solver, prior_R_wc, down_cam
         self._last: tuple[Hypotheses, Scores] | None = None
 
     @property
@@ -88,9 +98,13 @@ class _PairEstimator:
     def generate(self, samples: IntArray) -> Hypotheses:
         if self.solver is Solver.P3P:
             return self._p3p(samples)
+        if self.solver is Solver.GRAVITY:
+            return self._gravity(samples)
         chosen = self.pairs[samples]
         if self.solver is Solver.P1E:
             return self._p1e(chosen[:, 0])
+        if self.solver is Solver.GRAVITY_1E:
+            return self._gravity_1e(chosen[:, 0])
         return self._p2e(chosen)
 
     def _p1e(self, pairs: IntArray) -> Hypotheses:
@@ -102,6 +116,26 @@ class _PairEstimator:
         R = np.broadcast_to(self.prior_R_wc.T, (int(ok.sum()), 3, 3)).copy()
         t = -np.einsum("hij,hj->hi", R, centers[ok])
         return Hypotheses(R, t, Solver.P1E)
+
+    def _gravity(self, samples: IntArray) -> Hypotheses:
+        """The two-point gravity solver on the ellipse centres of each sample's two pairs."""
+        assert self.down_cam is not None
+        scorer = self.scorer
+        R, t, ok = gravity_two_point(scorer.pair_rays[samples],
+                                     scorer.centers[self.pairs[samples, 1]], self.down_cam,
+                                     self.problem.up)
+        return Hypotheses(np.ascontiguousarray(R[ok]), np.ascontiguousarray(t[ok]),
+                          Solver.GRAVITY)
+
+    def _gravity_1e(self, pairs: IntArray) -> Hypotheses:
+        """The yaw scan (P1E at every yaw of the grid) on each single pair."""
+        assert self.down_cam is not None
+        ell, m = self.problem.ellipsoids, pairs[:, 1]
+        rows = self.scorer.pair_row[pairs[:, 0], m]
+        R, t = gravity_one_ellipse(ell.center[m], ell.R[m], ell.axes[m],
+                                   self.scorer.det_params[rows], self.scorer.K, self.down_cam,
+                                   self.problem.up)
+        return Hypotheses(R, t, Solver.GRAVITY_1E)
 
     def _p3p(self, samples: IntArray) -> Hypotheses:
         """P3P on the ellipse centres of each sample's three pairs (rays precomputed)."""
@@ -166,13 +200,29 @@ def _prior_matrix(orientation_prior: Any) -> FloatArray | None:
     return Rigid3(np.asarray(orientation_prior, dtype=float), np.zeros(3)).R
 
 
+def _gravity_vector(gravity: Any) -> FloatArray | None:
+    """Gravity (3,) in the camera frame, or None; ``ValueError`` unless finite and non-zero."""
+    if gravity is None:
+        return None
+    g = np.asarray(gravity, dtype=float).reshape(-1)
+    if g.shape != (3,) or not np.isfinite(g).all() or not np.any(g):
+        raise ValueError("gravity: must be three finite numbers, not all zero")
+    g = g / np.abs(g).max()  # any norm: scaled first so that tiny ones do not underflow
+    return np.asarray(g / np.linalg.norm(g))
+
+
 def _search(problem: PoseProblem, scorer: FrameScorer, options: PoseOptions, solver: Solver,
-            prior_R_wc: FloatArray | None) -> tuple[Hypotheses | None, int]:
-    estimator = _PairEstimator(problem, scorer, options, solver, prior_R_wc)
+            prior_R_wc: FloatArray | None, down_cam: FloatArray | None
+            ) -> tuple[Hypotheses | None, int]:
+    estimator = _PairEstimator(problem, scorer, options, solver, prior_R_wc, down_cam)
     if solver is Solver.P2E:  # expensive per sample: bounded
         limits = RansacOptions(max_exhaustive=options.max_p2e_samples,
                                max_iterations=options.max_p2e_samples,
                                confidence=options.confidence, seed=options.seed, batch_size=4)
+    elif solver is Solver.GRAVITY_1E:  # a yaw grid of poses per sample
+        limits = RansacOptions(max_exhaustive=options.max_exhaustive,
+                               max_iterations=options.max_exhaustive,
+                               confidence=options.confidence, seed=options.seed, batch_size=8)
     else:
         limits = RansacOptions(max_exhaustive=options.max_exhaustive,
                                max_enumerated=options.max_enumerated,
@@ -182,8 +232,18 @@ def _search(problem: PoseProblem, scorer: FrameScorer, options: PoseOptions, sol
     return (report.model if report.success else None), report.num_models
 
 
+def _plan(n_dets: int, prior: bool, gravity: bool) -> list[Solver]:
+    """The solvers to try, in order, for a frame with n_dets detections that have candidates."""
+    if prior:
+        return [Solver.P1E] if n_dets >= 1 else []
+    if gravity:
+        return ([Solver.GRAVITY, Solver.GRAVITY_1E] if n_dets >= 2
+                else [Solver.GRAVITY_1E] if n_dets == 1 else [])
+    return [Solver.P3P, Solver.P2E] if n_dets >= 3 else [Solver.P2E] if n_dets == 2 else []
+
+
 def estimate_pose(problem: PoseProblem, options: PoseOptions | None = None,
-                  orientation_prior: Any = None) -> PoseReport:
+                  orientation_prior: Any = None, gravity: Any = None) -> PoseReport:
     """Estimate ``cam_from_world`` for one frame; never raises for bad data.
 
     Args:
@@ -191,53 +251,65 @@ def estimate_pose(problem: PoseProblem, options: PoseOptions | None = None,
         options: see :class:`PoseOptions` (validated here; invalid options do raise).
         orientation_prior: optional ``world_from_cam`` rotation, as a (3, 3) matrix or an
             ``{x, y, z, w}`` quaternion mapping.
+        gravity: optional (3,) direction of gravity (down) in the camera frame (OpenCV axes),
+            any norm; used when there is no orientation prior (which has it already).
     """
     options = options or PoseOptions()
     options.validate()
     D = problem.num_detections
     try:
         prior = _prior_matrix(orientation_prior)
+        down_cam = _gravity_vector(gravity)
     except ValueError:
         return PoseReport.failure(FailureReason.INVALID_INPUT, D)
+    if prior is not None:
+        down_cam = None
     if D == 0:
         return PoseReport.failure(FailureReason.NO_OBJECTS_DETECTED, D)
     pairs = candidate_pairs(problem)
-    n_dets = len(set(pairs[:, 0].tolist()))
-    if prior is not None:
-        plan = [Solver.P1E] if n_dets >= 1 else []
-    else:
-        plan = [Solver.P3P, Solver.P2E] if n_dets >= 3 else [Solver.P2E] if n_dets == 2 else []
+    plan = _plan(len(set(pairs[:, 0].tolist())), prior is not None, down_cam is not None)
     if not plan:
         return PoseReport.failure(FailureReason.TOO_FEW_CORRESPONDENCES, D)
     scorer = FrameScorer.for_problem(problem, pairs)
     best, tried = None, 0
     for solver in plan:
-        best, count = _search(problem, scorer, options, solver, prior)
+        best, count = _search(problem, scorer, options, solver, prior, down_cam)
         tried += count
         if best is not None:
             break
     if best is None:
         return PoseReport.failure(FailureReason.NO_CONSISTENT_POSE, D, tried)
-    return _finish(problem, scorer, options, best, prior, tried)
+    return _finish(problem, scorer, options, best, prior, down_cam, tried)
+
+
+def _priors(options: PoseOptions, prior: FloatArray | None, down_cam: FloatArray | None,
+            up: FloatArray) -> Priors:
+    """The refinement's priors: the orientation prior's ``R_cw`` and the gravity, if any."""
+    return Priors(None if prior is None else prior.T,
+                  float(np.radians(options.orientation_prior_sigma_deg)),
+                  None if down_cam is None else -up, down_cam,
+                  float(np.radians(options.gravity_sigma_deg)), options.levelset_sigma)
 
 
 def _finish(problem: PoseProblem, scorer: FrameScorer, options: PoseOptions, best: Hypotheses,
-            prior: FloatArray | None, tried: int) -> PoseReport:
+            prior: FloatArray | None, down_cam: FloatArray | None, tried: int) -> PoseReport:
     """Refine the winner on its inliers and build the report."""
     R, t = best.R[0], best.t[0]
     scores = best.scores or scorer.score(best.R, best.t, options.min_inlier_iou, 1)
     matches, ious = scores.matches[0], scores.ious[0]
     refined = False
+    priors = _priors(options, prior, down_cam, problem.up)
+    exact_prior = prior is not None and options.orientation_prior_sigma_deg == 0
+
+    def held(count: int) -> bool:
+        """Whether the rotation stays as it is: held prior, or too little to refine it."""
+        return exact_prior or (count < 2 and down_cam is None)
+
     if options.refine and np.any(matches >= 0):
         inliers = np.flatnonzero(matches >= 0)
-        exact_prior = prior is not None and options.orientation_prior_sigma_deg == 0
-        fix = exact_prior or len(inliers) < 2
         rows = scorer.pair_row[inliers, matches[inliers]]
         result = refine_pose(scorer.K, scorer.duals[matches[inliers]], scorer.det_params[rows],
-                             R, t, fix_rotation=fix,
-                             prior_R=None if prior is None else prior.T,
-                             prior_sigma_rad=np.radians(options.orientation_prior_sigma_deg),
-                             residual_sigma=options.levelset_sigma)
+                             R, t, fix_rotation=held(len(inliers)), priors=priors)
         again = scorer.score(result.R[None], result.t[None], options.min_inlier_iou, 1)
         if again.score[0] >= scores.score[0] - 1e-9:
             R, t, refined = result.R, result.t, True
@@ -252,8 +324,15 @@ def _finish(problem: PoseProblem, scorer: FrameScorer, options: PoseOptions, bes
     if implausible(R, t, scorer.centers, scorer.frames, matches[inlier], problem.up,
                    problem.floor) is not None:
         return PoseReport.failure(FailureReason.IMPLAUSIBLE_POSE, D, tried, nfa)
+    inliers = np.flatnonzero(inlier)
+    rows = scorer.pair_row[inliers, matches[inliers]]
+    held_sigma = priors.rotation_sigma if prior is not None else 0.0
+    covariance = pose_covariance(scorer.K, scorer.duals[matches[inliers]],
+                                 scorer.det_params[rows], R, t,
+                                 fix_rotation=held(len(inliers)), priors=priors,
+                                 held_rotation_sigma=held_sigma)
     return PoseReport(True, Rigid3.trusted(R, t), best.solver, inlier, matches, ious,
-                      float(ious[inlier].sum()), tried, refined, None, nfa)
+                      float(ious[inlier].sum()), tried, refined, None, nfa, covariance)
 
 
 def _log10_nfa(problem: PoseProblem, scorer: FrameScorer, R: FloatArray, t: FloatArray,
@@ -262,8 +341,11 @@ def _log10_nfa(problem: PoseProblem, scorer: FrameScorer, R: FloatArray, t: Floa
     K = scorer.K
     size = problem.image_size or (2 * K[0, 2] + 1, 2 * K[1, 2] + 1)
     projected = scorer.project(R[None], t[None])[0]
-    return log10_nfa(scorer.pairs, projected, inlier, ious, size, MIN_INLIERS[solver],
-                     scale_fitted=solver in (Solver.P1E, Solver.P2E))
+    searched = float(np.log10(SEARCHED.get(solver, 1)))
+    return searched + log10_nfa(scorer.pairs, projected, inlier, ious, size,
+                                MIN_INLIERS[solver],
+                                scale_fitted=solver in (Solver.P1E, Solver.P2E,
+                                                        Solver.GRAVITY_1E))
 
 
 
@@ -291,4 +373,7 @@ def warm_up() -> float:
     estimate_pose(problem, PoseOptions(orientation_prior_sigma_deg=2.0), R_cw.T)
     estimate_pose(problem)
     estimate_pose(PoseProblem(ellipses[:2], labels[:2], ellipsoids, labels, K))
+    down = R_cw @ np.array([0.0, 0.0, -1.0])
+    estimate_pose(PoseProblem(ellipses[:2], labels[:2], ellipsoids, labels, K), gravity=down)
+    estimate_pose(PoseProblem(ellipses[:1], labels[:1], ellipsoids, labels, K), gravity=down)
     return time.perf_counter() - start

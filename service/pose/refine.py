@@ -17,6 +17,7 @@ Jacobian, the whole loop in one compiled kernel call.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -24,6 +25,7 @@ from service.geometry.distance import level_set_points_kernel
 from service.geometry.jit import inline_kernel, kernel
 from service.geometry.small import project_dual_quadric
 from service.geometry.types import FloatArray
+from service.pose.types import PoseCovariance
 
 #: Residual given to an ellipsoid whose projection is not an ellipse under a trial pose.
 INVALID_RESIDUAL = 10.0
@@ -74,9 +76,14 @@ def _pose(x: FloatArray, R0: FloatArray, fix_rotation: bool, R: FloatArray,
 @kernel
 def _residuals(x: FloatArray, K: FloatArray, duals: FloatArray, points: FloatArray,
                levels_sq: FloatArray, R0: FloatArray, fix_rotation: bool,
-               prior_R: FloatArray, prior_weight: float, out: FloatArray,
+               prior_R: FloatArray, prior_weight: float, down_world: FloatArray,
+               down_cam: FloatArray, gravity_weight: float, out: FloatArray,
                R: FloatArray, t: FloatArray, P: FloatArray) -> None:
-    """Level-set residuals (n·L, then 3 prior terms if weighted) of parameters x, into out.
+    """Level-set residuals of parameters x into out: n·L, then 3 prior terms, then 3 gravity terms.
+
+    The prior and gravity terms are present only when weighted (> 0). The gravity term is
+    ``(R down_world) × down_cam`` (sin of the angle between the predicted and the measured
+    gravity, times its axis), over its spread.
 
     R (3, 3), t (3,) and P (3, 4) are scratch space (the trial pose and its camera matrix).
     """
@@ -109,6 +116,14 @@ def _residuals(x: FloatArray, K: FloatArray, duals: FloatArray, points: FloatArr
         out[base] = 0.5 * (dR(2, 1) - dR(1, 2)) * prior_weight
         out[base + 1] = 0.5 * (dR(0, 2) - dR(2, 0)) * prior_weight
         out[base + 2] = 0.5 * (dR(1, 0) - dR(0, 1)) * prior_weight
+    if gravity_weight > 0:
+        base = duals.shape[0] * L + (3 if prior_weight > 0 else 0)
+        g = np.empty(3)
+        for i in range(3):
+            g[i] = R[i, 0] * down_world[0] + R[i, 1] * down_world[1] + R[i, 2] * down_world[2]
+        out[base] = (g[1] * down_cam[2] - g[2] * down_cam[1]) * gravity_weight
+        out[base + 1] = (g[2] * down_cam[0] - g[0] * down_cam[2]) * gravity_weight
+        out[base + 2] = (g[0] * down_cam[1] - g[1] * down_cam[0]) * gravity_weight
 
 
 @kernel
@@ -138,26 +153,23 @@ def _solve_small(A: FloatArray, b: FloatArray) -> tuple[FloatArray, bool]:
 def _levenberg_marquardt(x: FloatArray, steps: FloatArray, max_iterations: int,
                          K: FloatArray, duals: FloatArray, points: FloatArray,
                          levels_sq: FloatArray, R0: FloatArray, fix_rotation: bool,
-                         prior_R: FloatArray, prior_weight: float
+                         prior_R: FloatArray, prior_weight: float, down_world: FloatArray,
+                         down_cam: FloatArray, gravity_weight: float
                          ) -> tuple[FloatArray, int, float]:
     """Minimize ½‖r(x)‖² from x (3 or 6,); returns x, the iterations run and the final cost."""
     n = x.shape[0]
-    N = duals.shape[0] * levels_sq.shape[0] + (3 if prior_weight > 0 else 0)
+    N = _num_residuals(duals.shape[0] * levels_sq.shape[0], prior_weight, gravity_weight)
     r, trial = np.empty(N), np.empty(N)
     J = np.empty((N, n))
     xk = np.empty(n)
     R, t, P = np.empty((3, 3)), np.empty(3), np.empty((3, 4))
-    args = (K, duals, points, levels_sq, R0, fix_rotation, prior_R, prior_weight)
+    args = (K, duals, points, levels_sq, R0, fix_rotation, prior_R, prior_weight, down_world,
+            down_cam, gravity_weight)
     _residuals(x, *args, r, R, t, P)
     cost = float(r @ r)
     lam = 1e-3
     for it in range(1, max_iterations + 1):
-        for k in range(n):  # forward differences
-            xk[:] = x
-            xk[k] += steps[k]
-            _residuals(xk, *args, trial, R, t, P)
-            for i in range(N):
-                J[i, k] = (trial[i] - r[i]) / steps[k]
+        _forward_jacobian(x, steps, r, args, J, xk, trial, R, t, P)
         JtJ, g = J.T @ J, J.T @ r
         improved = False
         for _ in range(10):
@@ -184,37 +196,144 @@ def _levenberg_marquardt(x: FloatArray, steps: FloatArray, max_iterations: int,
     return x, max_iterations, cost
 
 
-@kernel
-def _refine(K: FloatArray, duals: FloatArray, observed: FloatArray, R0: FloatArray,
-            t0: FloatArray, fix_rotation: bool, prior_R: FloatArray, prior_weight: float,
-            max_iterations: int) -> tuple[FloatArray, FloatArray, float, int]:
-    """The whole refinement in one call (see :func:`refine_pose`)."""
-    levels = np.repeat(np.array([0.25, 0.5, 0.75, 1.0]), 6)
-    points = level_set_points_kernel(observed, levels, 6)
+@inline_kernel
+def _num_residuals(image_rows: int, prior_weight: float, gravity_weight: float) -> int:
+    """Rows of r: the level-set rows, then 3 per weighted prior (orientation, gravity)."""
+    return image_rows + (3 if prior_weight > 0 else 0) + (3 if gravity_weight > 0 else 0)
+
+
+@inline_kernel
+def _forward_jacobian(x: FloatArray, steps: FloatArray, r: FloatArray, args: tuple[Any, ...],
+                      J: FloatArray, xk: FloatArray, trial: FloatArray, R: FloatArray,
+                      t: FloatArray, P: FloatArray) -> None:
+    """J (N, n) of the residuals r = r(x) by forward differences (xk, trial: scratch)."""
+    for k in range(x.shape[0]):
+        xk[:] = x
+        xk[k] += steps[k]
+        _residuals(xk, *args, trial, R, t, P)  # type: ignore[call-arg]
+        for i in range(r.shape[0]):
+            J[i, k] = (trial[i] - r[i]) / steps[k]
+
+
+@inline_kernel
+def _steps(K: FloatArray, duals: FloatArray, R0: FloatArray, t0: FloatArray,
+           fix_rotation: bool) -> tuple[FloatArray, FloatArray]:
+    """Start x0 = [E, 0 (ω)] and forward-difference steps, relative to the objects' distance."""
     E0 = np.empty(3)
     for i in range(3):
         E0[i] = -(R0[0, i] * t0[0] + R0[1, i] * t0[1] + R0[2, i] * t0[2])
-    # Finite-difference steps relative to the distance to the objects (centre = -Q*[:3, 3]).
-    mean = np.zeros(3)
+    mean = np.zeros(3)  # the objects' mean centre (centre = -Q*[:3, 3])
     for n in range(duals.shape[0]):
         mean -= duals[n, :3, 3] / duals.shape[0]
     scale = max(np.sqrt(np.sum((E0 - mean) ** 2)), 1e-3)
     n_params = 3 if fix_rotation else 6
     x0, steps = np.zeros(n_params), np.full(n_params, 1e-7)
     x0[:3], steps[:3] = E0, 1e-7 * scale
+    return x0, steps
+
+
+#: Level-set levels (the squares of the scaled copies' sizes), six points on each.
+LEVELS = np.repeat(np.array([0.25, 0.5, 0.75, 1.0]), 6)
+
+
+@kernel
+def _refine(K: FloatArray, duals: FloatArray, observed: FloatArray, R0: FloatArray,
+            t0: FloatArray, fix_rotation: bool, prior_R: FloatArray, prior_weight: float,
+            down_world: FloatArray, down_cam: FloatArray, gravity_weight: float,
+            max_iterations: int) -> tuple[FloatArray, FloatArray, float, int]:
+    """The whole refinement in one call (see :func:`refine_pose`)."""
+    points = level_set_points_kernel(observed, LEVELS, 6)
+    x0, steps = _steps(K, duals, R0, t0, fix_rotation)
     x, iterations, cost = _levenberg_marquardt(x0, steps, max_iterations, K, duals, points,
-                                               levels**2, R0, fix_rotation, prior_R,
-                                               prior_weight)
+                                               LEVELS**2, R0, fix_rotation, prior_R,
+                                               prior_weight, down_world, down_cam,
+                                               gravity_weight)
     full = np.zeros(6)
-    full[:n_params] = x
+    full[:x.shape[0]] = x
     R, t = np.empty((3, 3)), np.empty(3)
     _pose(full, R0, fix_rotation, R, t)
     return R, t, 0.5 * cost, iterations
 
 
+@kernel
+def _jacobians(K: FloatArray, duals: FloatArray, observed: FloatArray, R0: FloatArray,
+               t0: FloatArray, fix_rotation: bool, prior_R: FloatArray, prior_weight: float,
+               down_world: FloatArray, down_cam: FloatArray, gravity_weight: float
+               ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Residuals r (N,), J = ∂r/∂x (N, 3|6) and B = ∂r/∂e (N, 5n) at the pose (R0, t0).
+
+    ``e`` are the observed ellipses' parameters in pixels: ``[cx, cy, a, b, angle·(a+b)/2]``
+    per ellipse (the angle scaled to the arc length it moves a point by); B is zero on the
+    prior and gravity rows.
+    """
+    points = level_set_points_kernel(observed, LEVELS, 6)
+    x, steps = _steps(K, duals, R0, t0, fix_rotation)
+    L = LEVELS.shape[0]
+    N = _num_residuals(duals.shape[0] * L, prior_weight, gravity_weight)
+    r, trial, xk = np.empty(N), np.empty(N), np.empty(x.shape[0])
+    J, B = np.empty((N, x.shape[0])), np.zeros((N, 5 * duals.shape[0]))
+    R, t, P = np.empty((3, 3)), np.empty(3), np.empty((3, 4))
+    args = (K, duals, points, LEVELS**2, R0, fix_rotation, prior_R, prior_weight, down_world,
+            down_cam, gravity_weight)
+    _residuals(x, *args, r, R, t, P)
+    _forward_jacobian(x, steps, r, args, J, xk, trial, R, t, P)
+    h = 1e-5  # px
+    for n in range(duals.shape[0]):
+        for k in range(5):
+            moved = observed[n:n + 1].copy()
+            moved[0, k] += h if k < 4 else h / (0.5 * (observed[n, 2] + observed[n, 3]))
+            shifted = points.copy()
+            shifted[n] = level_set_points_kernel(moved, LEVELS, 6)[0]
+            _residuals(x, K, duals, shifted, LEVELS**2, R0, fix_rotation, prior_R,
+                       prior_weight, down_world, down_cam, gravity_weight, trial, R, t, P)
+            for i in range(n * L, (n + 1) * L):
+                B[i, 5 * n + k] = (trial[i] - r[i]) / h
+    return r, J, B
+
+
+@dataclass(frozen=True)
+class Priors:
+    """What the refinement knows besides the image, each with its spread (radians).
+
+    Attributes:
+        rotation: ``R_cw`` of an orientation prior, or None.
+        rotation_sigma: its spread; 0 (with a rotation) means the rotation is held.
+        down_world, down_cam: gravity in the world (``-up``) and in the camera frame, or
+            None for no gravity.
+        gravity_sigma: the gravity's spread (> 0 when gravity is given).
+        residual_sigma: expected noise of one level-set residual; weighs the priors.
+    """
+
+    rotation: FloatArray | None = None
+    rotation_sigma: float = 0.0
+    down_world: FloatArray | None = None
+    down_cam: FloatArray | None = None
+    gravity_sigma: float = 0.0
+    residual_sigma: float = 0.05
+
+    def kernel_args(self, fix_rotation: bool) -> tuple[FloatArray, float, FloatArray,
+                                                       FloatArray, float]:
+        """``prior_R, prior_weight, down_world, down_cam, gravity_weight`` of the kernels."""
+        use_prior = self.rotation is not None and self.rotation_sigma > 0 and not fix_rotation
+        use_gravity = (self.down_world is not None and self.down_cam is not None
+                       and self.gravity_sigma > 0 and not fix_rotation)
+        c = np.ascontiguousarray
+        unit = np.array([0.0, 0.0, -1.0])
+        return (c(np.eye(3) if self.rotation is None else self.rotation, dtype=float),
+                self.residual_sigma / self.rotation_sigma if use_prior else 0.0,
+                c(unit if self.down_world is None else _unit(self.down_world)),
+                c(unit if self.down_cam is None else _unit(self.down_cam)),
+                self.residual_sigma / self.gravity_sigma if use_gravity else 0.0)
+
+
+def _unit(v: FloatArray) -> FloatArray:
+    """The vector v (3,) over its norm, as floats."""
+    v = np.asarray(v, dtype=float)
+    return np.asarray(v / np.linalg.norm(v))
+
+
 def refine_pose(K: FloatArray, duals: FloatArray, observed: FloatArray, R0: FloatArray,
-                t0: FloatArray, *, fix_rotation: bool = False, prior_R: FloatArray | None = None,
-                prior_sigma_rad: float = 0.0, residual_sigma: float = 0.05,
+                t0: FloatArray, *, fix_rotation: bool = False, priors: Priors | None = None,
                 max_iterations: int = 50) -> RefineResult:
     """Refine ``cam_from_world = (R0, t0)`` on n matched (ellipsoid, ellipse) pairs.
 
@@ -223,20 +342,66 @@ def refine_pose(K: FloatArray, duals: FloatArray, observed: FloatArray, R0: Floa
         duals: (n, 4, 4) dual quadrics of the matched ellipsoids, normalized
             (``Q*[3, 3] = -1``, as ``Ellipsoid.as_dual_quadric`` gives).
         observed: (n, 5) the detected ellipses ``[cx, cy, a, b, angle]``; at least one pair,
-            and at least two to refine the orientation.
+            and at least two to refine the orientation without priors.
         R0: initial rotation ``R_cw`` (3, 3).
         t0: initial translation (3,).
         fix_rotation: refine the camera centre only (exact orientation prior).
-        prior_R: ``R_cw`` of an orientation prior.
-        prior_sigma_rad: the prior's spread (radians); 0 disables the prior term.
-        residual_sigma: expected noise of one level-set residual (weighs the prior).
+        priors: orientation prior and gravity, if any (see :class:`Priors`).
         max_iterations: cap on LM iterations.
     """
-    use_prior = prior_R is not None and prior_sigma_rad > 0 and not fix_rotation
     c = np.ascontiguousarray
     R, t, cost, iterations = _refine(
         c(K, dtype=float), c(duals, dtype=float), c(observed, dtype=float), c(R0, dtype=float),
-        c(t0, dtype=float), bool(fix_rotation), c(np.eye(3) if prior_R is None else prior_R,
-                                                  dtype=float),
-        residual_sigma / prior_sigma_rad if use_prior else 0.0, int(max_iterations))
+        c(t0, dtype=float), bool(fix_rotation), *(priors or Priors()).kernel_args(fix_rotation),
+        int(max_iterations))
     return RefineResult(R, t, cost, iterations)
+
+
+#: Least ellipse noise the covariance assumes (px): no detector is better.
+MIN_NOISE_PX = 0.1
+
+
+def pose_covariance(K: FloatArray, duals: FloatArray, observed: FloatArray, R: FloatArray,
+                    t: FloatArray, *, fix_rotation: bool = False, priors: Priors | None = None,
+                    held_rotation_sigma: float = 0.0) -> PoseCovariance:
+    """First-order covariance of the refined pose (R, t) given its n inlier pairs.
+
+    The estimate ``x̂`` minimises ``‖r(x, e)‖²``; to first order its error is
+    ``δx = -(JᵀJ)⁻¹ Jᵀ δr`` with ``δr = B δe`` on the image rows (``δe``: the ellipses' noise,
+    independent, ``σ²`` per pixel parameter) and the priors' own noise on theirs (spread
+    ``residual_sigma`` after weighting). ``σ²`` is what the fit's residuals show: their
+    expected square ``σ² tr(M B Bᵀ Mᵀ) + (prior part)``, with ``M = I - J (JᵀJ)⁻¹ Jᵀ``, set
+    equal to the observed one (at least :data:`MIN_NOISE_PX`). When the rotation is held
+    (``fix_rotation``), its covariance is ``held_rotation_sigma² I`` (0 for an exact prior).
+
+    Args: as :func:`refine_pose`, at the final pose (R, t).
+    """
+    priors = priors or Priors()
+    c = np.ascontiguousarray
+    r, J, B = _jacobians(c(K, dtype=float), c(duals, dtype=float), c(observed, dtype=float),
+                         c(R, dtype=float), c(t, dtype=float), bool(fix_rotation),
+                         *priors.kernel_args(fix_rotation))
+    image_rows = len(duals) * len(LEVELS)
+    prior_rows = len(r) - image_rows
+    JtJ = J.T @ J
+    try:
+        pinv = np.linalg.inv(JtJ)
+    except np.linalg.LinAlgError:
+        pinv = np.linalg.pinv(JtJ)
+    G = pinv @ J.T  # δx = -G δr
+    M = np.eye(len(r)) - J @ G
+    BBt = B @ B.T
+    Mi = M[:image_rows]
+    expected_image = np.einsum("ij,jk,ik->", Mi, BBt, Mi)
+    expected_prior = priors.residual_sigma ** 2 * float(np.sum(Mi[:, image_rows:] ** 2))
+    observed_sq = float(r[:image_rows] @ r[:image_rows])
+    sigma2 = (observed_sq - expected_prior) / expected_image if expected_image > 0 else 0.0
+    sigma2 = max(sigma2, MIN_NOISE_PX ** 2)
+    noise = sigma2 * BBt
+    if prior_rows:
+        noise[image_rows:, image_rows:] += priors.residual_sigma ** 2 * np.eye(prior_rows)
+    cov = G @ noise @ G.T
+    position = cov[:3, :3]
+    rotation = (cov[3:, 3:] if not fix_rotation
+                else held_rotation_sigma ** 2 * np.eye(3))
+    return PoseCovariance(position, rotation, float(np.sqrt(sigma2)))

@@ -34,6 +34,8 @@ class Solver(StrEnum):
     P1E = "p1e"
     P2E = "p2e"
     P3P = "p3p"
+    GRAVITY = "gravity"  # two objects, roll and pitch from gravity
+    GRAVITY_1E = "gravity_1e"  # one object, roll and pitch from gravity, yaw scanned
 
 
 @dataclass(frozen=True, eq=False)
@@ -141,6 +143,9 @@ class PoseOptions:
             in ``make bench-pose``: no random-detection frame (20-256 of them) passes it,
             while frames with 3-5 true detections among as many spurious ones keep
             their localization rate (see ``bench/results/pose.md``).
+        gravity_sigma_deg: spread of a gravity measurement (a phone's accelerometer at rest
+            is good to a few tenths of a degree); the refinement keeps the pose's gravity
+            within about that of the measured one.
     """
 
     min_inlier_iou: float = 0.5
@@ -155,6 +160,7 @@ class PoseOptions:
     max_p2e_samples: int = 12
     seed: int = 0
     max_log10_nfa: float = -2.0
+    gravity_sigma_deg: float = 0.5
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first option out of range."""
@@ -169,10 +175,34 @@ class PoseOptions:
             (self.rescore_top_k >= 1, "rescore_top_k must be >= 1"),
             (self.max_p2e_samples >= 1, "max_p2e_samples must be >= 1"),
             (not math.isnan(self.max_log10_nfa), "max_log10_nfa must not be NaN"),
+            (self.gravity_sigma_deg > 0, "gravity_sigma_deg must be > 0"),
         ]
         for ok, message in checks:
             if not ok:
                 raise ValueError(f"PoseOptions: {message}")
+
+
+@dataclass(frozen=True)
+class PoseCovariance:
+    """Spread of a pose: covariances of the camera centre (m², world) and rotation (rad²).
+
+    ``rotation`` is the covariance of the rotation vector ω (``R_cw = exp([ω]×) R̂_cw``, the
+    camera frame); ``noise_px`` is the ellipse noise the fit's residuals imply.
+    """
+
+    position: FloatArray
+    rotation: FloatArray
+    noise_px: float
+
+    @property
+    def position_std_m(self) -> float:
+        """1-sigma radius of the position: ``sqrt(trace)``."""
+        return float(np.sqrt(max(np.trace(self.position), 0.0)))
+
+    @property
+    def orientation_std_deg(self) -> float:
+        """1-sigma radius of the rotation vector, degrees."""
+        return float(np.degrees(np.sqrt(max(np.trace(self.rotation), 0.0))))
 
 
 @dataclass(frozen=True, eq=False)
@@ -192,6 +222,7 @@ class PoseReport:
         failure_reason: why not, when not successful.
         log10_nfa: log10 of the number of false alarms of the pose (how many poses this
             well supported chance would give); NaN when no pose was tested.
+        covariance: the pose's first-order spread (successful reports only).
     """
 
     success: bool
@@ -205,6 +236,7 @@ class PoseReport:
     refined: bool
     failure_reason: FailureReason | None
     log10_nfa: float = float("nan")
+    covariance: PoseCovariance | None = None
 
     @property
     def num_inliers(self) -> int:

@@ -1,8 +1,12 @@
-"""Request fields for AR clients: ``orientation_sigma_deg`` (``conventions.md``).
+"""Request fields for AR clients (``conventions.md``) and the pose's reported spread.
 
-A compass-noisy prior (uniform ±2° per Euler angle) held exact made the pose worse than no
-prior (the review: 3.96 cm against 1.46 cm); with its spread given, the rotation is refined
-within it and the noisy prior no longer loses to no prior.
+* ``orientation_sigma_deg``: a compass-noisy prior (uniform ±2° per Euler angle) held exact
+  made the pose worse than no prior (the review: 3.96 cm against 1.46 cm); with its spread
+  given, the rotation is refined within it and the noisy prior no longer loses to no prior.
+* ``gravity``: with two objects in view and the camera rolled, P2E's zero-roll assumption
+  gave a 6 cm median (the review); with gravity two objects give the pose whatever the roll.
+* ``quality.position_std_m`` / ``orientation_std_deg`` on every localized answer, over both
+  transports (their calibration is measured in ``make bench-pose``).
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ from service.api.grpc._generated.reloc.v1 import relocalizer_pb2 as pb
 from service.api.grpc.server import request_model
 from service.api.rest.app import create_app
 from service.api.serve import build_localizer
-from service.geometry.rigid import Quaternion
+from service.geometry.rigid import CV_FROM_GL, Quaternion
 from tests.api.test_rest import SETTINGS, frame
 
 
@@ -51,3 +55,73 @@ def test_the_field_is_the_same_over_grpc() -> None:
     client = TestClient(create_app(SETTINGS, build_localizer(SETTINGS)))
     r = client.post("/v1/localize", json={**body, "orientation_sigma_deg": -1})
     assert r.status_code == 422 and r.json()["code"] == "invalid_request"
+
+
+def _two_objects(view: int, roll_deg: float) -> tuple[np.ndarray, dict, np.ndarray] | None:
+    """A rolled tabletop frame cut to its first two detections of distinct labels.
+
+    Returns the true camera centre, the request body and gravity in the camera frame (OpenCV).
+    """
+    cam, body = frame(view, roll_deg)
+    seen: dict[str, dict] = {}
+    for d in body["detections"]:
+        seen.setdefault(d["label"], d)
+    if len(seen) < 2:
+        return None
+    body["detections"] = list(seen.values())[:2]
+    return cam.origin_of_b_in_a, body, cam.R @ np.array([0.0, 0.0, -1.0])
+
+
+def test_gravity_gives_the_pose_from_two_objects_whatever_the_roll() -> None:
+    client = TestClient(create_app(SETTINGS, build_localizer(SETTINGS)))
+    errors: dict[str, list[float]] = {"gravity": [], "opengl": [], "none": []}
+    for view in range(0, 24, 2):
+        made = _two_objects(view, roll_deg=25.0 if view % 4 else -25.0)
+        if made is None:
+            continue
+        centre, body, down = made
+        for key, extra in (("gravity", {"gravity": (9.81 * down).tolist()}),
+                           ("opengl", {"gravity": (CV_FROM_GL @ down).tolist(),
+                                       "camera_axes": "opengl"}),
+                           ("none", {})):
+            out = client.post("/v1/localize", json={**body, **extra}).json()
+            if out["status"] != "localized":
+                errors[key].append(np.inf)
+                continue
+            errors[key].append(float(np.linalg.norm(np.array(out["pose"]["position"])
+                                                    - centre)))
+            if key != "none":
+                assert out["quality"]["solver"] == "gravity"
+                assert 0 < out["quality"]["position_std_m"] < 0.05  # 0.5° gravity spread
+    assert len(errors["gravity"]) >= 8
+    assert max(errors["gravity"]) < 1e-4 and max(errors["opengl"]) < 1e-4  # exact outlines
+    assert np.median(errors["none"]) > 100 * max(errors["gravity"])  # P2E assumes no roll
+
+
+def test_gravity_and_the_spread_over_grpc() -> None:
+    made = _two_objects(4, 25.0)
+    assert made is not None
+    _, body, down = made
+    body = {**body, "gravity": down.tolist()}
+    fields = request_model(ParseDict(body, pb.LocalizeRequest()), SETTINGS)
+    assert fields.gravity == tuple(down.tolist())
+    client = TestClient(create_app(SETTINGS, build_localizer(SETTINGS)))
+    for bad in ([0, 0, 0], [1, 2], [float("1e300"), 0, 0]):
+        r = client.post("/v1/localize", json={**body, "gravity": bad})
+        assert r.status_code == 422 and r.json()["code"] == "invalid_request", bad
+
+
+def test_every_localized_answer_reports_its_spread() -> None:
+    client = TestClient(create_app(SETTINGS, build_localizer(SETTINGS)))
+    cam, body = frame(5)
+    prior = Quaternion.from_matrix(cam.R.T).as_dict()
+    for extra, rotation_held in (({}, False), ({"orientation": prior}, True),
+                                 ({"orientation": prior, "orientation_sigma_deg": 2.0}, False)):
+        q = client.post("/v1/localize", json={**body, **extra}).json()["quality"]
+        assert q["position_std_m"] is not None and 0 <= q["position_std_m"] < 0.01
+        assert (q["orientation_std_deg"] == 0) == rotation_held
+    _, lost = frame(5)
+    lost["detections"] = lost["detections"][:1]
+    lost["detections"][0]["label"] = "no-such-label"
+    q = client.post("/v1/localize", json=lost).json()["quality"]
+    assert q["position_std_m"] is None and q["orientation_std_deg"] is None

@@ -30,10 +30,17 @@ def client() -> TestClient:
     return TestClient(create_app(SETTINGS, build_localizer(SETTINGS)))
 
 
-def frame(view: int = 3) -> tuple[Rigid3, dict[str, Any]]:
-    """A request for tabletop view ``view`` with the exact outlines of the bundled map."""
+def frame(view: int = 3, roll_deg: float = 0.0) -> tuple[Rigid3, dict[str, Any]]:
+    """A request for tabletop view ``view`` with the exact outlines of the bundled map.
+
+    ``roll_deg`` turns the camera about its optical axis first.
+    """
     scene = load_scene_map(ROOT / "scene_maps" / "tabletop.json")
     cam = tabletop.views()[view]
+    if roll_deg:
+        c, s = np.cos(np.radians(roll_deg)), np.sin(np.radians(roll_deg))
+        roll = Rigid3(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]), np.zeros(3))
+        cam = roll * cam
     K = tabletop.CAMERA
     proj = project_ellipsoids(scene.ellipsoids, K.K, cam)
     vis = visibility(proj, K.width, K.height)

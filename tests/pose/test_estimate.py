@@ -218,3 +218,69 @@ def test_scoring_cascade_matches_brute_force(rng: np.random.Generator) -> None:
                                pairs, problem.num_detections, len(problem.ellipsoids),
                                0.5)[1].sum() for h in range(60)]
     assert np.max(scores.score) >= np.sort(brute)[-4] - 1e-12
+
+
+def test_gravity_with_two_detections_is_exact_whatever_the_roll(rng: np.random.Generator) -> None:
+    done = 0
+    while done < 4:
+        scene = make_ellipsoid_scene(rng, SceneOptions(roll_deg=35, min_visible=2))
+        keep = np.flatnonzero(scene.true_match >= 0)[:2]
+        problem = subset(scene, keep).problem
+        if len(set(problem.detection_labels)) < 2:
+            continue
+        down = scene.cam_from_world.R @ np.array([0.0, 0.0, -1.0])
+        report = estimate_pose(problem, gravity=3 * down)
+        assert report.success and report.solver is Solver.GRAVITY
+        position, angle = errors(report, scene)
+        assert position < 1e-6 and angle < 1e-4
+        done += 1
+
+
+def test_bad_gravity_is_an_invalid_input_and_a_prior_overrides_it(
+        rng: np.random.Generator) -> None:
+    scene = make_ellipsoid_scene(rng)
+    for bad in ([0.0, 0.0, 0.0], [np.nan, 1.0, 0.0], [1.0, 2.0]):
+        report = estimate_pose(scene.problem, gravity=bad)
+        assert report.failure_reason is FailureReason.INVALID_INPUT
+    wrong_gravity = [1.0, 0.0, 0.0]
+    report = estimate_pose(scene.problem, orientation_prior=scene.cam_from_world.R.T,
+                           gravity=wrong_gravity)
+    assert report.success and report.solver is Solver.P1E
+
+
+@pytest.mark.parametrize("case", ["p3p", "p1e-spread", "gravity"])
+def test_the_reported_spread_matches_the_observed_errors(case: str) -> None:
+    """RMS error over RMS reported 1-sigma radius within 1/1.5-1.5 over 60 noisy frames.
+
+    ``make bench-pose`` measures the same on more frames and inputs (bench/results/pose.md).
+    """
+    rng = np.random.default_rng(11)
+    err_p, std_p, err_r, std_r = [], [], [], []
+    for _ in range(60):
+        scene = make_ellipsoid_scene(rng, SceneOptions(noise_px=1.0, roll_deg=20))
+        truth = scene.cam_from_world
+        prior = gravity = None
+        options = PoseOptions()
+        if case == "p1e-spread":
+            tilt = Rotation.from_rotvec(np.radians(2.0) * rng.normal(size=3)).as_matrix()
+            prior, options = truth.R.T @ tilt, PoseOptions(orientation_prior_sigma_deg=2.0)
+        elif case == "gravity":
+            tilt = Rotation.from_rotvec(np.radians(0.5) * rng.normal(size=3)).as_matrix()
+            gravity = tilt @ truth.R @ np.array([0.0, 0.0, -1.0])
+        report = estimate_pose(scene.problem, options, prior, gravity)
+        assert report.success and report.covariance is not None
+        position, angle = errors(report, scene)
+        err_p.append(position)
+        err_r.append(angle)
+        std_p.append(report.covariance.position_std_m)
+        std_r.append(report.covariance.orientation_std_deg)
+    rms = [float(np.sqrt(np.mean(np.square(v)))) for v in (err_p, std_p, err_r, std_r)]
+    assert 1 / 1.5 < rms[0] / rms[1] < 1.5
+    assert 1 / 1.5 < rms[2] / rms[3] < 1.5
+
+
+def test_an_exact_prior_reports_no_rotation_spread(rng: np.random.Generator) -> None:
+    scene = make_ellipsoid_scene(rng, SceneOptions(noise_px=1.0))
+    report = estimate_pose(scene.problem, orientation_prior=scene.cam_from_world.R.T)
+    assert report.covariance is not None
+    assert report.covariance.orientation_std_deg == 0 and report.covariance.position_std_m > 0

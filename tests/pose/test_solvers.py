@@ -1,8 +1,9 @@
-"""Minimal solvers on ground truth the tests generate: P1E, P3P, P2E, rigid alignment."""
+"""Minimal solvers on ground truth the tests generate: P1E, P3P, P2E, gravity, rigid alignment."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
@@ -10,10 +11,12 @@ from scipy.spatial.transform import Rotation
 from service.geometry.ellipse import Ellipse
 from service.geometry.ellipsoid import project_ellipsoids
 from service.geometry.rigid import Rigid3, rotation_angle_deg
+from service.pose.solvers.gravity import gravity_one_ellipse, gravity_two_point
 from service.pose.solvers.p1e import p1e
 from service.pose.solvers.p2e import p2e, zero_roll_rotation
 from service.pose.solvers.p3p import p3p, rigid_from_triplet
 from tests.fixtures.geometry import VGA, random_camera_looking_at, random_ellipsoids
+from tests.fixtures.scenes import SceneOptions, make_ellipsoid_scene
 
 seeds = st.integers(0, 2**32 - 1)
 
@@ -127,3 +130,42 @@ def test_p2e_finds_a_close_pose_for_a_level_camera(rng: np.random.Generator) -> 
         close += bool(np.linalg.norm(Cs[best] - center) < 0.02
                       and rotation_angle_deg(Rs[best], R_wc) < 1.0)
     assert found >= 6 and close >= found - 1
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_gravity_two_point_is_exact_whatever_the_roll_and_the_up(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    up = rng.normal(size=3)
+    found = 0
+    for _ in range(40):
+        R_cw = Rotation.random(random_state=rng).as_matrix()  # any roll
+        E = rng.normal(size=3) * 2
+        X = rng.normal(size=(2, 3)) * 0.5
+        in_cam = (X - E) @ R_cw.T
+        if (in_cam[:, 2] < 0.1).any():
+            continue
+        down = R_cw @ (-up / np.linalg.norm(up))
+        R, t, ok = gravity_two_point((in_cam * rng.uniform(0.5, 2, (2, 1)))[None], X[None],
+                                     7 * down, up)
+        errors = [np.abs(R[0, i] - R_cw).max() + np.abs(t[0, i] + R_cw @ E).max()
+                  for i in range(2) if ok[0, i]]
+        assert min(errors) < 1e-9
+        found += 1
+    assert found >= 10
+
+
+def test_gravity_one_ellipse_scans_the_yaw_to_the_true_pose(rng: np.random.Generator) -> None:
+    scene = make_ellipsoid_scene(rng, SceneOptions(roll_deg=30))
+    i = int(np.flatnonzero(scene.true_match >= 0)[0])
+    m = scene.true_match[i]
+    ell, truth = scene.problem.ellipsoids, scene.cam_from_world
+    yaws = np.radians(np.arange(0.0, 360.0, 3.0))
+    down = truth.R @ np.array([0.0, 0.0, -1.0])
+    R, t = gravity_one_ellipse(ell.center[[m]], ell.R[[m]], ell.axes[[m]],
+                               scene.problem.ellipses.as_params()[[i]], scene.problem.K, down,
+                               np.array([0.0, 0.0, 1.0]), yaws)
+    assert len(R) >= 0.9 * len(yaws)  # P1E finds a centre at (almost) every yaw
+    angles = np.array([rotation_angle_deg(r, truth.R) for r in R])
+    assert angles.min() <= 1.5 + 1e-9  # half the grid step: only the yaw is off
+    best = int(np.argmin(angles))
+    assert np.linalg.norm(-R[best].T @ t[best] - truth.origin_of_b_in_a) < 0.1

@@ -84,6 +84,8 @@ def request_model(msg: pb.LocalizeRequest, settings: Settings) -> LocalizeFields
     if msg.HasField("orientation"):
         q = msg.orientation
         fields["orientation"] = {"x": q.x, "y": q.y, "z": q.z, "w": q.w}
+    if len(msg.gravity):
+        fields["gravity"] = list(msg.gravity)
     if len(msg.detections) or msg.has_detections:
         fields["detections"] = [_detection(det) for det in msg.detections]
     try:

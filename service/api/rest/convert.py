@@ -44,13 +44,16 @@ def to_query(req: LocalizeFields, image: np.ndarray | None) -> LocalizeQuery:
     if req.orientation is not None:
         q = req.orientation
         prior = Quaternion.from_dict({"x": q.x, "y": q.y, "z": q.z, "w": q.w}).as_matrix()
+    gravity = None if req.gravity is None else np.array(req.gravity, dtype=float)
     return LocalizeQuery(camera, detections, req.scene, prior, CameraAxes(req.camera_axes),
-                         EllipseMode(req.ellipse_mode), image, req.orientation_sigma_deg)
+                         EllipseMode(req.ellipse_mode), image, req.orientation_sigma_deg,
+                         gravity)
 
 
 def to_response(result: LocalizeResult, req: LocalizeFields) -> LocalizeResponse:
     """The response body of a pipeline result."""
     report = result.report
+    spread = report.covariance if result.localized else None
     pose = None
     if result.world_from_cam is not None:
         w = result.world_from_cam
@@ -74,7 +77,10 @@ def to_response(result: LocalizeResult, req: LocalizeFields) -> LocalizeResponse
                         solver=None if report.solver is None else str(report.solver),
                         mean_iou=report.mean_iou,
                         log10_nfa=None if math.isnan(report.log10_nfa)
-                        else round(report.log10_nfa, 3)),
+                        else round(report.log10_nfa, 3),
+                        position_std_m=None if spread is None else spread.position_std_m,
+                        orientation_std_deg=None if spread is None
+                        else spread.orientation_std_deg),
         timings_ms={k: round(v, 3) for k, v in result.timings_ms.items()},
         scene=result.scene, request_id=req.request_id,
         capture_timestamp=req.capture_timestamp,

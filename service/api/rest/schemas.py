@@ -20,6 +20,7 @@ SemiAxis = Annotated[float, Field(ge=0.5, le=PX)]
 UnitComponent = Annotated[float, Field(ge=-1, le=1)]
 Vec2 = tuple[Pixel, Pixel]
 Vec3 = tuple[float, float, float]
+Bounded = Annotated[float, Field(ge=-PX, le=PX)]
 Box = tuple[Pixel, Pixel, Pixel, Pixel]
 #: Standard base64 with padding (what ``base64.b64decode(validate=True)`` accepts).
 BASE64 = r"^(?:[A-Za-z0-9+/]{4})*(?:[A-Za-z0-9+/]{2}==|[A-Za-z0-9+/]{3}=)?$"
@@ -126,6 +127,11 @@ class LocalizeFields(Strict):
     orientation_sigma_deg: float = Field(
         0.0, ge=0, le=90, description="spread of the orientation prior (deg): 0 holds it "
         "exact (P1E); > 0 lets the pose refine the rotation within about that spread")
+    gravity: tuple[Bounded, Bounded, Bounded] | None = Field(
+        None, description="direction of gravity (down) in the camera frame of camera_axes "
+        "(what an accelerometer, ARKit or ARCore report), any norm > 0: fixes roll and pitch, "
+        "so two objects are enough whatever the camera roll; ignored when `orientation` is "
+        "given (it holds gravity already)", examples=[[0.0, 9.81, 0.0]])
     camera_axes: Literal["opencv", "opengl"] = "opencv"
     detections: list[DetectionIn] | None = Field(
         None, description="boxes (then only the ellipse predictor runs) or ready ellipses "
@@ -134,6 +140,12 @@ class LocalizeFields(Strict):
     request_id: str | None = Field(None, max_length=200)
     capture_timestamp: float | Annotated[str, Field(max_length=200)] | None = Field(
         None, description="echoed back as sent")
+
+    @model_validator(mode="after")
+    def _gravity_not_zero(self) -> LocalizeFields:
+        if self.gravity is not None and not any(self.gravity):
+            raise ValueError("gravity must not be the zero vector")
+        return self
 
 
 class LocalizeRequest(LocalizeFields):
@@ -185,6 +197,13 @@ class Quality(Answer):
         None, description="log10 of the number of false alarms: how many poses this well "
         "supported chance would give per frame (a pose is answered only below -2); null when "
         "no pose was tested")
+    position_std_m: float | None = Field(
+        None, ge=0, description="1-sigma radius of the camera position (m): sqrt of the "
+        "trace of its first-order covariance, from the refinement's Jacobian and the ellipse "
+        "noise its residuals show; null when not localized")
+    orientation_std_deg: float | None = Field(
+        None, ge=0, description="the same for the rotation vector (deg); 0 when the "
+        "orientation prior was held exact")
 
 
 class Conventions(BaseModel):

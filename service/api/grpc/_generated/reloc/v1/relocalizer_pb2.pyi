@@ -60,7 +60,7 @@ class Detection(_message.Message):
     def __init__(self, label: _Optional[str] = ..., box: _Optional[_Iterable[float]] = ..., ellipse: _Optional[_Union[Ellipse, _Mapping]] = ..., score: _Optional[float] = ...) -> None: ...
 
 class LocalizeRequest(_message.Message):
-    __slots__ = ("scene", "camera", "orientation", "camera_axes", "has_detections", "detections", "ellipse_mode", "image", "request_id", "capture_timestamp", "orientation_sigma_deg")
+    __slots__ = ("scene", "camera", "orientation", "camera_axes", "has_detections", "detections", "ellipse_mode", "image", "request_id", "capture_timestamp", "orientation_sigma_deg", "gravity")
     SCENE_FIELD_NUMBER: _ClassVar[int]
     CAMERA_FIELD_NUMBER: _ClassVar[int]
     ORIENTATION_FIELD_NUMBER: _ClassVar[int]
@@ -72,6 +72,7 @@ class LocalizeRequest(_message.Message):
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     CAPTURE_TIMESTAMP_FIELD_NUMBER: _ClassVar[int]
     ORIENTATION_SIGMA_DEG_FIELD_NUMBER: _ClassVar[int]
+    GRAVITY_FIELD_NUMBER: _ClassVar[int]
     scene: str
     camera: Camera
     orientation: Quaternion
@@ -83,7 +84,8 @@ class LocalizeRequest(_message.Message):
     request_id: str
     capture_timestamp: _struct_pb2.Value
     orientation_sigma_deg: float
-    def __init__(self, scene: _Optional[str] = ..., camera: _Optional[_Union[Camera, _Mapping]] = ..., orientation: _Optional[_Union[Quaternion, _Mapping]] = ..., camera_axes: _Optional[str] = ..., has_detections: _Optional[bool] = ..., detections: _Optional[_Iterable[_Union[Detection, _Mapping]]] = ..., ellipse_mode: _Optional[str] = ..., image: _Optional[bytes] = ..., request_id: _Optional[str] = ..., capture_timestamp: _Optional[_Union[_struct_pb2.Value, _Mapping]] = ..., orientation_sigma_deg: _Optional[float] = ...) -> None: ...
+    gravity: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, scene: _Optional[str] = ..., camera: _Optional[_Union[Camera, _Mapping]] = ..., orientation: _Optional[_Union[Quaternion, _Mapping]] = ..., camera_axes: _Optional[str] = ..., has_detections: _Optional[bool] = ..., detections: _Optional[_Iterable[_Union[Detection, _Mapping]]] = ..., ellipse_mode: _Optional[str] = ..., image: _Optional[bytes] = ..., request_id: _Optional[str] = ..., capture_timestamp: _Optional[_Union[_struct_pb2.Value, _Mapping]] = ..., orientation_sigma_deg: _Optional[float] = ..., gravity: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class Pose(_message.Message):
     __slots__ = ("position", "orientation", "world_from_cam", "cam_from_world")
@@ -114,18 +116,22 @@ class EllipseResult(_message.Message):
     def __init__(self, label: _Optional[str] = ..., score: _Optional[float] = ..., box: _Optional[_Iterable[float]] = ..., ellipse: _Optional[_Union[Ellipse, _Mapping]] = ..., object_id: _Optional[int] = ..., inlier: _Optional[bool] = ...) -> None: ...
 
 class Quality(_message.Message):
-    __slots__ = ("num_detections", "num_inliers", "solver", "mean_iou", "log10_nfa")
+    __slots__ = ("num_detections", "num_inliers", "solver", "mean_iou", "log10_nfa", "position_std_m", "orientation_std_deg")
     NUM_DETECTIONS_FIELD_NUMBER: _ClassVar[int]
     NUM_INLIERS_FIELD_NUMBER: _ClassVar[int]
     SOLVER_FIELD_NUMBER: _ClassVar[int]
     MEAN_IOU_FIELD_NUMBER: _ClassVar[int]
     LOG10_NFA_FIELD_NUMBER: _ClassVar[int]
+    POSITION_STD_M_FIELD_NUMBER: _ClassVar[int]
+    ORIENTATION_STD_DEG_FIELD_NUMBER: _ClassVar[int]
     num_detections: int
     num_inliers: int
     solver: str
     mean_iou: float
     log10_nfa: float
-    def __init__(self, num_detections: _Optional[int] = ..., num_inliers: _Optional[int] = ..., solver: _Optional[str] = ..., mean_iou: _Optional[float] = ..., log10_nfa: _Optional[float] = ...) -> None: ...
+    position_std_m: float
+    orientation_std_deg: float
+    def __init__(self, num_detections: _Optional[int] = ..., num_inliers: _Optional[int] = ..., solver: _Optional[str] = ..., mean_iou: _Optional[float] = ..., log10_nfa: _Optional[float] = ..., position_std_m: _Optional[float] = ..., orientation_std_deg: _Optional[float] = ...) -> None: ...
 
 class Conventions(_message.Message):
     __slots__ = ("camera_axes", "quaternion", "units", "pixels")
