@@ -11,7 +11,7 @@ DEV    := $(VENV)/.installed-dev
 
 $(DEV): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[dev,synth,train]'
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[dev,synth,train,sfm]'
 	@touch $@
 
 ## run: serve the bundled demo scene: REST on 127.0.0.1:8000, gRPC on 127.0.0.1:50051

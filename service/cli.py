@@ -9,6 +9,8 @@ Subcommands so far:
 * ``reloc map show`` — a PNG of a map (and its outlines over one image);
 * ``reloc serve`` — REST and gRPC over every scene map of a folder;
 * ``reloc localize`` — send a frame to a running server and print (and draw) the answer;
+* ``reloc capture ar|sfm|colmap`` — a posed-image dataset from AR poses, from plain photos
+  (structure from motion, pycolmap) or from an existing COLMAP model;
 * ``reloc synth tabletop|room`` — render a synthetic posed dataset with ground truth;
   ``reloc synth boxes`` — the boxes a person would draw in it, for ``reloc map build``.
 
@@ -192,6 +194,31 @@ def _capture_ar(args: argparse.Namespace) -> int:
     return 0
 
 
+def _capture_sfm(args: argparse.Namespace) -> int:
+    # Imported here: the "sfm" extra (pycolmap).
+    from service.mapping.sfm import SfmOptions, capture_sfm, import_colmap
+
+    folder = Path(args.images)
+    if not folder.is_dir():
+        raise ValueError(f"--images {folder}: not a folder")
+    scaling = {"boxes": Path(args.boxes) if args.boxes else None,
+               "scale_object": args.scale_object, "scale_distance": args.scale_distance}
+    if args.capture_command == "colmap":
+        images, report = import_colmap(Path(args.model), folder, **scaling)
+    else:
+        images, report = capture_sfm(folder, SfmOptions(args.focal, seed=args.seed), **scaling)
+    save_dataset(images, args.output)
+    doc = {"dataset": str(args.output), **report.as_dict()}
+    if args.report:
+        Path(args.report).write_text(json.dumps(doc, indent=2) + "\n")
+    for note in report.notes:
+        sys.stderr.write(f"note: {note}\n")
+    sys.stderr.write(f"wrote {args.output}: {report.registered} of {report.images} images "
+                     f"registered, {report.points} points, reprojection error "
+                     f"{report.mean_reprojection_error_px:.2f} px, scale: {report.scale}\n")
+    return 0
+
+
 def _keys_new(args: argparse.Namespace) -> int:
     key, line = new_key(args.name, (args.scenes or "").split(","))
     sys.stdout.write(f"key (give it to the client; it is not stored anywhere): {key}\n"
@@ -367,6 +394,32 @@ def build_parser() -> argparse.ArgumentParser:
     ar.add_argument("--poses", required=True, help="the AR pose list (JSON)")
     ar.add_argument("--output", required=True, help="the dataset to write")
     ar.set_defaults(func=_capture_ar)
+    sfm = capture_cmds.add_parser(
+        "sfm", help="structure from motion (pycolmap) over a folder of photos",
+        description="Run COLMAP (pycolmap: SIFT, exhaustive matching, incremental mapping) "
+                    "on a folder of photos and write the registered ones as a posed-image "
+                    "dataset: z-up world (from the cameras' horizontal x axes), origin at "
+                    "the sparse points' median, metric when a scale is given.")
+    sfm.add_argument("--images", required=True, help="folder of JPEG/PNG photos")
+    sfm.add_argument("--focal", type=float, help="known focal length (px), principal point at "
+                     "the centre, held fixed; default: COLMAP estimates the camera")
+    sfm.add_argument("--seed", type=int, default=0, help="COLMAP's random seed")
+    colmap = capture_cmds.add_parser(
+        "colmap", help="an existing COLMAP sparse model to a posed-image dataset",
+        description="Convert a COLMAP sparse model (cameras/images/points3D, .bin or .txt) "
+                    "with the same frame rules as reloc capture sfm.")
+    colmap.add_argument("--model", required=True, help="the sparse model folder")
+    colmap.add_argument("--images", required=True, help="the folder of its images")
+    for p in (sfm, colmap):
+        p.add_argument("--output", required=True, help="the dataset to write")
+        p.add_argument("--scale-object", metavar="ID:METRES",
+                       help="metric scale: object ID's longest dimension (needs --boxes)")
+        p.add_argument("--boxes", help="box annotations (any reloc map build format) for "
+                       "--scale-object; file names relative to --images")
+        p.add_argument("--scale-distance", metavar="A,B:METRES",
+                       help="metric scale: the distance between the cameras of images A and B")
+        p.add_argument("--report", help="also write the reconstruction report (JSON) here")
+        p.set_defaults(func=_capture_sfm)
     keys = sub.add_parser("keys", help="API keys for reloc serve --api-keys")
     keys_cmds = keys.add_subparsers(dest="keys_command", required=True)
     new = keys_cmds.add_parser("new", help="print a fresh random key and its keys-file line")
@@ -448,7 +501,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return DATA_ERROR
     except ImportError as exc:  # an optional extra that this command needs
         sys.stderr.write(f"reloc: error: {exc}: this command needs an optional extra "
-                         "(pip install -e '.[train]' or '.[synth]')\n")
+                         "(pip install -e '.[train]', '.[synth]' or '.[sfm]')\n")
         return USAGE_ERROR
 
 
