@@ -382,25 +382,22 @@ def pose_covariance(K: FloatArray, duals: FloatArray, observed: FloatArray, R: F
                          c(R, dtype=float), c(t, dtype=float), bool(fix_rotation),
                          *priors.kernel_args(fix_rotation))
     image_rows = len(duals) * len(LEVELS)
-    prior_rows = len(r) - image_rows
     JtJ = J.T @ J
     try:
         pinv = np.linalg.inv(JtJ)
     except np.linalg.LinAlgError:
         pinv = np.linalg.pinv(JtJ)
-    G = pinv @ J.T  # δx = -G δr
-    M = np.eye(len(r)) - J @ G
-    BBt = B @ B.T
-    Mi = M[:image_rows]
-    expected_image = np.einsum("ij,jk,ik->", Mi, BBt, Mi)
-    expected_prior = priors.residual_sigma ** 2 * float(np.sum(Mi[:, image_rows:] ** 2))
+    G = pinv @ J.T  # δx = -G δr, (p, N)
+    GB = G @ B  # the pose's response to the ellipses' noise, (p, 5n)
+    G_prior = G[:, image_rows:]  # ... and to the priors' noise
+    # Residuals left after the fit: M δr with M = I - J G; their image rows' expected square.
+    MB = B[:image_rows] - J[:image_rows] @ GB
+    expected_image = float(np.sum(MB**2))
+    expected_prior = priors.residual_sigma ** 2 * float(np.sum((J[:image_rows] @ G_prior) ** 2))
     observed_sq = float(r[:image_rows] @ r[:image_rows])
     sigma2 = (observed_sq - expected_prior) / expected_image if expected_image > 0 else 0.0
     sigma2 = max(sigma2, MIN_NOISE_PX ** 2)
-    noise = sigma2 * BBt
-    if prior_rows:
-        noise[image_rows:, image_rows:] += priors.residual_sigma ** 2 * np.eye(prior_rows)
-    cov = G @ noise @ G.T
+    cov = sigma2 * GB @ GB.T + priors.residual_sigma ** 2 * G_prior @ G_prior.T
     position = cov[:3, :3]
     rotation = (cov[3:, 3:] if not fix_rotation
                 else held_rotation_sigma ** 2 * np.eye(3))
