@@ -7,7 +7,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 DEV    := $(VENV)/.installed-dev
 
-.PHONY: run test lint typecheck unit browser image image-test bench bench-geometry bench-pose bench-pipeline proto demo-models clean
+.PHONY: run test lint typecheck unit browser image image-test bench bench-geometry bench-pose bench-pipeline bench-mapping proto demo-models clean
 
 $(DEV): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -75,7 +75,11 @@ bench-pose: $(DEV)
 bench-pipeline: $(DEV)
 	$(BIN)/python -m bench.pipeline
 
-bench: bench-geometry bench-pose bench-pipeline
+## bench-mapping: ellipsoid fits on rendered mesh objects vs their meshes (~10 min) -> bench/results/mapping.{md,json}
+bench-mapping: $(DEV)
+	$(BIN)/python -m bench.mapping
+
+bench: bench-geometry bench-pose bench-pipeline bench-mapping
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache .hypothesis

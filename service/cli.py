@@ -138,9 +138,11 @@ def _map_build(args: argparse.Namespace) -> int:
     if args.report:
         Path(args.report).write_text(json.dumps(doc, indent=2) + "\n")
     for r in reports:
-        sys.stderr.write(f"object {r.object_id} ({r.label}): {len(r.views)} views, mean box IoU "
-                         f"{np.mean(r.box_iou):.4f} (closed form "
-                         f"{np.mean(r.closed_form_box_iou):.4f})\n")
+        held = ("" if r.held_out_box_iou is None else
+                f"; held-out views {np.mean(r.held_out_box_iou):.4f}")
+        sys.stderr.write(f"object {r.object_id} ({r.label}): {len(r.views)} views, {r.fit}, "
+                         f"mean box IoU {np.mean(r.box_iou):.4f} (closed form "
+                         f"{np.mean(r.closed_form_box_iou):.4f}){held}\n")
     sys.stderr.write(f"wrote {args.output}\n")
     return 0
 

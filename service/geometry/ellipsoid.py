@@ -115,6 +115,21 @@ class Ellipsoid:
         local = np.einsum("...ji,...j->...i", self.R, d) / self.axes
         return np.asarray(np.sum(local**2, -1) < 1.0)
 
+    def volume_iou(self, other: Ellipsoid, rng: np.random.Generator,
+                   n: int = 200_000) -> float:
+        """Monte Carlo volume IoU of two single ellipsoids (n points in their joint box).
+
+        The standard error is about ``sqrt(IoU (1 - IoU) / (n · share))`` with ``share`` the
+        union's part of the box: ~0.002 for n = 200 000 and similar ellipsoids.
+        """
+        reach = max(float(self.axes.max()), float(other.axes.max()))
+        lo = np.minimum(self.center, other.center) - reach
+        hi = np.maximum(self.center, other.center) + reach
+        pts = rng.uniform(lo, hi, (n, 3))
+        a, b = self.contains(pts), other.contains(pts)
+        union = int(np.sum(a | b))
+        return float(np.sum(a & b) / union) if union else 0.0
+
     def surface_points(self, n_theta: int, n_phi: int) -> FloatArray:
         """Points on the surface (..., n_theta * n_phi, 3) on a latitude-longitude grid."""
         theta = np.linspace(0, np.pi, n_theta)

@@ -19,7 +19,7 @@ together; labels become category ids in sorted order.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -51,6 +51,40 @@ class BoxAnnotation:
     box: tuple[float, float, float, float]
 
 
+#: Box misfit (relative to the box size) where the refinement's robust loss turns linear.
+F_SCALE = 0.05
+
+
+@dataclass(frozen=True)
+class ShapePrior:
+    """How far the refinement may move from its start (the closed form), as 1-sigma spreads.
+
+    Each is a residual added to the box residuals (which are relative to the box size):
+    ``log(axes / axes₀) / axes``, ``rotation angle (rad) / rotation`` and
+    ``|centre - centre₀| / (centre · largest semi-axis₀)``. None: no such term.
+    """
+
+    axes: float | None = None
+    rotation: float | None = None
+    centre: float | None = None
+
+    def residuals(self, x: np.ndarray, x0: np.ndarray, size: float) -> np.ndarray:
+        """The prior's residuals of parameters x = [centre, log-axes, rotation vector]."""
+        out = []
+        if self.centre is not None:
+            out.append((x[:3] - x0[:3]) / (self.centre * size))
+        if self.axes is not None:
+            out.append((x[3:6] - x0[3:6]) / self.axes)
+        if self.rotation is not None:
+            out.append(x[6:] / self.rotation)
+        return np.concatenate(out) if out else np.zeros(0)
+
+
+#: The refinement's default prior (axes 20 %, rotation 20°, centre 10 % of the size): the
+#: best mean 3D IoU on 44 mesh objects with clean and noisy mask boxes (bench/results/mapping.md).
+DEFAULT_PRIOR = ShapePrior(0.2, float(np.radians(20.0)), 0.1)
+
+
 @dataclass(frozen=True)
 class BuildOptions:
     """Options of :func:`build_scene_map`.
@@ -63,6 +97,14 @@ class BuildOptions:
             *truncated*: the box is clipped to the image, and that side only says the object
             reaches at least the border (a one-sided constraint, not an extent).
         refine: fit the projected boxes to the annotated ones after the closed form.
+        shape_prior: keep the refinement near the closed form (None: free). The default,
+            :data:`DEFAULT_PRIOR`, was the best fit in 3D on mesh objects
+            (``make bench-mapping``); a free refinement fitted the boxes better and the
+            objects worse than the closed form.
+        select: with more than ``min_views`` views, keep whichever of the closed form and
+            the refinement predicts the views it was not fitted to better (leave-one-out
+            box IoU). Measured in ``make bench-mapping``: it rescues a free refinement
+            but does not improve on the prior, so it is off.
         min_box_iou: every annotated box must be reproduced at least this well by the
             ellipsoid's projected box; below it the boxes disagree (wrong object id, wrong
             pose, a box of another object) and the build fails naming the view.
@@ -76,6 +118,8 @@ class BuildOptions:
     refine: bool = True
     min_box_iou: float = 0.5
     skip_bad: bool = False
+    shape_prior: ShapePrior | None = field(default_factory=lambda: DEFAULT_PRIOR)
+    select: bool = False
 
 
 @dataclass(frozen=True)
@@ -89,14 +133,26 @@ class ObjectReport:
     closed_form_box_iou: tuple[float, ...]
     max_view_angle_deg: float
     truncated_views: tuple[str, ...] = ()
+    held_out_box_iou: tuple[float, ...] | None = None
+    closed_form_held_out_box_iou: tuple[float, ...] | None = None
+    fit: str = "refined"
 
     def as_dict(self) -> dict[str, Any]:
         """JSON form."""
+
+        def rounded(values: tuple[float, ...] | None) -> list[float] | None:
+            return None if values is None else [round(v, 6) for v in values]
+
+        held = self.held_out_box_iou
         return {"object_id": self.object_id, "label": self.label, "views": list(self.views),
-                "truncated_views": list(self.truncated_views),
-                "box_iou": [round(v, 6) for v in self.box_iou],
-                "closed_form_box_iou": [round(v, 6) for v in self.closed_form_box_iou],
+                "truncated_views": list(self.truncated_views), "fit": self.fit,
+                "box_iou": rounded(self.box_iou),
+                "closed_form_box_iou": rounded(self.closed_form_box_iou),
                 "mean_box_iou": round(float(np.mean(self.box_iou)), 6),
+                "held_out_box_iou": rounded(held),
+                "closed_form_held_out_box_iou": rounded(self.closed_form_held_out_box_iou),
+                "mean_held_out_box_iou": None if held is None
+                else round(float(np.mean(held)), 6),
                 "max_view_angle_deg": round(self.max_view_angle_deg, 3)}
 
 
@@ -179,11 +235,12 @@ def _projected_boxes(ellipsoid: Ellipsoid, images: list[PosedImage]) -> np.ndarr
 
 
 def _refine(e0: Ellipsoid, boxes: np.ndarray, images: list[PosedImage],
-            truncated: np.ndarray | None = None) -> Ellipsoid:
+            truncated: np.ndarray | None = None, prior: ShapePrior | None = None) -> Ellipsoid:
     """Fit centre, log-axes and rotation so the projected boxes match the annotated ones.
 
     ``truncated`` (n, 4) marks box sides at the image border: there the projected side need
-    only reach the border (a residual only when it falls short of it).
+    only reach the border (a residual only when it falls short of it). ``prior`` keeps the
+    fit near its start.
     """
     P = np.stack([projection_matrix(im.camera.K, im.cam_from_world) for im in images])
     size = np.maximum(boxes[:, 2:] - boxes[:, :2], 1.0)
@@ -200,43 +257,96 @@ def _refine(e0: Ellipsoid, boxes: np.ndarray, images: list[PosedImage],
         e = Ellipse.from_dual(dual, strict=False)
         r = (e.box() - boxes) / scale
         r = np.where(cut, np.minimum(r * outward, 0.0), r)  # past the border costs nothing
-        return np.asarray(np.nan_to_num(r, nan=10.0).ravel())
+        r = np.nan_to_num(r, nan=10.0).ravel()
+        if prior is not None:  # 1 sigma of the prior costs what a 5 % box misfit does
+            r = np.r_[r, F_SCALE * prior.residuals(x, x0, float(e0.axes.max()))]
+        return np.asarray(r)
 
     x0 = np.r_[e0.center, np.log(e0.axes), np.zeros(3)]
-    result = least_squares(residuals, x0, method="trf", loss="soft_l1", f_scale=0.05,
+    result = least_squares(residuals, x0, method="trf", loss="soft_l1", f_scale=F_SCALE,
                            max_nfev=200)
     return unpack(result.x)
+
+
+def _closed_form(boxes: np.ndarray, images: list[PosedImage], truncated: np.ndarray,
+                 options: BuildOptions) -> Ellipsoid:
+    """Rubino's closed form from the inscribed ellipses (whole boxes first).
+
+    The closed form takes inscribed ellipses as outlines: truncated boxes would shrink the
+    object, so it uses the whole boxes only, when there are enough of them. When no real
+    ellipsoid fits, the refinement (if on) starts from a sphere instead.
+    """
+    inscribed = Ellipse.inscribed_in_box(boxes)
+    whole = ~truncated.any(axis=1)
+    use = whole if whole.sum() >= options.min_views else np.ones(len(boxes), bool)
+    P = np.stack([projection_matrix(im.camera.K, im.cam_from_world) for im in images])
+    try:
+        return ellipsoid_from_ellipses(inscribed[np.flatnonzero(use)], P[use])
+    except ValueError:
+        if not options.refine:
+            raise
+        return _sphere_from_boxes(inscribed, images)
+
+
+def _fits(boxes: np.ndarray, images: list[PosedImage], truncated: np.ndarray,
+          options: BuildOptions) -> tuple[Ellipsoid, Ellipsoid]:
+    """The closed form and its refinement (the closed form again without refinement)."""
+    closed = _closed_form(boxes, images, truncated, options)
+    if not options.refine:
+        return closed, closed
+    return closed, _refine(closed, boxes, images, truncated, options.shape_prior)
+
+
+def _box_ious(ellipsoid: Ellipsoid, boxes: np.ndarray, images: list[PosedImage]) -> np.ndarray:
+    """IoU (n,) of the ellipsoid's projected boxes, clipped as annotations are, with boxes."""
+    return np.nan_to_num(box_iou(_clipped(_projected_boxes(ellipsoid, images), images), boxes))
+
+
+def _held_out(boxes: np.ndarray, images: list[PosedImage], truncated: np.ndarray,
+              options: BuildOptions) -> tuple[np.ndarray, np.ndarray] | None:
+    """Leave-one-out box IoU (n,) of the closed form and of the refinement.
+
+    Each view is predicted by the fits to the other views: how well the ellipsoid explains a
+    view it was not fitted to, which tracks its 3D accuracy where the fit's own box IoU does
+    not (``make bench-mapping``). None with only ``min_views`` views.
+    """
+    n = len(boxes)
+    if n <= options.min_views:
+        return None
+    closed_iou, refined_iou = np.zeros(n), np.zeros(n)
+    for i in range(n):
+        rest = np.arange(n) != i
+        try:
+            closed, refined = _fits(boxes[rest], [im for k, im in enumerate(images) if k != i],
+                                    truncated[rest], options)
+        except ValueError:
+            continue  # the others alone give no ellipsoid: this view is not predicted (0)
+        closed_iou[i] = _box_ious(closed, boxes[i:i + 1], [images[i]])[0]
+        refined_iou[i] = _box_ious(refined, boxes[i:i + 1], [images[i]])[0]
+    return closed_iou, refined_iou
 
 
 def _build_object(oid: int, label: str, anns: list[BoxAnnotation], by_name: dict[str, PosedImage],
                   options: BuildOptions) -> tuple[Ellipsoid, ObjectReport]:
     images = [by_name[a.file_name] for a in anns]
-    boxes = np.array([a.box for a in anns])
     if len({a.file_name for a in anns}) < options.min_views:
         views = len({a.file_name for a in anns})
         raise MapBuildError(f"object {oid} ({label}): boxed in {views} view(s); at least "
                             f"{options.min_views} are needed")
     boxes, truncated = _clip_to_images(oid, label, anns, images, options.border_tolerance_px)
-    inscribed = Ellipse.inscribed_in_box(boxes)
-    angle = _view_angle_deg(inscribed, images)
+    angle = _view_angle_deg(Ellipse.inscribed_in_box(boxes), images)
     if angle < options.min_view_angle_deg:
         raise MapBuildError(f"object {oid} ({label}): viewing directions span only {angle:.1f}°"
                             f" (< {options.min_view_angle_deg}°): views too nearly parallel")
-    # The closed form takes inscribed ellipses as outlines: truncated boxes would shrink the
-    # object, so it uses the whole boxes only, when there are enough of them.
-    whole = ~truncated.any(axis=1)
-    use = whole if whole.sum() >= options.min_views else np.ones(len(anns), bool)
-    P = np.stack([projection_matrix(im.camera.K, im.cam_from_world) for im in images])
     try:
-        closed = ellipsoid_from_ellipses(inscribed[np.flatnonzero(use)], P[use])
+        closed, ellipsoid = _fits(boxes, images, truncated, options)
     except ValueError as exc:
-        if not options.refine:
-            raise MapBuildError(f"object {oid} ({label}): no real ellipsoid fits the boxes "
-                                f"({exc})") from exc
-        closed = _sphere_from_boxes(inscribed, images)  # a start the refinement can use
-    closed_iou = np.nan_to_num(box_iou(_clipped(_projected_boxes(closed, images), images),
-                                       boxes))
-    ellipsoid = _refine(closed, boxes, images, truncated) if options.refine else closed
+        raise MapBuildError(f"object {oid} ({label}): no real ellipsoid fits the boxes "
+                            f"({exc})") from exc
+    held = _held_out(boxes, images, truncated, options)
+    fit = "refined" if options.refine else "closed form"
+    if options.select and held is not None and held[0].mean() > held[1].mean():
+        ellipsoid, fit = closed, "closed form"  # it predicts unseen views better
     projected = _projected_boxes(ellipsoid, images)
     if np.any(np.isnan(projected)):
         raise MapBuildError(f"object {oid} ({label}): the ellipsoid is not entirely in front of "
@@ -247,10 +357,17 @@ def _build_object(oid: int, label: str, anns: list[BoxAnnotation], by_name: dict
         raise MapBuildError(f"object {oid} ({label}): its box in {anns[worst].file_name} is "
                             f"reproduced with IoU {ious[worst]:.2f} only (< "
                             f"{options.min_box_iou}): the boxes of this object disagree")
-    report = ObjectReport(oid, label, tuple(a.file_name for a in anns),
-                          tuple(float(v) for v in ious), tuple(float(v) for v in closed_iou),
-                          angle, tuple(a.file_name for a, t in zip(anns, truncated, strict=True)
-                                       if t.any()))
+
+    def floats(values: np.ndarray) -> tuple[float, ...]:
+        return tuple(float(v) for v in values)
+
+    chosen_held = None if held is None else held[0] if fit == "closed form" else held[1]
+    report = ObjectReport(oid, label, tuple(a.file_name for a in anns), floats(ious),
+                          floats(_box_ious(closed, boxes, images)), angle,
+                          tuple(a.file_name for a, t in zip(anns, truncated, strict=True)
+                                if t.any()),
+                          None if chosen_held is None else floats(chosen_held),
+                          None if held is None else floats(held[0]), fit)
     return ellipsoid, report
 
 

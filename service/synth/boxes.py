@@ -41,9 +41,12 @@ def _hull_area(points: np.ndarray) -> float:
     return float(cv2.contourArea(hull))
 
 
-def _candidates(dataset: Path, world: dict[str, Any], options: BoxOptions
+def well_seen_views(dataset: Path, world: dict[str, Any], options: BoxOptions
                 ) -> dict[int, list[tuple[str, tuple[float, ...], np.ndarray, float]]]:
-    """Per object: (file_name, box, viewing direction, visible ratio) of usable views."""
+    """Per object: (file_name, box, viewing direction, visible ratio) of usable views.
+
+    Usable: the mask box is off the border by ``border_px`` and the object is in front.
+    """
     import trimesh
 
     root = dataset.parent
@@ -89,7 +92,7 @@ def pick_boxes(dataset: Path, options: BoxOptions | None = None) -> list[dict[st
     labels = {o["object_id"]: o["label"] for o in world["objects"]}
     rng = np.random.default_rng(options.seed)
     out = []
-    for oid, views in sorted(_candidates(dataset, world, options).items()):
+    for oid, views in sorted(well_seen_views(dataset, world, options).items()):
         best = max(v[3] for v in views)
         whole = [v for v in views if v[3] >= options.min_visible * best]
         for i in _spread(np.array([v[2] for v in whole]), options.views_per_object):
