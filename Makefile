@@ -7,7 +7,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 DEV    := $(VENV)/.installed-dev
 
-.PHONY: run test lint typecheck unit browser image image-test bench bench-geometry bench-pose bench-pipeline bench-mapping proto demo-models clean
+.PHONY: run test lint typecheck unit browser image image-test bench bench-geometry bench-pose bench-pipeline bench-mapping bench-load bench-int8 bench-venue proto demo-models clean
 
 $(DEV): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -79,7 +79,19 @@ bench-pipeline: $(DEV)
 bench-mapping: $(DEV)
 	$(BIN)/python -m bench.mapping
 
-bench: bench-geometry bench-pose bench-pipeline bench-mapping
+## bench-load: locust against a real server, 1-32 users, REST / gRPC / stream -> bench/results/load.{md,json}
+bench-load: $(DEV)
+	$(BIN)/python -m bench.load
+
+## bench-int8: float vs INT8 demo models, accuracy by reloc eval (~3 min) -> bench/results/int8.{md,json}
+bench-int8: $(DEV)
+	$(BIN)/python -m bench.int8
+
+## bench-venue: a 1000-object venue with and without a location prior (~1 min) -> bench/results/venue.{md,json}
+bench-venue: $(DEV)
+	$(BIN)/python -m bench.venue
+
+bench: bench-geometry bench-pose bench-pipeline bench-mapping bench-venue
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache .hypothesis

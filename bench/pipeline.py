@@ -6,7 +6,13 @@ Run: ``make bench-pipeline``. Writes ``bench/results/pipeline.{json,md}``.
   ``Localizer.localize`` on ``examples/demo_frame.jpg``, with ONNX Runtime on 1 and on 2
   intra-op threads, in the same run;
 * the predictor's time per call for 1–16 crops (why a frame's crops go in one call);
-* the resident memory the demo models add once loaded (``/proc/self/statm``).
+* the resident memory the demo models add once loaded (``/proc/self/statm``);
+* each model's FLOPs per call (counted from its ONNX graph: 2 per multiply-add of every
+  ``Conv``, ``ConvTranspose``, ``MatMul`` and ``Gemm``, shapes by ONNX Runtime's symbolic
+  inference), its time per call and the GFLOP/s it achieves, next to this CPU's measured
+  peak (:func:`flop_table`), same threads, same run — the distance to the hardware as a
+  ratio.
+  ``--model NAME=PATH:SHAPE`` adds a model (e.g. an INT8 one; SHAPE like ``1x3x240x320``).
 """
 
 from __future__ import annotations
@@ -84,8 +90,126 @@ def batch_table() -> list[dict[str, Any]]:
     return rows
 
 
+def graph_flops(path: Path, shape: tuple[int, ...]) -> float:
+    """FLOPs of one call of an ONNX model whose (single image-like) input has ``shape``."""
+    import onnx
+    from onnxruntime.tools.symbolic_shape_infer import SymbolicShapeInference
+
+    model = onnx.load(str(path))
+    graph_input = model.graph.input[0]
+    for dim, value in zip(graph_input.type.tensor_type.shape.dim, shape, strict=True):
+        dim.ClearField("dim_param")
+        dim.dim_value = value
+    # ONNX Runtime's symbolic inference also resolves shapes computed in the graph (the
+    # detector's Resize targets), which onnx's own inference leaves unknown.
+    model = SymbolicShapeInference.infer_shapes(model, auto_merge=True)
+    shapes: dict[str, list[int]] = {}
+    for info in [*model.graph.input, *model.graph.value_info, *model.graph.output]:
+        dims = [d.dim_value for d in info.type.tensor_type.shape.dim]
+        shapes[info.name] = dims
+    for init in model.graph.initializer:
+        shapes[init.name] = list(init.dims)
+    flops = 0.0
+    for node in model.graph.node:
+        if node.op_type in ("Conv", "ConvTranspose"):
+            out, w = shapes.get(node.output[0]), shapes.get(node.input[1])
+            if out and w and all(out):
+                # weight (Cout, Cin/groups, kh, kw) [Conv] or (Cin, Cout/groups, kh, kw)
+                per_output = float(np.prod(w[1:])) if node.op_type == "Conv" else float(
+                    w[0] * np.prod(w[2:]) / max(out[1], 1))
+                flops += 2.0 * float(np.prod(out)) * per_output
+        elif node.op_type in ("MatMul", "Gemm"):
+            a, out = shapes.get(node.input[0]), shapes.get(node.output[0])
+            if a and out and all(out):
+                flops += 2.0 * float(np.prod(out)) * a[-1]
+    return flops
+
+
+def _conv_model() -> bytes:
+    """An ONNX graph of one 3×3, 256 → 256 channel convolution on 56 × 56 (3.7 GFLOP)."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    x = helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 256, 56, 56])
+    y = helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 256, 56, 56])
+    w = numpy_helper.from_array(np.random.default_rng(0).standard_normal(
+        (256, 256, 3, 3)).astype(np.float32) * 0.01, "w")
+    node = helper.make_node("Conv", ["x", "w"], ["y"], pads=[1, 1, 1, 1])
+    graph = helper.make_graph([node], "conv", [x], [y], initializer=[w])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    return bytes(model.SerializeToString())
+
+
+def _cpu_name() -> str:
+    for line in Path("/proc/cpuinfo").read_text().splitlines():
+        if line.startswith("model name"):
+            return line.split(":", 1)[1].strip()
+    return "unknown"
+
+
+def _session(model: bytes | str, threads: int) -> Any:
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    return ort.InferenceSession(model, options, providers=["CPUExecutionProvider"])
+
+
+def flop_table(extra: list[tuple[str, Path, tuple[int, ...]]], rounds: int = 7
+               ) -> dict[str, Any]:
+    """Peak and each model's FLOPs, time and GFLOP/s, for 1 and 2 threads.
+
+    The peak is one large 3×3 convolution (256 → 256 channels on 56 × 56) in ONNX Runtime —
+    its best-performing kernel here, ahead of its MatMul (512³–2048³ were tried). This
+    machine's speed drifts by up to 1.6× within a minute, so the peak and the models take
+    turns: each of ``rounds`` rounds times the peak and every model once (median of 3
+    calls each), and a model's share of the peak is the median of its per-round shares.
+    """
+    rng = np.random.default_rng(0)
+    models = [("detector", ROOT / "models" / "demo" / "detector" / "model.onnx", (1, 3, 240, 320)),
+              ("predictor, 8 crops", ROOT / "models" / "demo" / "predictor" / "model.onnx",
+               (8, 3, 128, 128)), *extra]
+    conv_flops = 2.0 * 256 * 256 * 9 * 56 * 56
+    x_conv = rng.standard_normal((1, 256, 56, 56)).astype(np.float32)
+    out: dict[str, Any] = {"peak": {}, "models": []}
+    rows = []
+    for name, path, shape in models:
+        rows.append({"model": name, "path": str(path.relative_to(ROOT)) if
+                     path.is_relative_to(ROOT) else path.name,
+                     "input": "x".join(map(str, shape)), "gflop": graph_flops(path, shape) / 1e9,
+                     "feed": rng.uniform(0, 1, shape).astype(np.float32), "path_obj": path})
+    for threads in (1, 2):
+        conv = _session(_conv_model(), threads)
+        sessions = [_session(str(r["path_obj"]), threads) for r in rows]
+        peaks: list[float] = []
+        times: list[list[float]] = [[] for _ in rows]
+        shares: list[list[float]] = [[] for _ in rows]
+        for _ in range(rounds):
+            peak = conv_flops / median_seconds(lambda s=conv: s.run(None, {"x": x_conv}),
+                                               repeats=3) / 1e9
+            peaks.append(peak)
+            for i, (row, session) in enumerate(zip(rows, sessions, strict=True)):
+                feed = {session.get_inputs()[0].name: row["feed"]}
+                seconds = median_seconds(lambda s=session, f=feed: s.run(None, f), repeats=3)
+                times[i].append(seconds)
+                shares[i].append(row["gflop"] / seconds / peak)
+        out["peak"][threads] = statistics.median(peaks)
+        for i, row in enumerate(rows):
+            seconds = statistics.median(times[i])
+            row[f"ms_{threads}"] = 1e3 * seconds
+            row[f"gflops_{threads}"] = row["gflop"] / seconds
+            row[f"of_peak_{threads}"] = statistics.median(shares[i])
+    for row in rows:
+        row.pop("feed")
+        row.pop("path_obj")
+    out["models"] = rows
+    out["rounds"] = rounds
+    return out
+
+
 def markdown(stages: list[dict[str, Any]], added: float, batches: list[dict[str, Any]],
-             frames: int) -> str:
+             frames: int, flops: dict[str, Any]) -> str:
     lines = [f"## Per stage on the sample frame (median of {frames} calls)", "",
              "| ONNX threads | detections | detect ms | ellipses ms | pose ms | total ms |",
              "|---:|---:|---:|---:|---:|---:|"]
@@ -101,18 +225,43 @@ def markdown(stages: list[dict[str, Any]], added: float, batches: list[dict[str,
               "| crops | ms per call | ms per crop |", "|---:|---:|---:|"]
     lines += [f"| {r['crops']} | {r['ms_per_call']:.2f} | {r['ms_per_crop']:.2f} |"
               for r in batches]
+    peak = flops["peak"]
+    lines += ["", "## FLOPs and the distance to the hardware", "",
+              f"Peak measured in the same run, taking turns with the models "
+              f"({flops['rounds']} rounds; the share is the median of the per-round shares): "
+              f"a float32 3×3 256→256 convolution on 56×56 in ONNX Runtime (its best kernel "
+              f"here, ahead of its MatMul), median {peak[1]:.1f} GFLOP/s on 1 thread, "
+              f"{peak[2]:.1f} on 2 (the CPU: {_cpu_name()}). INT8 models count the same "
+              "FLOPs (as multiply-adds) and may pass the float peak.", "",
+              "| model | input | GFLOP per call | ms (1 thread) | GFLOP/s | of peak | "
+              "ms (2 threads) | GFLOP/s | of peak |", "|---|---|---:|---:|---:|---:|---:|---:|"
+              "---:|"]
+    for r in flops["models"]:
+        lines.append(f"| {r['model']} | {r['input']} | {r['gflop']:.3f} | {r['ms_1']:.2f} | "
+                     f"{r['gflops_1']:.1f} | {100 * r['of_peak_1']:.0f} % | {r['ms_2']:.2f} | "
+                     f"{r['gflops_2']:.1f} | {100 * r['of_peak_2']:.0f} % |")
     return "\n".join(lines) + "\n"
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=30, help="calls per configuration")
+    parser.add_argument("--model", action="append", default=[], metavar="NAME=PATH:SHAPE",
+                        help="another ONNX model for the FLOP table (repeatable)")
     args = parser.parse_args(argv)
+    extra = []
+    for spec in args.model:
+        name, rest = spec.split("=", 1)
+        path, shape = rest.rsplit(":", 1)
+        extra.append((name, Path(path).resolve(), tuple(int(v) for v in shape.split("x"))))
     stages, added = stage_table(args.frames)
     batches = batch_table()
-    text = markdown(stages, added, batches, args.frames)
-    path = write_results("pipeline", COMMAND, {"stages": stages, "models_rss_mib": added,
-                                               "predictor_batches": batches}, text)
+    flops = flop_table(extra)
+    text = markdown(stages, added, batches, args.frames, flops)
+    command = " ".join([COMMAND, *(f"--model {m}" for m in args.model)])
+    path = write_results("pipeline", command, {"stages": stages, "models_rss_mib": added,
+                                               "predictor_batches": batches, "flops": flops},
+                         text)
     print(text)
     print(f"written to {path}")
 

@@ -10,7 +10,8 @@ without it.
 * ``reloc train demo`` — the whole recipe of the bundled demo scene's default models, from
   nothing: render, box, map, annotate, train both, evaluate, install under ``models/demo/``
   and ``scene_maps/demo.json`` (each step skipped when its output exists);
-* ``reloc export RUN --output DIR`` — export a run folder's checkpoint again;
+* ``reloc export RUN --output DIR`` — export a run folder's checkpoint again; with
+  ``--int8 --calibration DATASET``, the INT8 model (:mod:`training.export.quantize`);
 * ``reloc eval`` — detector recall/precision, ellipse IoU vs the inscribed baseline and the
   pipeline's pose errors on held-out views (:mod:`training.evaluate`).
 """
@@ -55,9 +56,19 @@ def register(sub: Any) -> None:
     demo.add_argument("--threads", type=int, default=0, help="torch threads (0: all)")
     demo.set_defaults(func=_train_demo)
 
-    export = sub.add_parser("export", help="export a training run's checkpoint to ONNX")
-    export.add_argument("run", type=Path, help="run folder of reloc train")
+    export = sub.add_parser("export", help="export a training run's checkpoint to ONNX, or "
+                            "an exported model to INT8")
+    export.add_argument("run", type=Path, help="run folder of reloc train (with --int8: an "
+                        "exported model folder, model.onnx + model.json, or a run folder)")
     export.add_argument("--output", type=Path, required=True, help="folder for model.onnx")
+    export.add_argument("--int8", action="store_true",
+                        help="static INT8 quantization (onnxruntime), calibrated on "
+                             "--calibration")
+    export.add_argument("--calibration", type=Path,
+                        help="posed-image dataset whose frames (and boxes) calibrate --int8")
+    export.add_argument("--calibration-frames", type=int, default=32)
+    export.add_argument("--val-every", type=int, default=5,
+                        help="calibration skips every n-th view (the ones reloc eval holds out)")
     export.set_defaults(func=_export)
 
     ev = sub.add_parser("eval", help="evaluate ONNX models on an annotated dataset")
@@ -137,7 +148,20 @@ def _train_demo(args: argparse.Namespace) -> int:
 def _export(args: argparse.Namespace) -> int:
     from training.export.from_run import export_run
 
-    path = export_run(args.run, args.output)
+    if not args.int8:
+        path = export_run(args.run, args.output)
+        sys.stderr.write(f"wrote {path}\n")
+        return 0
+    from training.export.quantize import quantize
+
+    if args.calibration is None:
+        raise ValueError("--int8 needs --calibration DATASET (frames to calibrate on)")
+    source = args.run
+    if not (source / "model.onnx").exists():  # a run folder: export the float model first
+        source = args.output / "float"
+        export_run(args.run, source)
+    path = quantize(source, args.calibration, args.output, args.calibration_frames,
+                    args.val_every)
     sys.stderr.write(f"wrote {path}\n")
     return 0
 

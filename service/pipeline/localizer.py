@@ -31,7 +31,7 @@ from service.geometry.types import FloatArray
 from service.inference.preprocess import to_rgb
 from service.pipeline.models import SceneModels
 from service.pose.estimate import estimate_pose
-from service.pose.types import PoseOptions, PoseProblem, PoseReport
+from service.pose.types import LocationPrior, PoseOptions, PoseProblem, PoseReport
 from service.scene.scene_map import SceneMap
 
 
@@ -86,6 +86,7 @@ class LocalizeQuery:
         orientation_sigma_deg: spread of the prior; 0 holds it exact, > 0 lets the pose
             refine the rotation within about that spread.
         gravity: (3,) gravity (down) in the camera frame of ``camera_axes``, any norm.
+        location: where the camera is known to be (map frame).
     """
 
     camera: CameraIntrinsics
@@ -97,6 +98,7 @@ class LocalizeQuery:
     image: np.ndarray | None = None
     orientation_sigma_deg: float = 0.0
     gravity: FloatArray | None = None
+    location: LocationPrior | None = None
 
 
 @dataclass(frozen=True)
@@ -304,7 +306,7 @@ class Localizer:
         gravity = query.gravity
         if gravity is not None and query.camera_axes is CameraAxes.OPENGL:
             gravity = CV_FROM_GL.T @ gravity  # the same vector in OpenCV axes
-        return estimate_pose(problem, options, prior, gravity)
+        return estimate_pose(problem, options, prior, gravity, query.location)
 
     def _result(self, scene: SceneMap, query: LocalizeQuery, detections: tuple[Detection, ...],
                 ellipses: Ellipse, report: PoseReport, timings: dict[str, float]

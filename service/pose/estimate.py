@@ -41,6 +41,7 @@ from service.pose.solvers.p3p import p3p_solutions
 from service.pose.types import (
     FailureReason,
     IntArray,
+    LocationPrior,
     PoseOptions,
     PoseProblem,
     PoseReport,
@@ -77,10 +78,12 @@ class _PairEstimator:
 
     def __init__(self, problem: PoseProblem, scorer: FrameScorer, options: PoseOptions,
                  solver: Solver, prior_R_wc: FloatArray | None,
-                 down_cam: FloatArray | None = None) -> None:
+                 down_cam: FloatArray | None = None,
+                 location: LocationPrior | None = None) -> None:
         self.problem, self.scorer, self.options = problem, scorer, options
         self.pairs = scorer.pairs
         self.solver, self.prior_R_wc, self.down_cam = solver, prior_R_wc, down_cam
+        self.location = location
         self._last: tuple[Hypotheses, Scores] | None = None
 
     @property
@@ -160,6 +163,8 @@ class _PairEstimator:
                                    self.options.rescore_top_k)
         # A pose that does not even explain the pairs it was solved from is not consistent.
         scores.score[scores.num_inliers < self.sample_size] = -np.inf
+        if self.location is not None:  # nor one outside the location prior
+            scores.score[~_inside(self.location, models.R, models.t)] = -np.inf
         self._last = (models, scores)
         return scores.score, scores.num_inliers
 
@@ -200,6 +205,40 @@ def _prior_matrix(orientation_prior: Any) -> FloatArray | None:
     return Rigid3(np.asarray(orientation_prior, dtype=float), np.zeros(3)).R
 
 
+def _inside(location: LocationPrior, R: FloatArray, t: FloatArray) -> BoolArray:
+    """Whether the camera centres ``-Rᵀ t`` of H poses (R (H, 3, 3), t (H, 3)) are in reach."""
+    centres = -np.einsum("hji,hj->hi", R, t)
+    return np.asarray(np.linalg.norm(centres - location.position, axis=1) <= location.radius_m)
+
+
+#: How much farther than ``f · a_max / A`` an object may be and still project to a detection
+#: of semi-major axis A px (off-axis perspective stretches outlines by up to 1/cos²θ).
+REACH_SLACK = 1.5
+
+
+def pairs_in_reach(problem: PoseProblem, pairs: IntArray, location: LocationPrior) -> IntArray:
+    """The candidate pairs whose object a camera within the prior could see as that detection.
+
+    A detection of semi-major axis A px shows an object of largest semi-axis ``a_max`` at a
+    distance of at most ``REACH_SLACK · f · a_max / A``, and — its outline holds the
+    projection of the object's inscribed sphere — of semi-minor axis B px at a distance of
+    at least ``f · a_min / (REACH_SLACK · B)``: the object's centre must lie in that annulus
+    around the prior's ball. This is what keeps a venue with dozens of objects of each label
+    tractable: only the instances in reach stay candidates.
+    """
+    if len(pairs) == 0:
+        return pairs
+    f = float(max(problem.K[0, 0], problem.K[1, 1]))
+    semi = problem.pair_params(pairs)[:, 2:4]
+    ell = problem.ellipsoids
+    axes = ell.axes[pairs[:, 1]]
+    far = REACH_SLACK * f * axes.max(axis=1) / np.maximum(semi.max(axis=1), 1e-9)
+    near = f * axes.min(axis=1) / (REACH_SLACK * np.maximum(semi.min(axis=1), 1e-9))
+    distance = np.linalg.norm(ell.center[pairs[:, 1]] - location.position, axis=1)
+    keep = (distance <= location.radius_m + far) & (distance >= near - location.radius_m)
+    return np.ascontiguousarray(pairs[keep])
+
+
 def _gravity_vector(gravity: Any) -> FloatArray | None:
     """Gravity (3,) in the camera frame, or None; ``ValueError`` unless finite and non-zero."""
     if gravity is None:
@@ -212,9 +251,10 @@ def _gravity_vector(gravity: Any) -> FloatArray | None:
 
 
 def _search(problem: PoseProblem, scorer: FrameScorer, options: PoseOptions, solver: Solver,
-            prior_R_wc: FloatArray | None, down_cam: FloatArray | None
-            ) -> tuple[Hypotheses | None, int]:
-    estimator = _PairEstimator(problem, scorer, options, solver, prior_R_wc, down_cam)
+            prior_R_wc: FloatArray | None, down_cam: FloatArray | None,
+            location: LocationPrior | None) -> tuple[Hypotheses | None, int]:
+    estimator = _PairEstimator(problem, scorer, options, solver, prior_R_wc, down_cam,
+                               location)
     if solver is Solver.P2E:  # expensive per sample: bounded
         limits = RansacOptions(max_exhaustive=options.max_p2e_samples,
                                max_iterations=options.max_p2e_samples,
@@ -243,7 +283,8 @@ def _plan(n_dets: int, prior: bool, gravity: bool) -> list[Solver]:
 
 
 def estimate_pose(problem: PoseProblem, options: PoseOptions | None = None,
-                  orientation_prior: Any = None, gravity: Any = None) -> PoseReport:
+                  orientation_prior: Any = None, gravity: Any = None,
+                  location: LocationPrior | None = None) -> PoseReport:
     """Estimate ``cam_from_world`` for one frame; never raises for bad data.
 
     Args:
@@ -253,6 +294,9 @@ def estimate_pose(problem: PoseProblem, options: PoseOptions | None = None,
             ``{x, y, z, w}`` quaternion mapping.
         gravity: optional (3,) direction of gravity (down) in the camera frame (OpenCV axes),
             any norm; used when there is no orientation prior (which has it already).
+        location: optional prior on the camera centre: only the objects a camera there
+            could see stay candidates (:func:`pairs_in_reach`) and poses outside it are
+            rejected.
     """
     options = options or PoseOptions()
     options.validate()
@@ -267,19 +311,21 @@ def estimate_pose(problem: PoseProblem, options: PoseOptions | None = None,
     if D == 0:
         return PoseReport.failure(FailureReason.NO_OBJECTS_DETECTED, D)
     pairs = candidate_pairs(problem)
+    if location is not None:
+        pairs = pairs_in_reach(problem, pairs, location)
     plan = _plan(len(set(pairs[:, 0].tolist())), prior is not None, down_cam is not None)
     if not plan:
         return PoseReport.failure(FailureReason.TOO_FEW_CORRESPONDENCES, D)
     scorer = FrameScorer.for_problem(problem, pairs)
     best, tried = None, 0
     for solver in plan:
-        best, count = _search(problem, scorer, options, solver, prior, down_cam)
+        best, count = _search(problem, scorer, options, solver, prior, down_cam, location)
         tried += count
         if best is not None:
             break
     if best is None:
         return PoseReport.failure(FailureReason.NO_CONSISTENT_POSE, D, tried)
-    return _finish(problem, scorer, options, best, prior, down_cam, tried)
+    return _finish(problem, scorer, options, best, prior, down_cam, location, tried)
 
 
 def _priors(options: PoseOptions, prior: FloatArray | None, down_cam: FloatArray | None,
@@ -292,7 +338,8 @@ def _priors(options: PoseOptions, prior: FloatArray | None, down_cam: FloatArray
 
 
 def _finish(problem: PoseProblem, scorer: FrameScorer, options: PoseOptions, best: Hypotheses,
-            prior: FloatArray | None, down_cam: FloatArray | None, tried: int) -> PoseReport:
+            prior: FloatArray | None, down_cam: FloatArray | None,
+            location: LocationPrior | None, tried: int) -> PoseReport:
     """Refine the winner on its inliers and build the report."""
     R, t = best.R[0], best.t[0]
     scores = best.scores or scorer.score(best.R, best.t, options.min_inlier_iou, 1)
@@ -321,8 +368,9 @@ def _finish(problem: PoseProblem, scorer: FrameScorer, options: PoseOptions, bes
     nfa = _log10_nfa(problem, scorer, R, t, inlier, ious, best.solver)
     if nfa > options.max_log10_nfa:
         return PoseReport.failure(FailureReason.INSUFFICIENT_EVIDENCE, D, tried, nfa)
-    if implausible(R, t, scorer.centers, scorer.frames, matches[inlier], problem.up,
-                   problem.floor) is not None:
+    outside = location is not None and not _inside(location, R[None], t[None])[0]
+    if outside or implausible(R, t, scorer.centers, scorer.frames, matches[inlier], problem.up,
+                              problem.floor) is not None:
         return PoseReport.failure(FailureReason.IMPLAUSIBLE_POSE, D, tried, nfa)
     inliers = np.flatnonzero(inlier)
     rows = scorer.pair_row[inliers, matches[inliers]]

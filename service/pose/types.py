@@ -24,7 +24,8 @@ class FailureReason(StrEnum):
     TOO_FEW_CORRESPONDENCES = "too_few_correspondences"
     NO_CONSISTENT_POSE = "no_consistent_pose"
     INSUFFICIENT_EVIDENCE = "insufficient_evidence"  # the inliers could be chance
-    IMPLAUSIBLE_POSE = "implausible_pose"  # inliers behind the camera, camera in an object
+    IMPLAUSIBLE_POSE = "implausible_pose"  # inliers behind the camera, camera in an object,
+    # or outside its location prior
     INVALID_INPUT = "invalid_input"
 
 
@@ -110,6 +111,20 @@ class PoseProblem:
             return np.broadcast_to(self.ellipses.valid[:, None],
                                    (self.num_detections, len(self.ellipsoids)))
         return np.asarray(self.pair_ellipses.valid)
+
+
+@dataclass(frozen=True)
+class LocationPrior:
+    """Where the camera is known to be: within ``radius_m`` of ``position`` (world, m)."""
+
+    position: FloatArray
+    radius_m: float
+
+    def __post_init__(self) -> None:
+        position = as_float_array(self.position, (3,), "location_prior.position")
+        if not (math.isfinite(self.radius_m) and self.radius_m > 0):
+            raise ValueError("location_prior.radius_m: must be finite and > 0")
+        object.__setattr__(self, "position", position)
 
 
 @dataclass(frozen=True)

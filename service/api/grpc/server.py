@@ -86,6 +86,9 @@ def request_model(msg: pb.LocalizeRequest, settings: Settings) -> LocalizeFields
         fields["orientation"] = {"x": q.x, "y": q.y, "z": q.z, "w": q.w}
     if len(msg.gravity):
         fields["gravity"] = list(msg.gravity)
+    if msg.HasField("location_prior"):
+        fields["location_prior"] = {"position": list(msg.location_prior.position),
+                                    "radius_m": msg.location_prior.radius_m}
     if len(msg.detections) or msg.has_detections:
         fields["detections"] = [_detection(det) for det in msg.detections]
     try:

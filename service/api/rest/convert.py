@@ -26,6 +26,7 @@ from service.pipeline.localizer import (
     LocalizeQuery,
     LocalizeResult,
 )
+from service.pose.types import LocationPrior
 
 
 def to_query(req: LocalizeFields, image: np.ndarray | None) -> LocalizeQuery:
@@ -45,9 +46,11 @@ def to_query(req: LocalizeFields, image: np.ndarray | None) -> LocalizeQuery:
         q = req.orientation
         prior = Quaternion.from_dict({"x": q.x, "y": q.y, "z": q.z, "w": q.w}).as_matrix()
     gravity = None if req.gravity is None else np.array(req.gravity, dtype=float)
+    location = None if req.location_prior is None else LocationPrior(
+        np.array(req.location_prior.position, dtype=float), req.location_prior.radius_m)
     return LocalizeQuery(camera, detections, req.scene, prior, CameraAxes(req.camera_axes),
                          EllipseMode(req.ellipse_mode), image, req.orientation_sigma_deg,
-                         gravity)
+                         gravity, location)
 
 
 def to_response(result: LocalizeResult, req: LocalizeFields) -> LocalizeResponse:

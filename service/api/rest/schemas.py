@@ -116,6 +116,13 @@ class DetectionIn(Strict):
         return self
 
 
+class LocationPriorIn(Strict):
+    """Where the camera is known to be (GPS, Wi-Fi, the last pose), in the map's frame."""
+
+    position: tuple[Bounded, Bounded, Bounded] = Field(description="m, map frame")
+    radius_m: float = Field(gt=0, le=PX, description="m")
+
+
 class LocalizeFields(Strict):
     """A frame's camera and its detections: the ``request`` part of a multipart request."""
 
@@ -132,6 +139,9 @@ class LocalizeFields(Strict):
         "(what an accelerometer, ARKit or ARCore report), any norm > 0: fixes roll and pitch, "
         "so two objects are enough whatever the camera roll; ignored when `orientation` is "
         "given (it holds gravity already)", examples=[[0.0, 9.81, 0.0]])
+    location_prior: LocationPriorIn | None = Field(
+        None, description="the camera is within radius_m of position (map frame): only the "
+        "objects a camera there could see are candidates, and poses outside are refused")
     camera_axes: Literal["opencv", "opengl"] = "opencv"
     detections: list[DetectionIn] | None = Field(
         None, description="boxes (then only the ellipse predictor runs) or ready ellipses "

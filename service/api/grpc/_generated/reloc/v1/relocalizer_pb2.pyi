@@ -60,7 +60,7 @@ class Detection(_message.Message):
     def __init__(self, label: _Optional[str] = ..., box: _Optional[_Iterable[float]] = ..., ellipse: _Optional[_Union[Ellipse, _Mapping]] = ..., score: _Optional[float] = ...) -> None: ...
 
 class LocalizeRequest(_message.Message):
-    __slots__ = ("scene", "camera", "orientation", "camera_axes", "has_detections", "detections", "ellipse_mode", "image", "request_id", "capture_timestamp", "orientation_sigma_deg", "gravity")
+    __slots__ = ("scene", "camera", "orientation", "camera_axes", "has_detections", "detections", "ellipse_mode", "image", "request_id", "capture_timestamp", "orientation_sigma_deg", "gravity", "location_prior")
     SCENE_FIELD_NUMBER: _ClassVar[int]
     CAMERA_FIELD_NUMBER: _ClassVar[int]
     ORIENTATION_FIELD_NUMBER: _ClassVar[int]
@@ -73,6 +73,7 @@ class LocalizeRequest(_message.Message):
     CAPTURE_TIMESTAMP_FIELD_NUMBER: _ClassVar[int]
     ORIENTATION_SIGMA_DEG_FIELD_NUMBER: _ClassVar[int]
     GRAVITY_FIELD_NUMBER: _ClassVar[int]
+    LOCATION_PRIOR_FIELD_NUMBER: _ClassVar[int]
     scene: str
     camera: Camera
     orientation: Quaternion
@@ -85,7 +86,16 @@ class LocalizeRequest(_message.Message):
     capture_timestamp: _struct_pb2.Value
     orientation_sigma_deg: float
     gravity: _containers.RepeatedScalarFieldContainer[float]
-    def __init__(self, scene: _Optional[str] = ..., camera: _Optional[_Union[Camera, _Mapping]] = ..., orientation: _Optional[_Union[Quaternion, _Mapping]] = ..., camera_axes: _Optional[str] = ..., has_detections: _Optional[bool] = ..., detections: _Optional[_Iterable[_Union[Detection, _Mapping]]] = ..., ellipse_mode: _Optional[str] = ..., image: _Optional[bytes] = ..., request_id: _Optional[str] = ..., capture_timestamp: _Optional[_Union[_struct_pb2.Value, _Mapping]] = ..., orientation_sigma_deg: _Optional[float] = ..., gravity: _Optional[_Iterable[float]] = ...) -> None: ...
+    location_prior: LocationPrior
+    def __init__(self, scene: _Optional[str] = ..., camera: _Optional[_Union[Camera, _Mapping]] = ..., orientation: _Optional[_Union[Quaternion, _Mapping]] = ..., camera_axes: _Optional[str] = ..., has_detections: _Optional[bool] = ..., detections: _Optional[_Iterable[_Union[Detection, _Mapping]]] = ..., ellipse_mode: _Optional[str] = ..., image: _Optional[bytes] = ..., request_id: _Optional[str] = ..., capture_timestamp: _Optional[_Union[_struct_pb2.Value, _Mapping]] = ..., orientation_sigma_deg: _Optional[float] = ..., gravity: _Optional[_Iterable[float]] = ..., location_prior: _Optional[_Union[LocationPrior, _Mapping]] = ...) -> None: ...
+
+class LocationPrior(_message.Message):
+    __slots__ = ("position", "radius_m")
+    POSITION_FIELD_NUMBER: _ClassVar[int]
+    RADIUS_M_FIELD_NUMBER: _ClassVar[int]
+    position: _containers.RepeatedScalarFieldContainer[float]
+    radius_m: float
+    def __init__(self, position: _Optional[_Iterable[float]] = ..., radius_m: _Optional[float] = ...) -> None: ...
 
 class Pose(_message.Message):
     __slots__ = ("position", "orientation", "world_from_cam", "cam_from_world")

@@ -1,0 +1,180 @@
+r"""Locust users for ``make bench-load``: REST frames, gRPC frames and one gRPC stream.
+
+Every user sends the bundled sample frame (``examples/demo_frame.jpg``, image mode: detector,
+predictor, pose) in a closed loop, as a phone would send its frames. A 503 ``overloaded`` is
+reported as a failure named ``shed`` (the answer came, the frame was refused); a frame that is
+answered but not localized is a failure too (the sample frame always localizes).
+
+Run by :mod:`bench.load`; by hand::
+
+    .venv/bin/locust -f bench/locustfile.py --headless -u 8 -r 8 -t 20s \\
+        --host http://127.0.0.1:8000 RestUser
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import grpc
+import grpc.experimental.gevent as grpc_gevent
+from google.protobuf.json_format import ParseDict
+from locust import FastHttpUser, User, events, task
+
+from service.api.grpc._generated.reloc.v1 import relocalizer_pb2 as pb
+from service.api.grpc._generated.reloc.v1 import relocalizer_pb2_grpc as pb_grpc
+
+grpc_gevent.init_gevent()  # gRPC's blocking calls must yield to locust's other users
+
+ROOT = Path(__file__).resolve().parents[1]
+IMAGE = (ROOT / "examples" / "demo_frame.jpg").read_bytes()
+REQUEST = json.loads((ROOT / "examples" / "localize_demo.json").read_text())
+
+
+#: Every request of the run: (seconds since start, name, latency s, outcome), written as JSON to
+#: ``RELOC_BENCH_OUT`` when locust quits (outcomes: ``ok``, ``shed``, or the error).
+RECORD: list[tuple[float, str, float, str]] = []
+T0 = time.perf_counter()
+
+
+@events.request.add_listener
+def _record(request_type: str, name: str, response_time: float, response_length: int,
+            exception: Exception | None = None, **_: Any) -> None:
+    outcome = "ok" if exception is None else str(exception)
+    if "shed" in outcome:
+        outcome = "shed"
+    RECORD.append((time.perf_counter() - T0, name, response_time / 1e3, outcome))
+
+
+@events.quitting.add_listener
+def _dump(**_: Any) -> None:
+    out = os.environ.get("RELOC_BENCH_OUT")
+    if out:
+        Path(out).write_text(json.dumps(RECORD))
+
+
+def _grpc_target() -> str:
+    return os.environ.get("RELOC_BENCH_GRPC", "127.0.0.1:50051")
+
+
+def _message() -> pb.LocalizeRequest:
+    msg = ParseDict(REQUEST, pb.LocalizeRequest())
+    msg.image = IMAGE
+    return msg
+
+
+def _fire(name: str, start: float, error: Exception | None, length: int = 0) -> None:
+    events.request.fire(request_type="grpc", name=name,
+                        response_time=(time.perf_counter() - start) * 1e3,
+                        response_length=length, exception=error, context={})
+
+
+_BOUNDARY = "relocbenchboundary"
+_HEADERS = {"content-type": f"multipart/form-data; boundary={_BOUNDARY}"}
+
+
+def multipart_body() -> bytes:
+    """The multipart body (request part, then image part), built once and sent many times."""
+    parts = [
+        (b'Content-Disposition: form-data; name="request"\r\n'
+         b"Content-Type: application/json\r\n\r\n" + json.dumps(REQUEST).encode()),
+        (b'Content-Disposition: form-data; name="image"; filename="f.jpg"\r\n'
+         b"Content-Type: image/jpeg\r\n\r\n" + IMAGE),
+    ]
+    sep = f"--{_BOUNDARY}\r\n".encode()
+    return b"".join(sep + p + b"\r\n" for p in parts) + f"--{_BOUNDARY}--\r\n".encode()
+
+
+_BODY = multipart_body()
+
+
+class RestUser(FastHttpUser):
+    """``POST /v1/localize`` as multipart (the image part and the request part)."""
+
+    @task
+    def localize(self) -> None:
+        """One frame."""
+        with self.client.post("/v1/localize", data=_BODY, headers=_HEADERS,
+                              name="rest localize", catch_response=True) as r:
+            if r.status_code == 503:
+                r.failure("shed")
+            elif r.status_code != 200 or (r.json() or {}).get("status") != "localized":
+                r.failure(f"status {r.status_code}")
+
+
+class GrpcUser(User):
+    """Unary ``Localize`` calls on one channel per user."""
+
+    def on_start(self) -> None:
+        """One channel per user, the message built once."""
+        self.channel = grpc.insecure_channel(_grpc_target())
+        self.stub = pb_grpc.RelocalizerStub(self.channel)
+        self.msg = _message()
+
+    def on_stop(self) -> None:
+        """Close the channel."""
+        self.channel.close()
+
+    @task
+    def localize(self) -> None:
+        """One frame."""
+        start = time.perf_counter()
+        try:
+            reply = self.stub.Localize(self.msg, timeout=30)
+        except grpc.RpcError as exc:
+            code = exc.code()
+            _fire("grpc localize", start, Exception("shed" if code ==
+                                                    grpc.StatusCode.UNAVAILABLE else code.name))
+            return
+        error = None if reply.status == "localized" else Exception(reply.status)
+        _fire("grpc localize", start, error, reply.ByteSize())
+
+
+class GrpcStreamUser(User):
+    """One ``LocalizeStream`` per user: the next frame is sent when the previous answer came.
+
+    (A phone streaming frames with at most one in flight; the service answers in order.)
+    """
+
+    def on_start(self) -> None:
+        """One channel per user, the message built once."""
+        self.channel = grpc.insecure_channel(_grpc_target())
+        self.stub = pb_grpc.RelocalizerStub(self.channel)
+        self.msg = _message()
+
+    def on_stop(self) -> None:
+        """Close the channel."""
+        self.channel.close()
+
+    @task
+    def stream(self) -> None:
+        """The stream, for the whole run."""
+        sent: list[float] = []
+        queue: list[Any] = []
+
+        def frames() -> Iterator[pb.LocalizeRequest]:
+            while self.environment.runner is not None and self.environment.runner.state in (
+                    "spawning", "running"):
+                sent.append(time.perf_counter())
+                yield self.msg
+                while len(queue) < len(sent):  # one frame in flight
+                    time.sleep(0.0005)
+
+        try:
+            for reply in self.stub.LocalizeStream(frames(), timeout=3600):
+                start = sent[len(queue)]
+                queue.append(reply)
+                if reply.HasField("problem"):
+                    code = reply.problem.code
+                    error: Exception | None = Exception("shed" if code == "overloaded" else code)
+                else:
+                    status = reply.response.status
+                    error = None if status == "localized" else Exception(status)
+                _fire("grpc stream frame", start, error, reply.ByteSize())
+        except grpc.RpcError as exc:
+            if exc.code() != grpc.StatusCode.CANCELLED:
+                _fire("grpc stream frame", time.perf_counter(), Exception(exc.code().name))
