@@ -7,8 +7,9 @@ A ``reloc serve`` process (default settings unless ``--set KEY=VALUE`` overrides
 ``RELOC_*`` environment variables) serves the bundled scenes on loopback; locust runs in its
 own process on the same two cores, at nice 10 (it takes what the server leaves, as clients on
 other machines would), with 1–32 closed-loop users: REST multipart frames, unary gRPC frames,
-one gRPC stream. Every user sends the bundled sample frame (detector, predictor, pose). Per
-point: frames answered and localized per second, their p50/p99 latency, the share shed
+one gRPC stream with one frame in flight and one sending up to 4 frames ahead (what
+``stream_depth`` pipelines). Every user sends the bundled sample frame (detector, predictor,
+pose). Per point: frames answered and localized per second, their p50/p99 latency, the share shed
 (503 / UNAVAILABLE), and the CPU the server used (its process's user + system time over the
 wall time, in cores). The first 2 s of each point are left out (connections opening).
 """
@@ -35,8 +36,9 @@ COMMAND = "make bench-load"
 ROOT = Path(__file__).resolve().parents[1]
 WARM_UP_S = 2.0
 SWEEP = [("RestUser", n) for n in (1, 2, 4, 8, 16, 32)] + [
-    ("GrpcUser", 1), ("GrpcUser", 8), ("GrpcStreamUser", 1)]
-QUICK = [("RestUser", 1), ("RestUser", 8), ("GrpcStreamUser", 1)]
+    ("GrpcUser", 1), ("GrpcUser", 8), ("GrpcStreamUser", 1), ("GrpcStreamAheadUser", 1)]
+QUICK = [("RestUser", 1), ("RestUser", 8), ("GrpcStreamUser", 1), ("GrpcStreamAheadUser", 1)]
+STREAMS = [("GrpcStreamUser", 1), ("GrpcStreamAheadUser", 1)]
 
 
 def _free_port() -> int:
@@ -134,24 +136,34 @@ def markdown(runs: list[dict[str, Any]], seconds: float) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="3 points of 8 s")
+    parser.add_argument("--quick", action="store_true", help="4 points of 8 s")
+    parser.add_argument("--streams", action="store_true", help="only the two stream points")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="a server setting (repeatable); a second run with --compare")
     parser.add_argument("--compare", action="append", default=[], metavar="KEY=VALUE",
                         help="settings of a second server swept after the first")
     parser.add_argument("--seconds", type=float, help="seconds per point (default 15)")
+    parser.add_argument("--name", default="load", help="results file name (bench/results/)")
     args = parser.parse_args(argv)
     seconds = args.seconds or (8.0 if args.quick else 15.0)
-    points = QUICK if args.quick else SWEEP
+    points = STREAMS if args.streams else QUICK if args.quick else SWEEP
     configs = [dict(kv.split("=", 1) for kv in args.set)]
     if args.compare:
         configs.append(dict(kv.split("=", 1) for kv in args.compare))
     runs = [{"settings": c, "points": sweep(c, points, seconds)} for c in configs]
     text = markdown(runs, seconds)
-    command = " ".join([COMMAND, *(["--quick"] if args.quick else []),
+    extra = bool(args.quick or args.streams or args.set or args.compare or args.seconds
+                 or args.name != "load")
+    command = " ".join([COMMAND if not extra else ".venv/bin/python -m bench.load",
+                        *(["--quick"] if args.quick else []),
+                        *(["--streams"] if args.streams else []),
                         *(f"--set {kv}" for kv in args.set),
                         *(f"--compare {kv}" for kv in args.compare)])
-    path = write_results("load", command, {"seconds_per_point": seconds, "runs": runs}, text)
+    if args.name != "load":
+        command += f" --name {args.name}"
+    if args.seconds:
+        command += f" --seconds {args.seconds:g}"
+    path = write_results(args.name, command, {"seconds_per_point": seconds, "runs": runs}, text)
     print(text)
     print(f"written to {path}")
 

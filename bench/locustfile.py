@@ -135,10 +135,13 @@ class GrpcUser(User):
 
 
 class GrpcStreamUser(User):
-    """One ``LocalizeStream`` per user: the next frame is sent when the previous answer came.
+    """One ``LocalizeStream`` per user with at most ``ahead`` frames in flight.
 
-    (A phone streaming frames with at most one in flight; the service answers in order.)
+    With 1, the next frame is sent when the previous answer came; the service answers in
+    order either way.
     """
+
+    ahead = 1
 
     def on_start(self) -> None:
         """One channel per user, the message built once."""
@@ -161,7 +164,7 @@ class GrpcStreamUser(User):
                     "spawning", "running"):
                 sent.append(time.perf_counter())
                 yield self.msg
-                while len(queue) < len(sent):  # one frame in flight
+                while len(sent) - len(queue) >= self.ahead:  # frames in flight
                     time.sleep(0.0005)
 
         try:
@@ -178,3 +181,9 @@ class GrpcStreamUser(User):
         except grpc.RpcError as exc:
             if exc.code() != grpc.StatusCode.CANCELLED:
                 _fire("grpc stream frame", time.perf_counter(), Exception(exc.code().name))
+
+
+class GrpcStreamAheadUser(GrpcStreamUser):
+    """A stream that sends up to 4 frames ahead of the answers (a camera at its frame rate)."""
+
+    ahead = 4

@@ -35,6 +35,8 @@ class Settings(BaseSettings):
             beyond, 503 ``overloaded`` / UNAVAILABLE at once.
         max_streams: open ``LocalizeStream`` calls at once; more: RESOURCE_EXHAUSTED.
         stream_idle_s: a stream without a frame for this long ends (DEADLINE_EXCEEDED).
+        stream_depth: frames of one ``LocalizeStream`` computed at once (each admitted like
+            any frame); the next frames wait unread, so gRPC's flow control pushes back.
         max_body_bytes: request bodies above this get 413 before they are parsed.
         max_image_pixels: images above this many pixels get 413.
         max_detections: requests with more detections get 413.
@@ -63,6 +65,7 @@ class Settings(BaseSettings):
     max_queue: int = Field(default_factory=lambda: 4 * available_cpus(), ge=0)
     max_streams: int = Field(64, gt=0)
     stream_idle_s: float = Field(60.0, gt=0)
+    stream_depth: int = Field(2, gt=0)
     max_body_bytes: int = Field(20 * 1024 * 1024, gt=0)
     max_image_pixels: int = Field(4096 * 4096, gt=0)
     max_detections: int = Field(256, gt=0)

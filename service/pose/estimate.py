@@ -22,7 +22,7 @@ if its inliers are more than chance would give (an a-contrario test) and it is p
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -99,6 +99,13 @@ class _PairEstimator:
         return _distinct_pairs(self.pairs, np.ascontiguousarray(samples, dtype=np.int64))
 
     def generate(self, samples: IntArray) -> Hypotheses:
+        models = self._solve(samples)
+        if self.location is None or len(models) == 0:
+            return models
+        inside = _inside(self.location, models.R, models.t)  # the others are not scored
+        return Hypotheses(models.R[inside], models.t[inside], models.solver)
+
+    def _solve(self, samples: IntArray) -> Hypotheses:
         if self.solver is Solver.P3P:
             return self._p3p(samples)
         if self.solver is Solver.GRAVITY:
@@ -163,8 +170,6 @@ class _PairEstimator:
                                    self.options.rescore_top_k)
         # A pose that does not even explain the pairs it was solved from is not consistent.
         scores.score[scores.num_inliers < self.sample_size] = -np.inf
-        if self.location is not None:  # nor one outside the location prior
-            scores.score[~_inside(self.location, models.R, models.t)] = -np.inf
         self._last = (models, scores)
         return scores.score, scores.num_inliers
 
@@ -237,6 +242,27 @@ def pairs_in_reach(problem: PoseProblem, pairs: IntArray, location: LocationPrio
     distance = np.linalg.norm(ell.center[pairs[:, 1]] - location.position, axis=1)
     keep = (distance <= location.radius_m + far) & (distance >= near - location.radius_m)
     return np.ascontiguousarray(pairs[keep])
+
+
+def _candidates_only(problem: PoseProblem, pairs: IntArray
+                     ) -> tuple[PoseProblem, IntArray, IntArray]:
+    """The problem with only the objects of some candidate pair, its pairs, their indices.
+
+    Every hypothesis is scored against the objects of the problem: in a venue of a thousand,
+    most can match no detection (another label, out of the prior's reach), and scoring them
+    is most of the time. The report's matches are mapped back with the indices.
+    """
+    objects = np.unique(pairs[:, 1])
+    if len(objects) == len(problem.ellipsoids):
+        return problem, pairs, objects
+    remapped = pairs.copy()
+    remapped[:, 1] = np.searchsorted(objects, pairs[:, 1])
+    pair_ellipses = (None if problem.pair_ellipses is None
+                     else problem.pair_ellipses[:, objects])
+    sub = PoseProblem(problem.ellipses, problem.detection_labels, problem.ellipsoids[objects],
+                      problem.object_labels[objects], problem.K, problem.up, pair_ellipses,
+                      problem.image_size, problem.floor)
+    return sub, np.ascontiguousarray(remapped), objects
 
 
 def _gravity_vector(gravity: Any) -> FloatArray | None:
@@ -316,6 +342,7 @@ def estimate_pose(problem: PoseProblem, options: PoseOptions | None = None,
     plan = _plan(len(set(pairs[:, 0].tolist())), prior is not None, down_cam is not None)
     if not plan:
         return PoseReport.failure(FailureReason.TOO_FEW_CORRESPONDENCES, D)
+    problem, pairs, objects = _candidates_only(problem, pairs)
     scorer = FrameScorer.for_problem(problem, pairs)
     best, tried = None, 0
     for solver in plan:
@@ -325,7 +352,9 @@ def estimate_pose(problem: PoseProblem, options: PoseOptions | None = None,
             break
     if best is None:
         return PoseReport.failure(FailureReason.NO_CONSISTENT_POSE, D, tried)
-    return _finish(problem, scorer, options, best, prior, down_cam, location, tried)
+    report = _finish(problem, scorer, options, best, prior, down_cam, location, tried)
+    matches = np.where(report.matches >= 0, objects[np.maximum(report.matches, 0)], -1)
+    return replace(report, matches=matches)
 
 
 def _priors(options: PoseOptions, prior: FloatArray | None, down_cam: FloatArray | None,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -13,6 +14,7 @@ import grpc
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
+from google.protobuf.json_format import ParseDict
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from service.api.grpc._generated.reloc.v1 import relocalizer_pb2 as pb
@@ -172,3 +174,25 @@ def test_grpc_requests_are_counted_in_shared_metrics() -> None:
             in text)
     assert ('reloc_requests_total{method="LocalizeStream",status="OK",transport="grpc"} 3.0'
             in text)
+
+
+def test_a_pipelined_stream_answers_a_quick_frame_after_the_slow_one_before_it(
+        channel: grpc.Channel) -> None:
+    """Frames of a stream are computed two at a time (``stream_depth``), answered in order.
+
+    An image frame (detector, predictor, pose: tens of ms) is followed by ready ellipses
+    (the pose only: a few ms), which finish first; the answers still come in the order sent.
+    """
+    demo = json.loads((ROOT / "examples" / "localize_demo.json").read_text())
+    heavy = ParseDict(demo, pb.LocalizeRequest())
+    heavy.image = (ROOT / "examples" / "demo_frame.jpg").read_bytes()
+    messages = []
+    for i in range(6):
+        m = pb.LocalizeRequest()
+        m.CopyFrom(heavy if i % 2 == 0 else to_message(frame(3)[1]))
+        m.request_id = f"frame-{i}"
+        messages.append(m)
+    replies = list(pb_grpc.RelocalizerStub(channel).LocalizeStream(iter(messages)))
+    assert [r.response.request_id for r in replies] == [f"frame-{i}" for i in range(6)]
+    assert all(r.response.status == "localized" for r in replies)
+    assert {r.response.scene for r in replies} == {"demo", "tabletop"}

@@ -21,6 +21,7 @@ import asyncio
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import AsyncIterator, Awaitable, Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
@@ -271,30 +272,70 @@ class Relocalizer:
                                 f"{self.settings.max_streams} streams are open")
         self.open_streams += 1
         try:
-            while True:
-                try:
-                    data = await asyncio.wait_for(anext(requests),
-                                                  self.settings.stream_idle_s)
-                except StopAsyncIteration:
-                    return
-                except TimeoutError:
-                    context.set_trailing_metadata((("problem-code", "stream_idle"),))
-                    await context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, "stream_idle: no "
-                                        f"frame for {self.settings.stream_idle_s} s")
-                start = time.perf_counter()
-                try:
-                    answer = await self._frame(data, caller)
-                    reply = pb.LocalizeStreamResponse(response=answer)
-                    self._count("LocalizeStream", grpc.StatusCode.OK, start, answer)
-                except Exception as exc:  # the frame's problem; the stream goes on
-                    err = _problem(exc, "LocalizeStream")
-                    reply = pb.LocalizeStreamResponse(problem=pb.Problem(
-                        code=err.code, status=err.status, detail=err.detail))
-                    self._count("LocalizeStream", GRPC_CODE.get(
-                        err.status, grpc.StatusCode.INVALID_ARGUMENT), start, problem=err.code)
+            async for reply in self._pipelined(requests, caller, context):
                 yield reply
         finally:
             self.open_streams -= 1
+
+    async def _pipelined(self, requests: AsyncIterator[bytes], caller: Principal,
+                         context: grpc.aio.ServicerContext
+                         ) -> AsyncIterator[pb.LocalizeStreamResponse]:
+        """The stream's answers in order, up to ``stream_depth`` frames computed at once.
+
+        While frame n is computed, frame n + 1 is read and started (decode, detect...), so a
+        client that sends ahead keeps both cores busy; with ``stream_depth`` frames in
+        flight, nothing more is read until the oldest is answered (back-pressure).
+        """
+        pending: deque[asyncio.Task[pb.LocalizeStreamResponse]] = deque()
+        reading: asyncio.Task[bytes] | None = None
+        idle_since = time.monotonic()
+        try:
+            while True:
+                if reading is None and len(pending) < self.settings.stream_depth:
+                    reading = asyncio.ensure_future(anext(requests))
+                waits: set[asyncio.Future[Any]] = set(pending)
+                if reading is not None:
+                    waits.add(reading)
+                if not waits:
+                    return
+                timeout = None if pending else max(
+                    0.0, idle_since + self.settings.stream_idle_s - time.monotonic())
+                done, _ = await asyncio.wait(waits, timeout=timeout,
+                                             return_when=asyncio.FIRST_COMPLETED)
+                if not done:  # nothing in flight and no frame for stream_idle_s
+                    context.set_trailing_metadata((("problem-code", "stream_idle"),))
+                    await context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, "stream_idle: no "
+                                        f"frame for {self.settings.stream_idle_s} s")
+                if reading is not None and reading.done():
+                    try:
+                        data = reading.result()
+                    except StopAsyncIteration:
+                        while pending:
+                            yield await pending.popleft()
+                        return
+                    reading = None
+                    pending.append(asyncio.ensure_future(self._stream_frame(data, caller)))
+                while pending and pending[0].done():
+                    yield pending.popleft().result()
+                    idle_since = time.monotonic()
+        finally:
+            for task in (*pending, *([reading] if reading is not None else [])):
+                task.cancel()
+
+    async def _stream_frame(self, data: bytes, caller: Principal
+                            ) -> pb.LocalizeStreamResponse:
+        """One frame of a stream: its answer, or its problem (the stream goes on)."""
+        start = time.perf_counter()
+        try:
+            answer = await self._frame(data, caller)
+            self._count("LocalizeStream", grpc.StatusCode.OK, start, answer)
+            return pb.LocalizeStreamResponse(response=answer)
+        except Exception as exc:  # the frame's problem; the stream goes on
+            err = _problem(exc, "LocalizeStream")
+            self._count("LocalizeStream", GRPC_CODE.get(
+                err.status, grpc.StatusCode.INVALID_ARGUMENT), start, problem=err.code)
+            return pb.LocalizeStreamResponse(problem=pb.Problem(
+                code=err.code, status=err.status, detail=err.detail))
 
     async def list_scenes(self, data: bytes, caller: Principal,
                           context: grpc.aio.ServicerContext) -> pb.ListScenesResponse:
