@@ -7,6 +7,7 @@ Subcommands so far:
 * ``reloc map build`` — a scene map from box annotations in >= 3 posed views;
 * ``reloc map annotate`` — ground-truth ellipses and boxes for every image of a dataset;
 * ``reloc map show`` — a PNG of a map (and its outlines over one image);
+* ``reloc map update`` — objects that moved, rebuilt from the scene's own predictor;
 * ``reloc serve`` — REST and gRPC over every scene map of a folder;
 * ``reloc localize`` — send a frame to a running server and print (and draw) the answer;
 * ``reloc capture ar|sfm|colmap`` — a posed-image dataset from AR poses, from plain photos
@@ -153,6 +154,29 @@ def _map_annotate(args: argparse.Namespace) -> int:
     save_dataset(images, args.output)
     total = sum(len(im.annotations) for im in images)
     sys.stderr.write(f"wrote {args.output}: {len(images)} images, {total} annotations\n")
+    return 0
+
+
+def _map_update(args: argparse.Namespace) -> int:
+    from service.mapping.update import update_objects
+    from service.pipeline.models import load_scene_models
+
+    try:
+        ids = [int(v) for v in args.objects.split(",") if v.strip()]
+    except ValueError as exc:
+        raise ValueError(f"--objects must be ID,ID,... got {args.objects!r}") from exc
+    scene = load_scene_map(args.map)
+    updated, moved = update_objects(scene, load_scene_models(scene, 0),
+                                    load_dataset(args.dataset), ids)
+    save_scene_map(updated, args.output)
+    if args.report:
+        Path(args.report).write_text(json.dumps({"map": str(args.output), "objects": [
+            m.as_dict() for m in moved]}, indent=2) + "\n")
+    for m in moved:
+        sys.stderr.write(f"object {m.object_id} ({m.label}): {len(m.views)} views, moved "
+                         f"{100 * m.moved_m:.1f} cm, axes x{m.axes_ratio[0]:.2f} "
+                         f"x{m.axes_ratio[1]:.2f} x{m.axes_ratio[2]:.2f} of the old ones\n")
+    sys.stderr.write(f"wrote {args.output}\n")
     return 0
 
 
@@ -344,6 +368,18 @@ def _add_map_commands(sub: Any) -> None:
     show.add_argument("--dataset", help="dataset whose cameras are drawn")
     show.add_argument("--image", help="file_name of a dataset image to overlay")
     show.set_defaults(func=_map_show)
+    update = cmds.add_parser(
+        "update", help="re-estimate moved objects from the scene's own models (no retraining)",
+        description="Detect the moved objects in a few posed frames, predict their ellipses "
+                    "with the scene's 3D-aware predictor and rebuild their ellipsoids with "
+                    "Rubino's closed form; write the map with them (the others unchanged).")
+    update.add_argument("--map", required=True, help="scene map JSON (with its models)")
+    update.add_argument("--dataset", required=True, help="posed frames of the new layout")
+    update.add_argument("--objects", required=True, help="moved object ids: ID,ID,...")
+    update.add_argument("--output", required=True, help="the updated scene map to write "
+                        "(over --map: the service reloads it with --watch or SIGHUP)")
+    update.add_argument("--report", help="also write the per-object report (JSON) here")
+    update.set_defaults(func=_map_update)
 
 
 def build_parser() -> argparse.ArgumentParser:
