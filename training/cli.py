@@ -71,14 +71,20 @@ def register(sub: Any) -> None:
                         help="calibration skips every n-th view (the ones reloc eval holds out)")
     export.set_defaults(func=_export)
 
-    ev = sub.add_parser("eval", help="evaluate ONNX models on an annotated dataset")
-    ev.add_argument("--map", type=Path, required=True, help="scene map JSON")
-    ev.add_argument("--dataset", type=Path, required=True, help="annotated dataset JSON")
+    ev = sub.add_parser("eval", help="evaluate ONNX models on an annotated dataset; "
+                        "reloc eval paper: the paper's experiments")
+    ev.add_argument("what", nargs="?", choices=["paper"],
+                    help="paper: the paper's experiments on the project's worlds (with "
+                         "--output DIR [--quick]; resumes)")
+    ev.add_argument("--quick", action="store_true", help="paper: a few frames (checks the code)")
+    ev.add_argument("--map", type=Path, help="scene map JSON")
+    ev.add_argument("--dataset", type=Path, help="annotated dataset JSON")
     ev.add_argument("--detector", type=Path, help="detector model.onnx")
     ev.add_argument("--predictor", type=Path, help="predictor model.onnx")
     ev.add_argument("--val-every", type=int, default=5,
                     help="evaluate every n-th view (training held these out; default 5)")
-    ev.add_argument("--output", type=Path, help="also write the report (JSON) here")
+    ev.add_argument("--output", type=Path, help="also write the report (JSON) here; paper: "
+                    "the folder of paper.md, paper.json, the plots and each experiment")
     ev.set_defaults(func=_eval)
 
 
@@ -167,8 +173,19 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
+    if args.what == "paper":
+        from training.paper import run_paper
+
+        if args.output is None:
+            raise ValueError("reloc eval paper needs --output DIR")
+        doc = run_paper(args.output, args.quick)
+        sys.stderr.write(f"wrote {args.output / 'paper.md'} ({len(doc['experiments'])} "
+                         f"experiments, {doc['seconds']:.0f} s)\n")
+        return 0
     from training.evaluate import EvalOptions, run_evaluation
 
+    if args.map is None or args.dataset is None:
+        raise ValueError("reloc eval needs --map and --dataset (or: reloc eval paper)")
     report = run_evaluation(args.map, args.dataset, args.detector, args.predictor,
                             EvalOptions(val_every=args.val_every))
     text = json.dumps(report, indent=2) + "\n"

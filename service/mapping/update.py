@@ -106,7 +106,12 @@ def update_objects(scene: SceneMap, models: SceneModels, images: list[PosedImage
             raise ValueError(f"object {obj.object_id}: found in {len(views)} frame(s); the "
                              "closed form needs at least 3")
         P = np.stack([projection_matrix(im.camera.K, im.cam_from_world) for im, _ in views])
-        new = ellipsoid_from_ellipses(Ellipse.stack([e[0] for _, e in views]), P)
+        try:
+            new = ellipsoid_from_ellipses(Ellipse.stack([e[0] for _, e in views]), P)
+        except ValueError as exc:
+            raise ValueError(f"object {obj.object_id}: no real ellipsoid fits its predicted "
+                             f"ellipses in {len(views)} frames ({exc}): more frames, from "
+                             "more varied directions") from exc
         old: Ellipsoid = obj.ellipsoid
         ratio = np.sort(new.axes) / np.sort(old.axes)
         objects[k] = replace(obj, ellipsoid=new)
