@@ -180,7 +180,7 @@ def _eval(args: argparse.Namespace) -> int:
             raise ValueError("reloc eval paper needs --output DIR")
         doc = run_paper(args.output, args.quick)
         sys.stderr.write(f"wrote {args.output / 'paper.md'} ({len(doc['experiments'])} "
-                         f"experiments, {doc['seconds']:.0f} s)\n")
+                         f"experiments, {doc['seconds_this_run']:.0f} s)\n")
         return 0
     from training.evaluate import EvalOptions, run_evaluation
 

@@ -51,11 +51,19 @@ MIN_MASK_PIXELS = 400
 #: The paper's own figures, where it has one for an experiment (its tables, §6).
 PAPER = {
     "full_6dof": {"source": "Table 5 (T-LESS, 6 objects, 250 test images)",
+                  "why_different": "ours are synthetic renders (exact calibration, no sensor "
+                  "noise, mask boxes) of textured objects, 7 whole objects per frame (median), "
+                  "with a small 5-conv backbone; T-LESS is real, texture-less, 6 objects, "
+                  "VGG-19: both methods are about twice as accurate here, and the ratio of "
+                  "predicted to inscribed is close to the paper's",
                   "inscribed": {"median_position_cm": 4.09, "std_position_cm": 2.42,
                                 "median_orientation_deg": 3.15, "std_orientation_deg": 1.96},
                   "predicted": {"median_position_cm": 2.23, "std_position_cm": 2.05,
                                 "median_orientation_deg": 2.65, "std_orientation_deg": 1.40}},
     "mask_fit": {"source": "Table 7 (LINEMOD driller, position within 5 / 10 / 15 cm)",
+                 "why_different": "the paper's figure is one LINEMOD object with the "
+                 "orientation known (position only); ours is the full pose from every object "
+                 "of the frame, with masks rendered exactly — the ranking is the same",
                  "mask_fit": {"within_5cm": 0.7465, "within_10cm": 1.0, "within_15cm": 1.0},
                  "predicted": {"within_5cm": 0.9447, "within_10cm": 1.0, "within_15cm": 1.0}},
 }
@@ -306,8 +314,10 @@ def markdown(results: dict[str, dict[str, Any]], quick: bool) -> str:
                           + ", ".join(f"object {m['object_id']} by {100 * m['moved_m']:.1f} cm"
                                       for m in r["moved"]) + "."]
             if "paper" in r:
-                lines += ["", f"The paper ({r['paper']['source']}): "
-                          + json.dumps({k: v for k, v in r["paper"].items() if k != "source"})]
+                paper = r["paper"]
+                lines += ["", f"The paper ({paper['source']}): " + json.dumps(
+                    {k: v for k, v in paper.items() if k not in ("source", "why_different")}),
+                    "", f"Why ours differ: {paper.get('why_different', '—')}."]
         lines.append("")
     return "\n".join(lines)
 
@@ -349,7 +359,8 @@ def run_paper(output: Path, quick: bool = False) -> dict[str, Any]:
            "command": "reloc eval paper --output DIR" + (" --quick" if quick else ""),
            "machine": _machine(),
            "frames": len(ctx.frames), "scene": "scene_maps/demo.json",
-           "seconds": round(time.perf_counter() - start, 1),
+           "seconds_this_run": round(time.perf_counter() - start, 1),
+           "experiment_seconds": round(sum(r.get("seconds", 0.0) for r in results.values()), 1),
            "median_objects_per_frame": statistics.median([len(_whole_boxes(im))
                                                           for im in ctx.frames])}
     (output / "paper.json").write_text(json.dumps(doc, indent=2) + "\n")
