@@ -17,6 +17,7 @@ client would get:
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -180,5 +181,6 @@ def run_evaluation(map_path: Path, dataset: Path, detector: Path | None,
     if det is None and pred is None:
         raise ValueError("give a detector, a predictor, or both")
     images = held_out(load_dataset(dataset), options.val_every)
-    return {"map": str(map_path), "dataset": str(dataset), **evaluate_models(
-        scene, images, det, pred, options)}
+    # Inputs named relative to the dataset's folder, never by this machine's absolute paths.
+    return {"map": os.path.relpath(map_path, dataset.parent), "dataset": dataset.name,
+            **evaluate_models(scene, images, det, pred, options)}
