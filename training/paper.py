@@ -16,11 +16,11 @@ mask). Every method of an experiment runs on the same frames, the same boxes and
 solver; a frame the service does not localize counts as a failure (its error is infinite
 for the medians and rates).
 
-Implemented so far: ``full_6dof`` (§6.3), ``box_noise`` (§6.4.1), ``mask_fit`` (§6.4.3) and
-``new_configuration`` (§6.4.4). Not yet: ``position_prior_2deg`` (§6.2, the LINEMOD
-protocol with ADD and reprojection rates), ``ellipsoid_choice`` (§6.4.2, which needs a
-predictor trained per ellipsoid) and ``near_far_easy`` / ``near_far_hard`` (§6.5, which need
-a detector and predictor trained on the room world).
+Implemented so far: ``position_prior_2deg`` (§6.2), ``full_6dof`` (§6.3), ``box_noise``
+(§6.4.1), ``mask_fit`` (§6.4.3) and ``new_configuration`` (§6.4.4). Not yet:
+``ellipsoid_choice`` (§6.4.2, which needs a predictor trained per ellipsoid) and
+``near_far_easy`` / ``near_far_hard`` (§6.5, which need a detector and predictor trained on
+the room world).
 """
 
 from __future__ import annotations
@@ -60,6 +60,15 @@ PAPER = {
                                 "median_orientation_deg": 3.15, "std_orientation_deg": 1.96},
                   "predicted": {"median_position_cm": 2.23, "std_position_cm": 2.05,
                                 "median_orientation_deg": 2.65, "std_orientation_deg": 1.40}},
+    "position_prior_2deg": {
+        "source": "Tables 1-2 (LINEMOD, the means over its 12 objects)",
+        "why_different": "LINEMOD is real RGB-D with one object per sequence and a cluttered "
+        "background; ours are rendered views with several objects, each tested alone. The "
+        "paper's rates are averaged over its objects; ours over every (frame, object) test",
+        "inscribed": {"reprojection_within_5px": 0.568, "add_within_10pct": 0.224,
+                      "add_within_25pct": 0.514},
+        "predicted": {"reprojection_within_5px": 0.958, "add_within_10pct": 0.654,
+                      "add_within_25pct": 0.916}},
     "mask_fit": {"source": "Table 7 (LINEMOD driller, position within 5 / 10 / 15 cm)",
                  "why_different": "the paper's figure is one LINEMOD object with the "
                  "orientation known (position only); ours is the full pose from every object "
@@ -253,6 +262,112 @@ def mask_fit(ctx: Context) -> dict[str, Any]:
             "paper": PAPER["mask_fit"]}
 
 
+def _meshes(render: Path) -> dict[int, np.ndarray]:
+    """Each object's mesh vertices (V, 3) in the world, from the render's world.json."""
+    import trimesh
+
+    world = json.loads((render / "world.json").read_text())
+    load: Any = trimesh.load
+    out = {}
+    for o in world["objects"]:
+        vertices = np.asarray(load(render / o["mesh"], force="mesh", process=False).vertices)
+        out[int(o["object_id"])] = Rigid3.from_matrix(np.array(o["world_from_object"])).apply(
+            vertices)
+    return out
+
+
+def position_prior_2deg(ctx: Context) -> dict[str, Any]:
+    """§6.2, the LINEMOD protocol: one object per frame, orientation known to ±2°.
+
+    Each whole object of each frame is one test: its mask box, the orientation prior off by
+    a uniform ±2° on each Euler angle, P1E with the rotation held, predicted vs inscribed
+    ellipse. The paper's method has no significance test, and one ellipse is weak evidence
+    for it (``docs/api.md``): the figures are with the test off; ``answered_as_served`` says
+    how many the service itself would answer. Metrics: the position error, the 2D
+    reprojection error (mean distance of the mesh's vertices projected with the estimated
+    and the true pose, px; 5/10/15 px) and ADD (mean 3D distance of the vertices moved by the
+    estimated and the true pose, as a share of the object's diameter; 10/15/25 %).
+    """
+    from scipy.spatial.transform import Rotation
+
+    from service.pose.estimate import estimate_pose
+    from service.pose.types import PoseOptions, PoseProblem
+
+    rng = np.random.default_rng(2)
+    render = ctx.frames[0].path.parent.parent
+    meshes = _meshes(render)
+    predictor = ctx.models.predictor
+    assert predictor is not None
+    scene = ctx.scene
+    labels = np.array([o.category_id for o in scene.objects])
+    by_id = {int(o.object_id): k for k, o in enumerate(scene.objects)}
+    off = PoseOptions(max_log10_nfa=float("inf"))
+    rows: dict[str, list[dict[str, float]]] = {"predicted": [], "inscribed": []}
+    served = {"predicted": 0, "inscribed": 0}
+    for im in ctx.frames:
+        rgb = cv2.cvtColor(cv2.imread(str(im.path), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        truth = im.cam_from_world
+        for oid, box in _whole_boxes(im):
+            tilt = Rotation.from_euler("xyz", rng.uniform(-2, 2, 3), degrees=True).as_matrix()
+            prior = truth.R.T @ tilt
+            k = by_id[oid]
+            ellipses = {"predicted": predictor.predict(rgb, np.array([box]), [oid]),
+                        "inscribed": Ellipse.inscribed_in_box(np.array([box]))}
+            vertices = meshes[oid]
+            diameter = float(np.max(np.linalg.norm(vertices - vertices.mean(0), axis=1))) * 2
+            for method, e in ellipses.items():
+                problem = PoseProblem(e, labels[[k]], scene.ellipsoids, labels, im.camera.K)
+                served[method] += estimate_pose(problem, orientation_prior=prior).success
+                report = estimate_pose(problem, off, orientation_prior=prior)
+                if not report.success:
+                    rows[method].append({"position_cm": np.inf, "reprojection_px": np.inf,
+                                         "add_share": np.inf})
+                    continue
+                est = report.cam_from_world
+                true_px = im.camera.project(truth.apply(vertices))
+                est_px = im.camera.project(est.apply(vertices))
+                add = np.linalg.norm(est.apply(vertices) - truth.apply(vertices), axis=1)
+                rows[method].append({
+                    "position_cm": 100 * float(np.linalg.norm(est.origin_of_b_in_a
+                                                              - truth.origin_of_b_in_a)),
+                    "reprojection_px": float(np.mean(np.linalg.norm(est_px - true_px, axis=1))),
+                    "add_share": float(np.mean(add)) / diameter})
+    out: dict[str, Any] = {"paper": PAPER["position_prior_2deg"]}
+    for method, values in rows.items():
+        pos = np.array([v["position_cm"] for v in values])
+        rep = np.array([v["reprojection_px"] for v in values])
+        add = np.array([v["add_share"] for v in values])
+        out[method] = {"tests": len(values), "median_position_cm": float(np.median(pos)),
+                       "answered_as_served": served[method] / max(len(values), 1),
+                       **{f"reprojection_within_{t}px": float(np.mean(rep < t))
+                          for t in (5, 10, 15)},
+                       **{f"add_within_{t}pct": float(np.mean(add < t / 100))
+                          for t in (10, 15, 25)},
+                       "position_cdf_cm": [float(np.mean(pos < c)) for c in range(0, 21)]}
+    _plot_cdf(out, ctx.output / "paper" / "position_prior_2deg.png")
+    out["plot"] = "paper/position_prior_2deg.png"
+    return out
+
+
+def _plot_cdf(result: dict[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for method, style in (("predicted", "o-"), ("inscribed", "s--")):
+        ax.plot(range(0, 21), result[method]["position_cdf_cm"], style, label=method)
+    ax.set(xlabel="position error threshold (cm)", ylabel="share of tests within",
+           ylim=(0, 1.02))
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 MOVED = {0: np.array([0.06, -0.08, 0.0]), 4: np.array([-0.05, 0.07, 0.0])}
 
 
@@ -281,7 +396,8 @@ def new_configuration(ctx: Context) -> dict[str, Any]:
 
 
 EXPERIMENTS: dict[str, Callable[[Context], dict[str, Any]]] = {
-    "full_6dof": full_6dof, "box_noise": box_noise, "mask_fit": mask_fit,
+    "position_prior_2deg": position_prior_2deg, "full_6dof": full_6dof,
+    "box_noise": box_noise, "mask_fit": mask_fit,
     "new_configuration": new_configuration,
 }
 
@@ -299,7 +415,22 @@ def markdown(results: dict[str, dict[str, Any]], quick: bool) -> str:
              "10 cm and 5°); every method of a row on the same frames and boxes.", ""]
     for name, r in results.items():
         lines += [f"## {name}", ""]
-        if name == "box_noise":
+        if name == "position_prior_2deg":
+            keys = ["median_position_cm", "reprojection_within_5px", "reprojection_within_10px",
+                    "reprojection_within_15px", "add_within_10pct", "add_within_15pct",
+                    "add_within_25pct", "answered_as_served"]
+            lines += ["| method | tests | " + " | ".join(keys) + " |",
+                      "|---|---:|" + "---:|" * len(keys)]
+            for m in ("predicted", "inscribed"):
+                lines.append(f"| {m} | {r[m]['tests']} | " + " | ".join(
+                    f"{r[m][k]:.2f}" if k == "median_position_cm" else f"{100 * r[m][k]:.1f} %"
+                    for k in keys) + " |")
+            lines += ["", f"![position error curve]({r['plot']})"]
+            paper = r["paper"]
+            lines += ["", f"The paper ({paper['source']}): " + json.dumps(
+                {k: v for k, v in paper.items() if k not in ("source", "why_different")}),
+                "", f"Why ours differ: {paper['why_different']}."]
+        elif name == "box_noise":
             lines += ["| noise half-range px | predicted | inscribed |", "|---:|---|---|"]
             lines += [f"| {row['noise_px']:g} | {_cell(row['predicted'])} | "
                       f"{_cell(row['inscribed'])} |" for row in r["levels"]]

@@ -19,7 +19,10 @@ def test_quick_paper_run_writes_its_tables_and_resumes(tmp_path: Path) -> None:
     assert main(["eval", "paper", "--output", str(out), "--quick"]) == 0
     doc = json.loads((out / "paper.json").read_text())
     experiments = doc["experiments"]
-    assert {"full_6dof", "box_noise", "mask_fit", "new_configuration"} <= set(experiments)
+    assert {"position_prior_2deg", "full_6dof", "box_noise", "mask_fit",
+            "new_configuration"} <= set(experiments)
+    assert experiments["position_prior_2deg"]["predicted"]["tests"] > 0
+    assert (out / experiments["position_prior_2deg"]["plot"]).exists()
     for name in ("full_6dof", "mask_fit", "new_configuration"):
         for method in ("predicted", "inscribed"):
             assert "median_position_cm" in experiments[name][method], (name, method)
