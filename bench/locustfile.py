@@ -106,11 +106,13 @@ class RestUser(FastHttpUser):
                 r.failure(f"status {r.status_code}")
 
 
-class GrpcUser(User):
-    """Unary ``Localize`` calls on one channel per user."""
+class _GrpcBase(User):
+    """A gRPC user: one channel per user, the request message built once."""
+
+    abstract = True
 
     def on_start(self) -> None:
-        """One channel per user, the message built once."""
+        """Open the channel."""
         self.channel = grpc.insecure_channel(_grpc_target())
         self.stub = pb_grpc.RelocalizerStub(self.channel)
         self.msg = _message()
@@ -118,6 +120,10 @@ class GrpcUser(User):
     def on_stop(self) -> None:
         """Close the channel."""
         self.channel.close()
+
+
+class GrpcUser(_GrpcBase):
+    """Unary ``Localize`` calls."""
 
     @task
     def localize(self) -> None:
@@ -134,7 +140,7 @@ class GrpcUser(User):
         _fire("grpc localize", start, error, reply.ByteSize())
 
 
-class GrpcStreamUser(User):
+class GrpcStreamUser(_GrpcBase):
     """One ``LocalizeStream`` per user with at most ``ahead`` frames in flight.
 
     With 1, the next frame is sent when the previous answer came; the service answers in
@@ -142,16 +148,6 @@ class GrpcStreamUser(User):
     """
 
     ahead = 1
-
-    def on_start(self) -> None:
-        """One channel per user, the message built once."""
-        self.channel = grpc.insecure_channel(_grpc_target())
-        self.stub = pb_grpc.RelocalizerStub(self.channel)
-        self.msg = _message()
-
-    def on_stop(self) -> None:
-        """Close the channel."""
-        self.channel.close()
 
     @task
     def stream(self) -> None:

@@ -38,15 +38,15 @@ from typing import Any
 import numpy as np
 
 from bench.common import write_results
-from service.geometry.ellipsoid import Ellipsoid, project_ellipsoids
+from service.geometry.ellipsoid import Ellipsoid
 from service.geometry.iou import box_iou
-from service.geometry.rigid import Rigid3
 from service.mapping.build import (
     BoxAnnotation,
     BuildOptions,
     MapBuildError,
     ShapePrior,
     build_scene_map,
+    projected_boxes,
 )
 from service.scene.dataset import PosedImage, load_dataset
 
@@ -94,20 +94,12 @@ def _hull_ellipsoid(vertices: np.ndarray) -> Ellipsoid:
     return Ellipsoid(centre, np.sqrt(5 * np.maximum(lam, 1e-12)), V)
 
 
-def _projected_boxes(e: Ellipsoid, images: list[PosedImage]) -> np.ndarray:
-    out = []
-    for im in images:
-        proj = project_ellipsoids(e, im.camera.K, im.cam_from_world)
-        out.append(proj.ellipses.box() if proj.valid else np.full(4, np.nan))
-    return np.stack(out)
-
-
 def _scaled_to_boxes(e: Ellipsoid, images: list[PosedImage], boxes: np.ndarray) -> Ellipsoid:
     """The same ellipsoid scaled (one factor, 0.5–1.2 by 0.5 %) to best fit the boxes."""
     best, best_iou = e, -1.0
     for s in np.arange(0.5, 1.2, 0.005):
         trial = Ellipsoid(e.center, e.axes * s, e.R)
-        iou = float(np.nanmean(box_iou(_projected_boxes(trial, images), boxes)))
+        iou = float(np.nanmean(box_iou(projected_boxes(trial, images), boxes)))
         if iou > best_iou:
             best, best_iou = trial, iou
     return best
@@ -115,11 +107,9 @@ def _scaled_to_boxes(e: Ellipsoid, images: list[PosedImage], boxes: np.ndarray) 
 
 def world_cases(seed: int, root: Path, views: int, noise: float) -> list[ObjectCase]:
     """Render world ``seed`` and prepare its objects (mapping boxes with ``noise``)."""
-    import trimesh
-
     from service.synth import tabletop
-    from service.synth.boxes import BoxOptions, well_seen_views
-    from service.synth.world import RenderOptions, generate
+    from service.synth.boxes import BoxOptions, spread_directions, well_seen_views
+    from service.synth.world import RenderOptions, generate, world_vertices
 
     out = root / f"world{seed}"
     if not (out / "dataset.json").exists():
@@ -129,6 +119,7 @@ def world_cases(seed: int, root: Path, views: int, noise: float) -> list[ObjectC
     world = json.loads((out / "world.json").read_text())
     images = {im.file_name: im for im in load_dataset(out / "dataset.json")}
     seen = well_seen_views(out / "dataset.json", world, BoxOptions())
+    vertices = world_vertices(out, world)
     rng = np.random.default_rng(seed + 1000)
     cases = []
     for obj in world["objects"]:
@@ -138,17 +129,12 @@ def world_cases(seed: int, root: Path, views: int, noise: float) -> list[ObjectC
         whole = [v for v in views_all if v[3] >= 0.9 * best]
         if len(whole) < 8:
             continue
-        load: Any = trimesh.load
-        vertices = np.asarray(load(out / obj["mesh"], force="mesh", process=False).vertices)
-        pose = Rigid3.from_matrix(np.array(obj["world_from_object"]))
-        mesh_e = _hull_ellipsoid(pose.apply(vertices))
+        mesh_e = _hull_ellipsoid(vertices[oid])
         all_images = [images[v[0]] for v in whole]
         all_boxes = np.array([v[1] for v in whole], dtype=float)
         reference = _scaled_to_boxes(mesh_e, all_images, all_boxes)
         directions = np.array([v[2] for v in whole])
-        chosen = [0]
-        while len(chosen) < 4:  # farthest-point sampling, as reloc synth boxes does
-            chosen.append(int(np.argmin((directions @ directions[chosen].T).max(1))))
+        chosen = spread_directions(directions, 4)  # as reloc synth boxes picks them
         mapping = []
         for i in chosen:
             box = np.asarray(whole[i][1], dtype=float)
@@ -177,7 +163,7 @@ def evaluate(cases: list[ObjectCase], images: dict[int, dict[str, PosedImage]],
         e = scene.ellipsoids[0]
         held_images = [ims[name] for name, _ in case.held_out]
         held_boxes = np.stack([b for _, b in case.held_out])
-        held = np.nan_to_num(box_iou(_projected_boxes(e, held_images), held_boxes))
+        held = np.nan_to_num(box_iou(projected_boxes(e, held_images), held_boxes))
         rows.append({"world": case.world, "object_id": case.object_id, "label": case.label,
                      "iou_3d": e.volume_iou(case.reference, rng),
                      "fit_box_iou": float(np.mean(reports[0].box_iou)),

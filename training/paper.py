@@ -94,8 +94,8 @@ class Context:
         return Localizer({self.scene.name: self.scene}, models={self.scene.name: self.models})
 
 
-def _render(cameras: list[Rigid3], out: Path, moved: dict[int, np.ndarray] | None = None
-            ) -> list[PosedImage]:
+def render_demo(cameras: list[Rigid3], out: Path, moved: dict[int, np.ndarray] | None = None
+                ) -> list[PosedImage]:
     """The demo world (objects moved by ``moved``: id -> translation) seen from cameras."""
     from service.synth import tabletop
     from service.synth.world import RenderOptions, generate
@@ -122,7 +122,7 @@ def prepare(output: Path, quick: bool) -> Context:
     """The scene, its models and the held-out frames (rendered once into ``output``)."""
     scene = load_scene_map(ROOT / "scene_maps" / "demo.json")
     held = demo_cameras()[::HELD_OUT_EVERY]
-    frames = _render(held[:12] if quick else held, output / "held_out")
+    frames = render_demo(held[:12] if quick else held, output / "held_out")
     return Context(output, quick, scene, load_scene_models(scene, 0), frames)
 
 
@@ -139,10 +139,9 @@ def _whole_boxes(im: PosedImage) -> list[tuple[int, tuple[float, float, float, f
     return out
 
 
-def _errors(localizer: Localizer, scene: SceneMap, im: PosedImage,
+def _errors(localizer: Localizer, scene: SceneMap, im: PosedImage, image: np.ndarray,
             detections: tuple[Detection, ...], mode: EllipseMode) -> tuple[float, float]:
     """Position (cm) and orientation (deg) errors of one frame; inf when not localized."""
-    image = cv2.imread(str(im.path), cv2.IMREAD_UNCHANGED)
     result = localizer.localize(LocalizeQuery(im.camera, detections, scene.name,
                                               ellipse_mode=mode, image=image))
     if result.world_from_cam is None:
@@ -187,8 +186,9 @@ def _box_methods(ctx: Context, frames: list[PosedImage], noise_px: float = 0.0,
             if shifted[2] - shifted[0] < 2 or shifted[3] - shifted[1] < 2:
                 shifted = np.asarray(box)
             dets.append(Detection(_label(ctx.scene, oid), tuple(float(v) for v in shifted)))
+        image = cv2.imread(str(im.path), cv2.IMREAD_UNCHANGED)
         for mode in (EllipseMode.PREDICTED, EllipseMode.INSCRIBED):
-            out[mode.value].append(_errors(localizer, ctx.scene, im, tuple(dets), mode))
+            out[mode.value].append(_errors(localizer, ctx.scene, im, image, tuple(dets), mode))
     return {k: summary(v) for k, v in out.items()}
 
 
@@ -257,23 +257,11 @@ def mask_fit(ctx: Context) -> dict[str, Any]:
             e = None if mask is None else _mask_ellipse(mask, oid)
             if e is not None:
                 dets.append(Detection(_label(ctx.scene, oid), None, e))
-        fitted.append(_errors(localizer, ctx.scene, im, tuple(dets), EllipseMode.PREDICTED))
+        image = cv2.imread(str(im.path), cv2.IMREAD_UNCHANGED)
+        fitted.append(_errors(localizer, ctx.scene, im, image, tuple(dets),
+                              EllipseMode.PREDICTED))
     return {**_box_methods(ctx, ctx.frames), "mask_fit": summary(fitted),
             "paper": PAPER["mask_fit"]}
-
-
-def _meshes(render: Path) -> dict[int, np.ndarray]:
-    """Each object's mesh vertices (V, 3) in the world, from the render's world.json."""
-    import trimesh
-
-    world = json.loads((render / "world.json").read_text())
-    load: Any = trimesh.load
-    out = {}
-    for o in world["objects"]:
-        vertices = np.asarray(load(render / o["mesh"], force="mesh", process=False).vertices)
-        out[int(o["object_id"])] = Rigid3.from_matrix(np.array(o["world_from_object"])).apply(
-            vertices)
-    return out
 
 
 def position_prior_2deg(ctx: Context) -> dict[str, Any]:
@@ -292,10 +280,11 @@ def position_prior_2deg(ctx: Context) -> dict[str, Any]:
 
     from service.pose.estimate import estimate_pose
     from service.pose.types import PoseOptions, PoseProblem
+    from service.synth.world import world_vertices
 
     rng = np.random.default_rng(2)
     render = ctx.frames[0].path.parent.parent
-    meshes = _meshes(render)
+    meshes = world_vertices(render)
     predictor = ctx.models.predictor
     assert predictor is not None
     scene = ctx.scene
@@ -381,8 +370,8 @@ def new_configuration(ctx: Context) -> dict[str, Any]:
     cameras = demo_cameras()
     train = [c for i, c in enumerate(cameras) if i % HELD_OUT_EVERY][: 16 if ctx.quick else 24]
     held = cameras[::HELD_OUT_EVERY][: 12 if ctx.quick else 80]
-    posed = _render(train, ctx.output / "moved_update", MOVED)
-    test = _render(held, ctx.output / "moved_test", MOVED)
+    posed = render_demo(train, ctx.output / "moved_update", MOVED)
+    test = render_demo(held, ctx.output / "moved_test", MOVED)
     updated, moves = update_objects(ctx.scene, ctx.models, posed, sorted(MOVED))
     out: dict[str, Any] = {"moved": [m.as_dict() for m in moves],
                            "true_moves_m": {str(k): float(np.linalg.norm(v))

@@ -21,6 +21,19 @@ from service.geometry.types import FloatArray, as_float_array
 CV_FROM_GL = np.diag([1.0, -1.0, -1.0])
 
 
+def basis_with_last(axis: FloatArray) -> FloatArray:
+    """Rows e₁, e₂, a: a right-handed orthonormal basis (3, 3) whose last row is ``axis``.
+
+    ``axis`` (3,) any non-zero length, normalized; e₁ is the first of x or y (whichever is
+    farther from ``axis``) made orthogonal to it, e₂ = a × e₁.
+    """
+    a = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = helper - (helper @ a) * a
+    e1 /= np.linalg.norm(e1)
+    return np.stack([e1, np.cross(a, e1), a])
+
+
 @dataclass(frozen=True)
 class Quaternion:
     """A unit quaternion with named fields, scalar last (``{x, y, z, w}``).

@@ -225,7 +225,7 @@ def _sphere_from_boxes(ellipses: Ellipse, images: list[PosedImage]) -> Ellipsoid
     return Ellipsoid(center, np.full(3, max(radius, 1e-3)), np.eye(3))
 
 
-def _projected_boxes(ellipsoid: Ellipsoid, images: list[PosedImage]) -> np.ndarray:
+def projected_boxes(ellipsoid: Ellipsoid, images: list[PosedImage]) -> np.ndarray:
     """Boxes (n, 4) of the ellipsoid's outline in each image (NaN where not projectable)."""
     out = []
     for im in images:
@@ -299,7 +299,7 @@ def _fits(boxes: np.ndarray, images: list[PosedImage], truncated: np.ndarray,
 
 def _box_ious(ellipsoid: Ellipsoid, boxes: np.ndarray, images: list[PosedImage]) -> np.ndarray:
     """IoU (n,) of the ellipsoid's projected boxes, clipped as annotations are, with boxes."""
-    return np.nan_to_num(box_iou(_clipped(_projected_boxes(ellipsoid, images), images), boxes))
+    return np.nan_to_num(box_iou(_clipped(projected_boxes(ellipsoid, images), images), boxes))
 
 
 def _held_out(boxes: np.ndarray, images: list[PosedImage], truncated: np.ndarray,
@@ -347,7 +347,7 @@ def _build_object(oid: int, label: str, anns: list[BoxAnnotation], by_name: dict
     fit = "refined" if options.refine else "closed form"
     if options.select and held is not None and held[0].mean() > held[1].mean():
         ellipsoid, fit = closed, "closed form"  # it predicts unseen views better
-    projected = _projected_boxes(ellipsoid, images)
+    projected = projected_boxes(ellipsoid, images)
     if np.any(np.isnan(projected)):
         raise MapBuildError(f"object {oid} ({label}): the ellipsoid is not entirely in front of "
                             f"every annotating camera")

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from service.geometry.camera import CameraIntrinsics
-from service.geometry.rigid import Rigid3
+from service.geometry.rigid import Rigid3, basis_with_last
 from service.geometry.types import FloatArray
 from service.scene.dataset import PosedImage
 
@@ -56,7 +56,7 @@ class SfmOptions:
     seed: int = 0
 
 
-@dataclass
+@dataclass(frozen=True)
 class SfmReport:
     """What the reconstruction did: images registered, errors, the frame it was put in."""
 
@@ -95,14 +95,14 @@ def image_names(folder: Path) -> list[str]:
     return names
 
 
-def run_colmap(folder: Path, options: SfmOptions, work: Path) -> Any:
+def run_colmap(folder: Path, names: list[str], options: SfmOptions, work: Path) -> Any:
     """COLMAP's feature extraction, exhaustive matching and incremental mapping.
 
-    Returns the largest reconstruction (a ``pycolmap.Reconstruction``); ValueError when
-    COLMAP registers fewer than two images (too little overlap or texture).
+    ``names`` are the photos of ``folder`` to use (:func:`image_names`). Returns the largest
+    reconstruction (a ``pycolmap.Reconstruction``); ValueError when COLMAP registers fewer
+    than two images (too little overlap or texture).
     """
     pycolmap = _pycolmap()
-    names = image_names(folder)
     database = work / "database.db"
     reader = pycolmap.ImageReaderOptions()
     if options.focal_px is not None:
@@ -191,11 +191,7 @@ def up_frame(images: list[PosedImage], points: FloatArray) -> tuple[Rigid3, floa
     if up @ np.mean([-im.cam_from_world.R[1] for im in images], axis=0) < 0:
         up = -up
     spread = float(np.sqrt(np.mean(np.degrees(np.arcsin(np.clip(rights @ up, -1, 1))) ** 2)))
-    z = up
-    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    x = helper - (helper @ z) * z
-    x /= np.linalg.norm(x)
-    R = np.stack([x, np.cross(z, x), z])  # rows: new axes in COLMAP's frame
+    R = basis_with_last(up)  # rows: the new axes in COLMAP's frame
     centre = np.median(points, axis=0) if len(points) else np.zeros(3)
     return Rigid3(R, -R @ centre), spread
 
@@ -252,15 +248,19 @@ def scale_from_object(images: list[PosedImage], boxes_path: Path, spec: str) -> 
     return value / (2.0 * float(np.max(scene.ellipsoids.axes[0])))
 
 
-def to_dataset(reconstruction: Any, folder: Path, *, boxes: Path | None = None,
-               scale_object: str | None = None, scale_distance: str | None = None
-               ) -> tuple[list[PosedImage], SfmReport]:
-    """The posed images of a reconstruction in a z-up, scene-centred (and scaled) world."""
+def to_dataset(reconstruction: Any, folder: Path, names: list[str] | None = None, *,
+               boxes: Path | None = None, scale_object: str | None = None,
+               scale_distance: str | None = None) -> tuple[list[PosedImage], SfmReport]:
+    """The posed images of a reconstruction in a z-up, scene-centred (and scaled) world.
+
+    ``names``: the photos the reconstruction was asked to register (None: its own images),
+    for the report's ``unregistered``. The scale is measured in COLMAP's frame (a rigid
+    change of frame keeps sizes and distances), then one transform applies both.
+    """
     images, points = posed_images(reconstruction, folder)
     if len(images) < 2:
         raise ValueError("fewer than two images registered: no dataset")
     frame, spread = up_frame(images, points)
-    images = transformed(images, frame, 1.0)
     notes = []
     if scale_object and scale_distance:
         raise ValueError("give --scale-object or --scale-distance, not both")
@@ -273,11 +273,12 @@ def to_dataset(reconstruction: Any, folder: Path, *, boxes: Path | None = None,
     else:
         factor, scale = 1.0, "the reconstruction's own (not metric)"
         notes.append("no --scale-object or --scale-distance: the unit is COLMAP's, not metres")
-    images = transformed(images, Rigid3.identity(), factor)
+    images = transformed(images, frame, factor)
     if spread > 15:
         notes.append(f"the cameras' roll spreads {spread:.0f}° (RMS) about the up found: "
                      "'up' is a guess (photos not taken upright?)")
-    all_names = sorted(str(im.name) for im in reconstruction.images.values())
+    all_names = sorted(names if names is not None
+                       else (str(im.name) for im in reconstruction.images.values()))
     registered = {im.file_name for im in images}
     report = SfmReport(len(all_names), len(images),
                        [n for n in all_names if n not in registered], len(points),
@@ -289,17 +290,12 @@ def to_dataset(reconstruction: Any, folder: Path, *, boxes: Path | None = None,
 def capture_sfm(folder: Path, options: SfmOptions, **scaling: Any
                 ) -> tuple[list[PosedImage], SfmReport]:
     """:func:`run_colmap` then :func:`to_dataset` (COLMAP's files in a temporary folder)."""
+    names = image_names(folder)
     work = Path(tempfile.mkdtemp(prefix="reloc-sfm-"))
     try:
-        reconstruction = run_colmap(folder, options, work)
-        images, report = to_dataset(reconstruction, folder, **scaling)
+        return to_dataset(run_colmap(folder, names, options, work), folder, names, **scaling)
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    names = image_names(folder)
-    report.images = len(names)
-    registered = {im.file_name for im in images}
-    report.unregistered = [n for n in names if n not in registered]
-    return images, report
 
 
 def import_colmap(model: Path, folder: Path, **scaling: Any

@@ -23,6 +23,7 @@ import numpy as np
 
 from service.geometry.rigid import Rigid3
 from service.scene.dataset import load_dataset
+from service.synth.world import world_vertices
 
 
 @dataclass(frozen=True)
@@ -47,13 +48,7 @@ def well_seen_views(dataset: Path, world: dict[str, Any], options: BoxOptions
 
     Usable: the mask box is off the border by ``border_px`` and the object is in front.
     """
-    import trimesh
-
-    root = dataset.parent
-    load: Any = trimesh.load  # trimesh's stubs return a generic Geometry
-    meshes = {o["object_id"]: np.asarray(load(root / o["mesh"], force="mesh",
-                                              process=False).vertices)
-              for o in world["objects"]}
+    vertices = world_vertices(dataset.parent, world)
     poses = {o["object_id"]: Rigid3.from_matrix(np.array(o["world_from_object"]))
              for o in world["objects"]}
     found: dict[int, list[tuple[str, tuple[float, ...], np.ndarray, float]]] = {}
@@ -65,7 +60,7 @@ def well_seen_views(dataset: Path, world: dict[str, Any], options: BoxOptions
             m = options.border_px
             if oid is None or x1 < m or y1 < m or x2 > w - 1 - m or y2 > h - 1 - m:
                 continue
-            x_cam = im.cam_from_world.apply(poses[oid].apply(meshes[oid]))
+            x_cam = im.cam_from_world.apply(vertices[oid])
             if np.any(x_cam[:, 2] <= 0):
                 continue
             hull = _hull_area(im.camera.project(x_cam))
@@ -76,7 +71,7 @@ def well_seen_views(dataset: Path, world: dict[str, Any], options: BoxOptions
     return found
 
 
-def _spread(directions: np.ndarray, k: int) -> list[int]:
+def spread_directions(directions: np.ndarray, k: int) -> list[int]:
     """Farthest-point sampling of unit directions (N, 3): k indices, the first arbitrary."""
     chosen = [0]
     while len(chosen) < min(k, len(directions)):
@@ -95,7 +90,7 @@ def pick_boxes(dataset: Path, options: BoxOptions | None = None) -> list[dict[st
     for oid, views in sorted(well_seen_views(dataset, world, options).items()):
         best = max(v[3] for v in views)
         whole = [v for v in views if v[3] >= options.min_visible * best]
-        for i in _spread(np.array([v[2] for v in whole]), options.views_per_object):
+        for i in spread_directions(np.array([v[2] for v in whole]), options.views_per_object):
             name, box, _, _ = whole[i]
             jittered = np.asarray(box) + rng.normal(scale=options.jitter_px, size=4) * (
                 options.jitter_px > 0)

@@ -30,6 +30,7 @@ from scipy.spatial.transform import Rotation
 
 from service.geometry.camera import CameraIntrinsics
 from service.geometry.rigid import Rigid3
+from service.geometry.types import FloatArray
 from service.scene.dataset import Annotation, PosedImage, save_dataset
 from service.synth.assets import Mesh
 from service.synth.renderer import Frame, Light, Renderer
@@ -252,6 +253,24 @@ def generate(world: World, cameras: list[Rigid3], options: RenderOptions, output
                          cameras[k], annotations[k]) for k in frames]
     _write_world(world, output)
     return save_dataset(images, output / "dataset.json")
+
+
+def world_vertices(render: Path, world: dict[str, Any] | None = None
+                   ) -> dict[int, FloatArray]:
+    """Each object's mesh vertices (V, 3) in the world frame, from a render's ``world.json``.
+
+    ``world`` is that document when the caller has read it already.
+    """
+    import trimesh
+
+    doc = world if world is not None else json.loads((render / "world.json").read_text())
+    load: Any = trimesh.load  # trimesh's stubs return a generic Geometry
+    out = {}
+    for o in doc["objects"]:
+        vertices = np.asarray(load(render / o["mesh"], force="mesh", process=False).vertices)
+        pose = Rigid3.from_matrix(np.array(o["world_from_object"]))
+        out[int(o["object_id"])] = pose.apply(vertices)
+    return out
 
 
 def _write_world(world: World, output: Path) -> None:

@@ -9,7 +9,6 @@ localizes frames of the new layout.
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -17,7 +16,6 @@ import numpy as np
 import pytest
 
 from service.cli import main
-from service.geometry.rigid import Rigid3
 from service.pipeline.localizer import LocalizeQuery, Localizer
 from service.pipeline.models import load_scene_models
 from service.scene.dataset import load_dataset
@@ -34,15 +32,12 @@ OBJECT = 0
 def new_layout(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """12 posed frames of the demo world with object 0 moved (the demo's recipe: seed 7)."""
     from service.synth import tabletop
-    from service.synth.world import RenderOptions, generate
+    from training.paper import render_demo
 
-    world = tabletop.build_world(tabletop.TabletopOptions(400, seed=7))
-    moved = world.objects[OBJECT]
-    pose = moved.world_from_object
-    world.objects[OBJECT] = replace(moved, world_from_object=Rigid3(pose.R, pose.t + MOVE))
     cameras = tabletop.views(tabletop.TabletopOptions(12, seed=21))
-    return generate(world, cameras, RenderOptions(640, 480, 580.0, seed=21),
-                    tmp_path_factory.mktemp("moved") / "render", progress=False)
+    out = tmp_path_factory.mktemp("moved") / "render"
+    render_demo(cameras, out, {OBJECT: MOVE})
+    return out / "dataset.json"
 
 
 def test_a_moved_object_is_found_where_it_now_is(new_layout: Path, tmp_path: Path) -> None:

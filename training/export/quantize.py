@@ -129,7 +129,6 @@ def quantize(model_dir: Path, dataset: Path, output: Path, frames: int = 32,
                             "calibration_dataset": dataset.name,
                             "float_model": (model_dir / "model.onnx").name}
     (output / "model.json").write_text(json.dumps(meta, indent=2) + "\n")
-    for extra in ("curves.png",):
-        if (model_dir / extra).exists():
-            shutil.copy(model_dir / extra, output / extra)
+    if (model_dir / "curves.png").exists():  # the training curves go with the model
+        shutil.copy(model_dir / "curves.png", output / "curves.png")
     return output / "model.onnx"

@@ -3,8 +3,8 @@
 An accelerometer (ARKit, ARCore, any phone) gives the direction of gravity in the camera
 frame, ``g`` (unit, pointing down). With the scene's ``up``, every ``cam_from_world``
 rotation consistent with it is ``R_cw(ψ) = A Rz(ψ) U``: ``U`` turns the world so that ``up``
-is z (rows of :func:`service.pose.solvers.p2e._world_basis`), ``Rz(ψ)`` is the free yaw about
-it and ``A`` is a fixed rotation with ``A (-z) = g``. Four unknowns remain (ψ and the camera
+is z (:func:`service.geometry.rigid.basis_with_last` of ``up``), ``Rz(ψ)`` is the free yaw
+about it and ``A`` is a fixed rotation with ``A (-z) = g``. Four unknowns remain (ψ and the camera
 centre ``E``), so:
 
 * **two objects** (:func:`gravity_two_point`): the two ellipse centres taken as the images
@@ -25,9 +25,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from service.geometry.rigid import basis_with_last
 from service.geometry.types import BoolArray, FloatArray
 from service.pose.solvers.p1e import p1e_arrays
-from service.pose.solvers.p2e import _world_basis
 
 #: Yaws tried per pair by the one-object solver (radians): every 3°.
 YAW_GRID = np.radians(np.arange(0.0, 360.0, 3.0))
@@ -40,14 +40,9 @@ def gravity_alignment(down_cam: FloatArray, up: FloatArray) -> tuple[FloatArray,
         down_cam: (3,) gravity in the camera frame (OpenCV axes), any non-zero norm.
         up: (3,) the scene's up in the world frame.
     """
-    g = np.asarray(down_cam, dtype=float) / np.linalg.norm(down_cam)
     # Columns of A: images of x, y, z; z goes to -g, x and y complete a right-handed frame.
-    z = -g
-    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    x = helper - (helper @ z) * z
-    x /= np.linalg.norm(x)
-    A = np.stack([x, np.cross(z, x), z], axis=1)
-    return A, _world_basis(up)
+    A = basis_with_last(-np.asarray(down_cam, dtype=float)).T
+    return A, basis_with_last(up)
 
 
 def yaw_rotations(yaw: FloatArray, A: FloatArray, U: FloatArray) -> FloatArray:

@@ -29,6 +29,7 @@ import numpy as np
 from service.geometry.ellipse import Ellipse
 from service.geometry.ellipsoid import Ellipsoid
 from service.geometry.jit import inline_kernel, kernel
+from service.geometry.rigid import basis_with_last
 from service.geometry.small import cross3, inverse3, matvec3, normalized
 from service.geometry.types import FloatArray
 from service.pose.scoring import camera_matrix, object_arrays, project_params
@@ -40,15 +41,6 @@ PITCH_GRID = np.radians(np.arange(-85.0, 85.0 + 1e-9, 0.5))
 LOCAL_WINDOW = np.radians(np.arange(-10.0, 10.0 + 1e-9, 0.25))
 
 
-def _world_basis(up: FloatArray) -> FloatArray:
-    """Rows e₁, e₂, up: a right-handed orthonormal basis of the world with ``up`` last."""
-    u = np.asarray(up, dtype=float) / np.linalg.norm(up)
-    helper = np.array([1.0, 0.0, 0.0]) if abs(u[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = helper - (helper @ u) * u
-    e1 /= np.linalg.norm(e1)
-    return np.stack([e1, np.cross(u, e1), u])
-
-
 def zero_roll_rotation(yaw: FloatArray, pitch: FloatArray, up: FloatArray) -> FloatArray:
     """``R_wc`` (..., 3, 3) of an OpenCV camera with the given yaw and pitch and zero roll.
 
@@ -57,7 +49,7 @@ def zero_roll_rotation(yaw: FloatArray, pitch: FloatArray, up: FloatArray) -> Fl
     """
     yaw, pitch = np.broadcast_arrays(np.asarray(yaw, dtype=float), np.asarray(pitch, dtype=float))
     out = _zero_roll_batch(np.ascontiguousarray(yaw.ravel()), np.ascontiguousarray(pitch.ravel()),
-                           _world_basis(up))
+                           basis_with_last(up))
     return out.reshape(*yaw.shape, 3, 3)
 
 
@@ -73,8 +65,9 @@ def _zero_roll_batch(yaw: FloatArray, pitch: FloatArray, basis: FloatArray) -> F
 def _zero_roll(yaw: float, pitch: float, basis: FloatArray, out: FloatArray) -> None:
     """:func:`zero_roll_rotation` of one yaw and pitch into out (3, 3).
 
-    ``basis`` comes from :func:`_world_basis`. In it, right is ``(sin ψ, -cos ψ, 0)``, down
-    ``(sin φ cos ψ, sin φ sin ψ, -cos φ)`` and forward ``(cos φ cos ψ, cos φ sin ψ, sin φ)``.
+    ``basis`` is :func:`service.geometry.rigid.basis_with_last` of ``up``. In it, right is
+    ``(sin ψ, -cos ψ, 0)``, down ``(sin φ cos ψ, sin φ sin ψ, -cos φ)`` and forward
+    ``(cos φ cos ψ, cos φ sin ψ, sin φ)``.
     """
     c, s = np.cos(yaw), np.sin(yaw)
     cp, sp = np.cos(pitch), np.sin(pitch)
@@ -263,5 +256,5 @@ def p2e(ellipsoids: Ellipsoid, ellipses: Ellipse, K: FloatArray, up: FloatArray,
     c = np.ascontiguousarray
     return _p2e(c(ellipsoids.center, dtype=float), c(ellipsoids.R, dtype=float),
                 c(ellipsoids.axes, dtype=float), c(ellipses.as_params(), dtype=float),
-                c(K, dtype=float), _world_basis(up), PITCH_GRID, LOCAL_WINDOW,
+                c(K, dtype=float), basis_with_last(up), PITCH_GRID, LOCAL_WINDOW,
                 int(max_candidates), int(iterations))
