@@ -77,23 +77,6 @@ class ObjectCase:
     held_out: list[tuple[str, np.ndarray]]
 
 
-def _hull_ellipsoid(vertices: np.ndarray) -> Ellipsoid:
-    """Centre, axes directions and ratios of the convex hull's solid second moments.
-
-    A solid ellipsoid of semi-axes a has variances a²/5 along its axes, so the axes are
-    ``sqrt(5 λ)`` of the covariance's eigenvalues (exact for an ellipsoidal mesh).
-    """
-    import trimesh
-
-    hull = trimesh.Trimesh(vertices).convex_hull
-    centre = np.asarray(hull.center_mass)
-    inertia = np.asarray(hull.moment_inertia)  # density 1: mass = volume
-    second = 0.5 * np.trace(inertia) * np.eye(3) - inertia
-    lam, V = np.linalg.eigh(second / hull.volume)
-    V[:, 2] *= np.sign(np.linalg.det(V))
-    return Ellipsoid(centre, np.sqrt(5 * np.maximum(lam, 1e-12)), V)
-
-
 def _scaled_to_boxes(e: Ellipsoid, images: list[PosedImage], boxes: np.ndarray) -> Ellipsoid:
     """The same ellipsoid scaled (one factor, 0.5–1.2 by 0.5 %) to best fit the boxes."""
     best, best_iou = e, -1.0
@@ -109,7 +92,7 @@ def world_cases(seed: int, root: Path, views: int, noise: float) -> list[ObjectC
     """Render world ``seed`` and prepare its objects (mapping boxes with ``noise``)."""
     from service.synth import tabletop
     from service.synth.boxes import BoxOptions, spread_directions, well_seen_views
-    from service.synth.world import RenderOptions, generate, world_vertices
+    from service.synth.world import RenderOptions, generate, hull_ellipsoid, world_vertices
 
     out = root / f"world{seed}"
     if not (out / "dataset.json").exists():
@@ -129,7 +112,7 @@ def world_cases(seed: int, root: Path, views: int, noise: float) -> list[ObjectC
         whole = [v for v in views_all if v[3] >= 0.9 * best]
         if len(whole) < 8:
             continue
-        mesh_e = _hull_ellipsoid(vertices[oid])
+        mesh_e = hull_ellipsoid(vertices[oid])
         all_images = [images[v[0]] for v in whole]
         all_boxes = np.array([v[1] for v in whole], dtype=float)
         reference = _scaled_to_boxes(mesh_e, all_images, all_boxes)

@@ -88,11 +88,11 @@ def match_boxes(pred: np.ndarray, pred_labels: Sequence[Any], truth: np.ndarray,
 
 
 def evaluate_models(scene: SceneMap, images: list[PosedImage], detector: Detector | None,
-                    predictor: EllipsePredictor | None, options: EvalOptions = EvalOptions()
-                    ) -> dict[str, Any]:
+                    predictor: EllipsePredictor | None, options: EvalOptions = EvalOptions(),
+                    pose: bool = True) -> dict[str, Any]:
     """The figures of the module docstring over ``images``; a JSON-ready dict.
 
-    Each frame is read once (kept in memory for the pose passes).
+    Each frame is read once (kept in memory for the pose passes); ``pose=False`` skips them.
     """
     frames = ImageCache()
     tp = n_pred = n_true = 0
@@ -128,7 +128,7 @@ def evaluate_models(scene: SceneMap, images: list[PosedImage], detector: Detecto
                "inscribed_iou": _mean(iou_insc[name]),
                **({"predicted_iou": _mean(iou_pred[name])} if predictor is not None else {})}
         for name in iou_insc}
-    if detector is not None:
+    if detector is not None and pose:
         out["pose"] = evaluate_pose(scene, images, SceneModels(detector, predictor), frames)
     return out
 

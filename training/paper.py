@@ -16,11 +16,10 @@ mask). Every method of an experiment runs on the same frames, the same boxes and
 solver; a frame the service does not localize counts as a failure (its error is infinite
 for the medians and rates).
 
-Implemented so far: ``position_prior_2deg`` (§6.2), ``full_6dof`` (§6.3), ``box_noise``
-(§6.4.1), ``mask_fit`` (§6.4.3) and ``new_configuration`` (§6.4.4). Not yet:
-``ellipsoid_choice`` (§6.4.2, which needs a predictor trained per ellipsoid) and
-``near_far_easy`` / ``near_far_hard`` (§6.5, which need a detector and predictor trained on
-the room world).
+Here: ``position_prior_2deg`` (§6.2), ``full_6dof`` (§6.3), ``box_noise`` (§6.4.1),
+``ellipsoid_choice`` (§6.4.2: a predictor trained per ellipsoid, on the demo's training
+views rendered again), ``mask_fit`` (§6.4.3) and ``new_configuration`` (§6.4.4); the room
+world's ``near_far_easy`` / ``near_far_hard`` (§6.5) are in :mod:`training.paper_room`.
 """
 
 from __future__ import annotations
@@ -38,11 +37,13 @@ import numpy as np
 
 from service.geometry.ellipse import Ellipse
 from service.geometry.rigid import Rigid3, rotation_angle_deg
+from service.inference.predictor import EllipsePredictor
 from service.mapping.update import update_objects
 from service.pipeline.localizer import Detection, EllipseMode, LocalizeQuery, Localizer
 from service.pipeline.models import SceneModels, load_scene_models
 from service.scene.dataset import PosedImage, load_dataset
 from service.scene.scene_map import SceneMap, load_scene_map
+from training.paper_room import near_far
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO_VIEWS, DEMO_SEED, HELD_OUT_EVERY = 400, 7, 5
@@ -69,6 +70,17 @@ PAPER = {
                       "add_within_25pct": 0.514},
         "predicted": {"reprojection_within_5px": 0.958, "add_within_10pct": 0.654,
                       "add_within_25pct": 0.916}},
+    "ellipsoid_choice": {
+        "source": "Table 6 (LINEMOD, one object; reprojection 5 px, position 5 cm, ADD 10 %)",
+        "why_different": "the paper's is one LINEMOD object (real images, VGG-19); ours every "
+        "object of the demo tabletop, rendered; the paper's third ellipsoid is stretched by "
+        "hand, ours by 1.3 / 1.0 / 0.75 and turned 25°",
+        "reconstructed": {"reprojection_within_5px": 0.9677, "position_within_5cm": 0.9447,
+                          "add_within_10pct": 0.8479},
+        "mesh_fit": {"reprojection_within_5px": 0.9677, "position_within_5cm": 0.9493,
+                     "add_within_10pct": 0.8433},
+        "stretched_rotated": {"reprojection_within_5px": 0.9631, "position_within_5cm": 0.9217,
+                              "add_within_10pct": 0.8249}},
     "mask_fit": {"source": "Table 7 (LINEMOD driller, position within 5 / 10 / 15 cm)",
                  "why_different": "the paper's figure is one LINEMOD object with the "
                  "orientation known (position only); ours is the full pose from every object "
@@ -139,9 +151,13 @@ def _whole_boxes(im: PosedImage) -> list[tuple[int, tuple[float, float, float, f
     return out
 
 
-def _errors(localizer: Localizer, scene: SceneMap, im: PosedImage, image: np.ndarray,
-            detections: tuple[Detection, ...], mode: EllipseMode) -> tuple[float, float]:
-    """Position (cm) and orientation (deg) errors of one frame; inf when not localized."""
+def frame_errors(localizer: Localizer, scene: SceneMap, im: PosedImage, image: np.ndarray,
+                 detections: tuple[Detection, ...] | None, mode: EllipseMode
+                 ) -> tuple[float, float]:
+    """Position (cm) and orientation (deg) errors of one frame; inf when not localized.
+
+    ``detections`` None: the scene's detector boxes the image, as when served.
+    """
     result = localizer.localize(LocalizeQuery(im.camera, detections, scene.name,
                                               ellipse_mode=mode, image=image))
     if result.world_from_cam is None:
@@ -188,7 +204,7 @@ def _box_methods(ctx: Context, frames: list[PosedImage], noise_px: float = 0.0,
             dets.append(Detection(_label(ctx.scene, oid), tuple(float(v) for v in shifted)))
         image = cv2.imread(str(im.path), cv2.IMREAD_UNCHANGED)
         for mode in (EllipseMode.PREDICTED, EllipseMode.INSCRIBED):
-            out[mode.value].append(_errors(localizer, ctx.scene, im, image, tuple(dets), mode))
+            out[mode.value].append(frame_errors(localizer, ctx.scene, im, image, tuple(dets), mode))
     return {k: summary(v) for k, v in out.items()}
 
 
@@ -258,7 +274,7 @@ def mask_fit(ctx: Context) -> dict[str, Any]:
             if e is not None:
                 dets.append(Detection(_label(ctx.scene, oid), None, e))
         image = cv2.imread(str(im.path), cv2.IMREAD_UNCHANGED)
-        fitted.append(_errors(localizer, ctx.scene, im, image, tuple(dets),
+        fitted.append(frame_errors(localizer, ctx.scene, im, image, tuple(dets),
                               EllipseMode.PREDICTED))
     return {**_box_methods(ctx, ctx.frames), "mask_fit": summary(fitted),
             "paper": PAPER["mask_fit"]}
@@ -269,9 +285,25 @@ def position_prior_2deg(ctx: Context) -> dict[str, Any]:
 
     Each whole object of each frame is one test: its mask box, the orientation prior off by
     a uniform ±2° on each Euler angle, P1E with the rotation held, predicted vs inscribed
-    ellipse. The paper's method has no significance test, and one ellipse is weak evidence
-    for it (``docs/api.md``): the figures are with the test off; ``answered_as_served`` says
-    how many the service itself would answer. Metrics: the position error, the 2D
+    ellipse (:func:`linemod_tests`), and the position-error curve.
+    """
+    predictor = ctx.models.predictor
+    assert predictor is not None
+    out: dict[str, Any] = {"paper": PAPER["position_prior_2deg"],
+                           **linemod_tests(ctx, ctx.scene, predictor)}
+    _plot_cdf(out, ctx.output / "paper" / "position_prior_2deg.png")
+    out["plot"] = "paper/position_prior_2deg.png"
+    return out
+
+
+def linemod_tests(ctx: Context, scene: SceneMap, predictor: EllipsePredictor
+                  ) -> dict[str, dict[str, Any]]:
+    """The LINEMOD protocol's rates for ``predicted`` (this predictor) and ``inscribed``.
+
+    One test per whole object of each of the context's frames, on ``scene``'s ellipsoids.
+    The paper's method has no significance test, and one ellipse is weak evidence for it
+    (``docs/api.md``): the figures are with the test off; ``answered_as_served`` says how
+    many the service itself would answer. Metrics: the position error (5 cm), the 2D
     reprojection error (mean distance of the mesh's vertices projected with the estimated
     and the true pose, px; 5/10/15 px) and ADD (mean 3D distance of the vertices moved by the
     estimated and the true pose, as a share of the object's diameter; 10/15/25 %).
@@ -283,11 +315,7 @@ def position_prior_2deg(ctx: Context) -> dict[str, Any]:
     from service.synth.world import world_vertices
 
     rng = np.random.default_rng(2)
-    render = ctx.frames[0].path.parent.parent
-    meshes = world_vertices(render)
-    predictor = ctx.models.predictor
-    assert predictor is not None
-    scene = ctx.scene
+    meshes = world_vertices(ctx.frames[0].path.parent.parent)
     labels = np.array([o.category_id for o in scene.objects])
     by_id = {int(o.object_id): k for k, o in enumerate(scene.objects)}
     off = PoseOptions(max_log10_nfa=float("inf"))
@@ -321,20 +349,19 @@ def position_prior_2deg(ctx: Context) -> dict[str, Any]:
                                                               - truth.origin_of_b_in_a)),
                     "reprojection_px": float(np.mean(np.linalg.norm(est_px - true_px, axis=1))),
                     "add_share": float(np.mean(add)) / diameter})
-    out: dict[str, Any] = {"paper": PAPER["position_prior_2deg"]}
+    out: dict[str, dict[str, Any]] = {}
     for method, values in rows.items():
         pos = np.array([v["position_cm"] for v in values])
         rep = np.array([v["reprojection_px"] for v in values])
         add = np.array([v["add_share"] for v in values])
         out[method] = {"tests": len(values), "median_position_cm": float(np.median(pos)),
                        "answered_as_served": served[method] / max(len(values), 1),
+                       "position_within_5cm": float(np.mean(pos < 5)),
                        **{f"reprojection_within_{t}px": float(np.mean(rep < t))
                           for t in (5, 10, 15)},
                        **{f"add_within_{t}pct": float(np.mean(add < t / 100))
                           for t in (10, 15, 25)},
                        "position_cdf_cm": [float(np.mean(pos < c)) for c in range(0, 21)]}
-    _plot_cdf(out, ctx.output / "paper" / "position_prior_2deg.png")
-    out["plot"] = "paper/position_prior_2deg.png"
     return out
 
 
@@ -384,10 +411,101 @@ def new_configuration(ctx: Context) -> dict[str, Any]:
     return out
 
 
+#: The deliberately wrong ellipsoid of ``ellipsoid_choice``: axes scaled, then turned.
+STRETCH, TURN_DEG, TURN_AXIS = np.array([1.3, 1.0, 0.75]), 25.0, np.array([1.0, 1.0, 0.0])
+
+
+def ellipsoid_variants(scene: SceneMap, render: Path) -> dict[str, SceneMap]:
+    """§6.4.2's three ellipsoids per object, as three maps of the same objects.
+
+    ``reconstructed``: the scene's own (from 4 boxes per object); ``mesh_fit``: the convex
+    hull's solid second moments of the object's mesh (:func:`~service.synth.world.
+    hull_ellipsoid`); ``stretched_rotated``: the reconstructed one with its axes scaled by
+    :data:`STRETCH` and turned by :data:`TURN_DEG` about :data:`TURN_AXIS` (its own frame).
+    """
+    from scipy.spatial.transform import Rotation
+
+    from service.geometry.ellipsoid import Ellipsoid
+    from service.synth.world import hull_ellipsoid, world_vertices
+
+    meshes = world_vertices(render)
+    turn = Rotation.from_rotvec(np.radians(TURN_DEG) * TURN_AXIS / np.linalg.norm(TURN_AXIS))
+
+    def with_ellipsoids(make: Callable[[Any], Ellipsoid]) -> SceneMap:
+        return replace(scene, objects=tuple(replace(o, ellipsoid=make(o))
+                                            for o in scene.objects))
+
+    return {"reconstructed": scene,
+            "mesh_fit": with_ellipsoids(lambda o: hull_ellipsoid(meshes[int(o.object_id)])),
+            "stretched_rotated": with_ellipsoids(lambda o: Ellipsoid(
+                o.ellipsoid.center, o.ellipsoid.axes * STRETCH,
+                o.ellipsoid.R @ turn.as_matrix()))}
+
+
+#: Epochs of each ``ellipsoid_choice`` predictor (the demo's 40 would take ~30 min each on
+#: this machine; the three are trained alike, so they stay comparable with each other).
+CHOICE_EPOCHS = 10
+
+
+def _variant_predictor(ctx: Context, name: str, scene: SceneMap) -> EllipsePredictor:
+    """A predictor trained as the demo's (same views, split, crop size; CHOICE_EPOCHS)."""
+    from service.mapping.annotate import annotate_dataset
+    from service.scene.dataset import save_dataset
+    from service.scene.scene_map import save_scene_map
+    from training.demo import DemoOptions
+    from training.train_predictor import PredictorConfig, train_predictor
+
+    recipe = DemoOptions.quick() if ctx.quick else DemoOptions()
+    work = ctx.output / "ellipsoid_choice" / name
+    model = work / "predictor" / "ellipse_net" / "model.onnx"
+    if not model.exists():
+        cameras = demo_cameras()[: recipe.views]
+        images = render_demo(cameras, ctx.output / "demo_views")
+        map_path, annotated = work / "map.json", work / "annotated.json"
+        save_scene_map(scene, map_path)
+        save_dataset(annotate_dataset(scene, images), annotated)
+        epochs = recipe.predictor_epochs if ctx.quick else CHOICE_EPOCHS
+        train_predictor(PredictorConfig(str(annotated), str(map_path), epochs,
+                                        recipe.predictor_size, val_every=HELD_OUT_EVERY),
+                        work / "predictor", show_progress=False)
+    return EllipsePredictor(model)
+
+
+def ellipsoid_choice(ctx: Context) -> dict[str, Any]:
+    """§6.4.2: the same protocol (LINEMOD's) with three ellipsoids per object.
+
+    One predictor per ellipsoid, each trained alike (``reloc train demo``'s views, held-out
+    split and crop size, :data:`CHOICE_EPOCHS` epochs) on the ellipses of its own
+    ellipsoid; each is tested with the ellipsoids it learnt, on the same frames, boxes and
+    orientation draws. ``demo_predictor`` is the demo's own (40 epochs, reconstructed
+    ellipsoids), for scale.
+    """
+    predictor = ctx.models.predictor
+    assert predictor is not None
+    variants = ellipsoid_variants(ctx.scene, ctx.frames[0].path.parent.parent)
+    out: dict[str, Any] = {"paper": PAPER["ellipsoid_choice"], "variants": {}}
+    runs = [(name, scene, _variant_predictor(ctx, name, scene))
+            for name, scene in variants.items()]
+    for name, scene, trained in [*runs, ("demo_predictor", ctx.scene, predictor)]:
+        tests = linemod_tests(ctx, scene, trained)
+        for method in tests.values():
+            method.pop("position_cdf_cm")
+        out["variants"][name] = {
+            **tests, "mean_volume_ratio": float(np.mean(
+                np.prod(scene.ellipsoids.axes, axis=1)
+                / np.prod(ctx.scene.ellipsoids.axes, axis=1)))}
+    out["predicted"] = out["variants"]["reconstructed"]["predicted"]
+    out["inscribed"] = out["variants"]["reconstructed"]["inscribed"]
+    return out
+
+
 EXPERIMENTS: dict[str, Callable[[Context], dict[str, Any]]] = {
     "position_prior_2deg": position_prior_2deg, "full_6dof": full_6dof,
     "box_noise": box_noise, "mask_fit": mask_fit,
     "new_configuration": new_configuration,
+    **{name: (lambda ctx, name=name: near_far(ctx.output, ctx.quick, name))
+       for name in ("near_far_easy", "near_far_hard")},
+    "ellipsoid_choice": ellipsoid_choice,
 }
 
 
@@ -397,48 +515,90 @@ def _cell(m: dict[str, Any]) -> str:
             if pos is not None and np.isfinite(pos) else "—")
 
 
+def _paper_lines(paper: dict[str, Any]) -> list[str]:
+    """The paper's own figures of an experiment and why ours differ."""
+    return ["", f"The paper ({paper['source']}): " + json.dumps(
+        {k: v for k, v in paper.items() if k not in ("source", "why_different")}),
+        "", f"Why ours differ: {paper.get('why_different', '—')}."]
+
+
+def _rate_table(rows: dict[str, dict[str, Any]], keys: list[str],
+                paper: dict[str, Any] | None = None) -> list[str]:
+    """Rows of rates (``median_position_cm`` in cm, the rest in %), the paper's beside."""
+    def fmt(k: str, v: float | None) -> str:
+        if v is None:
+            return "—"
+        return f"{v:.2f}" if k == "median_position_cm" else f"{100 * v:.1f} %"
+
+    lines = ["| row | " + " | ".join(keys) + " |", "|---|" + "---:|" * len(keys)]
+    for row, m in rows.items():
+        lines.append(f"| {row} | " + " | ".join(fmt(k, m.get(k)) for k in keys) + " |")
+        if paper and row in paper:
+            lines.append(f"| {row}, paper | " + " | ".join(fmt(k, paper[row].get(k))
+                                                           for k in keys) + " |")
+    return lines
+
+
+LINEMOD_KEYS = ["median_position_cm", "position_within_5cm", "reprojection_within_5px",
+                "reprojection_within_10px", "reprojection_within_15px", "add_within_10pct",
+                "add_within_15pct", "add_within_25pct", "answered_as_served"]
+NEAR_FAR_KEYS = ["localized", "median_position_cm", "within_5cm", "within_10cm",
+                 "within_15cm", "within_20cm", "within_10cm_5deg"]
+
+
+def _section(name: str, r: dict[str, Any]) -> list[str]:
+    """One experiment's markdown section (after its heading)."""
+    lines: list[str] = []
+    if name == "position_prior_2deg":
+        lines += _rate_table({m: r[m] for m in ("predicted", "inscribed")}, LINEMOD_KEYS)
+        lines += ["", f"![position error curve]({r['plot']})"]
+    elif name == "ellipsoid_choice":
+        rows = {f"{v}, {m}": r["variants"][v][m] for v in r["variants"]
+                for m in ("predicted", "inscribed")}
+        lines += _rate_table(rows, LINEMOD_KEYS[:3] + ["add_within_10pct"], {
+            f"{v}, predicted": figures for v, figures in r["paper"].items()
+            if isinstance(figures, dict)})
+        lines += ["", "Volume of each ellipsoid over the reconstructed one (mean): " + ", ".join(
+            f"{v} {r['variants'][v]['mean_volume_ratio']:.2f}" for v in r["variants"]) + "."]
+    elif name.startswith("near_far"):
+        rows = {m: r[m] for m in ("predicted", "inscribed")}
+        for capture, part in r.get("by_capture", {}).items():
+            rows.update({f"{m}, {capture} frames": part[m] for m in part})
+        lines += _rate_table(rows, NEAR_FAR_KEYS, {
+            k: v for k, v in r["paper"].items() if isinstance(v, dict)})
+        det, ell = r.get("detector") or {}, r["ellipses"]["detector"]
+        lines += ["", f"Test frames {r['test_frames']}, trained on `{r['trained_on']}`; "
+                  f"{r['objects']} objects, {r['labels']} labels. Detector recall "
+                  f"{det.get('recall', 0):.3f}, precision {det.get('precision', 0):.3f}; "
+                  f"ellipse IoU on its boxes: predicted {ell.get('predicted_iou') or 0:.3f}, "
+                  f"inscribed {ell.get('inscribed_iou') or 0:.3f}."]
+    elif name == "box_noise":
+        lines += ["| noise half-range px | predicted | inscribed |", "|---:|---|---|"]
+        lines += [f"| {row['noise_px']:g} | {_cell(row['predicted'])} | "
+                  f"{_cell(row['inscribed'])} |" for row in r["levels"]]
+        lines += ["", f"![box noise]({r['plot']})"]
+    else:
+        methods = [m for m in ("predicted", "inscribed", "mask_fit") if m in r]
+        lines += ["| " + " | ".join(methods) + " |", "|" + "---|" * len(methods),
+                  "| " + " | ".join(_cell(r[m]) for m in methods) + " |"]
+        if name == "new_configuration":
+            lines += ["", "With the old map: predicted " + _cell(r["old_map"]["predicted"])
+                      + ", inscribed " + _cell(r["old_map"]["inscribed"]) + ". Moved: "
+                      + ", ".join(f"object {m['object_id']} by {100 * m['moved_m']:.1f} cm"
+                                  for m in r["moved"]) + "."]
+    if "paper" in r:
+        lines += _paper_lines(r["paper"])
+    return lines
+
+
 def markdown(results: dict[str, dict[str, Any]], quick: bool) -> str:
-    """The tables of paper.md (median position / orientation, share within 10 cm and 5°)."""
+    """paper.md: one section per experiment, the paper's figures and why ours differ."""
     lines = ["# The paper's experiments on the project's worlds" + (" (quick)" if quick else ""),
-             "", "Cells: median position error / median orientation error (share within "
-             "10 cm and 5°); every method of a row on the same frames and boxes.", ""]
+             "", "Cells of the pose tables: median position error / median orientation error "
+             "(share within 10 cm and 5°); rate tables: medians in cm, rates in %; every "
+             "method of a table on the same frames and boxes.", ""]
     for name, r in results.items():
-        lines += [f"## {name}", ""]
-        if name == "position_prior_2deg":
-            keys = ["median_position_cm", "reprojection_within_5px", "reprojection_within_10px",
-                    "reprojection_within_15px", "add_within_10pct", "add_within_15pct",
-                    "add_within_25pct", "answered_as_served"]
-            lines += ["| method | tests | " + " | ".join(keys) + " |",
-                      "|---|---:|" + "---:|" * len(keys)]
-            for m in ("predicted", "inscribed"):
-                lines.append(f"| {m} | {r[m]['tests']} | " + " | ".join(
-                    f"{r[m][k]:.2f}" if k == "median_position_cm" else f"{100 * r[m][k]:.1f} %"
-                    for k in keys) + " |")
-            lines += ["", f"![position error curve]({r['plot']})"]
-            paper = r["paper"]
-            lines += ["", f"The paper ({paper['source']}): " + json.dumps(
-                {k: v for k, v in paper.items() if k not in ("source", "why_different")}),
-                "", f"Why ours differ: {paper['why_different']}."]
-        elif name == "box_noise":
-            lines += ["| noise half-range px | predicted | inscribed |", "|---:|---|---|"]
-            lines += [f"| {row['noise_px']:g} | {_cell(row['predicted'])} | "
-                      f"{_cell(row['inscribed'])} |" for row in r["levels"]]
-            lines += ["", f"![box noise]({r['plot']})"]
-        else:
-            methods = [m for m in ("predicted", "inscribed", "mask_fit") if m in r]
-            lines += ["| " + " | ".join(methods) + " |", "|" + "---|" * len(methods),
-                      "| " + " | ".join(_cell(r[m]) for m in methods) + " |"]
-            if name == "new_configuration":
-                lines += ["", "With the old map: predicted " + _cell(r["old_map"]["predicted"])
-                          + ", inscribed " + _cell(r["old_map"]["inscribed"]) + ". Moved: "
-                          + ", ".join(f"object {m['object_id']} by {100 * m['moved_m']:.1f} cm"
-                                      for m in r["moved"]) + "."]
-            if "paper" in r:
-                paper = r["paper"]
-                lines += ["", f"The paper ({paper['source']}): " + json.dumps(
-                    {k: v for k, v in paper.items() if k not in ("source", "why_different")}),
-                    "", f"Why ours differ: {paper.get('why_different', '—')}."]
-        lines.append("")
+        lines += [f"## {name}", "", *_section(name, r), ""]
     return "\n".join(lines)
 
 

@@ -21,6 +21,7 @@ if its inliers are more than chance would give (an a-contrario test) and it is p
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, replace
 from typing import Any
@@ -30,6 +31,7 @@ import numpy as np
 from service.geometry.jit import kernel
 from service.geometry.rigid import Quaternion, Rigid3
 from service.geometry.types import BoolArray, FloatArray
+from service.pose.consistency import compatible_pairs, depth_bounds, guided_samples
 from service.pose.ransac import RansacOptions, ransac
 from service.pose.refine import Priors, pose_covariance, refine_pose
 from service.pose.scoring import FrameScorer, Scores, candidate_pairs
@@ -85,6 +87,19 @@ class _PairEstimator:
         self.solver, self.prior_R_wc, self.down_cam = solver, prior_R_wc, down_cam
         self.location = location
         self._last: tuple[Hypotheses, Scores] | None = None
+        self.guided = self._guided()
+
+    def _guided(self) -> IntArray | None:
+        """Ranked compatible samples when there are too many samples to try them all.
+
+        (:mod:`service.pose.consistency`; None: RANSAC draws them as usual.)
+        """
+        s = self.sample_size
+        if (not self.options.guided or s < 2
+                or math.comb(len(self.pairs), s) <= self.options.max_exhaustive):
+            return None
+        ok = compatible_pairs(self.problem, self.pairs, self.scorer.pair_rays)
+        return guided_samples(ok, s, self.options.seed)
 
     @property
     def num_data(self) -> int:
@@ -216,30 +231,19 @@ def _inside(location: LocationPrior, R: FloatArray, t: FloatArray) -> BoolArray:
     return np.asarray(np.linalg.norm(centres - location.position, axis=1) <= location.radius_m)
 
 
-#: How much farther than ``f · a_max / A`` an object may be and still project to a detection
-#: of semi-major axis A px (off-axis perspective stretches outlines by up to 1/cos²θ).
-REACH_SLACK = 1.5
-
-
 def pairs_in_reach(problem: PoseProblem, pairs: IntArray, location: LocationPrior) -> IntArray:
     """The candidate pairs whose object a camera within the prior could see as that detection.
 
-    A detection of semi-major axis A px shows an object of largest semi-axis ``a_max`` at a
-    distance of at most ``REACH_SLACK · f · a_max / A``, and — its outline holds the
-    projection of the object's inscribed sphere — of semi-minor axis B px at a distance of
-    at least ``f · a_min / (REACH_SLACK · B)``: the object's centre must lie in that annulus
+    Each pair's object lies at a depth between the bounds its ellipse's size allows
+    (:func:`service.pose.consistency.depth_bounds`): its centre must lie in that annulus
     around the prior's ball. This is what keeps a venue with dozens of objects of each label
     tractable: only the instances in reach stay candidates.
     """
     if len(pairs) == 0:
         return pairs
-    f = float(max(problem.K[0, 0], problem.K[1, 1]))
-    semi = problem.pair_params(pairs)[:, 2:4]
-    ell = problem.ellipsoids
-    axes = ell.axes[pairs[:, 1]]
-    far = REACH_SLACK * f * axes.max(axis=1) / np.maximum(semi.max(axis=1), 1e-9)
-    near = f * axes.min(axis=1) / (REACH_SLACK * np.maximum(semi.min(axis=1), 1e-9))
-    distance = np.linalg.norm(ell.center[pairs[:, 1]] - location.position, axis=1)
+    near, far = depth_bounds(problem, pairs)
+    distance = np.linalg.norm(problem.ellipsoids.center[pairs[:, 1]] - location.position,
+                              axis=1)
     keep = (distance <= location.radius_m + far) & (distance >= near - location.radius_m)
     return np.ascontiguousarray(pairs[keep])
 

@@ -9,7 +9,10 @@ Three ways to draw minimal samples, by how many there are (``C(n, s)``):
   usual case for a handful of detections);
 * at most ``max_enumerated``: every sample in a seeded random order (sampling without
   replacement), stopped by the adaptive rule below, at the latest when all were drawn;
-* more: samples drawn at random with replacement, stopped by the rule.
+* more: samples drawn at random with replacement, stopped by the rule;
+* or, when the estimator lists ``guided`` samples (those it knows can be right, in a random
+  order), those in their order, stopped by the rule with ``C(n, s)`` replaced by their
+  number ``T``.
 
 The rule: once the best model explains ``I`` of the ``n`` data, a sample is all-inlier with
 probability ``w = C(I, s) / C(n, s)`` without replacement (``(I / n)^s`` with), and
@@ -49,6 +52,11 @@ class Estimator(Protocol[ModelBatch]):
     @property
     def sample_size(self) -> int:
         """Data points per minimal sample."""
+        ...
+
+    @property
+    def guided(self) -> IntArray | None:
+        """Minimal samples (T, s) to visit in this order instead of drawing (None: draw)."""
         ...
 
     def valid_samples(self, samples: IntArray) -> np.ndarray:
@@ -171,28 +179,39 @@ def _random_samples(n: int, s: int, batch: int, rng: np.random.Generator) -> Int
     return np.argsort(keys, 1)[:, :s].astype(np.int64)
 
 
+def _sample_list(estimator: Estimator[ModelBatch], options: RansacOptions
+                 ) -> tuple[IntArray | None, bool]:
+    """The samples to visit in order (None: draw at random) and whether they are all."""
+    n, s = estimator.num_data, estimator.sample_size
+    if estimator.guided is not None:
+        return estimator.guided, False
+    total = math.comb(n, s)
+    if total <= options.max_exhaustive:
+        return _combinations(n, s), True
+    if total <= options.max_enumerated:
+        return _shuffled_combinations(n, s, options.seed), False
+    return None, False
+
+
 def ransac(estimator: Estimator[ModelBatch], options: RansacOptions) -> RansacReport[ModelBatch]:
     """Run the loop; never raises for lack of data (the report says so)."""
     options.validate()
     n, s = estimator.num_data, estimator.sample_size
     if n < s:
         return RansacReport(False, None, -math.inf, 0, 0, 0, False)
-    total = math.comb(n, s)
-    exhaustive = total <= options.max_exhaustive
+    listed, exhaustive = _sample_list(estimator, options)
     best: tuple[float, int, ModelBatch | None] = (-math.inf, 0, None)
     drawn = scored = 0
-    rng = None
-    if exhaustive:
-        batches = _batches(_combinations(n, s), options.batch_size)
-    elif total <= options.max_enumerated:
-        batches = _batches(_shuffled_combinations(n, s, options.seed), options.batch_size)
-    else:
-        batches, rng = None, np.random.default_rng(options.seed)
+    batches = None if listed is None else _batches(listed, options.batch_size)
+    rng = np.random.default_rng(options.seed)
     while True:
         if batches is not None:
-            if not exhaustive and drawn >= max(options.min_iterations, min(
-                    options.max_iterations, required_samples_without_replacement(
-                        best[1], n, s, options.confidence))):
+            assert listed is not None
+            # Without replacement: C(I, s) of the listed samples are all-inlier.
+            needed = _samples_for(math.comb(best[1], s) / max(len(listed), 1),
+                                  options.confidence)
+            if not exhaustive and drawn >= max(options.min_iterations,
+                                               min(options.max_iterations, needed)):
                 break
             samples = next(batches, None)
             if samples is None:
@@ -200,7 +219,6 @@ def ransac(estimator: Estimator[ModelBatch], options: RansacOptions) -> RansacRe
             if not exhaustive:
                 samples = samples[: options.max_iterations - drawn]
         else:
-            assert rng is not None
             limit = max(options.min_iterations, min(
                 options.max_iterations, required_iterations(best[1] / n, s, options.confidence)))
             if drawn >= limit:

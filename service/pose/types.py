@@ -161,6 +161,9 @@ class PoseOptions:
         gravity_sigma_deg: spread of a gravity measurement (a phone's accelerometer at rest
             is good to a few tenths of a degree); the refinement keeps the pose's gravity
             within about that of the measured one.
+        guided: when there are more minimal samples than ``max_exhaustive``, visit only
+            those whose pairs can be true together (depth from size,
+            :mod:`service.pose.consistency`) instead of drawing among all.
     """
 
     min_inlier_iou: float = 0.5
@@ -176,6 +179,7 @@ class PoseOptions:
     seed: int = 0
     max_log10_nfa: float = -2.0
     gravity_sigma_deg: float = 0.5
+    guided: bool = True
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first option out of range."""

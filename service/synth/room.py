@@ -35,6 +35,10 @@ class RoomOptions:
         capture: ``near`` (0.5–1.5 m from the aimed object) or ``far`` (2–4 m).
         keyframes: aim changes along the trajectory (None: one per 60 frames, at least 3).
         seed: the world follows from it; the trajectory from it and the capture.
+        distance_m: (lo, hi) horizontal distance of the eye from the aimed object (None:
+            the capture's range).
+        tour: aim at every object in turn (one random order, repeated) rather than at
+            objects drawn at random — every object is then seen up close.
     """
 
     num_views: int = 300
@@ -42,6 +46,8 @@ class RoomOptions:
     capture: Literal["near", "far"] = "near"
     keyframes: int | None = None
     seed: int = 0
+    distance_m: tuple[float, float] | None = None
+    tour: bool = False
 
 
 def build_world(options: RoomOptions) -> World:
@@ -83,12 +89,14 @@ def _smooth_noise(rng: np.random.Generator, n: int, dims: int, scale: float) -> 
 def views(world: World, options: RoomOptions) -> list[Rigid3]:
     """The hand-held trajectory (``cam_from_world`` per frame)."""
     rng = np.random.default_rng([options.seed, 0 if options.capture == "near" else 1])
-    lo, hi = (0.5, 1.5) if options.capture == "near" else (2.0, 4.0)
+    lo, hi = options.distance_m or ((0.5, 1.5) if options.capture == "near" else (2.0, 4.0))
     centres = np.array([o.world_from_object.t + [0, 0, 0.06] for o in world.objects])
     targets, eyes = [], []
     half = np.array(ROOM[:2]) / 2 - 0.25
-    for _ in range(options.keyframes or max(3, options.num_views // 60)):
-        target = centres[rng.integers(len(centres))]
+    order = rng.permutation(len(centres)) if options.tour else None
+    for key in range(options.keyframes or max(3, options.num_views // 60)):
+        target = centres[order[key % len(order)] if order is not None
+                         else rng.integers(len(centres))]
         for _ in range(200):
             ang = rng.uniform(0, 2 * np.pi)
             eye = np.r_[target[:2] + rng.uniform(lo, hi) * np.array([np.cos(ang), np.sin(ang)]),

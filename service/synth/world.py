@@ -29,6 +29,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from service.geometry.camera import CameraIntrinsics
+from service.geometry.ellipsoid import Ellipsoid
 from service.geometry.rigid import Rigid3
 from service.geometry.types import FloatArray
 from service.scene.dataset import Annotation, PosedImage, save_dataset
@@ -288,3 +289,20 @@ def _write_world(world: World, output: Path) -> None:
            "category_id_to_label": {str(i): label for label, i in category.items()},
            "objects": objects}
     (output / "world.json").write_text(json.dumps(doc, indent=1) + "\n")
+
+
+def hull_ellipsoid(vertices: np.ndarray) -> Ellipsoid:
+    """Centre, axes directions and ratios of the convex hull's solid second moments.
+
+    A solid ellipsoid of semi-axes a has variances a²/5 along its axes, so the axes are
+    ``sqrt(5 λ)`` of the covariance's eigenvalues (exact for an ellipsoidal mesh).
+    """
+    import trimesh
+
+    hull = trimesh.Trimesh(vertices).convex_hull
+    centre = np.asarray(hull.center_mass)
+    inertia = np.asarray(hull.moment_inertia)  # density 1: mass = volume
+    second = 0.5 * np.trace(inertia) * np.eye(3) - inertia
+    lam, V = np.linalg.eigh(second / hull.volume)
+    V[:, 2] *= np.sign(np.linalg.det(V))
+    return Ellipsoid(centre, np.sqrt(5 * np.maximum(lam, 1e-12)), V)

@@ -135,8 +135,9 @@ def test_p2e_fallback_is_bounded(rng: np.random.Generator, monkeypatch: pytest.M
     monkeypatch.setattr(estimate_module, "p2e", counting)
     scene = make_ellipsoid_scene(rng, SceneOptions(num_objects=10, num_labels=2))
     p = scene.problem
-    # Detections scattered at random: P3P finds nothing consistent, P2E is the fallback.
-    junk = Ellipse(rng.uniform(50, 600, (8, 2)), rng.uniform(5, 15, (8, 2)), np.zeros(8))
+    # Tiny detections scattered at random: objects that far apart cannot be seen together
+    # (no three pairs are compatible), P3P finds nothing, P2E is the fallback.
+    junk = Ellipse(rng.uniform(50, 600, (8, 2)), rng.uniform(1, 2, (8, 2)), np.zeros(8))
     problem = PoseProblem(junk, np.zeros(8, np.int64), p.ellipsoids, p.object_labels, p.K)
     report = estimate_pose(problem, PoseOptions(max_p2e_samples=5))
     assert not report.success and report.failure_reason is FailureReason.NO_CONSISTENT_POSE

@@ -28,6 +28,7 @@ class LineEstimator:
     sample_size: int = 2
     tol: float = 0.1
     seen: list[tuple[int, ...]] = field(default_factory=list)
+    guided: np.ndarray | None = None
 
     @property
     def num_data(self) -> int:
@@ -114,3 +115,17 @@ def test_too_little_data_is_a_report_not_an_error() -> None:
 def test_invalid_options() -> None:
     with pytest.raises(ValueError, match="confidence"):
         ransac(LineEstimator(np.zeros(3)), RansacOptions(confidence=1.0))
+
+
+def test_guided_samples_are_visited_in_their_order_and_stopped_by_the_rule() -> None:
+    rng = np.random.default_rng(3)
+    values = np.concatenate([rng.normal(scale=0.01, size=6), rng.uniform(10, 100, 14)])
+    ranked = [(0, 1), (2, 3)] + [(i, j) for i in range(6, 20) for j in range(i + 1, 20)]
+    est = LineEstimator(values, guided=np.array(ranked, dtype=np.int64))
+    report = ransac(est, RansacOptions(max_exhaustive=0, batch_size=1))
+    assert report.success and report.num_inliers == 6
+    assert est.seen[:2] == [(0, 1), (2, 3)]  # in the given order, none drawn at random
+    assert set(est.seen) <= set(ranked)
+    # 6 inliers: C(6, 2) = 15 good samples among the T listed -> the rule's count.
+    rule = math.log(0.001) / math.log(1 - 15 / len(ranked))
+    assert report.num_samples == math.ceil(rule) < len(ranked)

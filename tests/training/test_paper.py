@@ -19,8 +19,9 @@ def test_quick_paper_run_writes_its_tables_and_resumes(tmp_path: Path) -> None:
     assert main(["eval", "paper", "--output", str(out), "--quick"]) == 0
     doc = json.loads((out / "paper.json").read_text())
     experiments = doc["experiments"]
-    assert {"position_prior_2deg", "full_6dof", "box_noise", "mask_fit",
-            "new_configuration"} <= set(experiments)
+    assert set(experiments) == {"position_prior_2deg", "full_6dof", "box_noise", "mask_fit",
+                                "new_configuration", "ellipsoid_choice", "near_far_easy",
+                                "near_far_hard"}
     assert experiments["position_prior_2deg"]["predicted"]["tests"] > 0
     assert (out / experiments["position_prior_2deg"]["plot"]).exists()
     for name in ("full_6dof", "mask_fit", "new_configuration"):
@@ -31,9 +32,25 @@ def test_quick_paper_run_writes_its_tables_and_resumes(tmp_path: Path) -> None:
     assert [lvl["noise_px"] for lvl in levels] == sorted(lvl["noise_px"] for lvl in levels)
     assert all("median_position_cm" in lvl["predicted"] for lvl in levels)
     assert (out / experiments["box_noise"]["plot"]).stat().st_size > 1000
+    variants = experiments["ellipsoid_choice"]["variants"]
+    assert set(variants) == {"reconstructed", "mesh_fit", "stretched_rotated", "demo_predictor"}
+    assert all(v[m]["tests"] == variants["reconstructed"]["predicted"]["tests"] > 0
+               for v in variants.values() for m in ("predicted", "inscribed"))
+    assert variants["reconstructed"]["mean_volume_ratio"] == 1.0
+    assert variants["stretched_rotated"]["mean_volume_ratio"] == pytest.approx(1.3 * 0.75)
+    # One epoch on 40 frames detects nothing worth a pose: the quick run checks the plumbing
+    # (render, map, annotate, train both models twice, evaluate through the served pipeline).
+    easy, hard = experiments["near_far_easy"], experiments["near_far_hard"]
+    assert easy["trained_on"] == "near_far.json" and hard["trained_on"] == "near.json"
+    assert set(easy["by_capture"]) == {"near", "far"} and set(hard["test_frames"]) == {"far"}
+    assert hard["test_frames"]["far"] > easy["test_frames"]["far"] > 0
+    assert easy["objects"] >= 2 and "recall" in easy["detector"]
+    assert all(0.0 <= r[m]["within_20cm"] <= 1.0 for r in (easy, hard)
+               for m in ("predicted", "inscribed"))
     assert str(tmp_path) not in (out / "paper.json").read_text()  # no machine paths
     text = (out / "paper.md").read_text()
     assert "## full_6dof" in text and "paper/box_noise.png" in text
+    assert "## near_far_hard" in text and "| mesh_fit, predicted |" in text
     # On these frames the 3D-aware ellipses must beat the inscribed ones (they do by ~35 %).
     full = experiments["full_6dof"]
     assert full["predicted"]["median_position_cm"] < full["inscribed"]["median_position_cm"]

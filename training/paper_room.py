@@ -1,0 +1,212 @@
+"""The WatchPose experiments of the paper (§6.5) on the room world: ``near_far_easy``/``_hard``.
+
+The paper's WatchPose captures are hand-held phone videos of objects seen "near" (~60 cm)
+and "far" (~1.4 m). Here: one room world (:mod:`service.synth.room`, 12 objects of 9 kinds,
+so several objects share a label), two hand-held trajectories touring every object, one at
+0.45–0.75 m (horizontal distance to the aimed object) and one at 1.25–1.55 m. The map is
+built as a user would (``reloc synth boxes`` on the near capture: 4 well-seen views per
+object, 1 px annotator jitter → ``reloc map build``), both captures are annotated by
+reprojection, and a detector and a predictor are trained twice:
+
+* ``near_far_easy``: on near + far (every 5th frame of each held out), tested on the held-out
+  frames of both;
+* ``near_far_hard``: on near only (the same frames as the easy run's near part), tested on the
+  far capture — every far frame, none of which it saw.
+
+Each test frame goes through the whole pipeline as served (the scene's detector on the
+image, then predicted or inscribed ellipses on the same detector boxes, the same solver, no
+prior). Results also hold the detector's recall and the ellipse IoUs on the test frames
+(:func:`training.evaluate.evaluate_models`). Every step writes into ``DIR/room/`` and is
+skipped when its output exists; the training runs resume from their checkpoints.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+
+from service.pipeline.localizer import EllipseMode, Localizer
+from service.pipeline.models import SceneModels
+from service.scene.dataset import PosedImage, load_dataset, save_dataset
+from service.scene.scene_map import SceneMap, load_scene_map, save_scene_map
+from training.evaluate import EvalOptions, evaluate_models
+from training.runs import held_out_split
+
+ROOM_SEED, ROOM_OBJECTS = 3, 12
+CAPTURES = {"near": (0.45, 0.75), "far": (1.25, 1.55)}  # horizontal eye-object distance, m
+VAL_EVERY = 5
+
+#: The paper's Tables 8-9 (WatchPose; position error, mm and share within 5/10/15/20 cm).
+PAPER = {
+    "near_far_easy": {
+        "source": "Table 8 (WatchPose, easy: trained on near + far)",
+        "inscribed": {"median_position_cm": 8.411, "within_5cm": 0.2787,
+                      "within_10cm": 0.5738, "within_15cm": 0.7705, "within_20cm": 0.8361},
+        "predicted": {"median_position_cm": 3.075, "within_5cm": 0.7627,
+                      "within_10cm": 0.9661, "within_15cm": 0.9831, "within_20cm": 1.0}},
+    "near_far_hard": {
+        "source": "Table 9 (WatchPose, hard: trained on near, tested on far)",
+        "inscribed": {"median_position_cm": 12.031, "within_5cm": 0.1461,
+                      "within_10cm": 0.3820, "within_15cm": 0.6629, "within_20cm": 0.8539},
+        "predicted": {"median_position_cm": 6.390, "within_5cm": 0.3401,
+                      "within_10cm": 0.75, "within_15cm": 0.9091, "within_20cm": 0.9659}},
+}
+WHY = ("WatchPose is real phone video of industrial objects (motion blur, reflections, a "
+       "detector fine-tuned from a large pre-trained one, VGG-19 features); ours is a "
+       "rendered room with exact calibration, a detector and a 5-conv predictor trained from "
+       "scratch on a few hundred frames. The paper's inscribed baseline is Gaudillière et "
+       "al.'s (the same ellipses, its own solver); ours runs our solver on both")
+
+
+@dataclass(frozen=True)
+class RoomPlan:
+    """Sizes of the room experiments (``quick``: a code check, not the method)."""
+
+    views: int = 250
+    predictor_epochs: int = 20
+    predictor_size: int = 128
+    detector_epochs: int = 20
+    skip_bad: bool = False  # objects boxed in too few views left out of the map
+
+    @classmethod
+    def quick(cls) -> RoomPlan:
+        """A few frames and one epoch each."""
+        return cls(views=40, predictor_epochs=1, predictor_size=64, detector_epochs=1,
+                   skip_bad=True)
+
+
+def render_captures(root: Path, plan: RoomPlan) -> dict[str, Path]:
+    """Both captures of the room world, rendered once (``root/near``, ``root/far``)."""
+    from service.synth import room
+    from service.synth.world import RenderOptions, generate
+
+    world = room.build_world(room.RoomOptions(num_objects=ROOM_OBJECTS, seed=ROOM_SEED))
+    out = {}
+    for capture, distance in CAPTURES.items():
+        folder = root / capture
+        if not (folder / "dataset.json").exists():
+            options = room.RoomOptions(plan.views, ROOM_OBJECTS, "near" if capture == "near"
+                                       else "far", keyframes=max(3, plan.views // 10),
+                                       seed=ROOM_SEED, distance_m=distance, tour=True)
+            generate(world, room.views(world, options),
+                     RenderOptions(640, 480, 580.0, seed=ROOM_SEED), folder, progress=False)
+        out[capture] = folder / "dataset.json"
+    return out
+
+
+def build_room_map(root: Path, near: Path, plan: RoomPlan) -> Path:
+    """The room's map from 4 jittered boxes per object of the near capture (as a user would)."""
+    from service.mapping.build import BuildOptions, build_scene_map, load_box_annotations
+    from service.synth.boxes import BoxOptions, pick_boxes
+
+    path = root / "map.json"
+    if not path.exists():
+        boxes = root / "boxes.json"
+        boxes.write_text(json.dumps(pick_boxes(near, BoxOptions(jitter_px=1.0,
+                                                               seed=ROOM_SEED)), indent=1))
+        scene, _, _ = build_scene_map(load_dataset(near), load_box_annotations(boxes), "room",
+                                      BuildOptions(skip_bad=plan.skip_bad))
+        save_scene_map(scene, path)
+    return path
+
+
+def annotated_sets(root: Path, scene: SceneMap, captures: dict[str, Path]) -> dict[str, Path]:
+    """``near.json``, ``far.json`` and ``near_far.json`` (both), annotated by reprojection.
+
+    All three sit in ``root``, so every image is named ``near/...`` or ``far/...`` and the
+    held-out split (every 5th by name) of ``near.json`` is the near part of ``near_far.json``'s.
+    """
+    from service.mapping.annotate import annotate_dataset
+
+    out = {name: root / f"{name}.json" for name in ("near", "far", "near_far")}
+    if not out["near_far"].exists():
+        sets = {c: annotate_dataset(scene, load_dataset(p)) for c, p in captures.items()}
+        save_dataset(sets["near"], out["near"])
+        save_dataset(sets["far"], out["far"])
+        save_dataset(sets["near"] + sets["far"], out["near_far"])
+    return out
+
+
+def train_models(run: Path, dataset: Path, map_path: Path, plan: RoomPlan) -> dict[str, Path]:
+    """Train (or resume) a predictor and a detector on ``dataset``; their ONNX files."""
+    from training.train_detector import DetectorTrainConfig, train_detector
+    from training.train_predictor import PredictorConfig, train_predictor
+
+    predictor = run / "predictor" / "ellipse_net" / "model.onnx"
+    detector = run / "detector" / "detector" / "model.onnx"
+    if not predictor.exists():
+        train_predictor(PredictorConfig(str(dataset), str(map_path), plan.predictor_epochs,
+                                        plan.predictor_size, val_every=VAL_EVERY),
+                        run / "predictor", show_progress=False)
+    if not detector.exists():
+        train_detector(DetectorTrainConfig(str(dataset), str(map_path), plan.detector_epochs,
+                                           val_every=VAL_EVERY),
+                       run / "detector", show_progress=False)
+    return {"predictor": predictor, "detector": detector}
+
+
+def _pipeline_errors(scene: SceneMap, models: SceneModels, frames: list[PosedImage]
+                     ) -> dict[str, list[tuple[float, float]]]:
+    """Per frame (position cm, orientation deg) through the served pipeline, both modes."""
+    from training.paper import frame_errors
+
+    localizer = Localizer({scene.name: scene}, models={scene.name: models})
+    out: dict[str, list[tuple[float, float]]] = {"predicted": [], "inscribed": []}
+    for im in frames:
+        image = cv2.imread(str(im.path), cv2.IMREAD_UNCHANGED)
+        for mode in (EllipseMode.PREDICTED, EllipseMode.INSCRIBED):
+            out[mode.value].append(frame_errors(localizer, scene, im, image, None, mode))
+    return out
+
+
+def _scenario(name: str, scene: SceneMap, models: SceneModels,
+              tests: dict[str, list[PosedImage]]) -> dict[str, Any]:
+    """One scenario's result: both methods on all its test frames, and per capture."""
+    from training.paper import summary
+
+    parts = {capture: _pipeline_errors(scene, models, frames)
+             for capture, frames in tests.items()}
+    out: dict[str, Any] = {
+        method: summary([e for part in parts.values() for e in part[method]])
+        for method in ("predicted", "inscribed")}
+    if len(parts) > 1:
+        out["by_capture"] = {capture: {m: summary(part[m]) for m in part}
+                             for capture, part in parts.items()}
+    frames = [im for part in tests.values() for im in part]
+    quality = evaluate_models(scene, frames, models.detector, models.predictor, EvalOptions(),
+                              pose=False)
+    out["detector"], out["ellipses"] = quality.get("detector"), quality["ellipses"]
+    out["test_frames"] = {capture: len(f) for capture, f in tests.items()}
+    out["paper"] = {**PAPER[name], "why_different": WHY}
+    return out
+
+
+def near_far(output: Path, quick: bool, name: str) -> dict[str, Any]:
+    """One WatchPose scenario (``near_far_easy`` or ``near_far_hard``), trained as needed."""
+    from service.inference.detector import Detector
+    from service.inference.predictor import EllipsePredictor
+
+    plan = RoomPlan.quick() if quick else RoomPlan()
+    root = output / "room"
+    captures = render_captures(root, plan)
+    map_path = build_room_map(root, captures["near"], plan)
+    scene = load_scene_map(map_path)
+    sets = annotated_sets(root, scene, captures)
+    near, far = load_dataset(sets["near"]), load_dataset(sets["far"])
+    _, held_near = held_out_split(near, lambda im: im.path, VAL_EVERY)
+    _, held_both = held_out_split(near + far, lambda im: im.path, VAL_EVERY)
+    held_far = [im for im in held_both if im.path.parent.parent.name == "far"]
+    if {im.path for im in held_near} != {im.path for im in held_both} - \
+            {im.path for im in held_far}:
+        raise RuntimeError("the near capture's held-out frames differ between the scenarios")
+    dataset, tests = ((sets["near_far"], {"near": held_near, "far": held_far})
+                      if name == "near_far_easy" else (sets["near"], {"far": far}))
+    paths = train_models(root / name, dataset, map_path, plan)
+    models = SceneModels(Detector(paths["detector"]), EllipsePredictor(paths["predictor"]))
+    return {**_scenario(name, scene, models, tests), "objects": len(scene.objects),
+            "labels": len(set(scene.category_id_to_label.values())),
+            "trained_on": dataset.name}
