@@ -42,19 +42,29 @@ def depth_bounds(problem: PoseProblem, pairs: IntArray) -> tuple[FloatArray, Flo
     twice the principal point).
     """
     f = float(max(problem.K[0, 0], problem.K[1, 1]))
-    params = problem.pair_params(pairs)
-    semi = params[:, 2:4]
-    axes = problem.ellipsoids.axes[pairs[:, 1]]
-    far = REACH_SLACK * f * axes.max(axis=1) / np.maximum(semi.max(axis=1), 1e-9)
-    near = f * axes.min(axis=1) / (REACH_SLACK * np.maximum(semi.min(axis=1), 1e-9))
     width, height = problem.image_size or (2 * problem.K[0, 2] + 1, 2 * problem.K[1, 2] + 1)
-    cx, cy, a, b, angle = params.T
-    c, s = np.cos(angle), np.sin(angle)
-    half_w = np.sqrt((a * c) ** 2 + (b * s) ** 2)
-    half_h = np.sqrt((a * s) ** 2 + (b * c) ** 2)
-    cut = ((cx - half_w < BORDER_PX) | (cy - half_h < BORDER_PX)
-           | (cx + half_w > width - 1 - BORDER_PX) | (cy + half_h > height - 1 - BORDER_PX))
-    return np.where(cut, 0.0, near), far
+    return _depth_bounds(np.ascontiguousarray(problem.pair_params(pairs), dtype=np.float64),
+                         np.ascontiguousarray(problem.ellipsoids.axes[pairs[:, 1]]), f,
+                         float(width), float(height))
+
+
+@kernel
+def _depth_bounds(params: FloatArray, axes: FloatArray, f: float, width: float,
+                  height: float) -> tuple[FloatArray, FloatArray]:
+    """:func:`depth_bounds` from the pairs' ellipse params (P, 5) and semi-axes (P, 3)."""
+    n = params.shape[0]
+    near, far = np.empty(n), np.empty(n)
+    for i in range(n):
+        cx, cy, a, b, angle = params[i, 0], params[i, 1], params[i, 2], params[i, 3], params[i, 4]
+        big, small = max(a, b), min(a, b)
+        far[i] = REACH_SLACK * f * axes[i].max() / max(big, 1e-9)
+        c, s = np.cos(angle), np.sin(angle)
+        half_w = np.sqrt((a * c) ** 2 + (b * s) ** 2)
+        half_h = np.sqrt((a * s) ** 2 + (b * c) ** 2)
+        cut = (cx - half_w < BORDER_PX or cy - half_h < BORDER_PX
+               or cx + half_w > width - 1 - BORDER_PX or cy + half_h > height - 1 - BORDER_PX)
+        near[i] = 0.0 if cut else f * axes[i].min() / (REACH_SLACK * max(small, 1e-9))
+    return near, far
 
 
 def compatible_pairs(problem: PoseProblem, pairs: IntArray, rays: FloatArray) -> BoolArray:
@@ -128,36 +138,47 @@ def guided_samples(compatible: BoolArray, size: int, seed: int) -> IntArray:
     """
     if size not in (2, 3):
         raise ValueError("guided samples are pairs or triples")
-    samples = _cliques(np.ascontiguousarray(compatible), size)
-    order = np.random.default_rng(seed).permutation(len(samples))
-    return np.ascontiguousarray(samples[order])
+    return np.asarray(_cliques(np.ascontiguousarray(compatible), size, seed))
 
 
 @kernel
-def _cliques(ok: BoolArray, size: int) -> IntArray:
-    """Every compatible pair (size 2) or triangle (size 3), (T, size), i < j < k."""
-    n = ok.shape[0]
-    count = 0
-    for i in range(n):
-        for j in range(i + 1, n):
-            if ok[i, j]:
-                if size == 2:
-                    count += 1
-                else:
-                    for k in range(j + 1, n):
-                        count += ok[i, k] and ok[j, k]
-    out = np.empty((count, size), np.int64)
-    row = 0
+def _cliques(ok: BoolArray, size: int, seed: int) -> IntArray:
+    """Every compatible pair (size 2) or triangle (size 3), (T, size), i < j < k, shuffled."""
+    out = np.empty((_clique_rows(ok, size, None), size), np.int64)
+    _clique_rows(ok, size, out)
+    _shuffle_rows(out, seed)
+    return out
+
+
+@kernel
+def _clique_rows(ok: BoolArray, size: int, out: IntArray | None) -> int:
+    """How many pairs / triangles ``ok`` holds; writes them into ``out`` when given."""
+    n, row = ok.shape[0], 0
     for i in range(n):
         for j in range(i + 1, n):
             if not ok[i, j]:
                 continue
             if size == 2:
-                out[row, 0], out[row, 1] = i, j
+                if out is not None:
+                    out[row, 0], out[row, 1] = i, j
                 row += 1
                 continue
             for k in range(j + 1, n):
                 if ok[i, k] and ok[j, k]:
-                    out[row, 0], out[row, 1], out[row, 2] = i, j, k
+                    if out is not None:
+                        out[row, 0], out[row, 1], out[row, 2] = i, j, k
                     row += 1
-    return out
+    return row
+
+
+@kernel
+def _shuffle_rows(rows: IntArray, seed: int) -> None:
+    """Shuffle the rows in place (Fisher–Yates), on numba's generator seeded here.
+
+    The order depends on the seed only; cheaper than creating a NumPy generator.
+    """
+    np.random.seed(seed)  # noqa: NPY002 - numba's nopython random API is the legacy one
+    for i in range(rows.shape[0] - 1, 0, -1):
+        j = np.random.randint(0, i + 1)  # noqa: NPY002 - as above
+        for c in range(rows.shape[1]):
+            rows[i, c], rows[j, c] = rows[j, c], rows[i, c]

@@ -22,7 +22,6 @@ probability ``w = C(I, s) / C(n, s)`` without replacement (``(I / n)^s`` with), 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import lru_cache
 from itertools import combinations
@@ -74,6 +73,12 @@ class Estimator(Protocol[ModelBatch]):
     def select(self, models: ModelBatch, index: int) -> ModelBatch:
         """Model ``index`` of a batch."""
         ...
+
+
+#: First and least batch over guided samples: every one is worth solving (none is refused
+#: by ``valid_samples``), so a batch takes only what the stopping rule still asks for, down
+#: to this many.
+GUIDED_BATCH = 64
 
 
 @dataclass(frozen=True)
@@ -157,15 +162,6 @@ def _combinations(n: int, s: int) -> IntArray:
     return out
 
 
-def _batches(combos: IntArray, batch: int) -> Iterator[IntArray]:
-    """Consecutive batches of the rows of a cached array, as writable copies.
-
-    (numba dispatches read-only arrays slowly.)
-    """
-    for start in range(0, len(combos), batch):
-        yield combos[start:start + batch].copy()
-
-
 @lru_cache(maxsize=16)
 def _shuffled_combinations(n: int, s: int, seed: int) -> IntArray:
     """:func:`_combinations` in a random order fixed by ``seed`` (cached like it)."""
@@ -201,21 +197,25 @@ def ransac(estimator: Estimator[ModelBatch], options: RansacOptions) -> RansacRe
         return RansacReport(False, None, -math.inf, 0, 0, 0, False)
     listed, exhaustive = _sample_list(estimator, options)
     best: tuple[float, int, ModelBatch | None] = (-math.inf, 0, None)
-    drawn = scored = 0
-    batches = None if listed is None else _batches(listed, options.batch_size)
+    drawn = scored = position = 0
     rng = np.random.default_rng(options.seed)
     while True:
-        if batches is not None:
-            assert listed is not None
+        if listed is not None:
             # Without replacement: C(I, s) of the listed samples are all-inlier.
             needed = _samples_for(math.comb(best[1], s) / max(len(listed), 1),
                                   options.confidence)
             if not exhaustive and drawn >= max(options.min_iterations,
                                                min(options.max_iterations, needed)):
                 break
-            samples = next(batches, None)
-            if samples is None:
+            if position >= len(listed):
                 break
+            take = options.batch_size
+            if estimator.guided is not None:  # small first, then what the rule asks for
+                take = min(take, GUIDED_BATCH if not math.isfinite(needed)
+                           else max(GUIDED_BATCH, math.ceil(needed) - drawn))
+            # A copy: numba dispatches read-only (cached) arrays slowly.
+            samples = listed[position:position + take].copy()
+            position += len(samples)
             if not exhaustive:
                 samples = samples[: options.max_iterations - drawn]
         else:
