@@ -73,8 +73,13 @@ PAPER = {
     "ellipsoid_choice": {
         "source": "Table 6 (LINEMOD, one object; reprojection 5 px, position 5 cm, ADD 10 %)",
         "why_different": "the paper's is one LINEMOD object (real images, VGG-19); ours every "
-        "object of the demo tabletop, rendered; the paper's third ellipsoid is stretched by "
-        "hand, ours by 1.3 / 1.0 / 0.75 and turned 25°",
+        "object of the demo tabletop, rendered, each predictor trained 10 epochs; the paper's "
+        "third ellipsoid is stretched by hand, ours by 1.3 / 1.0 / 0.75 and turned 25°. On "
+        "the objects' mask boxes the stretched one fails (47 % within 5 px): its predictor "
+        "learnt from crops around its own, larger projection, which the object's box does "
+        "not reproduce. On each ellipsoid's own boxes (what a detector trained on its map's "
+        "annotations gives) the three are alike, as in the paper; there the inscribed "
+        "ellipse is close too, as such a box has the ellipse's exact centre and extent",
         "reconstructed": {"reprojection_within_5px": 0.9677, "position_within_5cm": 0.9447,
                           "add_within_10pct": 0.8479},
         "mesh_fit": {"reprojection_within_5px": 0.9677, "position_within_5cm": 0.9493,
@@ -152,13 +157,14 @@ def _whole_boxes(im: PosedImage) -> list[tuple[int, tuple[float, float, float, f
 
 
 def frame_errors(localizer: Localizer, scene: SceneMap, im: PosedImage, image: np.ndarray,
-                 detections: tuple[Detection, ...] | None, mode: EllipseMode
-                 ) -> tuple[float, float]:
+                 detections: tuple[Detection, ...] | None, mode: EllipseMode,
+                 orientation: np.ndarray | None = None) -> tuple[float, float]:
     """Position (cm) and orientation (deg) errors of one frame; inf when not localized.
 
-    ``detections`` None: the scene's detector boxes the image, as when served.
+    ``detections`` None: the scene's detector boxes the image, as when served;
+    ``orientation``: a ``world_from_cam`` rotation prior (3, 3), held exact.
     """
-    result = localizer.localize(LocalizeQuery(im.camera, detections, scene.name,
+    result = localizer.localize(LocalizeQuery(im.camera, detections, scene.name, orientation,
                                               ellipse_mode=mode, image=image))
     if result.world_from_cam is None:
         return float("inf"), float("inf")
@@ -296,11 +302,13 @@ def position_prior_2deg(ctx: Context) -> dict[str, Any]:
     return out
 
 
-def linemod_tests(ctx: Context, scene: SceneMap, predictor: EllipsePredictor
-                  ) -> dict[str, dict[str, Any]]:
+def linemod_tests(ctx: Context, scene: SceneMap, predictor: EllipsePredictor,
+                  own_boxes: bool = False) -> dict[str, dict[str, Any]]:
     """The LINEMOD protocol's rates for ``predicted`` (this predictor) and ``inscribed``.
 
-    One test per whole object of each of the context's frames, on ``scene``'s ellipsoids.
+    One test per whole object of each of the context's frames, on ``scene``'s ellipsoids;
+    the box is the object's mask box, or with ``own_boxes`` the box of its ellipsoid's
+    projection (what a detector trained on that map's annotations is taught to give).
     The paper's method has no significance test, and one ellipse is weak evidence for it
     (``docs/api.md``): the figures are with the test off; ``answered_as_served`` says how
     many the service itself would answer. Metrics: the position error (5 cm), the 2D
@@ -310,6 +318,7 @@ def linemod_tests(ctx: Context, scene: SceneMap, predictor: EllipsePredictor
     """
     from scipy.spatial.transform import Rotation
 
+    from service.geometry.ellipsoid import project_ellipsoids
     from service.pose.estimate import estimate_pose
     from service.pose.types import PoseOptions, PoseProblem
     from service.synth.world import world_vertices
@@ -328,6 +337,9 @@ def linemod_tests(ctx: Context, scene: SceneMap, predictor: EllipsePredictor
             tilt = Rotation.from_euler("xyz", rng.uniform(-2, 2, 3), degrees=True).as_matrix()
             prior = truth.R.T @ tilt
             k = by_id[oid]
+            if own_boxes:
+                projected = project_ellipsoids(scene.ellipsoids[[k]], im.camera.K, truth)
+                box = tuple(float(v) for v in projected.ellipses.box()[0])
             ellipses = {"predicted": predictor.predict(rgb, np.array([box]), [oid]),
                         "inscribed": Ellipse.inscribed_in_box(np.array([box]))}
             vertices = meshes[oid]
@@ -477,8 +489,10 @@ def ellipsoid_choice(ctx: Context) -> dict[str, Any]:
     One predictor per ellipsoid, each trained alike (``reloc train demo``'s views, held-out
     split and crop size, :data:`CHOICE_EPOCHS` epochs) on the ellipses of its own
     ellipsoid; each is tested with the ellipsoids it learnt, on the same frames, boxes and
-    orientation draws. ``demo_predictor`` is the demo's own (40 epochs, reconstructed
-    ellipsoids), for scale.
+    orientation draws: the objects' mask boxes, and (``*_own_boxes``) the boxes of each
+    ellipsoid's own projection — the predictors learn from crops around those, which for an
+    ellipsoid larger than its object are larger than the object's box. ``demo_predictor``
+    is the demo's own (40 epochs, reconstructed ellipsoids), for scale.
     """
     predictor = ctx.models.predictor
     assert predictor is not None
@@ -488,12 +502,19 @@ def ellipsoid_choice(ctx: Context) -> dict[str, Any]:
             for name, scene in variants.items()]
     for name, scene, trained in [*runs, ("demo_predictor", ctx.scene, predictor)]:
         tests = linemod_tests(ctx, scene, trained)
+        own = linemod_tests(ctx, scene, trained, own_boxes=True)
+        tests.update({f"{m}_own_boxes": own[m] for m in ("predicted", "inscribed")})
         for method in tests.values():
             method.pop("position_cdf_cm")
         out["variants"][name] = {
             **tests, "mean_volume_ratio": float(np.mean(
                 np.prod(scene.ellipsoids.axes, axis=1)
                 / np.prod(ctx.scene.ellipsoids.axes, axis=1)))}
+    from training.runs import read_metrics
+
+    out["training_seconds"] = {name: round(sum(
+        m.get("seconds", 0.0) for m in read_metrics(ctx.output / "ellipsoid_choice" / name
+                                                    / "predictor"))) for name in variants}
     out["predicted"] = out["variants"]["reconstructed"]["predicted"]
     out["inscribed"] = out["variants"]["reconstructed"]["inscribed"]
     return out
@@ -553,17 +574,20 @@ def _section(name: str, r: dict[str, Any]) -> list[str]:
         lines += _rate_table({m: r[m] for m in ("predicted", "inscribed")}, LINEMOD_KEYS)
         lines += ["", f"![position error curve]({r['plot']})"]
     elif name == "ellipsoid_choice":
-        rows = {f"{v}, {m}": r["variants"][v][m] for v in r["variants"]
-                for m in ("predicted", "inscribed")}
+        rows = {f"{v}, {m.replace('_', ' ')}": r["variants"][v][m] for v in r["variants"]
+                for m in ("predicted", "inscribed", "predicted_own_boxes",
+                          "inscribed_own_boxes") if m in r["variants"][v]}
         lines += _rate_table(rows, LINEMOD_KEYS[:3] + ["add_within_10pct"], {
             f"{v}, predicted": figures for v, figures in r["paper"].items()
             if isinstance(figures, dict)})
         lines += ["", "Volume of each ellipsoid over the reconstructed one (mean): " + ", ".join(
             f"{v} {r['variants'][v]['mean_volume_ratio']:.2f}" for v in r["variants"]) + "."]
     elif name.startswith("near_far"):
-        rows = {m: r[m] for m in ("predicted", "inscribed")}
+        rows = {k.replace("_", " ", 1).replace("_", " "): v for k, v in r.items()
+                if k.startswith(("predicted", "inscribed"))}
         for capture, part in r.get("by_capture", {}).items():
-            rows.update({f"{m}, {capture} frames": part[m] for m in part})
+            rows.update({f"{m.replace('_', ' ')}, {capture} frames": part[m] for m in part
+                         if "_" not in m})
         lines += _rate_table(rows, NEAR_FAR_KEYS, {
             k: v for k, v in r["paper"].items() if isinstance(v, dict)})
         det, ell = r.get("detector") or {}, r["ellipses"]["detector"]
@@ -641,6 +665,10 @@ def run_paper(output: Path, quick: bool = False) -> dict[str, Any]:
            "frames": len(ctx.frames), "scene": "scene_maps/demo.json",
            "seconds_this_run": round(time.perf_counter() - start, 1),
            "experiment_seconds": round(sum(r.get("seconds", 0.0) for r in results.values()), 1),
+           # The training loops' logged epoch times (each run resumes; its held-out
+           # evaluation per epoch comes on top), whichever run of the command trained them.
+           "training_seconds": sum(sum(r.get("training_seconds", {}).values())
+                                   for r in results.values()),
            "median_objects_per_frame": statistics.median([len(_whole_boxes(im))
                                                           for im in ctx.frames])}
     (output / "paper.json").write_text(json.dumps(doc, indent=2) + "\n")

@@ -13,9 +13,15 @@ reprojection, and a detector and a predictor are trained twice:
 * ``near_far_hard``: on near only (the same frames as the easy run's near part), tested on the
   far capture — every far frame, none of which it saw.
 
-Each test frame goes through the whole pipeline as served (the scene's detector on the
-image, then predicted or inscribed ellipses on the same detector boxes, the same solver, no
-prior). Results also hold the detector's recall and the ellipse IoUs on the test frames
+WatchPose's images each show one object, and the paper's comparison is with Gaudillière et
+al.'s P1E (the orientation known), in position error only; so here each test frame is boxed
+by the scene's detector once, then posed on those boxes with predicted or inscribed
+ellipses (the same boxes, the same solver) three ways (:data:`SETTINGS`): the orientation
+known and no significance test (the paper's protocol, the main rows), the same as served
+(with the test, ``_as_served``), and the full pose without a prior (``_no_prior``); and, to
+take the detector out, on the boxes of the projected ellipsoids of the objects the frame
+shows whole, with the paper's protocol (``_true_boxes``). Results
+also hold the detector's recall and the ellipse IoUs on the test frames
 (:func:`training.evaluate.evaluate_models`). Every step writes into ``DIR/room/`` and is
 skipped when its output exists; the training runs resume from their checkpoints.
 """
@@ -29,12 +35,12 @@ from typing import Any
 
 import cv2
 
-from service.pipeline.localizer import EllipseMode, Localizer
+from service.pipeline.localizer import Detection, EllipseMode, Localizer
 from service.pipeline.models import SceneModels
 from service.scene.dataset import PosedImage, load_dataset, save_dataset
 from service.scene.scene_map import SceneMap, load_scene_map, save_scene_map
 from training.evaluate import EvalOptions, evaluate_models
-from training.runs import held_out_split
+from training.runs import held_out_split, read_metrics
 
 ROOM_SEED, ROOM_OBJECTS = 3, 12
 CAPTURES = {"near": (0.45, 0.75), "far": (1.25, 1.55)}  # horizontal eye-object distance, m
@@ -55,11 +61,18 @@ PAPER = {
         "predicted": {"median_position_cm": 6.390, "within_5cm": 0.3401,
                       "within_10cm": 0.75, "within_15cm": 0.9091, "within_20cm": 0.9659}},
 }
-WHY = ("WatchPose is real phone video of industrial objects (motion blur, reflections, a "
-       "detector fine-tuned from a large pre-trained one, VGG-19 features); ours is a "
-       "rendered room with exact calibration, a detector and a 5-conv predictor trained from "
-       "scratch on a few hundred frames. The paper's inscribed baseline is Gaudillière et "
-       "al.'s (the same ellipses, its own solver); ours runs our solver on both")
+WHY = ("WatchPose is real phone video of industrial objects, one object per image, with a "
+       "detector fine-tuned from a large pre-trained one and VGG-19 features; ours is a "
+       "rendered room of 12 objects (6 labels, shared) where hand-held trajectories also "
+       "pass between objects (frames showing none are left out of the tests), with a "
+       "detector and a 5-conv predictor trained from scratch for 20 epochs on 200-400 "
+       "frames. Our detector is the limit: trained on near frames only it finds 18 % of the "
+       "far objects (the hard rows), and its false labels make most of the easy rows' "
+       "misses. The true-box rows take it out; there the inscribed ellipse wins, because "
+       "with the orientation known two ellipse centres fix the position and the box of a "
+       "projected ellipse has that ellipse's exact centre. The paper's inscribed baseline is "
+       "Gaudillière et al.'s (the same ellipses, its own solver); ours runs our solver on "
+       "both")
 
 
 @dataclass(frozen=True)
@@ -149,32 +162,69 @@ def train_models(run: Path, dataset: Path, map_path: Path, plan: RoomPlan) -> di
     return {"predictor": predictor, "detector": detector}
 
 
+#: What each test frame is posed with on the detector's boxes: the paper's protocol (the
+#: orientation known, held exact; no significance test, as the paper's method has none),
+#: the same as served (the test on), and the full pose without any prior, as served.
+SETTINGS = ("", "_as_served", "_no_prior")
+
+
 def _pipeline_errors(scene: SceneMap, models: SceneModels, frames: list[PosedImage]
                      ) -> dict[str, list[tuple[float, float]]]:
-    """Per frame (position cm, orientation deg) through the served pipeline, both modes."""
+    """Per frame (position cm, orientation deg): both methods under every :data:`SETTINGS`.
+
+    The scene's detector boxes each frame once; every setting and method uses those boxes.
+    """
+    from service.inference.preprocess import to_rgb
+    from service.pose.types import PoseOptions
     from training.paper import frame_errors
 
-    localizer = Localizer({scene.name: scene}, models={scene.name: models})
-    out: dict[str, list[tuple[float, float]]] = {"predicted": [], "inscribed": []}
+    assert models.detector is not None
+    maps, given = {scene.name: scene}, {scene.name: models}
+    paper = Localizer(maps, PoseOptions(max_log10_nfa=float("inf")), models=given)
+    served = Localizer(maps, models=given)
+    out: dict[str, list[tuple[float, float]]] = {
+        f"{m}{k}": [] for m in ("predicted", "inscribed") for k in (*SETTINGS, "_true_boxes")}
     for im in frames:
         image = cv2.imread(str(im.path), cv2.IMREAD_UNCHANGED)
+        found = models.detector.detect(to_rgb(image))
+        boxes = tuple(Detection(label, (float(b[0]), float(b[1]), float(b[2]), float(b[3])),
+                                None, float(score))
+                      for b, score, label in zip(found.boxes, found.scores, found.labels,
+                                                 strict=True))
+        prior = im.cam_from_world.R.T  # world_from_cam
         for mode in (EllipseMode.PREDICTED, EllipseMode.INSCRIBED):
-            out[mode.value].append(frame_errors(localizer, scene, im, image, None, mode))
+            m = mode.value
+            out[m].append(frame_errors(paper, scene, im, image, boxes, mode, prior))
+            out[f"{m}_as_served"].append(frame_errors(served, scene, im, image, boxes, mode,
+                                                      prior))
+            out[f"{m}_no_prior"].append(frame_errors(served, scene, im, image, boxes, mode))
+            out[f"{m}_true_boxes"].append(frame_errors(paper, scene, im, image,
+                                                       _true_boxes(scene, im), mode, prior))
     return out
+
+
+def _true_boxes(scene: SceneMap, im: PosedImage) -> tuple[Detection, ...]:
+    """The boxes of the projected ellipsoids of the objects a frame shows whole.
+
+    (The paper's §6.2–6.4 boxes: they take the detector out, leaving the ellipses.)
+    """
+    return tuple(Detection(scene.label(a.category_id), a.bbox) for a in im.annotations
+                 if float(a.extra.get("visible_fraction", 0.0)) >= 0.9
+                 and not a.extra.get("truncated", False))
 
 
 def _scenario(name: str, scene: SceneMap, models: SceneModels,
               tests: dict[str, list[PosedImage]]) -> dict[str, Any]:
-    """One scenario's result: both methods on all its test frames, and per capture."""
+    """One scenario's result: every row on all its test frames, and per capture."""
     from training.paper import summary
 
     parts = {capture: _pipeline_errors(scene, models, frames)
              for capture, frames in tests.items()}
-    out: dict[str, Any] = {
-        method: summary([e for part in parts.values() for e in part[method]])
-        for method in ("predicted", "inscribed")}
+    rows = next(iter(parts.values())).keys()
+    out: dict[str, Any] = {row: summary([e for part in parts.values() for e in part[row]])
+                           for row in rows}
     if len(parts) > 1:
-        out["by_capture"] = {capture: {m: summary(part[m]) for m in part}
+        out["by_capture"] = {capture: {row: summary(part[row]) for row in part}
                              for capture, part in parts.items()}
     frames = [im for part in tests.values() for im in part]
     quality = evaluate_models(scene, frames, models.detector, models.predictor, EvalOptions(),
@@ -183,6 +233,16 @@ def _scenario(name: str, scene: SceneMap, models: SceneModels,
     out["test_frames"] = {capture: len(f) for capture, f in tests.items()}
     out["paper"] = {**PAPER[name], "why_different": WHY}
     return out
+
+
+def _shows_an_object(im: PosedImage) -> bool:
+    """Whether a frame shows at least one object whole (90 % visible, not cut by the border).
+
+    WatchPose's images each show their object; the trajectories here also pass between
+    objects, and those frames are left out of the tests (not of training).
+    """
+    return any(float(a.extra.get("visible_fraction", 0.0)) >= 0.9
+               and not a.extra.get("truncated", False) for a in im.annotations)
 
 
 def near_far(output: Path, quick: bool, name: str) -> dict[str, Any]:
@@ -205,8 +265,13 @@ def near_far(output: Path, quick: bool, name: str) -> dict[str, Any]:
         raise RuntimeError("the near capture's held-out frames differ between the scenarios")
     dataset, tests = ((sets["near_far"], {"near": held_near, "far": held_far})
                       if name == "near_far_easy" else (sets["near"], {"far": far}))
+    tests = {capture: [im for im in frames if _shows_an_object(im)]
+             for capture, frames in tests.items()}
     paths = train_models(root / name, dataset, map_path, plan)
     models = SceneModels(Detector(paths["detector"]), EllipsePredictor(paths["predictor"]))
+    trained = {kind: round(sum(m.get("seconds", 0.0) for m in read_metrics(root / name / kind)))
+               for kind in ("predictor", "detector")}
     return {**_scenario(name, scene, models, tests), "objects": len(scene.objects),
             "labels": len(set(scene.category_id_to_label.values())),
-            "trained_on": dataset.name}
+            "trained_on": dataset.name, "training_seconds": trained,
+            "epochs": {"predictor": plan.predictor_epochs, "detector": plan.detector_epochs}}

@@ -45,8 +45,8 @@ def test_quick_paper_run_writes_its_tables_and_resumes(tmp_path: Path) -> None:
     assert set(easy["by_capture"]) == {"near", "far"} and set(hard["test_frames"]) == {"far"}
     assert hard["test_frames"]["far"] > easy["test_frames"]["far"] > 0
     assert easy["objects"] >= 2 and "recall" in easy["detector"]
-    assert all(0.0 <= r[m]["within_20cm"] <= 1.0 for r in (easy, hard)
-               for m in ("predicted", "inscribed"))
+    assert all(0.0 <= r[f"{m}{k}"]["within_20cm"] <= 1.0 for r in (easy, hard)
+               for m in ("predicted", "inscribed") for k in ("", "_as_served", "_no_prior"))
     assert str(tmp_path) not in (out / "paper.json").read_text()  # no machine paths
     text = (out / "paper.md").read_text()
     assert "## full_6dof" in text and "paper/box_noise.png" in text
