@@ -41,8 +41,9 @@ class Settings(BaseSettings):
         max_image_pixels: images above this many pixels get 413.
         max_detections: requests with more detections get 413.
         min_inlier_iou: IoU a detection needs with its ellipsoid's projection to be an inlier.
-        onnx_threads: intra-op threads of each ONNX Runtime session (0: the CPUs this
-            process may use).
+        onnx_threads: intra-op threads of each ONNX Runtime session; 0 (the default)
+            adapts: the CPUs this process may use for a run alone, one thread for runs
+            that overlap (:mod:`service.inference.runtime`).
         warm_up: run every model once before reporting ready.
         watch: reload whenever a map, a model or the keys file changes (also on SIGHUP).
         log_format: ``json`` (one object per line, an access line per request) or ``text``.

@@ -9,12 +9,14 @@ graph's lazy initialisation (the server reports ready only after it).
 from __future__ import annotations
 
 import logging
+from contextlib import nullcontext
 from dataclasses import dataclass
 
 import numpy as np
 
 from service.inference.detector import Detector
 from service.inference.predictor import EllipsePredictor
+from service.inference.runtime import busy
 from service.scene.scene_map import SceneMap
 
 log = logging.getLogger(__name__)
@@ -55,10 +57,16 @@ def load_scene_models(scene: SceneMap, threads: int = 0) -> SceneModels:
 
 
 def warm_up(models: SceneModels, width: int = 640, height: int = 480) -> None:
-    """Run every model once on a blank frame (and the predictor on one box)."""
+    """Run every model on a blank frame (the predictor on one box), alone and overlapped.
+
+    The second pass runs while another run counts as under way, so that the one-thread
+    sessions of adaptive models (:mod:`service.inference.runtime`) are warm too.
+    """
     frame = np.full((height, width, 3), 127, np.uint8)
-    if models.detector is not None:
-        models.detector.detect(frame)
-    if models.predictor is not None:
-        box = np.array([[width * 0.4, height * 0.4, width * 0.6, height * 0.6]])
-        models.predictor.predict(frame, box, [models.predictor.info.object_ids[0]])
+    for overlapped in (False, True):
+        with busy() if overlapped else nullcontext():
+            if models.detector is not None:
+                models.detector.detect(frame)
+            if models.predictor is not None:
+                box = np.array([[width * 0.4, height * 0.4, width * 0.6, height * 0.6]])
+                models.predictor.predict(frame, box, [models.predictor.info.object_ids[0]])
