@@ -35,7 +35,7 @@ from typing import Any
 
 import cv2
 
-from service.pipeline.localizer import Detection, EllipseMode, Localizer
+from service.pipeline.localizer import Detection, EllipseMode, Localizer, box_detections
 from service.pipeline.models import SceneModels
 from service.scene.dataset import PosedImage, load_dataset, save_dataset
 from service.scene.scene_map import SceneMap, load_scene_map, save_scene_map
@@ -186,11 +186,7 @@ def _pipeline_errors(scene: SceneMap, models: SceneModels, frames: list[PosedIma
         f"{m}{k}": [] for m in ("predicted", "inscribed") for k in (*SETTINGS, "_true_boxes")}
     for im in frames:
         image = cv2.imread(str(im.path), cv2.IMREAD_UNCHANGED)
-        found = models.detector.detect(to_rgb(image))
-        boxes = tuple(Detection(label, (float(b[0]), float(b[1]), float(b[2]), float(b[3])),
-                                None, float(score))
-                      for b, score, label in zip(found.boxes, found.scores, found.labels,
-                                                 strict=True))
+        boxes = box_detections(models.detector.detect(to_rgb(image)))
         prior = im.cam_from_world.R.T  # world_from_cam
         for mode in (EllipseMode.PREDICTED, EllipseMode.INSCRIBED):
             m = mode.value

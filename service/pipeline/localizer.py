@@ -28,6 +28,7 @@ from service.geometry.camera import CameraIntrinsics
 from service.geometry.ellipse import Ellipse
 from service.geometry.rigid import CV_FROM_GL, Rigid3
 from service.geometry.types import FloatArray
+from service.inference.detector import Detections
 from service.inference.preprocess import to_rgb
 from service.pipeline.models import SceneModels
 from service.pose.estimate import estimate_pose
@@ -69,6 +70,14 @@ class Detection:
     box: tuple[float, float, float, float] | None = None
     ellipse: Ellipse | None = None
     score: float | None = None
+
+
+def box_detections(found: Detections) -> tuple[Detection, ...]:
+    """A detector's output as a request's detections (boxes with scores, best first)."""
+    return tuple(Detection(label, (float(b[0]), float(b[1]), float(b[2]), float(b[3])),
+                           None, float(score))
+                 for b, score, label in zip(found.boxes, found.scores, found.labels,
+                                            strict=True))
 
 
 @dataclass(frozen=True)
@@ -196,10 +205,7 @@ class Localizer:
         start = time.perf_counter()
         found = models.detector.detect(rgb)
         timings["detect"] = 1e3 * (time.perf_counter() - start)
-        return tuple(Detection(label, (float(b[0]), float(b[1]), float(b[2]), float(b[3])),
-                               None, float(score))
-                     for b, score, label in zip(found.boxes, found.scores, found.labels,
-                                                strict=True))
+        return box_detections(found)
 
     def _ellipses(self, scene: SceneMap, models: SceneModels, query: LocalizeQuery,
                   detections: tuple[Detection, ...], rgb: np.ndarray | None
