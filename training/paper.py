@@ -182,13 +182,16 @@ def summary(errors: list[tuple[float, float]]) -> dict[str, Any]:
     def std(v: np.ndarray) -> float | None:
         return float(np.std(v[ok])) if ok.sum() > 1 else None
 
+    def rate(hit: np.ndarray) -> float | None:
+        return float(np.mean(hit)) if len(hit) else None  # no frames: no rate (not NaN)
+
     return {"frames": len(errors), "localized": float(ok.mean()) if len(ok) else 0.0,
             "median_position_cm": float(np.median(pos)) if len(pos) else None,
             "std_position_cm": std(pos),
             "median_orientation_deg": float(np.median(rot)) if len(rot) else None,
             "std_orientation_deg": std(rot),
-            **{f"within_{c}cm": float(np.mean(pos < c)) for c in (5, 10, 15, 20)},
-            "within_10cm_5deg": float(np.mean((pos < 10) & (rot < 5)))}
+            **{f"within_{c}cm": rate(pos < c) for c in (5, 10, 15, 20)},
+            "within_10cm_5deg": rate((pos < 10) & (rot < 5))}
 
 
 def _label(scene: SceneMap, oid: int) -> str:

@@ -47,8 +47,9 @@ def test_quick_paper_run_writes_its_tables_and_resumes(tmp_path: Path) -> None:
     assert hard["test_frames"]["far"] > 0
     assert hard["test_frames"]["far"] >= easy["test_frames"]["far"]
     assert easy["objects"] >= 2 and "recall" in easy["detector"]
-    assert all(0.0 <= r[f"{m}{k}"]["within_20cm"] <= 1.0 for r in (easy, hard)
+    assert all(0.0 <= hard[f"{m}{k}"]["within_20cm"] <= 1.0
                for m in ("predicted", "inscribed") for k in ("", "_as_served", "_no_prior"))
+    assert "NaN" not in (out / "paper.json").read_text()  # JSON without NaN, even when empty
     assert str(tmp_path) not in (out / "paper.json").read_text()  # no machine paths
     text = (out / "paper.md").read_text()
     assert "## full_6dof" in text and "paper/box_noise.png" in text
