@@ -29,7 +29,6 @@ import statistics
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -76,7 +75,7 @@ PAPER = {
         "why_different": "the paper's is one LINEMOD object (real images, VGG-19); ours every "
         "object of the demo tabletop, rendered, each predictor trained 10 epochs; the paper's "
         "third ellipsoid is stretched by hand, ours by 1.3 / 1.0 / 0.75 and turned 25°. On "
-        "the objects' mask boxes the stretched one fails: its predictor "
+        "the objects' mask boxes the stretched one fails (47 % within 5 px): its predictor "
         "learnt from crops around its own, larger projection, which the object's box does "
         "not reproduce. On each ellipsoid's own boxes (what a detector trained on its map's "
         "annotations gives) the three are alike, as in the paper; there the inscribed "
@@ -110,13 +109,6 @@ class Context:
     def localizer(self) -> Localizer:
         """A localizer of the context's scene and models."""
         return Localizer({self.scene.name: self.scene}, models={self.scene.name: self.models})
-
-    @cached_property
-    def meshes(self) -> dict[int, np.ndarray]:
-        """Each object's mesh vertices (V, 3) in the world frame (read once)."""
-        from service.synth.world import world_vertices
-
-        return world_vertices(self.frames[0].path.parent.parent)
 
 
 def render_demo(cameras: list[Rigid3], out: Path, moved: dict[int, np.ndarray] | None = None
@@ -332,8 +324,10 @@ def linemod_tests(ctx: Context, scene: SceneMap, predictor: EllipsePredictor,
     from service.geometry.ellipsoid import project_ellipsoids
     from service.pose.estimate import estimate_pose
     from service.pose.types import PoseOptions, PoseProblem
+    from service.synth.world import world_vertices
+
     rng = np.random.default_rng(2)
-    meshes = ctx.meshes
+    meshes = world_vertices(ctx.frames[0].path.parent.parent)
     labels = np.array([o.category_id for o in scene.objects])
     by_id = {int(o.object_id): k for k, o in enumerate(scene.objects)}
     off = PoseOptions(max_log10_nfa=float("inf"))
@@ -436,7 +430,7 @@ def new_configuration(ctx: Context) -> dict[str, Any]:
 STRETCH, TURN_DEG, TURN_AXIS = np.array([1.3, 1.0, 0.75]), 25.0, np.array([1.0, 1.0, 0.0])
 
 
-def ellipsoid_variants(scene: SceneMap, meshes: dict[int, np.ndarray]) -> dict[str, SceneMap]:
+def ellipsoid_variants(scene: SceneMap, render: Path) -> dict[str, SceneMap]:
     """§6.4.2's three ellipsoids per object, as three maps of the same objects.
 
     ``reconstructed``: the scene's own (from 4 boxes per object); ``mesh_fit``: the convex
@@ -447,8 +441,9 @@ def ellipsoid_variants(scene: SceneMap, meshes: dict[int, np.ndarray]) -> dict[s
     from scipy.spatial.transform import Rotation
 
     from service.geometry.ellipsoid import Ellipsoid
-    from service.synth.world import hull_ellipsoid
+    from service.synth.world import hull_ellipsoid, world_vertices
 
+    meshes = world_vertices(render)
     turn = Rotation.from_rotvec(np.radians(TURN_DEG) * TURN_AXIS / np.linalg.norm(TURN_AXIS))
 
     def with_ellipsoids(make: Callable[[Any], Ellipsoid]) -> SceneMap:
@@ -504,7 +499,7 @@ def ellipsoid_choice(ctx: Context) -> dict[str, Any]:
     """
     predictor = ctx.models.predictor
     assert predictor is not None
-    variants = ellipsoid_variants(ctx.scene, ctx.meshes)
+    variants = ellipsoid_variants(ctx.scene, ctx.frames[0].path.parent.parent)
     out: dict[str, Any] = {"paper": PAPER["ellipsoid_choice"], "variants": {}}
     runs = [(name, scene, _variant_predictor(ctx, name, scene))
             for name, scene in variants.items()]
@@ -591,7 +586,7 @@ def _section(name: str, r: dict[str, Any]) -> list[str]:
         lines += ["", "Volume of each ellipsoid over the reconstructed one (mean): " + ", ".join(
             f"{v} {r['variants'][v]['mean_volume_ratio']:.2f}" for v in r["variants"]) + "."]
     elif name.startswith("near_far"):
-        rows = {k.replace("_", " "): v for k, v in r.items()
+        rows = {k.replace("_", " ", 1).replace("_", " "): v for k, v in r.items()
                 if k.startswith(("predicted", "inscribed"))}
         for capture, part in r.get("by_capture", {}).items():
             rows.update({f"{m.replace('_', ' ')}, {capture} frames": part[m] for m in part

@@ -90,7 +90,7 @@ class _PairEstimator:
         self.guided = self._guided()
 
     def _guided(self) -> IntArray | None:
-        """The compatible samples, shuffled, when there are too many to try them all.
+        """Ranked compatible samples when there are too many samples to try them all.
 
         (:mod:`service.pose.consistency`; None: RANSAC draws them as usual.)
         """

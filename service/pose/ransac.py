@@ -198,7 +198,7 @@ def ransac(estimator: Estimator[ModelBatch], options: RansacOptions) -> RansacRe
     listed, exhaustive = _sample_list(estimator, options)
     best: tuple[float, int, ModelBatch | None] = (-math.inf, 0, None)
     drawn = scored = position = 0
-    rng = np.random.default_rng(options.seed) if listed is None else None
+    rng = np.random.default_rng(options.seed)
     while True:
         if listed is not None:
             # Without replacement: C(I, s) of the listed samples are all-inlier.
@@ -219,7 +219,6 @@ def ransac(estimator: Estimator[ModelBatch], options: RansacOptions) -> RansacRe
             if not exhaustive:
                 samples = samples[: options.max_iterations - drawn]
         else:
-            assert rng is not None
             limit = max(options.min_iterations, min(
                 options.max_iterations, required_iterations(best[1] / n, s, options.confidence)))
             if drawn >= limit:
