@@ -56,6 +56,18 @@ from service.scene.dataset import load_dataset, save_dataset
 from service.scene.scene_map import load_scene_map, save_scene_map
 
 
+class HelpWithDefaults(argparse.RawDescriptionHelpFormatter):
+    """Help that shows every optional flag's default (and keeps descriptions as written)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        shown = not (action.default is None or action.default is False
+                     or action.default == argparse.SUPPRESS or action.default == [])
+        if shown and action.option_strings and not action.required and "%(default)" not in text:
+            text += " (default: %(default)s)"
+        return text
+
+
 def _floats(text: str, counts: tuple[int, ...], what: str) -> list[float]:
     """Parse comma-separated numbers, requiring one of ``counts`` values."""
     try:

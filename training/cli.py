@@ -24,31 +24,57 @@ import sys
 from pathlib import Path
 from typing import Any
 
+#: Exit status of a training that finished but whose model is not fit to serve (the
+#: warnings of :func:`training.runs.quality_warnings` were printed and are in model.json).
+UNFIT = 3
+
+
 
 def register(sub: Any) -> None:
     """Add this package's commands to the ``reloc`` subparsers."""
+    from service.cli import HelpWithDefaults as HELP
+    from training.train_detector import DetectorTrainConfig
+    from training.train_predictor import PredictorConfig
+
     train = sub.add_parser("train", help="train the ellipse predictor or the detector",
-                           description=__doc__,
-                           formatter_class=argparse.RawDescriptionHelpFormatter)
+                           description="Train the scene's networks on an annotated dataset "
+                           "(reloc map annotate): a resumable run folder, the ONNX export in "
+                           "it at the end. Exit status 3: trained, but the model is not fit "
+                           "to serve (the reason is printed and kept in model.json).")
     kinds = train.add_subparsers(dest="train_command", required=True)
-    pred = kinds.add_parser("predictor", help="the 3D-aware ellipse predictor (paper §4)")
+    pc = PredictorConfig("", "")
+    pred = kinds.add_parser("predictor", help="the 3D-aware ellipse predictor (paper §4)",
+                            formatter_class=HELP)
     _common(pred)
-    pred.add_argument("--epochs", type=int, default=30)
-    pred.add_argument("--size", type=int, default=128, help="crop side px (default 128)")
-    pred.add_argument("--backbone", choices=("small", "vgg19"), default="small")
-    pred.add_argument("--batch", type=int, default=32)
-    pred.add_argument("--lr", type=float, default=1e-3)
+    pred.add_argument("--epochs", type=int, default=pc.epochs, help="training epochs")
+    pred.add_argument("--size", type=int, default=pc.size, help="crop side px")
+    pred.add_argument("--backbone", choices=("lite", "small", "vgg19"), default=pc.backbone,
+                      help="lite: depthwise-separable (~35 MFLOP a 128 px crop); small: the "
+                      "first plain-conv one (~110); vgg19: the paper's")
+    pred.add_argument("--batch", type=int, default=pc.batch, help="crops per step")
+    pred.add_argument("--lr", type=float, default=pc.lr, help="peak learning rate")
+    pred.add_argument("--min-epoch-items", type=int, default=pc.min_epoch_items,
+                      help="an epoch draws at least this many crops (small scenes)")
     pred.set_defaults(func=_train_predictor)
-    det = kinds.add_parser("detector", help="the anchor-free object detector")
+    dc = DetectorTrainConfig("", "")
+    det = kinds.add_parser("detector", help="the anchor-free object detector",
+                           formatter_class=HELP)
     _common(det)
-    det.add_argument("--epochs", type=int, default=30)
-    det.add_argument("--input-size", default="320x240", help="network input WxH")
-    det.add_argument("--batch", type=int, default=16)
-    det.add_argument("--lr", type=float, default=2e-3)
+    det.add_argument("--epochs", type=int, default=dc.epochs, help="training epochs")
+    det.add_argument("--input-size", default=f"{dc.input_width}x{dc.input_height}",
+                     help="network input WxH (multiples of 4)")
+    det.add_argument("--arch", choices=("lite", "centernet-small"), default=dc.arch,
+                     help="lite: inverted residuals, one shared head (~0.5 GFLOP at "
+                     "320x240); centernet-small: the first plain-conv one (~2.5)")
+    det.add_argument("--batch", type=int, default=dc.batch, help="frames per step")
+    det.add_argument("--lr", type=float, default=dc.lr, help="peak learning rate")
+    det.add_argument("--min-epoch-items", type=int, default=dc.min_epoch_items,
+                     help="an epoch draws at least this many frames (small scenes)")
     det.set_defaults(func=_train_detector)
-    demo = kinds.add_parser("demo", help="the bundled demo scene's models, from nothing")
+    demo = kinds.add_parser("demo", help="the bundled demo scene's models, from nothing",
+                            formatter_class=HELP)
     demo.add_argument("--work", type=Path, default=Path("data/demo"),
-                      help="working folder (renders, runs); resumable (default data/demo)")
+                      help="working folder (renders, runs); resumable")
     demo.add_argument("--install", type=Path, default=Path("."),
                       help="checkout whose models/ and scene_maps/ receive the result")
     demo.add_argument("--quick", action="store_true",
@@ -93,9 +119,11 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--map", required=True, help="the scene map the annotations come from")
     p.add_argument("--output", type=Path, required=True, help="run folder (resumed if present)")
     p.add_argument("--val-every", type=int, default=5, help="hold out every n-th view")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seeds the weights and the draws")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--quiet", action="store_true", help="no progress bars or epoch lines")
+    p.add_argument("--no-progress", action="store_true", dest="quiet",
+                   help=argparse.SUPPRESS)  # the old spelling of --quiet
 
 
 def _threads(n: int) -> None:
@@ -110,11 +138,20 @@ def _train_predictor(args: argparse.Namespace) -> int:
 
     _threads(args.threads)
     config = PredictorConfig(args.dataset, args.map, args.epochs, args.size, args.backbone,
-                             args.batch, args.lr, val_every=args.val_every, seed=args.seed)
-    last = train_predictor(config, args.output, not args.no_progress)
+                             args.batch, args.lr, val_every=args.val_every, seed=args.seed,
+                             min_epoch_items=args.min_epoch_items)
+    return _finish(train_predictor(config, args.output, not args.quiet),
+                   args.output / "ellipse_net" / "model.onnx")
+
+
+def _finish(last: dict[str, Any], model: Path) -> int:
+    """Print the last metrics and where the model went; :data:`UNFIT` if it is unfit."""
+    from training.runs import quality_warnings
+
     json.dump(last, sys.stdout, indent=2)
     sys.stdout.write("\n")
-    return 0
+    sys.stderr.write(f"model: {model}\n")
+    return UNFIT if quality_warnings(last) else 0
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -122,8 +159,9 @@ def _size(text: str) -> tuple[int, int]:
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError as exc:
         raise ValueError(f"--input-size must be WxH, got {text!r}") from exc
-    if w % 32 or h % 32:
-        raise ValueError("--input-size: width and height must be multiples of 32")
+    if w <= 0 or h <= 0 or w % 4 or h % 4:
+        raise ValueError(f"--input-size {text}: width and height must be positive multiples "
+                         "of 4 (the heads' stride), e.g. 320x240")
     return w, h
 
 
@@ -133,11 +171,10 @@ def _train_detector(args: argparse.Namespace) -> int:
     _threads(args.threads)
     w, h = _size(args.input_size)
     config = DetectorTrainConfig(args.dataset, args.map, args.epochs, w, h, batch=args.batch,
-                                 lr=args.lr, val_every=args.val_every, seed=args.seed)
-    last = train_detector(config, args.output, not args.no_progress)
-    json.dump(last, sys.stdout, indent=2)
-    sys.stdout.write("\n")
-    return 0
+                                 lr=args.lr, val_every=args.val_every, seed=args.seed,
+                                 arch=args.arch, min_epoch_items=args.min_epoch_items)
+    return _finish(train_detector(config, args.output, not args.quiet),
+                   args.output / "detector" / "model.onnx")
 
 
 def _train_demo(args: argparse.Namespace) -> int:

@@ -50,13 +50,30 @@ class DemoOptions:
     box_jitter_px: float = 1.0
     predictor_epochs: int = 40
     predictor_size: int = 128
-    detector_epochs: int = 30
+    detector_epochs: int = 60
     sample_view: int = 5  # a held-out view (every 5th is held out)
+    min_epoch_items: bool = True  # the trainers' default minimum draws per epoch
 
     @classmethod
     def quick(cls) -> DemoOptions:
         """A few views and one epoch each: checks the recipe end to end in a minute."""
-        return cls(views=24, predictor_epochs=1, predictor_size=64, detector_epochs=1)
+        return cls(views=24, predictor_epochs=1, predictor_size=64, detector_epochs=1,
+                   min_epoch_items=False)
+
+    def predictor_config(self, dataset: Path, scene_map: Path) -> Any:
+        """The recipe's :class:`training.train_predictor.PredictorConfig`."""
+        from training.train_predictor import PredictorConfig
+
+        config = PredictorConfig(str(dataset), str(scene_map), self.predictor_epochs,
+                                 self.predictor_size)
+        return config if self.min_epoch_items else replace(config, min_epoch_items=0)
+
+    def detector_config(self, dataset: Path, scene_map: Path) -> Any:
+        """The recipe's :class:`training.train_detector.DetectorTrainConfig`."""
+        from training.train_detector import DetectorTrainConfig
+
+        config = DetectorTrainConfig(str(dataset), str(scene_map), self.detector_epochs)
+        return config if self.min_epoch_items else replace(config, min_epoch_items=0)
 
 
 def _step(work: Path, name: str, output: Path, timings: dict[str, float], run: Any) -> None:
@@ -76,8 +93,8 @@ def build_demo(options: DemoOptions, work: Path, install: Path) -> dict[str, Any
     from service.synth import tabletop
     from service.synth.boxes import BoxOptions, pick_boxes
     from service.synth.world import RenderOptions, generate
-    from training.train_detector import DetectorTrainConfig, train_detector
-    from training.train_predictor import PredictorConfig, train_predictor
+    from training.train_detector import train_detector
+    from training.train_predictor import train_predictor
 
     work = work.resolve()
     work.mkdir(parents=True, exist_ok=True)
@@ -110,8 +127,8 @@ def build_demo(options: DemoOptions, work: Path, install: Path) -> dict[str, Any
     _step(work, "map build", raw_map, timings, build)
     _step(work, "annotate", annotated, timings, annotate)
     runs = work / "runs"
-    pconf = PredictorConfig(str(annotated), str(raw_map), o.predictor_epochs, o.predictor_size)
-    dconf = DetectorTrainConfig(str(annotated), str(raw_map), o.detector_epochs)
+    pconf = o.predictor_config(annotated, raw_map)
+    dconf = o.detector_config(annotated, raw_map)
     _step(work, "train predictor", runs / "predictor" / "ellipse_net" / "model.onnx", timings,
           lambda: train_predictor(pconf, runs / "predictor"))
     _step(work, "train detector", runs / "detector" / "detector" / "model.onnx", timings,

@@ -468,7 +468,7 @@ def _variant_predictor(ctx: Context, name: str, scene: SceneMap) -> EllipsePredi
     from service.scene.dataset import save_dataset
     from service.scene.scene_map import save_scene_map
     from training.demo import DemoOptions
-    from training.train_predictor import PredictorConfig, train_predictor
+    from training.train_predictor import train_predictor
 
     recipe = DemoOptions.quick() if ctx.quick else DemoOptions()
     work = ctx.output / "ellipsoid_choice" / name
@@ -480,9 +480,9 @@ def _variant_predictor(ctx: Context, name: str, scene: SceneMap) -> EllipsePredi
         save_scene_map(scene, map_path)
         save_dataset(annotate_dataset(scene, images), annotated)
         epochs = recipe.predictor_epochs if ctx.quick else CHOICE_EPOCHS
-        train_predictor(PredictorConfig(str(annotated), str(map_path), epochs,
-                                        recipe.predictor_size, val_every=HELD_OUT_EVERY),
-                        work / "predictor", show_progress=False)
+        config = replace(recipe.predictor_config(annotated, map_path), epochs=epochs,
+                         val_every=HELD_OUT_EVERY)
+        train_predictor(config, work / "predictor", show_progress=False)
     return EllipsePredictor(model)
 
 

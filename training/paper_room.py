@@ -29,7 +29,7 @@ skipped when its output exists; the training runs resume from their checkpoints.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -84,12 +84,13 @@ class RoomPlan:
     predictor_size: int = 128
     detector_epochs: int = 20
     skip_bad: bool = False  # objects boxed in too few views left out of the map
+    min_epoch_items: bool = True  # the trainers' default minimum draws per epoch
 
     @classmethod
     def quick(cls) -> RoomPlan:
         """A few frames and one epoch each."""
         return cls(views=40, predictor_epochs=1, predictor_size=64, detector_epochs=1,
-                   skip_bad=True)
+                   skip_bad=True, min_epoch_items=False)
 
 
 def render_captures(root: Path, plan: RoomPlan) -> dict[str, Path]:
@@ -152,12 +153,14 @@ def train_models(run: Path, dataset: Path, map_path: Path, plan: RoomPlan) -> di
     predictor = run / "predictor" / "ellipse_net" / "model.onnx"
     detector = run / "detector" / "detector" / "model.onnx"
     if not predictor.exists():
-        train_predictor(PredictorConfig(str(dataset), str(map_path), plan.predictor_epochs,
-                                        plan.predictor_size, val_every=VAL_EVERY),
+        pconf = PredictorConfig(str(dataset), str(map_path), plan.predictor_epochs,
+                                plan.predictor_size, val_every=VAL_EVERY)
+        train_predictor(pconf if plan.min_epoch_items else replace(pconf, min_epoch_items=0),
                         run / "predictor", show_progress=False)
     if not detector.exists():
-        train_detector(DetectorTrainConfig(str(dataset), str(map_path), plan.detector_epochs,
-                                           val_every=VAL_EVERY),
+        dconf = DetectorTrainConfig(str(dataset), str(map_path), plan.detector_epochs,
+                                    val_every=VAL_EVERY)
+        train_detector(dconf if plan.min_epoch_items else replace(dconf, min_epoch_items=0),
                        run / "detector", show_progress=False)
     return {"predictor": predictor, "detector": detector}
 

@@ -101,49 +101,91 @@ def write_config(folder: Path, config: dict[str, Any]) -> None:
     path.write_text(json.dumps(config, indent=2) + "\n")
 
 
-def held_out_split(items: list[T], image_of: Callable[[T], Path], val_every: int
-                   ) -> tuple[list[T], list[T]]:
-    """Training and held-out items: every ``val_every``-th image (by name) is held out."""
-    held = set(sorted({image_of(i) for i in items})[::val_every])
+def held_out_images(images: Iterable[Path], val_every: int) -> set[Path]:
+    """The held-out images: every ``val_every``-th of a dataset's images, sorted by path.
+
+    The one split of the project: both trainers, ``reloc eval`` and the paper's experiments
+    take it from *all* the dataset's images, so that a frame is held out by all or by none
+    (counted among the annotated images only, the predictor's stride would drift from the
+    others' wherever frames show no object).
+    """
+    return set(sorted(set(images))[::val_every])
+
+
+def held_out_split(items: list[T], image_of: Callable[[T], Path], val_every: int,
+                   images: Iterable[Path] | None = None) -> tuple[list[T], list[T]]:
+    """Training and held-out items, split by :func:`held_out_images` of ``images``.
+
+    ``images`` are all the dataset's images (default: those of ``items``).
+    """
+    held = held_out_images((image_of(i) for i in items) if images is None else images,
+                           val_every)
     return ([i for i in items if image_of(i) not in held],
             [i for i in items if image_of(i) in held])
+
+
+def epoch_order(rng: np.random.Generator, num_items: int, min_items: int) -> np.ndarray:
+    """One epoch's item indices: a permutation, repeated until there are ``min_items``.
+
+    A small training set (a user's 40 photos) thus still gets enough optimizer steps per
+    epoch for the default epochs to train a network; a large one is one pass.
+    """
+    count = max(num_items, min_items)
+    reps = -(-count // max(num_items, 1))
+    return np.concatenate([rng.permutation(num_items) for _ in range(reps)])[:count]
+
+
+def learning_rate_factor(step: int, total: int, warmup: int) -> float:
+    """Linear warm-up over ``warmup`` steps, then a cosine down to 1 % at ``total``."""
+    if step < warmup:
+        return (step + 1) / warmup
+    progress = min(1.0, (step - warmup) / max(1, total - warmup))
+    return 0.01 + 0.99 * 0.5 * (1 + float(np.cos(np.pi * progress)))
 
 
 def fit(output: Path, net: Any, optimizer: Any, epochs: int, seed: int, num_items: int,
         batch: int, loss_of: Callable[[np.random.Generator, np.ndarray], Any],
         evaluate: Callable[[], dict[str, float]], describe: Callable[[dict[str, Any]], str],
-        show_progress: bool = True) -> dict[str, Any]:
+        show_progress: bool = True, min_epoch_items: int = 0) -> dict[str, Any]:
     """The epoch loop both trainers share, resumable from ``output/checkpoint.pt``.
 
-    Each epoch draws a permutation from ``(seed, epoch)``, calls ``loss_of(rng, indices)``
-    per batch (a scalar tensor, or None to skip the batch), steps ``optimizer`` with a
-    cosine learning-rate schedule over ``epochs``, then logs ``evaluate()`` with the mean
-    loss and the epoch time (:func:`append_metrics`) and saves the checkpoint.
+    Each epoch draws its items from ``(seed, epoch)`` (:func:`epoch_order`: at least
+    ``min_epoch_items``), calls ``loss_of(rng, indices)`` per batch (a scalar tensor, or None
+    to skip the batch) and steps ``optimizer`` at a learning rate warmed up over the first
+    5 % of all steps (at most 200) then cosine-annealed (:func:`learning_rate_factor`), then
+    logs ``evaluate()`` with the mean loss and the epoch time (:func:`append_metrics`) and
+    saves the checkpoint.
 
     Returns:
         The last metrics line (the last logged one when nothing was left to do).
     """
     import torch
 
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, max(1, epochs))
+    steps_per_epoch = -(-max(num_items, min_epoch_items) // batch)
+    total = max(1, epochs * steps_per_epoch)
+    warmup = max(1, min(200, total // 20))
+    for group in optimizer.param_groups:
+        group.setdefault("initial_lr", group["lr"])
     start = 0
     ckpt = output / "checkpoint.pt"
     if ckpt.exists():
         state = torch.load(ckpt, weights_only=True)
         net.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
-        sched.T_max = max(1, epochs)  # the run may have been extended
         start = int(state["epoch"])
     history = read_metrics(output)
     last: dict[str, Any] = history[-1] if history else {}
     for epoch in range(start, epochs):
         rng = np.random.default_rng([seed, epoch])
-        order = rng.permutation(num_items)
+        order = epoch_order(rng, num_items, min_epoch_items)
         net.train()
         losses, t0 = [], time.perf_counter()
-        starts = range(0, num_items, batch)
-        for i in progress(starts, len(starts), f"epoch {epoch + 1}/{epochs}", show_progress):
+        starts = range(0, len(order), batch)
+        for k, i in enumerate(progress(starts, len(starts), f"epoch {epoch + 1}/{epochs}",
+                                       show_progress)):
+            factor = learning_rate_factor(epoch * steps_per_epoch + k, total, warmup)
+            for group in optimizer.param_groups:
+                group["lr"] = group["initial_lr"] * factor
             loss = loss_of(rng, order[i : i + batch])
             if loss is None:
                 continue
@@ -151,12 +193,53 @@ def fit(output: Path, net: Any, optimizer: Any, epochs: int, seed: int, num_item
             loss.backward()
             optimizer.step()
             losses.append(loss.item())
-        sched.step()
         last = {"epoch": epoch + 1, "loss": float(np.mean(losses)) if losses else float("nan"),
                 "seconds": round(time.perf_counter() - t0, 2), **evaluate()}
         append_metrics(output, last)
         torch.save({"model": net.state_dict(), "optimizer": optimizer.state_dict(),
-                    "scheduler": sched.state_dict(), "epoch": epoch + 1}, ckpt)
+                    "epoch": epoch + 1}, ckpt)
         if show_progress:
             sys.stderr.write(f"epoch {epoch + 1}/{epochs}: {describe(last)}\n")
     return last
+
+
+def quality_warnings(metrics: dict[str, Any]) -> list[str]:
+    """What makes a trained model not worth serving, from its last held-out metrics.
+
+    A detector that finds fewer than half the held-out boxes (or whose detections are
+    mostly wrong), a predictor whose ellipses are no better than the boxes' inscribed ones,
+    or a run with nothing held out: each gives one sentence saying what to change.
+    """
+    out = []
+    count = float(metrics.get("val_count", 0.0) or 0.0)
+    if "val_recall" in metrics or "val_iou" in metrics or "val_count" in metrics:
+        if count == 0:
+            out.append("nothing was held out (val_count 0): the model's quality is unknown; "
+                       "annotate more images or lower --val-every")
+    if count and "val_recall" in metrics:
+        recall, precision = float(metrics["val_recall"]), float(metrics["val_precision"])
+        if recall < 0.5:
+            out.append(f"held-out recall {recall:.2f}: the detector misses most objects; train "
+                       "longer (--epochs), check the boxes (reloc map show), or add photos")
+        elif precision < 0.5:
+            out.append(f"held-out precision {precision:.2f}: most detections are wrong; "
+                       "train longer (--epochs) or add photos")
+    if count and "val_iou" in metrics:
+        iou, base = float(metrics["val_iou"]), float(metrics.get("val_inscribed_iou", 0.0))
+        if iou < 0.5:
+            out.append(f"held-out ellipse IoU {iou:.2f}: the predictor has not learnt the "
+                       "ellipses; train longer (--epochs) or check the map (reloc map show)")
+        elif iou < base - 0.01:
+            out.append(f"held-out ellipse IoU {iou:.3f} is below the inscribed ellipses' "
+                       f"{base:.3f}: serve the boxes' inscribed ellipses instead, or train "
+                       "longer")
+    return out
+
+
+def announce(warnings: list[str], what: str) -> None:
+    """Write the warnings of a model as a banner on stderr (nothing when there are none)."""
+    if not warnings:
+        return
+    bar = "!" * 78
+    lines = [bar, f"WARNING: {what} is not fit to serve:", *(f"  - {w}" for w in warnings), bar]
+    sys.stderr.write("\n".join(lines) + "\n")

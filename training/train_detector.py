@@ -8,6 +8,7 @@ at box IoU 0.5 of the decoded detections above the score threshold.
 
 from __future__ import annotations
 
+import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -15,6 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from service.scene.dataset import load_dataset
 from service.scene.scene_map import SceneMap, load_scene_map
 from training.data.augment import AugmentOptions
 from training.data.crops import ImageCache
@@ -27,12 +29,19 @@ from training.data.detections import (
 from training.evaluate import match_boxes
 from training.export.onnx_export import export_detector
 from training.models.detector import (
-    CenterDetector,
     DetectorConfig,
     DetectorWithDecoding,
+    build_detector,
     detector_loss,
 )
-from training.runs import fit, git_commit, held_out_split, write_config
+from training.runs import (
+    announce,
+    fit,
+    git_commit,
+    held_out_split,
+    quality_warnings,
+    write_config,
+)
 
 
 @dataclass(frozen=True)
@@ -41,20 +50,29 @@ class DetectorTrainConfig:
 
     dataset: str
     map: str
-    epochs: int = 40
+    epochs: int = 30
     input_width: int = 320
     input_height: int = 240
-    width: int = 16
+    width: int = 48
     batch: int = 16
-    lr: float = 2e-3
+    lr: float = 4e-3
     val_every: int = 5
     min_visible: float = 0.3
     score_threshold: float = 0.3
     seed: int = 0
+    arch: str = "lite"
+    min_epoch_items: int = 512
+
+    @classmethod
+    def from_json(cls, raw: dict[str, Any]) -> DetectorTrainConfig:
+        """A run folder's ``config.json``; runs from before ``arch`` are centernet-small."""
+        return cls(**{"arch": "centernet-small", **raw})
 
 
 def _batch(items: list[DetectionTargets]) -> tuple[torch.Tensor, ...]:
+    """Images (B, 3, H, W) float in [0, 1], channels-last in memory, then the targets."""
     x = torch.tensor(np.stack([t.image for t in items])).permute(0, 3, 1, 2).float() / 255
+    x = x.contiguous(memory_format=torch.channels_last)
     return (x, *(torch.tensor(np.stack([getattr(t, k) for t in items]))
                  for k in ("heatmap", "size", "offset", "mask")))
 
@@ -89,15 +107,16 @@ def train_detector(config: DetectorTrainConfig, output: Path, show_progress: boo
     """Run (or resume) a detector run; returns the last metrics line."""
     scene = load_scene_map(config.map)
     labels = scene_labels(scene)
+    images = load_dataset(Path(config.dataset))
     train_set, val_set = held_out_split(
-        detection_samples(Path(config.dataset), labels, scene.category_id_to_label,
-                          config.min_visible), lambda s: s.image, config.val_every)
+        detection_samples(images, labels, scene.category_id_to_label, config.min_visible),
+        lambda s: s.image, config.val_every, [im.path for im in images])
     if not train_set:
         raise ValueError(f"{config.dataset}: no frames to train on")
     output.mkdir(parents=True, exist_ok=True)
     write_config(output, asdict(config))
     torch.manual_seed(config.seed)
-    net = build_net(config, len(labels))
+    net = build_net(config, len(labels)).to(memory_format=torch.channels_last)
     size = (config.input_width, config.input_height)
     augment, images = AugmentOptions(), ImageCache()
 
@@ -114,8 +133,11 @@ def train_detector(config: DetectorTrainConfig, output: Path, show_progress: boo
     opt = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=1e-4)
     last = fit(output, net, opt, config.epochs, config.seed, len(train_set), config.batch,
                loss_of, lambda: evaluate(DetectorWithDecoding(net), val_set, config,
-                                         len(labels), images), describe, show_progress)
-    export(net, config, output / "detector", last)
+                                         len(labels), images), describe, show_progress,
+               config.min_epoch_items)
+    path = export(net, config, output / "detector", last)
+    if show_progress:
+        sys.stderr.write(f"wrote {path}\n")
     return last
 
 
@@ -124,17 +146,25 @@ def scene_labels(scene: SceneMap) -> list[str]:
     return sorted(set(scene.category_id_to_label.values()))
 
 
-def build_net(config: DetectorTrainConfig, num_classes: int) -> CenterDetector:
+def build_net(config: DetectorTrainConfig, num_classes: int) -> torch.nn.Module:
     """The network a run's configuration describes (fresh weights)."""
-    return CenterDetector(DetectorConfig(config.input_width, config.input_height, num_classes,
-                                         config.width))
+    return build_detector(DetectorConfig(config.input_width, config.input_height, num_classes,
+                                         config.width, arch=config.arch))
 
 
-def export(net: CenterDetector, config: DetectorTrainConfig, folder: Path,
+def export(net: torch.nn.Module, config: DetectorTrainConfig, folder: Path,
            metrics: dict[str, Any]) -> Path:
-    """ONNX export (decoding included) with the metadata of the detector contract."""
+    """ONNX export (decoding included) with the metadata of the detector contract.
+
+    The held-out metrics go with it, and the warnings of a model unfit to serve
+    (:func:`training.runs.quality_warnings`), which are also announced on stderr.
+    """
     scene = load_scene_map(config.map)
-    return export_detector(DetectorWithDecoding(net), folder, {
+    warnings = quality_warnings(metrics)
+    announce(warnings, f"the detector in {folder}")
+    return export_detector(DetectorWithDecoding(net.to(memory_format=torch.contiguous_format)),
+                           folder, {
         "labels": scene_labels(scene), "scene": scene.name,
         "score_threshold": config.score_threshold, "training_commit": git_commit(),
-        "metrics": {k: v for k, v in metrics.items() if k.startswith("val")}})
+        "metrics": {k: v for k, v in metrics.items() if k.startswith("val")},
+        "warnings": warnings})

@@ -3,15 +3,20 @@
 The run folder (see :mod:`training.runs`) gets ``config.json``, ``checkpoint.pt``,
 ``metrics.jsonl``, ``curves.png`` and, at the end, the ONNX export in ``ellipse_net/``.
 
-Held-out views are every ``val_every``-th image of the dataset. Each epoch reports, on them,
+Held-out views are every ``val_every``-th image of the dataset (by name, among all its
+images: :func:`training.runs.held_out_split`). Each epoch reports, on them,
 the mean IoU in the image between the ground-truth ellipse and (a) the predicted ellipse,
 (b) the axis-aligned ellipse inscribed in the same box (the paper's baseline), both for the
 exact box of the ground-truth ellipse and for a detector-like box (each side moved by
-N(0, ``val_jitter`` × the box size), fixed draws).
+N(0, ``val_jitter`` × the box size), fixed draws). An epoch is a pass over the training
+crops, or ``min_epoch_items`` draws from them when there are fewer. At the end, a predictor
+no better than the inscribed ellipses is announced as unfit
+(:func:`training.runs.quality_warnings`), and its ``model.json`` says so.
 """
 
 from __future__ import annotations
 
+import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -23,13 +28,21 @@ from service.geometry.ellipse import Ellipse
 from service.geometry.iou import ellipse_iou
 from service.geometry.multibin import MultiBin
 from service.inference.predictor import decode_ellipses
+from service.scene.dataset import load_dataset
 from service.scene.scene_map import load_scene_map
 from training.data.augment import AugmentOptions
 from training.data.crops import CropTargets, ImageCache, Sample, jitter_box, make_crop, samples
 from training.export.onnx_export import export_ellipse_net
 from training.models.ellipse_net import EllipseNet, EllipseNetConfig
 from training.models.loss import multibin_loss
-from training.runs import fit, git_commit, held_out_split, write_config
+from training.runs import (
+    announce,
+    fit,
+    git_commit,
+    held_out_split,
+    quality_warnings,
+    write_config,
+)
 
 
 @dataclass(frozen=True)
@@ -40,9 +53,9 @@ class PredictorConfig:
     map: str
     epochs: int = 30
     size: int = 128
-    backbone: str = "small"
+    backbone: str = "lite"
     batch: int = 32
-    lr: float = 1e-3
+    lr: float = 2e-3
     num_bins: int = 4
     overlap: float = 0.2
     width: int = 32
@@ -50,10 +63,12 @@ class PredictorConfig:
     val_jitter: float = 0.05
     margin: float = 0.1
     seed: int = 0
+    min_epoch_items: int = 2048
 
 
 def _batch(items: list[CropTargets]) -> tuple[torch.Tensor, ...]:
     x = torch.tensor(np.stack([c.crop for c in items])).permute(0, 3, 1, 2).float() / 255
+    x = x.contiguous(memory_format=torch.channels_last)
     return (x, torch.tensor(np.stack([c.center for c in items])).float(),
             torch.tensor(np.stack([c.axes for c in items])).float(),
             torch.tensor(np.stack([c.covering for c in items])),
@@ -112,14 +127,15 @@ def train_predictor(config: PredictorConfig, output: Path, show_progress: bool =
     """Run (or resume) a predictor run; returns the last metrics line."""
     scene = load_scene_map(config.map)
     ids = scene.object_ids.tolist()
-    train_set, val_set = held_out_split(samples(Path(config.dataset), ids),
-                                        lambda s: s.image, config.val_every)
+    images = load_dataset(Path(config.dataset))
+    train_set, val_set = held_out_split(samples(images, ids), lambda s: s.image,
+                                        config.val_every, [im.path for im in images])
     if not train_set:
         raise ValueError(f"{config.dataset}: no usable annotation of the map's objects")
     output.mkdir(parents=True, exist_ok=True)
     write_config(output, asdict(config))
     torch.manual_seed(config.seed)
-    net = build_net(config, len(ids))
+    net = build_net(config, len(ids)).to(memory_format=torch.channels_last)
     mb = MultiBin(config.num_bins, config.overlap)
     augment, images = AugmentOptions(), ImageCache()
 
@@ -135,8 +151,11 @@ def train_predictor(config: PredictorConfig, output: Path, show_progress: bool =
 
     last = fit(output, net, torch.optim.Adam(net.parameters(), lr=config.lr), config.epochs,
                config.seed, len(train_set), config.batch, loss_of,
-               lambda: evaluate(net, val_set, config, images), describe_epoch, show_progress)
-    export_predictor(net, config, output / "ellipse_net", last)
+               lambda: evaluate(net, val_set, config, images), describe_epoch, show_progress,
+               config.min_epoch_items)
+    path = export_predictor(net, config, output / "ellipse_net", last)
+    if show_progress:
+        sys.stderr.write(f"wrote {path}\n")
     return last
 
 
@@ -148,13 +167,20 @@ def build_net(config: PredictorConfig, num_objects: int) -> EllipseNet:
 
 def export_predictor(net: EllipseNet, config: PredictorConfig, folder: Path,
                      metrics: dict[str, Any]) -> Path:
-    """ONNX export with the metadata the server reads (objects, bins, margin, commit)."""
+    """ONNX export with the metadata the server reads (objects, bins, margin, commit).
+
+    The held-out metrics go with it, and the warnings of a model unfit to serve
+    (:func:`training.runs.quality_warnings`), which are also announced on stderr.
+    """
     scene = load_scene_map(config.map)
-    return export_ellipse_net(net, folder, {
+    warnings = quality_warnings(metrics)
+    announce(warnings, f"the ellipse predictor in {folder}")
+    return export_ellipse_net(net.to(memory_format=torch.contiguous_format), folder, {
         "object_ids": scene.object_ids.tolist(),
         "labels": [scene.label(o.category_id) for o in scene.objects], "scene": scene.name,
         "margin": config.margin, "overlap": config.overlap, "training_commit": git_commit(),
-        "metrics": {k: v for k, v in metrics.items() if k.startswith("val")}})
+        "metrics": {k: v for k, v in metrics.items() if k.startswith("val")},
+        "warnings": warnings})
 
 
 def describe_epoch(line: dict[str, Any]) -> str:

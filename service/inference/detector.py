@@ -10,8 +10,12 @@ The contract (``model.json`` beside ``model.onnx``, or the same keys as ONNX met
 ``channels``        ``"RGB"`` (default) or ``"BGR"``; ``scale`` (default 1/255), ``mean``
                     and ``std`` (per channel, after scaling; default 0 and 1)
 ``score_threshold`` default 0.3; ``nms_iou`` default 0.5 (used when the layout needs NMS)
+``input_format``    ``"float_nchw"`` (default): one float32 tensor (1, 3, H, W), scaled and
+                    normalized here; ``"uint8_nhwc"``: the letterboxed pixels as they are,
+                    (1, H, W, 3) uint8, converted and normalized inside the graph (our own
+                    exports; ``scale``, ``mean`` and ``std`` are then not used)
 
-Input: one float32 tensor (1, 3, H, W). Layouts:
+Layouts:
 
 * ``boxes_scores_labels`` — three outputs ``boxes`` (1, K, 4) or (K, 4) ``[x1, y1, x2, y2]``
   in input px, ``scores`` (1, K) or (K,), ``labels`` (1, K) or (K,) class indices; boxes are
@@ -38,6 +42,7 @@ from service.geometry.types import FloatArray
 from service.inference.runtime import OnnxModel
 
 LAYOUTS = ("boxes_scores_labels", "yolo")
+INPUT_FORMATS = ("float_nchw", "uint8_nhwc")
 PAD_VALUE = 114
 
 
@@ -56,6 +61,7 @@ class DetectorInfo:
     score_threshold: float = 0.3
     nms_iou: float = 0.5
     outputs: dict[str, str] = field(default_factory=dict)
+    input_format: str = "float_nchw"
 
     @classmethod
     def from_metadata(cls, meta: dict[str, Any]) -> DetectorInfo:
@@ -77,11 +83,15 @@ class DetectorInfo:
         if len(mean) != 3 or len(std) != 3 or min(std) <= 0:
             raise ValueError("mean and std need 3 values, std > 0")
         outputs = {str(k): str(v) for k, v in dict(meta.get("outputs", {})).items()}
+        input_format = str(meta.get("input_format", "float_nchw"))
+        if input_format not in INPUT_FORMATS:
+            raise ValueError(f"unknown input_format {input_format!r} "
+                             f"(known: {', '.join(INPUT_FORMATS)})")
         return cls(layout, (w, h), tuple(str(v) for v in meta["labels"]), channels,
                    float(meta.get("scale", 1 / 255)), (mean[0], mean[1], mean[2]),
                    (std[0], std[1], std[2]), resize,
                    float(meta.get("score_threshold", 0.3)), float(meta.get("nms_iou", 0.5)),
-                   outputs)
+                   outputs, input_format)
 
 
 @dataclass(frozen=True)
@@ -97,22 +107,47 @@ def letterbox_matrix(width: int, height: int, input_size: tuple[int, int],
                      stretch: bool = False) -> FloatArray:
     """The (3, 3) map from frame px to network-input px (scale, then centring pad).
 
-    Pixel centres sit at integers in both images, so ``x_in = s (x + 0.5) - 0.5 + pad``.
+    The frame is resized to whole pixels (``round(s·width) × round(s·height)``) and padded by
+    whole pixels, so that :func:`letterbox` can resize it with area averaging. Pixel centres
+    sit at integers in both images: ``x_in = s_x (x + 0.5) - 0.5 + pad_x`` with ``s_x`` the
+    resized width over the frame's.
     """
     W, H = input_size
     sx, sy = W / width, H / height
     if not stretch:
         sx = sy = min(sx, sy)
-    px, py = (W - sx * width) / 2, (H - sy * height) / 2
+    nw, nh = max(1, min(W, round(sx * width))), max(1, min(H, round(sy * height)))
+    sx, sy = nw / width, nh / height
+    px, py = (W - nw) // 2, (H - nh) // 2
     return np.array([[sx, 0.0, 0.5 * sx - 0.5 + px], [0.0, sy, 0.5 * sy - 0.5 + py],
                      [0.0, 0.0, 1.0]])
 
 
 def letterbox(image: np.ndarray, A: FloatArray, input_size: tuple[int, int]) -> np.ndarray:
-    """Resample an (H, W, 3) uint8 frame through the map ``A`` into the network input size."""
+    """Resample an (H, W, 3) uint8 frame through the map ``A`` into the network input size.
+
+    A map of :func:`letterbox_matrix` is a resize (area averaging when it shrinks, so a
+    large photo does not alias) and a grey pad; any other affine map is resampled
+    bilinearly, grey outside the frame.
+    """
+    W, H = input_size
+    h, w = image.shape[:2]
+    nw, nh = A[0, 0] * w, A[1, 1] * h
+    px, py = A[0, 2] - 0.5 * A[0, 0] + 0.5, A[1, 2] - 0.5 * A[1, 1] + 0.5
+    whole = np.allclose([nw, nh, px, py], np.round([nw, nh, px, py]), atol=1e-6)
+    if whole and A[0, 1] == 0 and A[1, 0] == 0 and nw >= 1 and nh >= 1:
+        nw, nh, px, py = (round(float(v)) for v in (nw, nh, px, py))
+        if px >= 0 and py >= 0 and px + nw <= W and py + nh <= H:
+            shrink = nw < w or nh < h
+            resized = cv2.resize(image, (nw, nh),
+                                 interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+            if (nw, nh) == (W, H):
+                return np.asarray(resized)
+            out = np.full((H, W, *image.shape[2:]), PAD_VALUE, np.uint8)
+            out[py : py + nh, px : px + nw] = resized
+            return out
     return np.asarray(cv2.warpAffine(image, np.asarray(A[:2], np.float64), input_size,
-                                     flags=cv2.INTER_AREA if A[0, 0] < 1 else cv2.INTER_LINEAR,
-                                     borderMode=cv2.BORDER_CONSTANT,
+                                     flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                                      borderValue=(PAD_VALUE, PAD_VALUE, PAD_VALUE)))
 
 
@@ -158,16 +193,24 @@ class Detector:
         return chosen
 
     def input_tensor(self, image_rgb: np.ndarray) -> tuple[np.ndarray, FloatArray]:
-        """The network input (1, 3, H, W) float32 of an RGB frame and the frame → input map."""
+        """The network input of an RGB frame and the frame → input map.
+
+        (1, H, W, 3) uint8 for ``uint8_nhwc`` models, else (1, 3, H, W) float32 scaled and
+        normalized as the metadata says.
+        """
         info = self.info
         A = letterbox_matrix(image_rgb.shape[1], image_rgb.shape[0], info.input_size,
                              info.resize == "stretch")
-        x = letterbox(image_rgb, A, info.input_size).astype(np.float32)
+        pixels = letterbox(image_rgb, A, info.input_size)
         if info.channels == "BGR":
-            x = x[:, :, ::-1]
+            pixels = pixels[:, :, ::-1]
+        if info.input_format == "uint8_nhwc":
+            return np.ascontiguousarray(pixels[None]), A
+        x = cv2.dnn.blobFromImage(np.ascontiguousarray(pixels), info.scale)  # (1, 3, H, W)
         mean, std = np.array(info.mean, np.float32), np.array(info.std, np.float32)
-        x = (x * np.float32(info.scale) - mean) / std
-        return np.ascontiguousarray(x.transpose(2, 0, 1)[None], np.float32), A
+        if mean.any() or (std != 1).any():
+            x = (x - mean[None, :, None, None]) / std[None, :, None, None]
+        return np.ascontiguousarray(x, np.float32), A
 
     def detect(self, image_rgb: np.ndarray) -> Detections:
         """Detections of one RGB frame (H, W, 3) uint8, in frame pixels, best first."""

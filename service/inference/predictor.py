@@ -1,8 +1,10 @@
 """The ellipse predictor at run time: crops → one ONNX call → ellipses in the image frame.
 
-The ONNX graph (``training/export``) takes ``crops`` (B, 3, S, S) float RGB in [0, 1] and
-returns, per crop and per scene object, ``center`` and ``axes`` (B, M, 2) as fractions of S,
-``bin_scores`` (B, M, n) and ``corrections`` (B, M, n, 2). Its metadata (``model.json`` beside
+The ONNX graph (``training/export``) takes ``crops`` — (B, S, S, 3) uint8 RGB for
+``input_format: "uint8_nhwc"`` (our exports), or (B, 3, S, S) float RGB in [0, 1] for
+``"float_nchw"`` (the default, models exported before) — and returns, per crop and per scene
+object, ``center`` and ``axes`` (B, M, 2) as fractions of S, ``bin_scores`` (B, M, n) and
+``corrections`` (B, M, n, 2). Its metadata (``model.json`` beside
 the file, or the ONNX ``metadata_props``) gives S, the MultiBin layout, the crop margin and
 which object each head predicts.
 
@@ -37,21 +39,27 @@ class PredictorInfo:
         multibin: the angle bins it was trained with.
         margin: relative margin of the square crop around a box.
         object_ids: the scene object each head predicts, in head order (M,).
+        input_format: ``"uint8_nhwc"`` or ``"float_nchw"`` (see the module).
     """
 
     input_size: int
     multibin: MultiBin
     margin: float
     object_ids: tuple[int, ...]
+    input_format: str = "float_nchw"
 
     @classmethod
     def from_metadata(cls, meta: dict[str, Any]) -> PredictorInfo:
         """Read the metadata written by the exporter (raises KeyError/ValueError if wrong)."""
         if meta.get("kind") != "ellipse_predictor":
             raise ValueError(f"not an ellipse predictor model (kind {meta.get('kind')!r})")
+        input_format = str(meta.get("input_format", "float_nchw"))
+        if input_format not in ("float_nchw", "uint8_nhwc"):
+            raise ValueError(f"unknown input_format {input_format!r}")
         return cls(int(meta["input_size"]), MultiBin(int(meta["num_bins"]),
                                                      float(meta["overlap"])),
-                   float(meta["margin"]), tuple(int(i) for i in meta["object_ids"]))
+                   float(meta["margin"]), tuple(int(i) for i in meta["object_ids"]),
+                   input_format)
 
 
 def decode_ellipses(center: FloatArray, axes: FloatArray, scores: FloatArray,
@@ -86,14 +94,18 @@ class EllipsePredictor:
         self.heads = {oid: i for i, oid in enumerate(self.info.object_ids)}
 
     def crops(self, image_rgb: np.ndarray, boxes: FloatArray) -> tuple[np.ndarray, FloatArray]:
-        """The network input (B, 3, S, S) float32 and the crop maps (B, 3, 3) of boxes (B, 4)."""
+        """The network input of boxes (B, 4) and the crop maps (B, 3, 3).
+
+        (B, S, S, 3) uint8 for ``uint8_nhwc`` models, else (B, 3, S, S) float32 in [0, 1].
+        """
         s = self.info.input_size
         H = crop_from_image(np.asarray(boxes, float).reshape(-1, 4), s, self.info.margin)
-        batch = np.empty((len(H), 3, s, s), np.float32)
+        batch = np.empty((len(H), s, s, 3), np.uint8)
         for i, h in enumerate(H):
-            batch[i] = warp_crop(image_rgb, h, s).transpose(2, 0, 1)
-        batch *= 1 / 255
-        return batch, H
+            warp_crop(image_rgb, h, s, out=batch[i])
+        if self.info.input_format == "uint8_nhwc":
+            return batch, H
+        return np.ascontiguousarray(batch.transpose(0, 3, 1, 2), np.float32) * (1 / 255), H
 
     def predict_heads(self, image_rgb: np.ndarray, boxes: FloatArray) -> Ellipse:
         """Every head's ellipse for every box (B, M), image px; one network call per frame.

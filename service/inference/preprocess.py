@@ -8,14 +8,25 @@ import numpy as np
 from service.geometry.types import FloatArray
 
 
-def warp_crop(image: np.ndarray, crop_from_image: FloatArray, out_size: int) -> np.ndarray:
+def warp_crop(image: np.ndarray, crop_from_image: FloatArray, out_size: int,
+              out: np.ndarray | None = None) -> np.ndarray:
     """The ``out_size`` × ``out_size`` crop seen through a (3, 3) image → crop homography.
 
-    Bilinear; outside the image the border pixels are repeated ("padded at borders").
+    Bilinear; outside the image the border pixels are repeated ("padded at borders"). An
+    affine map (last row ``[0, 0, 1]``: every crop the server takes) is resampled by
+    ``warpAffine`` (the same pixels as ``warpPerspective`` within one grey level, in an
+    eighth of its time). ``out``, when given, receives the crop (``(out_size, out_size,
+    C)``, the image's dtype).
     """
-    return np.asarray(cv2.warpPerspective(
-        image, np.asarray(crop_from_image, np.float64), (out_size, out_size),
-        flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE))
+    H = np.asarray(crop_from_image, np.float64)
+    size = (out_size, out_size)
+    if H[2, 0] == 0 and H[2, 1] == 0 and H[2, 2] == 1:
+        crop = cv2.warpAffine(image, H[:2], size, dst=out, flags=cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_REPLICATE)
+    else:
+        crop = cv2.warpPerspective(image, H, size, dst=out, flags=cv2.INTER_LINEAR,
+                                   borderMode=cv2.BORDER_REPLICATE)
+    return np.asarray(crop)
 
 
 def to_rgb(image: np.ndarray) -> np.ndarray:

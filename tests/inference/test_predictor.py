@@ -61,3 +61,31 @@ def test_server_predictions_equal_the_training_path(tmp_path: Path,
     np.testing.assert_allclose(got.axes, expected.axes, atol=1e-2)
     np.testing.assert_allclose(np.cos(2 * (got.angle - expected.angle)), 1.0, atol=1e-4)
     assert predictor.info.object_ids == (11, 12) and predictor.info.input_size == 64
+
+
+def test_a_model_exported_before_uint8_inputs_still_serves_the_same(
+        tmp_path: Path, rng: np.random.Generator) -> None:
+    """Float (B, 3, S, S) graphs without ``input_format`` (exports before the lite nets)."""
+    import json
+
+    torch.manual_seed(5)
+    net = EllipseNet(EllipseNetConfig(input_size=64, num_objects=1, backbone="small",
+                                      width=8)).eval()
+    meta = {"object_ids": [3], "labels": ["mug"], "margin": 0.1, "overlap": 0.2}
+    new = export_ellipse_net(net, tmp_path / "new", meta)
+    old = tmp_path / "old"
+    old.mkdir()
+    torch.onnx.export(net, (torch.rand(2, 3, 64, 64),), str(old / "model.onnx"),
+                      input_names=["crops"], output_names=["center", "axes", "bin_scores",
+                                                           "corrections"],
+                      opset_version=17, dynamo=False, dynamic_axes={"crops": {0: "b"}})
+    old_meta = {k: v for k, v in json.loads((tmp_path / "new" / "model.json").read_text()
+                                            ).items() if k != "input_format"}
+    (old / "model.json").write_text(json.dumps(old_meta))
+    frame = rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)
+    boxes = random_ellipses(rng, 4).box()
+    a = EllipsePredictor(new, threads=1)
+    b = EllipsePredictor(old / "model.onnx", threads=1)
+    assert (a.info.input_format, b.info.input_format) == ("uint8_nhwc", "float_nchw")
+    got, want = a.predict(frame, boxes, [3] * 4), b.predict(frame, boxes, [3] * 4)
+    np.testing.assert_allclose(got.as_params(), want.as_params(), atol=1e-3)

@@ -75,7 +75,8 @@ def test_a_short_training_run_learns_and_resumes(annotated: tuple[Path, list[int
 
     path, _ = annotated
     config = PredictorConfig(str(path), str(path.parent.parent / "map.json"), epochs=2,
-                             size=64, batch=16, lr=3e-3, width=8, val_every=4)
+                             size=64, batch=16, lr=3e-3, width=8, val_every=4,
+                             min_epoch_items=0)
     run = tmp_path / "run"
     first = train_predictor(config, run, show_progress=False)
     assert first["epoch"] == 2 and np.isfinite(first["loss"]) and first["val_count"] > 0
@@ -96,7 +97,7 @@ def test_a_short_training_run_learns_and_resumes(annotated: tuple[Path, list[int
     import onnxruntime as ort
 
     assert main(["export", str(run), "--output", str(tmp_path / "again")]) == 0
-    x = np.random.default_rng(0).random((2, 3, 64, 64), dtype=np.float32)
+    x = np.random.default_rng(0).integers(0, 256, (2, 64, 64, 3), dtype=np.uint8)
     first, second = (ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]).run(
         None, {"crops": x}) for p in (run / "ellipse_net" / "model.onnx",
                                       tmp_path / "again" / "model.onnx"))

@@ -6,14 +6,15 @@ from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
+import pytest
 import torch
 
 from training.data.detections import centernet_targets
 from training.export.onnx_export import export_detector
 from training.models.detector import (
-    CenterDetector,
     DetectorConfig,
     DetectorWithDecoding,
+    build_detector,
     decode_peaks,
     detector_loss,
 )
@@ -42,7 +43,8 @@ def test_perfect_heads_decode_to_the_target_boxes(rng: np.random.Generator) -> N
     np.testing.assert_allclose(scores[0].numpy(), 1.0, atol=1e-5)
 
 
-def test_it_learns_a_few_frames_and_exports_the_same_boxes(tmp_path: Path,
+@pytest.mark.parametrize("arch", ["lite", "centernet-small"])
+def test_it_learns_a_few_frames_and_exports_the_same_boxes(tmp_path: Path, arch: str,
                                                           rng: np.random.Generator) -> None:
     torch.manual_seed(0)
     size = (96, 64)
@@ -58,7 +60,8 @@ def test_it_learns_a_few_frames_and_exports_the_same_boxes(tmp_path: Path,
     x = torch.tensor(np.stack(images)).permute(0, 3, 1, 2).float() / 255
     stacked = [torch.tensor(np.stack([getattr(t, k) for t in targets]))
                for k in ("heatmap", "size", "offset", "mask")]
-    net = CenterDetector(DetectorConfig(96, 64, 1, width=8, max_detections=10))
+    net = build_detector(DetectorConfig(96, 64, 1, width=16 if arch == "lite" else 8,
+                                        max_detections=10, arch=arch))
     opt = torch.optim.Adam(net.parameters(), lr=3e-3)
     net.train()
     first = detector_loss(net(x), *stacked)["total"].item()
@@ -73,7 +76,8 @@ def test_it_learns_a_few_frames_and_exports_the_same_boxes(tmp_path: Path,
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     with torch.no_grad():
         want = [t.numpy() for t in model(x[:1])]
-    got = session.run(["boxes", "scores", "labels"], {"images": x[:1].numpy()})
+    pixels = np.stack(images[:1])  # the graph takes (1, H, W, 3) uint8 as the server has it
+    got = session.run(["boxes", "scores", "labels"], {"images": pixels})
     np.testing.assert_allclose(got[1], want[1], atol=1e-4)
     strong = want[1][0] > 0.05  # ordering among near-zero scores may differ
     np.testing.assert_allclose(got[0][0][strong], want[0][0][strong], atol=1e-3)

@@ -88,13 +88,14 @@ def test_onnx_export_matches_torch_and_carries_metadata(tmp_path: Path) -> None:
     net = EllipseNet(EllipseNetConfig(input_size=64, num_objects=2, width=8)).eval()
     path = export_ellipse_net(net, tmp_path / "ellipse_net" / "1",
                               {"object_ids": [3, 5], "labels": ["mug", "mug"], "commit": "test"})
-    x = torch.rand(3, 3, 64, 64)
+    pixels = torch.randint(0, 256, (3, 64, 64, 3), dtype=torch.uint8)  # as the server has them
     with torch.no_grad():
-        expected = [t.numpy() for t in net(x)]
+        expected = [t.numpy() for t in net(pixels.permute(0, 3, 1, 2).float() / 255)]
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    got = session.run(None, {"crops": x.numpy()})
+    got = session.run(None, {"crops": pixels.numpy()})
     for e, g in zip(expected, got, strict=True):
         np.testing.assert_allclose(g, e, atol=1e-4)
     meta = {p.key: json.loads(p.value) for p in onnx.load(str(path)).metadata_props}
     assert meta["object_ids"] == [3, 5] and meta["num_bins"] == 4 and meta["input_size"] == 64
+    assert meta["input_format"] == "uint8_nhwc" and meta["backbone"] == "lite"
     assert json.loads((path.parent / "model.json").read_text()) == meta

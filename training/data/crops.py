@@ -19,8 +19,13 @@ from service.geometry.crop import crop_from_image
 from service.geometry.ellipse import Ellipse
 from service.geometry.multibin import MultiBin
 from service.inference.preprocess import warp_crop
-from service.scene.dataset import load_dataset
-from training.data.augment import AugmentOptions, photometric, random_homography
+from service.scene.dataset import PosedImage, load_dataset
+from training.data.augment import (
+    AugmentOptions,
+    lower_resolution,
+    photometric,
+    random_homography,
+)
 
 
 @dataclass(frozen=True)
@@ -47,11 +52,15 @@ class CropTargets:
     crop_from_image: np.ndarray  # (3, 3) image px -> crop px (augmentation included)
 
 
-def samples(dataset: Path, object_ids: list[int], min_visible: float = 0.6) -> list[Sample]:
-    """Every annotation with an ellipse, enough of it in the image, of a known object."""
+def samples(dataset: Path | list[PosedImage], object_ids: list[int], min_visible: float = 0.6
+            ) -> list[Sample]:
+    """Every annotation with an ellipse, enough of it in the image, of a known object.
+
+    ``dataset``: an annotated dataset's path, or its images already loaded.
+    """
     index = {oid: i for i, oid in enumerate(object_ids)}
     out = []
-    for im in load_dataset(dataset):
+    for im in load_dataset(dataset) if isinstance(dataset, Path) else dataset:
         for a in im.annotations:
             if a.ellipse is None or a.object_id not in index:
                 continue
@@ -112,7 +121,7 @@ def make_crop(sample: Sample, size: int, multibin: MultiBin, rng: np.random.Gene
         return None
     crop = warp_crop(image, H, size)[:, :, ::-1]  # RGB
     if rng is not None and augment is not None:
-        crop = photometric(rng, crop, augment)
+        crop = photometric(rng, lower_resolution(rng, crop, augment), augment)
     covering, corr, best = multibin.encode(np.asarray(target.angle))
     return CropTargets(np.ascontiguousarray(crop), target.center / size, target.axes / size,
                        float(target.angle), covering, corr, int(best), sample.object_index,

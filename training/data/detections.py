@@ -3,8 +3,10 @@
 The boxes are those of the projected ellipses (the paper's step vi), the same boxes the
 ellipse predictor is trained around. An example is the frame letterboxed into the network
 input (:func:`service.inference.detector.letterbox_matrix`, shared with the server) after a
-random scale, shift and horizontal flip — axis-aligned maps, so boxes follow exactly — plus
-the colour and blur jitter of the predictor, and CenterNet targets at stride 4.
+random zoom about one of its objects (0.4–2.5× by default), a shift across the border and a
+horizontal flip — axis-aligned maps, so boxes follow exactly — over a random background,
+plus the colour, blur, noise and JPEG changes of :func:`training.data.augment.photometric`,
+and CenterNet targets at stride 4.
 """
 
 from __future__ import annotations
@@ -14,9 +16,12 @@ from pathlib import Path
 
 import numpy as np
 
+import cv2
+
+from service.geometry.types import FloatArray
 from service.inference.detector import letterbox, letterbox_matrix, map_boxes
-from service.scene.dataset import load_dataset
-from training.data.augment import AugmentOptions, photometric
+from service.scene.dataset import PosedImage, load_dataset
+from training.data.augment import AugmentOptions, photometric, random_background, random_zoom
 from training.data.crops import ImageCache
 from training.models.detector import STRIDE
 
@@ -43,12 +48,16 @@ class DetectionTargets:
     mask: np.ndarray     # (1, h, w)
 
 
-def detection_samples(dataset: Path, labels: list[str], category_to_label: dict[int, str],
-                      min_visible: float = 0.3) -> list[DetectionSample]:
-    """Every frame with the boxes of its annotations that are visible enough."""
+def detection_samples(dataset: Path | list[PosedImage], labels: list[str],
+                      category_to_label: dict[int, str], min_visible: float = 0.3
+                      ) -> list[DetectionSample]:
+    """Every frame with the boxes of its annotations that are visible enough.
+
+    ``dataset``: an annotated dataset's path, or its images already loaded.
+    """
     index = {label: i for i, label in enumerate(labels)}
     out = []
-    for im in load_dataset(dataset):
+    for im in load_dataset(dataset) if isinstance(dataset, Path) else dataset:
         boxes, classes = [], []
         for a in im.annotations:
             label = category_to_label.get(a.category_id)
@@ -63,31 +72,42 @@ def detection_samples(dataset: Path, labels: list[str], category_to_label: dict[
     return out
 
 
-def random_affine(rng: np.random.Generator, size: tuple[int, int], max_scale: float = 0.25,
-                  max_shift: float = 0.1) -> np.ndarray:
-    """A random zoom about the centre, shift and horizontal flip (3, 3) in input px."""
-    W, H = size
-    s = rng.uniform(1 - max_scale, 1 + max_scale)
-    flip = -1.0 if rng.random() < 0.5 else 1.0
-    dx, dy = rng.uniform(-max_shift, max_shift, 2) * (W, H)
-    cx, cy = (W - 1) / 2, (H - 1) / 2
-    return np.array([[s * flip, 0, cx - s * flip * cx + dx], [0, s, cy - s * cy + dy],
-                     [0, 0, 1.0]])
-
-
 def make_example(sample: DetectionSample, size: tuple[int, int], num_classes: int,
                  rng: np.random.Generator | None, images: ImageCache,
                  augment: AugmentOptions | None = None) -> DetectionTargets:
-    """The (augmented) input and targets of a frame."""
-    bgr = images(sample.image)
-    A = letterbox_matrix(bgr.shape[1], bgr.shape[0], size)
-    if rng is not None:
-        A = random_affine(rng, size) @ A
-    image = letterbox(np.ascontiguousarray(bgr[:, :, ::-1]), A, size)
-    if rng is not None and augment is not None:
-        image = photometric(rng, image, augment)
+    """The input and targets of a frame: augmented when ``rng`` and ``augment`` are given."""
+    rgb = np.ascontiguousarray(images(sample.image)[:, :, ::-1])
+    A = letterbox_matrix(rgb.shape[1], rgb.shape[0], size)
+    if rng is None or augment is None:
+        return centernet_targets(letterbox(rgb, A, size), map_boxes(sample.boxes, A),
+                                 sample.classes, size, num_classes)
     boxes = map_boxes(sample.boxes, A)
-    return centernet_targets(image, boxes, sample.classes, size, num_classes)
+    A = random_zoom(rng, size, (boxes[:, :2] + boxes[:, 2:]) / 2, augment) @ A
+    image = warp_onto(rgb, A, random_background(rng, size))
+    image = photometric(rng, image, augment)
+    return centernet_targets(image, map_boxes(sample.boxes, A), sample.classes, size,
+                             num_classes)
+
+
+def warp_onto(image: np.ndarray, A: FloatArray, background: np.ndarray) -> np.ndarray:
+    """``image`` (h, w, 3) resampled through the axis-aligned map ``A`` onto ``background``.
+
+    A shrinking map first resizes with area averaging (as a camera farther away would see
+    the scene, without aliasing), then places the result bilinearly; pixels the frame does
+    not cover keep the background.
+    """
+    k = min(abs(A[0, 0]), abs(A[1, 1]))
+    if k < 1:
+        h, w = image.shape[:2]
+        nw, nh = max(1, round(w * k)), max(1, round(h * k))
+        image = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
+        fx, fy = nw / w, nh / h  # frame px from resized px: x = (x' + 0.5) / f - 0.5
+        A = A @ np.array([[1 / fx, 0, 0.5 / fx - 0.5], [0, 1 / fy, 0.5 / fy - 0.5],
+                          [0, 0, 1.0]])
+    H, W = background.shape[:2]
+    return np.asarray(cv2.warpAffine(image, np.asarray(A[:2], np.float64), (W, H),
+                                     dst=background, flags=cv2.INTER_LINEAR,
+                                     borderMode=cv2.BORDER_TRANSPARENT))
 
 
 def centernet_targets(image: np.ndarray, boxes: np.ndarray, classes: np.ndarray,

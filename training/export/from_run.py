@@ -29,7 +29,7 @@ def export_run(run: Path, output: Path) -> Path:
         net = train_predictor.build_net(pconf, len(scene.objects))
         net.load_state_dict(state)
         return train_predictor.export_predictor(net, pconf, output, metrics)
-    dconf = train_detector.DetectorTrainConfig(**raw)
+    dconf = train_detector.DetectorTrainConfig.from_json(raw)
     det = train_detector.build_net(dconf, len(train_detector.scene_labels(scene)))
     det.load_state_dict(state)
     return train_detector.export(det, dconf, output, metrics)

@@ -1,8 +1,16 @@
 """A small anchor-free object detector in plain torch (CenterNet-style, Zhou et al. 2019).
 
 torchvision does not install beside torch 2.13.0 here, and an anchor-free design exports to
-ONNX with ordinary operators. The network sees the frame letterboxed into ``W × H`` px and
-predicts, at stride 4:
+ONNX with ordinary operators. Two architectures (``DetectorConfig.arch``):
+
+* ``"lite"`` (the default): an inverted-residual backbone (MobileNetV2's blocks, strides 2 to
+  32), a feature pyramid of depthwise-separable convolutions back to stride 4 and **one**
+  shared head whose last 1×1 convolution gives every output at once (:class:`LiteDetector`);
+* ``"centernet-small"``: the first design, plain 3×3 convolutions and three full heads
+  (:class:`CenterDetector`), ~7× the FLOPs; kept so that its run folders still export.
+
+The network sees the frame letterboxed into ``W × H`` px (multiples of 4; any such size, the
+pyramid's upsampling follows the encoder's sizes) and predicts, at stride 4:
 
 * ``heatmap`` (B, C, H/4, W/4): per class, the probability that an object's box centre falls
   in that cell (trained against Gaussians splatted at the centres, focal loss);
@@ -23,18 +31,83 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from training.models.blocks import separable, stage
+
 STRIDE = 4
+ARCHITECTURES = ("lite", "centernet-small")
 
 
 @dataclass(frozen=True)
 class DetectorConfig:
-    """Architecture: input size (W, H), classes, width multiplier, detections kept."""
+    """Architecture: input size (W, H), classes, width, detections kept, architecture.
+
+    ``width`` is the pyramid's channel count for ``"lite"`` and the first stage's for
+    ``"centernet-small"``.
+    """
 
     input_width: int = 320
     input_height: int = 240
     num_classes: int = 1
-    width: int = 16
+    width: int = 48
     max_detections: int = 50
+    arch: str = "lite"
+
+
+def build_detector(config: DetectorConfig) -> nn.Module:
+    """The network of a configuration (fresh weights): forward gives (logits, size, offset)."""
+    if config.input_width % STRIDE or config.input_height % STRIDE:
+        raise ValueError(f"input size {config.input_width}x{config.input_height}: width and "
+                         f"height must be multiples of {STRIDE}")
+    if config.arch == "lite":
+        return LiteDetector(config)
+    if config.arch == "centernet-small":
+        return CenterDetector(config)
+    raise ValueError(f"unknown detector architecture {config.arch!r} "
+                     f"(known: {', '.join(ARCHITECTURES)})")
+
+
+#: The lite backbone's stages after the stride-2 stem: (channels, blocks, expansion), at
+#: strides 4, 8, 16 and 32.
+LITE_STAGES = ((24, 2, 4), (40, 3, 4), (80, 3, 4), (128, 2, 4))
+
+
+class LiteDetector(nn.Module):
+    """Inverted-residual encoder, a separable feature pyramid to stride 4, one shared head."""
+
+    def __init__(self, config: DetectorConfig) -> None:
+        super().__init__()
+        self.config = config
+        w = config.width
+        self.stem = nn.Sequential(nn.Conv2d(3, 16, 3, 2, 1, bias=False), nn.BatchNorm2d(16),
+                                  nn.ReLU(inplace=True))
+        chans, cin = [], 16
+        stages = []
+        for cout, blocks, expand in LITE_STAGES:
+            stages.append(stage(cin, cout, blocks, expand))
+            chans.append(cout)
+            cin = cout
+        self.stages = nn.ModuleList(stages)
+        self.lateral = nn.ModuleList(nn.Conv2d(c, w, 1) for c in chans)
+        self.smooth = nn.ModuleList(separable(w, w) for _ in chans[:-1])
+        self.head = nn.Sequential(separable(w, w), nn.Conv2d(w, config.num_classes + 4, 1))
+        nn.init.constant_(self.head[-1].bias[: config.num_classes], -2.19)  # prior 0.1
+        self.register_buffer("mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1))
+        self.register_buffer("std", torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1))
+
+    def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Images (B, 3, H, W) RGB in [0, 1] → heatmap logits, log-size, offset (stride 4)."""
+        x = self.stem((images - self.mean) / self.std)
+        feats = []
+        for layer in self.stages:
+            x = layer(x)
+            feats.append(x)  # strides 4, 8, 16, 32
+        y = self.lateral[3](feats[3])
+        for i in (2, 1, 0):  # up to stride 16, 8, 4
+            y = F.interpolate(y, size=feats[i].shape[-2:], mode="nearest")
+            y = self.smooth[i](y + self.lateral[i](feats[i]))
+        out = self.head(y)
+        c = self.config.num_classes
+        return out[:, :c], out[:, c : c + 2], out[:, c + 2 :]
 
 
 def _block(cin: int, cout: int, stride: int) -> nn.Sequential:
@@ -86,7 +159,7 @@ class CenterDetector(nn.Module):
 class DetectorWithDecoding(nn.Module):
     """The detector plus peak picking: ``boxes`` (B, K, 4), ``scores`` (B, K), ``labels``."""
 
-    def __init__(self, net: CenterDetector) -> None:
+    def __init__(self, net: nn.Module) -> None:
         super().__init__()
         self.net = net
         c = net.config

@@ -1,8 +1,10 @@
 """The 3D-aware ellipse predictor (the paper §4): a CNN on square crops, MultiBin angle.
 
-Backbone: the light default fit for CPU (five 3×3 conv blocks with batch norm, ReLU and
-stride 2), or VGG-19's convolutional part (the paper's; from scratch, no weights can be
-fetched here). Both reduce the crop 32 times (the side must be a multiple of 32) and the
+Backbones: ``"lite"`` (the default: a stride-2 stem then four depthwise-separable stages of
+stride 2, :func:`_lite_backbone`, ~25 MFLOP per 128 px crop), ``"small"`` (the first default:
+five plain 3×3 conv blocks with batch norm, ReLU and stride 2, ~110 MFLOP) or VGG-19's
+convolutional part (the paper's; from scratch, no weights can be fetched here). All reduce
+the crop 32 times (the side must be a multiple of 32) and the
 heads see the whole (S/32)² grid of features flattened, as the paper's fully connected heads
 see VGG's 7×7 map at 224 px: a global average pool would throw away where things are in the
 crop, which is what the centre and axes depend on (measured on the demo data: held-out IoU
@@ -24,13 +26,17 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from training.models.blocks import conv_bn, separable
+
+BACKBONES = ("lite", "small", "vgg19")
+
 
 @dataclass(frozen=True)
 class EllipseNetConfig:
     """Architecture: crop size, backbone, bins, objects, widths."""
 
     input_size: int = 128
-    backbone: str = "small"  # "small" or "vgg19"
+    backbone: str = "lite"  # "lite", "small" or "vgg19"
     num_bins: int = 4
     num_objects: int = 1
     width: int = 32
@@ -51,6 +57,22 @@ def _small_backbone(width: int, grid: int, squeeze: int) -> tuple[nn.Module, int
         layers += [nn.Conv2d(cin, cout, 3, stride=2, padding=1, bias=False),
                    nn.BatchNorm2d(cout), nn.ReLU(inplace=True)]
     tail, features = _squeeze(channels[-1], squeeze, grid)
+    return nn.Sequential(*layers, *tail), features
+
+
+#: The lite backbone after its stem: (channels, separable blocks) per stride-2 stage.
+LITE_STAGES = ((48, 2), (96, 2), (160, 2), (256, 1))
+
+
+def _lite_backbone(width: int, grid: int, squeeze: int) -> tuple[nn.Module, int]:
+    """Stem (3×3, stride 2, ``width`` channels), then separable stages of stride 2 each."""
+    layers: list[nn.Module] = [conv_bn(3, width, 3, 2)]
+    cin = width
+    for cout, blocks in LITE_STAGES:
+        layers.append(separable(cin, cout, 2))
+        layers += [separable(cout, cout) for _ in range(blocks - 1)]
+        cin = cout
+    tail, features = _squeeze(cin, squeeze, grid)
     return nn.Sequential(*layers, *tail), features
 
 
@@ -87,8 +109,11 @@ class EllipseNet(nn.Module):
             self.backbone, features = _vgg19_backbone(grid, config.squeeze)
         elif config.backbone == "small":
             self.backbone, features = _small_backbone(config.width, grid, config.squeeze)
+        elif config.backbone == "lite":
+            self.backbone, features = _lite_backbone(config.width, grid, config.squeeze)
         else:
-            raise ValueError(f"unknown backbone {config.backbone!r}")
+            raise ValueError(f"unknown backbone {config.backbone!r} "
+                             f"(known: {', '.join(BACKBONES)})")
         m, n, h = config.num_objects, config.num_bins, config.head_width
         self.center = _mlp(features, h, 2 * m)
         self.axes = _mlp(features, h, 2 * m)
