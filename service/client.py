@@ -4,7 +4,7 @@
 >>> answer = client.localize(camera, detections=[...])    # doctest: +SKIP
 >>> answer.position, answer.quality.num_inliers            # doctest: +SKIP
 
-Both clients take the request fields of ``conventions.md`` as plain Python values and return
+Both clients take the request fields of ``docs/conventions.md`` as plain Python values and return
 the same :class:`LocalizeAnswer`; errors raise :class:`ServiceError` with the problem code.
 """
 

@@ -1,4 +1,4 @@
-"""API keys (``conventions.md``, Access): the keys file, authentication and per-key scenes.
+"""API keys (``docs/conventions.md``, Access): the keys file, authentication and per-key scenes.
 
 The keys file has one key per line, ``NAME:SHA256HEX`` or ``NAME:SHA256HEX:scene1,scene2``
 (the scenes the key may use; none = all); ``#`` starts a comment. ``SHA256HEX`` is the

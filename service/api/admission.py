@@ -1,4 +1,4 @@
-"""Admission control (``conventions.md``, Overload), shared by both transports.
+"""Admission control (``docs/conventions.md``, Overload), shared by both transports.
 
 At most ``max_concurrency`` frames are computed at once and ``max_queue`` more may wait for
 a slot; a frame beyond them is refused at once — 503 ``overloaded`` with ``Retry-After``

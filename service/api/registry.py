@@ -1,4 +1,4 @@
-"""What the service serves, swapped whole on reload (``conventions.md``, Reload).
+"""What the service serves, swapped whole on reload (``docs/conventions.md``, Reload).
 
 A request takes one :class:`Serving` snapshot when it starts (:attr:`Registry.now`) and uses
 it to the end, so in-flight requests finish on what they started with while a reload builds

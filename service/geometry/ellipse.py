@@ -1,6 +1,6 @@
 """Image ellipses: parameters, primal and dual conics, boxes and projective transforms.
 
-Conventions (``conventions.md``): pixel coordinates x right, y down; an ellipse is
+Conventions (``docs/conventions.md``): pixel coordinates x right, y down; an ellipse is
 ``center (cx, cy)``, semi-axes ``a >= b > 0`` and ``angle`` of the a-axis from +x towards +y
 (clockwise on screen), canonical range ``[-pi/2, pi/2)``.
 

@@ -5,7 +5,7 @@ box}]``), a COCO JSON file (what CVAT, Label Studio and FiftyOne export; recogni
 ``images``, ``annotations`` and ``categories``) or a folder of LabelMe files. One step each:
 
 * **COCO**: ``bbox`` is ``[x, y, width, height]`` with ``(0, 0)`` the top-left *corner* of the
-  image, so the project's box (pixel centres at integers, ``conventions.md``) is
+  image, so the project's box (pixel centres at integers, ``docs/conventions.md``) is
   ``[x - 0.5, y - 0.5, x + w - 0.5, y + h - 0.5]``. The label is the category's ``name``;
   boxes of one object are tied by ``attributes.object_id`` (CVAT's per-box attributes), and
   without it each category is one object.

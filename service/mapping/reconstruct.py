@@ -1,6 +1,6 @@
 """Ellipsoids from their outlines in >= 3 calibrated views (Rubino et al., TPAMI 2018).
 
-Closed form (``algorithms.md`` §2.1). With ``q = vech(Q*)`` (10 unknowns) and each view's
+Closed form (``docs/algorithms.md`` §2.1). With ``q = vech(Q*)`` (10 unknowns) and each view's
 detected dual conic ``C*_i`` known up to a scale ``s_i``, the projection ``P_i Q* P_iᵀ = s_i C*_i``
 is linear in ``(q, s_1 … s_n)``: ``vech(P_i Q* P_iᵀ) = G_i q`` with column k of ``G_i`` equal to
 ``vech(P_i E_k P_iᵀ)`` for the symmetric basis matrices ``E_k``. Stacking

@@ -142,7 +142,7 @@ def _camera(cam: Any) -> CameraIntrinsics:
     """Our intrinsics of a COLMAP camera (pinhole models and SIMPLE_RADIAL/RADIAL/OPENCV)."""
     model, p = str(cam.model.name), list(cam.params)
     w, h = int(cam.width), int(cam.height)
-    # COLMAP's pixel centres are at +0.5; ours at 0 (``conventions.md``).
+    # COLMAP's pixel centres are at +0.5; ours at 0 (``docs/conventions.md``).
     if model == "SIMPLE_PINHOLE":
         return CameraIntrinsics(w, h, p[0], p[0], p[1] - 0.5, p[2] - 0.5)
     if model == "PINHOLE":

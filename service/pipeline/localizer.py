@@ -1,6 +1,6 @@
 """The localization use case: from a frame's detections to a pose report, per scene.
 
-Entry modes (``conventions.md``):
+Entry modes (``docs/conventions.md``):
 
 * client **ellipses**: only the pose runs;
 * client **boxes**: the ellipse predictor runs on the boxes — or, with

@@ -1,7 +1,7 @@
 """Refinement of a pose on all its inliers: nonlinear least squares on level-set residuals.
 
-Objective (``algorithms.md`` §6.1): ``min Σ_inliers ‖r(Ĉ_i, π(Q*_j; K, pose))‖²`` where ``r`` is
-the 24-vector of level-set residuals (points on scaled copies of the detected ellipse, the
+Objective (``docs/algorithms.md`` §6.1): ``min Σ_inliers ‖r(Ĉ_i, π(Q*_j; K, pose))‖²`` where
+``r`` is the 24-vector of level-set residuals (points on scaled copies of the detected ellipse, the
 projected ellipse's quadratic form minus the copy's level). The residuals vanish iff every
 projected ellipse coincides with its detection, so with exact ellipses the refined pose is
 exact to numerical precision; this also removes the bias of P3P on centres.

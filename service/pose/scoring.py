@@ -7,7 +7,7 @@ pair kept when its IoU reaches the inlier threshold; the score is the sum of the
 (equivalently, ``Σ_detections (1 - IoU)`` with unmatched detections costing 1, as in the
 authors' code).
 
-Scoring is a cascade, each stage cheaper per hypothesis than the next (``algorithms.md`` §5.2):
+Scoring is a cascade, each stage cheaper per hypothesis than the next (``docs/algorithms.md`` §5.2):
 
 1. when there are more than ``8 × top_k`` hypotheses, the ellipsoid centres alone are
    projected and each detection counts as explained when a projected centre of its label

@@ -1,6 +1,6 @@
 """Posed-image dataset files: calibrated images with their poses and optional annotations.
 
-The reference implementation's format, extended (``conventions.md``): a JSON list of::
+The reference implementation's format, extended (``docs/conventions.md``): a JSON list of::
 
     {"file_name": "images/000.jpg", "width": 640, "height": 480,
      "K": [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], "R": [[..3] x 3], "t": [..3],

@@ -1,6 +1,6 @@
 """Scene-map files (``scene_maps/*.json``): the ellipsoid cloud of a scene.
 
-The format is ``conventions.md``'s, a superset of the reference implementation's scene model::
+The format is ``docs/conventions.md``'s, a superset of the reference implementation's scene model::
 
     {"format_version": 1, "name": "tabletop", "units": "m", "up": [0, 0, 1], "floor": -0.75,
      "category_id_to_label": {"0": "mug"},
@@ -10,7 +10,7 @@ The format is ``conventions.md``'s, a superset of the reference implementation's
 
 A file without ``format_version`` is the reference format: ``name`` defaults to the file
 stem, ``up`` to ``[0, 0, 1]`` and there are no models. Model paths are relative to the map
-file. ``floor`` (optional, an extension of ``conventions.md``'s format) is the height along
+file. ``floor`` (optional, an extension of ``docs/conventions.md``'s format) is the height along
 ``up`` of the floor plane, metres: no camera is below it, and a pose that puts one there is
 refused as implausible. Loading validates everything and reports each problem with its JSON
 path.

@@ -1,4 +1,4 @@
-"""Request fields for AR clients (``conventions.md``) and the pose's reported spread.
+"""Request fields for AR clients (``docs/conventions.md``) and the pose's reported spread.
 
 * ``orientation_sigma_deg``: a compass-noisy prior (uniform ±2° per Euler angle) held exact
   made the pose worse than no prior (the review: 3.96 cm against 1.46 cm); with its spread

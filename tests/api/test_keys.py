@@ -1,4 +1,4 @@
-"""API keys (``conventions.md``, Access) on both transports, the keys file and the demo page.
+"""API keys (``docs/conventions.md``, Access) on both transports, the keys file and the demo page.
 
 Every path: no key, an unknown key, ``Authorization: Bearer``, ``X-API-Key`` (gRPC metadata
 ``authorization`` / ``x-api-key``), a key limited to some scenes (others do not exist for it),

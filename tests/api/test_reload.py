@@ -1,4 +1,4 @@
-"""Reload (``conventions.md``, Reload): under load, across add / change / broken / delete.
+"""Reload (``docs/conventions.md``, Reload): under load, across add / change / broken / delete.
 
 Frames keep coming over REST and gRPC while scene files are added, changed, broken and
 deleted and the registry reloads: not one request to the scene that stays may fail, a broken

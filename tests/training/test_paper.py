@@ -1,5 +1,5 @@
 """``reloc eval paper --quick``: every implemented experiment runs, resumes, and its files hold
-what conventions.md says (names, methods, relative paths only)."""
+what docs/conventions.md says (names, methods, relative paths only)."""
 
 from __future__ import annotations
 

@@ -62,7 +62,7 @@ def request_model(msg: pb.LocalizeRequest, settings: Settings) -> LocalizeFields
 
     Detections are counted before any is converted (413 ``too_many_detections``).
 
-    Presence follows ``conventions.md``: non-empty ``detections`` were sent whatever
+    Presence follows ``docs/conventions.md``: non-empty ``detections`` were sent whatever
     ``has_detections`` says (a client that builds the message with ``json_format.ParseDict``
     from the REST JSON never sets it); ``has_detections`` only marks an explicitly empty
     list. The camera's scalars are read as sent, so ``cx = 0`` is a value, not a missing field.

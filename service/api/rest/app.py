@@ -400,7 +400,7 @@ def _add_routes(app: FastAPI, settings: Settings, registry: Registry, metrics: M
 
 
 
-#: The demo page may load nothing from elsewhere (``conventions.md``, Demo page).
+#: The demo page may load nothing from elsewhere (``docs/conventions.md``, Demo page).
 DEMO_POLICY = ("default-src 'none'; script-src 'unsafe-inline'; style-src 'unsafe-inline'; "
                "img-src 'self' blob: data:; connect-src 'self'; base-uri 'none'; "
                "form-action 'none'; frame-ancestors 'none'")

@@ -1,4 +1,4 @@
-"""Request and response bodies of the REST API (``conventions.md``), with examples.
+"""Request and response bodies of the REST API (``docs/conventions.md``), with examples.
 
 Pydantic types live here and in the routes only; :mod:`service.api.rest.convert` turns them
 into pipeline types and back.

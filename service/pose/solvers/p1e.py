@@ -1,7 +1,7 @@
 """P1E: camera position from one ellipse–ellipsoid pair and a known orientation (batched).
 
 Gaudillière, Simon, Berger, "Camera Relocalization with Ellipsoidal Abstraction of Objects",
-ISMAR 2019; the closed form as derived in ``algorithms.md`` §3.1.
+ISMAR 2019; the closed form as derived in ``docs/algorithms.md`` §3.1.
 
 In camera axes centred at the camera, the ellipsoid has shape ``A = R_wcᵀ A_w R_wc``
 (``A_w = S₃⁻¹``, known from the orientation) and unknown centre ``δ = R_wcᵀ (c_w - E)``. Its

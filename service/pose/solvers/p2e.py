@@ -3,7 +3,7 @@
 Gaudillière, Simon, Berger, "Perspective-2-Ellipsoid: Bridging the Gap Between Object
 Detections and 3D Camera Poses", RA-L 2020 reduces the pose to one degree of freedom under two
 assumptions and solves it by a 1-D search. Its text could not be read here; this is the
-reconstruction of ``algorithms.md`` §4, with these assumptions:
+reconstruction of ``docs/algorithms.md`` §4, with these assumptions:
 
 * (A1) zero roll: the camera's x axis is horizontal (orthogonal to the scene's ``up``), so
   ``R_wc`` depends on yaw ψ (about ``up``) and pitch φ only;

@@ -1,7 +1,7 @@
 """P3P on ellipse centres: camera pose from three point–bearing pairs, batched (Grunert 1841).
 
 The authors' released code takes the centres of the detected ellipses as images of the
-ellipsoid centres and runs P3P on every triplet (``algorithms.md`` §5). Under perspective the
+ellipsoid centres and runs P3P on every triplet (``docs/algorithms.md`` §5). Under perspective the
 ellipse centre is not the image of the ellipsoid centre (a few px for close objects), so this
 pose is biased; the refinement removes the bias.
 
