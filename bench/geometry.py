@@ -18,7 +18,7 @@ from bench.common import median_seconds, write_results
 from service.geometry.ellipse import Ellipse
 from service.geometry.ellipsoid import project_ellipsoids
 from service.geometry.iou import ellipse_iou, ellipse_iou_matrix
-from tests.fixtures.geometry import VGA, look_at, random_ellipses, random_ellipsoids
+from tooling.cameras import VGA, look_at, random_ellipses, random_ellipsoids
 
 COMMAND = "make bench-geometry"
 

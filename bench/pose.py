@@ -2,7 +2,7 @@
 
 Run: ``make bench-pose`` (``--quick`` for fewer frames). Writes ``bench/results/pose.{json,md}``.
 
-Frames come from ``tests/fixtures/scenes.py``: 10 ellipsoids (semi-axes 4–15 cm, 6 labels, so
+Frames come from ``tooling/problems.py``: 10 ellipsoids (semi-axes 4–15 cm, 6 labels, so
 labels are shared), cameras at a chosen distance looking at them, exact projections plus
 Gaussian noise (px, on centres and axes) and spurious detections with scene labels.
 
@@ -55,7 +55,7 @@ from service.geometry.rigid import Rigid3, rotation_angle_deg
 from service.geometry.types import FloatArray
 from service.pose.estimate import estimate_pose
 from service.pose.types import PoseOptions, PoseProblem
-from tests.fixtures.scenes import Scene, SceneOptions, make_ellipsoid_scene, subset
+from tooling.problems import Scene, SceneOptions, make_ellipsoid_scene, subset
 
 COMMAND = "make bench-pose"
 
@@ -189,8 +189,13 @@ def timing_table(n: int, seed: int, repeats: int = 3) -> list[dict[str, Any]]:
 
 def _answered(problem: PoseProblem, scene: Scene | None, nfa: float, prior: Any = None
               ) -> tuple[bool, bool]:
-    """(answered, right) for one frame with the significance threshold ``nfa``."""
-    report = estimate_pose(problem, PoseOptions(max_log10_nfa=nfa), prior)
+    """(answered, right) for one frame with the significance threshold ``nfa``.
+
+    With the test off (``nfa`` infinite) the rival checks are off too: what the search alone
+    answers.
+    """
+    report = estimate_pose(problem, PoseOptions(max_log10_nfa=nfa, verify=np.isfinite(nfa)),
+                           prior)
     if not report.success or scene is None:
         return report.success, False
     pose, truth = report.cam_from_world, scene.cam_from_world

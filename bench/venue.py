@@ -2,7 +2,7 @@
 
 Run: ``make bench-venue`` (~2 min). Writes ``bench/results/venue.{json,md}``.
 
-The venue of ``tests/fixtures/venue.py``: 1000 objects, 25 labels (~40 of each) on shelf rows
+The venue of ``tooling/venue.py``: 1000 objects, 25 labels (~40 of each) on shelf rows
 over 30 × 30 m; frames from the aisles see 5–12 of them, ready ellipses with 1 px noise. Each
 frame is posed without a prior and with a 5 m prior whose centre is the true camera centre
 moved by up to 5 m (uniform in the ball), each with the guided minimal samples (the default)
@@ -24,7 +24,7 @@ from service.geometry.rigid import rotation_angle_deg
 from service.pose.estimate import estimate_pose, pairs_in_reach, warm_up
 from service.pose.scoring import candidate_pairs
 from service.pose.types import LocationPrior, PoseOptions
-from tests.fixtures.venue import VenueFrame, make_venue, venue_frame
+from tooling.venue import VenueFrame, make_venue, venue_frame
 
 COMMAND = "make bench-venue"
 

@@ -56,18 +56,6 @@ from service.scene.dataset import load_dataset, save_dataset
 from service.scene.scene_map import load_scene_map, save_scene_map
 
 
-class HelpWithDefaults(argparse.RawDescriptionHelpFormatter):
-    """Help that shows every optional flag's default (and keeps descriptions as written)."""
-
-    def _get_help_string(self, action: argparse.Action) -> str:
-        text = action.help or ""
-        shown = not (action.default is None or action.default is False
-                     or action.default == argparse.SUPPRESS or action.default == [])
-        if shown and action.option_strings and not action.required and "%(default)" not in text:
-            text += " (default: %(default)s)"
-        return text
-
-
 def _floats(text: str, counts: tuple[int, ...], what: str) -> list[float]:
     """Parse comma-separated numbers, requiring one of ``counts`` values."""
     try:
@@ -135,13 +123,16 @@ def _map_build(args: argparse.Namespace) -> int:
     scene, reports, skipped = build_scene_map(
         images, boxes, args.name or Path(args.output).stem,
         BuildOptions(refine=not args.no_refine, skip_bad=args.skip_bad,
-                     border_tolerance_px=args.border_tolerance))
+                     border_tolerance_px=args.border_tolerance, support=not args.no_support,
+                     support_margin_m=args.support_margin))
     save_scene_map(scene, args.output)
     fixed: list[dict[str, Any]] = [
         {"file_name": im.file_name, "max_change": float(f"{im.rotation_fix:.3g}")}
         for im in images if im.rotation_fix > 0]
+    support = map_build.infer_support(scene, map_build.mapping_images(scene, images, boxes),
+                                      args.support_margin)
     doc = {"map": str(args.output), "objects": [r.as_dict() for r in reports],
-           "skipped": skipped, "reorthonormalized": fixed}
+           "skipped": skipped, "reorthonormalized": fixed, "support": support.as_dict()}
     for problem in skipped:
         sys.stderr.write(f"skipped: {problem}\n")
     if fixed:
@@ -156,8 +147,23 @@ def _map_build(args: argparse.Namespace) -> int:
         sys.stderr.write(f"object {r.object_id} ({r.label}): {len(r.views)} views, {r.fit}, "
                          f"mean box IoU {np.mean(r.box_iou):.4f} (closed form "
                          f"{np.mean(r.closed_form_box_iou):.4f}){held}\n")
-    sys.stderr.write(f"wrote {args.output}\n")
+    sys.stderr.write(("no floor recorded (--no-support)\n" if args.no_support
+                      else _support_line(support)) + f"wrote {args.output}\n")
     return 0
+
+
+def _support_line(support: map_build.Support) -> str:
+    """What the build inferred of the side the objects were seen from (one line)."""
+    low, high = support.camera_heights
+    if support.side == "above":
+        return (f"cameras {low:.2f}-{high:.2f} m above the objects' bottom at "
+                f"{support.object_bottom:.2f} m: floor {support.floor} m (a pose below it, "
+                "where a planar layout looks like its mirror image, is refused)\n")
+    if support.side == "below":
+        return (f"cameras {low:.2f}-{high:.2f} m, below the objects' top at "
+                f"{support.object_top:.2f} m: ceiling {support.ceiling} m\n")
+    return ("the mapping cameras stood on both sides of the objects: no floor recorded "
+            "(mirror-image poses from below cannot be refused)\n")
 
 
 def _map_annotate(args: argparse.Namespace) -> int:
@@ -358,6 +364,11 @@ def _add_map_commands(sub: Any) -> None:
                             "(CVAT, Label Studio, FiftyOne) or a folder of LabelMe files")
     build.add_argument("--output", required=True, help="scene map to write")
     build.add_argument("--name", help="scene name (default: the output file's stem)")
+    build.add_argument("--support-margin", type=float, default=0.05, metavar="M",
+                       help="the floor (or ceiling) inferred from the mapping cameras lies "
+                            "this far past the objects (m)")
+    build.add_argument("--no-support", action="store_true",
+                       help="record no floor or ceiling (cameras may stand on any side)")
     build.add_argument("--report", help="also write the per-object report (JSON) here")
     build.add_argument("--no-refine", action="store_true",
                        help="keep Rubino's closed form, skip the box refinement")

@@ -32,7 +32,7 @@ UNFIT = 3
 
 def register(sub: Any) -> None:
     """Add this package's commands to the ``reloc`` subparsers."""
-    from service.cli import HelpWithDefaults as HELP
+    from service.help_format import HelpWithDefaults as HELP
     from training.train_detector import DetectorTrainConfig
     from training.train_predictor import PredictorConfig
 

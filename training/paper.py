@@ -330,7 +330,7 @@ def linemod_tests(ctx: Context, scene: SceneMap, predictor: EllipsePredictor,
     meshes = world_vertices(ctx.frames[0].path.parent.parent)
     labels = np.array([o.category_id for o in scene.objects])
     by_id = {int(o.object_id): k for k, o in enumerate(scene.objects)}
-    off = PoseOptions(max_log10_nfa=float("inf"))
+    off = PoseOptions(max_log10_nfa=float("inf"), verify=False)
     rows: dict[str, list[dict[str, float]]] = {"predicted": [], "inscribed": []}
     served = {"predicted": 0, "inscribed": 0}
     for im in ctx.frames:

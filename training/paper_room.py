@@ -183,7 +183,7 @@ def _pipeline_errors(scene: SceneMap, models: SceneModels, frames: list[PosedIma
 
     assert models.detector is not None
     maps, given = {scene.name: scene}, {scene.name: models}
-    paper = Localizer(maps, PoseOptions(max_log10_nfa=float("inf")), models=given)
+    paper = Localizer(maps, PoseOptions(max_log10_nfa=float("inf"), verify=False), models=given)
     served = Localizer(maps, models=given)
     out: dict[str, list[tuple[float, float]]] = {
         f"{m}{k}": [] for m in ("predicted", "inscribed") for k in (*SETTINGS, "_true_boxes")}

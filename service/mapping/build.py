@@ -19,7 +19,7 @@ together; labels become category ids in sorted order.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -110,6 +110,12 @@ class BuildOptions:
             pose, a box of another object) and the build fails naming the view.
         skip_bad: build the objects that can be built and report the others, instead of
             failing (every problem of every object is reported either way).
+        support: record the side the mapping cameras saw the objects from as the map's
+            ``floor`` (or ``ceiling``) (:func:`infer_support`), so that a pose on the far
+            side of the objects' support — where a planar layout looks exactly like its
+            mirror image — is refused.
+        support_margin_m: how far past the lowest object's bottom (or the highest one's top)
+            that plane lies.
     """
 
     min_views: int = 3
@@ -120,6 +126,8 @@ class BuildOptions:
     skip_bad: bool = False
     shape_prior: ShapePrior | None = field(default_factory=lambda: DEFAULT_PRIOR)
     select: bool = False
+    support: bool = True
+    support_margin_m: float = 0.05
 
 
 @dataclass(frozen=True)
@@ -444,4 +452,71 @@ def build_scene_map(images: list[PosedImage], annotations: list[BoxAnnotation], 
                             + "\n  ".join(problems))
     used = sorted({category[anns[0].label] for anns in (groups[o.object_id] for o in objects)})
     scene = SceneMap(name, tuple(objects), {i: labels[i] for i in used})
+    if options.support:
+        support = infer_support(scene, mapping_images(scene, images, annotations),
+                                options.support_margin_m)
+        scene = replace(scene, floor=support.floor, ceiling=support.ceiling)
     return scene, reports, problems
+
+
+def mapping_images(scene: SceneMap, images: list[PosedImage],
+                   annotations: list[BoxAnnotation]) -> list[PosedImage]:
+    """The images whose boxes built the map's objects (the mapping cameras)."""
+    built = {o.object_id for o in scene.objects}
+    names = {a.file_name for a in annotations if a.object_id in built}
+    return [im for im in images if im.file_name in names]
+
+
+@dataclass(frozen=True)
+class Support:
+    """Where the mapping cameras stood relative to the objects, along the map's ``up``.
+
+    Attributes:
+        side: ``"above"`` (every camera above the lowest object's bottom: objects on a table
+            or a floor), ``"below"`` (every camera below the highest object's top: objects
+            overhead), or ``"both"`` (no side can be told; nothing is recorded).
+        floor: the height cameras must stay above (``side`` above), else None.
+        ceiling: the height cameras must stay below (``side`` below), else None.
+        camera_heights: (lowest, highest) mapping camera centre along ``up`` (m).
+        object_bottom: the lowest point of any object along ``up`` (m).
+        object_top: the highest point of any object along ``up`` (m).
+    """
+
+    side: str
+    floor: float | None
+    ceiling: float | None
+    camera_heights: tuple[float, float]
+    object_bottom: float
+    object_top: float
+
+    def as_dict(self) -> dict[str, Any]:
+        """The report's ``support`` entry."""
+        return {"side": self.side, "floor": self.floor, "ceiling": self.ceiling,
+                "camera_heights_m": list(self.camera_heights),
+                "object_bottom_m": self.object_bottom, "object_top_m": self.object_top}
+
+
+def infer_support(scene: SceneMap, cameras: list[PosedImage], margin_m: float = 0.05
+                  ) -> Support:
+    """The side of its objects that a map was seen from (:class:`Support`).
+
+    An ellipsoid's extent along a unit ``u`` is ``sqrt(uᵀ R diag(a²) Rᵀ u)``; the floor lies
+    ``margin_m`` under the lowest object's bottom. A camera under it would see the objects
+    through their support — and a planar layout seen from below is exactly its mirror
+    image, so the geometry alone could not refuse that pose.
+    """
+    up = scene.up
+    e = scene.ellipsoids
+    along = np.einsum("mij,j->mi", np.swapaxes(e.R, -1, -2), up)  # up in each object's axes
+    extent = np.sqrt(np.sum((along * e.axes) ** 2, axis=1))
+    heights = e.center @ up
+    bottom, top = float(np.min(heights - extent)), float(np.max(heights + extent))
+    if not cameras:
+        return Support("both", None, None, (np.nan, np.nan), bottom, top)
+    eyes = np.array([im.cam_from_world.inverse().t @ up for im in cameras])
+    low, high = float(eyes.min()), float(eyes.max())
+    if low > bottom:
+        return Support("above", round(bottom - margin_m, 4), None, (low, high), bottom, top)
+    if high < top:
+        return Support("below", None, round(top + margin_m, 4), (low, high), bottom, top)
+    return Support("both", None, None, (low, high), bottom, top)

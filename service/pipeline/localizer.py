@@ -302,7 +302,8 @@ class Localizer:
             ideal_pairs = Ellipse.from_params(pairs.as_params().reshape(D, M, 5))
         problem = PoseProblem(ideal, labels, scene.ellipsoids, scene.category_ids, camera.K,
                               scene.up, pair_ellipses=ideal_pairs,
-                              image_size=(camera.width, camera.height), floor=scene.floor)
+                              image_size=(camera.width, camera.height), floor=scene.floor,
+                              ceiling=scene.ceiling)
         prior = query.orientation
         if prior is not None and query.camera_axes is CameraAxes.OPENGL:
             prior = prior @ CV_FROM_GL

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from service.geometry.jit import kernel
-from service.geometry.rigid import Quaternion, Rigid3
+from service.geometry.rigid import Quaternion, Rigid3, rotation_angle_deg
 from service.geometry.types import BoolArray, FloatArray
 from service.pose.consistency import compatible_pairs, depth_bounds, guided_samples
 from service.pose.ransac import RansacOptions, ransac
@@ -56,6 +56,10 @@ MIN_INLIERS = {Solver.P1E: 1, Solver.P2E: 2, Solver.P3P: 3, Solver.GRAVITY: 2,
 #: Poses each minimal sample tries beyond the solver's own roots (the yaw scan's grid); the
 #: significance test counts them as tests.
 SEARCHED = {Solver.GRAVITY_1E: len(YAW_GRID)}
+#: Hypotheses kept per batch (and overall) as rivals of the winner (:func:`_rival`).
+POOL = 16
+#: The label-blind search (:func:`_labels_contradicted`) runs up to this many pairs.
+MAX_BLIND_PAIRS = 300
 
 
 @dataclass(frozen=True)
@@ -88,6 +92,8 @@ class _PairEstimator:
         self.location = location
         self._last: tuple[Hypotheses, Scores] | None = None
         self.guided = self._guided()
+        #: The best-scored hypotheses seen, (score, R, t): the rivals of the winner.
+        self.pool: list[tuple[float, FloatArray, FloatArray]] = []
 
     def _guided(self) -> IntArray | None:
         """Ranked compatible samples when there are too many samples to try them all.
@@ -186,7 +192,17 @@ class _PairEstimator:
         # A pose that does not even explain the pairs it was solved from is not consistent.
         scores.score[scores.num_inliers < self.sample_size] = -np.inf
         self._last = (models, scores)
+        self._remember(models, scores.score)
         return scores.score, scores.num_inliers
+
+    def _remember(self, models: Hypotheses, score: FloatArray) -> None:
+        """Keep the batch's best :data:`POOL` hypotheses among the best seen."""
+        k = min(len(score), POOL)
+        for i in np.argpartition(-score, k - 1)[:k]:
+            if np.isfinite(score[i]):
+                self.pool.append((float(score[i]), models.R[i].copy(), models.t[i].copy()))
+        if len(self.pool) > 4 * POOL:
+            self.pool = sorted(self.pool, key=lambda e: -e[0])[:POOL]
 
     def select(self, models: Hypotheses, index: int) -> Hypotheses:
         picked = slice(index, index + 1)
@@ -265,7 +281,7 @@ def _candidates_only(problem: PoseProblem, pairs: IntArray
                      else problem.pair_ellipses[:, objects])
     sub = PoseProblem(problem.ellipses, problem.detection_labels, problem.ellipsoids[objects],
                       problem.object_labels[objects], problem.K, problem.up, pair_ellipses,
-                      problem.image_size, problem.floor)
+                      problem.image_size, problem.floor, problem.ceiling)
     return sub, np.ascontiguousarray(remapped), objects
 
 
@@ -282,7 +298,8 @@ def _gravity_vector(gravity: Any) -> FloatArray | None:
 
 def _search(problem: PoseProblem, scorer: FrameScorer, options: PoseOptions, solver: Solver,
             prior_R_wc: FloatArray | None, down_cam: FloatArray | None,
-            location: LocationPrior | None) -> tuple[Hypotheses | None, int]:
+            location: LocationPrior | None
+            ) -> tuple[Hypotheses | None, int, list[tuple[float, FloatArray, FloatArray]]]:
     estimator = _PairEstimator(problem, scorer, options, solver, prior_R_wc, down_cam,
                                location)
     if solver is Solver.P2E:  # expensive per sample: bounded
@@ -299,7 +316,7 @@ def _search(problem: PoseProblem, scorer: FrameScorer, options: PoseOptions, sol
                                max_iterations=options.max_iterations,
                                confidence=options.confidence, seed=options.seed, batch_size=256)
     report = ransac(estimator, limits)
-    return (report.model if report.success else None), report.num_models
+    return (report.model if report.success else None), report.num_models, estimator.pool
 
 
 def _plan(n_dets: int, prior: bool, gravity: bool) -> list[Solver]:
@@ -316,6 +333,13 @@ def estimate_pose(problem: PoseProblem, options: PoseOptions | None = None,
                   orientation_prior: Any = None, gravity: Any = None,
                   location: LocationPrior | None = None) -> PoseReport:
     """Estimate ``cam_from_world`` for one frame; never raises for bad data.
+
+    A pose is a claim, so it is answered only when the evidence supports it over the
+    alternatives: more than chance would give (the significance test), plausible (in front
+    of the camera, on the map's side of its support), clearly ahead of any distinct pose
+    (else ``ambiguous``), not beaten by another assignment of the detections to objects when
+    the pose has little redundancy (else ``labels_inconsistent``), and, with a prior, not
+    beaten by a free pose that the prior contradicts (else ``prior_inconsistent``).
 
     Args:
         problem: detections (undistorted ellipses and labels) and the scene's ellipsoids.
@@ -338,27 +362,115 @@ def estimate_pose(problem: PoseProblem, options: PoseOptions | None = None,
         return PoseReport.failure(FailureReason.INVALID_INPUT, D)
     if prior is not None:
         down_cam = None
+    report, seen = _estimate(problem, options, prior, down_cam, location)
+    if not options.verify:
+        return report
+    if (report.success and report.solver is not None
+            and report.num_inliers <= MIN_INLIERS[report.solver] + 1):
+        if _labels_contradicted(problem, options, prior, down_cam, location, report):
+            return PoseReport.failure(FailureReason.LABELS_INCONSISTENT, D,
+                                      report.num_hypotheses, report.log10_nfa)
+    if (prior is not None or down_cam is not None) and seen >= 3:
+        if _prior_contradicted(problem, options, prior, down_cam, location, report):
+            return PoseReport.failure(FailureReason.PRIOR_INCONSISTENT, D,
+                                      report.num_hypotheses, report.log10_nfa)
+    return report
+
+
+def _estimate(problem: PoseProblem, options: PoseOptions, prior: FloatArray | None,
+              down_cam: FloatArray | None, location: LocationPrior | None
+              ) -> tuple[PoseReport, int]:
+    """The search, refinement and tests; also how many detections have candidates."""
+    D = problem.num_detections
     if D == 0:
-        return PoseReport.failure(FailureReason.NO_OBJECTS_DETECTED, D)
+        return PoseReport.failure(FailureReason.NO_OBJECTS_DETECTED, D), 0
     pairs = candidate_pairs(problem)
     if location is not None:
         pairs = pairs_in_reach(problem, pairs, location)
-    plan = _plan(len(set(pairs[:, 0].tolist())), prior is not None, down_cam is not None)
+    seen = len(set(pairs[:, 0].tolist()))
+    plan = _plan(seen, prior is not None, down_cam is not None)
     if not plan:
-        return PoseReport.failure(FailureReason.TOO_FEW_CORRESPONDENCES, D)
+        return PoseReport.failure(FailureReason.TOO_FEW_CORRESPONDENCES, D), seen
     problem, pairs, objects = _candidates_only(problem, pairs)
     scorer = FrameScorer.for_problem(problem, pairs)
     best, tried = None, 0
+    pool: list[tuple[float, FloatArray, FloatArray]] = []
     for solver in plan:
-        best, count = _search(problem, scorer, options, solver, prior, down_cam, location)
+        best, count, pool = _search(problem, scorer, options, solver, prior, down_cam,
+                                    location)
         tried += count
         if best is not None:
             break
     if best is None:
-        return PoseReport.failure(FailureReason.NO_CONSISTENT_POSE, D, tried)
-    report = _finish(problem, scorer, options, best, prior, down_cam, location, tried)
+        return PoseReport.failure(FailureReason.NO_CONSISTENT_POSE, D, tried), seen
+    report = _finish(problem, scorer, options, best, prior, down_cam, location, tried, pool)
     matches = np.where(report.matches >= 0, objects[np.maximum(report.matches, 0)], -1)
-    return replace(report, matches=matches)
+    return replace(report, matches=matches), seen
+
+
+def _labels_contradicted(problem: PoseProblem, options: PoseOptions, prior: FloatArray | None,
+                         down_cam: FloatArray | None, location: LocationPrior | None,
+                         report: PoseReport) -> bool:
+    """Whether the detections fit other objects clearly better than their labels allow.
+
+    A pose with no redundancy (its inliers hardly more than its minimal sample) rests on
+    the labels: two detections with their labels swapped give an exact two-point pose.
+    The same search with every label ignored (any detection may be any object; at most
+    :data:`MAX_BLIND_PAIRS` pairs) finds the assignment the geometry prefers; if that is
+    another one and scores more than ``labels_margin`` higher, the labels are wrong.
+    """
+    known = problem.detection_labels >= 0
+    if np.count_nonzero(known) * len(problem.ellipsoids) > MAX_BLIND_PAIRS:
+        return False
+    blind = replace(problem, detection_labels=np.where(known, 0, -1),
+                    object_labels=np.zeros(len(problem.ellipsoids), np.int64))
+    # Every detection now pairs with every object: many more hypotheses explain two or three
+    # of them by their boxes, so more of each batch is scored exactly.
+    other, _ = _estimate(blind, replace(options, max_log10_nfa=math.inf, verify=False,
+                                        rescore_top_k=max(options.rescore_top_k, 32)),
+                         prior, down_cam, location)
+    if not other.success:
+        return False
+    same = np.array_equal(other.matches[report.inlier_mask], report.matches[report.inlier_mask])
+    return not same and other.score > report.score * (1 + options.labels_margin)
+
+
+def _prior_contradicted(problem: PoseProblem, options: PoseOptions, prior: FloatArray | None,
+                        down_cam: FloatArray | None, location: LocationPrior | None,
+                        report: PoseReport) -> bool:
+    """Whether a free pose explains the detections better and lies outside the prior.
+
+    The frame is posed again without the orientation or gravity (P3P needs three
+    detections); when that pose is significant, scores higher than the prior's answer (or
+    the prior found none) and its rotation (or its gravity) is farther from the prior than
+    :func:`_prior_tolerance_deg`, the prior is what made the answer, and it is wrong.
+    """
+    free, _ = _estimate(problem, replace(options, verify=False), None, None, location)
+    if not free.success or free.score <= report.score:
+        return False
+    R_wc = free.cam_from_world.R.T
+    spread = 0.0 if free.covariance is None else free.covariance.orientation_std_deg
+    if prior is not None:
+        off = rotation_angle_deg(R_wc, prior)
+        own = options.orientation_prior_sigma_deg
+    else:
+        assert down_cam is not None
+        down = free.cam_from_world.R @ (-problem.up)
+        off = float(np.degrees(np.arccos(np.clip(down @ down_cam, -1.0, 1.0))))
+        own = options.gravity_sigma_deg
+    return off > _prior_tolerance_deg(own, spread)
+
+
+def _prior_tolerance_deg(prior_sigma_deg: float, free_std_deg: float) -> float:
+    """How far (deg) a free pose may lie from a prior and still agree with it.
+
+    The prior's spread is per axis; the free pose's ``orientation_std_deg`` is a radius
+    (``sqrt(trace)``), a third of which falls on each axis. With ``σ`` their combined
+    per-axis spread, the angle between two rotations that agree exceeds ``4 σ`` with
+    probability under 0.1 % (a Maxwell tail); never under 5° (a phone's compass is good to a
+    few degrees, and an exact prior is a claim, not a guarantee).
+    """
+    return max(5.0, 4.0 * math.sqrt(prior_sigma_deg**2 + free_std_deg**2 / 3))
 
 
 def _priors(options: PoseOptions, prior: FloatArray | None, down_cam: FloatArray | None,
@@ -372,28 +484,14 @@ def _priors(options: PoseOptions, prior: FloatArray | None, down_cam: FloatArray
 
 def _finish(problem: PoseProblem, scorer: FrameScorer, options: PoseOptions, best: Hypotheses,
             prior: FloatArray | None, down_cam: FloatArray | None,
-            location: LocationPrior | None, tried: int) -> PoseReport:
-    """Refine the winner on its inliers and build the report."""
-    R, t = best.R[0], best.t[0]
+            location: LocationPrior | None, tried: int,
+            pool: list[tuple[float, FloatArray, FloatArray]]) -> PoseReport:
+    """Refine the winner on its inliers, test it against chance and its rivals, report."""
     scores = best.scores or scorer.score(best.R, best.t, options.min_inlier_iou, 1)
-    matches, ious = scores.matches[0], scores.ious[0]
-    refined = False
     priors = _priors(options, prior, down_cam, problem.up)
-    exact_prior = prior is not None and options.orientation_prior_sigma_deg == 0
-
-    def held(count: int) -> bool:
-        """Whether the rotation stays as it is: held prior, or too little to refine it."""
-        return exact_prior or (count < 2 and down_cam is None)
-
-    if options.refine and np.any(matches >= 0):
-        inliers = np.flatnonzero(matches >= 0)
-        rows = scorer.pair_row[inliers, matches[inliers]]
-        result = refine_pose(scorer.K, scorer.duals[matches[inliers]], scorer.det_params[rows],
-                             R, t, fix_rotation=held(len(inliers)), priors=priors)
-        again = scorer.score(result.R[None], result.t[None], options.min_inlier_iou, 1)
-        if again.score[0] >= scores.score[0] - 1e-9:
-            R, t, refined = result.R, result.t, True
-            matches, ious = again.matches[0], again.ious[0]
+    refined = _refined(scorer, options, best.R[0], best.t[0], scores.take(slice(0, 1)), priors,
+                       prior is not None, down_cam is not None)
+    R, t, matches, ious, was_refined = refined
     inlier = matches >= 0
     D = problem.num_detections
     if np.count_nonzero(inlier) < MIN_INLIERS[best.solver]:
@@ -401,19 +499,105 @@ def _finish(problem: PoseProblem, scorer: FrameScorer, options: PoseOptions, bes
     nfa = _log10_nfa(problem, scorer, R, t, inlier, ious, best.solver)
     if nfa > options.max_log10_nfa:
         return PoseReport.failure(FailureReason.INSUFFICIENT_EVIDENCE, D, tried, nfa)
-    outside = location is not None and not _inside(location, R[None], t[None])[0]
-    if outside or implausible(R, t, scorer.centers, scorer.frames, matches[inlier], problem.up,
-                              problem.floor) is not None:
+    if not _plausible(problem, scorer, location, R, t, matches):
         return PoseReport.failure(FailureReason.IMPLAUSIBLE_POSE, D, tried, nfa)
+    ious = np.where(inlier, ious, 0.0)
+    score = float(ious.sum())
+    if options.verify and _rival(problem, scorer, options, pool, R, t, ious, priors,
+                                 prior is not None, down_cam is not None, location):
+        return PoseReport.failure(FailureReason.AMBIGUOUS, D, tried, nfa)
     inliers = np.flatnonzero(inlier)
     rows = scorer.pair_row[inliers, matches[inliers]]
-    held_sigma = priors.rotation_sigma if prior is not None else 0.0
+    held = _held(options, prior is not None, down_cam is not None, len(inliers))
     covariance = pose_covariance(scorer.K, scorer.duals[matches[inliers]],
-                                 scorer.det_params[rows], R, t,
-                                 fix_rotation=held(len(inliers)), priors=priors,
-                                 held_rotation_sigma=held_sigma)
-    return PoseReport(True, Rigid3.trusted(R, t), best.solver, inlier, matches, ious,
-                      float(ious[inlier].sum()), tried, refined, None, nfa, covariance)
+                                 scorer.det_params[rows], R, t, fix_rotation=held,
+                                 priors=priors,
+                                 held_rotation_sigma=(priors.rotation_sigma if prior is not None
+                                                      else 0.0))
+    return PoseReport(True, Rigid3.trusted(R, t), best.solver, inlier, matches, ious, score,
+                      tried, was_refined, None, nfa, covariance)
+
+
+def _held(options: PoseOptions, has_prior: bool, has_gravity: bool, inliers: int) -> bool:
+    """Whether the rotation stays as it is: an exact prior, or too little to refine it."""
+    exact_prior = has_prior and options.orientation_prior_sigma_deg == 0
+    return exact_prior or (inliers < 2 and not has_gravity)
+
+
+def _refined(scorer: FrameScorer, options: PoseOptions, R: FloatArray, t: FloatArray,
+             scores: Scores, priors: Priors, has_prior: bool, has_gravity: bool
+             ) -> tuple[FloatArray, FloatArray, IntArray, FloatArray, bool]:
+    """A hypothesis refined on its inliers when that scores at least as well.
+
+    Returns (R, t, matches (D,), ious (D,), whether the refinement was kept).
+    """
+    matches, ious = scores.matches[0], scores.ious[0]
+    if not options.refine or not np.any(matches >= 0):
+        return R, t, matches, ious, False
+    inliers = np.flatnonzero(matches >= 0)
+    rows = scorer.pair_row[inliers, matches[inliers]]
+    result = refine_pose(scorer.K, scorer.duals[matches[inliers]], scorer.det_params[rows],
+                         R, t, fix_rotation=_held(options, has_prior, has_gravity,
+                                                  len(inliers)), priors=priors)
+    again = scorer.score(result.R[None], result.t[None], options.min_inlier_iou, 1)
+    if again.score[0] >= scores.score[0] - 1e-9:
+        return result.R, result.t, again.matches[0], again.ious[0], True
+    return R, t, matches, ious, False
+
+
+def _plausible(problem: PoseProblem, scorer: FrameScorer, location: LocationPrior | None,
+               R: FloatArray, t: FloatArray, matches: IntArray) -> bool:
+    """In the location prior, inliers in front, outside every object, on the support's side."""
+    if location is not None and not _inside(location, R[None], t[None])[0]:
+        return False
+    return implausible(R, t, scorer.centers, scorer.frames, matches[matches >= 0], problem.up,
+                       problem.floor, problem.ceiling) is None
+
+
+def _distinct(R_a: FloatArray, t_a: FloatArray, R_b: FloatArray, t_b: FloatArray,
+              depth: float) -> bool:
+    """Whether two poses are different answers.
+
+    Their centres are more than max(5 cm, 10 % of the depth) apart, or their rotations more
+    than 10°.
+    """
+    gap = float(np.linalg.norm(R_a.T @ t_a - R_b.T @ t_b))
+    return gap > max(0.05, 0.1 * depth) or rotation_angle_deg(R_a, R_b) > 10.0
+
+
+def _rival(problem: PoseProblem, scorer: FrameScorer, options: PoseOptions,
+           pool: list[tuple[float, FloatArray, FloatArray]], R: FloatArray, t: FloatArray,
+           ious: FloatArray, priors: Priors, has_prior: bool, has_gravity: bool,
+           location: LocationPrior | None) -> bool:
+    """Whether a distinct plausible pose explains the detections about as well.
+
+    The search's best few hypotheses (:data:`POOL`) that are another answer
+    (:func:`_distinct`) are refined as the winner was. Each pose's misfit is ``Σ (1 - IoU)``
+    over the detections either pose explains (0 IoU where a pose explains none); if a rival's
+    misfit is within ``ambiguity_ratio`` times the winner's (plus 0.01 a detection, the
+    noise floor of exact ellipses), the evidence cannot tell them apart: three centres always
+    fit up to four P3P poses, two with gravity two, and objects of nearly symmetric shapes
+    (cans, bottles, mugs) then look alike from both.
+    """
+    depth = float(np.median((scorer.centers @ R.T + t)[:, 2]))
+    score = float(ious.sum())
+    checked = 0
+    for value, R_h, t_h in sorted(pool, key=lambda e: -e[0]):
+        if checked >= 3 or value < score - 1.0:  # a whole detection's IoU behind
+            break
+        if not _distinct(R, t, R_h, t_h, depth):
+            continue
+        checked += 1
+        scores = scorer.score(R_h[None], t_h[None], options.min_inlier_iou, 1)
+        R_r, t_r, matches, rival, _ = _refined(scorer, options, R_h, t_h, scores, priors,
+                                               has_prior, has_gravity)
+        either = (ious > 0) | (rival > 0)
+        misfit, rival_misfit = (float(np.sum(1 - v[either])) for v in (ious, rival))
+        tied = rival_misfit <= options.ambiguity_ratio * misfit + 0.01 * either.sum()
+        if (tied and _distinct(R, t, R_r, t_r, depth)
+                and _plausible(problem, scorer, location, R_r, t_r, matches)):
+            return True
+    return False
 
 
 def _log10_nfa(problem: PoseProblem, scorer: FrameScorer, R: FloatArray, t: FloatArray,

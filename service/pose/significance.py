@@ -41,7 +41,7 @@ pose)::
 expected from chance per frame).
 
 **Plausibility.** Every inlier object must be in front of the camera, the camera outside
-every ellipsoid of the map, and above its floor where the map has one.
+every ellipsoid of the map, and above its floor (below its ceiling) where the map has one.
 """
 
 from __future__ import annotations
@@ -300,7 +300,7 @@ def _nfa_kernel(pairs: IntArray, projected: FloatArray, inliers: BoolArray, widt
 
 def implausible(R: FloatArray, t: FloatArray, centers: FloatArray, frames: FloatArray,
                 inlier_objects: IntArray, up: FloatArray | None = None,
-                floor: float | None = None) -> str | None:
+                floor: float | None = None, ceiling: float | None = None) -> str | None:
     """Why a pose ``cam_from_world = (R, t)`` cannot be, or None.
 
     Args:
@@ -312,11 +312,15 @@ def implausible(R: FloatArray, t: FloatArray, centers: FloatArray, frames: Float
         inlier_objects: indices of the objects the inliers matched.
         up: (3,) the world's unit vertical.
         floor: the floor's height along ``up`` (m), if the map has one.
+        ceiling: the ceiling's height along ``up`` (m), if the map has one.
     """
     code = _implausible_kernel(np.ascontiguousarray(R, float), np.ascontiguousarray(t, float),
                                centers, frames, np.ascontiguousarray(inlier_objects, np.int64))
-    if code == 0 and floor is not None and up is not None and float(-(R.T @ t) @ up) < floor:
+    height = None if up is None else float(-(R.T @ t) @ up)
+    if code == 0 and floor is not None and height is not None and height < floor:
         return "the camera is below the floor"
+    if code == 0 and ceiling is not None and height is not None and height > ceiling:
+        return "the camera is above the ceiling"
     return (None, "an inlier object is behind the camera", "the camera is inside an object")[code]
 
 

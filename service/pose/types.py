@@ -25,7 +25,13 @@ class FailureReason(StrEnum):
     NO_CONSISTENT_POSE = "no_consistent_pose"
     INSUFFICIENT_EVIDENCE = "insufficient_evidence"  # the inliers could be chance
     IMPLAUSIBLE_POSE = "implausible_pose"  # inliers behind the camera, camera in an object,
-    # or outside its location prior
+    # under the map's floor (on the far side of the objects' support), or outside its
+    # location prior
+    AMBIGUOUS = "ambiguous"  # a distinct pose explains the detections nearly as well
+    LABELS_INCONSISTENT = "labels_inconsistent"  # other objects than the labels name fit
+    # the detections clearly better
+    PRIOR_INCONSISTENT = "prior_inconsistent"  # a free pose explains the detections better
+    # and lies outside the orientation or gravity prior
     INVALID_INPUT = "invalid_input"
 
 
@@ -56,6 +62,7 @@ class PoseProblem:
             it every pair of a detection uses ``ellipses[d]``.
         image_size: (width, height) px of the frame, for the significance test's null
             model; None: twice the principal point.
+        ceiling: height along ``up`` that cameras stay below (m), if the map has one.
         floor: height along ``up`` of the scene's floor (m), if it has one: a pose with the
             camera below it is implausible.
     """
@@ -69,6 +76,7 @@ class PoseProblem:
     pair_ellipses: Ellipse | None = None
     image_size: tuple[float, float] | None = None
     floor: float | None = None
+    ceiling: float | None = None
 
     def __post_init__(self) -> None:
         labels = np.asarray(self.detection_labels, dtype=np.int64).reshape(-1)
@@ -164,6 +172,13 @@ class PoseOptions:
         guided: when there are more minimal samples than ``max_exhaustive``, visit only
             those whose pairs can be true together (depth from size,
             :mod:`service.pose.consistency`) instead of drawing among all.
+        verify: check the answer against its alternatives (a distinct pose nearly as good,
+            another assignment of the labels, a free pose the prior contradicts) and refuse
+            it when one wins or ties (:func:`service.pose.estimate.estimate_pose`).
+        ambiguity_ratio: a distinct plausible pose whose misfit (``Σ 1 - IoU``) is within
+            this many times the winner's makes the answer ``ambiguous``.
+        labels_margin: a label-blind assignment must score this much more (relative) than
+            the labelled answer to refute its labels.
     """
 
     min_inlier_iou: float = 0.5
@@ -180,6 +195,9 @@ class PoseOptions:
     max_log10_nfa: float = -2.0
     gravity_sigma_deg: float = 0.5
     guided: bool = True
+    verify: bool = True
+    ambiguity_ratio: float = 1.5
+    labels_margin: float = 0.05
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first option out of range."""
@@ -195,6 +213,8 @@ class PoseOptions:
             (self.max_p2e_samples >= 1, "max_p2e_samples must be >= 1"),
             (not math.isnan(self.max_log10_nfa), "max_log10_nfa must not be NaN"),
             (self.gravity_sigma_deg > 0, "gravity_sigma_deg must be > 0"),
+            (self.ambiguity_ratio >= 0, "ambiguity_ratio must be >= 0"),
+            (self.labels_margin >= 0, "labels_margin must be >= 0"),
         ]
         for ok, message in checks:
             if not ok:

@@ -10,10 +10,12 @@ The format is ``docs/conventions.md``'s, a superset of the reference implementat
 
 A file without ``format_version`` is the reference format: ``name`` defaults to the file
 stem, ``up`` to ``[0, 0, 1]`` and there are no models. Model paths are relative to the map
-file. ``floor`` (optional, an extension of ``docs/conventions.md``'s format) is the height along
-``up`` of the floor plane, metres: no camera is below it, and a pose that puts one there is
-refused as implausible. Loading validates everything and reports each problem with its JSON
-path.
+file. ``floor`` and ``ceiling`` (optional, extensions of ``docs/conventions.md``'s format) are
+heights along ``up``, metres, of the side the objects are seen from: no camera is below the
+floor (nor above the ceiling), and a pose that puts one there is refused as implausible —
+seen from the far side of their support, objects on a table look exactly like their mirror
+image. ``reloc map build`` infers them from where the mapping cameras stood. Loading
+validates everything and reports each problem with its JSON path.
 """
 
 from __future__ import annotations
@@ -32,6 +34,9 @@ from service.scene.validation import Checker
 
 FORMAT_VERSION = 1
 _ORTHONORMAL_TOL = 1e-6
+#: Coordinates, axes and heights of a map are within this many metres of its origin (a
+#: continent; beyond it squares overflow nothing, but nothing real is that large).
+MAX_EXTENT_M = 1e7
 
 
 @dataclass(frozen=True, eq=False)
@@ -55,6 +60,7 @@ class SceneMap:
         units: length unit of the world (always ``"m"`` today).
         models: optional model paths (``detector``, ``predictor``), absolute once loaded.
         floor: optional height along ``up`` of the floor plane (m); cameras are above it.
+        ceiling: optional height along ``up`` that cameras are below (m).
     """
 
     name: str
@@ -64,6 +70,7 @@ class SceneMap:
     units: str = "m"
     models: dict[str, Path] = field(default_factory=dict)
     floor: float | None = None
+    ceiling: float | None = None
 
     @property
     def ellipsoids(self) -> Ellipsoid:
@@ -114,20 +121,24 @@ def parse_scene_map(data: Any, *, default_name: str, base_dir: Path | None = Non
     labels = _labels(check, data)
     objects = _objects(check, data, labels)
     models = {} if reference else _models(check, data, base_dir)
-    floor = _floor(check, data)
+    floor, ceiling = _height(check, data, "floor"), _height(check, data, "ceiling")
+    if floor is not None and ceiling is not None and ceiling <= floor:
+        with check.at("ceiling"):
+            check.fail(f"must be above the floor ({floor})")
     check.raise_if_any("scene map")
-    return SceneMap(name, tuple(objects), labels, up, units, models, floor)
+    return SceneMap(name, tuple(objects), labels, up, units, models, floor, ceiling)
 
 
-def _floor(check: Checker, data: dict[str, Any]) -> float | None:
-    floor = data.get("floor")
-    if floor is None:
+def _height(check: Checker, data: dict[str, Any], key: str) -> float | None:
+    value = data.get(key)
+    if value is None:
         return None
-    if isinstance(floor, bool) or not isinstance(floor, int | float) or not np.isfinite(floor):
-        with check.at("floor"):
-            check.fail("must be a finite number (m along up)")
+    if (isinstance(value, bool) or not isinstance(value, int | float)
+            or not np.isfinite(value) or abs(value) > MAX_EXTENT_M):
+        with check.at(key):
+            check.fail(f"must be a finite number of metres along up, within ±{MAX_EXTENT_M:g}")
         return None
-    return float(floor)
+    return float(value)
 
 
 def _name(check: Checker, data: dict[str, Any], default: str) -> str:
@@ -142,9 +153,14 @@ def _name(check: Checker, data: dict[str, Any], default: str) -> str:
 def _up(check: Checker, data: dict[str, Any]) -> FloatArray:
     with check.at("up"):
         up = check.vector(data.get("up", [0.0, 0.0, 1.0]), 3)
-        if up is not None and np.linalg.norm(up) < 1e-9:
-            check.fail("must be a non-zero vector")
-            up = None
+        if up is not None:
+            v = np.asarray(up, float)
+            scale = float(np.abs(v).max())
+            if scale < 1e-9:
+                check.fail("must be a non-zero vector")
+                up = None
+            else:
+                up = list(v / scale)  # scaled first: [1e308, ...] must not overflow the norm
     return np.array([0.0, 0.0, 1.0]) if up is None else np.asarray(up) / np.linalg.norm(up)
 
 
@@ -223,9 +239,9 @@ def parse_ellipsoid(check: Checker, raw: Any) -> Ellipsoid | None:
         check.fail("must be an object with center, axes and R")
         return None
     with check.at("center"):
-        center = check.vector(raw.get("center"), 3)
+        center = _bounded(check, check.vector(raw.get("center"), 3))
     with check.at("axes"):
-        axes = check.vector(raw.get("axes"), 3, positive=True)
+        axes = _bounded(check, check.vector(raw.get("axes"), 3, positive=True))
     with check.at("R"):
         R = check.matrix(raw.get("R"), 3, 3)
         if R is not None:
@@ -239,6 +255,14 @@ def parse_ellipsoid(check: Checker, raw: Any) -> Ellipsoid | None:
     if center is None or axes is None or R is None:
         return None
     return Ellipsoid(center, axes, R)
+
+
+def _bounded(check: Checker, values: list[float] | None) -> list[float] | None:
+    """``values`` if every one is within :data:`MAX_EXTENT_M` metres, else None (recorded)."""
+    if values is not None and max(abs(v) for v in values) > MAX_EXTENT_M:
+        check.fail(f"must be within ±{MAX_EXTENT_M:g} m")
+        return None
+    return values
 
 
 def _models(check: Checker, data: dict[str, Any], base_dir: Path | None) -> dict[str, Path]:
@@ -289,6 +313,8 @@ def scene_map_to_dict(scene: SceneMap, base_dir: Path | None = None) -> dict[str
     }
     if scene.floor is not None:
         doc["floor"] = scene.floor
+    if scene.ceiling is not None:
+        doc["ceiling"] = scene.ceiling
     if models:
         doc["models"] = models
     return doc

@@ -21,6 +21,10 @@ class DocumentError(ValueError):
         super().__init__(f"invalid {what} ({len(problems)} problem(s)):\n{lines}")
 
 
+#: The largest integer a JSON number holds exactly everywhere (JavaScript's Number).
+MAX_SAFE_INTEGER = 2**53 - 1
+
+
 class Checker:
     """Walks a JSON document, recording problems instead of stopping at the first."""
 
@@ -72,9 +76,16 @@ class Checker:
         return float(value)
 
     def integer(self, value: Any, *, positive: bool = False) -> int | None:
-        """An integer (bools are not), or None after recording why not."""
+        """An integer (bools are not) that JSON clients can hold, or None after recording why.
+
+        Within ±(2^53 - 1), the integers every JSON reader (JavaScript's included) keeps
+        exact and that fit the int64 fields of the gRPC messages.
+        """
         if isinstance(value, bool) or not isinstance(value, int):
             self.fail("must be an integer")
+            return None
+        if abs(value) > MAX_SAFE_INTEGER:
+            self.fail(f"must be within ±{MAX_SAFE_INTEGER} (2^53 - 1)")
             return None
         if positive and value <= 0:
             self.fail("must be > 0")

@@ -14,7 +14,7 @@ from service.geometry.distance import (
     wasserstein_residuals,
 )
 from service.geometry.ellipse import Ellipse
-from tests.fixtures.geometry import random_ellipses
+from tooling.cameras import random_ellipses
 
 
 def test_wasserstein_closed_form_matches_matrix_square_roots(rng: np.random.Generator) -> None:

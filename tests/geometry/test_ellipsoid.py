@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 from service.geometry.ellipse import Ellipse
 from service.geometry.ellipsoid import Ellipsoid, project_ellipsoids, visibility
 from service.geometry.rigid import Rigid3
-from tests.fixtures.geometry import VGA, look_at, random_camera_looking_at, random_ellipsoids
+from tooling.cameras import VGA, look_at, random_camera_looking_at, random_ellipsoids
 
 
 def contour_generator(ellipsoid: Ellipsoid, camera_center: np.ndarray, t: np.ndarray) -> np.ndarray:

@@ -9,7 +9,8 @@ from hypothesis import strategies as st
 
 from service.geometry.ellipse import Ellipse
 from service.geometry.iou import box_iou, ellipse_iou, ellipse_iou_matrix
-from tests.fixtures.geometry import polygon_iou_reference, random_ellipses
+from tests.fixtures.geometry import polygon_iou_reference
+from tooling.cameras import random_ellipses
 
 #: Largest |exact - reference| measured: 3e-10 over 40 random pairs and the cases below
 #: (reference: area-matched 2048-gon clipping, tests/fixtures/geometry.py).

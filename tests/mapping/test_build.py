@@ -26,8 +26,9 @@ from service.scene.dataset import PosedImage, load_dataset
 from service.scene.scene_map import SceneMap, SceneObject, load_scene_map
 from service.scene.validation import DocumentError
 from tests.fixtures import tabletop
-from tests.fixtures.geometry import VGA, look_at
+from tests.fixtures.compare import assert_json_close
 from tests.mapping.test_reconstruct import boxed_scene
+from tooling.cameras import VGA, look_at
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -118,8 +119,11 @@ def test_the_demo_map_rebuilds_from_its_sources(tmp_path: Path) -> None:
     sources = tmp_path / "tabletop"
     dataset, boxes = tabletop.write_sources(sources)
     committed = ROOT / "scene_maps" / "sources" / "tabletop"
-    assert json.loads(dataset.read_text()) == json.loads((committed / "dataset.json").read_text())
-    assert json.loads(boxes.read_text()) == json.loads((committed / "boxes.json").read_text())
+    # computed poses and boxes: equal to the committed ones within float noise of any CPU
+    assert_json_close(json.loads(dataset.read_text()),
+                      json.loads((committed / "dataset.json").read_text()))
+    assert_json_close(json.loads(boxes.read_text()),
+                      json.loads((committed / "boxes.json").read_text()))
     out = tmp_path / "tabletop.json"
     code = main(["map", "build", "--dataset", str(dataset), "--boxes", str(boxes),
                  "--output", str(out), "--report", str(tmp_path / "report.json")])
@@ -133,6 +137,10 @@ def test_the_demo_map_rebuilds_from_its_sources(tmp_path: Path) -> None:
     assert np.max(np.linalg.norm(bundled.ellipsoids.center - truth.center, axis=1)) < 0.01
     report = json.loads((tmp_path / "report.json").read_text())
     assert all(o["mean_box_iou"] > 0.95 for o in report["objects"])
+    # every mapping camera stood above the table: the floor is just under the objects
+    assert report["support"]["side"] == "above" and rebuilt.ceiling is None
+    assert rebuilt.floor == pytest.approx(bundled.floor, abs=1e-6)
+    assert report["support"]["object_bottom_m"] - 0.06 < rebuilt.floor < 0.0
 
 
 def test_cli_annotate_and_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

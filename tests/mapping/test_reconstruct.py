@@ -15,7 +15,7 @@ from service.geometry.ellipsoid import Ellipsoid, project_ellipsoids, visibility
 from service.mapping.build import BoxAnnotation, BuildOptions, build_scene_map
 from service.mapping.reconstruct import ellipsoid_from_ellipses
 from service.scene.dataset import PosedImage
-from tests.fixtures.geometry import VGA, random_camera_looking_at, random_ellipsoids
+from tooling.cameras import VGA, random_camera_looking_at, random_ellipsoids
 
 
 def volume_iou(a: Ellipsoid, b: Ellipsoid, rng: np.random.Generator, n: int = 400_000) -> float:

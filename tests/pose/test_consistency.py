@@ -8,7 +8,7 @@ import numpy as np
 
 from service.pose.consistency import compatible_pairs, depth_bounds, guided_samples
 from service.pose.scoring import FrameScorer, candidate_pairs
-from tests.fixtures.venue import make_venue, venue_frame
+from tooling.venue import make_venue, venue_frame
 
 
 def test_true_pairs_are_always_compatible_and_most_others_are_not() -> None:

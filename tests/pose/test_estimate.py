@@ -13,8 +13,8 @@ from service.geometry.rigid import Quaternion, rotation_angle_deg
 from service.pose.estimate import estimate_pose
 from service.pose.scoring import FrameScorer, candidate_pairs, greedy_assignment
 from service.pose.types import FailureReason, PoseOptions, PoseProblem, PoseReport, Solver
-from tests.fixtures.geometry import VGA
-from tests.fixtures.scenes import Scene, SceneOptions, make_ellipsoid_scene, subset
+from tooling.cameras import VGA
+from tooling.problems import Scene, SceneOptions, make_ellipsoid_scene, subset
 
 
 def errors(report: PoseReport, scene: Scene) -> tuple[float, float]:

@@ -14,9 +14,9 @@ from service.geometry.rigid import Rigid3, rotation_angle_deg
 from service.pose.estimate import estimate_pose
 from service.pose.significance import implausible, log10_tail, log10_tests, offset_share
 from service.pose.types import FailureReason, PoseOptions, PoseProblem
-from tests.fixtures.scenes import SceneOptions, make_ellipsoid_scene, subset
+from tooling.problems import SceneOptions, make_ellipsoid_scene, subset
 
-INF = PoseOptions(max_log10_nfa=float("inf"))
+INF = PoseOptions(max_log10_nfa=float("inf"), verify=False)  # no test, no rival checks
 
 
 def test_concentric_iou_is_the_exact_iou_at_a_common_centre(rng: np.random.Generator) -> None:

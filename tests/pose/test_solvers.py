@@ -15,8 +15,8 @@ from service.pose.solvers.gravity import gravity_one_ellipse, gravity_two_point
 from service.pose.solvers.p1e import p1e
 from service.pose.solvers.p2e import p2e, zero_roll_rotation
 from service.pose.solvers.p3p import p3p, rigid_from_triplet
-from tests.fixtures.geometry import VGA, random_camera_looking_at, random_ellipsoids
-from tests.fixtures.scenes import SceneOptions, make_ellipsoid_scene
+from tooling.cameras import VGA, random_camera_looking_at, random_ellipsoids
+from tooling.problems import SceneOptions, make_ellipsoid_scene
 
 seeds = st.integers(0, 2**32 - 1)
 

@@ -1,4 +1,4 @@
-"""A thousand-object venue and the ``location_prior`` (tests/fixtures/venue.py).
+"""A thousand-object venue and the ``location_prior`` (tooling/venue.py).
 
 With 40 instances of each label over 30 × 30 m, a frame's detections have hundreds of
 candidate pairs; a location prior keeps only the instances a camera within it could see as
@@ -20,7 +20,7 @@ from service.pose.estimate import estimate_pose, pairs_in_reach
 from service.pose.scoring import candidate_pairs
 from service.pose.types import LocationPrior
 from tests.api.test_rest import SETTINGS, frame
-from tests.fixtures.venue import make_venue, venue_frame
+from tooling.venue import make_venue, venue_frame
 
 
 @pytest.fixture(scope="module")

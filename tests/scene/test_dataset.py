@@ -12,7 +12,7 @@ from service.geometry.ellipse import Ellipse
 from service.geometry.rigid import Rigid3
 from service.scene.dataset import Annotation, PosedImage, load_dataset, save_dataset
 from service.scene.validation import DocumentError
-from tests.fixtures.geometry import VGA
+from tooling.cameras import VGA
 
 ENTRY = {"file_name": "images/000.jpg", "width": 640, "height": 480,
          "K": [[600, 0, 319.5], [0, 600, 239.5], [0, 0, 1]],

@@ -152,6 +152,8 @@ def scene_message(scene: SceneMap) -> pb.SceneMap:
                  for o in scene.objects])
     if scene.floor is not None:
         message.floor = scene.floor
+    if scene.ceiling is not None:
+        message.ceiling = scene.ceiling
     return message
 
 

@@ -273,7 +273,10 @@ class SceneDocument(BaseModel):
     name: str
     units: str
     up: tuple[float, float, float]
-    floor: float | None = Field(None, description="height along up of the floor plane (m)")
+    floor: float | None = Field(None, description="height along up of the floor plane (m): "
+                                "no camera is below it")
+    ceiling: float | None = Field(None, description="height along up that no camera is "
+                                  "above (m)")
     category_id_to_label: dict[str, str]
     objects: list[SceneObject]
 

@@ -255,7 +255,7 @@ class SceneObject(_message.Message):
     def __init__(self, object_id: _Optional[int] = ..., category_id: _Optional[int] = ..., ellipsoid: _Optional[_Union[Ellipsoid, _Mapping]] = ...) -> None: ...
 
 class SceneMap(_message.Message):
-    __slots__ = ("name", "units", "up", "category_id_to_label", "objects", "floor")
+    __slots__ = ("name", "units", "up", "category_id_to_label", "objects", "floor", "ceiling")
     class CategoryIdToLabelEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -269,10 +269,12 @@ class SceneMap(_message.Message):
     CATEGORY_ID_TO_LABEL_FIELD_NUMBER: _ClassVar[int]
     OBJECTS_FIELD_NUMBER: _ClassVar[int]
     FLOOR_FIELD_NUMBER: _ClassVar[int]
+    CEILING_FIELD_NUMBER: _ClassVar[int]
     name: str
     units: str
     up: _containers.RepeatedScalarFieldContainer[float]
     category_id_to_label: _containers.ScalarMap[int, str]
     objects: _containers.RepeatedCompositeFieldContainer[SceneObject]
     floor: float
-    def __init__(self, name: _Optional[str] = ..., units: _Optional[str] = ..., up: _Optional[_Iterable[float]] = ..., category_id_to_label: _Optional[_Mapping[int, str]] = ..., objects: _Optional[_Iterable[_Union[SceneObject, _Mapping]]] = ..., floor: _Optional[float] = ...) -> None: ...
+    ceiling: float
+    def __init__(self, name: _Optional[str] = ..., units: _Optional[str] = ..., up: _Optional[_Iterable[float]] = ..., category_id_to_label: _Optional[_Mapping[int, str]] = ..., objects: _Optional[_Iterable[_Union[SceneObject, _Mapping]]] = ..., floor: _Optional[float] = ..., ceiling: _Optional[float] = ...) -> None: ...
