@@ -80,9 +80,9 @@ class RoomPlan:
     """Sizes of the room experiments (``quick``: a code check, not the method)."""
 
     views: int = 250
-    predictor_epochs: int = 20
+    predictor_epochs: int = 30
     predictor_size: int = 128
-    detector_epochs: int = 20
+    detector_epochs: int = 40
     skip_bad: bool = False  # objects boxed in too few views left out of the map
     min_epoch_items: bool = True  # the trainers' default minimum draws per epoch
 

@@ -1,12 +1,17 @@
 """API keys (``docs/conventions.md``, Access): the keys file, authentication and per-key scenes.
 
-The keys file has one key per line, ``NAME:SHA256HEX`` or ``NAME:SHA256HEX:scene1,scene2``
-(the scenes the key may use; none = all); ``#`` starts a comment. ``SHA256HEX`` is the
+The keys file has one key per line, ``NAME:SHA256HEX`` (every scene) or
+``NAME:SHA256HEX:scene1,scene2`` (those scenes; an empty list is an error, not "all");
+``#`` starts a comment. At start-up a bad line is an error; on reload the valid lines take
+effect and each bad one is refused with its line number (so that a revocation in the same
+edit is never lost), and a keys file that went away leaves no key valid. ``SHA256HEX`` is the
 lowercase hex SHA-256 of the key's UTF-8 bytes: the server never holds a key itself, and
 nothing here logs a key or a hash (only key names).
 
 Clients send ``Authorization: Bearer KEY`` or ``X-API-Key: KEY`` (gRPC: the same names in
-metadata). A missing or unknown key is 401 ``unauthorized`` (gRPC UNAUTHENTICATED); a scene
+metadata), once: several keys in one request are 401 as well, whichever transport (REST
+would have read the first, gRPC the last). A missing or unknown key is 401
+``unauthorized`` (gRPC UNAUTHENTICATED); a scene
 outside the key's list does not exist for that key (404 ``unknown_scene``, absent from the
 scene list). The presented key's hash is compared with every entry's in constant time
 (:func:`hmac.compare_digest`, all entries, whichever matches), so the answer's timing says
@@ -19,12 +24,14 @@ import hashlib
 import hmac
 import re
 import secrets
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
-from service.api.common import ApiError
+from service.api.errors import ApiError
 
+#: A keys file larger than this is refused (a key line is under 200 bytes).
+MAX_KEYS_FILE_BYTES = 1 << 20
 _LINE = re.compile(r"^(?P<name>[A-Za-z0-9_.@-]+):(?P<hash>[0-9a-f]{64})(?::(?P<scenes>.*))?$")
 
 
@@ -94,33 +101,56 @@ class Keys:
         """Parse a keys file; None: keys are off.
 
         Raises:
-            ValueError: naming the line (never its content) that is not a key entry.
+            ValueError: naming every line (never its content) that is not a key entry.
+        """
+        keys, problems = cls.parse(path)
+        if problems:
+            raise ValueError("; ".join(problems))
+        return keys
+
+    @classmethod
+    def parse(cls, path: Path | None) -> tuple[Keys, list[str]]:
+        """The valid entries of a keys file and a problem per bad line (reload's reading).
+
+        Raises:
+            OSError: the file cannot be read.
         """
         if path is None:
-            return cls()
-        keys, names = [], set()
+            return cls(), []
+        if path.stat().st_size > MAX_KEYS_FILE_BYTES:
+            raise OSError(f"{path}: larger than {MAX_KEYS_FILE_BYTES} bytes")
+        keys, names, problems = [], set(), []
         for number, raw in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
             line = raw.split("#", 1)[0].strip()
             if not line:
                 continue
             match = _LINE.match(line)
+            where = f"{path}:{number}"
             if match is None:
-                raise ValueError(f"{path}:{number}: not NAME:SHA256HEX[:scene,...] (hex: 64 "
-                                 "lowercase digits)")
+                problems.append(f"{where}: not NAME:SHA256HEX[:scene,...] (hex: 64 lowercase "
+                                "digits)")
+                continue
             if match["name"] in names:
-                raise ValueError(f"{path}:{number}: key name {match['name']!r} is used twice")
-            names.add(match["name"])
+                problems.append(f"{where}: key name {match['name']!r} is used twice")
+                continue
             scenes = match["scenes"]
-            allowed = None if not scenes else frozenset(
-                s.strip() for s in scenes.split(",") if s.strip())
+            allowed = None
+            if scenes is not None:
+                allowed = frozenset(s.strip() for s in scenes.split(",") if s.strip())
+                if not allowed:
+                    problems.append(f"{where}: the scene list after the second ':' is empty "
+                                    "(drop the ':' for every scene)")
+                    continue
+            names.add(match["name"])
             keys.append(Key(match["name"], bytes.fromhex(match["hash"]), allowed))
-        return cls(keys, enabled=True)
+        return cls(keys, enabled=True), problems
 
-    def authenticate(self, headers: Mapping[str, str]) -> Principal:
-        """The caller of a request with these (lower-case) headers or gRPC metadata.
+    def authenticate(self, headers: Iterable[tuple[str, str]]) -> Principal:
+        """The caller of a request with these header (or gRPC metadata) pairs.
 
         Raises:
-            ApiError: 401 ``unauthorized`` when keys are on and none valid was sent.
+            ApiError: 401 ``unauthorized`` when keys are on and no valid one was sent, or
+            several were.
         """
         if not self.enabled:
             return ANYONE
@@ -138,15 +168,24 @@ class Keys:
         return Principal(found.name, found.scenes)
 
 
-def _presented(headers: Mapping[str, str]) -> str | None:
-    """The key of ``authorization: Bearer KEY`` or ``x-api-key: KEY``, if any."""
-    auth = headers.get("authorization")
-    if auth is not None:
-        scheme, _, value = auth.strip().partition(" ")
-        if scheme.lower() == "bearer" and value.strip():
-            return value.strip()
-    key = headers.get("x-api-key")
-    return key.strip() if key and key.strip() else None
+def _presented(headers: Iterable[tuple[str, str]]) -> str | None:
+    """The key of ``authorization: Bearer KEY`` or ``x-api-key: KEY``, if any.
+
+    Raises:
+        ApiError: 401 when more than one key was sent (in either header, or both).
+    """
+    found = []
+    for name, value in headers:
+        name = name.lower()
+        if name == "authorization":
+            scheme, _, token = value.strip().partition(" ")
+            if scheme.lower() == "bearer" and token.strip():
+                found.append(token.strip())
+        elif name == "x-api-key" and value.strip():
+            found.append(value.strip())
+    if len(found) > 1:
+        raise ApiError(401, "unauthorized", "send one API key, not several")
+    return found[0] if found else None
 
 
 def new_key(name: str, scenes: Iterable[str] = ()) -> tuple[str, str]:

@@ -15,7 +15,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 
-from service.api.common import ApiError
+from service.api.errors import ApiError
 from service.api.metrics import Metrics
 
 
@@ -63,18 +63,41 @@ class Admission:
 class OverloadedError(ApiError):
     """503 ``overloaded``: come back after ``retry_after_s`` seconds."""
 
-    def __init__(self, concurrency: int, queue: int) -> None:
-        super().__init__(503, "overloaded", f"{concurrency} frames are computing and {queue} "
-                         "waiting: try again shortly")
+    def __init__(self, concurrency: int, queue: int, detail: str | None = None) -> None:
+        super().__init__(503, "overloaded", detail or f"{concurrency} frames are computing "
+                         f"and {queue} waiting: try again shortly")
         self.retry_after_s = 1
+
+    @classmethod
+    def requests(cls, limit: int) -> OverloadedError:
+        """Too many requests in flight on the transport."""
+        return cls(0, 0, f"{limit} requests are in flight: try again shortly")
+
+    @classmethod
+    def memory(cls, limit: int) -> OverloadedError:
+        """Large bodies already hold the memory budget."""
+        return cls(0, 0, f"large request bodies already hold {limit} bytes: try again "
+                   "shortly, or send a smaller image")
+
+
+class Cancelled(Exception):
+    """The caller went away before its frame was computed (nothing is answered)."""
 
 
 class Ticket:
-    """One admitted frame: wait for a slot (on the worker thread), compute, leave."""
+    """One admitted frame: wait for a slot (on the worker thread), compute, leave.
+
+    The transport that admitted the frame calls :meth:`abandon` when it stops waiting for
+    the answer (done, or its caller went away): a frame still computing keeps its slot and
+    its admission until it ends, so cancelled calls never compute outside admission control;
+    a frame abandoned before its slot is never computed.
+    """
 
     def __init__(self, admission: Admission) -> None:
         self.admission = admission
         self._done = False
+        self._lock = threading.Lock()
+        self._working = self._abandoned = False
 
     @contextmanager
     def slot(self, deadline: float | None = None) -> Iterator[None]:
@@ -85,6 +108,10 @@ class Ticket:
             frame is dropped without being computed).
         """
         admission = self.admission
+        with self._lock:
+            if self._abandoned:
+                raise Cancelled
+            self._working = True
         timeout = None if deadline is None else max(deadline - time.monotonic(), 0.0)
         if not admission._slots.acquire(timeout=timeout):
             self.leave()
@@ -103,6 +130,16 @@ class Ticket:
 
     def leave(self) -> None:
         """Give the admission back (idempotent)."""
-        if not self._done:
+        with self._lock:
+            if self._done:
+                return
             self._done = True
-            self.admission._leave()
+        self.admission._leave()
+
+    def abandon(self) -> None:
+        """The transport stops waiting: leave now unless the frame is computing."""
+        with self._lock:
+            self._abandoned = True
+            working = self._working
+        if not working:
+            self.leave()

@@ -2,14 +2,21 @@
 
 ``reloc serve`` formats every record as JSON (``ts``, ``level``, ``logger``, ``message`` and
 the record's ``fields``); :func:`access` writes the line of one request or gRPC frame:
-transport, method, status, duration, and — when known — request id, scene, outcome, solver,
-inliers and stage timings. Nothing here ever receives a key, a hash, a body or a header.
+transport, method, status, duration, and — when known — the key's name, request id, scene,
+outcome, solver, inliers and stage timings. Nothing here ever receives a key, a hash, a body
+or a header. Python warnings become records, and what native libraries print on the
+process's stderr (libpng's "iCCP: known incorrect sRGB profile", for one, triggered by a
+client's PNG) is read back from a pipe and logged as records of ``reloc.native``, so the
+stream stays one JSON object per line.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import os
+import sys
+import threading
 import time
 from typing import Any
 
@@ -34,7 +41,8 @@ class JsonFormatter(logging.Formatter):
 
 def configure(fmt: str) -> None:
     """Root logging for ``reloc serve``: ``json`` (one object per line) or ``text``."""
-    handler = logging.StreamHandler()
+    stream = _native_stderr_to_records() if fmt == "json" else sys.stderr
+    handler = logging.StreamHandler(stream)
     if fmt == "json":
         handler.setFormatter(JsonFormatter())
     else:
@@ -43,9 +51,32 @@ def configure(fmt: str) -> None:
     root = logging.getLogger()
     root.handlers[:] = [handler]
     root.setLevel(logging.INFO)
+    logging.captureWarnings(True)
     for name in ("uvicorn", "uvicorn.error", "uvicorn.access"):
         logging.getLogger(name).handlers[:] = []
         logging.getLogger(name).propagate = True
+
+
+def _native_stderr_to_records() -> Any:
+    """Point file descriptor 2 at a pipe whose lines become log records.
+
+    Returns a stream on the real stderr, for the log handler: what native code prints is then
+    a record like any other, not raw text in the JSON stream.
+    """
+    real = os.fdopen(os.dup(2), "w", buffering=1, encoding="utf-8", errors="replace")
+    read_fd, write_fd = os.pipe()
+    os.dup2(write_fd, 2)
+    os.close(write_fd)
+    native = logging.getLogger("reloc.native")
+
+    def pump() -> None:
+        with os.fdopen(read_fd, "r", encoding="utf-8", errors="replace") as lines:
+            for line in lines:
+                if line.strip():
+                    native.warning("%s", line.rstrip()[:2000])
+
+    threading.Thread(target=pump, name="native-stderr", daemon=True).start()
+    return real
 
 
 def access(transport: str, method: str, status: str, seconds: float,

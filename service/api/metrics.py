@@ -11,10 +11,17 @@ collide. Names follow Prometheus conventions (``_total`` counters, ``_seconds`` 
 * ``reloc_scenes_loaded``, ``reloc_models_loaded{kind}``, ``reloc_ready``;
 * ``reloc_frames_in_flight``, ``reloc_frames_queued``, ``reloc_frames_shed_total{transport}``
   — admission control (:mod:`service.api.admission`);
-* ``reloc_reload_errors_total{file}`` — files a reload kept the previous version of.
+* ``reloc_reload_errors_total{kind}`` — maps a reload kept the previous version of (``map``)
+  and keys files with refused lines (``keys``); never a file's path.
+
+With API keys on, ``scene`` labels carry a short hash of the scene name instead of the name
+(``/metrics`` is open: it must not list the scenes a key protects); :func:`scene_label`
+computes it.
 """
 
 from __future__ import annotations
+
+import hashlib
 
 from prometheus_client import (
     CONTENT_TYPE_LATEST,
@@ -56,8 +63,10 @@ class Metrics:
         self.shed = Counter("reloc_frames_shed_total", "Frames refused as overloaded",
                             ["transport"], registry=r)
         self.reload_errors = Counter("reloc_reload_errors_total", "Files a reload could not "
-                                     "load (their previous version is kept)", ["file"],
-                                     registry=r)
+                                     "load whole (maps: their previous version is kept)",
+                                     ["kind"], registry=r)
+        #: Whether scene labels are hashed (API keys on).
+        self.hide_scenes = False
 
     def describe(self, localizer: Localizer) -> None:
         """Set the gauges of what is loaded."""
@@ -74,7 +83,8 @@ class Metrics:
     def localized(self, result: LocalizeResult) -> None:
         """Count a pose outcome and observe its stage times."""
         report = result.report
-        self.localizations.labels(result.scene, "localized" if report.success
+        scene = scene_label(result.scene) if self.hide_scenes else result.scene
+        self.localizations.labels(scene, "localized" if report.success
                                   else str(report.failure_reason),
                                   str(report.solver or "none")).inc()
         for stage, ms in result.timings_ms.items():
@@ -83,3 +93,8 @@ class Metrics:
     def render(self) -> bytes:
         """The text exposition format."""
         return bytes(generate_latest(self.registry))
+
+
+def scene_label(name: str) -> str:
+    """The metrics label of a scene when names are hidden: ``sha256:`` and 12 hex digits."""
+    return "sha256:" + hashlib.sha256(name.encode("utf-8")).hexdigest()[:12]

@@ -8,11 +8,18 @@ swap; a file that fails keeps its scene's previous version (a new one stays abse
 error in the log and in ``reloc_reload_errors_total``; a deleted file unloads its scene; an
 unchanged one (same size and modification time, its models too) is reused as it is.
 ``SIGHUP`` and ``reloc serve --watch`` call it (:mod:`service.api.serve`).
+
+Only regular files are read (a FIFO named ``*.json`` would block every later reload), a map
+larger than ``MAX_MAP_BYTES`` is refused unread, and the keys file is read line by line: the
+valid lines take effect and each bad one is refused and logged, so that a revocation is
+never lost to a typo in the same edit; a keys file that went away leaves no key valid.
+Errors are counted by kind (``map``, ``keys``), never by a file's path.
 """
 
 from __future__ import annotations
 
 import logging
+import stat
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +34,9 @@ from service.scene.scene_map import SceneMap, load_scene_map
 log = logging.getLogger(__name__)
 
 Stamp = tuple[tuple[str, int, int], ...]  # (path, size, mtime_ns) of a map and its models
+#: A scene map larger than this is refused without being read (a thousand-object venue is
+#: under 1 MB).
+MAX_MAP_BYTES = 16 << 20
 
 
 @dataclass(frozen=True)
@@ -105,7 +115,8 @@ class Registry:
             if self.metrics is not None:
                 self.metrics.describe(self._now.localizer)
                 for name in report.failed:
-                    self.metrics.reload_errors.labels(name).inc()
+                    kind = "keys" if name == KEYS_ENTRY else "map"
+                    self.metrics.reload_errors.labels(kind).inc()
             log.info("reload: %d loaded, %d unchanged, %d unloaded, %d failed",
                      len(report.loaded), len(report.unchanged), len(report.unloaded),
                      len(report.failed))
@@ -119,6 +130,7 @@ class Registry:
         for path in sorted(self.scenes_dir.glob("*.json")):
             previous = self._loaded.get(path)
             try:
+                _check_map_file(path)
                 entry = self._load(path, previous)
                 if entry.scene.name in names:
                     raise ValueError(f"scene name {entry.scene.name!r} is also used by "
@@ -155,12 +167,35 @@ class Registry:
         return _Loaded(scene, models, _stamp([path, *scene.models.values()]))
 
     def _reload_keys(self, report: ReloadReport) -> Keys:
+        """The keys file's valid lines; none valid when it cannot be read (fail closed)."""
+        if self.keys_file is None:
+            return Keys()
         try:
-            return Keys.load(self.keys_file)
-        except (OSError, ValueError) as exc:
-            report.failed[str(self.keys_file)] = str(exc)
-            log.error("reload: the keys file failed, keeping the previous keys: %s", exc)
-            return self._now.keys
+            keys, problems = Keys.parse(self.keys_file)
+        except (OSError, UnicodeDecodeError) as exc:
+            report.failed[KEYS_ENTRY] = str(exc)
+            log.error("reload: the keys file cannot be read, no key is valid until it can: %s",
+                      exc)
+            return Keys((), enabled=True)
+        if problems:
+            report.failed[KEYS_ENTRY] = "; ".join(problems)
+            for problem in problems:
+                log.error("reload: keys file line refused (its key is not valid): %s", problem)
+        return keys
+
+
+#: The report's entry of the keys file (a fixed name: paths are not shown).
+KEYS_ENTRY = "keys file"
+
+
+def _check_map_file(path: Path) -> None:
+    """Refuse what a map file must not be: not a regular file, or larger than the limit."""
+    info = path.stat()
+    if not stat.S_ISREG(info.st_mode):
+        raise ValueError("not a regular file (a FIFO or a device would block the reload)")
+    if info.st_size > MAX_MAP_BYTES:
+        raise ValueError(f"{info.st_size} bytes: larger than {MAX_MAP_BYTES} (a map of "
+                         "thousands of objects is under a megabyte)")
 
 
 def build_registry(scenes_dir: Path, keys_file: Path | None, options: PoseOptions,

@@ -14,11 +14,11 @@ from types import FrameType
 import uvicorn
 
 from service.api.access import Keys
-from service.api.admission import Admission
+from service.api.application import Application
 from service.api.grpc.server import create_server, stop_server
 from service.api.metrics import Metrics
 from service.api.registry import Registry, build_registry
-from service.api.rest.app import Lifecycle, create_app
+from service.api.rest.app import create_app
 from service.api.settings import Settings
 from service.pipeline.localizer import Localizer
 from service.pose.estimate import warm_up as pose_warm_up
@@ -66,31 +66,31 @@ def serve(settings: Settings) -> None:
     """
     if not (settings.rest or settings.grpc):
         raise ValueError("nothing to serve: both REST and gRPC are disabled")
-    metrics, lifecycle = Metrics(), Lifecycle()
+    metrics = Metrics()
     if settings.warm_up:
         log.info("pose kernels ready in %.1f s", pose_warm_up())
-    localizer = _registry(settings, metrics)
-    _say_who_may_call(settings.host, localizer.now.keys)
-    _reload_on_sighup(localizer)
+    registry = _registry(settings, metrics)
+    _say_who_may_call(settings.host, registry.now.keys)
+    _reload_on_sighup(registry)
     if settings.watch:
-        _watch(localizer, settings)
-    admission = Admission(settings.max_concurrency, settings.max_queue, metrics)  # both share
+        _watch(registry, settings)
+    application = Application(settings, registry, metrics)  # both transports share it
     grpc_server = None
     if settings.grpc:
-        grpc_server = create_server(settings, localizer,
-                                    f"{settings.host}:{settings.grpc_port}", metrics, admission)
+        grpc_server = create_server(settings, application,
+                                    f"{settings.host}:{settings.grpc_port}")
 
     def drain() -> None:
-        lifecycle.draining = True
+        application.lifecycle.draining = True
         if grpc_server is not None:
-            grpc_server[0].enter_graceful_shutdown()
+            grpc_server.enter_graceful_shutdown()
 
     # uvicorn re-raises the signal it shut down on once its handlers are restored; with the
     # default handlers that would kill the process before gRPC has drained, so hold these.
     held = {sig: signal.signal(sig, lambda *_: None) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         if settings.rest:
-            app = create_app(settings, localizer, metrics, lifecycle, admission)
+            app = create_app(settings, application)
             config = uvicorn.Config(app, host=settings.host, port=settings.port,
                                     log_level="info", log_config=None,
                                     access_log=False)  # reloc.access writes one line each
@@ -100,7 +100,7 @@ def serve(settings: Settings) -> None:
             drain()
     finally:
         if grpc_server is not None:
-            stop_server(grpc_server[0], grpc_server[2])
+            stop_server(grpc_server)
         for sig, handler in held.items():
             signal.signal(sig, handler)
 
@@ -108,12 +108,20 @@ def serve(settings: Settings) -> None:
 def _reload_on_sighup(registry: Registry) -> None:
     """``kill -HUP`` reloads maps, models and keys.
 
-    On a thread: the signal handler returns at once, and a second HUP waits for the first.
+    One reload thread, started once: the signal handler only sets an event and returns, so
+    a burst of HUPs runs one reload, then one more if any came in meanwhile (never a thread
+    per signal).
     """
-    def handler(*_: object) -> None:
-        threading.Thread(target=registry.reload, name="reload", daemon=True).start()
+    wanted = threading.Event()
 
-    signal.signal(signal.SIGHUP, handler)
+    def loop() -> None:
+        while True:
+            wanted.wait()
+            wanted.clear()
+            registry.reload()
+
+    threading.Thread(target=loop, name="reload", daemon=True).start()
+    signal.signal(signal.SIGHUP, lambda *_: wanted.set())
 
 
 def _watch(registry: Registry, settings: Settings, period_s: float = 1.0) -> None:

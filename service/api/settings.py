@@ -34,11 +34,24 @@ class Settings(BaseSettings):
         max_queue: frames that may wait for a slot (default: four per computing slot);
             beyond, 503 ``overloaded`` / UNAVAILABLE at once.
         max_streams: open ``LocalizeStream`` calls at once; more: RESOURCE_EXHAUSTED.
+        max_streams_per_key: open streams of any one API key (or of everyone, keys off).
+        grpc_max_calls_per_connection: concurrent calls one gRPC connection may hold.
+        grpc_max_connection_age_s: a gRPC connection is closed (gracefully, after
+            ``body_timeout_s`` more) at this age, so that no call holds a half-sent message
+            in memory for longer.
         stream_idle_s: a stream without a frame for this long ends (DEADLINE_EXCEEDED).
         stream_depth: frames of one ``LocalizeStream`` computed at once (each admitted like
             any frame); the next frames wait unread, so gRPC's flow control pushes back.
         max_body_bytes: request bodies above this get 413 before they are parsed.
+        max_requests_in_flight: REST requests being read or answered at once; more get 503
+            ``overloaded`` at once.
+        max_buffered_bytes: bytes that request bodies of more than 1 MiB may hold together
+            while they arrive; a body that would pass it gets 503 ``overloaded``.
+        body_idle_timeout_s: the longest wait for the next chunk of a body (408).
+        body_timeout_s: the longest a whole body may take to arrive (408).
         max_image_pixels: images above this many pixels get 413.
+        max_jpeg_scans: JPEGs of more scans get 413 before they are decoded (libjpeg's
+            progressive scripts write 10; each scan is a pass over the image).
         max_detections: requests with more detections get 413.
         min_inlier_iou: IoU a detection needs with its ellipsoid's projection to be an inlier.
         onnx_threads: intra-op threads of each ONNX Runtime session; 0 (the default)
@@ -65,10 +78,18 @@ class Settings(BaseSettings):
     max_concurrency: int = Field(default_factory=lambda: available_cpus(), gt=0)
     max_queue: int = Field(default_factory=lambda: 4 * available_cpus(), ge=0)
     max_streams: int = Field(64, gt=0)
+    max_streams_per_key: int = Field(16, gt=0)
+    grpc_max_calls_per_connection: int = Field(32, gt=0)
+    grpc_max_connection_age_s: float = Field(300.0, gt=0)
     stream_idle_s: float = Field(60.0, gt=0)
     stream_depth: int = Field(2, gt=0)
     max_body_bytes: int = Field(20 * 1024 * 1024, gt=0)
+    max_requests_in_flight: int = Field(256, gt=0)
+    max_buffered_bytes: int = Field(96 * 1024 * 1024, gt=0)
+    body_idle_timeout_s: float = Field(5.0, gt=0)
+    body_timeout_s: float = Field(30.0, gt=0)
     max_image_pixels: int = Field(4096 * 4096, gt=0)
+    max_jpeg_scans: int = Field(64, gt=0)
     max_detections: int = Field(256, gt=0)
     min_inlier_iou: float = Field(0.5, gt=0, le=1)
     onnx_threads: int = Field(0, ge=0)

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import pytest
 import uvicorn
 
+from service.api.application import application_of
 from service.api.grpc.server import create_server, stop_server
 from service.api.metrics import Metrics
 from service.api.rest.app import create_app
@@ -41,10 +42,11 @@ def running(settings: Settings, localizer: Localizer | None = None) -> Iterator[
     """REST and gRPC servers over one localizer and one metrics registry, stopped after."""
     localizer = localizer or build_localizer(settings)
     metrics = Metrics()
+    application = application_of(settings, localizer, metrics)  # both transports share it
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    rest = uvicorn.Server(uvicorn.Config(create_app(settings, localizer, metrics),
+    rest = uvicorn.Server(uvicorn.Config(create_app(settings, application),
                                          host="127.0.0.1", port=port, log_level="warning"))
     thread = threading.Thread(target=rest.run, daemon=True)
     thread.start()
@@ -52,13 +54,13 @@ def running(settings: Settings, localizer: Localizer | None = None) -> Iterator[
     while not rest.started and time.monotonic() < deadline:
         time.sleep(0.05)
     assert rest.started, "the REST server did not start"
-    grpc_server, grpc_port, health = create_server(settings, localizer, "127.0.0.1:0", metrics)
+    grpc_server = create_server(settings, application, "127.0.0.1:0")
     try:
-        yield Live(f"http://127.0.0.1:{port}", f"127.0.0.1:{grpc_port}", localizer, metrics)
+        yield Live(f"http://127.0.0.1:{port}", f"127.0.0.1:{grpc_server.port}", localizer, metrics)
     finally:
         rest.should_exit = True
         thread.join(5)
-        stop_server(grpc_server, health, grace_s=0.5)
+        stop_server(grpc_server, grace_s=0.5)
 
 
 @pytest.fixture(scope="session")

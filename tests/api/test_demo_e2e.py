@@ -42,10 +42,10 @@ def client() -> TestClient:
 
 @pytest.fixture(scope="module")
 def stub() -> Iterator[pb_grpc.RelocalizerStub]:
-    server, port, health = create_server(SETTINGS, build_localizer(SETTINGS), "127.0.0.1:0")
-    with grpc.insecure_channel(f"127.0.0.1:{port}") as ch:
+    server = create_server(SETTINGS, build_localizer(SETTINGS), "127.0.0.1:0")
+    with grpc.insecure_channel(f"127.0.0.1:{server.port}") as ch:
         yield pb_grpc.RelocalizerStub(ch)
-    stop_server(server, health, grace_s=1.0)
+    stop_server(server, grace_s=1.0)
 
 
 def multipart(client: TestClient, **extra: Any) -> dict[str, Any]:

@@ -31,10 +31,10 @@ BIG_PNG = cv2.imencode(".png", np.zeros((5000, 5000), np.uint8))[1].tobytes()
 
 @pytest.fixture(scope="module")
 def channel() -> Iterator[grpc.Channel]:
-    server, port, health = create_server(SETTINGS, build_localizer(SETTINGS), "127.0.0.1:0")
-    with grpc.insecure_channel(f"127.0.0.1:{port}") as ch:
+    server = create_server(SETTINGS, build_localizer(SETTINGS), "127.0.0.1:0")
+    with grpc.insecure_channel(f"127.0.0.1:{server.port}") as ch:
         yield ch
-    stop_server(server, health, grace_s=1.0)
+    stop_server(server, grace_s=1.0)
 
 
 def to_message(body: dict[str, Any]) -> pb.LocalizeRequest:
@@ -132,12 +132,12 @@ def test_scenes_health_and_reflection(channel: grpc.Channel) -> None:
 
 
 def test_graceful_stop_turns_health_not_serving() -> None:
-    server, port, health = create_server(SETTINGS, build_localizer(SETTINGS), "127.0.0.1:0")
-    health.enter_graceful_shutdown()
-    with grpc.insecure_channel(f"127.0.0.1:{port}") as ch:
+    server = create_server(SETTINGS, build_localizer(SETTINGS), "127.0.0.1:0")
+    server.enter_graceful_shutdown()
+    with grpc.insecure_channel(f"127.0.0.1:{server.port}") as ch:
         reply = health_pb2_grpc.HealthStub(ch).Check(health_pb2.HealthCheckRequest(service=""))
         assert reply.status == health_pb2.HealthCheckResponse.NOT_SERVING
-    stop_server(server, health, grace_s=0.5)
+    stop_server(server, grace_s=0.5)
 
 
 def test_generated_stubs_are_fresh(tmp_path: Path) -> None:
@@ -156,10 +156,9 @@ def test_grpc_requests_are_counted_in_shared_metrics() -> None:
     from service.api.metrics import Metrics
 
     metrics = Metrics()
-    server, port, health = create_server(SETTINGS, build_localizer(SETTINGS), "127.0.0.1:0",
-                                         metrics)
+    server = create_server(SETTINGS, build_localizer(SETTINGS), "127.0.0.1:0", metrics)
     try:
-        with grpc.insecure_channel(f"127.0.0.1:{port}") as ch:
+        with grpc.insecure_channel(f"127.0.0.1:{server.port}") as ch:
             stub = pb_grpc.RelocalizerStub(ch)
             _, body = frame()
             stub.Localize(to_message(body))
@@ -167,7 +166,7 @@ def test_grpc_requests_are_counted_in_shared_metrics() -> None:
                 stub.Localize(to_message({**body, "scene": "nowhere"}))
             list(stub.LocalizeStream(iter([to_message(body)] * 3)))
     finally:
-        stop_server(server, health, grace_s=1.0)
+        stop_server(server, grace_s=1.0)
     text = metrics.render().decode()
     assert 'reloc_requests_total{method="Localize",status="OK",transport="grpc"} 1.0' in text
     assert ('reloc_requests_total{method="Localize",status="NOT_FOUND",transport="grpc"} 1.0'

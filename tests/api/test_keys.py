@@ -53,7 +53,7 @@ def post(live: Live, body: dict[str, object], **headers: str) -> httpx.Response:
 
 def test_the_keys_file_format(tmp_path: Path) -> None:
     keys = Keys.load(None)
-    assert not keys.enabled and keys.authenticate({}).name is None
+    assert not keys.enabled and keys.authenticate([]).name is None
     good = tmp_path / "good.txt"
     good.write_text(f"{ALL_LINE}\n# comment\n{TABLE_LINE}\n")
     loaded = Keys.load(good)
@@ -79,7 +79,7 @@ def test_reloc_keys_new_prints_a_key_and_its_line(capsys: pytest.CaptureFixture[
     assert key and line.startswith("robot-7:") and line.endswith(":demo,tabletop")
     path = tmp_path / "keys.txt"
     path.write_text(line + "\n")
-    assert Keys.load(path).authenticate({"x-api-key": key[1]}).name == "robot-7"
+    assert Keys.load(path).authenticate([("x-api-key", key[1])]).name == "robot-7"
 
 
 def test_rest_requires_a_known_key(servers: Live) -> None:

@@ -113,7 +113,7 @@ def test_reloads_under_load_fail_no_request(scenes: Path,
     assert counts[0] > 20  # the load ran across every reload
     text = metrics.render().decode()  # the registry's metrics (reloc serve shares them)
     # the broken file failed twice: at the reload that met it and at the next one
-    assert 'reloc_reload_errors_total{file="tabletop.json"} 2.0' in text
+    assert 'reloc_reload_errors_total{kind="map"} 2.0' in text  # by kind, never a path
     assert "reloc_scenes_loaded 1.0" in text
     assert any("tabletop.json failed" in r.getMessage() for r in caplog.records)
 
@@ -156,20 +156,30 @@ def test_reloc_serve_reloads_on_sighup_and_with_watch(scenes: Path, how: str) ->
         proc.wait(timeout=30)
 
 
-def test_the_keys_file_is_reread_and_a_broken_one_keeps_the_old_keys(scenes: Path,
-                                                                      tmp_path: Path) -> None:
+def test_the_keys_file_is_reread_line_by_line_and_fails_closed(scenes: Path,
+                                                               tmp_path: Path) -> None:
     from service.api.access import new_key
+    from service.api.errors import ApiError
+    from service.api.registry import KEYS_ENTRY
 
     first, line1 = new_key("first")
     second, line2 = new_key("second")
     keys = tmp_path / "keys.txt"
     keys.write_text(line1 + "\n")
     registry = build_registry(scenes, keys, PoseOptions(), 1, False)
-    assert registry.now.keys.authenticate({"x-api-key": first}).name == "first"
+    assert registry.now.keys.authenticate([("x-api-key", first)]).name == "first"
     keys.write_text(f"{line1}\n{line2}\n")
     registry.reload()
-    assert registry.now.keys.authenticate({"x-api-key": second}).name == "second"
-    keys.write_text("garbage\n")
+    assert registry.now.keys.authenticate([("x-api-key", second)]).name == "second"
+    # one edit revokes "first" and adds a line with an upper-case hash: the revocation holds
+    keys.write_text(f"{line2}\n{line1.upper()}\n")
     report = registry.reload()
-    assert str(keys) in report.failed
-    assert registry.now.keys.authenticate({"x-api-key": second}).name == "second"
+    assert "keys.txt:2" in report.failed[KEYS_ENTRY]
+    assert registry.now.keys.authenticate([("x-api-key", second)]).name == "second"
+    with pytest.raises(ApiError, match="unknown API key"):
+        registry.now.keys.authenticate([("x-api-key", first)])
+    keys.unlink()  # a deleted keys file leaves no key valid, not every old one
+    registry.reload()
+    with pytest.raises(ApiError):
+        registry.now.keys.authenticate([("x-api-key", second)])
+    assert registry.now.keys.enabled

@@ -51,7 +51,7 @@ def test_serve_answers_then_exits_cleanly_on_sigterm(tmp_path: Path) -> None:
                     ready = json.loads(r.read())
             except OSError:
                 time.sleep(0.2)
-        assert ready == {"status": "ready", "scenes": ["tabletop"]}
+        assert ready == {"status": "ready", "scene_count": 1, "scenes": ["tabletop"]}
         body = json.loads((ROOT / "examples" / "localize_tabletop.json").read_text())
         request = urllib.request.Request(
             f"http://127.0.0.1:{port}/v1/localize", data=json.dumps(body).encode(),

@@ -44,7 +44,7 @@ def test_a_decompression_bomb_is_refused_from_its_header(
     def no_decoding(*_: object) -> None:
         raise AssertionError("the bomb was decoded")
 
-    monkeypatch.setattr("service.api.common.cv2.imdecode", no_decoding)
+    monkeypatch.setattr("service.api.images.cv2.imdecode", no_decoding)
     _, body = frame()
     body.pop("detections")
     r = client.post("/v1/localize", json={**body, "image": base64.b64encode(big).decode()})

@@ -150,8 +150,8 @@ def test_the_map_floor_reaches_the_pose_through_the_service() -> None:
     import json
     from pathlib import Path
 
-    from service.api.rest.convert import to_query
-    from service.api.rest.schemas import LocalizeRequest
+    from service.api.convert import to_query
+    from service.api.schemas import LocalizeRequest
     from service.pipeline.localizer import Localizer
     from service.scene.scene_map import load_scene_map, parse_scene_map, scene_map_to_dict
 

@@ -2,17 +2,20 @@
 
 Requests are validated by the same request model as REST (the protobuf message is turned into
 that model's fields), so both transports accept and reject exactly the same things; REST
-problem statuses map to gRPC codes (:data:`GRPC_CODE`), the stable problem code leads the
-status message (``"unknown_scene: no scene named ..."``) and is sent as trailing metadata
-``problem-code``.
+problem statuses map to gRPC codes by the one table of :mod:`service.api.errors`, the stable
+problem code leads the status message (``"unknown_scene: no scene named ..."``) and is sent
+as trailing metadata ``problem-code``. The handlers are adapters over
+:class:`service.api.application.Application`, as the REST routes are.
 
 The server runs an asyncio event loop on a thread of its own. Handlers receive raw bytes and
 parse them themselves (random bytes are ``INVALID_ARGUMENT malformed_message``, not a logged
-``INTERNAL``); the blocking part of a frame (:func:`service.api.common.serve`) runs on a pool
-of ``grpc_workers`` threads. An open stream costs a coroutine, not a thread: idle streams
-cannot starve unary calls, health or reflection. Open streams are limited to ``max_streams``
-and each ends after ``stream_idle_s`` without a frame. Every call is counted in
-``reloc_requests_total`` with its final status, failures included.
+``INTERNAL``); repeated fields are measured before they are read, so a message of millions of
+numbers costs nothing; the blocking part of a frame runs on a pool of ``grpc_workers``
+threads. An open stream costs a coroutine, not a thread: idle streams cannot starve unary
+calls, health or reflection. Open streams are limited to ``max_streams``, ``max_streams_per_key``
+for any one key, and each ends after ``stream_idle_s`` without a frame. A call whose client
+goes away is not computed if it has not started (and keeps its admission while it computes).
+Every call is counted in ``reloc_requests_total`` with its final status, failures included.
 """
 
 from __future__ import annotations
@@ -34,27 +37,40 @@ from grpc_reflection.v1alpha import reflection
 from pydantic import ValidationError
 
 from service.api import logs
-from service.api.access import Keys, Principal
-from service.api.admission import Admission, Ticket
-from service.api.common import ApiError, check_detection_count, serve
+from service.api.access import Principal
+from service.api.admission import Admission, Cancelled, Ticket
+from service.api.application import (
+    Application,
+    CancelFlag,
+    application_of,
+    check_detection_count,
+)
+from service.api.errors import GRPC_CODE, INTERNAL, ApiError, as_api_error
 from service.api.grpc._generated.reloc.v1 import relocalizer_pb2 as pb
 from service.api.metrics import Metrics
-from service.api.registry import Registry, fixed
-from service.api.rest.schemas import LocalizeFields, LocalizeResponse
+from service.api.registry import Registry
+from service.api.schemas import SCENE_NAME_MAX, LocalizeFields, LocalizeResponse
 from service.api.settings import Settings
-from service.pipeline.localizer import LocalizeError, Localizer
+from service.pipeline.localizer import Localizer
 from service.scene.scene_map import SceneMap
 
 log = logging.getLogger(__name__)
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Relocalizer"].full_name
 
 #: gRPC status of each HTTP problem status.
-GRPC_CODE = {400: grpc.StatusCode.INVALID_ARGUMENT, 401: grpc.StatusCode.UNAUTHENTICATED,
-             404: grpc.StatusCode.NOT_FOUND, 413: grpc.StatusCode.RESOURCE_EXHAUSTED,
-             415: grpc.StatusCode.INVALID_ARGUMENT, 422: grpc.StatusCode.INVALID_ARGUMENT,
-             500: grpc.StatusCode.INTERNAL, 503: grpc.StatusCode.UNAVAILABLE,
-             504: grpc.StatusCode.DEADLINE_EXCEEDED}
-INTERNAL = ApiError(500, "internal_error", "the server failed on this request; it is logged")
+
+
+def status_code(err: ApiError) -> grpc.StatusCode:
+    """The gRPC status of a problem (:data:`service.api.errors.GRPC_CODE`)."""
+    return getattr(grpc.StatusCode, GRPC_CODE.get(err.status, "INVALID_ARGUMENT"))
+
+
+def _numbers(values: Any, field: str, most: int) -> list[float]:
+    """A repeated number field, measured before it is read (422 beyond ``most``)."""
+    if len(values) > most:
+        raise ApiError(422, "invalid_request", f"{field}: at most {most} numbers, got "
+                       f"{len(values)}")
+    return list(values)
 
 
 def request_model(msg: pb.LocalizeRequest, settings: Settings) -> LocalizeFields:
@@ -81,15 +97,16 @@ def request_model(msg: pb.LocalizeRequest, settings: Settings) -> LocalizeFields
         fields["camera"] = {"width": c.width, "height": c.height, "fx": c.fx, "fy": c.fy,
                             "cx": c.cx, "cy": c.cy}
         if len(c.distortion):
-            fields["camera"]["distortion"] = list(c.distortion)
+            fields["camera"]["distortion"] = _numbers(c.distortion, "camera.distortion", 8)
     if msg.HasField("orientation"):
         q = msg.orientation
         fields["orientation"] = {"x": q.x, "y": q.y, "z": q.z, "w": q.w}
     if len(msg.gravity):
-        fields["gravity"] = list(msg.gravity)
+        fields["gravity"] = _numbers(msg.gravity, "gravity", 3)
     if msg.HasField("location_prior"):
-        fields["location_prior"] = {"position": list(msg.location_prior.position),
-                                    "radius_m": msg.location_prior.radius_m}
+        fields["location_prior"] = {
+            "position": _numbers(msg.location_prior.position, "location_prior.position", 3),
+            "radius_m": msg.location_prior.radius_m}
     if len(msg.detections) or msg.has_detections:
         fields["detections"] = [_detection(det) for det in msg.detections]
     try:
@@ -102,10 +119,12 @@ def _detection(det: pb.Detection) -> dict[str, Any]:
     """The REST fields of one protobuf detection (an empty ``box`` is no box)."""
     out: dict[str, Any] = {"label": det.label}
     if len(det.box):
-        out["box"] = list(det.box)
+        out["box"] = _numbers(det.box, "detections.box", 4)
     if det.HasField("ellipse"):
         e = det.ellipse
-        out["ellipse"] = {"center": list(e.center), "axes": list(e.axes), "angle": e.angle}
+        out["ellipse"] = {"center": _numbers(e.center, "detections.ellipse.center", 2),
+                          "axes": _numbers(e.axes, "detections.ellipse.axes", 2),
+                          "angle": e.angle}
     if det.HasField("score"):
         out["score"] = det.score
     return out
@@ -168,20 +187,18 @@ def parse_request(data: bytes, settings: Settings) -> tuple[LocalizeFields, byte
 
 
 class Relocalizer:
-    """The ``reloc.v1.Relocalizer`` handlers: bytes in, pipeline on the pool, bytes out."""
+    """The ``reloc.v1.Relocalizer`` handlers: bytes in, the application on the pool, bytes out."""
 
-    def __init__(self, settings: Settings, registry: Registry, metrics: Metrics,
-                 pool: ThreadPoolExecutor, admission: Admission) -> None:
-        self.settings, self.registry, self.metrics, self.pool = (settings, registry, metrics,
-                                                                 pool)
-        self.admission = admission
+    def __init__(self, application: Application, pool: ThreadPoolExecutor) -> None:
+        self.application, self.pool = application, pool
+        self.settings = application.settings
         self.open_streams = 0
+        self.streams_of: dict[str | None, int] = {}
 
     def _caller(self, context: grpc.aio.ServicerContext) -> Principal:
         """The caller named by the call's metadata (``authorization`` or ``x-api-key``)."""
-        metadata = {k.lower(): v for k, v in context.invocation_metadata() or ()
-                    if isinstance(v, str)}
-        return self.registry.now.keys.authenticate(metadata)
+        pairs = [(k, v) for k, v in context.invocation_metadata() or () if isinstance(v, str)]
+        return self.application.authenticate(pairs)
 
     def handlers(self) -> grpc.GenericRpcHandler:
         """The generic handler of the service (raw bytes in, serialized messages out)."""
@@ -205,57 +222,64 @@ class Relocalizer:
 
         async def behaviour(data: bytes, context: grpc.aio.ServicerContext) -> Any:
             start = time.perf_counter()
+            caller = None
             try:
-                reply = await handler(data, self._caller(context), context)
+                caller = self._caller(context)
+                reply = await handler(data, caller, context)
+            except Cancelled:
+                self._count(method, grpc.StatusCode.CANCELLED, start, key=_name(caller))
+                return None
             except Exception as exc:  # every failure ends in a status, counted
                 err = _problem(exc, method)
-                status = GRPC_CODE.get(err.status, grpc.StatusCode.INVALID_ARGUMENT)
-                self._count(method, status, start, problem=err.code)
+                status = status_code(err)
+                self._count(method, status, start, problem=err.code, key=_name(caller))
                 context.set_trailing_metadata((("problem-code", err.code),))
                 await context.abort(status, err.message)
-            self._count(method, grpc.StatusCode.OK, start, reply)
+            self._count(method, grpc.StatusCode.OK, start, reply, key=_name(caller))
             return reply
 
         return behaviour
 
     def _count(self, method: str, status: grpc.StatusCode, start: float, reply: Any = None,
-               problem: str | None = None) -> None:
+               problem: str | None = None, key: str | None = None) -> None:
         """Count the call in the metrics and write its access-log line."""
         seconds = time.perf_counter() - start
-        self.metrics.request("grpc", method, status.name, seconds)
-        answer = None
+        self.application.metrics.request("grpc", method, status.name, seconds)
+        answer: dict[str, Any] = {"key": key} if key is not None else {}
         if isinstance(reply, pb.LocalizeResponse):
-            answer = logs.summary(reply.request_id if reply.HasField("request_id") else None,
-                                  reply.scene, reply.status, reply.quality.solver or None,
-                                  reply.quality.num_inliers, dict(reply.timings_ms))
-        logs.access("grpc", method, status.name, seconds, answer, problem)
+            answer.update(logs.summary(reply.request_id if reply.HasField("request_id")
+                                       else None, reply.scene, reply.status,
+                                       reply.quality.solver or None,
+                                       reply.quality.num_inliers, dict(reply.timings_ms)))
+        logs.access("grpc", method, status.name, seconds, answer or None, problem)
 
-    async def _frame(self, data: bytes, caller: Principal,
-                     deadline: float | None = None) -> pb.LocalizeResponse:
+    async def _frame(self, data: bytes, caller: Principal, deadline: float | None = None,
+                     cancelled: CancelFlag | None = None) -> pb.LocalizeResponse:
         """One frame: admitted (or refused) at once, then parsed and served on the pool."""
-        ticket = self.admission.admit("grpc")
+        ticket = self.application.admit("grpc")
+        loop = asyncio.get_running_loop()
+        job = loop.run_in_executor(self.pool, self._frame_blocking, ticket, data, caller,
+                                   deadline, cancelled)
         try:
-            loop = asyncio.get_running_loop()
-            return await loop.run_in_executor(self.pool, self._frame_blocking, ticket, data,
-                                              caller, deadline)
+            return await job
         finally:
-            ticket.leave()
+            ticket.abandon()  # a frame still computing keeps its admission until it ends
 
     def _frame_blocking(self, ticket: Ticket, data: bytes, caller: Principal,
-                        deadline: float | None) -> pb.LocalizeResponse:
-        with ticket.slot(deadline):  # a frame whose deadline passes waiting is dropped
-            localizer = self.registry.now.localizer  # this frame's, whatever reloads
-            req, image = parse_request(data, self.settings)
-            req = req.model_copy(update={"scene": caller.scene(req.scene, localizer.scenes)})
-            return response_message(serve(req, image, self.settings, localizer,
-                                          self.metrics))
+                        deadline: float | None, cancelled: CancelFlag | None
+                        ) -> pb.LocalizeResponse:
+        req, image = parse_request(data, self.settings)
+        return response_message(self.application.localize(ticket, caller, req, image,
+                                                           deadline, cancelled))
 
     async def localize(self, data: bytes, caller: Principal,
                        context: grpc.aio.ServicerContext) -> pb.LocalizeResponse:
-        """One frame."""
+        """One frame (not computed if the client goes away before it starts)."""
         remaining = context.time_remaining()
         deadline = None if remaining is None else time.monotonic() + remaining
-        return await self._frame(data, caller, deadline)
+        cancelled = CancelFlag()
+        context.add_done_callback(cancelled.set)
+        return await self._frame(data, caller, deadline, cancelled)
 
     async def localize_stream(self, requests: AsyncIterator[bytes],
                               context: grpc.aio.ServicerContext
@@ -267,20 +291,31 @@ class Relocalizer:
             self._count("LocalizeStream", grpc.StatusCode.UNAUTHENTICATED, time.perf_counter())
             context.set_trailing_metadata((("problem-code", exc.code),))
             await context.abort(grpc.StatusCode.UNAUTHENTICATED, exc.message)
-        if self.open_streams >= self.settings.max_streams:
-            self._count("LocalizeStream", grpc.StatusCode.RESOURCE_EXHAUSTED, time.perf_counter())
+        mine = self.streams_of.get(caller.name, 0)
+        if (self.open_streams >= self.settings.max_streams
+                or mine >= self.settings.max_streams_per_key):
+            self._count("LocalizeStream", grpc.StatusCode.RESOURCE_EXHAUSTED, time.perf_counter(),
+                        key=caller.name)
             context.set_trailing_metadata((("problem-code", "too_many_streams"),))
+            limit = ("" if self.open_streams >= self.settings.max_streams else " for this key")
             await context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, "too_many_streams: "
-                                f"{self.settings.max_streams} streams are open")
+                                f"{self.open_streams if not limit else mine} streams are open"
+                                f"{limit}")
         self.open_streams += 1
+        self.streams_of[caller.name] = mine + 1
+        cancelled = CancelFlag()
+        context.add_done_callback(cancelled.set)
         try:
-            async for reply in self._pipelined(requests, caller, context):
+            async for reply in self._pipelined(requests, caller, context, cancelled):
                 yield reply
         finally:
             self.open_streams -= 1
+            self.streams_of[caller.name] -= 1
+            if not self.streams_of[caller.name]:
+                del self.streams_of[caller.name]
 
     async def _pipelined(self, requests: AsyncIterator[bytes], caller: Principal,
-                         context: grpc.aio.ServicerContext
+                         context: grpc.aio.ServicerContext, cancelled: CancelFlag
                          ) -> AsyncIterator[pb.LocalizeStreamResponse]:
         """The stream's answers in order, up to ``stream_depth`` frames computed at once.
 
@@ -316,7 +351,8 @@ class Relocalizer:
                             yield await pending.popleft()
                         return
                     reading = None
-                    pending.append(asyncio.ensure_future(self._stream_frame(data, caller)))
+                    pending.append(asyncio.ensure_future(self._stream_frame(data, caller,
+                                                                            cancelled)))
                 while pending and pending[0].done():
                     yield pending.popleft().result()
                     idle_since = time.monotonic()
@@ -324,42 +360,42 @@ class Relocalizer:
             for task in (*pending, *([reading] if reading is not None else [])):
                 task.cancel()
 
-    async def _stream_frame(self, data: bytes, caller: Principal
+    async def _stream_frame(self, data: bytes, caller: Principal, cancelled: CancelFlag
                             ) -> pb.LocalizeStreamResponse:
         """One frame of a stream: its answer, or its problem (the stream goes on)."""
         start = time.perf_counter()
         try:
-            answer = await self._frame(data, caller)
-            self._count("LocalizeStream", grpc.StatusCode.OK, start, answer)
+            answer = await self._frame(data, caller, cancelled=cancelled)
+            self._count("LocalizeStream", grpc.StatusCode.OK, start, answer, key=caller.name)
             return pb.LocalizeStreamResponse(response=answer)
+        except Cancelled:
+            self._count("LocalizeStream", grpc.StatusCode.CANCELLED, start, key=caller.name)
+            return pb.LocalizeStreamResponse()
         except Exception as exc:  # the frame's problem; the stream goes on
             err = _problem(exc, "LocalizeStream")
-            self._count("LocalizeStream", GRPC_CODE.get(
-                err.status, grpc.StatusCode.INVALID_ARGUMENT), start, problem=err.code)
+            self._count("LocalizeStream", status_code(err), start, problem=err.code,
+                        key=caller.name)
             return pb.LocalizeStreamResponse(problem=pb.Problem(
                 code=err.code, status=err.status, detail=err.detail))
 
     async def list_scenes(self, data: bytes, caller: Principal,
                           context: grpc.aio.ServicerContext) -> pb.ListScenesResponse:
         """The loaded scenes (those the caller may use)."""
-        return pb.ListScenesResponse(scenes=[
-            pb.SceneSummary(name=s.name, num_objects=len(s.objects),
-                            labels=sorted(set(s.category_id_to_label.values())),
-                            has_detector="detector" in s.models,
-                            has_predictor="predictor" in s.models)
-            for s in self.registry.now.localizer.scenes.values() if caller.may_use(s.name)])
+        return pb.ListScenesResponse(scenes=[pb.SceneSummary(**s.model_dump())
+                                             for s in self.application.scenes(caller)])
 
     async def get_scene(self, data: bytes, caller: Principal,
                         context: grpc.aio.ServicerContext) -> pb.SceneMap:
-        """One scene map."""
+        """One scene map (names validated as REST's path is)."""
         try:
             request = pb.GetSceneRequest.FromString(data)
         except DecodeError as exc:
             raise ApiError(400, "malformed_message", "the bytes are not a "
                            "reloc.v1.GetSceneRequest") from exc
-        localizer = self.registry.now.localizer
-        name = caller.scene(request.name or None, localizer.scenes)
-        return scene_message(localizer.scene(name))
+        if len(request.name) > SCENE_NAME_MAX:
+            raise ApiError(422, "invalid_request", f"name: at most {SCENE_NAME_MAX} "
+                           "characters")
+        return scene_message(self.application.scene(caller, request.name or None))
 
 
 def _bytes(message: Any) -> bytes:
@@ -368,12 +404,16 @@ def _bytes(message: Any) -> bytes:
 
 def _problem(exc: Exception, method: str) -> ApiError:
     """The problem of a failed call; an unexpected exception is logged and INTERNAL."""
-    if isinstance(exc, ApiError):
-        return exc
-    if isinstance(exc, LocalizeError):
-        return ApiError.from_localize(exc)
+    err = as_api_error(exc)
+    if err is not None:
+        return err
     log.error("unexpected error in gRPC %s", method, exc_info=exc)
     return INTERNAL
+
+
+def _name(caller: Principal | None) -> str | None:
+    """The key name of a caller, if known (for the access log)."""
+    return None if caller is None else caller.name
 
 
 class GrpcServer:
@@ -383,18 +423,15 @@ class GrpcServer:
         port: the bound port.
     """
 
-    def __init__(self, settings: Settings, localizer: Localizer | Registry, address: str,
-                 metrics: Metrics, admission: Admission | None = None) -> None:
+    def __init__(self, settings: Settings, target: Localizer | Registry | Application,
+                 address: str, metrics: Metrics, admission: Admission | None = None) -> None:
         self.pool = ThreadPoolExecutor(settings.grpc_workers, thread_name_prefix="grpc-frame")
-        admission = admission or Admission(settings.max_concurrency, settings.max_queue,
-                                           metrics)
         self.loop = asyncio.new_event_loop()
         self.thread = threading.Thread(target=self.loop.run_forever, name="grpc-loop",
                                        daemon=True)
         self.thread.start()
-        registry = localizer if isinstance(localizer, Registry) else fixed(
-            localizer, Keys.load(settings.api_keys_file))
-        self.relocalizer = Relocalizer(settings, registry, metrics, self.pool, admission)
+        self.relocalizer = Relocalizer(application_of(settings, target, metrics, admission),
+                                       self.pool)
         self.port = self._run(self._start(settings, address))
 
     def _run(self, coroutine: Awaitable[Any], timeout: float = 30.0) -> Any:
@@ -402,8 +439,14 @@ class GrpcServer:
 
     async def _start(self, settings: Settings, address: str) -> int:
         limit = settings.max_body_bytes
-        self.server = grpc.aio.server(options=[("grpc.max_receive_message_length", limit),
-                                               ("grpc.max_send_message_length", limit)])
+        self.server = grpc.aio.server(options=[
+            ("grpc.max_receive_message_length", limit), ("grpc.max_send_message_length", limit),
+            # a connection holds at most this many calls, and no call lives forever: a
+            # message withheld mid-way is dropped when its connection ages out
+            ("grpc.max_concurrent_streams", settings.grpc_max_calls_per_connection),
+            ("grpc.max_connection_age_ms", int(1e3 * settings.grpc_max_connection_age_s)),
+            ("grpc.max_connection_age_grace_ms", int(1e3 * settings.body_timeout_s)),
+            ("grpc.max_connection_idle_ms", int(1e3 * settings.stream_idle_s))])
         self.server.add_generic_rpc_handlers((self.relocalizer.handlers(),))
         self.health = health.aio.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
@@ -431,20 +474,17 @@ class GrpcServer:
         self.pool.shutdown(wait=True)
 
 
-def create_server(settings: Settings, localizer: Localizer | Registry, address: str,
+def create_server(settings: Settings, target: Localizer | Registry | Application, address: str,
                   metrics: Metrics | None = None, admission: Admission | None = None
-                  ) -> tuple[GrpcServer, int, GrpcServer]:
-    """A started server bound to ``address`` (``"127.0.0.1:0"`` picks a free port).
+                  ) -> GrpcServer:
+    """A started server bound to ``address`` (``"127.0.0.1:0"`` picks a free port: ``.port``).
 
-    Returns the server, the bound port and the server again as the health handle
-    (``enter_graceful_shutdown()``). ``metrics`` is shared with the REST app in one process
-    (its own otherwise).
+    ``target`` is the application both transports share in one process (``reloc serve``),
+    or a registry or a localizer for a server of its own.
     """
-    server = GrpcServer(settings, localizer, address, metrics or Metrics(), admission)
-    return server, server.port, server
+    return GrpcServer(settings, target, address, metrics or Metrics(), admission)
 
 
-def stop_server(server: GrpcServer, health_handle: GrpcServer | None = None,
-                grace_s: float = 5.0) -> None:
+def stop_server(server: GrpcServer, grace_s: float = 5.0) -> None:
     """Report NOT_SERVING first, then stop, letting in-flight calls finish."""
     server.stop(grace_s)

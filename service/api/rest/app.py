@@ -7,21 +7,29 @@ Errors are ``application/problem+json`` (RFC 9457) with a stable ``code``: 400 m
 404 unknown scene or route, 405 method, 413 too large (checked before the body is parsed),
 415 not JSON/multipart or not an image, 422 invalid values. Bad input never produces a 500.
 
-The event loop only moves bytes: the body is read (at most ``max_body_bytes``, whatever its
-framing), then parsing, validation, image decoding and the pipeline run on a worker thread.
+The routes are adapters over :class:`service.api.application.Application`. Before a body is
+read, :class:`Intake` refuses what costs nothing to refuse: past ``max_requests_in_flight``
+(503), a missing or unknown key (401), a frame the admission cannot take (503), a declared
+length past ``max_body_bytes`` (413); it then reads the body within a time budget (408 when a
+chunk takes longer than ``body_idle_timeout_s`` or the whole longer than
+``body_timeout_s``) and a memory budget (503 when bodies of more than a MiB would hold more
+than ``max_buffered_bytes`` together). The event loop only moves bytes: parsing, validation,
+image decoding and the pipeline run on a worker thread. Every answer carries
+``X-Content-Type-Options: nosniff``; ``HEAD`` is answered on every ``GET`` route; paths are
+never redirected (a trailing slash is a 404).
 """
 
 from __future__ import annotations
 
+import asyncio
 import base64
 import binascii
 import logging
 import time
-from dataclasses import dataclass
-from pathlib import Path
-from typing import Any
+from pathlib import Path as FilePath
+from typing import Annotated, Any
 
-from fastapi import FastAPI, Request
+from fastapi import FastAPI, Path, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, Response
 from pydantic import ValidationError
@@ -32,13 +40,14 @@ from starlette.routing import Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.api import logs
-from service.api.access import Keys
-from service.api.admission import Admission, OverloadedError, Ticket
-from service.api.common import ApiError, check_detection_count, serve
+from service.api.admission import OverloadedError, Ticket
+from service.api.application import Application, application_of, check_detection_count
+from service.api.errors import TITLES, ApiError
 from service.api.metrics import Metrics
-from service.api.registry import Registry, fixed
+from service.api.registry import Registry
 from service.api.rest.openapi import PROBLEM, install_openapi, problem_responses
-from service.api.rest.schemas import (
+from service.api.schemas import (
+    SCENE_NAME_MAX,
     Live,
     LocalizeFields,
     LocalizeRequest,
@@ -62,11 +71,7 @@ COMMAS_PER_DETECTION = 64
 def problem(status: int, code: str, detail: str, errors: list[dict[str, Any]] | None = None,
             error_count: int | None = None) -> JSONResponse:
     """A problem+json response."""
-    titles = {400: "Bad Request", 401: "Unauthorized", 404: "Not Found",
-              405: "Method Not Allowed", 413: "Content Too Large",
-              415: "Unsupported Media Type", 422: "Unprocessable Content",
-              500: "Internal Server Error", 503: "Service Unavailable"}
-    body = Problem(title=titles.get(status, "Error"), status=status, detail=detail, code=code,
+    body = Problem(title=TITLES.get(status, "Error"), status=status, detail=detail, code=code,
                    errors=errors, error_count=error_count)
     return JSONResponse(body.model_dump(exclude_none=True), status_code=status,
                         media_type=PROBLEM)
@@ -82,39 +87,58 @@ def error_response(exc: ApiError) -> JSONResponse:
     return response
 
 
-class BodyLimit:
-    """ASGI middleware: reads the whole body first, 413 beyond ``limit`` bytes.
+#: Bodies up to this size do not count against ``max_buffered_bytes``: the frames clients
+#: send are JPEGs of a few hundred KB, and a flood of large stalled bodies must not keep
+#: them out.
+SMALL_BODY_BYTES = 1 << 20
+#: The routes whose caller is authenticated from the headers, before any body is read.
+KEYED_PREFIX = "/v1/"
+#: The routes whose frame is admitted (or refused) before its body is read.
+ADMITTED = {("POST", "/v1/localize")}
 
-    ``Content-Length`` is checked before anything is read; a chunked body is counted as it
-    arrives. The app then sees the complete body at once, so no parser ever meets a body cut
-    short by the limit.
+
+class Intake:
+    """ASGI middleware: refuse early, then read the whole body within time and memory.
+
+    See the module docstring for the order of the checks. The route finds the caller and
+    the admission ticket in ``scope["state"]`` (``caller``, ``ticket``) and the complete
+    body at once, so no parser ever meets a body cut short by a limit.
     """
 
-    def __init__(self, app: ASGIApp, limit: int) -> None:
-        self.app, self.limit = app, limit
+    def __init__(self, app: ASGIApp, application: Application) -> None:
+        self.app, self.application = app, application
+        self.settings = application.settings
+        self.in_flight = 0
+        self.buffered = 0  # bytes held by bodies over SMALL_BODY_BYTES
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        """Pass the request on with its buffered body, or answer 413."""
+        """Check, read and pass the request on, or answer its problem."""
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        length = dict(scope.get("headers") or []).get(b"content-length")
-        if length is not None and length.isdigit() and int(length) > self.limit:
-            await self._reject(scope, receive, send)
+        settings = self.settings
+        if self.in_flight >= settings.max_requests_in_flight:
+            await self._answer(scope, receive, send, OverloadedError.requests(
+                settings.max_requests_in_flight))
             return
-        chunks, seen = [], 0
-        while True:
-            message = await receive()
-            if message["type"] != "http.request":  # the client went away
-                return
-            chunk = message.get("body", b"")
-            seen += len(chunk)
-            if seen > self.limit:
-                await self._reject(scope, receive, send)
-                return
-            chunks.append(chunk)
-            if not message.get("more_body", False):
-                break
+        self.in_flight += 1
+        ticket: Ticket | None = None
+        try:
+            state = scope.setdefault("state", {})
+            headers = [(k.decode("latin-1"), v.decode("latin-1"))
+                       for k, v in scope.get("headers") or []]
+            if scope["path"].startswith(KEYED_PREFIX):
+                state["caller"] = self.application.authenticate(headers)
+            if (scope["method"], scope["path"]) in ADMITTED:
+                state["ticket"] = ticket = self.application.admit("rest")
+            body = await self._body(scope, receive, headers)
+        except ApiError as exc:
+            if ticket is not None:
+                ticket.abandon()
+            self.in_flight -= 1
+            scope.setdefault("state", {})["problem"] = exc.code
+            await self._answer(scope, receive, send, exc)
+            return
         replayed = False
 
         async def replay() -> Message:
@@ -122,20 +146,91 @@ class BodyLimit:
             if replayed:
                 return await receive()
             replayed = True
-            return {"type": "http.request", "body": b"".join(chunks), "more_body": False}
+            return {"type": "http.request", "body": body, "more_body": False}
 
-        await self.app(scope, replay, send)
+        try:
+            await self.app(scope, replay, send)
+        finally:
+            if ticket is not None:
+                ticket.abandon()
+            self.in_flight -= 1
 
-    async def _reject(self, scope: Scope, receive: Receive, send: Send) -> None:
-        response = problem(413, "body_too_large", f"request body exceeds {self.limit} bytes")
-        await response(scope, receive, send)
+    async def _body(self, scope: Scope, receive: Receive, headers: list[tuple[str, str]]
+                    ) -> bytes:
+        """The whole body within ``max_body_bytes``, the timeouts and the memory budget."""
+        settings, limit = self.settings, self.settings.max_body_bytes
+        length = next((v for k, v in headers if k.lower() == "content-length"), None)
+        if length is not None and length.strip().isdigit() and int(length) > limit:
+            raise ApiError(413, "body_too_large", f"request body exceeds {limit} bytes")
+        chunks: list[bytes] = []
+        seen = counted = 0
+        start = time.monotonic()
+        try:
+            while True:
+                left = settings.body_timeout_s - (time.monotonic() - start)
+                try:
+                    message = await asyncio.wait_for(
+                        receive(), timeout=max(0.0, min(settings.body_idle_timeout_s, left)))
+                except TimeoutError:
+                    raise ApiError(408, "body_timeout", "the request body did not arrive in "
+                                   f"time (a chunk every {settings.body_idle_timeout_s:g} s, "
+                                   f"the whole in {settings.body_timeout_s:g} s)") from None
+                if message["type"] != "http.request":  # the client went away
+                    raise ApiError(400, "body_incomplete", "the client closed the connection "
+                                   "before the body was complete")
+                chunk = message.get("body", b"")
+                seen += len(chunk)
+                if seen > limit:
+                    raise ApiError(413, "body_too_large", f"request body exceeds {limit} bytes")
+                if seen > SMALL_BODY_BYTES:
+                    grow = seen - counted if counted else seen
+                    if self.buffered + grow > settings.max_buffered_bytes:
+                        raise OverloadedError.memory(settings.max_buffered_bytes)
+                    self.buffered += grow
+                    counted = seen
+                chunks.append(chunk)
+                if not message.get("more_body", False):
+                    return b"".join(chunks)
+        finally:
+            self.buffered -= counted
+
+    @staticmethod
+    async def _answer(scope: Scope, receive: Receive, send: Send, exc: ApiError) -> None:
+        await error_response(exc)(scope, receive, send)
+
+
+class Headers:
+    """ASGI middleware: ``HEAD`` as ``GET`` without the body; ``nosniff`` on every answer."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        """Pass the request on, adding the header and dropping a HEAD answer's body."""
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        head = scope["method"] == "HEAD"
+        if head:
+            scope = {**scope, "method": "GET"}
+
+        async def wrapped(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                message = {**message, "headers": [*message.get("headers", []),
+                                                  (b"x-content-type-options", b"nosniff")]}
+            elif head and message["type"] == "http.response.body":
+                message = {**message, "body": b""}
+            await send(message)
+
+        await self.app(scope, receive, wrapped)
 
 
 class Counting:
     """Outermost ASGI middleware: every answer counted in ``reloc_requests_total``.
 
-    Early 413s, unknown routes and unexpected failures (counted as 500, then re-raised to
-    the server-error handler) included.
+    Early refusals and unknown routes included. An unexpected failure is logged here, once,
+    with its traceback, and answered as a 500 problem; nothing re-raises it to the server
+    (which would log it a second time).
     """
 
     def __init__(self, app: ASGIApp, metrics: Metrics) -> None:
@@ -146,22 +241,33 @@ class Counting:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        start, status = time.perf_counter(), 500
+        start, status, started = time.perf_counter(), 500, False
 
         async def watch(message: Message) -> None:
-            nonlocal status
+            nonlocal status, started
             if message["type"] == "http.response.start":
-                status = int(message["status"])
+                status, started = int(message["status"]), True
             await send(message)
 
         try:
             await self.app(scope, receive, watch)
+        except Exception as exc:  # a bug: logged once, answered as a problem
+            log.error("unexpected error on %s %s", scope["method"], scope["path"],
+                      exc_info=exc)
+            scope.setdefault("state", {})["problem"] = "internal_error"
+            if not started:
+                await problem(500, "internal_error", "the server failed on this request; "
+                              "it is logged")(scope, receive, watch)
         finally:
             method = f"{scope['method']} {_route_path(scope)}"
             seconds = time.perf_counter() - start
             self.metrics.request("rest", method, str(status), seconds)
             state = scope.get("state") or {}
-            logs.access("rest", method, str(status), seconds, state.get("access"),
+            caller = state.get("caller")
+            answer = dict(state.get("access") or {})
+            if caller is not None and caller.name is not None:
+                answer["key"] = caller.name
+            logs.access("rest", method, str(status), seconds, answer or None,
                         state.get("problem"))
 
 
@@ -194,13 +300,6 @@ async def _read(request: Request, settings: Settings
     if req.detections is not None:  # before the scene is resolved, as gRPC counts
         check_detection_count(len(req.detections), settings)
     return req, image
-
-
-def _compute(ticket: Ticket, req: LocalizeFields, image: bytes | None, settings: Settings,
-             localizer: Localizer, metrics: Metrics) -> LocalizeResponse:
-    """The frame on a worker thread, once a computing slot is free."""
-    with ticket.slot():
-        return serve(req, image, settings, localizer, metrics)
 
 
 def _check_value_budget(commas: int, settings: Settings) -> None:
@@ -244,7 +343,16 @@ def parse_request_part(data: bytes, settings: Settings) -> LocalizeFields:
 
 
 async def _multipart(request: Request) -> tuple[bytes, bytes | None]:
-    """The raw ``request`` part and ``image`` file of a multipart body."""
+    """The raw ``request`` part and ``image`` file of a multipart body.
+
+    The body must end with its closing boundary: a body cut short would otherwise lose its
+    last part (the image) without a word.
+    """
+    boundary = _boundary(request.headers.get("content-type", ""))
+    body = await request.body()
+    if boundary is None or not body.rstrip(b"\r\n").endswith(b"--" + boundary + b"--"):
+        raise ApiError(400, "malformed_multipart", "the multipart body does not end with its "
+                       "closing boundary (--BOUNDARY--): it was cut short")
     try:
         form = await request.form(max_files=2, max_fields=4)
     except Exception as exc:  # the multipart parser's own errors
@@ -267,31 +375,30 @@ async def _multipart(request: Request) -> tuple[bytes, bytes | None]:
     return text, None if upload is None else await upload.read()
 
 
-@dataclass
-class Lifecycle:
-    """Whether the process still takes work; ``draining`` flips first on shutdown."""
+def _boundary(content_type: str) -> bytes | None:
+    """The ``boundary`` parameter of a multipart content type (quotes removed), if any."""
+    for param in content_type.split(";")[1:]:
+        key, _, value = param.strip().partition("=")
+        if key.strip().lower() == "boundary" and value.strip():
+            return value.strip().strip('"').encode("latin-1")
+    return None
 
-    draining: bool = False
 
+def create_app(settings: Settings, target: Localizer | Registry | Application,
+               metrics: Metrics | None = None) -> FastAPI:
+    """The FastAPI app over the application the transports share, or over its own.
 
-def create_app(settings: Settings, localizer: Localizer | Registry,
-               metrics: Metrics | None = None, lifecycle: Lifecycle | None = None,
-               admission: Admission | None = None) -> FastAPI:
-    """The FastAPI app over a registry (reloadable), or one fixed localizer (tests).
-
-    ``metrics``, ``lifecycle`` and ``admission`` are shared with the gRPC server when both
-    run in one process (``reloc serve``); by default the app has its own. Every request
-    takes the registry's state once, when it starts.
+    ``reloc serve`` passes the one :class:`Application` both transports serve; tests pass
+    a registry or a fixed localizer. Every request takes the registry's state once, when it
+    starts.
     """
-    app = FastAPI(title="reloc", version="0.1.0",
+    application = application_of(settings, target, metrics)
+    app = FastAPI(title="reloc", version="0.1.0", redirect_slashes=False,
                   description="Object-based camera relocalization with 3D-aware ellipses.")
-    registry = localizer if isinstance(localizer, Registry) else fixed(
-        localizer, Keys.load(settings.api_keys_file))
-    install_openapi(app, settings, secured=registry.now.keys.enabled)
-    app.state.metrics = metrics = metrics or Metrics()
-    app.state.lifecycle = lifecycle = lifecycle or Lifecycle()
-    admission = admission or Admission(settings.max_concurrency, settings.max_queue, metrics)
-    metrics.describe(registry.now.localizer)
+    install_openapi(app, settings, secured=application.registry.now.keys.enabled)
+    app.state.metrics = application.metrics
+    app.state.lifecycle = application.lifecycle
+    app.state.application = application
 
     @app.exception_handler(ApiError)
     async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
@@ -318,61 +425,39 @@ def create_app(settings: Settings, localizer: Localizer | Registry,
         return error_response(ApiError(422, "invalid_request",
                                        "the request has invalid values", errors))
 
-    @app.exception_handler(Exception)
-    async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
-        log.exception("unexpected error on %s %s", request.method, request.url.path)
-        return problem(500, "internal_error", "the server failed on this request; it is logged")
-
-    _add_routes(app, settings, registry, metrics, lifecycle, admission)
-    app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
-    app.add_middleware(Counting, metrics=metrics)  # outermost: sees every answer
+    _add_routes(app, application)
+    app.add_middleware(Intake, application=application)
+    app.add_middleware(Headers)
+    app.add_middleware(Counting, metrics=application.metrics)  # outermost: every answer
     return app
 
 
-def _add_routes(app: FastAPI, settings: Settings, registry: Registry, metrics: Metrics,
-                lifecycle: Lifecycle, admission: Admission) -> None:
+def _add_routes(app: FastAPI, application: Application) -> None:
+    settings = application.settings
+
     @app.post("/v1/localize", response_model=LocalizeResponse,
-              responses=problem_responses(400, 401, 404, 413, 415, 422, 503),
+              responses=problem_responses(400, 401, 404, 408, 413, 415, 422, 503),
               summary="Localize one frame", operation_id="localize",
               description="JSON (`LocalizeRequest`, the image as base64) or multipart "
               "(`request` JSON part + `image` file part). HTTP 200 whether or not it "
               "localized: see `status` and `failure_reason`.")
     async def localize(request: Request) -> LocalizeResponse:
-        now = registry.now  # this request's scenes and keys, whatever reloads meanwhile
-        localizer = now.localizer
-        caller = now.keys.authenticate(request.headers)  # before the body is even parsed
-        ticket = admission.admit("rest")  # 503 at once when computing and waiting are full
-        try:
-            req, image = await _read(request, settings)
-            req = req.model_copy(update={"scene": caller.scene(req.scene, localizer.scenes)})
-            answer = await run_in_threadpool(_compute, ticket, req, image, settings, localizer,
-                                             metrics)
-        finally:
-            ticket.leave()
-        request.state.access = logs.summary(answer.request_id, answer.scene, answer.status,
-                                            answer.quality.solver, answer.quality.num_inliers,
-                                            answer.timings_ms)
+        caller, ticket = request.state.caller, request.state.ticket  # Intake's
+        req, image = await _read(request, settings)
+        answer = await run_in_threadpool(application.localize, ticket, caller, req, image)
+        request.state.access = application.summary(answer)
         return answer
 
     @app.get("/v1/scenes", response_model=list[SceneSummary], operation_id="list_scenes",
              responses=problem_responses(401))
     async def scenes(request: Request) -> list[SceneSummary]:
-        now = registry.now
-        localizer = now.localizer
-        caller = now.keys.authenticate(request.headers)
-        return [SceneSummary(name=s.name, num_objects=len(s.objects),
-                             labels=sorted(set(s.category_id_to_label.values())),
-                             has_detector="detector" in s.models,
-                             has_predictor="predictor" in s.models)
-                for s in localizer.scenes.values() if caller.may_use(s.name)]
+        return application.scenes(request.state.caller)
 
     @app.get("/v1/scenes/{name}", response_model=SceneDocument,
-             responses=problem_responses(401, 404), operation_id="get_scene")
-    async def scene(name: str, request: Request) -> SceneDocument:
-        now = registry.now
-        localizer = now.localizer
-        caller = now.keys.authenticate(request.headers)
-        doc = scene_map_to_dict(localizer.scene(caller.scene(name, localizer.scenes)))
+             responses=problem_responses(401, 404, 422), operation_id="get_scene")
+    async def scene(request: Request,
+                    name: Annotated[str, Path(max_length=SCENE_NAME_MAX)]) -> SceneDocument:
+        doc = scene_map_to_dict(application.scene(request.state.caller, name))
         doc.pop("models", None)  # server file paths are not the client's business
         return SceneDocument.model_validate(doc)
 
@@ -382,38 +467,62 @@ def _add_routes(app: FastAPI, settings: Settings, registry: Registry, metrics: M
 
     @app.get("/health/ready", response_model=Ready, responses=problem_responses(503),
              operation_id="ready")
-    async def ready() -> Any:
-        if lifecycle.draining:
-            return problem(503, "shutting_down", "the server is shutting down")
-        scenes = registry.now.localizer.scenes
-        if not scenes:
-            return problem(503, "no_scenes", "no scene map is loaded")
-        return Ready(status="ready", scenes=sorted(scenes))
+    async def ready(request: Request) -> Any:
+        reason, count = application.readiness()
+        if reason == "shutting_down":
+            return problem(503, reason, "the server is shutting down")
+        if reason == "no_scenes":
+            return problem(503, reason, "no scene map is loaded")
+        names: list[str] = []
+        try:  # names only for a caller who may list them (everyone on an open service)
+            caller = application.authenticate(request.headers.items())
+            names = [s.name for s in application.scenes(caller)]
+        except ApiError:
+            pass
+        return Ready(status="ready", scene_count=count, scenes=names)
 
     _add_demo(app, settings)
 
     @app.get("/metrics", response_class=Response, operation_id="metrics",
              responses={200: {"content": {"text/plain": {}}}})
     async def prometheus() -> Response:
-        metrics.ready.set(0 if lifecycle.draining else 1)
+        metrics = application.metrics
+        metrics.ready.set(0 if application.lifecycle.draining else 1)
         return Response(metrics.render(), media_type=metrics.content_type)
 
 
-
 #: The demo page may load nothing from elsewhere (``docs/conventions.md``, Demo page).
-DEMO_POLICY = ("default-src 'none'; script-src 'unsafe-inline'; style-src 'unsafe-inline'; "
+DEMO_POLICY = ("default-src 'none'; script-src 'self'; style-src 'self'; "
                "img-src 'self' blob: data:; connect-src 'self'; base-uri 'none'; "
                "form-action 'none'; frame-ancestors 'none'")
+#: The page and the files it loads, with their media types.
+DEMO_FILES = {"demo.html": "text/html; charset=utf-8",
+              "demo.js": "text/javascript; charset=utf-8", "demo.css": "text/css; charset=utf-8"}
 
 
 def _add_demo(app: FastAPI, settings: Settings) -> None:
-    """``GET /demo`` (one self-contained page) and the sample frame it sends by default."""
-    page = (Path(__file__).parent / "static" / "demo.html").read_bytes()
+    """``GET /demo`` (the page, its script and style) and the sample frame it sends.
+
+    Nothing inline: the policy allows scripts and styles from this server only.
+    """
+    static = FilePath(__file__).parent / "static"
+    files = {name: (static / name).read_bytes() for name in DEMO_FILES}
+
+    def serve_file(name: str) -> Response:
+        return Response(files[name], media_type=DEMO_FILES[name],
+                        headers={"Content-Security-Policy": DEMO_POLICY})
 
     @app.get("/demo", include_in_schema=False)
     async def demo() -> Response:
-        return Response(page, media_type="text/html; charset=utf-8",
-                        headers={"Content-Security-Policy": DEMO_POLICY})
+        return serve_file("demo.html")
+
+    @app.get("/demo/demo.js", include_in_schema=False)
+    async def demo_js() -> Response:
+        return serve_file("demo.js")
+
+    @app.get("/demo/demo.css", include_in_schema=False)
+    async def demo_css() -> Response:
+        return serve_file("demo.css")
 
     @app.get("/demo/sample.jpg", include_in_schema=False)
     async def sample() -> Response:

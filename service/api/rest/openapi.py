@@ -19,7 +19,7 @@ from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 from pydantic.json_schema import models_json_schema
 
-from service.api.rest.schemas import LocalizeMultipart, LocalizeRequest, Problem
+from service.api.schemas import LocalizeMultipart, LocalizeRequest, Problem
 from service.api.settings import Settings
 
 PROBLEM = "application/problem+json"
@@ -27,11 +27,15 @@ REF = "#/components/schemas/{model}"
 
 #: What each error status means on this API (the stable codes are in the problem's ``code``).
 ERROR_DESCRIPTIONS = {
-    400: "malformed body: `malformed_json`, `malformed_image`, `malformed_multipart`",
-    401: "missing or unknown API key: `unauthorized`",
+    400: "malformed body: `malformed_json`, `malformed_image`, `malformed_multipart`, "
+         "`body_incomplete`",
+    401: "missing, unknown or several API keys: `unauthorized`",
     404: "`unknown_scene` (or an unknown route)",
     405: "method not allowed on this route",
-    413: "over a limit: `body_too_large`, `image_too_large`, `too_many_detections`",
+    408: "`body_timeout`: the body did not arrive within `body_idle_timeout_s` a chunk or "
+         "`body_timeout_s` in all",
+    413: "over a limit: `body_too_large`, `image_too_large`, `image_too_complex`, "
+         "`too_many_detections`",
     415: "`unsupported_media_type` (not JSON or multipart), `not_an_image`",
     422: "invalid values: `invalid_request` (with the failing fields), `image_size_mismatch`, "
          "`unsupported_image`, `image_required`, `scene_required`, `no_detector`, "

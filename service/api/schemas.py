@@ -1,6 +1,6 @@
 """Request and response bodies of the REST API (``docs/conventions.md``), with examples.
 
-Pydantic types live here and in the routes only; :mod:`service.api.rest.convert` turns them
+Pydantic types live here and in the routes only; :mod:`service.api.convert` turns them
 into pipeline types and back.
 """
 
@@ -25,6 +25,10 @@ Box = tuple[Pixel, Pixel, Pixel, Pixel]
 #: Standard base64 with padding (what ``base64.b64decode(validate=True)`` accepts).
 BASE64 = r"^(?:[A-Za-z0-9+/]{4})*(?:[A-Za-z0-9+/]{2}==|[A-Za-z0-9+/]{3}=)?$"
 
+
+
+#: The longest scene name a request may carry (REST body and path, gRPC alike).
+SCENE_NAME_MAX = 200
 
 class Strict(BaseModel):
     """Unknown fields are errors: a misspelt field must not be silently ignored."""
@@ -126,14 +130,15 @@ class LocationPriorIn(Strict):
 class LocalizeFields(Strict):
     """A frame's camera and its detections: the ``request`` part of a multipart request."""
 
-    scene: str | None = Field(None, max_length=200, examples=["tabletop"],
+    scene: str | None = Field(None, max_length=SCENE_NAME_MAX, examples=["tabletop"],
                               description="may be omitted when exactly one scene is loaded")
     camera: CameraIn
     orientation: QuaternionIO | None = Field(
         None, description="world_from_cam rotation prior (e.g. from an IMU), in camera_axes")
     orientation_sigma_deg: float = Field(
-        0.0, ge=0, le=90, description="spread of the orientation prior (deg): 0 holds it "
-        "exact (P1E); > 0 lets the pose refine the rotation within about that spread")
+        0.0, ge=0, le=90, description="spread of the orientation prior (deg): 0 (or under "
+        "0.01) holds it exact (P1E); more lets the pose refine the rotation within about that "
+        "spread")
     gravity: tuple[Bounded, Bounded, Bounded] | None = Field(
         None, description="direction of gravity (down) in the camera frame of camera_axes "
         "(what an accelerometer, ARKit or ARCore report), any norm > 0: fixes roll and pitch, "
@@ -288,9 +293,15 @@ class Live(BaseModel):
 
 
 class Ready(BaseModel):
-    """``GET /health/ready`` when ready."""
+    """``GET /health/ready`` when ready.
+
+    ``scenes`` names the loaded scenes only where a caller may list them anyway: always on an
+    open service, and for a valid key (its scenes) when keys are on; ``scene_count`` is for
+    everyone (a probe needs no names).
+    """
 
     status: Literal["ready"]
+    scene_count: int
     scenes: list[str]
 
 

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from service.api.rest.schemas import (
+from service.api.schemas import (
     Conventions,
     EllipseIO,
     EllipseOut,
@@ -28,6 +28,9 @@ from service.pipeline.localizer import (
 )
 from service.pose.types import LocationPrior
 
+#: A prior's spread under this is exact: its weight (``1/σ²``) would overflow the refinement.
+MIN_SIGMA_DEG = 0.01
+
 
 def to_query(req: LocalizeFields, image: np.ndarray | None) -> LocalizeQuery:
     """A pipeline query from a validated request (and its decoded image, if any)."""
@@ -48,9 +51,9 @@ def to_query(req: LocalizeFields, image: np.ndarray | None) -> LocalizeQuery:
     gravity = None if req.gravity is None else np.array(req.gravity, dtype=float)
     location = None if req.location_prior is None else LocationPrior(
         np.array(req.location_prior.position, dtype=float), req.location_prior.radius_m)
+    sigma = req.orientation_sigma_deg if req.orientation_sigma_deg >= MIN_SIGMA_DEG else 0.0
     return LocalizeQuery(camera, detections, req.scene, prior, CameraAxes(req.camera_axes),
-                         EllipseMode(req.ellipse_mode), image, req.orientation_sigma_deg,
-                         gravity, location)
+                         EllipseMode(req.ellipse_mode), image, sigma, gravity, location)
 
 
 def to_response(result: LocalizeResult, req: LocalizeFields) -> LocalizeResponse:
