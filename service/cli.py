@@ -54,6 +54,7 @@ from service.mapping.show import draw_ellipses, show_map
 from service.scene.ar_poses import load_ar_poses
 from service.scene.dataset import load_dataset, save_dataset
 from service.scene.scene_map import load_scene_map, save_scene_map
+from service.scene.validation import read_json
 
 
 def _floats(text: str, counts: tuple[int, ...], what: str) -> list[float]:
@@ -277,7 +278,7 @@ def _localize(args: argparse.Namespace) -> int:
     fx, fy, cx, cy = _floats(args.intrinsics, (4,), "--intrinsics")
     camera = {"width": frame.shape[1], "height": frame.shape[0], "fx": fx, "fy": fy, "cx": cx,
               "cy": cy}
-    detections = json.loads(Path(args.detections).read_text()) if args.detections else None
+    detections = read_json(args.detections) if args.detections else None
     orientation = None
     if args.orientation:
         orientation = dict(zip("xyzw", _floats(args.orientation, (4,), "--orientation"),

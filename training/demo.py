@@ -48,7 +48,7 @@ class DemoOptions:
     height: int = 480
     focal: float = 580.0
     box_jitter_px: float = 1.0
-    predictor_epochs: int = 40
+    predictor_epochs: int = 60
     predictor_size: int = 128
     detector_epochs: int = 60
     sample_view: int = 5  # a held-out view (every 5th is held out)

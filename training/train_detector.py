@@ -53,7 +53,7 @@ class DetectorTrainConfig:
     epochs: int = 30
     input_width: int = 320
     input_height: int = 240
-    width: int = 48
+    width: int = 64
     batch: int = 16
     lr: float = 4e-3
     val_every: int = 5

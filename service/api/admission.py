@@ -113,19 +113,25 @@ class Ticket:
                 raise Cancelled
             self._working = True
         timeout = None if deadline is None else max(deadline - time.monotonic(), 0.0)
-        if not admission._slots.acquire(timeout=timeout):
+        waited = time.perf_counter()
+        acquired = admission._slots.acquire(timeout=timeout)
+        if admission.metrics is not None:
+            admission.metrics.phases.labels("queue").observe(time.perf_counter() - waited)
+        if not acquired:
             self.leave()
             raise ApiError(504, "deadline_exceeded", "the deadline passed while the frame "
                            "waited for a slot; it was not computed")
         metrics = admission.metrics
         if metrics is not None:
             metrics.in_flight.inc()
+        started = time.perf_counter()
         try:
             yield
         finally:
             admission._slots.release()
             if metrics is not None:
                 metrics.in_flight.dec()
+                metrics.phases.labels("compute").observe(time.perf_counter() - started)
             self.leave()
 
     def leave(self) -> None:

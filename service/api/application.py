@@ -7,14 +7,17 @@ lists and looks up the scenes the caller may see. The adapters only turn bytes i
 request model and the answer back into bytes, and map an :class:`ApiError` through the one
 table of :mod:`service.api.errors`.
 
-Cheap checks come before expensive work: the key before the body is read (REST) and the
-frame is admitted before it is parsed; detections are counted before they are converted;
-an image's header before its pixels (:mod:`service.api.images`).
+Cheap checks come before expensive work: the key before the body is read (REST), the
+frame admitted before it is parsed (once its body is in: a slow body holds no slot),
+detections counted before they are converted, an image's header read before its pixels
+(:mod:`service.api.images`).
 """
 
 from __future__ import annotations
 
+import gc
 import threading
+import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
@@ -64,6 +67,10 @@ def checked_image(req: LocalizeFields, raw_image: bytes | None,
     return image
 
 
+#: Requests this large make the process collect its cyclic garbage after them.
+LARGE_REQUEST_BYTES = 1 << 20
+
+
 class Application:
     """Authentication, admission, computing, counting and the scenes, for every transport.
 
@@ -85,6 +92,8 @@ class Application:
         self.lifecycle = lifecycle or Lifecycle()
         self.metrics.describe(registry.now.localizer)
         self.metrics.hide_scenes = registry.now.keys.enabled
+        self._collect_lock = threading.Lock()
+        self._collected_at = 0.0
 
     def authenticate(self, headers: Iterable[tuple[str, str]]) -> Principal:
         """The caller of a request with these header (or metadata) pairs.
@@ -151,6 +160,25 @@ class Application:
         if self.lifecycle.draining:
             return "shutting_down", scenes
         return ("no_scenes" if not scenes else None), scenes
+
+    def collect_after(self, size: int) -> None:
+        """After a request of ``size`` bytes: collect cyclic garbage if it was large.
+
+        The transports' frames and tracebacks form reference cycles that hold a request's
+        bytes (20 MB at most) until Python's cyclic collector next runs, which counts
+        objects, not bytes: a client sending large messages that fail would grow the
+        process by hundreds of MB before it ran. A full collection after a large request,
+        at most once a second, bounds that; ``reloc serve`` freezes the start-up objects
+        (:func:`gc.freeze`), so it costs a few ms.
+        """
+        if size < LARGE_REQUEST_BYTES:
+            return
+        now = time.monotonic()
+        with self._collect_lock:
+            if now - self._collected_at < 1.0:
+                return
+            self._collected_at = now
+        gc.collect()
 
     @staticmethod
     def summary(answer: LocalizeResponse) -> dict[str, Any]:

@@ -11,6 +11,10 @@ collide. Names follow Prometheus conventions (``_total`` counters, ``_seconds`` 
 * ``reloc_scenes_loaded``, ``reloc_models_loaded{kind}``, ``reloc_ready``;
 * ``reloc_frames_in_flight``, ``reloc_frames_queued``, ``reloc_frames_shed_total{transport}``
   — admission control (:mod:`service.api.admission`);
+* ``reloc_frame_phase_seconds{phase}`` — where an answered frame's time went on the server:
+  ``body`` (its bytes arriving, REST), ``queue`` (waiting for a slot) and ``compute``;
+* ``reloc_event_loop_lag_seconds{transport}`` — how late the event loop runs a timer (a
+  loop busy with refusals or parsing would show here first);
 * ``reloc_reload_errors_total{kind}`` — maps a reload kept the previous version of (``map``)
   and keys files with refused lines (``keys``); never a file's path.
 
@@ -65,6 +69,11 @@ class Metrics:
         self.reload_errors = Counter("reloc_reload_errors_total", "Files a reload could not "
                                      "load whole (maps: their previous version is kept)",
                                      ["kind"], registry=r)
+        self.phases = Histogram("reloc_frame_phase_seconds", "Server time of a frame by "
+                                "phase: body, queue, compute", ["phase"], buckets=_LATENCY,
+                                registry=r)
+        self.loop_lag = Histogram("reloc_event_loop_lag_seconds", "Event loop timer delay",
+                                  ["transport"], buckets=_LATENCY, registry=r)
         #: Whether scene labels are hashed (API keys on).
         self.hide_scenes = False
 

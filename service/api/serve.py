@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
+import gc
 import ipaddress
 import logging
 import signal
@@ -58,6 +61,23 @@ class _Uvicorn(uvicorn.Server):
         super().handle_exit(sig, frame)
 
 
+def return_large_buffers_to_the_system() -> bool:
+    """Glibc's allocator: buffers of 1 MiB and more mapped apart and returned when freed.
+
+    By default glibc raises its mmap threshold after each large buffer is freed (up to 32
+    MiB), so that a request body of 20 MB is then carved from a thread's heap and stays
+    resident after the request; with the threshold fixed, nine 20 MB gRPC messages left
+    350 MB behind before and ~70 MB after (``tests/api/test_hostile.py``). A no-op off glibc.
+    """
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        m_mmap_threshold, m_arena_max = -3, -8
+        return bool(libc.mallopt(m_mmap_threshold, 1 << 20)
+                    and libc.mallopt(m_arena_max, 4))
+    except (OSError, AttributeError):
+        return False
+
+
 def serve(settings: Settings) -> None:
     """Run REST and/or gRPC until SIGINT/SIGTERM; in-flight requests finish first.
 
@@ -66,6 +86,7 @@ def serve(settings: Settings) -> None:
     """
     if not (settings.rest or settings.grpc):
         raise ValueError("nothing to serve: both REST and gRPC are disabled")
+    return_large_buffers_to_the_system()
     metrics = Metrics()
     if settings.warm_up:
         log.info("pose kernels ready in %.1f s", pose_warm_up())
@@ -75,6 +96,7 @@ def serve(settings: Settings) -> None:
     if settings.watch:
         _watch(registry, settings)
     application = Application(settings, registry, metrics)  # both transports share it
+    gc.freeze()  # start-up objects out of every later collection (Application.collect_after)
     grpc_server = None
     if settings.grpc:
         grpc_server = create_server(settings, application,

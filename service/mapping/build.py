@@ -18,7 +18,6 @@ together; labels become category ids in sorted order.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -34,7 +33,7 @@ from service.geometry.iou import box_iou
 from service.mapping.reconstruct import ellipsoid_from_ellipses
 from service.scene.dataset import PosedImage
 from service.scene.scene_map import SceneMap, SceneObject
-from service.scene.validation import Checker
+from service.scene.validation import Checker, read_json
 
 
 class MapBuildError(ValueError):
@@ -198,7 +197,7 @@ def parse_box_annotations(data: Any) -> list[BoxAnnotation]:
 
 def load_box_annotations(path: str | Path) -> list[BoxAnnotation]:
     """Read a box-annotation file."""
-    return parse_box_annotations(json.loads(Path(path).read_text()))
+    return parse_box_annotations(read_json(path))
 
 
 def _view_angle_deg(ellipses: Ellipse, images: list[PosedImage]) -> float:

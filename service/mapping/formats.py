@@ -20,12 +20,11 @@ Problems are reported with their path in the file, all at once.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
 from service.mapping.build import BoxAnnotation, parse_box_annotations
-from service.scene.validation import Checker
+from service.scene.validation import Checker, read_json
 
 
 def load_boxes(path: str | Path, dataset_names: list[str] | None = None) -> list[BoxAnnotation]:
@@ -40,10 +39,9 @@ def load_boxes(path: str | Path, dataset_names: list[str] | None = None) -> list
     """
     path = Path(path)
     if path.is_dir():
-        boxes = parse_labelme([(p.name, json.loads(p.read_text()))
-                               for p in sorted(path.glob("*.json"))])
+        boxes = parse_labelme([(p.name, read_json(p)) for p in sorted(path.glob("*.json"))])
     else:
-        data = json.loads(path.read_text())
+        data = read_json(path)
         if isinstance(data, dict) and {"images", "annotations", "categories"} <= data.keys():
             boxes = parse_coco(data)
         else:

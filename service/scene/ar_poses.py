@@ -12,12 +12,13 @@ input is a JSON list of::
 
 Each pose becomes ``cam_from_world`` in OpenCV camera axes (x right, y down, z forward) in
 the project's z-up world: ``x_zup = (x, −z, y)`` of the y-up point (a +90° turn about x, so
-the AR world's up is the map's ``[0, 0, 1]``). Bad entries are reported with their path.
+the AR world's up is the map's ``[0, 0, 1]``). Bad entries are reported with their path:
+an empty list, frames named twice or outside the capture's folder, ``column_major`` that is
+not a boolean, focal lengths no camera has.
 """
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -31,8 +32,9 @@ from service.scene.dataset import (
     image_header,
     image_path,
     nearest_rotation,
+    unique_names,
 )
-from service.scene.validation import Checker
+from service.scene.validation import Checker, read_json
 
 #: ``x_zup = ZUP_FROM_YUP @ x_yup``: the y-up world turned so that its up is +z.
 ZUP_FROM_YUP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
@@ -52,13 +54,14 @@ def parse_ar_poses(data: Any, base_dir: Path) -> list[PosedImage]:
     """The posed images of an AR pose list (see the module)."""
     check = Checker()
     out: list[PosedImage] = []
-    if not isinstance(data, list):
-        check.fail("must be a JSON list of frames")
+    if not isinstance(data, list) or not data:
+        check.fail("must be a non-empty JSON list of frames")
     for i, entry in enumerate(data if isinstance(data, list) else []):
         with check.at(i):
             image = _frame(check, entry, base_dir)
             if image is not None:
                 out.append(image)
+    unique_names(check, out)
     check.raise_if_any("AR poses")
     return out
 
@@ -68,14 +71,23 @@ def _frame(check: Checker, entry: Any, base_dir: Path) -> PosedImage | None:
         check.fail("must be an object")
         return None
     name, width, height = image_header(check, entry)
+    if name is not None and (Path(name).is_absolute() or ".." in Path(name).parts):
+        with check.at("file_name"):
+            check.fail("must name a frame inside the capture's folder (no '..', not absolute)")
+        name = None
     camera = None if width is None or height is None else _intrinsics(check, entry, width,
                                                                         height)
     with check.at("world_from_cam"):
         matrix = check.matrix(entry.get("world_from_cam"), 4, 4)
     pose = None
+    column_major = entry.get("column_major", False)
+    if not isinstance(column_major, bool):
+        with check.at("column_major"):
+            check.fail("must be true or false")
+        matrix = None
     if matrix is not None:
         M = np.asarray(matrix, float)
-        if entry.get("column_major"):
+        if column_major:
             M = M.T
         with check.at("world_from_cam"):
             if not np.allclose(M[3], [0, 0, 0, 1], atol=1e-6):
@@ -108,4 +120,4 @@ def _intrinsics(check: Checker, entry: dict[str, Any], width: int, height: int
 def load_ar_poses(path: str | Path) -> list[PosedImage]:
     """Read an AR pose list (file names relative to its folder)."""
     path = Path(path)
-    return parse_ar_poses(json.loads(path.read_text()), path.parent)
+    return parse_ar_poses(read_json(path), path.parent)

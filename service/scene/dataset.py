@@ -27,7 +27,7 @@ import numpy as np
 from service.geometry.camera import CameraIntrinsics
 from service.geometry.ellipse import Ellipse
 from service.geometry.rigid import Rigid3
-from service.scene.validation import Checker
+from service.scene.validation import Checker, read_json
 
 #: How far from orthonormal a pose's rotation may be (max |R Rᵀ - I|) and still be accepted:
 #: it is then replaced by the nearest rotation (SVD) and the change is recorded. Calibration
@@ -77,6 +77,15 @@ def parse_dataset(data: Any, base_dir: Path) -> list[PosedImage]:
     return images
 
 
+def unique_names(check: Checker, images: list[PosedImage]) -> None:
+    """Record a problem for every ``file_name`` listed twice (poses would be ambiguous)."""
+    seen: set[str] = set()
+    for image in images:
+        if image.file_name in seen:
+            check.fail(f"file_name {image.file_name!r} is listed twice")
+        seen.add(image.file_name)
+
+
 def image_header(check: Checker, entry: dict[str, Any]
                  ) -> tuple[str | None, int | None, int | None]:
     """An image entry's ``file_name``, ``width`` and ``height`` (None where reported bad).
@@ -84,16 +93,34 @@ def image_header(check: Checker, entry: dict[str, Any]
     Shared by every format that lists posed images (this one, AR poses).
     """
     name = check.field(entry, "file_name")
-    if name is not None and (not isinstance(name, str) or not name):
+    if name is not None:
         with check.at("file_name"):
-            check.fail("must be a non-empty string")
-        name = None
+            name = _file_name(check, name)
     size = []
     for key in ("width", "height"):
         value = check.field(entry, key)
         with check.at(key):
-            size.append(None if value is None else check.integer(value, positive=True))
+            number = None if value is None else check.integer(value, positive=True)
+            if number is not None and number > MAX_IMAGE_SIDE:
+                check.fail(f"must be at most {MAX_IMAGE_SIDE} px")
+                number = None
+            size.append(number)
     return name, size[0], size[1]
+
+
+#: The widest image a dataset may describe (px).
+MAX_IMAGE_SIDE = 65535
+
+
+def _file_name(check: Checker, name: Any) -> str | None:
+    """A usable ``file_name``: a non-empty string without a NUL character."""
+    if not isinstance(name, str) or not name:
+        check.fail("must be a non-empty string")
+        return None
+    if "\x00" in name:
+        check.fail("must not contain a NUL character")
+        return None
+    return name
 
 
 def image_path(name: str, base_dir: Path) -> Path:
@@ -103,7 +130,21 @@ def image_path(name: str, base_dir: Path) -> Path:
 
 def camera_from_K(check: Checker, K: np.ndarray, width: int, height: int
                   ) -> CameraIntrinsics | None:
-    """The intrinsics of a (3, 3) ``K`` and an image size, or a reported problem."""
+    """The intrinsics of a (3, 3) ``K`` and an image size, or a reported problem.
+
+    Focal lengths beyond 100 times the image's larger side (a field of view under 0.6°)
+    and principal points more than a whole image outside it are refused as mistakes.
+    """
+    side = max(width, height)
+    fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
+    if not (0 < fx <= 100 * side and 0 < fy <= 100 * side):
+        check.fail(f"focal lengths {fx:g}, {fy:g} px: must be in (0, {100 * side}] for a "
+                   f"{width}x{height} image")
+        return None
+    if not (-width <= cx <= 2 * width and -height <= cy <= 2 * height):
+        check.fail(f"principal point ({cx:g}, {cy:g}) lies far outside the {width}x{height} "
+                   "image")
+        return None
     try:
         return CameraIntrinsics.from_K(K, width, height)
     except ValueError as exc:
@@ -224,11 +265,7 @@ def ellipse_to_dict(e: Ellipse) -> dict[str, Any]:
 def load_dataset(path: str | Path) -> list[PosedImage]:
     """Read and validate a dataset file; image paths resolve against its folder."""
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc})") from exc
-    return parse_dataset(data, path.parent)
+    return parse_dataset(read_json(path), path.parent)
 
 
 def image_to_dict(image: PosedImage, base_dir: Path | None = None) -> dict[str, Any]:

@@ -30,7 +30,7 @@ import numpy as np
 
 from service.geometry.ellipsoid import Ellipsoid
 from service.geometry.types import FloatArray
-from service.scene.validation import Checker
+from service.scene.validation import Checker, read_json
 
 FORMAT_VERSION = 1
 _ORTHONORMAL_TOL = 1e-6
@@ -290,11 +290,7 @@ def _models(check: Checker, data: dict[str, Any], base_dir: Path | None) -> dict
 def load_scene_map(path: str | Path) -> SceneMap:
     """Read and validate a scene-map file (either format)."""
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc})") from exc
-    return parse_scene_map(data, default_name=path.stem, base_dir=path.parent)
+    return parse_scene_map(read_json(path), default_name=path.stem, base_dir=path.parent)
 
 
 def scene_map_to_dict(scene: SceneMap, base_dir: Path | None = None) -> dict[str, Any]:

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Any
 
 
@@ -17,8 +19,35 @@ class DocumentError(ValueError):
 
     def __init__(self, what: str, problems: list[tuple[str, str]]) -> None:
         self.problems = problems
-        lines = "\n".join(f"  {p or '<root>'}: {m}" for p, m in problems)
+        shown = problems[:MAX_SHOWN_PROBLEMS]
+        lines = "\n".join(f"  {p or '<root>'}: {m}" for p, m in shown)
+        more = len(problems) - len(shown)
+        if more:
+            lines += f"\n  ... and {more} more (fix these first)"
         super().__init__(f"invalid {what} ({len(problems)} problem(s)):\n{lines}")
+
+
+#: A document error prints at most this many problems (a file of 200 000 bad boxes would
+#: print megabytes); all of them stay in ``problems``.
+MAX_SHOWN_PROBLEMS = 20
+
+
+def read_json(path: str | Path) -> Any:
+    """A JSON file's document, or ValueError naming the file and what is wrong with it.
+
+    Deeply nested JSON (Python's parser recurses) is refused as such, never a traceback.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from exc
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from exc
+    except RecursionError as exc:
+        raise ValueError(f"{path}: JSON nested too deeply to be a reloc document") from exc
 
 
 #: The largest integer a JSON number holds exactly everywhere (JavaScript's Number).

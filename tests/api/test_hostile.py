@@ -28,6 +28,7 @@ from service.api.grpc._generated.reloc.v1 import relocalizer_pb2 as pb
 from service.api.grpc._generated.reloc.v1 import relocalizer_pb2_grpc as pb_grpc
 from service.api.settings import Settings
 from tests.api.conftest import Live, running
+from tests.fixtures.server import served
 
 ROOT = Path(__file__).resolve().parents[2]
 SETTINGS = Settings(scenes_dir=ROOT / "scene_maps", onnx_threads=1)
@@ -454,3 +455,135 @@ def test_random_detections_of_the_scene_labels_are_not_localized(servers: Live,
         assert out["failure_reason"] in ("insufficient_evidence", "no_consistent_pose")
     real = post(servers, TABLETOP).json()  # the six exact outlines: overwhelming evidence
     assert real["status"] == "localized" and real["quality"]["log10_nfa"] < -10
+
+
+# --- the third review -----------------------------------------------------------------------
+
+def rss_mib() -> float:
+    """This process's resident memory (the servers run in it)."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return 0.0
+
+
+def test_millions_of_numbers_in_a_repeated_field_cost_nothing(tmp_path: Path) -> None:
+    head = pb.LocalizeRequest(scene="tabletop", camera=pb.Camera(**CAMERA),
+                              detections=[pb.Detection(label="mug", box=[1, 2, 30, 40])])
+    messages = []
+    for field in ("gravity", "distortion", "box"):
+        msg = pb.LocalizeRequest()
+        msg.CopyFrom(head)
+        values = [0.0] * 2_500_000
+        {"gravity": msg.gravity, "distortion": msg.camera.distortion,
+         "box": msg.detections[0].box}[field].extend(values)
+        messages.append(msg.SerializeToString())
+    with served(env={"RELOC_SCENES_DIR": str(ROOT / "scene_maps"), "RELOC_ONNX_THREADS": "1"},
+                output=tmp_path / "log") as server, grpc.insecure_channel(server.grpc, options=[
+                    ("grpc.max_send_message_length", 64 << 20)]) as ch:
+        before, seen = server.rss_mib, []
+        for _ in range(6):
+            for data in messages:
+                start = time.perf_counter()
+                with pytest.raises(grpc.RpcError) as exc:
+                    grpc_raw(ch, data)
+                assert_status(exc, grpc.StatusCode.INVALID_ARGUMENT, "invalid_request")
+                assert "got 25000" in exc.value.details()
+                assert time.perf_counter() - start < 5
+            seen.append(server.rss_mib - before)
+        # 18 messages of 20 MB, one after the other: the growth levels off (buffers in
+        # flight, collected at most a second later), where it was ~140 MB more per message
+        assert max(seen) < 350 and seen[-1] - seen[2] < 120, seen
+
+
+def test_a_long_scene_name_is_refused_alike(servers: Live, channel: grpc.Channel) -> None:
+    name = "s" * 201
+    r = httpx.get(f"{servers.rest}/v1/scenes/{name}", timeout=10)
+    assert_problem(r, 422, "invalid_request")
+    with pytest.raises(grpc.RpcError) as exc:
+        pb_grpc.RelocalizerStub(channel).GetScene(pb.GetSceneRequest(name=name))
+    assert_status(exc, grpc.StatusCode.INVALID_ARGUMENT, "invalid_request")
+
+
+def many_scans_jpeg() -> bytes:
+    """The sample frame as a progressive JPEG with its last scan repeated 200 times."""
+    ok, buf = cv2.imencode(".jpg", cv2.imread(str(ROOT / "examples" / "demo_frame.jpg")),
+                           [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])
+    assert ok
+    data = buf.tobytes()
+    last = data.rindex(b"\xff\xda")
+    return data[:-2] + data[last:-2] * 200 + data[-2:]
+
+
+def test_a_jpeg_of_thousands_of_scans_is_refused_before_decoding(
+        servers: Live, channel: grpc.Channel, monkeypatch: pytest.MonkeyPatch) -> None:
+    def no_decoding(*_: Any) -> None:
+        raise AssertionError("decoded")
+
+    data = many_scans_jpeg()
+    monkeypatch.setattr("service.api.images.cv2.imdecode", no_decoding)
+    r = post(servers, files={"image": ("f.jpg", data)}, data={"request": json.dumps(DEMO)})
+    assert_problem(r, 413, "image_too_complex")
+    with pytest.raises(grpc.RpcError) as exc:
+        grpc_raw(channel, message({**DEMO, "image": base64.b64encode(data).decode()})
+                 .SerializeToString())
+    assert_status(exc, grpc.StatusCode.RESOURCE_EXHAUSTED, "image_too_complex")
+    # the camera is checked from the header too, before a pixel is decoded
+    wrong = {**DEMO, "camera": {**DEMO["camera"], "width": 320}}
+    r = post(servers, files={"image": ("f.jpg", JPEG)}, data={"request": json.dumps(wrong)})
+    assert_problem(r, 422, "image_size_mismatch")
+
+
+def test_streams_are_capped_per_key_and_cancelled_calls_are_not_computed(
+        tmp_path: Path) -> None:
+    from service.api.access import new_key
+    from service.api.serve import build_localizer
+
+    keys = [new_key(name) for name in ("alice", "bob")]
+    path = tmp_path / "keys.txt"
+    path.write_text("".join(line + "\n" for _, line in keys))
+    settings = Settings(scenes_dir=ROOT / "scene_maps", onnx_threads=1, api_keys_file=path,
+                        max_streams_per_key=2, max_concurrency=1)
+    localizer = build_localizer(settings)
+    computed = []
+    original = localizer.localize
+
+    def slow(query: Any) -> Any:
+        computed.append(query)
+        time.sleep(0.5)
+        return original(query)
+
+    localizer.localize = slow  # type: ignore[method-assign]
+    with running(settings, localizer) as live, grpc.insecure_channel(live.grpc) as ch:
+        stub = pb_grpc.RelocalizerStub(ch)
+        alice, bob = ((("x-api-key", k),) for k, _ in keys)
+        with pytest.raises(grpc.RpcError) as exc:  # two keys in one call
+            stub.ListScenes(pb.ListScenesRequest(), metadata=alice + bob)
+        assert exc.value.code() == grpc.StatusCode.UNAUTHENTICATED
+        gate = threading.Event()
+
+        def held() -> Iterator[pb.LocalizeRequest]:
+            gate.wait(10)
+            return
+            yield
+
+        mine = [stub.LocalizeStream(held(), metadata=alice) for _ in range(2)]
+        time.sleep(0.2)
+        with pytest.raises(grpc.RpcError) as exc:
+            list(stub.LocalizeStream(iter([message(TABLETOP)]), metadata=alice))
+        assert_status(exc, grpc.StatusCode.RESOURCE_EXHAUSTED, "too_many_streams")
+        assert next(stub.LocalizeStream(iter([message(TABLETOP)]), metadata=bob)
+                    ).response.status == "localized"  # another key is not locked out
+        gate.set()
+        for c in mine:
+            list(c)
+        computed.clear()
+        first = stub.Localize.future(message(TABLETOP), metadata=bob)
+        time.sleep(0.1)  # the first holds the only slot
+        waiting = [stub.Localize.future(message(TABLETOP), metadata=bob) for _ in range(6)]
+        time.sleep(0.1)
+        for call in waiting:
+            call.cancel()
+        assert first.result(timeout=10).status == "localized"
+        time.sleep(1.0)
+        assert len(computed) == 1  # the cancelled six were never computed

@@ -169,3 +169,54 @@ def test_a_grpc_frame_whose_deadline_passes_while_waiting_is_not_computed(
                 f.result()
             except grpc.RpcError:
                 pass
+
+
+@pytest.mark.slow
+def test_forty_stalled_bodies_of_19_mb_hold_little_memory_and_no_one_up(tmp_path: Path) -> None:
+    """The third review's slow-body attack: 40 connections each send 19 MB of a larger body
+    and stall. RSS stays within 200 MB of rest, and a frame sent meanwhile is answered."""
+    import socket
+
+    from tests.fixtures.server import served
+
+    with served(env={"RELOC_SCENES_DIR": str(ROOT / "scene_maps"), "RELOC_ONNX_THREADS": "1"},
+                output=tmp_path / "log") as srv:
+        host, port = srv.rest.removeprefix("http://").split(":")
+        rest = srv.rss_mib
+        stop = threading.Event()
+        chunk = b" " * (1 << 20)
+        statuses: list[str] = []
+
+        def attacker() -> None:
+            s = socket.create_connection((host, int(port)), timeout=30)
+            try:
+                s.sendall(b"POST /v1/localize HTTP/1.1\r\nHost: x\r\nContent-Type: "
+                          b"application/json\r\nContent-Length: 20000000\r\n\r\n{")
+                for _ in range(19):
+                    s.sendall(chunk)
+            except OSError:
+                pass  # refused mid-way: what the server should do
+            stop.wait(15)
+            try:
+                statuses.append(s.recv(64).split(b" ")[1].decode())
+            except (OSError, IndexError):
+                statuses.append("closed")
+            s.close()
+
+        threads = [threading.Thread(target=attacker) for _ in range(40)]
+        for t in threads:
+            t.start()
+        peak, deadline = rest, time.monotonic() + 4
+        start = time.perf_counter()
+        r = httpx.post(f"{srv.rest}/v1/localize", files={"image": ("f.jpg", IMAGE)},
+                       data={"request": REQUEST}, timeout=30)
+        answered = time.perf_counter() - start
+        while time.monotonic() < deadline:
+            peak = max(peak, srv.rss_mib)
+            time.sleep(0.1)
+        stop.set()
+        for t in threads:
+            t.join(30)
+        assert r.status_code == 200 and answered < 5
+        assert peak - rest < 200, (rest, peak)  # was 537 -> 1248 MB, held for over 64 s
+        assert set(statuses) <= {"408", "503", "closed"}, statuses

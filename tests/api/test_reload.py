@@ -23,11 +23,13 @@ import httpx
 import pytest
 from google.protobuf.json_format import ParseDict
 
+from service.api.access import Keys
 from service.api.grpc._generated.reloc.v1 import relocalizer_pb2 as pb
 from service.api.grpc._generated.reloc.v1 import relocalizer_pb2_grpc as pb_grpc
 from service.api.metrics import Metrics
-from service.api.registry import build_registry
+from service.api.registry import Registry, Serving, build_registry
 from service.api.settings import Settings
+from service.pipeline.localizer import Localizer
 from service.pose.types import PoseOptions
 from tests.api.conftest import running
 from tests.api.test_serve import free_port
@@ -183,3 +185,48 @@ def test_the_keys_file_is_reread_line_by_line_and_fails_closed(scenes: Path,
     with pytest.raises(ApiError):
         registry.now.keys.authenticate([("x-api-key", second)])
     assert registry.now.keys.enabled
+
+
+def test_hostile_map_files_are_refused_and_the_rest_serves(tmp_path: Path) -> None:
+    scenes = tmp_path / "scenes"
+    scenes.mkdir()
+    write_map(scenes / "tabletop.json", "tabletop")
+    huge_id = json.loads(json.dumps(MAP))
+    huge_id["name"], huge_id["objects"][0]["object_id"] = "ids", 2**63
+    (scenes / "ids.json").write_text(json.dumps(huge_id))
+    far_up = {**MAP, "name": "up", "up": [1e308, 0.0, 0.0]}  # a direction, however written
+    (scenes / "up.json").write_text(json.dumps(far_up))
+    os.mkfifo(scenes / "fifo.json")  # would block a reader forever
+    (scenes / "huge.json").write_bytes(b" " * (17 << 20))
+    registry = Registry(Serving(Localizer({}, PoseOptions()), Keys()), scenes, None,
+                        PoseOptions(), 1, False)
+    start = time.monotonic()
+    report = registry.reload()
+    assert time.monotonic() - start < 10  # the FIFO was not opened
+    assert sorted(registry.now.localizer.scenes) == ["tabletop", "up"]
+    assert "2^53" in report.failed["ids.json"]
+    assert "regular file" in report.failed["fifo.json"]
+    assert "larger than" in report.failed["huge.json"]
+    with running(Settings(scenes_dir=scenes, onnx_threads=1, warm_up=False),
+                 registry.now.localizer) as live:
+        r = httpx.post(f"{live.rest}/v1/localize", json={**TABLETOP, "scene": "up"},
+                       timeout=30)
+        assert r.status_code == 200, r.text  # was 500
+        doc = httpx.get(f"{live.rest}/v1/scenes/up", timeout=10).json()
+        assert doc["up"] == [1.0, 0.0, 0.0]
+
+
+def test_sighups_do_not_pile_up_threads(tmp_path: Path) -> None:
+    from tests.fixtures.server import served
+
+    scenes = tmp_path / "scenes"
+    scenes.mkdir()
+    write_map(scenes / "tabletop.json", "tabletop")
+    with served(env={"RELOC_SCENES_DIR": str(scenes), "RELOC_ONNX_THREADS": "1"}) as server:
+        before = server.status("Threads")
+        for _ in range(50):
+            server.proc.send_signal(signal.SIGHUP)
+            time.sleep(0.02)
+        time.sleep(1.0)
+        assert server.proc.poll() is None
+        assert server.status("Threads") <= before + 1  # was one more thread per signal

@@ -36,7 +36,7 @@ def test_augmentations_change_the_crop_but_keep_its_type(rng: np.random.Generato
     crop = rng.integers(0, 256, (64, 64, 3), dtype=np.uint8)
     out = photometric(rng, crop, AugmentOptions(p=1.0))
     assert out.dtype == np.uint8 and out.shape == crop.shape and not np.array_equal(out, crop)
-    assert np.array_equal(photometric(rng, crop, AugmentOptions(p=0.0)), crop)
+    assert np.array_equal(photometric(rng, crop, AugmentOptions(p=0.0, p_degrade=0.0)), crop)
     np.testing.assert_array_equal(random_homography(rng, 64, AugmentOptions(p=0.0)), np.eye(3))
 
 
@@ -71,7 +71,7 @@ def test_phone_like_degradations_change_pixels_not_shapes(rng: np.random.Generat
     from training.data.augment import jpeg_roundtrip, lower_resolution
 
     crop = rng.integers(0, 256, (96, 96, 3), dtype=np.uint8)
-    low = lower_resolution(rng, crop, AugmentOptions(p=1.0, max_downscale=3.0))
+    low = lower_resolution(rng, crop, AugmentOptions(p_degrade=1.0, max_downscale=3.0))
     assert low.shape == crop.shape and not np.array_equal(low, crop)
     assert np.array_equal(lower_resolution(rng, crop, AugmentOptions(max_downscale=1.0)), crop)
     jpeg = jpeg_roundtrip(crop, 40)

@@ -43,6 +43,8 @@ class AugmentOptions:
             resolution of an object seen from farther away); 1 turns it off.
         zoom: detector frames: the range of the zoom about an object (log-uniform).
         p: probability of each augmentation.
+        p_degrade: probability of each degradation (noise, JPEG, lower resolution): less
+            often than the others, so that clean frames stay the common case.
     """
 
     shift: float = 0.08
@@ -59,6 +61,7 @@ class AugmentOptions:
     max_downscale: float = 3.0
     zoom: tuple[float, float] = (0.4, 2.5)
     p: float = 0.5
+    p_degrade: float = 0.3
 
 
 def random_homography(rng: np.random.Generator, size: int, options: AugmentOptions
@@ -111,11 +114,11 @@ def photometric(rng: np.random.Generator, image: np.ndarray, options: AugmentOpt
     if rng.random() < options.p:
         sigma = rng.uniform(0.3, options.max_blur_sigma)
         img = cv2.GaussianBlur(img, (0, 0), sigma)
-    if options.max_noise > 0 and rng.random() < options.p:
+    if options.max_noise > 0 and rng.random() < options.p_degrade:
         img += rng.normal(0.0, rng.uniform(0.5, options.max_noise), img.shape
                           ).astype(np.float32)
     out = np.clip(img, 0, 255).astype(np.uint8)
-    if options.jpeg_quality < 95 and rng.random() < options.p:
+    if options.jpeg_quality < 95 and rng.random() < options.p_degrade:
         out = jpeg_roundtrip(out, int(rng.integers(options.jpeg_quality, 96)))
     return np.asarray(out)
 
@@ -132,8 +135,9 @@ def jpeg_roundtrip(image: np.ndarray, quality: int) -> np.ndarray:
 
 def lower_resolution(rng: np.random.Generator, crop: np.ndarray, options: AugmentOptions
                      ) -> np.ndarray:
-    """With probability ``p``, the crop resampled down by up to ``max_downscale`` and back."""
-    if options.max_downscale <= 1 or rng.random() >= options.p:
+    """With probability ``p_degrade``, the crop resampled down by up to ``max_downscale`` and
+    back."""
+    if options.max_downscale <= 1 or rng.random() >= options.p_degrade:
         return crop
     f = float(np.exp(rng.uniform(0.0, np.log(options.max_downscale))))
     h, w = crop.shape[:2]

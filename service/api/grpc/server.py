@@ -222,7 +222,7 @@ class Relocalizer:
 
         async def behaviour(data: bytes, context: grpc.aio.ServicerContext) -> Any:
             start = time.perf_counter()
-            caller = None
+            caller, failure = None, None
             try:
                 caller = self._caller(context)
                 reply = await handler(data, caller, context)
@@ -230,11 +230,13 @@ class Relocalizer:
                 self._count(method, grpc.StatusCode.CANCELLED, start, key=_name(caller))
                 return None
             except Exception as exc:  # every failure ends in a status, counted
-                err = _problem(exc, method)
-                status = status_code(err)
-                self._count(method, status, start, problem=err.code, key=_name(caller))
-                context.set_trailing_metadata((("problem-code", err.code),))
-                await context.abort(status, err.message)
+                failure = _detached(_problem(exc, method))
+                _forget(exc)
+            if failure is not None:  # aborted outside the handler, so nothing chains to it
+                status = status_code(failure)
+                self._count(method, status, start, problem=failure.code, key=_name(caller))
+                context.set_trailing_metadata((("problem-code", failure.code),))
+                await context.abort(status, failure.message)
             self._count(method, grpc.StatusCode.OK, start, reply, key=_name(caller))
             return reply
 
@@ -260,17 +262,37 @@ class Relocalizer:
         loop = asyncio.get_running_loop()
         job = loop.run_in_executor(self.pool, self._frame_blocking, ticket, data, caller,
                                    deadline, cancelled)
+        del data
         try:
-            return await job
+            outcome = await job
         finally:
             ticket.abandon()  # a frame still computing keeps its admission until it ends
+        if isinstance(outcome, BaseException):
+            raise outcome
+        return outcome
 
     def _frame_blocking(self, ticket: Ticket, data: bytes, caller: Principal,
                         deadline: float | None, cancelled: CancelFlag | None
-                        ) -> pb.LocalizeResponse:
-        req, image = parse_request(data, self.settings)
-        return response_message(self.application.localize(ticket, caller, req, image,
-                                                           deadline, cancelled))
+                        ) -> pb.LocalizeResponse | ApiError | Cancelled:
+        """The frame's answer, or its problem returned (not raised) without a traceback.
+
+        A raised exception would keep this frame — and the request's bytes, up to 20 MB —
+        alive in its traceback's reference cycle until the garbage collector runs.
+        """
+        size = len(data)
+        try:
+            req, image = parse_request(data, self.settings)
+            del data
+            return response_message(self.application.localize(ticket, caller, req, image,
+                                                               deadline, cancelled))
+        except Cancelled:
+            return Cancelled()
+        except Exception as exc:  # answered as a problem; a bug is logged as INTERNAL
+            failure = _detached(_problem(exc, "Localize"))
+            _forget(exc)
+            return failure
+        finally:
+            self.application.collect_after(size)
 
     async def localize(self, data: bytes, caller: Principal,
                        context: grpc.aio.ServicerContext) -> pb.LocalizeResponse:
@@ -409,6 +431,28 @@ def _problem(exc: Exception, method: str) -> ApiError:
         return err
     log.error("unexpected error in gRPC %s", method, exc_info=exc)
     return INTERNAL
+
+
+def _detached(err: ApiError) -> ApiError:
+    """The same problem with no traceback or chained exception (nothing to keep alive)."""
+    copy = ApiError(err.status, err.code, err.detail, err.errors)
+    copy.error_count = err.error_count
+    if hasattr(err, "retry_after_s"):
+        copy.retry_after_s = err.retry_after_s  # type: ignore[attr-defined]
+    return copy
+
+
+def _forget(exc: BaseException | None) -> None:
+    """Drop the tracebacks of an exception and of its chain.
+
+    Their frames hold the request's bytes (20 MB at most), which a failed call must not keep
+    after it is answered.
+    """
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        exc.__traceback__ = None
+        exc = exc.__cause__ or exc.__context__
 
 
 def _name(caller: Principal | None) -> str | None:

@@ -9,14 +9,15 @@ Errors are ``application/problem+json`` (RFC 9457) with a stable ``code``: 400 m
 
 The routes are adapters over :class:`service.api.application.Application`. Before a body is
 read, :class:`Intake` refuses what costs nothing to refuse: past ``max_requests_in_flight``
-(503), a missing or unknown key (401), a frame the admission cannot take (503), a declared
-length past ``max_body_bytes`` (413); it then reads the body within a time budget (408 when a
-chunk takes longer than ``body_idle_timeout_s`` or the whole longer than
-``body_timeout_s``) and a memory budget (503 when bodies of more than a MiB would hold more
-than ``max_buffered_bytes`` together). The event loop only moves bytes: parsing, validation,
-image decoding and the pipeline run on a worker thread. Every answer carries
-``X-Content-Type-Options: nosniff``; ``HEAD`` is answered on every ``GET`` route; paths are
-never redirected (a trailing slash is a 404).
+(503), a missing or unknown key (401), a declared length past ``max_body_bytes`` (413); it
+then reads the body within a time budget (408 when a chunk takes longer than
+``body_idle_timeout_s`` or the whole longer than ``body_timeout_s``) and a memory budget
+(503 when bodies of more than a MiB would hold more than ``max_buffered_bytes`` together),
+and only then asks the admission for the frame (503 ``overloaded``), before anything is
+parsed: a body still arriving holds no computing slot or queue place. The event loop only
+moves bytes: parsing, validation, image decoding and the pipeline run on a worker thread.
+Every answer carries ``X-Content-Type-Options: nosniff``; ``HEAD`` is answered on every
+``GET`` route; paths are never redirected (a trailing slash is a 404).
 """
 
 from __future__ import annotations
@@ -24,8 +25,10 @@ from __future__ import annotations
 import asyncio
 import base64
 import binascii
+import contextlib
 import logging
 import time
+from collections.abc import AsyncIterator
 from pathlib import Path as FilePath
 from typing import Annotated, Any
 
@@ -93,7 +96,7 @@ def error_response(exc: ApiError) -> JSONResponse:
 SMALL_BODY_BYTES = 1 << 20
 #: The routes whose caller is authenticated from the headers, before any body is read.
 KEYED_PREFIX = "/v1/"
-#: The routes whose frame is admitted (or refused) before its body is read.
+#: The routes whose frame is admitted (or refused) once its body is in, before it is parsed.
 ADMITTED = {("POST", "/v1/localize")}
 
 
@@ -129,9 +132,9 @@ class Intake:
                        for k, v in scope.get("headers") or []]
             if scope["path"].startswith(KEYED_PREFIX):
                 state["caller"] = self.application.authenticate(headers)
-            if (scope["method"], scope["path"]) in ADMITTED:
-                state["ticket"] = ticket = self.application.admit("rest")
             body = await self._body(scope, receive, headers)
+            if (scope["method"], scope["path"]) in ADMITTED:  # after the body: a slow one
+                state["ticket"] = ticket = self.application.admit("rest")  # holds no slot
         except ApiError as exc:
             if ticket is not None:
                 ticket.abandon()
@@ -190,6 +193,8 @@ class Intake:
                     counted = seen
                 chunks.append(chunk)
                 if not message.get("more_body", False):
+                    self.application.metrics.phases.labels("body").observe(
+                        time.monotonic() - start)
                     return b"".join(chunks)
         finally:
             self.buffered -= counted
@@ -197,6 +202,32 @@ class Intake:
     @staticmethod
     async def _answer(scope: Scope, receive: Receive, send: Send, exc: ApiError) -> None:
         await error_response(exc)(scope, receive, send)
+
+
+class LoopLag:
+    """A timer every 100 ms on the event loop, its delay observed in the metrics."""
+
+    PERIOD_S = 0.1
+
+    def __init__(self, metrics: Metrics, transport: str) -> None:
+        self.metrics, self.transport = metrics, transport
+        self.task: asyncio.Task[None] | None = None
+
+    @contextlib.asynccontextmanager
+    async def running(self, _: Any) -> AsyncIterator[None]:
+        """The app's lifespan: the timer runs while the server does."""
+        self.task = asyncio.get_running_loop().create_task(self._run())
+        try:
+            yield
+        finally:
+            self.task.cancel()
+
+    async def _run(self) -> None:
+        histogram = self.metrics.loop_lag.labels(self.transport)
+        while True:
+            before = time.monotonic()
+            await asyncio.sleep(self.PERIOD_S)
+            histogram.observe(max(0.0, time.monotonic() - before - self.PERIOD_S))
 
 
 class Headers:
@@ -393,7 +424,8 @@ def create_app(settings: Settings, target: Localizer | Registry | Application,
     starts.
     """
     application = application_of(settings, target, metrics)
-    app = FastAPI(title="reloc", version="0.1.0", redirect_slashes=False,
+    lag = LoopLag(application.metrics, "rest")
+    app = FastAPI(title="reloc", version="0.1.0", redirect_slashes=False, lifespan=lag.running,
                   description="Object-based camera relocalization with 3D-aware ellipses.")
     install_openapi(app, settings, secured=application.registry.now.keys.enabled)
     app.state.metrics = application.metrics
