@@ -12,6 +12,8 @@ DEV    := $(VENV)/.installed-dev
 $(DEV): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[dev,synth,train,sfm]'
+	@echo "compiling the pose kernels once (numba caches them; 1-2 min on 2 cores)"
+	$(BIN)/python -c "from service.pose.estimate import warm_up; print(f'compiled in {warm_up():.0f} s')"
 	@touch $@
 
 ## run: serve the bundled demo scene: REST on 127.0.0.1:8000, gRPC on 127.0.0.1:50051

@@ -241,26 +241,54 @@ def _capture_ar(args: argparse.Namespace) -> int:
 
 def _capture_sfm(args: argparse.Namespace) -> int:
     # Imported here: the "sfm" extra (pycolmap).
-    from service.mapping.sfm import SfmOptions, capture_sfm, import_colmap
+    from service.mapping.sfm import (
+        Scaling,
+        SfmOptions,
+        SfmRefused,
+        capture_sfm,
+        image_names,
+        import_colmap,
+    )
 
     folder = Path(args.images)
     if not folder.is_dir():
         raise ValueError(f"--images {folder}: not a folder")
-    scaling = {"boxes": Path(args.boxes) if args.boxes else None,
-               "scale_object": args.scale_object, "scale_distance": args.scale_distance}
-    if args.capture_command == "colmap":
-        images, report = import_colmap(Path(args.model), folder, **scaling)
-    else:
-        images, report = capture_sfm(folder, SfmOptions(args.focal, seed=args.seed), **scaling)
-    save_dataset(images, args.output)
-    doc = {"dataset": str(args.output), **report.as_dict()}
-    if args.report:
-        Path(args.report).write_text(json.dumps(doc, indent=2) + "\n")
+    output = Path(args.output)
+    unscaled_path = output.with_name(output.stem + ".unscaled.json")
+    report_path = Path(args.report) if args.report else output.with_name(
+        output.stem + ".report.json")
+    # the flags are checked before COLMAP runs (against the photos, for capture sfm)
+    photos = image_names(folder) if args.capture_command == "sfm" else None
+    scaling = Scaling.parse(Path(args.boxes) if args.boxes else None, args.scale_object,
+                            args.scale_distance, photos)
+
+    def say(text: str) -> None:
+        if not args.quiet:
+            sys.stderr.write(f"[sfm] {text}\n")
+
+    try:
+        if args.capture_command == "colmap":
+            unscaled, images, report = import_colmap(Path(args.model), folder, scaling)
+        else:
+            unscaled, images, report = capture_sfm(folder, SfmOptions(args.focal,
+                                                                      seed=args.seed),
+                                                   scaling, say)
+    except SfmRefused as exc:
+        save_dataset(exc.images, unscaled_path)
+        report_path.write_text(json.dumps({"dataset": None, "unscaled": str(unscaled_path),
+                                           **exc.report.as_dict()}, indent=2) + "\n")
+        sys.stderr.write(f"wrote {unscaled_path} and {report_path} (not verified)\n")
+        raise
+    save_dataset(unscaled, unscaled_path)
+    save_dataset(images, output)
+    doc = {"dataset": str(output), "unscaled": str(unscaled_path), **report.as_dict()}
+    report_path.write_text(json.dumps(doc, indent=2) + "\n")
     for note in report.notes:
         sys.stderr.write(f"note: {note}\n")
-    sys.stderr.write(f"wrote {args.output}: {report.registered} of {report.images} images "
+    sys.stderr.write(f"wrote {output}: {report.registered} of {report.images} images "
                      f"registered, {report.points} points, reprojection error "
-                     f"{report.mean_reprojection_error_px:.2f} px, scale: {report.scale}\n")
+                     f"{report.mean_reprojection_error_px:.2f} px, scale: {report.scale}, "
+                     f"verified: {'yes' if report.verified else 'no'} (report {report_path})\n")
     return 0
 
 
@@ -461,7 +489,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Run COLMAP (pycolmap: SIFT, exhaustive matching, incremental mapping) "
                     "on a folder of photos and write the registered ones as a posed-image "
                     "dataset: z-up world (from the cameras' horizontal x axes), origin at "
-                    "the sparse points' median, metric when a scale is given.")
+                    "the sparse points' median, metric when a scale is given. The poses are "
+                    "checked before they are written: two seeds must agree, and with --boxes "
+                    "every box must be reproduced; exit 1 when they cannot be verified.")
     sfm.add_argument("--images", required=True, help="folder of JPEG/PNG photos")
     sfm.add_argument("--focal", type=float, help="known focal length (px), principal point at "
                      "the centre, held fixed; default: COLMAP estimates the camera")
@@ -476,11 +506,14 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--output", required=True, help="the dataset to write")
         p.add_argument("--scale-object", metavar="ID:METRES",
                        help="metric scale: object ID's longest dimension (needs --boxes)")
-        p.add_argument("--boxes", help="box annotations (any reloc map build format) for "
-                       "--scale-object; file names relative to --images")
+        p.add_argument("--boxes", help="box annotations (any reloc map build format; file "
+                       "names relative to --images): they verify the poses (a photo whose "
+                       "boxes disagree is left out) and scale them with --scale-object")
         p.add_argument("--scale-distance", metavar="A,B:METRES",
                        help="metric scale: the distance between the cameras of images A and B")
-        p.add_argument("--report", help="also write the reconstruction report (JSON) here")
+        p.add_argument("--report", help="the reconstruction report (JSON; default: "
+                       "OUTPUT.report.json); the unscaled poses go to OUTPUT.unscaled.json")
+        p.add_argument("--quiet", action="store_true", help="no progress lines")
         p.set_defaults(func=_capture_sfm)
     keys = sub.add_parser("keys", help="API keys for reloc serve --api-keys")
     keys_cmds = keys.add_subparsers(dest="keys_command", required=True)

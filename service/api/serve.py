@@ -7,11 +7,13 @@ import ctypes.util
 import gc
 import ipaddress
 import logging
+import os
 import signal
 import socket
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 from types import FrameType
 
 import uvicorn
@@ -38,8 +40,25 @@ def build_localizer(settings: Settings) -> Localizer:
     transport reports ready) unless ``settings.warm_up`` is off.
     """
     if settings.warm_up:
-        log.info("pose kernels ready in %.1f s", pose_warm_up())
+        _warm_pose_kernels()
     return _registry(settings).now.localizer
+
+
+def _warm_pose_kernels() -> None:
+    """Compile (or load) the pose kernels, saying first which and about how long."""
+    if kernels_cached():
+        log.info("loading the compiled pose kernels (a few seconds)")
+    else:
+        log.warning("compiling the pose kernels: 1-2 min on the first start after an install "
+                    "(numba caches them; `make` does it at install; the ports open after)")
+    log.info("pose kernels ready in %.1f s", pose_warm_up())
+
+
+def kernels_cached() -> bool:
+    """Whether numba's cache holds compiled kernels of this package (index files)."""
+    where = os.environ.get("NUMBA_CACHE_DIR")
+    roots = [Path(where)] if where else [Path(__file__).resolve().parents[1]]
+    return any(any(root.rglob("*.nbi")) for root in roots if root.is_dir())
 
 
 def _registry(settings: Settings, metrics: Metrics | None = None) -> Registry:
@@ -89,7 +108,7 @@ def serve(settings: Settings) -> None:
     return_large_buffers_to_the_system()
     metrics = Metrics()
     if settings.warm_up:
-        log.info("pose kernels ready in %.1f s", pose_warm_up())
+        _warm_pose_kernels()
     registry = _registry(settings, metrics)
     _say_who_may_call(settings.host, registry.now.keys)
     _reload_on_sighup(registry)

@@ -37,7 +37,15 @@ from service.scene.validation import Checker, read_json
 
 
 class MapBuildError(ValueError):
-    """The annotations cannot give a map; the message says which object and why."""
+    """The annotations cannot give a map; the message says which object and why.
+
+    ``views`` names the images whose boxes the object's ellipsoid could not reproduce, when
+    that is the reason.
+    """
+
+    def __init__(self, message: str, views: tuple[str, ...] = ()) -> None:
+        super().__init__(message)
+        self.views = views
 
 
 @dataclass(frozen=True)
@@ -333,8 +341,10 @@ def _held_out(boxes: np.ndarray, images: list[PosedImage], truncated: np.ndarray
     return closed_iou, refined_iou
 
 
-def _build_object(oid: int, label: str, anns: list[BoxAnnotation], by_name: dict[str, PosedImage],
-                  options: BuildOptions) -> tuple[Ellipsoid, ObjectReport]:
+def build_object(oid: int, label: str, anns: list[BoxAnnotation],
+                 by_name: dict[str, PosedImage], options: BuildOptions
+                 ) -> tuple[Ellipsoid, ObjectReport]:
+    """One object's ellipsoid from its boxes (MapBuildError naming why it cannot be)."""
     images = [by_name[a.file_name] for a in anns]
     if len({a.file_name for a in anns}) < options.min_views:
         views = len({a.file_name for a in anns})
@@ -361,9 +371,10 @@ def _build_object(oid: int, label: str, anns: list[BoxAnnotation], by_name: dict
     ious = box_iou(_clipped(projected, images), boxes)
     worst = int(np.argmin(ious))
     if ious[worst] < options.min_box_iou:
+        bad = tuple(anns[k].file_name for k in np.flatnonzero(ious < options.min_box_iou))
         raise MapBuildError(f"object {oid} ({label}): its box in {anns[worst].file_name} is "
                             f"reproduced with IoU {ious[worst]:.2f} only (< "
-                            f"{options.min_box_iou}): the boxes of this object disagree")
+                            f"{options.min_box_iou}): the boxes of this object disagree", bad)
 
     def floats(values: np.ndarray) -> tuple[float, ...]:
         return tuple(float(v) for v in values)
@@ -440,7 +451,7 @@ def build_scene_map(images: list[PosedImage], annotations: list[BoxAnnotation], 
                 raise MapBuildError(f"object {oid}: boxes carry several labels "
                                     f"{sorted(obj_labels)}")
             label = anns[0].label
-            ellipsoid, report = _build_object(oid, label, anns, by_name, options)
+            ellipsoid, report = build_object(oid, label, anns, by_name, options)
         except MapBuildError as exc:
             problems.append(str(exc))
             continue

@@ -7,11 +7,13 @@ The reference implementation's format, extended (``docs/conventions.md``): a JSO
      "annotations": [{"category_id": 0, "object_id": 7, "bbox": [x1, y1, x2, y2],
                       "ellipse": {"center": [cx, cy], "axes": [a, b], "angle": θ}}]}
 
-``R, t`` are ``cam_from_world``. ``file_name`` is relative to the dataset file's folder (an
-absolute path is kept as is). ``annotations`` and their ``ellipse`` are optional; ``object_id``
-may be omitted in annotations that only a detector uses. Extra annotation fields written by
-``reloc map annotate`` (``behind_camera``, ``truncated``, ``visible_fraction``) and by
-``reloc synth`` (``mask_pixels``) round-trip.
+``R, t`` are ``cam_from_world``. An optional ``"distortion": [k1, k2, p1, p2(, k3)]`` (OpenCV's
+model, what ``reloc capture sfm`` keeps of COLMAP's radial camera) goes with the camera.
+``file_name`` is relative to the dataset file's folder (an absolute path is kept as is).
+``annotations`` and their ``ellipse`` are optional; ``object_id`` may be omitted in
+annotations that only a detector uses. Extra annotation fields written by ``reloc map
+annotate`` (``behind_camera``, ``truncated``, ``visible_fraction``) and by ``reloc synth``
+(``mask_pixels``) round-trip.
 """
 
 from __future__ import annotations
@@ -128,8 +130,25 @@ def image_path(name: str, base_dir: Path) -> Path:
     return Path(name) if Path(name).is_absolute() else base_dir / name
 
 
-def camera_from_K(check: Checker, K: np.ndarray, width: int, height: int
-                  ) -> CameraIntrinsics | None:
+def _distortion(check: Checker, raw: Any) -> tuple[float, ...] | None:
+    """An entry's optional ``distortion`` (OpenCV ``k1 k2 p1 p2 [k3]``); None when bad."""
+    if raw is None:
+        return ()
+    with check.at("distortion"):
+        if not isinstance(raw, list) or len(raw) not in (4, 5):
+            check.fail("must be 4 or 5 numbers: OpenCV's k1, k2, p1, p2 [, k3]")
+            return None
+        values = check.vector(raw, len(raw))
+        if values is None:
+            return None
+        if max(abs(v) for v in values) > 10:
+            check.fail("coefficients beyond ±10 describe no lens")
+            return None
+    return tuple(values)
+
+
+def camera_from_K(check: Checker, K: np.ndarray, width: int, height: int,
+                  distortion: tuple[float, ...] = ()) -> CameraIntrinsics | None:
     """The intrinsics of a (3, 3) ``K`` and an image size, or a reported problem.
 
     Focal lengths beyond 100 times the image's larger side (a field of view under 0.6°)
@@ -146,7 +165,7 @@ def camera_from_K(check: Checker, K: np.ndarray, width: int, height: int
                    "image")
         return None
     try:
-        return CameraIntrinsics.from_K(K, width, height)
+        return CameraIntrinsics.from_K(K, width, height, distortion)
     except ValueError as exc:
         check.fail(str(exc))
         return None
@@ -165,9 +184,10 @@ def _image(check: Checker, entry: Any, base_dir: Path) -> PosedImage | None:
         t = check.vector(entry.get("t"), 3)
     camera = pose = None
     fix = 0.0
-    if K is not None and width is not None and height is not None:
+    distortion = _distortion(check, entry.get("distortion"))
+    if K is not None and width is not None and height is not None and distortion is not None:
         with check.at("K"):
-            camera = camera_from_K(check, np.asarray(K), width, height)
+            camera = camera_from_K(check, np.asarray(K), width, height, distortion)
     if R is not None and t is not None:
         with check.at("R"):
             rotation, fix = nearest_rotation(check, np.asarray(R, float))
@@ -275,6 +295,8 @@ def image_to_dict(image: PosedImage, base_dir: Path | None = None) -> dict[str, 
                            "height": image.camera.height, "K": image.camera.K.tolist(),
                            "R": image.cam_from_world.R.tolist(),
                            "t": image.cam_from_world.t.tolist()}
+    if image.camera.has_distortion:
+        doc["distortion"] = [float(v) for v in image.camera.distortion]
     anns = []
     for a in image.annotations:
         ann: dict[str, Any] = {"category_id": a.category_id, "bbox": list(a.bbox)}

@@ -164,3 +164,45 @@ def test_a_colmap_text_model_imports_with_colmap_pixel_centres(tmp_path: Path) -
         assert rotation_angle_deg(im.cam_from_world.R @ R.T, pose.R) < 1e-4
     assert main(["capture", "colmap", "--model", str(tmp_path / "none"), "--images",
                  str(tmp_path), "--output", str(out)]) == 1
+
+
+def test_the_flags_are_checked_before_colmap_runs(capture: dict[str, Path],
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    import time
+
+    out = capture["root"] / "never.json"
+    for extra, message in ((["--scale-object", "ball:0.111", "--boxes", str(capture["boxes"])],
+                            "ID:METRES"),
+                           (["--scale-object", "0:0.1"], "needs --boxes"),
+                           (["--scale-distance", "a.jpg,b.jpg:1"], "not among the photos"),
+                           (["--boxes", str(capture["root"] / "nowhere.json")],
+                            "no such file")):
+        start = time.perf_counter()
+        assert main(["capture", "sfm", "--images", str(capture["photos"]), "--output",
+                     str(out), *extra]) == 1
+        assert time.perf_counter() - start < 5  # COLMAP never started
+        assert message in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_an_unverifiable_reconstruction_is_refused_and_kept(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Rendered tabletop views COLMAP cannot pose reliably (seed 0: too little texture,
+    repeated floor): refused, with the unscaled poses and the report kept."""
+    from service.synth import tabletop
+    from service.synth.world import RenderOptions, generate
+
+    options = tabletop.TabletopOptions(num_views=22, seed=0)
+    truth = generate(tabletop.build_world(options), tabletop.views(options),
+                     RenderOptions(640, 480, 580.0, seed=0), tmp_path / "render",
+                     progress=False)
+    boxes = tmp_path / "boxes.json"
+    assert main(["synth", "boxes", "--dataset", str(truth), "--output", str(boxes),
+                 "--views-per-object", "5", "--seed", "1"]) == 0
+    out = tmp_path / "d.json"
+    code = main(["capture", "sfm", "--images", str(tmp_path / "render" / "images"),
+                 "--output", str(out), "--boxes", str(boxes)])
+    assert code == 1 and "could not be verified" in capsys.readouterr().err
+    assert not out.exists() and (tmp_path / "d.unscaled.json").exists()
+    report = json.loads((tmp_path / "d.report.json").read_text())
+    assert report["verified"] is False and report["refused_because"]
