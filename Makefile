@@ -7,7 +7,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 DEV    := $(VENV)/.installed-dev
 
-.PHONY: run test lint typecheck unit browser image image-test bench bench-geometry bench-pose bench-pipeline bench-mapping bench-load bench-int8 bench-venue proto demo-models clean
+.PHONY: run test lint typecheck unit browser image image-test bench bench-geometry bench-pose bench-pipeline bench-mapping bench-load bench-int8 bench-venue bench-trust recipe proto demo-models clean
 
 $(DEV): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -16,9 +16,14 @@ $(DEV): pyproject.toml
 	$(BIN)/python -c "from service.pose.estimate import warm_up; print(f'compiled in {warm_up():.0f} s')"
 	@touch $@
 
-## run: serve the bundled demo scene: REST on 127.0.0.1:8000, gRPC on 127.0.0.1:50051
+## run: serve the bundled scenes: REST on 127.0.0.1:8000, gRPC on 127.0.0.1:50051
+## (make run HOST=0.0.0.0 PORT=8080 GRPC_PORT=50052 SCENES=my_scenes to change them)
+HOST      ?= 127.0.0.1
+PORT      ?= 8000
+GRPC_PORT ?= 50051
+SCENES    ?= scene_maps
 run: $(DEV)
-	$(BIN)/reloc serve --scenes scene_maps --host 127.0.0.1 --port 8000 --grpc-port 50051
+	$(BIN)/reloc serve --scenes $(SCENES) --host $(HOST) --port $(PORT) --grpc-port $(GRPC_PORT)
 
 ## demo-models: the demo scene's default models from nothing (render, map, train, evaluate,
 ## install into models/demo/ and scene_maps/demo.json); resumable; the trainings take ~40 min here
@@ -93,7 +98,16 @@ bench-int8: $(DEV)
 bench-venue: $(DEV)
 	$(BIN)/python -m bench.venue
 
-bench: bench-geometry bench-pose bench-pipeline bench-mapping bench-venue
+## recipe: the bring-your-own-scene recipe as docs/bring-your-own-scene.md writes it, on
+## rendered stand-in photos with the default settings (~45 min) -> bench/results/recipe.{md,json}
+recipe: $(DEV)
+	$(BIN)/python -m bench.recipe
+
+## bench-trust: wrong answers to hostile inputs, right answers to genuine ones -> bench/results/trust.{md,json}
+bench-trust: $(DEV)
+	$(BIN)/python -m bench.trust
+
+bench: bench-geometry bench-pose bench-pipeline bench-mapping bench-venue bench-trust
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache .hypothesis

@@ -30,6 +30,7 @@ import logging
 import re
 import sys
 from collections.abc import Sequence
+from dataclasses import replace
 from importlib.metadata import PackageNotFoundError, entry_points, version
 from pathlib import Path
 from typing import Any
@@ -46,6 +47,7 @@ from service.geometry.camera import CameraIntrinsics
 from service.geometry.ellipse import Ellipse
 from service.geometry.ellipsoid import Ellipsoid, project_ellipsoids, visibility
 from service.geometry.rigid import Quaternion, Rigid3
+from service.help_format import Parser, deprecated
 from service.mapping import build as map_build
 from service.mapping.annotate import annotate_dataset
 from service.mapping.build import BuildOptions, build_scene_map
@@ -206,9 +208,11 @@ def _map_show(args: argparse.Namespace) -> int:
     if args.image:
         if not args.dataset:
             raise ValueError("--image needs --dataset (its pose and camera come from there)")
-        matches = [im for im in images if im.file_name == args.image]
-        if not matches:
-            raise ValueError(f"--image {args.image!r} is not a file_name of the dataset")
+        matches = [im for im in images if args.image in (im.file_name, Path(im.file_name).name)]
+        if len(matches) != 1:
+            how = "not" if not matches else "more than once"
+            raise ValueError(f"--image {args.image!r}: {how} a file name (or base name) of "
+                             "the dataset")
         overlay = matches[0]
     out = show_map(scene, args.output, images, overlay)
     sys.stderr.write(f"wrote {out}\n")
@@ -313,7 +317,7 @@ def _localize(args: argparse.Namespace) -> int:
                                strict=True))
     client: RestClient | GrpcClient = GrpcClient(args.grpc) if args.grpc else RestClient(
         args.server)
-    image = None if detections is not None else Path(args.image).read_bytes()
+    image = Path(args.image).read_bytes()  # the predictor needs it, detections or not
     try:
         answer = client.localize(camera, detections, image, scene=args.scene,
                                  orientation=orientation,
@@ -328,7 +332,7 @@ def _localize(args: argparse.Namespace) -> int:
     sys.stdout.write("\n")
     if args.draw:
         _draw_answer(frame, answer, Path(args.draw))
-    return 0 if answer.localized else 3
+    return 0  # the server answered: whether it localized is the answer's status
 
 
 def _draw_answer(frame: np.ndarray, answer: LocalizeAnswer, output: Path) -> None:
@@ -364,6 +368,17 @@ def _synth(args: argparse.Namespace) -> int:
         cameras = room.views(world, r_opts)
     out = generate(world, cameras, render, Path(args.output), progress=not args.quiet)
     sys.stderr.write(f"wrote {out}\n")
+    return 0
+
+
+def _synth_measure(args: argparse.Namespace) -> int:
+    images = load_dataset(args.dataset)
+    boxes = [b for b in load_boxes(args.boxes, [im.file_name for im in images])
+             if b.object_id == args.object]
+    if not boxes:
+        raise ValueError(f"--object {args.object}: no boxes of it in {args.boxes}")
+    scene, _, _ = build_scene_map(images, boxes, "measure", BuildOptions(support=False))
+    sys.stdout.write(f"{2 * float(scene.ellipsoids.axes[0].max()):.4f}\n")
     return 0
 
 
@@ -432,6 +447,40 @@ def _add_map_commands(sub: Any) -> None:
                         "(over --map: the service reloads it with --watch or SIGHUP)")
     update.add_argument("--report", help="also write the per-object report (JSON) here")
     update.set_defaults(func=_map_update)
+    attach = cmds.add_parser(
+        "attach", help="name a map's models (and its floor) so that reloc serve uses them",
+        description="Write the scene map with the detector and predictor it serves with "
+                    "(paths relative to the written map) and, if given, its floor or ceiling: "
+                    "what a scene folder needs, without editing JSON by hand.")
+    attach.add_argument("--map", required=True, help="scene map JSON")
+    attach.add_argument("--detector", help="the detector's model.onnx (reloc train detector)")
+    attach.add_argument("--predictor", help="the predictor's model.onnx (reloc train "
+                        "predictor)")
+    attach.add_argument("--floor", type=float, help="height along up no camera is below (m)")
+    attach.add_argument("--ceiling", type=float, help="height along up no camera is above (m)")
+    attach.add_argument("--output", help="the map to write (default: over --map)")
+    attach.set_defaults(func=_map_attach)
+
+
+def _map_attach(args: argparse.Namespace) -> int:
+    from service.pipeline.models import load_scene_models
+
+    scene = load_scene_map(args.map)
+    models = dict(scene.models)
+    for kind in ("detector", "predictor"):
+        path = getattr(args, kind)
+        if path is not None:
+            if not Path(path).is_file():
+                raise ValueError(f"--{kind} {path}: no such file")
+            models[kind] = Path(path).resolve()
+    scene = replace(scene, models=models,
+                    floor=scene.floor if args.floor is None else args.floor,
+                    ceiling=scene.ceiling if args.ceiling is None else args.ceiling)
+    load_scene_models(scene, 1)  # what reloc serve will load: the labels and heads fit
+    out = save_scene_map(scene, args.output or args.map)
+    sys.stderr.write(f"wrote {out}: models {', '.join(sorted(models)) or 'none'}, floor "
+                     f"{scene.floor}, ceiling {scene.ceiling}\n")
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -440,7 +489,7 @@ def build_parser() -> argparse.ArgumentParser:
         pkg_version = version("reloc")
     except PackageNotFoundError:  # running from a source tree that is not installed
         pkg_version = "unknown"
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="reloc", description="Object-based camera relocalization with 3D-aware ellipses.")
     parser.add_argument("--version", action="version", version=f"reloc {pkg_version}")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -525,8 +574,9 @@ def build_parser() -> argparse.ArgumentParser:
     loc.add_argument("image", type=Path, help="the frame (JPEG or PNG); its size is the camera's")
     loc.add_argument("--intrinsics", required=True, metavar="FX,FY,CX,CY", help="px")
     loc.add_argument("--scene", help="scene name (optional when the server has one)")
-    loc.add_argument("--detections", help="JSON list of {label, box?, ellipse?, score?} to "
-                     "send instead of the image (until scenes ship a detector)")
+    loc.add_argument("--detections", help="JSON list of {label, box?, ellipse?, score?}: your "
+                     "own detector's, sent with the image (the server then skips its detector; "
+                     "boxes still get the predicted ellipses, which need the image)")
     loc.add_argument("--inscribed", action="store_true",
                      help="ellipse_mode inscribed: the axis-aligned ellipse of each box")
     loc.add_argument("--orientation", metavar="QX,QY,QZ,QW", help="world_from_cam prior")
@@ -545,21 +595,33 @@ def build_parser() -> argparse.ArgumentParser:
     bx = worlds.add_parser("boxes", help="box annotations of well-seen views, for map build")
     bx.add_argument("--dataset", required=True, help="dataset.json written by reloc synth")
     bx.add_argument("--output", required=True, help="box annotations JSON to write")
-    bx.add_argument("--views-per-object", type=int, default=4)
+    bx.add_argument("--views-per-object", type=int, default=4, help="boxes per object")
     bx.add_argument("--min-visible", type=float, default=0.9,
                     help="mask / silhouette area, relative to the object's best view")
     bx.add_argument("--jitter", type=float, default=0.0, help="annotator noise (px, std)")
-    bx.add_argument("--seed", type=int, default=0)
+    bx.add_argument("--seed", type=int, default=0, help="seeds the choice of views")
     bx.set_defaults(func=_synth_boxes)
+    measure = worlds.add_parser(
+        "measure", help="an object's longest size, as a tape measure would give it",
+        description="Print (metres) the longest diameter of the ellipsoid an object's boxes "
+                    "give on a rendered dataset's true poses: what --scale-object of reloc "
+                    "capture sfm takes, for rendered stand-in photos.")
+    measure.add_argument("--dataset", required=True, help="dataset.json written by reloc synth")
+    measure.add_argument("--boxes", required=True, help="its boxes (reloc synth boxes)")
+    measure.add_argument("--object", type=int, required=True, help="the object id")
+    measure.set_defaults(func=_synth_measure)
     for p in (table, rm):
         p.add_argument("--output", required=True, help="folder to write")
-        p.add_argument("--views", type=int, default=200, help="frames (default 200)")
-        p.add_argument("--objects", type=int, help="objects (default 5-8 / 8-12)")
-        p.add_argument("--size", default="640x480", help="WxH px (default 640x480)")
+        p.add_argument("--views", type=int, default=200, help="frames")
+        p.add_argument("--objects", type=int, help="objects (default: 5-8 / 8-12)")
+        p.add_argument("--size", default="640x480", help="WxH px")
         p.add_argument("--focal", type=float, default=580.0, help="focal length px")
         p.add_argument("--depth", action="store_true", help="also write depth maps (mm)")
-        p.add_argument("--workers", type=int, default=1, help="rendering processes")
-        p.add_argument("--seed", type=int, default=0)
+        p.add_argument("--threads", type=int, default=1, dest="workers", metavar="N",
+                       help="rendering processes in parallel")
+        p.add_argument("--workers", type=int, dest="workers", action=deprecated("--threads"),
+                       help=argparse.SUPPRESS)
+        p.add_argument("--seed", type=int, default=0, help="seeds the world and the views")
         p.add_argument("--quiet", action="store_true", help="no progress line")
         p.set_defaults(func=_synth)
     _add_plugin_commands(sub)
@@ -591,6 +653,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(_negative_values(sys.argv[1:] if argv is None else argv))
     try:
         return int(args.func(args))
+    except FileNotFoundError as exc:
+        sys.stderr.write(f"reloc: error: {exc.filename}: no such file or folder\n")
+        return DATA_ERROR
     except (ValueError, OSError, argparse.ArgumentTypeError) as exc:  # DocumentError too
         sys.stderr.write(f"reloc: error: {exc}\n")
         return DATA_ERROR

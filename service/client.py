@@ -106,6 +106,9 @@ class RestClient:
                 problem = {"code": "http_error", "detail": str(exc)}
             raise ServiceError(exc.code, problem.get("code", "?"),
                                problem.get("detail", "")) from exc
+        except urllib.error.URLError as exc:  # nothing answered: say where we called
+            raise OSError(f"no answer from {self.base_url}{path}: {exc.reason} (is "
+                          "`reloc serve` running there? --server URL)") from exc
 
     def localize(self, camera: dict[str, Any], detections: list[dict[str, Any]] | None = None,
                  image: bytes | None = None, **fields: Any) -> LocalizeAnswer:

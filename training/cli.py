@@ -24,6 +24,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from service.help_format import HelpWithDefaults as HELP
+from service.help_format import deprecated
+
 #: Exit status of a training that finished but whose model is not fit to serve (the
 #: warnings of :func:`training.runs.quality_warnings` were printed and are in model.json).
 UNFIT = 3
@@ -32,7 +35,6 @@ UNFIT = 3
 
 def register(sub: Any) -> None:
     """Add this package's commands to the ``reloc`` subparsers."""
-    from service.help_format import HelpWithDefaults as HELP
     from training.train_detector import DetectorTrainConfig
     from training.train_predictor import PredictorConfig
 
@@ -105,12 +107,14 @@ def register(sub: Any) -> None:
     ev.add_argument("--quick", action="store_true", help="paper: a few frames (checks the code)")
     ev.add_argument("--map", type=Path, help="scene map JSON")
     ev.add_argument("--dataset", type=Path, help="annotated dataset JSON")
-    ev.add_argument("--detector", type=Path, help="detector model.onnx")
-    ev.add_argument("--predictor", type=Path, help="predictor model.onnx")
+    ev.add_argument("--detector", type=Path, help="detector model.onnx (default: the map's)")
+    ev.add_argument("--predictor", type=Path, help="predictor model.onnx (default: the map's)")
     ev.add_argument("--val-every", type=int, default=5,
                     help="evaluate every n-th view (training held these out; default 5)")
-    ev.add_argument("--output", type=Path, help="also write the report (JSON) here; paper: "
-                    "the folder of paper.md, paper.json, the plots and each experiment")
+    ev.add_argument("--report", type=Path, help="also write the report (JSON) here")
+    ev.add_argument("--output", type=Path, help="paper: the folder of paper.md, paper.json, "
+                    "the plots and each experiment (for a plain eval, the old spelling of "
+                    "--report)")
     ev.set_defaults(func=_eval)
 
 
@@ -122,7 +126,10 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seeds the weights and the draws")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.add_argument("--quiet", action="store_true", help="no progress bars or epoch lines")
-    p.add_argument("--no-progress", action="store_true", dest="quiet",
+    p.add_argument("--allow-unfit", action="store_true",
+                   help="exit 0 even when the model is not fit to serve (it is still "
+                        "announced and recorded in model.json)")
+    p.add_argument("--no-progress", action=deprecated("--quiet", "store_true"), dest="quiet",
                    help=argparse.SUPPRESS)  # the old spelling of --quiet
 
 
@@ -141,17 +148,17 @@ def _train_predictor(args: argparse.Namespace) -> int:
                              args.batch, args.lr, val_every=args.val_every, seed=args.seed,
                              min_epoch_items=args.min_epoch_items)
     return _finish(train_predictor(config, args.output, not args.quiet),
-                   args.output / "ellipse_net" / "model.onnx")
+                   args.output / "ellipse_net" / "model.onnx", args.allow_unfit)
 
 
-def _finish(last: dict[str, Any], model: Path) -> int:
+def _finish(last: dict[str, Any], model: Path, allow_unfit: bool = False) -> int:
     """Print the last metrics and where the model went; :data:`UNFIT` if it is unfit."""
     from training.runs import quality_warnings
 
     json.dump(last, sys.stdout, indent=2)
     sys.stdout.write("\n")
     sys.stderr.write(f"model: {model}\n")
-    return UNFIT if quality_warnings(last) else 0
+    return UNFIT if quality_warnings(last) and not allow_unfit else 0
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -174,7 +181,7 @@ def _train_detector(args: argparse.Namespace) -> int:
                                  lr=args.lr, val_every=args.val_every, seed=args.seed,
                                  arch=args.arch, min_epoch_items=args.min_epoch_items)
     return _finish(train_detector(config, args.output, not args.quiet),
-                   args.output / "detector" / "model.onnx")
+                   args.output / "detector" / "model.onnx", args.allow_unfit)
 
 
 def _train_demo(args: argparse.Namespace) -> int:
@@ -226,7 +233,12 @@ def _eval(args: argparse.Namespace) -> int:
     report = run_evaluation(args.map, args.dataset, args.detector, args.predictor,
                             EvalOptions(val_every=args.val_every))
     text = json.dumps(report, indent=2) + "\n"
-    if args.output:
-        args.output.write_text(text)
+    target = args.report
+    if target is None and args.output is not None:
+        sys.stderr.write("note: reloc eval --output FILE is deprecated and will go in a later "
+                         "release; use --report FILE\n")
+        target = args.output
+    if target:
+        target.write_text(text)
     sys.stdout.write(text)
     return 0

@@ -178,19 +178,24 @@ def install_demo(options: DemoOptions, work: Path, install: Path, report: dict[s
         "position": pose.inverse().t.tolist()}, indent=2) + "\n")
     shutil.copyfile(work / "eval.json", models / "eval.json")
     epochs = {kind: read_metrics(work / "runs" / kind) for kind in ("predictor", "detector")}
-    (models / "README.md").write_text(model_card(options, report, timings, epochs))
+    previous_path = models / PREVIOUS
+    previous = json.loads(previous_path.read_text()) if previous_path.exists() else None
+    (models / "README.md").write_text(model_card(options, report, timings, epochs, previous))
+
+
+#: The bundled models' evaluation before they were retrained (kept beside the card, compared).
+PREVIOUS = "eval_previous.json"
 
 
 def model_card(options: DemoOptions, report: dict[str, Any], timings: dict[str, float],
-               epochs: dict[str, list[dict[str, Any]]]) -> str:
+               epochs: dict[str, list[dict[str, Any]]],
+               previous: dict[str, Any] | None = None) -> str:
     """The model card of the demo models (markdown), from the evaluation report.
 
-    Training times are the sums of the epoch times the runs logged (``metrics.jsonl``),
-    whichever process ran them.
+    ``previous``: the evaluation of the models these replace, on the same held-out views
+    (``models/demo/eval_previous.json``), shown side by side. Training times are the sums
+    of the epoch times the runs logged (``metrics.jsonl``), whichever process ran them.
     """
-    det = report.get("detector", {})
-    ell = report.get("ellipses", {})
-    pose = report.get("pose", {})
     lines = [
         "# Default models of the bundled demo scene",
         "",
@@ -205,36 +210,20 @@ def model_card(options: DemoOptions, report: dict[str, Any], timings: dict[str, 
         f"  ({report.get('views')} views).",
         "",
         "## Models",
-        f"- `detector/`: anchor-free CenterNet-style CNN, input 320x240, "
+        f"- `detector/`: the lite anchor-free detector (inverted-residual backbone, a "
+        f"separable pyramid to stride 4, one shared head; ~0.50 GFLOP at 320x240), "
         f"{options.detector_epochs} epochs.",
-        f"- `predictor/`: 5-conv CNN + per-object MultiBin heads, crops {options.predictor_size}"
-        f" px, {options.predictor_epochs} epochs.",
+        f"- `predictor/`: the lite 3D-aware ellipse predictor (separable stages + per-object "
+        f"MultiBin heads; ~33 MFLOP a {options.predictor_size} px crop), "
+        f"{options.predictor_epochs} epochs.",
+        "- Trained with zoom 0.4-2.5x about an object over random backgrounds, crops pushed "
+        "across the border, colour, blur, sensor noise, JPEG and lower resolution "
+        "(`training/data/augment.py`).",
         "",
         "## Held-out results",
+        "",
     ]
-    if det:
-        lines.append(f"- Detector at IoU 0.5: recall {det['recall']:.3f}, precision "
-                     f"{det['precision']:.3f} ({det['boxes']} boxes).")
-    for name, what in (("exact", "exact boxes of the ground-truth ellipses"),
-                       ("detector", "the detector's boxes")):
-        e = ell.get(name, {})
-        if e.get("predicted_iou") is not None:
-            lines.append(f"- Ellipse IoU with the ground truth on {what}: predicted "
-                         f"{e['predicted_iou']:.3f}, inscribed {e['inscribed_iou']:.3f} "
-                         f"({e['count']} objects).")
-    if pose:
-        lines += ["", "| ellipses | orientation prior | pose found | within 10 cm, 5° | "
-                  "median position error | p90 | median orientation error | median time |",
-                  "|---|---|---|---|---|---|---|---|"]
-        for key, v in pose.items():
-            mode, prior = key.split("_")[0], "exact" if key.endswith("_prior") else "none"
-            pos = "-" if v["median_position_cm"] is None else f"{v['median_position_cm']:.1f} cm"
-            p90 = "-" if v["p90_position_cm"] is None else f"{v['p90_position_cm']:.1f} cm"
-            rot = ("-" if v["median_orientation_deg"] is None
-                   else f"{v['median_orientation_deg']:.2f}°")
-            lines.append(f"| {mode} | {prior} | {100 * v['localized']:.0f} % | "
-                         f"{100 * v['within_10cm_5deg']:.0f} % | {pos} | {p90} | {rot} | "
-                         f"{v['median_ms']:.0f} ms |")
+    lines += _results_table(report, previous)
     lines += ["", "## Time it took here (2 cores, no GPU)"]
     lines += [f"- {k}: {v:.0f} s" for k, v in timings.items() if not k.startswith("train")]
     for kind, rows in epochs.items():
@@ -246,3 +235,45 @@ def model_card(options: DemoOptions, report: dict[str, Any], timings: dict[str, 
     lines += ["", "## Recipe parameters", "```json", json.dumps(asdict(options), indent=2),
               "```", ""]
     return "\n".join(lines)
+
+
+def _results_table(report: dict[str, Any], previous: dict[str, Any] | None) -> list[str]:
+    """Rows of what the models achieve, the previous models' beside them when known."""
+    columns = [("these models", report)] + ([("previous models", previous)] if previous
+                                            else [])
+
+    def cell(doc: dict[str, Any], *path: str, fmt: str = "{:.3f}") -> str:
+        value: Any = doc
+        for key in path:
+            value = value.get(key, {}) if isinstance(value, dict) else {}
+        return "-" if value in ({}, None) else fmt.format(value)
+
+    rows = [("detector recall (IoU 0.5)", ("detector", "recall"), "{:.3f}"),
+            ("detector precision", ("detector", "precision"), "{:.3f}"),
+            ("ellipse IoU, exact boxes: predicted", ("ellipses", "exact", "predicted_iou"),
+             "{:.3f}"),
+            ("ellipse IoU, exact boxes: inscribed", ("ellipses", "exact", "inscribed_iou"),
+             "{:.3f}"),
+            ("ellipse IoU, detector boxes: predicted",
+             ("ellipses", "detector", "predicted_iou"), "{:.3f}"),
+            ("ellipse IoU, detector boxes: inscribed",
+             ("ellipses", "detector", "inscribed_iou"), "{:.3f}")]
+    for key in ("predicted", "predicted_prior", "inscribed", "inscribed_prior"):
+        mode = key.replace("_prior", "") + (" ellipses, exact orientation" if "prior" in key
+                                            else " ellipses, no prior")
+        rows += [(f"pose, {mode}: median position (cm)",
+                  ("pose", key, "median_position_cm"), "{:.2f}"),
+                 (f"pose, {mode}: median orientation (°)",
+                  ("pose", key, "median_orientation_deg"), "{:.2f}"),
+                 (f"pose, {mode}: within 10 cm and 5°", ("pose", key, "within_10cm_5deg"),
+                  "{:.0%}")]
+    out = ["| on the held-out views | " + " | ".join(name for name, _ in columns) + " |",
+           "|---|" + "---:|" * len(columns)]
+    for label, path, fmt in rows:
+        out.append(f"| {label} | " + " | ".join(cell(doc, *path, fmt=fmt)
+                                                for _, doc in columns) + " |")
+    if previous:
+        out += ["", "The previous models (plain-convolution detector, 2.53 GFLOP; 5-conv "
+                "predictor, 0.90 GFLOP for 8 crops) on the same views, with the map they were "
+                "trained on (`eval_previous.json`)."]
+    return out

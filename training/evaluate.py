@@ -174,12 +174,17 @@ def evaluate_pose(scene: SceneMap, images: list[PosedImage], models: SceneModels
 def run_evaluation(map_path: Path, dataset: Path, detector: Path | None,
                    predictor: Path | None, options: EvalOptions, threads: int = 0
                    ) -> dict[str, Any]:
-    """Load everything from files and evaluate on the held-out views."""
+    """Load everything from files and evaluate on the held-out views.
+
+    Models not given are the map's own (``models`` of a map that ``reloc map attach`` wrote).
+    """
     scene = load_scene_map(map_path)
+    detector = detector or scene.models.get("detector")
+    predictor = predictor or scene.models.get("predictor")
     det = Detector(detector, threads) if detector else None
     pred = EllipsePredictor(predictor, threads) if predictor else None
     if det is None and pred is None:
-        raise ValueError("give a detector, a predictor, or both")
+        raise ValueError(f"{map_path} names no model: give --detector, --predictor, or both")
     images = held_out(load_dataset(dataset), options.val_every)
     # Inputs named relative to the dataset's folder, never by this machine's absolute paths.
     return {"map": os.path.relpath(map_path, dataset.parent), "dataset": dataset.name,

@@ -73,8 +73,10 @@ class Principal:
             same answer as for a scene that is not loaded).
         """
         if requested is not None:
-            if not self.may_use(requested):
-                raise ApiError(404, "unknown_scene", f"no scene named {requested!r} is loaded")
+            if not self.may_use(requested) or requested not in set(loaded):
+                mine = self.visible(loaded)
+                raise ApiError(404, "unknown_scene", f"no scene named {requested!r} is loaded "
+                               f"(scenes: {', '.join(mine) if mine else 'none'})")
             return requested
         if self.scenes is None:
             return None  # the pipeline picks the only scene, or asks for one

@@ -76,6 +76,7 @@ def to_response(result: LocalizeResult, req: LocalizeFields) -> LocalizeResponse
                                              angle=float(e.ellipse.angle)),
                            object_id=e.object_id, inlier=e.inlier) for e in result.ellipses]
     return LocalizeResponse(
+        warnings=list(result.warnings),
         status="localized" if result.localized else "not_localized",
         failure_reason=None if report.failure_reason is None else str(report.failure_reason),
         pose=pose, ellipses=ellipses,

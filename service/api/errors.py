@@ -8,10 +8,12 @@ trailing metadata. Both transports read this table and nothing else.
 
 from __future__ import annotations
 
+import difflib
 from typing import Any
 
 from pydantic import ValidationError
 
+from service.api.schemas import FIELD_NAMES
 from service.pipeline.localizer import LocalizeError
 
 #: HTTP status of each pipeline error kind.
@@ -46,8 +48,8 @@ class ApiError(Exception):
     @classmethod
     def from_validation(cls, exc: ValidationError) -> ApiError:
         """400 ``malformed_json`` for unparsable JSON, else 422 ``invalid_request``."""
-        errors = [{"loc": ".".join(str(p) for p in e["loc"]), "msg": _cut(e["msg"], 300),
-                   "type": e["type"]}
+        errors = [{"loc": ".".join(str(p) for p in e["loc"]),
+                   "msg": _cut(_suggest(e["loc"], e["type"], e["msg"]), 300), "type": e["type"]}
                   for e in exc.errors(include_url=False, include_context=False,
                                       include_input=False)]
         if any(e["type"] in ("json_invalid", "json_type") for e in errors):
@@ -59,6 +61,23 @@ class ApiError(Exception):
     def message(self) -> str:
         """``code: detail``, the gRPC status message."""
         return f"{self.code}: {self.detail}"
+
+
+#: Field names people send for ours (other tools' spellings), for "did you mean".
+ALIASES = {"bbox": "box", "bounding_box": "box", "boxes": "box", "class": "label",
+           "class_name": "label", "name": "label", "confidence": "score", "conf": "score",
+           "intrinsics": "camera", "K": "camera", "quaternion": "orientation",
+           "rotation": "orientation", "centre": "center", "radius": "radius_m"}
+
+
+def _suggest(loc: tuple[Any, ...], kind: str, message: str) -> str:
+    """A validation message, with "did you mean" for an unknown field that has a near name."""
+    if kind != "extra_forbidden" or not loc:
+        return message
+    name = str(loc[-1])
+    guess = ALIASES.get(name) or next(iter(difflib.get_close_matches(name, FIELD_NAMES, 1,
+                                                                     0.75)), None)
+    return f"unknown field {name!r}" + (f": did you mean {guess!r}?" if guess else "")
 
 
 def _cut(text: str, limit: int) -> str:

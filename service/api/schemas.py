@@ -243,6 +243,8 @@ class LocalizeResponse(Answer):
     request_id: str | None = None
     capture_timestamp: float | str | None = None
     conventions: Conventions
+    warnings: list[str] = Field(default_factory=list, description="what the client may want "
+                                "to fix, e.g. a detection label the scene does not know")
 
 
 class SceneSummary(BaseModel):
@@ -316,3 +318,9 @@ class Problem(BaseModel):
     errors: list[dict[str, Any]] | None = Field(
         None, description="the failing fields (at most 20; error_count has the total)")
     error_count: int | None = None
+
+
+#: Every field name a request may carry (for "did you mean" on an unknown one).
+FIELD_NAMES = sorted({name for model in (LocalizeRequest, DetectionIn, CameraIn, EllipseIO,
+                                         QuaternionIO, LocationPriorIn)
+                      for name in model.model_fields})

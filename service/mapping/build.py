@@ -433,8 +433,18 @@ def build_scene_map(images: list[PosedImage], annotations: list[BoxAnnotation], 
     options = options or BuildOptions()
     by_name = {im.file_name: im for im in images}
     unknown = sorted({a.file_name for a in annotations} - by_name.keys())
+    skipped_views = []
     if unknown:
-        raise MapBuildError(f"annotated images not in the dataset: {', '.join(unknown[:5])}")
+        where = {name: sorted({a.object_id for a in annotations if a.file_name == name})
+                 for name in unknown}
+        text = "; ".join(f"{name} (boxes of object{'s' if len(ids) > 1 else ''} "
+                         f"{', '.join(map(str, ids))})" for name, ids in list(where.items())[:5])
+        more = f" and {len(unknown) - 5} more" if len(unknown) > 5 else ""
+        if not options.skip_bad:
+            raise MapBuildError(f"annotated images not in the dataset (not registered?): "
+                                f"{text}{more}; --skip-bad builds without their boxes")
+        annotations = [a for a in annotations if a.file_name in by_name]
+        skipped_views.append(f"boxes on images not in the dataset left out: {text}{more}")
     labels = sorted({a.label for a in annotations})
     if not labels:
         raise MapBuildError("no box annotations")
@@ -442,7 +452,9 @@ def build_scene_map(images: list[PosedImage], annotations: list[BoxAnnotation], 
     groups: dict[int, list[BoxAnnotation]] = {}
     for a in annotations:
         groups.setdefault(a.object_id, []).append(a)
-    objects, reports, problems = [], [], []
+    objects: list[SceneObject] = []
+    reports: list[ObjectReport] = []
+    problems: list[str] = list(skipped_views)
     for oid in sorted(groups):
         anns = groups[oid]
         obj_labels = {a.label for a in anns}
@@ -457,8 +469,9 @@ def build_scene_map(images: list[PosedImage], annotations: list[BoxAnnotation], 
             continue
         objects.append(SceneObject(oid, category[label], ellipsoid))
         reports.append(report)
-    if problems and (not options.skip_bad or not objects):
-        raise MapBuildError(f"{len(problems)} of {len(groups)} objects cannot be built:\n  "
+    failed = len(problems) - len(skipped_views)
+    if failed and (not options.skip_bad or not objects):
+        raise MapBuildError(f"{failed} of {len(groups)} objects cannot be built:\n  "
                             + "\n  ".join(problems))
     used = sorted({category[anns[0].label] for anns in (groups[o.object_id] for o in objects)})
     scene = SceneMap(name, tuple(objects), {i: labels[i] for i in used})

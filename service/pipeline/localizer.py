@@ -131,6 +131,7 @@ class LocalizeResult:
     world_from_cam: Rigid3 | None
     ellipses: tuple[LocalizedEllipse, ...]
     timings_ms: dict[str, float] = field(default_factory=dict)
+    warnings: tuple[str, ...] = ()
 
     @property
     def localized(self) -> bool:
@@ -330,7 +331,19 @@ class Localizer:
             out.append(LocalizedEllipse(det.label, det.score, (box[0], box[1], box[2], box[3]),
                                         e, int(ids[match]) if match >= 0 else None,
                                         bool(report.inlier_mask[i])))
-        return LocalizeResult(scene.name, report, world_from_cam, tuple(out), timings)
+        return LocalizeResult(scene.name, report, world_from_cam, tuple(out), timings,
+                              _label_warnings(scene, detections))
+
+
+def _label_warnings(scene: SceneMap, detections: tuple[Detection, ...]) -> tuple[str, ...]:
+    """One sentence per label of the detections that the scene does not know."""
+    known = set(scene.category_id_to_label.values())
+    unknown = sorted({d.label for d in detections} - known)
+    if not unknown:
+        return ()
+    return tuple(f"label {label!r} is not one of scene {scene.name!r} (its labels: "
+                 f"{', '.join(sorted(known))}): those detections were matched to nothing"
+                 for label in unknown[:10])
 
 
 def predictable(box: tuple[float, float, float, float], camera: CameraIntrinsics) -> bool:

@@ -16,7 +16,8 @@ MODEL = Path(__file__).resolve().parents[2] / "models" / "demo" / "predictor" / 
 
 
 def _feeds(model: OnnxModel, rng: np.random.Generator) -> dict[str, np.ndarray]:
-    return {model.input_names[0]: rng.random((2, 3, 128, 128), dtype=np.float32)}
+    """Two crops as the bundled predictor takes them (uint8, channels last)."""
+    return {model.input_names[0]: rng.integers(0, 256, (2, 128, 128, 3), dtype=np.uint8)}
 
 
 def test_a_run_alone_is_wide_and_overlapping_runs_get_one_thread(

@@ -17,6 +17,7 @@ from service.geometry.rigid import Rigid3
 from service.mapping.annotate import annotate_image, visible_fraction
 from service.mapping.build import (
     BoxAnnotation,
+    BuildOptions,
     MapBuildError,
     build_scene_map,
     parse_box_annotations,
@@ -59,8 +60,12 @@ def test_boxes_outside_the_image_and_unknown_images(rng: np.random.Generator) ->
     with pytest.raises(MapBuildError, match=r"outside image 0\.jpg"):
         build_scene_map(images, bad, "t")
     stranger = [*boxes, replace(boxes[0], file_name="nowhere.jpg")]
-    with pytest.raises(MapBuildError, match=r"not in the dataset: nowhere\.jpg"):
+    with pytest.raises(MapBuildError, match=r"not in the dataset.*nowhere\.jpg \(boxes of "
+                       r"object 0\).*--skip-bad"):
         build_scene_map(images, stranger, "t")
+    # --skip-bad builds without them, and says so
+    scene, _, skipped = build_scene_map(images, stranger, "t", BuildOptions(skip_bad=True))
+    assert len(scene.objects) == 1 and "nowhere.jpg" in skipped[0]
     mixed = [*boxes[:2], replace(boxes[2], label="other")]
     with pytest.raises(MapBuildError, match="several labels"):
         build_scene_map(images, mixed, "t")

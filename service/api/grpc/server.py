@@ -133,7 +133,7 @@ def _detection(det: pb.Detection) -> dict[str, Any]:
 def response_message(r: LocalizeResponse) -> pb.LocalizeResponse:
     """The protobuf response of a REST response model."""
     msg = pb.LocalizeResponse(status=r.status, failure_reason=r.failure_reason or "",
-                              scene=r.scene, timings_ms=r.timings_ms,
+                              scene=r.scene, timings_ms=r.timings_ms, warnings=r.warnings,
                               quality=pb.Quality(**r.quality.model_dump(exclude_none=True)),
                               conventions=pb.Conventions(**r.conventions.model_dump()))
     if r.request_id is not None:

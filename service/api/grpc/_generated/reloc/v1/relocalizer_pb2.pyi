@@ -156,7 +156,7 @@ class Conventions(_message.Message):
     def __init__(self, camera_axes: _Optional[str] = ..., quaternion: _Optional[str] = ..., units: _Optional[str] = ..., pixels: _Optional[str] = ...) -> None: ...
 
 class LocalizeResponse(_message.Message):
-    __slots__ = ("status", "failure_reason", "pose", "ellipses", "quality", "timings_ms", "scene", "request_id", "conventions", "capture_timestamp")
+    __slots__ = ("status", "failure_reason", "pose", "ellipses", "quality", "timings_ms", "scene", "request_id", "conventions", "capture_timestamp", "warnings")
     class TimingsMsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -174,6 +174,7 @@ class LocalizeResponse(_message.Message):
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     CONVENTIONS_FIELD_NUMBER: _ClassVar[int]
     CAPTURE_TIMESTAMP_FIELD_NUMBER: _ClassVar[int]
+    WARNINGS_FIELD_NUMBER: _ClassVar[int]
     status: str
     failure_reason: str
     pose: Pose
@@ -184,7 +185,8 @@ class LocalizeResponse(_message.Message):
     request_id: str
     conventions: Conventions
     capture_timestamp: _struct_pb2.Value
-    def __init__(self, status: _Optional[str] = ..., failure_reason: _Optional[str] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., ellipses: _Optional[_Iterable[_Union[EllipseResult, _Mapping]]] = ..., quality: _Optional[_Union[Quality, _Mapping]] = ..., timings_ms: _Optional[_Mapping[str, float]] = ..., scene: _Optional[str] = ..., request_id: _Optional[str] = ..., conventions: _Optional[_Union[Conventions, _Mapping]] = ..., capture_timestamp: _Optional[_Union[_struct_pb2.Value, _Mapping]] = ...) -> None: ...
+    warnings: _containers.RepeatedScalarFieldContainer[str]
+    def __init__(self, status: _Optional[str] = ..., failure_reason: _Optional[str] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., ellipses: _Optional[_Iterable[_Union[EllipseResult, _Mapping]]] = ..., quality: _Optional[_Union[Quality, _Mapping]] = ..., timings_ms: _Optional[_Mapping[str, float]] = ..., scene: _Optional[str] = ..., request_id: _Optional[str] = ..., conventions: _Optional[_Union[Conventions, _Mapping]] = ..., capture_timestamp: _Optional[_Union[_struct_pb2.Value, _Mapping]] = ..., warnings: _Optional[_Iterable[str]] = ...) -> None: ...
 
 class Problem(_message.Message):
     __slots__ = ("code", "status", "detail")
