@@ -78,9 +78,9 @@ bench-geometry: $(DEV)
 bench-pose: $(DEV)
 	$(BIN)/python -m bench.pose
 
-## bench-pipeline: the image pipeline per stage, threads, predictor batching, memory -> bench/results/pipeline.{md,json}
+## bench-pipeline: the image pipeline per step, threads, batching, memory, FLOPs vs the previous models -> bench/results/pipeline.{md,json}
 bench-pipeline: $(DEV)
-	$(BIN)/python -m bench.pipeline
+	$(BIN)/python -m bench.pipeline --previous 5b411eb
 
 ## bench-mapping: ellipsoid fits on rendered mesh objects vs their meshes (~10 min) -> bench/results/mapping.{md,json}
 bench-mapping: $(DEV)

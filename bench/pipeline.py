@@ -12,7 +12,11 @@ Run: ``make bench-pipeline``. Writes ``bench/results/pipeline.{json,md}``.
   inference), its time per call and the GFLOP/s it achieves, next to this CPU's measured
   peak (:func:`flop_table`), same threads, same run — the distance to the hardware as a
   ratio.
-  ``--model NAME=PATH:SHAPE`` adds a model (e.g. an INT8 one; SHAPE like ``1x3x240x320``).
+  ``--model NAME=PATH:SHAPE`` adds a model (e.g. an INT8 one; SHAPE like ``1x3x240x320``);
+  ``--previous REV`` adds the demo models committed at a git revision (``5b411eb`` holds
+  the 3.4 GFLOP-a-frame networks the lite ones replaced);
+* each step of a frame on its own (:func:`breakdown_table`): decode, colour, letterbox,
+  networks, post-processing, crops, ellipse decoding, pose.
 """
 
 from __future__ import annotations
@@ -20,7 +24,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import statistics
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -35,6 +41,7 @@ from service.pipeline.models import load_scene_models, warm_up
 from service.scene.scene_map import load_scene_map
 
 COMMAND = "make bench-pipeline"
+MAKE_PREVIOUS = "5b411eb"  # the revision `make bench-pipeline` compares against
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -70,6 +77,70 @@ def stage_table(frames: int) -> tuple[list[dict[str, Any]], float]:
         rows.append({"threads": threads, "detections": len(result.ellipses),
                      **{f"{k}_ms": statistics.median(v) for k, v in stages.items()}})
     return rows, added
+
+
+def breakdown_table(frames: int) -> list[dict[str, Any]]:
+    """Each step of an image frame on its own, one ONNX thread: median ms over ``frames``.
+
+    Decode (JPEG → BGR), colour conversion, the detector's input (letterbox, format), its
+    network, its post-processing (peaks to frame boxes), the predictor's crops, its network,
+    the ellipses' decoding, and the pose stage — what a frame costs a core, step by step.
+    """
+    from service.inference.detector import decode_boxes_scores_labels
+    from service.inference.preprocess import to_rgb
+
+    scene = load_scene_map(ROOT / "scene_maps" / "demo.json")
+    models = load_scene_models(scene, 1)
+    warm_up(models)
+    detector, predictor = models.detector, models.predictor
+    assert detector is not None and predictor is not None
+    data = np.frombuffer((ROOT / "examples" / "demo_frame.jpg").read_bytes(), np.uint8)
+    bgr = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    rgb = to_rgb(bgr)
+    x, _ = detector.input_tensor(rgb)
+    feeds = {detector.model.input_names[0]: x}
+    raw = detector.model.run(feeds, detector.output_order)
+    boxes = detector.detect(rgb).boxes
+    crops = predictor.crops(rgb, boxes)[0]
+    request = json.loads((ROOT / "examples" / "localize_demo.json").read_text())
+    c = request["camera"]
+    camera = CameraIntrinsics(c["width"], c["height"], c["fx"], c["fy"], c["cx"], c["cy"])
+    localizer = Localizer({scene.name: scene}, models={scene.name: models})
+    query = LocalizeQuery(camera, None, scene.name, image=bgr)
+
+    def ms(fn: Any) -> float:
+        fn()
+        times = []
+        for _ in range(frames):
+            start = time.perf_counter()
+            fn()
+            times.append(1e3 * (time.perf_counter() - start))
+        return statistics.median(times)
+
+    def post() -> None:
+        decode_boxes_scores_labels(raw)
+
+    def decode_heads() -> None:
+        predictor.predict_heads(rgb, boxes)
+
+    steps = [("decode the JPEG", ms(lambda: cv2.imdecode(data, cv2.IMREAD_UNCHANGED))),
+             ("to RGB", ms(lambda: to_rgb(bgr))),
+             ("detector input: letterbox, uint8 NHWC", ms(lambda: detector.input_tensor(rgb))),
+             ("detector network", ms(lambda: detector.model.run(feeds, detector.output_order))),
+             ("detector outputs to frame boxes", ms(post)),
+             (f"predictor crops ({len(boxes)})", ms(lambda: predictor.crops(rgb, boxes))),
+             ("predictor network", ms(lambda: predictor.model.run({"crops": crops})))]
+    whole_heads = ms(decode_heads)
+    steps.append(("ellipses decoded (heads to image ellipses)",
+                  max(0.0, whole_heads - steps[-1][1] - steps[-2][1])))
+    pose = statistics.median([localizer.localize(query).timings_ms["pose"]
+                              for _ in range(frames)])
+    steps.append(("pose (search, refinement, checks)", pose))
+    total = ms(lambda: localizer.localize(query))
+    rows = [{"step": name, "ms": value} for name, value in steps]
+    rows.append({"step": "whole frame (Localizer.localize, the image decoded by the caller)",
+                 "ms": total})
+    return rows
 
 
 def batch_table() -> list[dict[str, Any]]:
@@ -156,6 +227,39 @@ def _session(model: bytes | str, threads: int) -> Any:
     return ort.InferenceSession(model, options, providers=["CPUExecutionProvider"])
 
 
+def _input_shape(path: Path, batch: int = 8) -> tuple[int, ...]:
+    """The model's declared input shape, a symbolic (batch) dimension set to ``batch``."""
+    import onnxruntime as ort
+
+    shape = ort.InferenceSession(str(path)).get_inputs()[0].shape
+    return tuple(d if isinstance(d, int) else batch for d in shape)
+
+
+def previous_models(rev: str, into: Path) -> list[tuple[str, Path, tuple[int, ...]]]:
+    """The demo's two models as committed at git revision ``rev``, extracted into ``into``."""
+    import subprocess
+
+    out = []
+    for name, label in (("detector", "detector"), ("predictor", "predictor, 8 crops")):
+        blob = subprocess.run(["git", "show", f"{rev}:models/demo/{name}/model.onnx"],
+                              cwd=ROOT, check=True, capture_output=True).stdout
+        path = into / f"{name}-{rev}.onnx"
+        path.write_bytes(blob)
+        out.append((f"{label} at {rev}", path, _input_shape(path)))
+    return out
+
+
+def _feed(path: Path, shape: tuple[int, ...], rng: np.random.Generator) -> np.ndarray:
+    """A random input of ``shape`` in the model's declared type: uint8 pixels (the exported
+    NHWC models) or float32 values in [0, 1] (older NCHW exports)."""
+    import onnxruntime as ort
+
+    kind = ort.InferenceSession(str(path)).get_inputs()[0].type
+    if kind == "tensor(uint8)":
+        return rng.integers(0, 256, shape, dtype=np.uint8)
+    return rng.uniform(0, 1, shape).astype(np.float32)
+
+
 def flop_table(extra: list[tuple[str, Path, tuple[int, ...]]], rounds: int = 7
                ) -> dict[str, Any]:
     """Peak and each model's FLOPs, time and GFLOP/s, for 1 and 2 threads.
@@ -167,9 +271,11 @@ def flop_table(extra: list[tuple[str, Path, tuple[int, ...]]], rounds: int = 7
     calls each), and a model's share of the peak is the median of its per-round shares.
     """
     rng = np.random.default_rng(0)
-    models = [("detector", ROOT / "models" / "demo" / "detector" / "model.onnx", (1, 3, 240, 320)),
-              ("predictor, 8 crops", ROOT / "models" / "demo" / "predictor" / "model.onnx",
-               (8, 3, 128, 128)), *extra]
+    demo = ROOT / "models" / "demo"
+    models = [("detector", demo / "detector" / "model.onnx", _input_shape(demo / "detector" /
+                                                                          "model.onnx")),
+              ("predictor, 8 crops", demo / "predictor" / "model.onnx",
+               _input_shape(demo / "predictor" / "model.onnx")), *extra]
     conv_flops = 2.0 * 256 * 256 * 9 * 56 * 56
     x_conv = rng.standard_normal((1, 256, 56, 56)).astype(np.float32)
     out: dict[str, Any] = {"peak": {}, "models": []}
@@ -178,7 +284,7 @@ def flop_table(extra: list[tuple[str, Path, tuple[int, ...]]], rounds: int = 7
         rows.append({"model": name, "path": str(path.relative_to(ROOT)) if
                      path.is_relative_to(ROOT) else path.name,
                      "input": "x".join(map(str, shape)), "gflop": graph_flops(path, shape) / 1e9,
-                     "feed": rng.uniform(0, 1, shape).astype(np.float32), "path_obj": path})
+                     "feed": _feed(path, shape, rng), "path_obj": path})
     for threads in (1, 2):
         conv = _session(_conv_model(), threads)
         sessions = [_session(str(r["path_obj"]), threads) for r in rows]
@@ -209,8 +315,15 @@ def flop_table(extra: list[tuple[str, Path, tuple[int, ...]]], rounds: int = 7
 
 
 def markdown(stages: list[dict[str, Any]], added: float, batches: list[dict[str, Any]],
-             frames: int, flops: dict[str, Any]) -> str:
-    lines = [f"## Per stage on the sample frame (median of {frames} calls)", "",
+             frames: int, flops: dict[str, Any], breakdown: list[dict[str, Any]]) -> str:
+    networks = sum(r["ms"] for r in breakdown if "network" in r["step"])
+    whole = breakdown[-1]["ms"] + breakdown[0]["ms"]
+    lines = [f"## Each step of a frame, one ONNX thread (median of {frames} calls)", "",
+             "| step | ms |", "|---|---:|"]
+    lines += [f"| {r['step']} | {r['ms']:.2f} |" for r in breakdown]
+    lines += ["", f"The two networks are {networks:.1f} ms of the {whole:.1f} ms a frame costs "
+              f"one core with its JPEG decode ({100 * networks / whole:.0f} %).", "",
+              f"## Per stage on the sample frame (median of {frames} calls)", "",
              "| ONNX threads | detections | detect ms | ellipses ms | pose ms | total ms |",
              "|---:|---:|---:|---:|---:|---:|"]
     for r in stages:
@@ -248,18 +361,27 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--frames", type=int, default=30, help="calls per configuration")
     parser.add_argument("--model", action="append", default=[], metavar="NAME=PATH:SHAPE",
                         help="another ONNX model for the FLOP table (repeatable)")
+    parser.add_argument("--previous", metavar="REV",
+                        help="also time the demo models committed at this git revision")
     args = parser.parse_args(argv)
-    extra = []
+    scratch = Path(tempfile.mkdtemp(prefix="bench-pipeline-"))
+    extra = previous_models(args.previous, scratch) if args.previous else []
     for spec in args.model:
         name, rest = spec.split("=", 1)
         path, shape = rest.rsplit(":", 1)
         extra.append((name, Path(path).resolve(), tuple(int(v) for v in shape.split("x"))))
     stages, added = stage_table(args.frames)
+    breakdown = breakdown_table(args.frames)
     batches = batch_table()
     flops = flop_table(extra)
-    text = markdown(stages, added, batches, args.frames, flops)
-    command = " ".join([COMMAND, *(f"--model {m}" for m in args.model)])
+    text = markdown(stages, added, batches, args.frames, flops, breakdown)
+    shutil.rmtree(scratch, ignore_errors=True)
+    command = COMMAND if args.previous == MAKE_PREVIOUS and not args.model else " ".join(
+        [".venv/bin/python -m bench.pipeline",
+         *([f"--previous {args.previous}"] if args.previous else []),
+         *(f"--model {m}" for m in args.model)])
     path = write_results("pipeline", command, {"stages": stages, "models_rss_mib": added,
+                                               "breakdown": breakdown,
                                                "predictor_batches": batches, "flops": flops},
                          text)
     print(text)
