@@ -88,7 +88,7 @@ bench-mapping: $(DEV)
 
 ## bench-load: locust against a real server, 1-32 users, REST / gRPC / stream -> bench/results/load.{md,json}
 bench-load: $(DEV)
-	$(BIN)/python -m bench.load
+	$(BIN)/python -m bench.load --overload --against 720bf95
 
 ## bench-int8: float vs INT8 demo models, accuracy by reloc eval (~3 min) -> bench/results/int8.{md,json}
 bench-int8: $(DEV)

@@ -33,12 +33,18 @@ import numpy as np
 from bench.common import write_results
 
 COMMAND = "make bench-load"
+MAKE_AGAINST = "720bf95"  # the revision `make bench-load` is compared with
 ROOT = Path(__file__).resolve().parents[1]
 WARM_UP_S = 2.0
 SWEEP = [("RestUser", n) for n in (1, 2, 4, 8, 16, 32)] + [
     ("GrpcUser", 1), ("GrpcUser", 8), ("GrpcStreamUser", 1), ("GrpcStreamAheadUser", 1)]
 QUICK = [("RestUser", 1), ("RestUser", 8), ("GrpcStreamUser", 1), ("GrpcStreamAheadUser", 1)]
 STREAMS = [("GrpcStreamUser", 1), ("GrpcStreamAheadUser", 1)]
+#: The overload points (:func:`overload`): the load the server holds, then three times its
+#: frames (2 slots + 8 queued = 10 held: 96 clients), with and without clients that wait.
+OVERLOAD = [("RestUser", 8), ("RestRetryUser", 96), ("RestUser", 96)]
+#: The points ``--against`` measures on both servers (REST only: its contract is unchanged).
+AGAINST = [("RestUser", 8), ("RestUser", 1)]
 
 
 def _free_port() -> int:
@@ -56,12 +62,14 @@ def _cpu_seconds(pid: int) -> float:
 class Server:
     """``reloc serve`` in a subprocess with extra ``RELOC_*`` settings; a context manager."""
 
-    def __init__(self, settings: dict[str, str]) -> None:
+    def __init__(self, settings: dict[str, str], root: Path = ROOT) -> None:
+        """``root``: the source tree served (its code, models and scene maps)."""
         self.port, self.grpc_port = _free_port(), _free_port()
-        env = {**os.environ, **{f"RELOC_{k.upper()}": v for k, v in settings.items()}}
+        env = {**os.environ, **{f"RELOC_{k.upper()}": v for k, v in settings.items()},
+               "PYTHONPATH": str(root)}
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "service.cli", "serve", "--port", str(self.port),
-             "--grpc-port", str(self.grpc_port)], cwd=ROOT, env=env,
+             "--grpc-port", str(self.grpc_port)], cwd=root, env=env,
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         self.url = f"http://127.0.0.1:{self.port}"
 
@@ -70,12 +78,25 @@ class Server:
         while time.monotonic() < deadline:
             try:
                 if httpx.get(f"{self.url}/health/ready", timeout=1).status_code == 200:
+                    self._warm_up()
                     return self
             except httpx.HTTPError:
                 pass
             time.sleep(0.2)
         self.proc.kill()
         raise RuntimeError("the server did not become ready in 120 s")
+
+    def _warm_up(self) -> None:
+        """Send a few sample frames before any point.
+
+        An older tree compiles its pose kernels on its first frame, which can take minutes.
+        """
+        image = (ROOT / "examples" / "demo_frame.jpg").read_bytes()
+        request = (ROOT / "examples" / "localize_demo.json").read_text()
+        for _ in range(3):
+            httpx.post(f"{self.url}/v1/localize", timeout=600,
+                       files={"request": (None, request, "application/json"),
+                              "image": ("frame.jpg", image, "image/jpeg")})
 
     def __exit__(self, *exc: object) -> None:
         self.proc.terminate()
@@ -110,11 +131,142 @@ def run_point(server: Server, user: str, users: int, seconds: float) -> dict[str
             "server_cpu_cores": cpu}
 
 
-def sweep(settings: dict[str, str], points: list[tuple[str, int]], seconds: float
-          ) -> list[dict[str, Any]]:
-    """Every point against one server started with ``settings``."""
-    with Server(settings) as server:
+def sweep(settings: dict[str, str], points: list[tuple[str, int]], seconds: float,
+          root: Path = ROOT) -> list[dict[str, Any]]:
+    """Every point against one server started with ``settings`` from the tree ``root``."""
+    with Server(settings, root) as server:
         return [run_point(server, user, users, seconds) for user, users in points]
+
+
+def scrape(url: str) -> dict[tuple[str, tuple[tuple[str, str], ...]], float]:
+    """Every sample of ``/metrics``: (name, sorted labels) → value."""
+    from prometheus_client.parser import text_string_to_metric_families
+
+    text = httpx.get(f"{url}/metrics", timeout=30).text
+    return {(sample.name, tuple(sorted(sample.labels.items()))): sample.value
+            for family in text_string_to_metric_families(text) for sample in family.samples}
+
+
+def histogram_delta(before: dict[Any, float], after: dict[Any, float], name: str,
+                    **labels: str) -> list[tuple[float, float]]:
+    """A histogram's (upper bound, cumulative count) buckets between two scrapes."""
+    out = []
+    for (sample, labs), value in after.items():
+        d = dict(labs)
+        if sample != f"{name}_bucket" or any(d.get(k) != v for k, v in labels.items()):
+            continue
+        out.append((float(d["le"]), value - before.get((sample, labs), 0.0)))
+    return sorted(out)
+
+
+def quantile(buckets: list[tuple[float, float]], q: float) -> float | None:
+    """The ``q`` quantile of cumulative buckets, or None without observations.
+
+    Linear within a bucket, as Prometheus' ``histogram_quantile``.
+    """
+    total = buckets[-1][1] if buckets else 0.0
+    if total <= 0:
+        return None
+    rank, lower, below = q * total, 0.0, 0.0
+    for bound, count in buckets:
+        if count >= rank:
+            if bound == float("inf"):
+                return lower
+            return lower + (bound - lower) * (rank - below) / max(count - below, 1e-12)
+        lower, below = bound, count
+    return lower
+
+
+def overload(seconds: float = 25.0) -> list[dict[str, Any]]:
+    """The issue's overload case beside the load the server holds, on one default server.
+
+    :data:`OVERLOAD` points; per point the client-side figures of :func:`run_point` and, from
+    the server's own histograms (``/metrics`` scraped before and after), the answered frames'
+    server-side p50/p99 (``reloc_frame_phase_seconds{phase="answered"}``), the mean body,
+    queue and compute phases, the event loop's p99 lag and the 503s per second.
+    """
+    rows = []
+    with Server({}) as server:
+        for user, users in OVERLOAD:
+            before = scrape(server.url)
+            row = run_point(server, user, users, seconds)
+            after = scrape(server.url)
+            answered = histogram_delta(before, after, "reloc_frame_phase_seconds",
+                                       phase="answered")
+            row["server_p50_ms"] = 1e3 * (quantile(answered, 0.5) or 0.0)
+            row["server_p99_ms"] = 1e3 * (quantile(answered, 0.99) or 0.0)
+            for phase in ("body", "queue", "compute"):
+                key = ("reloc_frame_phase_seconds", (("phase", phase),))
+                n = (after.get((f"{key[0]}_count", key[1]), 0.0) -
+                     before.get((f"{key[0]}_count", key[1]), 0.0))
+                total = (after.get((f"{key[0]}_sum", key[1]), 0.0) -
+                         before.get((f"{key[0]}_sum", key[1]), 0.0))
+                row[f"{phase}_mean_ms"] = 1e3 * total / n if n else 0.0
+            lag = histogram_delta(before, after, "reloc_event_loop_lag_seconds",
+                                  transport="rest")
+            row["loop_lag_p99_ms"] = 1e3 * (quantile(lag, 0.99) or 0.0)
+            shed = ("reloc_frames_shed_total", (("transport", "rest"),))
+            row["shed_per_s"] = (after.get(shed, 0.0) - before.get(shed, 0.0)) / seconds
+            rows.append(row)
+    return rows
+
+
+def overload_markdown(rows: list[dict[str, Any]], seconds: float) -> str:
+    base = rows[0]["frames_per_s"] or 1e-9
+    lines = [f"## Overload: the load it holds, then 96 clients (default settings, {seconds:.0f} s "
+             "per point, locust at nice 10)", "",
+             "RestUser sends its next frame at once after a 503; RestRetryUser waits the "
+             "`Retry-After` first. Server-side figures are the server's own histograms "
+             "(`/metrics` before and after the point; quantiles interpolated within buckets).",
+             "", "| users | kind | localized/s | of 8 clients' | client p99 ms | server p50 ms | "
+             "server p99 ms | body / queue / compute mean ms | loop lag p99 ms | 503/s |",
+             "|---:|---|---:|---:|---:|---:|---:|---|---:|---:|"]
+    for r in rows:
+        lines.append(f"| {r['users']} | {r['user']} | {r['frames_per_s']:.1f} | "
+                     f"{100 * r['frames_per_s'] / base:.0f} % | {r['p99_ms'] or 0:.0f} | "
+                     f"{r['server_p50_ms']:.0f} | {r['server_p99_ms']:.0f} | "
+                     f"{r['body_mean_ms']:.1f} / {r['queue_mean_ms']:.0f} / "
+                     f"{r['compute_mean_ms']:.0f} | {r['loop_lag_p99_ms']:.1f} | "
+                     f"{r['shed_per_s']:.0f} |")
+    return "\n".join(lines) + "\n"
+
+
+def against(rev: str, seconds: float, rounds: int = 2) -> dict[str, Any]:
+    """This tree and git revision ``rev`` (its code, models and maps) served in turn.
+
+    ``rounds`` times: a fresh server of this tree, then one of ``rev``'s, each given the
+    :data:`AGAINST` points — so a drift of the machine's speed falls on both. Returns the
+    points per round and server, and the median ratio of this tree's frames/s to ``rev``'s.
+    """
+    with tempfile.TemporaryDirectory(prefix="bench-load-") as tmp:
+        archive = subprocess.run(["git", "archive", rev], cwd=ROOT, check=True,
+                                 capture_output=True).stdout
+        subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
+        rounds_out = []
+        for _ in range(rounds):
+            rounds_out.append({"this": sweep({}, AGAINST, seconds),
+                               rev: sweep({}, AGAINST, seconds, Path(tmp))})
+    ratios = {f"{user} x{users}": float(np.median([
+        r["this"][i]["frames_per_s"] / max(r[rev][i]["frames_per_s"], 1e-9)
+        for r in rounds_out])) for i, (user, users) in enumerate(AGAINST)}
+    return {"rev": rev, "rounds": rounds_out, "ratios": ratios}
+
+
+def against_markdown(result: dict[str, Any], seconds: float) -> str:
+    rev = result["rev"]
+    lines = [f"## Side by side with {rev} (its server, models and maps; servers in turn, "
+             f"{len(result['rounds'])} rounds, {seconds:.0f} s per point)", "",
+             "| round | server | users | kind | frames/s | p50 ms | p99 ms | server CPU |",
+             "|---:|---|---:|---|---:|---:|---:|---:|"]
+    for k, r in enumerate(result["rounds"], 1):
+        for name in ("this", rev):
+            for p in r[name]:
+                lines.append(f"| {k} | {name} | {p['users']} | {p['user']} | "
+                             f"{p['frames_per_s']:.1f} | {p['p50_ms'] or 0:.1f} | "
+                             f"{p['p99_ms'] or 0:.1f} | {p['server_cpu_cores']:.2f} |")
+    lines += ["", "Frames/s of this tree over " + rev + "'s (median over rounds): " + ", ".join(
+        f"{k} ×{v:.2f}" for k, v in result["ratios"].items()) + ".", ""]
+    return "\n".join(lines)
 
 
 def markdown(runs: list[dict[str, Any]], seconds: float) -> str:
@@ -144,6 +296,11 @@ def main(argv: list[str] | None = None) -> None:
                         help="settings of a second server swept after the first")
     parser.add_argument("--seconds", type=float, help="seconds per point (default 15)")
     parser.add_argument("--name", default="load", help="results file name (bench/results/)")
+    parser.add_argument("--overload", action="store_true",
+                        help="then the overload points (8, then 96 clients, 25 s each)")
+    parser.add_argument("--against", metavar="REV",
+                        help="then serve this tree and git revision REV in turn (8 and 1 "
+                             "REST clients, 2 rounds) and report the ratio")
     args = parser.parse_args(argv)
     seconds = args.seconds or (8.0 if args.quick else 15.0)
     points = STREAMS if args.streams else QUICK if args.quick else SWEEP
@@ -152,18 +309,28 @@ def main(argv: list[str] | None = None) -> None:
         configs.append(dict(kv.split("=", 1) for kv in args.compare))
     runs = [{"settings": c, "points": sweep(c, points, seconds)} for c in configs]
     text = markdown(runs, seconds)
+    crowd = overload() if args.overload else None
+    if crowd:
+        text += "\n" + overload_markdown(crowd, 25.0)
+    side = against(args.against, seconds) if args.against else None
+    if side:
+        text += "\n" + against_markdown(side, seconds)
     extra = bool(args.quick or args.streams or args.set or args.compare or args.seconds
-                 or args.name != "load")
+                 or args.name != "load" or args.against != MAKE_AGAINST
+                 or not args.overload)
     command = " ".join([COMMAND if not extra else ".venv/bin/python -m bench.load",
                         *(["--quick"] if args.quick else []),
                         *(["--streams"] if args.streams else []),
                         *(f"--set {kv}" for kv in args.set),
-                        *(f"--compare {kv}" for kv in args.compare)])
+                        *(f"--compare {kv}" for kv in args.compare),
+                        *(["--overload"] if extra and args.overload else []),
+                        *([f"--against {args.against}"] if extra and args.against else [])])
     if args.name != "load":
         command += f" --name {args.name}"
     if args.seconds:
         command += f" --seconds {args.seconds:g}"
-    path = write_results(args.name, command, {"seconds_per_point": seconds, "runs": runs}, text)
+    path = write_results(args.name, command, {"seconds_per_point": seconds, "runs": runs,
+                                              "overload": crowd, "against": side}, text)
     print(text)
     print(f"written to {path}")
 

@@ -92,18 +92,36 @@ def multipart_body() -> bytes:
 _BODY = multipart_body()
 
 
+def _post_frame(client: Any) -> float:
+    """``POST /v1/localize`` once, as multipart; the ``Retry-After`` (s) of a 503, else 0."""
+    with client.post("/v1/localize", data=_BODY, headers=_HEADERS, name="rest localize",
+                     catch_response=True) as r:
+        if r.status_code == 503:
+            r.failure("shed")
+            return float(r.headers.get("retry-after") or 1)
+        if r.status_code != 200 or (r.json() or {}).get("status") != "localized":
+            r.failure(f"status {r.status_code}")
+        return 0.0
+
+
 class RestUser(FastHttpUser):
-    """``POST /v1/localize`` as multipart (the image part and the request part)."""
+    """``POST /v1/localize`` as multipart; after a refusal, again at once (the worst client)."""
 
     @task
     def localize(self) -> None:
         """One frame."""
-        with self.client.post("/v1/localize", data=_BODY, headers=_HEADERS,
-                              name="rest localize", catch_response=True) as r:
-            if r.status_code == 503:
-                r.failure("shed")
-            elif r.status_code != 200 or (r.json() or {}).get("status") != "localized":
-                r.failure(f"status {r.status_code}")
+        _post_frame(self.client)
+
+
+class RestRetryUser(FastHttpUser):
+    """The same frames from a well-behaved client: after a 503 it waits its ``Retry-After``."""
+
+    @task
+    def localize(self) -> None:
+        """One frame; after a refusal, the wait the server asked for."""
+        wait = _post_frame(self.client)
+        if wait:
+            time.sleep(wait)  # gevent-patched by locust: the other users go on
 
 
 class _GrpcBase(User):

@@ -250,8 +250,10 @@ def previous_models(rev: str, into: Path) -> list[tuple[str, Path, tuple[int, ..
 
 
 def _feed(path: Path, shape: tuple[int, ...], rng: np.random.Generator) -> np.ndarray:
-    """A random input of ``shape`` in the model's declared type: uint8 pixels (the exported
-    NHWC models) or float32 values in [0, 1] (older NCHW exports)."""
+    """A random input of ``shape`` in the model's declared type.
+
+    uint8 pixels for the exported NHWC models, float32 values in [0, 1] for older exports.
+    """
     import onnxruntime as ort
 
     kind = ort.InferenceSession(str(path)).get_inputs()[0].type

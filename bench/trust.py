@@ -16,7 +16,10 @@ with 1 px of noise on centres and axes, for every object seen whole. On the same
 
 Each cell counts the frames answered ``right`` (within 10 cm and 5° of the truth), answered
 ``wrong`` (localized, but farther) and refused, with the refusal reasons. A wrong answer to a
-hostile input is the defect; the genuine rows show what the checks cost.
+hostile input is the defect; the genuine rows show what the checks cost. The last two
+columns are the same frames with the checks off (``PoseOptions(verify=False)``: no rival,
+label-blind or prior-free search; the significance test and the plausibility checks, the
+map's floor included, stay): the rates before the checks, on the same frames.
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ from scipy.spatial.transform import Rotation
 from bench.common import write_results
 from service.geometry.rigid import Rigid3, rotation_angle_deg
 from service.pose.estimate import estimate_pose
-from service.pose.types import PoseProblem, PoseReport
+from service.pose.types import PoseOptions, PoseProblem, PoseReport
 from service.scene.scene_map import load_scene_map
 from tooling.views import Frame, frames_of, mirrored
 
@@ -93,6 +96,7 @@ def trust_table(n: int, seed: int) -> list[dict[str, Any]]:
         frames = frames_of(scene, n, np.random.default_rng(seed))
         for case, (hostile, make) in CASES.items():
             verdicts: Counter[str] = Counter()
+            unchecked: Counter[str] = Counter()
             for f in frames:
                 made = make(f)
                 if made is None:
@@ -100,11 +104,15 @@ def trust_table(n: int, seed: int) -> list[dict[str, Any]]:
                 problem, prior, gravity = made
                 verdicts[_verdict(estimate_pose(problem, None, prior, gravity),
                                   f.cam_from_world)] += 1
+                unchecked[_verdict(estimate_pose(problem, PoseOptions(verify=False), prior,
+                                                 gravity), f.cam_from_world)] += 1
             total = sum(verdicts.values())
             refused = {k: v for k, v in sorted(verdicts.items()) if k not in ("right", "wrong")}
             rows.append({"scene": name, "case": case, "hostile": hostile, "frames": total,
                          "right": verdicts["right"] / max(total, 1),
                          "wrong": verdicts["wrong"] / max(total, 1), "refused": refused,
+                         "unchecked_right": unchecked["right"] / max(total, 1),
+                         "unchecked_wrong": unchecked["wrong"] / max(total, 1),
                          "floor": scene.floor})
     return rows
 
@@ -114,12 +122,13 @@ def markdown(rows: list[dict[str, Any]], n: int) -> str:
     lines = [f"## Trust: {n} views of each bundled map from above (1 px)", "",
              "Right = localized within 10 cm and 5°; wrong = localized farther. A wrong "
              "answer to a hostile input is the defect.", "",
-             "| map | input | frames | right | wrong | refused (reasons) |",
-             "|---|---|---:|---:|---:|---|"]
+             "| map | input | frames | right | wrong | refused (reasons) | right, checks off "
+             "| wrong, checks off |", "|---|---|---:|---:|---:|---|---:|---:|"]
     for r in rows:
         reasons = ", ".join(f"{k} {v}" for k, v in r["refused"].items()) or "-"
         lines.append(f"| {r['scene']} | {r['case']} | {r['frames']} | "
-                     f"{100 * r['right']:.0f} % | {100 * r['wrong']:.0f} % | {reasons} |")
+                     f"{100 * r['right']:.0f} % | {100 * r['wrong']:.0f} % | {reasons} | "
+                     f"{100 * r['unchecked_right']:.0f} % | {100 * r['unchecked_wrong']:.0f} % |")
     return "\n".join(lines) + "\n"
 
 

@@ -12,7 +12,9 @@ collide. Names follow Prometheus conventions (``_total`` counters, ``_seconds`` 
 * ``reloc_frames_in_flight``, ``reloc_frames_queued``, ``reloc_frames_shed_total{transport}``
   — admission control (:mod:`service.api.admission`);
 * ``reloc_frame_phase_seconds{phase}`` — where an answered frame's time went on the server:
-  ``body`` (its bytes arriving, REST), ``queue`` (waiting for a slot) and ``compute``;
+  ``body`` (its bytes arriving, REST), ``queue`` (waiting for a slot) and ``compute``, and
+  ``answered``: the whole server time of a frame answered 200 / OK (its body's first byte, or
+  the call's start, to its answer; 503s and other refusals are not in it);
 * ``reloc_event_loop_lag_seconds{transport}`` — how late the event loop runs a timer (a
   loop busy with refusals or parsing would show here first);
 * ``reloc_reload_errors_total{kind}`` — maps a reload kept the previous version of (``map``)
@@ -38,7 +40,10 @@ from prometheus_client import (
 
 from service.pipeline.localizer import Localizer, LocalizeResult
 
-_LATENCY = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0)
+_LATENCY = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 0.75, 1.0, 2.5, 5.0)
+#: The (transport, method) pairs that answer frames: their OK answers are ``answered`` frames.
+FRAME_METHODS = {("rest", "POST /v1/localize"), ("grpc", "Localize"),
+                 ("grpc", "LocalizeStream")}
 
 
 class Metrics:
@@ -70,7 +75,8 @@ class Metrics:
                                      "load whole (maps: their previous version is kept)",
                                      ["kind"], registry=r)
         self.phases = Histogram("reloc_frame_phase_seconds", "Server time of a frame by "
-                                "phase: body, queue, compute", ["phase"], buckets=_LATENCY,
+                                "phase: body, queue, compute; answered: the whole time of a "
+                                "frame answered OK", ["phase"], buckets=_LATENCY,
                                 registry=r)
         self.loop_lag = Histogram("reloc_event_loop_lag_seconds", "Event loop timer delay",
                                   ["transport"], buckets=_LATENCY, registry=r)
@@ -85,9 +91,11 @@ class Metrics:
                                              for m in localizer.models.values()))
 
     def request(self, transport: str, method: str, status: str, seconds: float) -> None:
-        """Count a request and its duration."""
+        """Count a request and its duration (an answered frame's in ``answered`` too)."""
         self.requests.labels(transport, method, status).inc()
         self.duration.labels(transport, method).observe(seconds)
+        if status in ("200", "OK") and (transport, method) in FRAME_METHODS:
+            self.phases.labels("answered").observe(seconds)
 
     def localized(self, result: LocalizeResult) -> None:
         """Count a pose outcome and observe its stage times."""

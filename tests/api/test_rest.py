@@ -236,6 +236,8 @@ def test_metrics_count_requests_and_outcomes() -> None:
     assert samples['reloc_localizations_total{scene="tabletop",solver="p3p",'
                    'status="localized"}'] == 1
     assert samples['reloc_stage_duration_seconds_count{stage="pose"}'] == 1
+    # the answered frame's whole server time, the refusals not in it
+    assert samples['reloc_frame_phase_seconds_count{phase="answered"}'] == 1
     assert samples["reloc_scenes_loaded"] == len(build_localizer(SETTINGS).scenes)
     assert samples["reloc_ready"] == 1
 
