@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import struct
 
-import numpy as np
-
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 #: Start-of-scan marker: a progressive JPEG is decoded once more per scan, so a small file of
 #: thousands of tiny scans costs seconds of CPU; real encoders write at most a few dozen.
@@ -76,12 +74,10 @@ def _jpeg_size(data: bytes) -> tuple[int, int] | None:
 def jpeg_scan_count(data: bytes) -> int:
     """How many start-of-scan markers a JPEG holds (0 for anything else).
 
-    Markers are ``0xFF`` followed by a byte that is neither a stuffed zero, a restart marker
-    nor another fill ``0xFF``; entropy-coded data cannot contain one, so counting them over
-    the whole file (vectorized: ~10 ms for 20 MB) counts the scans libjpeg would decode.
+    A start of scan is the two bytes ``0xFF 0xDA``; entropy-coded data cannot contain them
+    (a data ``0xFF`` is followed by a stuffed zero), so counting the pair over the whole file
+    counts the scans libjpeg would decode. ``bytes.count`` does it at memory speed.
     """
     if not data.startswith(b"\xff\xd8"):
         return 0
-    b = np.frombuffer(data, np.uint8)
-    ff = np.flatnonzero(b[:-1] == 0xFF)
-    return int(np.count_nonzero(b[ff + 1] == SOS))
+    return data.count(bytes((0xFF, SOS)))
