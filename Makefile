@@ -7,7 +7,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 DEV    := $(VENV)/.installed-dev
 
-.PHONY: run test lint typecheck unit browser image image-test bench bench-geometry bench-pose bench-pipeline bench-mapping bench-load bench-int8 bench-venue bench-trust recipe proto demo-models clean
+.PHONY: run test check lint typecheck unit browser image image-test bench bench-geometry bench-pose bench-pipeline bench-mapping bench-load bench-int8 bench-venue bench-trust recipe proto demo-models clean
 
 $(DEV): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -54,6 +54,10 @@ proto: $(DEV)
 
 ## test: lint, type-check and the whole test suite
 test: lint typecheck unit
+
+## check: the inner loop (~1 min): lint, types and the fast tier (every test not marked slow)
+check: lint typecheck
+	$(BIN)/pytest -q -m "not slow"
 
 lint: $(DEV)
 	$(BIN)/ruff check .

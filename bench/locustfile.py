@@ -25,8 +25,7 @@ import grpc.experimental.gevent as grpc_gevent
 from google.protobuf.json_format import ParseDict
 from locust import FastHttpUser, User, events, task
 
-from service.api.grpc._generated.reloc.v1 import relocalizer_pb2 as pb
-from service.api.grpc._generated.reloc.v1 import relocalizer_pb2_grpc as pb_grpc
+from service.api.grpc.proto import pb, pb_grpc
 
 grpc_gevent.init_gevent()  # gRPC's blocking calls must yield to locust's other users
 

@@ -40,7 +40,8 @@ import numpy as np
 from bench.common import write_results
 from service.geometry.ellipsoid import Ellipsoid
 from service.geometry.iou import box_iou
-from service.mapping.build import (
+from service.scene.dataset import PosedImage, load_dataset
+from tooling.mapping.build import (
     BoxAnnotation,
     BuildOptions,
     MapBuildError,
@@ -48,7 +49,6 @@ from service.mapping.build import (
     build_scene_map,
     projected_boxes,
 )
-from service.scene.dataset import PosedImage, load_dataset
 
 COMMAND = "make bench-mapping"
 
@@ -90,9 +90,9 @@ def _scaled_to_boxes(e: Ellipsoid, images: list[PosedImage], boxes: np.ndarray) 
 
 def world_cases(seed: int, root: Path, views: int, noise: float) -> list[ObjectCase]:
     """Render world ``seed`` and prepare its objects (mapping boxes with ``noise``)."""
-    from service.synth import tabletop
-    from service.synth.boxes import BoxOptions, spread_directions, well_seen_views
-    from service.synth.world import RenderOptions, generate, hull_ellipsoid, world_vertices
+    from tooling.synth import tabletop
+    from tooling.synth.boxes import BoxOptions, spread_directions, well_seen_views
+    from tooling.synth.world import RenderOptions, generate, hull_ellipsoid, world_vertices
 
     out = root / f"world{seed}"
     if not (out / "dataset.json").exists():

@@ -20,8 +20,7 @@ from typing import Any
 import grpc
 from google.protobuf.json_format import MessageToDict
 
-from service.api.grpc._generated.reloc.v1 import relocalizer_pb2 as pb
-from service.api.grpc._generated.reloc.v1 import relocalizer_pb2_grpc as pb_grpc
+from service.api.grpc.proto import pb, pb_grpc
 
 
 class ServiceError(Exception):

@@ -69,6 +69,7 @@ def test_deeply_nested_json_is_an_error_not_a_traceback(
         assert "nested too deeply" in err and str(nested) in err and "Traceback" not in err
 
 
+@pytest.mark.slow
 def test_a_file_of_countless_bad_boxes_prints_a_bounded_error(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     folder = tmp_path

@@ -14,6 +14,8 @@ import pytest
 
 from tooling.recipe import recipe_blocks, run_recipe
 
+pytestmark = pytest.mark.slow  # the full suite's; make check leaves it out
+
 pytest.importorskip("pycolmap")
 pytest.importorskip("torch")
 

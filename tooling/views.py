@@ -32,7 +32,7 @@ class Frame:
     @property
     def labels(self) -> np.ndarray:
         """(D,) the category ids of the objects seen."""
-        return self.scene.category_ids[self.objects]
+        return np.asarray(self.scene.category_ids[self.objects])
 
     @property
     def gravity(self) -> np.ndarray:

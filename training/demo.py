@@ -28,10 +28,10 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from service.mapping.annotate import annotate_dataset
-from service.mapping.build import BuildOptions, build_scene_map, load_box_annotations
 from service.scene.dataset import load_dataset, save_dataset
 from service.scene.scene_map import load_scene_map, save_scene_map
+from tooling.mapping.annotate import annotate_dataset
+from tooling.mapping.build import BuildOptions, build_scene_map, load_box_annotations
 from training.evaluate import EvalOptions, held_out, run_evaluation
 from training.runs import read_metrics
 
@@ -90,9 +90,9 @@ def _step(work: Path, name: str, output: Path, timings: dict[str, float], run: A
 
 def build_demo(options: DemoOptions, work: Path, install: Path) -> dict[str, Any]:
     """Run the recipe; returns the evaluation report (also ``work/eval.json``)."""
-    from service.synth import tabletop
-    from service.synth.boxes import BoxOptions, pick_boxes
-    from service.synth.world import RenderOptions, generate
+    from tooling.synth import tabletop
+    from tooling.synth.boxes import BoxOptions, pick_boxes
+    from tooling.synth.world import RenderOptions, generate
     from training.train_detector import train_detector
     from training.train_predictor import train_predictor
 

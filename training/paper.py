@@ -38,7 +38,7 @@ import numpy as np
 from service.geometry.ellipse import Ellipse
 from service.geometry.rigid import Rigid3, rotation_angle_deg
 from service.inference.predictor import EllipsePredictor
-from service.mapping.update import update_objects
+from tooling.mapping.update import update_objects
 from service.pipeline.localizer import Detection, EllipseMode, LocalizeQuery, Localizer
 from service.pipeline.models import SceneModels, load_scene_models
 from service.scene.dataset import PosedImage, load_dataset
@@ -114,8 +114,8 @@ class Context:
 def render_demo(cameras: list[Rigid3], out: Path, moved: dict[int, np.ndarray] | None = None
                 ) -> list[PosedImage]:
     """The demo world (objects moved by ``moved``: id -> translation) seen from cameras."""
-    from service.synth import tabletop
-    from service.synth.world import RenderOptions, generate
+    from tooling.synth import tabletop
+    from tooling.synth.world import RenderOptions, generate
 
     if not (out / "dataset.json").exists():
         world = tabletop.build_world(tabletop.TabletopOptions(DEMO_VIEWS, seed=DEMO_SEED))
@@ -130,7 +130,7 @@ def render_demo(cameras: list[Rigid3], out: Path, moved: dict[int, np.ndarray] |
 
 def demo_cameras() -> list[Rigid3]:
     """The demo recipe's cameras (``reloc synth tabletop --views 400 --seed 7``)."""
-    from service.synth import tabletop
+    from tooling.synth import tabletop
 
     return tabletop.views(tabletop.TabletopOptions(DEMO_VIEWS, seed=DEMO_SEED))
 
@@ -324,7 +324,7 @@ def linemod_tests(ctx: Context, scene: SceneMap, predictor: EllipsePredictor,
     from service.geometry.ellipsoid import project_ellipsoids
     from service.pose.estimate import estimate_pose
     from service.pose.types import PoseOptions, PoseProblem
-    from service.synth.world import world_vertices
+    from tooling.synth.world import world_vertices
 
     rng = np.random.default_rng(2)
     meshes = world_vertices(ctx.frames[0].path.parent.parent)
@@ -434,14 +434,14 @@ def ellipsoid_variants(scene: SceneMap, render: Path) -> dict[str, SceneMap]:
     """§6.4.2's three ellipsoids per object, as three maps of the same objects.
 
     ``reconstructed``: the scene's own (from 4 boxes per object); ``mesh_fit``: the convex
-    hull's solid second moments of the object's mesh (:func:`~service.synth.world.
+    hull's solid second moments of the object's mesh (:func:`~tooling.synth.world.
     hull_ellipsoid`); ``stretched_rotated``: the reconstructed one with its axes scaled by
     :data:`STRETCH` and turned by :data:`TURN_DEG` about :data:`TURN_AXIS` (its own frame).
     """
     from scipy.spatial.transform import Rotation
 
     from service.geometry.ellipsoid import Ellipsoid
-    from service.synth.world import hull_ellipsoid, world_vertices
+    from tooling.synth.world import hull_ellipsoid, world_vertices
 
     meshes = world_vertices(render)
     turn = Rotation.from_rotvec(np.radians(TURN_DEG) * TURN_AXIS / np.linalg.norm(TURN_AXIS))
@@ -464,7 +464,7 @@ CHOICE_EPOCHS = 10
 
 def _variant_predictor(ctx: Context, name: str, scene: SceneMap) -> EllipsePredictor:
     """A predictor trained as the demo's (same views, split, crop size; CHOICE_EPOCHS)."""
-    from service.mapping.annotate import annotate_dataset
+    from tooling.mapping.annotate import annotate_dataset
     from service.scene.dataset import save_dataset
     from service.scene.scene_map import save_scene_map
     from training.demo import DemoOptions

@@ -1,7 +1,7 @@
 """The WatchPose experiments of the paper (§6.5) on the room world: ``near_far_easy``/``_hard``.
 
 The paper's WatchPose captures are hand-held phone videos of objects seen "near" (~60 cm)
-and "far" (~1.4 m). Here: one room world (:mod:`service.synth.room`, 12 objects of 9 kinds,
+and "far" (~1.4 m). Here: one room world (:mod:`tooling.synth.room`, 12 objects of 9 kinds,
 so several objects share a label), two hand-held trajectories touring every object, one at
 0.45–0.75 m (horizontal distance to the aimed object) and one at 1.25–1.55 m. The map is
 built as a user would (``reloc synth boxes`` on the near capture: 4 well-seen views per
@@ -95,8 +95,8 @@ class RoomPlan:
 
 def render_captures(root: Path, plan: RoomPlan) -> dict[str, Path]:
     """Both captures of the room world, rendered once (``root/near``, ``root/far``)."""
-    from service.synth import room
-    from service.synth.world import RenderOptions, generate
+    from tooling.synth import room
+    from tooling.synth.world import RenderOptions, generate
 
     world = room.build_world(room.RoomOptions(num_objects=ROOM_OBJECTS, seed=ROOM_SEED))
     out = {}
@@ -114,8 +114,8 @@ def render_captures(root: Path, plan: RoomPlan) -> dict[str, Path]:
 
 def build_room_map(root: Path, near: Path, plan: RoomPlan) -> Path:
     """The room's map from 4 jittered boxes per object of the near capture (as a user would)."""
-    from service.mapping.build import BuildOptions, build_scene_map, load_box_annotations
-    from service.synth.boxes import BoxOptions, pick_boxes
+    from tooling.mapping.build import BuildOptions, build_scene_map, load_box_annotations
+    from tooling.synth.boxes import BoxOptions, pick_boxes
 
     path = root / "map.json"
     if not path.exists():
@@ -134,7 +134,7 @@ def annotated_sets(root: Path, scene: SceneMap, captures: dict[str, Path]) -> di
     All three sit in ``root``, so every image is named ``near/...`` or ``far/...`` and the
     held-out split (every 5th by name) of ``near.json`` is the near part of ``near_far.json``'s.
     """
-    from service.mapping.annotate import annotate_dataset
+    from tooling.mapping.annotate import annotate_dataset
 
     out = {name: root / f"{name}.json" for name in ("near", "far", "near_far")}
     if not out["near_far"].exists():

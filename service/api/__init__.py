@@ -1,1 +1,5 @@
-"""REST (and later gRPC) adapters over the pipeline; settings in one typed place."""
+"""The transports over the pipeline.
+
+One application service (:mod:`.application`) with thin REST and gRPC adapters over it, and
+the settings in one typed place (:mod:`.settings`).
+"""

@@ -64,7 +64,7 @@ def to_response(result: LocalizeResult, req: LocalizeFields) -> LocalizeResponse
     if result.world_from_cam is not None:
         w = result.world_from_cam
         q = Quaternion.from_matrix(w.R)
-        pose = PoseOut(position=tuple(float(v) for v in w.t),  # type: ignore[arg-type]
+        pose = PoseOut(position=tuple(float(v) for v in w.t),
                        orientation=QuaternionIO(**q.as_dict()),
                        world_from_cam=w.matrix().tolist(),
                        cam_from_world=w.inverse().matrix().tolist())

@@ -18,6 +18,7 @@ from types import FrameType
 
 import uvicorn
 
+import service
 from service.api.access import Keys
 from service.api.application import Application
 from service.api.grpc.server import create_server, stop_server
@@ -57,7 +58,7 @@ def _warm_pose_kernels() -> None:
 def kernels_cached() -> bool:
     """Whether numba's cache holds compiled kernels of this package (index files)."""
     where = os.environ.get("NUMBA_CACHE_DIR")
-    roots = [Path(where)] if where else [Path(__file__).resolve().parents[1]]
+    roots = [Path(where)] if where else [Path(service.__file__).resolve().parent]
     return any(any(root.rglob("*.nbi")) for root in roots if root.is_dir())
 
 

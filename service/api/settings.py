@@ -9,8 +9,11 @@ from typing import Literal
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-DEFAULT_SCENES = Path(__file__).resolve().parents[2] / "scene_maps"
-DEFAULT_SAMPLE = Path(__file__).resolve().parents[2] / "examples" / "demo_frame.jpg"
+#: Data is found through the settings, relative to the working directory the server starts in
+#: (the repository's root for ``make run``; the image sets both to absolute paths), never
+#: relative to where the package is installed.
+DEFAULT_SCENES = Path("scene_maps")
+DEFAULT_SAMPLE = Path("examples") / "demo_frame.jpg"
 
 
 def available_cpus() -> int:
@@ -25,7 +28,8 @@ class Settings(BaseSettings):
     """Everything configurable about the server.
 
     Attributes:
-        scenes_dir: folder whose ``*.json`` scene maps are served.
+        scenes_dir: folder whose ``*.json`` scene maps are served (default ``scene_maps``,
+            relative to the working directory).
         host, port: REST bind address; grpc_port: gRPC port on the same host.
         rest, grpc: serve that transport.
         grpc_workers: threads computing gRPC frames (calls beyond them wait their turn).

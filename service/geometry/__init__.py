@@ -1,4 +1,5 @@
-"""Pure numpy geometry shared by every part: ellipses, ellipsoids, cameras, rigid transforms.
+"""The geometry shared by every part: ellipses, ellipsoids, cameras, rigid transforms.
 
-Imports numpy (and scipy's ``Rotation``) only; no I/O, no randomness.
+numpy and scipy (``Rotation``), and numba for the compiled kernels of the hot loops
+(:mod:`service.geometry.jit`); no I/O, no randomness, nothing of the layers above.
 """

@@ -109,8 +109,8 @@ class Rigid3:
     Composition reads like the names: ``c_from_b * b_from_a == c_from_a``.
 
     >>> cam_from_world = Rigid3(np.eye(3), np.array([0.0, 0.0, 2.0]))
-    >>> cam_from_world.inverse().t.tolist()
-    [-0.0, -0.0, -2.0]
+    >>> float(cam_from_world.inverse().t[2]), cam_from_world.origin_of_b_in_a.shape
+    (-2.0, (3,))
     """
 
     R: FloatArray

@@ -50,8 +50,7 @@ def _session(path: Path, threads: int) -> ort.InferenceSession:
     options.inter_op_num_threads = 1
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     # By default idle intra-op threads spin after each run, taking the core from the
-    # numpy stages that follow: with 2 threads the detector took 31.6 ms and the pose
-    # 19.8 ms spinning, 21 ms and 19 ms not (`make bench-pipeline`, same machine).
+    # numpy stages that follow (measured in `make bench-pipeline`: docs/benchmarks.md).
     options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     try:
         return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])

@@ -3,7 +3,8 @@
 Knows nothing about ellipses: an estimator turns minimal samples of data indices into a batch
 of models and scores them. Samples are processed in batches so that estimators can vectorize.
 
-Three ways to draw minimal samples, by how many there are (``C(n, s)``):
+Four ways to draw minimal samples, by how many there are (``C(n, s)``) and what the estimator
+knows:
 
 * at most ``max_exhaustive``: every sample, in lexicographic order (deterministic, and the
   usual case for a handful of detections);
@@ -127,7 +128,7 @@ def required_iterations(inlier_ratio: float, sample_size: int, confidence: float
 
     Samples drawn with replacement, a share ``inlier_ratio`` of the data being inliers.
 
-    >>> round(required_iterations(0.5, 3, 0.99))
+    >>> math.ceil(required_iterations(0.5, 3, 0.99))
     35
     """
     return _samples_for(inlier_ratio**sample_size if inlier_ratio > 0 else 0.0, confidence)
@@ -139,8 +140,8 @@ def required_samples_without_replacement(num_inliers: int, num_data: int, sample
 
     The share of all-inlier samples is then ``C(I, s) / C(n, s)``.
 
-    >>> round(required_samples_without_replacement(6, 13, 3, 0.999))
-    95
+    >>> math.ceil(required_samples_without_replacement(6, 13, 3, 0.999))
+    96
     """
     good = math.comb(num_inliers, sample_size) / math.comb(num_data, sample_size)
     return _samples_for(good, confidence)

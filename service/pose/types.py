@@ -156,8 +156,8 @@ class PoseOptions:
         confidence: RANSAC stopping confidence.
         rescore_top_k: hypotheses re-scored with the exact ellipse IoU after the box-IoU
             pre-score.
-        max_p2e_samples: P2E costs ~9 ms a sample here (a 1-D search with re-scans; median
-            of 30 bench frames), so at most this many pairs of pairs are tried (all of them
+        max_p2e_samples: P2E costs milliseconds a sample (a 1-D search with re-scans; see
+            ``make bench-pose``), so at most this many pairs of pairs are tried (all of them
             when there are fewer).
         seed: random seed of the sampler.
         max_log10_nfa: a pose is kept only when the expected number of poses at least as

@@ -16,16 +16,15 @@ from fastapi.testclient import TestClient
 from google.protobuf.json_format import ParseDict
 from scipy.spatial.transform import Rotation
 
-from service.api.grpc._generated.reloc.v1 import relocalizer_pb2 as pb
+from service.api.grpc.proto import pb
 from service.api.grpc.server import request_model
 from service.api.rest.app import create_app
-from service.api.serve import build_localizer
 from service.geometry.rigid import CV_FROM_GL, Quaternion
-from tests.api.test_rest import SETTINGS, frame
+from tests.fixtures.api import SETTINGS, frame, shared_localizer
 
 
 def test_a_noisy_prior_with_its_spread_does_not_lose_to_no_prior() -> None:
-    client = TestClient(create_app(SETTINGS, build_localizer(SETTINGS)))
+    client = TestClient(create_app(SETTINGS, shared_localizer()))
     rng = np.random.default_rng(7)
     errors: dict[str, list[float]] = {"held": [], "spread": [], "none": []}
     for view in range(24):
@@ -52,7 +51,7 @@ def test_the_field_is_the_same_over_grpc() -> None:
             "orientation_sigma_deg": 2.5}
     assert request_model(ParseDict(body, pb.LocalizeRequest()), SETTINGS
                          ).orientation_sigma_deg == 2.5
-    client = TestClient(create_app(SETTINGS, build_localizer(SETTINGS)))
+    client = TestClient(create_app(SETTINGS, shared_localizer()))
     r = client.post("/v1/localize", json={**body, "orientation_sigma_deg": -1})
     assert r.status_code == 422 and r.json()["code"] == "invalid_request"
 
@@ -73,7 +72,7 @@ def _two_objects(view: int, roll_deg: float) -> tuple[np.ndarray, dict, np.ndarr
 
 
 def test_gravity_gives_the_pose_from_two_objects_whatever_the_roll() -> None:
-    client = TestClient(create_app(SETTINGS, build_localizer(SETTINGS)))
+    client = TestClient(create_app(SETTINGS, shared_localizer()))
     errors: dict[str, list[float]] = {"gravity": [], "opengl": [], "none": []}
     for view in range(0, 24, 2):
         made = _two_objects(view, roll_deg=25.0 if view % 4 else -25.0)
@@ -105,14 +104,14 @@ def test_gravity_and_the_spread_over_grpc() -> None:
     body = {**body, "gravity": down.tolist()}
     fields = request_model(ParseDict(body, pb.LocalizeRequest()), SETTINGS)
     assert fields.gravity == tuple(down.tolist())
-    client = TestClient(create_app(SETTINGS, build_localizer(SETTINGS)))
+    client = TestClient(create_app(SETTINGS, shared_localizer()))
     for bad in ([0, 0, 0], [1, 2], [float("1e300"), 0, 0]):
         r = client.post("/v1/localize", json={**body, "gravity": bad})
         assert r.status_code == 422 and r.json()["code"] == "invalid_request", bad
 
 
 def test_every_localized_answer_reports_its_spread() -> None:
-    client = TestClient(create_app(SETTINGS, build_localizer(SETTINGS)))
+    client = TestClient(create_app(SETTINGS, shared_localizer()))
     cam, body = frame(5)
     prior = Quaternion.from_matrix(cam.R.T).as_dict()
     for extra, rotation_held in (({}, False), ({"orientation": prior}, True),

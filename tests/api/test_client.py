@@ -11,8 +11,7 @@ import pytest
 
 from service.cli import main
 from service.client import GrpcClient, RestClient, ServiceError
-from tests.api.conftest import Live
-from tests.api.test_rest import frame
+from tests.fixtures.api import Live, frame
 
 
 @pytest.fixture(scope="module")

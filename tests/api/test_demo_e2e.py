@@ -18,14 +18,13 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from service.api.grpc._generated.reloc.v1 import relocalizer_pb2 as pb
-from service.api.grpc._generated.reloc.v1 import relocalizer_pb2_grpc as pb_grpc
+from service.api.grpc.proto import pb, pb_grpc
 from service.api.grpc.server import create_server, stop_server
 from service.api.rest.app import create_app
-from service.api.serve import build_localizer
 from service.api.settings import Settings
 from service.geometry.ellipse import Ellipse
 from service.geometry.rigid import Quaternion, rotation_angle_deg
+from tests.fixtures.api import shared_localizer
 
 ROOT = Path(__file__).resolve().parents[2]
 SETTINGS = Settings(scenes_dir=ROOT / "scene_maps", onnx_threads=1)
@@ -37,12 +36,12 @@ STATED = json.loads((ROOT / "models" / "demo" / "eval.json").read_text())["pose"
 
 @pytest.fixture(scope="module")
 def client() -> TestClient:
-    return TestClient(create_app(SETTINGS, build_localizer(SETTINGS)))
+    return TestClient(create_app(SETTINGS, shared_localizer()))
 
 
 @pytest.fixture(scope="module")
 def stub() -> Iterator[pb_grpc.RelocalizerStub]:
-    server = create_server(SETTINGS, build_localizer(SETTINGS), "127.0.0.1:0")
+    server = create_server(SETTINGS, shared_localizer(), "127.0.0.1:0")
     with grpc.insecure_channel(f"127.0.0.1:{server.port}") as ch:
         yield pb_grpc.RelocalizerStub(ch)
     stop_server(server, grace_s=1.0)

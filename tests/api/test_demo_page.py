@@ -22,7 +22,9 @@ from selenium.webdriver.common.by import By
 from selenium.webdriver.support.select import Select
 from selenium.webdriver.support.ui import WebDriverWait
 
-from tests.api.conftest import Live
+from tests.fixtures.api import Live
+
+pytestmark = pytest.mark.slow  # the full suite's; make check leaves it out
 
 ROOT = Path(__file__).resolve().parents[2]
 SAMPLE = ROOT / "examples" / "demo_frame.jpg"
@@ -117,7 +119,7 @@ def test_the_page_loads_nothing_from_elsewhere(live: Live) -> None:
 def test_the_page_works_with_api_keys(browser: webdriver.Chrome, tmp_path: Path) -> None:
     from service.api.access import new_key
     from service.api.settings import Settings
-    from tests.api.conftest import running
+    from tests.fixtures.api import running
 
     key, line = new_key("demo-user", ["demo"])
     (tmp_path / "keys.txt").write_text(line + "\n")

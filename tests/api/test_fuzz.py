@@ -27,10 +27,11 @@ from google.protobuf.json_format import MessageToDict, ParseDict, ParseError
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from service.api.grpc._generated.reloc.v1 import relocalizer_pb2 as pb
-from service.api.grpc._generated.reloc.v1 import relocalizer_pb2_grpc as pb_grpc
+from service.api.grpc.proto import pb, pb_grpc
 from service.pose.types import PoseOptions
-from tests.api.conftest import Live
+from tests.fixtures.api import Live
+
+pytestmark = pytest.mark.slow  # the full suite's; make check leaves it out
 
 MIN_INLIERS = {"p1e": 1, "p2e": 2, "p3p": 3}
 FUZZ = settings(max_examples=60, suppress_health_check=list(HealthCheck), deadline=None)
@@ -115,7 +116,7 @@ def test_perturbed_real_frames_localize_only_with_their_evidence(live: Live) -> 
     """Frames that can localize: the exact outlines of a tabletop view, some dropped, moved by
     noise, mixed with random ellipses of the scene's labels. Whatever the mix, an answer is
     either not localized or carries its evidence."""
-    from tests.api.test_rest import frame
+    from tests.fixtures.api import frame
 
     labels = ["mug", "bowl", "bottle", "book", "can"]
     random_ellipse = st.fixed_dictionaries({

@@ -17,12 +17,10 @@ from fastapi.testclient import TestClient
 from google.protobuf.json_format import ParseDict
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from service.api.grpc._generated.reloc.v1 import relocalizer_pb2 as pb
-from service.api.grpc._generated.reloc.v1 import relocalizer_pb2_grpc as pb_grpc
+from service.api.grpc.proto import pb, pb_grpc
 from service.api.grpc.server import create_server, stop_server
 from service.api.rest.app import create_app
-from service.api.serve import build_localizer
-from tests.api.test_rest import SETTINGS, frame
+from tests.fixtures.api import SETTINGS, frame, shared_localizer
 
 ROOT = Path(__file__).resolve().parents[2]
 #: 25 Mpx on the wire in a few tens of kB: over the default 4096² pixel limit
@@ -31,7 +29,7 @@ BIG_PNG = cv2.imencode(".png", np.zeros((5000, 5000), np.uint8))[1].tobytes()
 
 @pytest.fixture(scope="module")
 def channel() -> Iterator[grpc.Channel]:
-    server = create_server(SETTINGS, build_localizer(SETTINGS), "127.0.0.1:0")
+    server = create_server(SETTINGS, shared_localizer(), "127.0.0.1:0")
     with grpc.insecure_channel(f"127.0.0.1:{server.port}") as ch:
         yield ch
     stop_server(server, grace_s=1.0)
@@ -56,7 +54,7 @@ def test_localize_matches_rest(channel: grpc.Channel) -> None:
     reply = stub.Localize(to_message(body))
     assert reply.status == "localized" and reply.quality.solver == "p3p"
     assert reply.request_id == "abc" and reply.scene == "tabletop"
-    rest = TestClient(create_app(SETTINGS, build_localizer(SETTINGS))).post(
+    rest = TestClient(create_app(SETTINGS, shared_localizer())).post(
         "/v1/localize", json=body).json()
     np.testing.assert_allclose(reply.pose.position, rest["pose"]["position"], atol=1e-12)
     np.testing.assert_allclose(np.reshape(reply.pose.cam_from_world, (4, 4)), cam.matrix(),
@@ -132,7 +130,7 @@ def test_scenes_health_and_reflection(channel: grpc.Channel) -> None:
 
 
 def test_graceful_stop_turns_health_not_serving() -> None:
-    server = create_server(SETTINGS, build_localizer(SETTINGS), "127.0.0.1:0")
+    server = create_server(SETTINGS, shared_localizer(), "127.0.0.1:0")
     server.enter_graceful_shutdown()
     with grpc.insecure_channel(f"127.0.0.1:{server.port}") as ch:
         reply = health_pb2_grpc.HealthStub(ch).Check(health_pb2.HealthCheckRequest(service=""))
@@ -156,7 +154,7 @@ def test_grpc_requests_are_counted_in_shared_metrics() -> None:
     from service.api.metrics import Metrics
 
     metrics = Metrics()
-    server = create_server(SETTINGS, build_localizer(SETTINGS), "127.0.0.1:0", metrics)
+    server = create_server(SETTINGS, shared_localizer(), "127.0.0.1:0", metrics)
     try:
         with grpc.insecure_channel(f"127.0.0.1:{server.port}") as ch:
             stub = pb_grpc.RelocalizerStub(ch)

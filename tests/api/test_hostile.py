@@ -24,10 +24,9 @@ import numpy as np
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from service.api.grpc._generated.reloc.v1 import relocalizer_pb2 as pb
-from service.api.grpc._generated.reloc.v1 import relocalizer_pb2_grpc as pb_grpc
+from service.api.grpc.proto import pb, pb_grpc
 from service.api.settings import Settings
-from tests.api.conftest import Live, running
+from tests.fixtures.api import Live, running
 from tests.fixtures.server import served
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -102,6 +101,7 @@ def million_label_only_detections() -> bytes:
     return head + one * 1_000_000
 
 
+@pytest.mark.slow
 def test_a_million_detections_are_refused_before_conversion(servers: Live,
                                                             channel: grpc.Channel) -> None:
     data = million_label_only_detections()
@@ -216,6 +216,7 @@ def test_idle_streams_do_not_starve_unary_calls_or_health(servers: Live,
             list(c)
 
 
+@pytest.mark.slow
 def test_a_stream_idle_too_long_ends_and_streams_are_capped() -> None:
     settings = Settings(scenes_dir=ROOT / "scene_maps", onnx_threads=1, stream_idle_s=0.5,
                         max_streams=2)
@@ -467,6 +468,7 @@ def rss_mib() -> float:
     return 0.0
 
 
+@pytest.mark.slow
 def test_millions_of_numbers_in_a_repeated_field_cost_nothing(tmp_path: Path) -> None:
     head = pb.LocalizeRequest(scene="tabletop", camera=pb.Camera(**CAMERA),
                               detections=[pb.Detection(label="mug", box=[1, 2, 30, 40])])
@@ -534,6 +536,7 @@ def test_a_jpeg_of_thousands_of_scans_is_refused_before_decoding(
     assert_problem(r, 422, "image_size_mismatch")
 
 
+@pytest.mark.slow
 def test_streams_are_capped_per_key_and_cancelled_calls_are_not_computed(
         tmp_path: Path) -> None:
     from service.api.access import new_key

@@ -20,7 +20,7 @@ import pytest
 
 from service.api.access import new_key
 from service.api.settings import Settings
-from tests.api.conftest import Live, running
+from tests.fixtures.api import Live, running
 
 ROOT = Path(__file__).resolve().parents[2]
 TABLETOP = json.loads((ROOT / "examples" / "localize_tabletop.json").read_text())
@@ -79,6 +79,7 @@ def test_a_stalled_body_ends_in_408_and_others_are_served_meanwhile(servers: Liv
     s.close()
 
 
+@pytest.mark.slow
 def test_a_trickled_body_meets_the_whole_body_budget(servers: Live) -> None:
     s = stalled(servers, 1_000_000, b"{")
     start = time.monotonic()

@@ -19,12 +19,11 @@ import httpx
 import pytest
 
 from service.api.access import Keys, new_key
-from service.api.grpc._generated.reloc.v1 import relocalizer_pb2 as pb
-from service.api.grpc._generated.reloc.v1 import relocalizer_pb2_grpc as pb_grpc
+from service.api.grpc.proto import pb, pb_grpc
 from service.api.serve import _say_who_may_call
 from service.api.settings import Settings
 from service.cli import main
-from tests.api.conftest import Live, running
+from tests.fixtures.api import Live, running
 
 ROOT = Path(__file__).resolve().parents[2]
 TABLETOP = json.loads((ROOT / "examples" / "localize_tabletop.json").read_text())

@@ -25,7 +25,9 @@ import numpy as np
 import pytest
 
 from service.api.settings import Settings
-from tests.api.test_serve import free_port
+from tests.fixtures.server import served
+
+pytestmark = pytest.mark.slow  # the full suite's; make check leaves it out
 
 ROOT = Path(__file__).resolve().parents[2]
 IMAGE = (ROOT / "examples" / "demo_frame.jpg").read_bytes()
@@ -47,25 +49,8 @@ print(json.dumps(out))
 
 @pytest.fixture(scope="module")
 def server() -> Iterator[str]:
-    port, grpc_port = free_port(), free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(port),
-                             "--grpc-port", str(grpc_port)], cwd=ROOT, env=dict(os.environ),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            try:
-                if httpx.get(f"{url}/health/ready", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                time.sleep(0.2)
-        else:
-            pytest.fail("the server did not become ready")
-        yield url
-    finally:
-        proc.terminate()
-        proc.wait(timeout=30)
+    with served() as live:
+        yield live.rest
 
 
 def test_three_times_the_capacity_is_answered_and_liveness_holds(server: str) -> None:
@@ -131,9 +116,8 @@ def test_a_grpc_frame_whose_deadline_passes_while_waiting_is_not_computed(
     import grpc
     from google.protobuf.json_format import ParseDict
 
-    from service.api.grpc._generated.reloc.v1 import relocalizer_pb2 as pb
-    from service.api.grpc._generated.reloc.v1 import relocalizer_pb2_grpc as pb_grpc
-    from tests.api.conftest import running
+    from service.api.grpc.proto import pb, pb_grpc
+    from tests.fixtures.api import running
 
     tabletop = json.loads((ROOT / "examples" / "localize_tabletop.json").read_text())
     settings = Settings(scenes_dir=ROOT / "scene_maps", onnx_threads=1, max_concurrency=1,

@@ -27,7 +27,9 @@ import numpy as np
 import pytest
 from openapi_spec_validator import validate
 
-from tests.api.conftest import Live
+from tests.fixtures.api import Live
+
+pytestmark = pytest.mark.slow  # the full suite's; make check leaves it out
 
 ROOT = Path(__file__).resolve().parents[2]
 BIN = Path(sys.executable).parent
@@ -130,7 +132,10 @@ def test_a_generated_client_localizes_ready_ellipses(live: Live,
 def test_schemathesis_with_every_check_finds_nothing(live: Live, tmp_path: Path) -> None:
     run = subprocess.run(
         [str(BIN / "schemathesis"), "--config-file", str(ROOT / "tests/api/schemathesis.toml"),
-         "run", f"{live.rest}/openapi.json", "--checks", "all", "--no-color"],
+         "run", f"{live.rest}/openapi.json", "--checks", "all", "--no-color",
+         # a request takes milliseconds on a quiet server; a loaded CI machine must not
+         # turn its wait into a finding (schemathesis' default is 10 s)
+         "--request-timeout", "60"],
         capture_output=True, text=True, cwd=tmp_path, timeout=600)
     assert run.returncode == 0, run.stdout[-6000:] + run.stderr[-2000:]
     assert re.search(r"\d+ generated, \d+ passed", run.stdout), run.stdout[-2000:]

@@ -23,7 +23,7 @@ from grpc_reflection.v1alpha.proto_reflection_descriptor_database import (
     ProtoReflectionDescriptorDatabase,
 )
 
-from tests.api.conftest import Live
+from tests.fixtures.api import Live
 
 ROOT = Path(__file__).resolve().parents[2]
 SERVICE = "reloc.v1.Relocalizer"

@@ -24,15 +24,16 @@ import pytest
 from google.protobuf.json_format import ParseDict
 
 from service.api.access import Keys
-from service.api.grpc._generated.reloc.v1 import relocalizer_pb2 as pb
-from service.api.grpc._generated.reloc.v1 import relocalizer_pb2_grpc as pb_grpc
+from service.api.grpc.proto import pb, pb_grpc
 from service.api.metrics import Metrics
 from service.api.registry import Registry, Serving, build_registry
 from service.api.settings import Settings
 from service.pipeline.localizer import Localizer
 from service.pose.types import PoseOptions
-from tests.api.conftest import running
-from tests.api.test_serve import free_port
+from tests.fixtures.api import running
+from tests.fixtures.server import free_port
+
+pytestmark = pytest.mark.slow  # the full suite's; make check leaves it out
 
 ROOT = Path(__file__).resolve().parents[2]
 TABLETOP = json.loads((ROOT / "examples" / "localize_tabletop.json").read_text())

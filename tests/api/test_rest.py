@@ -5,7 +5,6 @@ from __future__ import annotations
 import base64
 import json
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 from typing import Any
 
 import cv2
@@ -14,46 +13,14 @@ import pytest
 from fastapi.testclient import TestClient
 
 from service.api.rest.app import create_app
-from service.api.serve import build_localizer
-from service.api.settings import Settings
-from service.geometry.ellipsoid import project_ellipsoids, visibility
-from service.geometry.rigid import CV_FROM_GL, Quaternion, Rigid3, rotation_angle_deg
-from service.scene.scene_map import load_scene_map
+from service.geometry.rigid import CV_FROM_GL, Quaternion, rotation_angle_deg
 from tests.fixtures import tabletop
-
-ROOT = Path(__file__).resolve().parents[2]
-SETTINGS = Settings(scenes_dir=ROOT / "scene_maps", max_body_bytes=200_000, max_detections=20)
+from tests.fixtures.api import ROOT, SETTINGS, frame, shared_localizer
 
 
 @pytest.fixture(scope="module")
 def client() -> TestClient:
-    return TestClient(create_app(SETTINGS, build_localizer(SETTINGS)))
-
-
-def frame(view: int = 3, roll_deg: float = 0.0) -> tuple[Rigid3, dict[str, Any]]:
-    """A request for tabletop view ``view`` with the exact outlines of the bundled map.
-
-    ``roll_deg`` turns the camera about its optical axis first.
-    """
-    scene = load_scene_map(ROOT / "scene_maps" / "tabletop.json")
-    cam = tabletop.views()[view]
-    if roll_deg:
-        c, s = np.cos(np.radians(roll_deg)), np.sin(np.radians(roll_deg))
-        roll = Rigid3(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]), np.zeros(3))
-        cam = roll * cam
-    K = tabletop.CAMERA
-    proj = project_ellipsoids(scene.ellipsoids, K.K, cam)
-    vis = visibility(proj, K.width, K.height)
-    dets = []
-    for i in np.flatnonzero(vis.in_image):
-        e = proj.ellipses[i]
-        dets.append({"label": scene.label(scene.objects[i].category_id),
-                     "ellipse": {"center": e.center.tolist(), "axes": e.axes.tolist(),
-                                 "angle": float(e.angle)}, "box": vis.box[i].tolist()})
-    camera = {"width": K.width, "height": K.height, "fx": K.fx, "fy": K.fy, "cx": K.cx,
-              "cy": K.cy}
-    return cam, {"scene": "tabletop", "camera": camera, "detections": dets,
-                 "request_id": "abc", "capture_timestamp": 12.5}
+    return TestClient(create_app(SETTINGS, shared_localizer()))
 
 
 def test_localizes_from_ellipses_with_the_documented_response(client: TestClient) -> None:
@@ -218,7 +185,7 @@ def test_the_readme_example_request_localizes(client: TestClient) -> None:
 
 
 def test_metrics_count_requests_and_outcomes() -> None:
-    app = create_app(SETTINGS, build_localizer(SETTINGS))
+    app = create_app(SETTINGS, shared_localizer())
     client = TestClient(app)
     _, body = frame()
     assert client.post("/v1/localize", json=body).status_code == 200
@@ -238,12 +205,12 @@ def test_metrics_count_requests_and_outcomes() -> None:
     assert samples['reloc_stage_duration_seconds_count{stage="pose"}'] == 1
     # the answered frame's whole server time, the refusals not in it
     assert samples['reloc_frame_phase_seconds_count{phase="answered"}'] == 1
-    assert samples["reloc_scenes_loaded"] == len(build_localizer(SETTINGS).scenes)
+    assert samples["reloc_scenes_loaded"] == len(shared_localizer().scenes)
     assert samples["reloc_ready"] == 1
 
 
 def test_readiness_turns_503_while_draining() -> None:
-    app = create_app(SETTINGS, build_localizer(SETTINGS))
+    app = create_app(SETTINGS, shared_localizer())
     client = TestClient(app)
     assert client.get("/health/ready").status_code == 200
     app.state.lifecycle.draining = True

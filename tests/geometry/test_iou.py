@@ -27,6 +27,7 @@ def check_against_reference(e1: Ellipse, e2: Ellipse) -> None:
     assert iou(e2, e1) == pytest.approx(ref, abs=REFERENCE_TOL)
 
 
+@pytest.mark.slow
 def test_random_pairs_match_the_reference(rng: np.random.Generator) -> None:
     a, b = random_ellipses(rng, 12, spread=40), random_ellipses(rng, 12, spread=40)
     exact = ellipse_iou(a, b)
@@ -108,6 +109,7 @@ def test_iou_is_invariant_under_affine_maps_and_symmetric(seed: int) -> None:
     assert iou(a.transform(A), b.transform(A)) == pytest.approx(base, abs=1e-7)
 
 
+@pytest.mark.slow
 def test_batching_broadcasting_and_placeholders(rng: np.random.Generator) -> None:
     a, b = random_ellipses(rng, 6), random_ellipses(rng, 4)
     M = ellipse_iou_matrix(a, b)

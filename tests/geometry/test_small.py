@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from service.geometry.small import argsort_descending, eigh3, inverse3, sort_prefix
 
 
+@pytest.mark.slow
 def test_eigh3_matches_lapack_on_random_and_near_degenerate_matrices(
         rng: np.random.Generator) -> None:
     A = rng.normal(size=(300, 3, 3))

@@ -13,7 +13,7 @@ from service.api.rest.app import create_app
 from service.api.serve import build_localizer
 from service.api.settings import Settings
 from service.inference.image_header import image_size
-from tests.api.test_rest import ROOT, frame
+from tests.fixtures.api import ROOT, frame
 
 
 @pytest.mark.parametrize("ext", [".png", ".jpg"])

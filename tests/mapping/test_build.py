@@ -14,22 +14,22 @@ from service.cli import main
 from service.geometry.ellipse import Ellipse
 from service.geometry.ellipsoid import Ellipsoid
 from service.geometry.rigid import Rigid3
-from service.mapping.annotate import annotate_image, visible_fraction
-from service.mapping.build import (
+from service.scene.dataset import PosedImage, load_dataset
+from service.scene.scene_map import SceneMap, SceneObject, load_scene_map
+from service.scene.validation import DocumentError
+from tests.fixtures import tabletop
+from tests.fixtures.compare import assert_json_close
+from tests.fixtures.mapping import boxed_scene
+from tooling.cameras import VGA, look_at
+from tooling.mapping.annotate import annotate_image, visible_fraction
+from tooling.mapping.build import (
     BoxAnnotation,
     BuildOptions,
     MapBuildError,
     build_scene_map,
     parse_box_annotations,
 )
-from service.mapping.show import show_map
-from service.scene.dataset import PosedImage, load_dataset
-from service.scene.scene_map import SceneMap, SceneObject, load_scene_map
-from service.scene.validation import DocumentError
-from tests.fixtures import tabletop
-from tests.fixtures.compare import assert_json_close
-from tests.mapping.test_reconstruct import boxed_scene
-from tooling.cameras import VGA, look_at
+from tooling.mapping.show import show_map
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -71,6 +71,7 @@ def test_boxes_outside_the_image_and_unknown_images(rng: np.random.Generator) ->
         build_scene_map(images, mixed, "t")
 
 
+@pytest.mark.slow
 def test_inconsistent_boxes_are_rejected(rng: np.random.Generator) -> None:
     _, images, boxes = boxed_scene(rng, 5)
     corner = (5.0, 5.0, 45.0, 35.0)  # in one view, a box around something else entirely
@@ -209,7 +210,7 @@ def test_every_problem_of_every_object_is_reported_and_skip_bad_builds_the_rest(
         build_scene_map(images, annotations, "t")
     text = str(exc.value)
     assert "2 of 3 objects" in text and "object 1 (other)" in text and "object 2 (third)" in text
-    from service.mapping.build import BuildOptions
+    from tooling.mapping.build import BuildOptions
 
     scene, _, skipped = build_scene_map(images, annotations, "t", BuildOptions(skip_bad=True))
     assert [o.object_id for o in scene.objects] == [0] and len(skipped) == 2

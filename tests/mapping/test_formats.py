@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from service.cli import main
-from service.mapping.formats import load_boxes, parse_coco
 from service.scene.scene_map import load_scene_map
 from service.scene.validation import DocumentError
+from tooling.mapping.formats import load_boxes, parse_coco
 
 ROOT = Path(__file__).resolve().parents[2]
 SOURCES = ROOT / "scene_maps" / "sources" / "tabletop"
@@ -56,6 +56,7 @@ def build(tmp_path: Path, boxes: Path) -> np.ndarray:
     return load_scene_map(out).ellipsoids.center
 
 
+@pytest.mark.slow
 def test_coco_and_labelme_give_the_map_of_the_project_list(tmp_path: Path) -> None:
     reference = load_scene_map(ROOT / "scene_maps" / "tabletop.json").ellipsoids.center
     coco = tmp_path / "coco.json"

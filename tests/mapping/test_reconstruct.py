@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -11,11 +9,11 @@ from hypothesis import strategies as st
 
 from service.geometry.camera import projection_matrix
 from service.geometry.ellipse import Ellipse
-from service.geometry.ellipsoid import Ellipsoid, project_ellipsoids, visibility
-from service.mapping.build import BoxAnnotation, BuildOptions, build_scene_map
-from service.mapping.reconstruct import ellipsoid_from_ellipses
-from service.scene.dataset import PosedImage
+from service.geometry.ellipsoid import Ellipsoid, project_ellipsoids
+from tests.fixtures.mapping import boxed_scene
 from tooling.cameras import VGA, random_camera_looking_at, random_ellipsoids
+from tooling.mapping.build import BuildOptions, build_scene_map
+from tooling.mapping.reconstruct import ellipsoid_from_ellipses
 
 
 def volume_iou(a: Ellipsoid, b: Ellipsoid, rng: np.random.Generator, n: int = 400_000) -> float:
@@ -42,21 +40,7 @@ def test_two_views_are_not_enough() -> None:
         ellipsoid_from_ellipses(e, np.zeros((2, 3, 4)))
 
 
-def boxed_scene(rng: np.random.Generator, n_views: int) -> tuple[Ellipsoid, list[PosedImage],
-                                                                  list[BoxAnnotation]]:
-    """One ellipsoid boxed (exact boxes of its outline) in n views where it is fully seen."""
-    truth = random_ellipsoids(rng, 1, extent=0.3)
-    images, boxes = [], []
-    while len(images) < n_views:
-        cam = random_camera_looking_at(rng, truth.center[0], (1.0, 2.5))
-        vis = visibility(project_ellipsoids(truth, VGA.K, cam), VGA.width, VGA.height)
-        if vis.in_image[0] and not vis.truncated[0]:
-            name = f"{len(images)}.jpg"
-            images.append(PosedImage(name, Path(name), VGA, cam))
-            boxes.append(BoxAnnotation(name, "thing", 0, tuple(float(v) for v in vis.box[0])))
-    return truth[0], images, boxes
-
-
+@pytest.mark.slow
 def test_from_boxes_closed_form_is_close_and_refinement_is_exact(
         rng: np.random.Generator) -> None:
     # Measured over 30 draws of 4 views: the closed form from the inscribed ellipses has a

@@ -21,9 +21,11 @@ from service.api.serve import build_localizer
 from service.api.settings import Settings
 from service.cli import main
 from service.geometry.rigid import Rigid3, rotation_angle_deg
-from service.mapping.build import build_scene_map
-from service.mapping.formats import load_boxes
 from service.scene.dataset import PosedImage, load_dataset
+from tooling.mapping.build import build_scene_map
+from tooling.mapping.formats import load_boxes
+
+pytestmark = pytest.mark.slow  # the full suite's; make check leaves it out
 
 pytest.importorskip("pycolmap")
 pytest.importorskip("moderngl")
@@ -49,8 +51,8 @@ def centres(images: list[PosedImage]) -> np.ndarray:
 @pytest.fixture(scope="module")
 def capture(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """A rendered tabletop, its photos alone in a folder, and boxes of the mapping views."""
-    from service.synth import tabletop
-    from service.synth.world import RenderOptions, generate
+    from tooling.synth import tabletop
+    from tooling.synth.world import RenderOptions, generate
 
     root = tmp_path_factory.mktemp("sfm")
     options = tabletop.TabletopOptions(num_views=22, num_objects=5, seed=3)
@@ -189,8 +191,8 @@ def test_an_unverifiable_reconstruction_is_refused_and_kept(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """Rendered tabletop views COLMAP cannot pose reliably (seed 0: too little texture,
     repeated floor): refused, with the unscaled poses and the report kept."""
-    from service.synth import tabletop
-    from service.synth.world import RenderOptions, generate
+    from tooling.synth import tabletop
+    from tooling.synth.world import RenderOptions, generate
 
     options = tabletop.TabletopOptions(num_views=22, seed=0)
     truth = generate(tabletop.build_world(options), tabletop.views(options),

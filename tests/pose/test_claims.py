@@ -73,6 +73,7 @@ def test_a_prior_within_its_spread_is_kept(frames: list[Frame]) -> None:
         assert right(report, f)
 
 
+@pytest.mark.slow
 def test_swapped_labels_never_give_a_confident_pose(frames: list[Frame]) -> None:
     swapped = 0
     for f in frames:

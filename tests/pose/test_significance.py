@@ -54,6 +54,7 @@ def random_frame(rng: np.random.Generator, count: int) -> PoseProblem:
     return PoseProblem(ellipses, rng.integers(0, 6, count), p.ellipsoids, p.object_labels, p.K)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("count", [20, 64, 256])
 def test_random_detections_are_not_localized(rng: np.random.Generator, count: int) -> None:
     frames = [random_frame(rng, count) for _ in range(6 if count < 256 else 3)]

@@ -12,14 +12,13 @@ import pytest
 from fastapi.testclient import TestClient
 from google.protobuf.json_format import ParseDict
 
-from service.api.grpc._generated.reloc.v1 import relocalizer_pb2 as pb
+from service.api.grpc.proto import pb
 from service.api.grpc.server import request_model
 from service.api.rest.app import create_app
-from service.api.serve import build_localizer
 from service.pose.estimate import estimate_pose, pairs_in_reach
 from service.pose.scoring import candidate_pairs
 from service.pose.types import LocationPrior
-from tests.api.test_rest import SETTINGS, frame
+from tests.fixtures.api import SETTINGS, frame, shared_localizer
 from tooling.venue import make_venue, venue_frame
 
 
@@ -60,10 +59,11 @@ def test_no_pose_outside_the_prior_is_answered(frames: list) -> None:
     assert right >= len(frames) // 2
 
 
+@pytest.mark.slow
 def test_the_field_over_both_transports() -> None:
     cam, body = frame(3)
     centre = cam.origin_of_b_in_a.tolist()
-    client = TestClient(create_app(SETTINGS, build_localizer(SETTINGS)))
+    client = TestClient(create_app(SETTINGS, shared_localizer()))
     out = client.post("/v1/localize", json={**body, "location_prior": {
         "position": centre, "radius_m": 0.5}}).json()
     assert out["status"] == "localized"

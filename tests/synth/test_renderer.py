@@ -11,8 +11,8 @@ import trimesh
 
 from service.geometry.camera import CameraIntrinsics
 from service.geometry.ellipsoid import Ellipsoid, project_ellipsoids
-from service.synth.renderer import Light, Renderer
 from tooling.cameras import look_at
+from tooling.synth.renderer import Light, Renderer
 
 CAMERA = CameraIntrinsics(320, 240, 300.0, 300.0, 159.5, 119.5)
 

@@ -13,8 +13,8 @@ import trimesh
 
 from service.geometry.rigid import Rigid3, rotation_angle_deg
 from service.scene.dataset import load_dataset
-from service.synth import room, tabletop
-from service.synth.world import RenderOptions, generate
+from tooling.synth import room, tabletop
+from tooling.synth.world import RenderOptions, generate
 
 TABLE = tabletop.TabletopOptions(num_views=4, num_objects=5, seed=11)
 RENDER = RenderOptions(width=240, height=180, focal=220.0, depth=True, seed=11)
@@ -79,6 +79,7 @@ def test_visible_mesh_vertices_project_onto_their_mask(rendered: Path) -> None:
     assert checked > 1000
 
 
+@pytest.mark.slow
 def test_same_seed_same_bytes_whatever_the_workers(rendered: Path, tmp_path: Path) -> None:
     again = tmp_path / "again"
     render_tabletop(again, render=RenderOptions(**{**RENDER.__dict__, "workers": 2}))
@@ -134,6 +135,7 @@ def test_room_near_and_far_captures(tmp_path: Path) -> None:
     assert distances["near"] < 1.6 and distances["far"] > 1.5 * distances["near"]
 
 
+@pytest.mark.slow
 def test_boxes_of_well_seen_views_build_a_map(tmp_path: Path) -> None:
     from service.cli import main
     from service.scene.scene_map import load_scene_map

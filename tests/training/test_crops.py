@@ -12,8 +12,8 @@ from service.cli import main
 from service.geometry.ellipse import Ellipse
 from service.geometry.multibin import MultiBin
 from service.scene.scene_map import load_scene_map
-from service.synth import tabletop
-from service.synth.world import RenderOptions, generate
+from tooling.synth import tabletop
+from tooling.synth.world import RenderOptions, generate
 from training.data.augment import AugmentOptions
 from training.data.crops import make_crop, samples
 
@@ -67,6 +67,7 @@ def test_annotated_ellipses_came_from_the_map(annotated: tuple[Path, list[int]])
     assert "visible_fraction" in doc[0]["annotations"][0]
 
 
+@pytest.mark.slow
 def test_a_short_training_run_learns_and_resumes(annotated: tuple[Path, list[int]],
                                                  tmp_path: Path) -> None:
     import onnx

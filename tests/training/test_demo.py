@@ -7,12 +7,15 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 
 from service.cli import main
 from service.pipeline.localizer import LocalizeQuery, Localizer
 from service.pipeline.models import load_scene_models
 from service.scene.dataset import load_dataset
 from service.scene.scene_map import load_scene_map
+
+pytestmark = pytest.mark.slow  # the full suite's; make check leaves it out
 
 
 def test_quick_recipe_installs_models_a_map_and_a_sample(tmp_path: Path,

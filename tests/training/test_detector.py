@@ -43,6 +43,7 @@ def test_perfect_heads_decode_to_the_target_boxes(rng: np.random.Generator) -> N
     np.testing.assert_allclose(scores[0].numpy(), 1.0, atol=1e-5)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("arch", ["lite", "centernet-small"])
 def test_it_learns_a_few_frames_and_exports_the_same_boxes(tmp_path: Path, arch: str,
                                                           rng: np.random.Generator) -> None:

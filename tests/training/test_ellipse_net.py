@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import onnx
 import onnxruntime as ort
+import pytest
 import torch
 
 from service.geometry.multibin import MultiBin
@@ -61,6 +62,7 @@ def test_vgg19_backbone_shapes_and_size_rule() -> None:
         EllipseNet(EllipseNetConfig(input_size=100))
 
 
+@pytest.mark.slow
 def test_loss_falls_when_fitting_a_tiny_set(rng: np.random.Generator) -> None:
     torch.manual_seed(0)
     x, c, a, cov, corr, best = tiny_set(rng, 16, 64)

@@ -46,7 +46,7 @@ from service.api.application import (
     check_detection_count,
 )
 from service.api.errors import GRPC_CODE, INTERNAL, ApiError, as_api_error
-from service.api.grpc._generated.reloc.v1 import relocalizer_pb2 as pb
+from service.api.grpc.proto import pb
 from service.api.metrics import Metrics
 from service.api.registry import Registry
 from service.api.schemas import SCENE_NAME_MAX, LocalizeFields, LocalizeResponse

@@ -13,15 +13,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from service.drawing import SHIFT as _SHIFT
+from service.drawing import draw_ellipses
+from service.drawing import point as _point
 from service.geometry.camera import CameraIntrinsics
-from service.geometry.ellipse import Ellipse
 from service.geometry.ellipsoid import project_ellipsoids
 from service.geometry.rigid import Rigid3
 from service.geometry.types import FloatArray
 from service.scene.dataset import PosedImage
 from service.scene.scene_map import SceneMap
 
-_SHIFT = 4  # sub-pixel drawing: coordinates in 1/16 px
 _COLORS = [(230, 159, 0), (86, 180, 233), (0, 158, 115), (240, 228, 66), (0, 114, 178),
            (213, 94, 0), (204, 121, 167), (120, 120, 120)]  # Okabe–Ito, as BGR-ish tuples
 
@@ -47,27 +48,6 @@ def _viewer(scene: SceneMap, width: int, height: int, extra_points: FloatArray
     R = np.stack([x, y, z])
     f = 0.85 * width
     return CameraIntrinsics(width, height, f, f, width / 2, height / 2), Rigid3(R, -R @ eye)
-
-
-def _point(p: FloatArray) -> tuple[int, int]:
-    return round(float(p[0]) * (1 << _SHIFT)), round(float(p[1]) * (1 << _SHIFT))
-
-
-def draw_ellipses(canvas: np.ndarray, ellipses: Ellipse, labels: list[str],
-                  colors: list[tuple[int, int, int]], thickness: int = 2) -> None:
-    """Draw ellipses (N,) with their labels onto a BGR image, in place."""
-    for i in range(len(ellipses)):
-        e = ellipses[i]
-        if not e.valid:
-            continue
-        axes = (round(float(e.axes[0]) * (1 << _SHIFT)), round(float(e.axes[1]) * (1 << _SHIFT)))
-        cv2.ellipse(canvas, _point(e.center), axes, float(np.degrees(float(e.angle))), 0, 360,
-                    colors[i], thickness, cv2.LINE_AA, _SHIFT)
-        org = (int(e.center[0]) + 4, int(e.center[1]) - 4)
-        cv2.putText(canvas, labels[i], org, cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 3,
-                    cv2.LINE_AA)
-        cv2.putText(canvas, labels[i], org, cv2.FONT_HERSHEY_SIMPLEX, 0.5, colors[i], 1,
-                    cv2.LINE_AA)
 
 
 def _segment(canvas: np.ndarray, camera: CameraIntrinsics, pose: Rigid3, a: FloatArray,

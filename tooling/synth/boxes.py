@@ -23,7 +23,7 @@ import numpy as np
 
 from service.geometry.rigid import Rigid3
 from service.scene.dataset import load_dataset
-from service.synth.world import world_vertices
+from tooling.synth.world import world_vertices
 
 
 @dataclass(frozen=True)

@@ -136,7 +136,7 @@ class Scaling:
 
     def load_boxes(self, names: list[str]) -> list[Any]:
         """The boxes, matched to these photo names (none without ``--boxes``)."""
-        from service.mapping.formats import load_boxes
+        from tooling.mapping.formats import load_boxes
 
         return [] if self.boxes is None else load_boxes(self.boxes, names)
 
@@ -326,7 +326,7 @@ def scale_factor(images: list[PosedImage], scaling: Scaling) -> tuple[float, str
             raise ValueError("--scale-distance: the two cameras are at the same place")
         return value / d, f"distance {a},{b}:{value}"
     if scaling.object_id is not None and scaling.metres is not None:
-        from service.mapping.build import build_scene_map
+        from tooling.mapping.build import build_scene_map
 
         boxes = [b for b in scaling.load_boxes([im.file_name for im in images])
                  if b.object_id == scaling.object_id]
@@ -380,7 +380,7 @@ def boxes_disagree(images: list[PosedImage], boxes: list[Any]) -> list[str]:
     Each object is built alone from its boxes on the registered photos; a box reproduced
     with an IoU under :data:`VERIFY_MIN_BOX_IOU` names its photo.
     """
-    from service.mapping.build import BuildOptions, MapBuildError, build_object
+    from tooling.mapping.build import BuildOptions, MapBuildError, build_object
 
     by_name = {im.file_name: im for im in images}
     groups: dict[int, list[Any]] = {}

@@ -3,7 +3,7 @@
 The scene's own models see the moved objects in a few posed frames: its detector boxes
 them, and its 3D-aware predictor gives, for each box, the ellipse *that object's* ellipsoid
 projects to — the outline, not the inscribed ellipse — so Rubino's closed form
-(:mod:`service.mapping.reconstruct`) on those ellipses rebuilds each moved ellipsoid
+(:mod:`tooling.mapping.reconstruct`) on those ellipses rebuilds each moved ellipsoid
 directly, with no box refinement and no new training. The other objects stay as they are.
 
 Which detection is the moved object, in each frame: a box of its label that no unmoved
@@ -25,10 +25,10 @@ from service.geometry.ellipse import Ellipse
 from service.geometry.ellipsoid import Ellipsoid, project_ellipsoids
 from service.geometry.iou import box_iou
 from service.inference.preprocess import to_rgb
-from service.mapping.reconstruct import ellipsoid_from_ellipses
 from service.pipeline.models import SceneModels
 from service.scene.dataset import PosedImage
 from service.scene.scene_map import SceneMap
+from tooling.mapping.reconstruct import ellipsoid_from_ellipses
 
 
 @dataclass(frozen=True)

@@ -33,8 +33,8 @@ from service.geometry.ellipsoid import Ellipsoid
 from service.geometry.rigid import Rigid3
 from service.geometry.types import FloatArray
 from service.scene.dataset import Annotation, PosedImage, save_dataset
-from service.synth.assets import Mesh
-from service.synth.renderer import Frame, Light, Renderer
+from tooling.synth.assets import Mesh
+from tooling.synth.renderer import Frame, Light, Renderer
 
 SCENERY_ID = 1_000_000  # ids of scenery meshes start here; masked out of the id images
 

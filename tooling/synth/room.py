@@ -16,8 +16,8 @@ from typing import Literal
 import numpy as np
 
 from service.geometry.rigid import Rigid3
-from service.synth.assets import GREY_PHOTOS, KINDS, PHOTOS, make_mesh, photo, tinted
-from service.synth.world import PlacedObject, World, look_from, place_on_surfaces, textured_box
+from tooling.synth.assets import GREY_PHOTOS, KINDS, PHOTOS, make_mesh, photo, tinted
+from tooling.synth.world import PlacedObject, World, look_from, place_on_surfaces, textured_box
 
 ROOM = (6.0, 5.0, 2.6)  # m; the floor is z = 0
 #: (name, size x y z, centre x y of the footprint)

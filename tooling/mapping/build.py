@@ -2,7 +2,7 @@
 
 The paper's steps (i)–(iv) (§5.1): a user boxes each object in >= 3 calibrated images; the
 axis-aligned ellipses inscribed in the boxes give Rubino's closed form
-(:mod:`service.mapping.reconstruct`); a nonlinear refinement then fits the boxes of the
+(:mod:`tooling.mapping.reconstruct`); a nonlinear refinement then fits the boxes of the
 ellipsoid's projections to the annotated boxes in every view (the box is what was actually
 observed; the inscribed ellipse is only an approximation of the outline). Checks: a real
 ellipsoid, in front of every annotating camera, and the boxes reproduced (IoU reported).
@@ -30,10 +30,10 @@ from service.geometry.camera import projection_matrix
 from service.geometry.ellipse import Ellipse
 from service.geometry.ellipsoid import Ellipsoid, project_ellipsoids
 from service.geometry.iou import box_iou
-from service.mapping.reconstruct import ellipsoid_from_ellipses
 from service.scene.dataset import PosedImage
 from service.scene.scene_map import SceneMap, SceneObject
 from service.scene.validation import Checker, read_json
+from tooling.mapping.reconstruct import ellipsoid_from_ellipses
 
 
 class MapBuildError(ValueError):

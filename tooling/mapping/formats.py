@@ -23,8 +23,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from service.mapping.build import BoxAnnotation, parse_box_annotations
 from service.scene.validation import Checker, read_json
+from tooling.mapping.build import BoxAnnotation, parse_box_annotations
 
 
 def load_boxes(path: str | Path, dataset_names: list[str] | None = None) -> list[BoxAnnotation]:

@@ -10,10 +10,10 @@ import pytest
 
 from service.cli import main
 from service.geometry.rigid import CV_FROM_GL
-from service.scene.ar_poses import ZUP_FROM_YUP
 from service.scene.dataset import load_dataset
 from service.scene.validation import DocumentError
 from tests.fixtures import tabletop
+from tooling.mapping.ar_poses import ZUP_FROM_YUP
 
 
 def as_ar(views: list, column_major: bool = False, noise: float = 0.0,
@@ -59,7 +59,7 @@ def test_bad_ar_files_say_where(tmp_path: Path) -> None:
     poses = tmp_path / "ar.json"
     poses.write_text(json.dumps(frames))
     with pytest.raises(DocumentError) as exc:
-        from service.scene.ar_poses import load_ar_poses
+        from tooling.mapping.ar_poses import load_ar_poses
 
         load_ar_poses(poses)
     text = str(exc.value)

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from service.geometry.rigid import Rigid3
-from service.synth.assets import (
+from tooling.synth.assets import (
     GREY_PHOTOS,
     KINDS,
     PHOTOS,
@@ -22,7 +22,7 @@ from service.synth.assets import (
     procedural_texture,
     tinted,
 )
-from service.synth.world import PlacedObject, World, look_from, place_on_surfaces, textured_box
+from tooling.synth.world import PlacedObject, World, look_from, place_on_surfaces, textured_box
 
 BOARD = (0.8, 0.6)  # m
 
