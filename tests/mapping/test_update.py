@@ -31,8 +31,8 @@ OBJECT = 0
 @pytest.fixture(scope="module")
 def new_layout(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """12 posed frames of the demo world with object 0 moved (the demo's recipe: seed 7)."""
-    from service.synth import tabletop
-    from training.paper import render_demo
+    from tooling.synth import tabletop
+    from training.paper.demo import render_demo
 
     cameras = tabletop.views(tabletop.TabletopOptions(12, seed=21))
     out = tmp_path_factory.mktemp("moved") / "render"

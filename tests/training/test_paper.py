@@ -10,6 +10,8 @@ import pytest
 
 from service.cli import main
 
+pytestmark = pytest.mark.slow  # the full suite's; make check leaves it out
+
 pytest.importorskip("moderngl")
 pytest.importorskip("matplotlib")
 
@@ -49,6 +51,18 @@ def test_quick_paper_run_writes_its_tables_and_resumes(tmp_path: Path) -> None:
     assert easy["objects"] >= 2 and "recall" in easy["detector"]
     assert all(0.0 <= hard[f"{m}{k}"]["within_20cm"] <= 1.0
                for m in ("predicted", "inscribed") for k in ("", "_as_served", "_no_prior"))
+    # One split per experiment, disjoint by frame; paired differences where methods compare.
+    for name, result in experiments.items():
+        train, test = set(result["splits"]["train"]), set(result["splits"]["test"])
+        assert train and test and not train & test, name
+    for name in ("full_6dof", "mask_fit", "new_configuration"):
+        diff = experiments[name]["differences"]["median_position_cm"]
+        assert set(diff) == {"difference", "low", "high"}, name
+        frames = experiments[name]["per_frame"]
+        assert len(frames["predicted"]) == len(frames["inscribed"]) == len(
+            frames["centre_only"]) > 0, name
+    assert set(easy["differences"]) >= {"paper_protocol", "as_served", "true_boxes"}
+    assert "Infinity" not in (out / "paper.json").read_text()
     assert "NaN" not in (out / "paper.json").read_text()  # JSON without NaN, even when empty
     assert str(tmp_path) not in (out / "paper.json").read_text()  # no machine paths
     text = (out / "paper.md").read_text()

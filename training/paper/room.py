@@ -40,22 +40,30 @@ from service.pipeline.models import SceneModels
 from service.scene.dataset import PosedImage, load_dataset, save_dataset
 from service.scene.scene_map import SceneMap, load_scene_map, save_scene_map
 from training.evaluate import EvalOptions, evaluate_models
+from training.paper.context import Context
+from training.paper.measures import (
+    frame_errors,
+    paired_differences,
+    per_frame,
+    seen_whole,
+    summary,
+)
 from training.runs import held_out_split, read_metrics
 
 ROOM_SEED, ROOM_OBJECTS = 3, 12
 CAPTURES = {"near": (0.45, 0.75), "far": (1.25, 1.55)}  # horizontal eye-object distance, m
 VAL_EVERY = 5
 
-#: The paper's Tables 8-9 (WatchPose; position error, mm and share within 5/10/15/20 cm).
+#: The paper's Tables 7-8 (WatchPose; position error, mm and share within 5/10/15/20 cm).
 PAPER = {
     "near_far_easy": {
-        "source": "Table 8 (WatchPose, easy: trained on near + far)",
+        "source": "Table 7 (WatchPose, easy: trained on near + far)",
         "inscribed": {"median_position_cm": 8.411, "within_5cm": 0.2787,
                       "within_10cm": 0.5738, "within_15cm": 0.7705, "within_20cm": 0.8361},
         "predicted": {"median_position_cm": 3.075, "within_5cm": 0.7627,
                       "within_10cm": 0.9661, "within_15cm": 0.9831, "within_20cm": 1.0}},
     "near_far_hard": {
-        "source": "Table 9 (WatchPose, hard: trained on near, tested on far)",
+        "source": "Table 8 (WatchPose, hard: trained on near, tested on far)",
         "inscribed": {"median_position_cm": 12.031, "within_5cm": 0.1461,
                       "within_10cm": 0.3820, "within_15cm": 0.6629, "within_20cm": 0.8539},
         "predicted": {"median_position_cm": 6.390, "within_5cm": 0.3401,
@@ -63,16 +71,14 @@ PAPER = {
 }
 WHY = ("WatchPose is real phone video of industrial objects, one object per image, with a "
        "detector fine-tuned from a large pre-trained one and VGG-19 features; ours is a "
-       "rendered room of 12 objects (6 labels, shared) where hand-held trajectories also "
-       "pass between objects (frames showing none are left out of the tests), with a "
-       "detector and a 5-conv predictor trained from scratch for 20 epochs on 200-400 "
-       "frames. Our detector is the limit: trained on near frames only it finds 18 % of the "
-       "far objects (the hard rows), and its false labels make most of the easy rows' "
-       "misses. The true-box rows take it out; there the inscribed ellipse wins, because "
-       "with the orientation known two ellipse centres fix the position and the box of a "
-       "projected ellipse has that ellipse's exact centre. The paper's inscribed baseline is "
-       "Gaudillière et al.'s (the same ellipses, its own solver); ours runs our solver on "
-       "both")
+       "rendered room of a dozen objects whose labels are shared, where hand-held "
+       "trajectories also pass between objects (frames showing none are left out of the "
+       "tests), with a light detector and predictor trained from scratch on a few hundred "
+       "frames. The true-box rows take the detector out: with the orientation known, two "
+       "ellipse centres fix the position, and the box of a projected ellipse holds that "
+       "ellipse's exact centre, which favours the inscribed ellipse there. The paper's "
+       "inscribed baseline is Gaudillière et al.'s (the same ellipses, its own solver); ours "
+       "runs our solver on both")
 
 
 @dataclass(frozen=True)
@@ -179,7 +185,6 @@ def _pipeline_errors(scene: SceneMap, models: SceneModels, frames: list[PosedIma
     """
     from service.inference.preprocess import to_rgb
     from service.pose.types import PoseOptions
-    from training.paper import frame_errors
 
     assert models.detector is not None
     maps, given = {scene.name: scene}, {scene.name: models}
@@ -208,20 +213,26 @@ def _true_boxes(scene: SceneMap, im: PosedImage) -> tuple[Detection, ...]:
     (The paper's §6.2–6.4 boxes: they take the detector out, leaving the ellipses.)
     """
     return tuple(Detection(scene.label(a.category_id), a.bbox) for a in im.annotations
-                 if float(a.extra.get("visible_fraction", 0.0)) >= 0.9
-                 and not a.extra.get("truncated", False))
+                 if seen_whole(a))
 
 
 def _scenario(name: str, scene: SceneMap, models: SceneModels,
               tests: dict[str, list[PosedImage]]) -> dict[str, Any]:
-    """One scenario's result: every row on all its test frames, and per capture."""
-    from training.paper import summary
+    """One scenario's result: every row on all its test frames, and per capture.
 
+    Also the per-frame errors, and predicted minus inscribed under each setting with
+    bootstrap intervals (``differences``).
+    """
     parts = {capture: _pipeline_errors(scene, models, frames)
              for capture, frames in tests.items()}
     rows = next(iter(parts.values())).keys()
-    out: dict[str, Any] = {row: summary([e for part in parts.values() for e in part[row]])
-                           for row in rows}
+    every = {row: [e for part in parts.values() for e in part[row]] for row in rows}
+    out: dict[str, Any] = {row: summary(errors) for row, errors in every.items()}
+    out["per_frame"] = {row: per_frame(errors) for row, errors in every.items()}
+    out["differences"] = {
+        setting.strip("_") or "paper_protocol": paired_differences(every[f"predicted{setting}"],
+                                                        every[f"inscribed{setting}"])
+        for setting in (*SETTINGS, "_true_boxes")}
     if len(parts) > 1:
         out["by_capture"] = {capture: {row: summary(part[row]) for row in part}
                              for capture, part in parts.items()}
@@ -235,13 +246,12 @@ def _scenario(name: str, scene: SceneMap, models: SceneModels,
 
 
 def _shows_an_object(im: PosedImage) -> bool:
-    """Whether a frame shows at least one object whole (90 % visible, not cut by the border).
+    """Whether a frame shows at least one object whole (:func:`seen_whole`).
 
     WatchPose's images each show their object; the trajectories here also pass between
     objects, and those frames are left out of the tests (not of training).
     """
-    return any(float(a.extra.get("visible_fraction", 0.0)) >= 0.9
-               and not a.extra.get("truncated", False) for a in im.annotations)
+    return any(seen_whole(a) for a in im.annotations)
 
 
 def near_far(output: Path, quick: bool, name: str) -> dict[str, Any]:
@@ -270,7 +280,22 @@ def near_far(output: Path, quick: bool, name: str) -> dict[str, Any]:
     models = SceneModels(Detector(paths["detector"]), EllipsePredictor(paths["predictor"]))
     trained = {kind: round(sum(m.get("seconds", 0.0) for m in read_metrics(root / name / kind)))
                for kind in ("predictor", "detector")}
-    return {**_scenario(name, scene, models, tests), "objects": len(scene.objects),
+    train, _ = held_out_split(load_dataset(dataset), lambda im: im.path, VAL_EVERY)
+    splits = {"train": sorted(str(im.path.relative_to(root)) for im in train),
+              "test": sorted(str(im.path.relative_to(root)) for part in tests.values()
+                             for im in part)}
+    return {**_scenario(name, scene, models, tests), "splits": splits,
+            "objects": len(scene.objects),
             "labels": len(set(scene.category_id_to_label.values())),
             "trained_on": dataset.name, "training_seconds": trained,
             "epochs": {"predictor": plan.predictor_epochs, "detector": plan.detector_epochs}}
+
+
+def near_far_easy(ctx: Context) -> dict[str, Any]:
+    """§6.5, easy: trained on near + far, tested on the held-out frames of both."""
+    return near_far(ctx.output, ctx.quick, "near_far_easy")
+
+
+def near_far_hard(ctx: Context) -> dict[str, Any]:
+    """§6.5, hard: trained on near only, tested on every far frame."""
+    return near_far(ctx.output, ctx.quick, "near_far_hard")

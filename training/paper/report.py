@@ -1,0 +1,192 @@
+"""``paper.md`` and the plots: every experiment's tables, the paper's rows beside ours.
+
+Rates are in %, medians in cm (or degrees); every table's rows are on the same frames. The
+paper's own figures are rows of the same tables, named by the paper's table and figure
+numbers; the paired differences (predicted minus inscribed, bootstrap 95 % intervals) follow
+each table. Explanations are the ``why_different`` texts, which hold no measured numbers.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def _cell(m: dict[str, Any]) -> str:
+    pos, rot = m.get("median_position_cm"), m.get("median_orientation_deg")
+    return (f"{pos:.2f} cm / {rot:.2f}° ({100 * m['within_10cm_5deg']:.0f} %)"
+            if pos is not None and np.isfinite(pos) else "—")
+
+
+def _fmt(key: str, v: float | None) -> str:
+    """A cell: medians and spreads as numbers (cm or degrees), rates as %."""
+    if v is None:
+        return "—"
+    if key.startswith(("median", "std")):
+        return f"{v:.2f}"
+    return f"{100 * v:.1f} %"
+
+
+def _rate_table(rows: dict[str, dict[str, Any]], keys: list[str],
+                paper: dict[str, Any] | None = None) -> list[str]:
+    """Rows of figures, each followed by the paper's row of the same name where it has one."""
+    lines = ["| row | " + " | ".join(keys) + " |", "|---|" + "---:|" * len(keys)]
+    for row, m in rows.items():
+        lines.append(f"| {row} | " + " | ".join(_fmt(k, m.get(k)) for k in keys) + " |")
+        if paper and isinstance(paper.get(row), dict):
+            lines.append(f"| {row}, the paper | " + " | ".join(_fmt(k, paper[row].get(k))
+                                                               for k in keys) + " |")
+    return lines
+
+
+def _differences(diffs: dict[str, Any], title: str) -> list[str]:
+    """The paired differences (bootstrap 95 % intervals) of one comparison, as one table."""
+    rows = {k: v for k, v in diffs.items() if isinstance(v, dict) and "difference" in v}
+    if not rows:
+        return []
+
+    def cell(name: str, d: dict[str, Any]) -> str:
+        if d.get("difference") is None:
+            return "—"
+        scale, unit = (1.0, "") if name.startswith("median") else (100.0, " pts")
+        return (f"{scale * d['difference']:+.2f}{unit} [{scale * d['low']:+.2f}, "
+                f"{scale * d['high']:+.2f}]")
+
+    return ["", f"{title} (paired, same frames; 95 % bootstrap interval over frames):", "",
+            "| difference | value [95 % interval] |", "|---|---|",
+            *(f"| {name.replace('_', ' ')} | {cell(name, d)} |" for name, d in rows.items())]
+
+
+LINEMOD_KEYS = ["median_position_cm", "position_within_5cm", "reprojection_within_5px",
+                "reprojection_within_10px", "reprojection_within_15px", "add_within_10pct",
+                "add_within_15pct", "add_within_25pct", "answered_as_served"]
+NEAR_FAR_KEYS = ["localized", "median_position_cm", "within_5cm", "within_10cm",
+                 "within_15cm", "within_20cm", "within_10cm_5deg"]
+POSE_KEYS = ["localized", "median_position_cm", "std_position_cm", "median_orientation_deg",
+             "std_orientation_deg", "within_5cm", "within_10cm", "within_10cm_5deg"]
+PREDICTED_MINUS_INSCRIBED = "Predicted minus inscribed"
+
+
+def _near_far(r: dict[str, Any]) -> list[str]:
+    rows = {k.replace("_", " ", 1).replace("_", " "): v for k, v in r.items()
+            if k.startswith(("predicted", "inscribed")) and isinstance(v, dict)}
+    for capture, part in r.get("by_capture", {}).items():
+        rows.update({f"{m.replace('_', ' ')}, {capture} frames": part[m] for m in part
+                     if "_" not in m})
+    lines = _rate_table(rows, NEAR_FAR_KEYS, r["paper"])
+    det, ell = r.get("detector") or {}, r["ellipses"]["detector"]
+    lines += ["", f"Test frames {r['test_frames']}, trained on `{r['trained_on']}` "
+              f"({len(r.get('splits', {}).get('train', []))} frames); {r['objects']} objects, "
+              f"{r['labels']} labels. Detector recall {det.get('recall', 0):.3f}, precision "
+              f"{det.get('precision', 0):.3f}; ellipse IoU on its boxes: predicted "
+              f"{ell.get('predicted_iou') or 0:.3f}, inscribed "
+              f"{ell.get('inscribed_iou') or 0:.3f}. The main rows are the paper's protocol "
+              "(orientation known, no significance test); `as served` has the test on."]
+    for setting, diffs in r.get("differences", {}).items():
+        lines += _differences(diffs, f"{PREDICTED_MINUS_INSCRIBED}, {setting.strip('_')}")
+    return lines
+
+
+def _section(name: str, r: dict[str, Any]) -> list[str]:
+    """One experiment's markdown section (after its heading)."""
+    lines: list[str] = []
+    paper = r.get("paper") or {}
+    if paper:
+        lines += [f"The paper: {paper['source']}.", ""]
+    if name == "position_prior_2deg":
+        lines += _rate_table({m: r[m] for m in ("predicted", "inscribed")}, LINEMOD_KEYS, paper)
+        lines += ["", "Rates with the significance test off, as the paper's method has none; "
+                  "`answered_as_served` is the share the service itself answers (test on).",
+                  "", f"![position error curve]({r['plot']})"]
+    elif name == "ellipsoid_choice":
+        rows = {f"{v}, {m.replace('_', ' ')}": r["variants"][v][m] for v in r["variants"]
+                for m in ("predicted", "inscribed", "predicted_own_boxes",
+                          "inscribed_own_boxes") if m in r["variants"][v]}
+        lines += _rate_table(rows, LINEMOD_KEYS[:3] + ["add_within_10pct"], {
+            f"{v}, predicted": figures for v, figures in paper.items()
+            if isinstance(figures, dict)})
+        lines += ["", "Volume of each ellipsoid over the reconstructed one (mean): " + ", ".join(
+            f"{v} {r['variants'][v]['mean_volume_ratio']:.2f}" for v in r["variants"]) + "."]
+    elif name.startswith("near_far"):
+        lines += _near_far(r)
+    elif name == "box_noise":
+        lines += ["| noise half-range px | predicted | inscribed | centre only |",
+                  "|---:|---|---|---|"]
+        lines += [f"| {row['noise_px']:g} | {_cell(row['predicted'])} | "
+                  f"{_cell(row['inscribed'])} | {_cell(row.get('centre_only', {}))} |"
+                  for row in r["levels"]]
+        lines += ["", f"![box noise]({r['plot']})"]
+    else:
+        methods = [m for m in ("predicted", "inscribed", "centre_only", "mask_fit") if m in r]
+        lines += _rate_table({m: r[m] for m in methods}, POSE_KEYS, paper)
+        if name == "new_configuration":
+            truth = r.get("true_moves_m", {})
+            lines += ["", "With the old map: predicted " + _cell(r["old_map"]["predicted"])
+                      + ", inscribed " + _cell(r["old_map"]["inscribed"]) + ". Moved "
+                      "(estimated by the update / true): " + ", ".join(
+                          f"object {m['object_id']} {100 * m['moved_m']:.1f} / "
+                          f"{100 * truth.get(str(m['object_id']), float('nan')):.1f} cm"
+                          for m in r["moved"]) + "."]
+        lines += _differences(r.get("differences", {}), PREDICTED_MINUS_INSCRIBED)
+        lines += _differences(r.get("differences_centre_only", {}),
+                              "Predicted minus centre only (the predicted shape's share)")
+    if paper.get("why_different"):
+        lines += ["", f"Why ours differ: {paper['why_different']}."]
+    return lines
+
+
+def markdown(results: dict[str, dict[str, Any]], quick: bool) -> str:
+    """paper.md: one section per experiment, the paper's figures beside ours."""
+    lines = ["# The paper's experiments on the project's worlds" + (" (quick)" if quick else ""),
+             "", "Medians in cm (positions) or degrees (orientations), rates in %; every row "
+             "of a table on the same frames and boxes; `the paper` rows are the paper's own "
+             "figures (its table numbers). `centre only` is the ablation: the predicted "
+             "centre with the inscribed ellipse's axes and angle.", ""]
+    for name, r in results.items():
+        lines += [f"## {name}", "", *_section(name, r), ""]
+    return "\n".join(lines)
+
+
+def plot_noise(rows: list[dict[str, Any]], path: Path) -> None:
+    """Fig. 8 of the paper, ours: median errors against the box noise (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
+    x = [r["noise_px"] for r in rows]
+    for method, style in (("predicted", "o-"), ("inscribed", "s--")):
+        for ax, key in ((axes[0], "median_orientation_deg"), (axes[1], "median_position_cm")):
+            values = [r[method][key] for r in rows]
+            ax.plot(x, [np.nan if v is None else v for v in values], style, label=method)
+    axes[0].set(xlabel="box noise half-range (px)", ylabel="median orientation error (deg)")
+    axes[1].set(xlabel="box noise half-range (px)", ylabel="median position error (cm)")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_cdf(result: dict[str, Any], path: Path) -> None:
+    """Fig. 6 of the paper, ours: the share of tests within each position error (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for method, style in (("predicted", "o-"), ("inscribed", "s--")):
+        ax.plot(range(0, 21), result[method]["position_cdf_cm"], style, label=method)
+    ax.set(xlabel="position error threshold (cm)", ylabel="share of tests within",
+           ylim=(0, 1.02))
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
