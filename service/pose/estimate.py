@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from service.geometry.ellipse import Ellipse
 from service.geometry.jit import kernel
 from service.geometry.rigid import Quaternion, Rigid3, rotation_angle_deg
 from service.geometry.types import BoolArray, FloatArray
@@ -370,6 +371,10 @@ def estimate_pose(problem: PoseProblem, options: PoseOptions | None = None,
         if _labels_contradicted(problem, options, prior, down_cam, location, report):
             return PoseReport.failure(FailureReason.LABELS_INCONSISTENT, D,
                                       report.num_hypotheses, report.log10_nfa)
+    if prior is None and down_cam is None and report.success and _mirror_fits_better(
+            problem, options, location, report):
+        return PoseReport.failure(FailureReason.IMPLAUSIBLE_POSE, D, report.num_hypotheses,
+                                  report.log10_nfa)
     if (prior is not None or down_cam is not None) and seen >= 3:
         if _prior_contradicted(problem, options, prior, down_cam, location, report):
             return PoseReport.failure(FailureReason.PRIOR_INCONSISTENT, D,
@@ -433,6 +438,35 @@ def _labels_contradicted(problem: PoseProblem, options: PoseOptions, prior: Floa
         return False
     same = np.array_equal(other.matches[report.inlier_mask], report.matches[report.inlier_mask])
     return not same and other.score > report.score * (1 + options.labels_margin)
+
+
+def _mirrored(e: Ellipse, cx: float) -> Ellipse:
+    """Ellipses (...) flipped left-right about the column ``cx`` (px)."""
+    center = e.center.copy()
+    center[..., 0] = 2.0 * cx - center[..., 0]
+    return Ellipse(center, e.axes, -e.angle)
+
+
+def _mirror_fits_better(problem: PoseProblem, options: PoseOptions,
+                        location: LocationPrior | None, report: PoseReport) -> bool:
+    """Whether the detections, flipped left-right, are explained clearly better.
+
+    A mirrored frame (a selfie camera, a flipped upload) is the view of the mirrored scene;
+    a layout that is not planar has no true pose that explains it, but a compromise pose
+    may still be significant. Flipped back (about the principal point's column, which also
+    undoes a top-bottom flip up to a roll of 180°), such detections fit the map far better:
+    when the flipped frame's pose scores more than ``labels_margin`` higher and is also the
+    less likely by chance (a lower ``log10_nfa``: a genuine frame with spurious detections
+    can flip into a slightly higher score from more, worse-fitting inliers), the image is
+    mirrored and the answer is refused (``implausible_pose``). Only without an orientation
+    or gravity prior, which the prior checks cover.
+    """
+    cx = float(problem.K[0, 2])
+    pair = None if problem.pair_ellipses is None else _mirrored(problem.pair_ellipses, cx)
+    flipped = replace(problem, ellipses=_mirrored(problem.ellipses, cx), pair_ellipses=pair)
+    other, _ = _estimate(flipped, replace(options, verify=False), None, None, location)
+    return (other.success and other.score > report.score * (1 + options.labels_margin)
+            and other.log10_nfa < report.log10_nfa)
 
 
 def _prior_contradicted(problem: PoseProblem, options: PoseOptions, prior: FloatArray | None,
@@ -621,7 +655,6 @@ def warm_up() -> float:
     from 2 m), with the argument types the service uses, and builds the significance test's
     shape tables (~1 s). Without numba's cache this takes tens of seconds.
     """
-    from service.geometry.ellipse import Ellipse
     from service.geometry.ellipsoid import Ellipsoid, project_ellipsoids
 
     start = time.perf_counter()

@@ -124,6 +124,26 @@ def test_a_frame_of_another_place_is_answered_not_localized_or_far(client: TestC
     assert out["failure_reason"] in ("no_objects_detected", "too_few_correspondences")
 
 
+@pytest.mark.parametrize("flip", [1, 0], ids=["left-right", "top-bottom"])
+def test_the_sample_frame_mirrored_is_not_localized_wrong(client: TestClient,
+                                                          flip: int) -> None:
+    # A selfie camera or a flipped upload: the mirrored scene has no true pose.
+    import cv2
+
+    pixels = cv2.imdecode(np.frombuffer(IMAGE, np.uint8), cv2.IMREAD_COLOR)
+    mirrored = cv2.imencode(".jpg", cv2.flip(pixels, flip))[1].tobytes()
+    r = client.post("/v1/localize", files={"image": ("frame.jpg", mirrored, "image/jpeg")},
+                    data={"request": json.dumps(REQUEST)})
+    assert r.status_code == 200
+    out = r.json()
+    if out["status"] == "localized":
+        error_cm = 100 * np.linalg.norm(np.array(out["pose"]["position"]) - TRUTH["position"])
+        assert error_cm <= STATED["predicted"]["p90_position_cm"], error_cm
+    else:
+        assert out["failure_reason"] in ("implausible_pose", "ambiguous",
+                                         "insufficient_evidence"), out
+
+
 def test_32_concurrent_image_requests_share_the_sessions_safely(client: TestClient) -> None:
     from concurrent.futures import ThreadPoolExecutor
 

@@ -53,6 +53,21 @@ def test_a_mirrored_frame_is_not_posed_under_the_table(frames: list[Frame],
     assert below, "the check would have nothing to refuse"
 
 
+def test_a_mirrored_frame_of_a_layout_with_depth_is_refused_above_the_floor() -> None:
+    # The demo's objects stand at different heights: a mirrored view of them has no exact
+    # pose, and a compromise one among the objects, above the floor, was significant
+    # (frames 13, 21 and 58 of these 60). The same detections flipped back fit far better.
+    scene = load_scene_map(ROOT / "scene_maps" / "demo.json")
+    frames = frames_of(scene, 60, np.random.default_rng(0))
+    for f in (frames[13], frames[21], frames[58]):
+        problem = f.problem(mirrored(f.ellipses, True))
+        assert not estimate_pose(problem).success
+        unchecked = estimate_pose(problem, PoseOptions(verify=False))
+        assert unchecked.success and not right(unchecked, f)  # what the check refuses
+        assert unchecked.cam_from_world.inverse().t[2] > scene.floor
+        assert right(estimate_pose(f.problem()), f)
+
+
 def test_a_flipped_gravity_or_a_turned_orientation_is_refused(frames: list[Frame]) -> None:
     for f in frames:
         report = estimate_pose(f.problem(), None, None, -f.gravity)
