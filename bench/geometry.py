@@ -11,6 +11,8 @@ error against the exact value.
 from __future__ import annotations
 
 import argparse
+from functools import partial
+from typing import Any
 
 import numpy as np
 
@@ -41,7 +43,7 @@ def raster_iou(e1: Ellipse, e2: Ellipse, grid: int = 64) -> np.ndarray:
     pts = np.stack(np.broadcast_arrays(gx[:, :, None], gy[:, None, :]), -1).reshape(len(gx), -1, 2)
     in1 = e1.normalized_radius(pts) < 1
     in2 = e2.normalized_radius(pts) < 1
-    return np.sum(in1 & in2, 1) / np.maximum(np.sum(in1 | in2, 1), 1)
+    return np.asarray(np.sum(in1 & in2, 1) / np.maximum(np.sum(in1 | in2, 1), 1))
 
 
 def bench_iou(rng: np.random.Generator, quick: bool) -> dict[str, object]:
@@ -49,7 +51,7 @@ def bench_iou(rng: np.random.Generator, quick: bool) -> dict[str, object]:
     rows = []
     for n in sizes:
         a, b = overlapping_pairs(rng, n)
-        t = median_seconds(lambda a=a, b=b: ellipse_iou(a, b))
+        t = median_seconds(partial(ellipse_iou, a, b))
         rows.append({"pairs": n, "seconds_per_call": t, "pairs_per_second": n / t})
     a, b = overlapping_pairs(rng, 4096)
     t_exact = median_seconds(lambda: ellipse_iou(a, b))
@@ -71,12 +73,12 @@ def bench_projection(rng: np.random.Generator, quick: bool) -> list[dict[str, fl
     rows = []
     for n in [1, 12, 1000] if quick else [1, 12, 1000, 100000]:
         ellipsoids = random_ellipsoids(rng, n, extent=0.5)
-        t = median_seconds(lambda e=ellipsoids: project_ellipsoids(e, VGA.K, cam_from_world))
+        t = median_seconds(partial(project_ellipsoids, ellipsoids, VGA.K, cam_from_world))
         rows.append({"ellipsoids": n, "seconds_per_call": t, "ellipsoids_per_second": n / t})
     return rows
 
 
-def markdown(iou: dict, proj: list[dict]) -> str:
+def markdown(iou: dict[str, Any], proj: list[dict[str, float]]) -> str:
     lines = ["## Ellipse IoU (exact, batched)", "",
              "| pairs per call | µs per call | pairs / s |", "|---:|---:|---:|"]
     for r in iou["batched"]:

@@ -61,7 +61,7 @@ def _grpc_target() -> str:
 
 
 def _message() -> pb.LocalizeRequest:
-    msg = ParseDict(REQUEST, pb.LocalizeRequest())
+    msg: pb.LocalizeRequest = ParseDict(REQUEST, pb.LocalizeRequest())
     msg.image = IMAGE
     return msg
 

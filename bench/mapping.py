@@ -135,7 +135,7 @@ def evaluate(cases: list[ObjectCase], images: dict[int, dict[str, PosedImage]],
              options: BuildOptions, seed: int) -> list[dict[str, Any]]:
     """Per object: 3D IoU with the reference, fit box IoU, held-out box IoU."""
     rng = np.random.default_rng(seed)
-    rows = []
+    rows: list[dict[str, Any]] = []
     for case in cases:
         ims = images[case.world]
         try:

@@ -28,6 +28,7 @@ import shutil
 import statistics
 import tempfile
 import time
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +37,7 @@ import numpy as np
 
 from bench.common import median_seconds, write_results
 from service.geometry.camera import CameraIntrinsics
+from service.inference.preprocess import read_image
 from service.pipeline.localizer import LocalizeQuery, Localizer
 from service.pipeline.models import load_scene_models, warm_up
 from service.scene.scene_map import load_scene_map
@@ -57,7 +59,7 @@ def stage_table(frames: int) -> tuple[list[dict[str, Any]], float]:
     request = json.loads((ROOT / "examples" / "localize_demo.json").read_text())
     c = request["camera"]
     camera = CameraIntrinsics(c["width"], c["height"], c["fx"], c["fy"], c["cx"], c["cy"])
-    image = cv2.imread(str(ROOT / "examples" / "demo_frame.jpg"), cv2.IMREAD_UNCHANGED)
+    image = read_image(ROOT / "examples" / "demo_frame.jpg", cv2.IMREAD_UNCHANGED)
     rows, added = [], 0.0
     for threads in (1, 2):
         before = rss_mib()
@@ -95,7 +97,7 @@ def breakdown_table(frames: int) -> list[dict[str, Any]]:
     detector, predictor = models.detector, models.predictor
     assert detector is not None and predictor is not None
     data = np.frombuffer((ROOT / "examples" / "demo_frame.jpg").read_bytes(), np.uint8)
-    bgr = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    bgr = read_image(ROOT / "examples" / "demo_frame.jpg")
     rgb = to_rgb(bgr)
     x, _ = detector.input_tensor(rgb)
     feeds = {detector.model.input_names[0]: x}
@@ -148,14 +150,14 @@ def batch_table() -> list[dict[str, Any]]:
     scene = load_scene_map(ROOT / "scene_maps" / "demo.json")
     predictor = load_scene_models(scene, 2).predictor
     assert predictor is not None
-    image = cv2.cvtColor(cv2.imread(str(ROOT / "examples" / "demo_frame.jpg")),
+    image = cv2.cvtColor(read_image(ROOT / "examples" / "demo_frame.jpg", cv2.IMREAD_COLOR),
                          cv2.COLOR_BGR2RGB)
     rng = np.random.default_rng(0)
     rows = []
     for n in (1, 4, 8, 16):
         xy = rng.uniform([50, 50], [550, 400], (n, 2))
         boxes = np.concatenate([xy, xy + rng.uniform(40, 90, (n, 2))], 1)
-        seconds = median_seconds(lambda b=boxes: predictor.predict_heads(image, b), repeats=5)
+        seconds = median_seconds(partial(predictor.predict_heads, image, boxes), repeats=5)
         rows.append({"crops": n, "ms_per_call": 1e3 * seconds,
                      "ms_per_crop": 1e3 * seconds / n})
     return rows
@@ -281,7 +283,7 @@ def flop_table(extra: list[tuple[str, Path, tuple[int, ...]]], rounds: int = 7
     conv_flops = 2.0 * 256 * 256 * 9 * 56 * 56
     x_conv = rng.standard_normal((1, 256, 56, 56)).astype(np.float32)
     out: dict[str, Any] = {"peak": {}, "models": []}
-    rows = []
+    rows: list[dict[str, Any]] = []
     for name, path, shape in models:
         rows.append({"model": name, "path": str(path.relative_to(ROOT)) if
                      path.is_relative_to(ROOT) else path.name,
@@ -294,12 +296,12 @@ def flop_table(extra: list[tuple[str, Path, tuple[int, ...]]], rounds: int = 7
         times: list[list[float]] = [[] for _ in rows]
         shares: list[list[float]] = [[] for _ in rows]
         for _ in range(rounds):
-            peak = conv_flops / median_seconds(lambda s=conv: s.run(None, {"x": x_conv}),
+            peak = conv_flops / median_seconds(partial(conv.run, None, {"x": x_conv}),
                                                repeats=3) / 1e9
             peaks.append(peak)
             for i, (row, session) in enumerate(zip(rows, sessions, strict=True)):
                 feed = {session.get_inputs()[0].name: row["feed"]}
-                seconds = median_seconds(lambda s=session, f=feed: s.run(None, f), repeats=3)
+                seconds = median_seconds(partial(session.run, None, feed), repeats=3)
                 times[i].append(seconds)
                 shares[i].append(row["gflop"] / seconds / peak)
         out["peak"][threads] = statistics.median(peaks)

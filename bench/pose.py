@@ -106,7 +106,8 @@ def opencv(scene: Scene, refine: bool, rng: np.random.Generator) -> Rigid3 | Non
     if refine:
         idx = inliers[:, 0]
         rvec, tvec = cv2.solvePnPRefineLM(world[idx], image[idx], p.K, None, rvec, tvec)
-    return Rigid3(cv2.Rodrigues(rvec)[0], tvec[:, 0])
+    R = np.asarray(cv2.Rodrigues(rvec)[0], np.float64)
+    return Rigid3(R, np.asarray(tvec[:, 0], np.float64))
 
 
 METHODS: dict[str, Method] = {"p1e": p1e, "p1e-2deg": p1e_noisy, "p3p": p3p, "p2e": p2e,
@@ -162,7 +163,7 @@ def timing_table(n: int, seed: int, repeats: int = 3) -> list[dict[str, Any]]:
     per-call ratios to OpenCV on the same frame and round.
     """
     rng = np.random.default_rng(seed + 1)
-    scenes = []
+    scenes: list[Scene] = []
     while len(scenes) < n:
         opts = SceneOptions(distance=(0.5, 3.0), noise_px=2.0, num_outliers=2, min_visible=6)
         scene = make_ellipsoid_scene(rng, opts)
@@ -201,7 +202,7 @@ def _answered(problem: PoseProblem, scene: Scene | None, nfa: float, prior: Any 
     pose, truth = report.cam_from_world, scene.cam_from_world
     right = (np.linalg.norm(pose.origin_of_b_in_a - truth.origin_of_b_in_a) < 0.10
              and rotation_angle_deg(pose.R, truth.R) < 5.0)
-    return True, right
+    return True, bool(right)
 
 
 def significance_table(n: int, seed: int) -> list[dict[str, Any]]:

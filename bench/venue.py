@@ -31,7 +31,7 @@ COMMAND = "make bench-venue"
 
 def _in_ball(rng: np.random.Generator, radius: float) -> np.ndarray:
     d = rng.normal(size=3)
-    return radius * rng.uniform() ** (1 / 3) * d / np.linalg.norm(d)
+    return np.asarray(radius * rng.uniform() ** (1 / 3) * d / np.linalg.norm(d))
 
 
 def run(frames: list[VenueFrame], radius: float | None, seed: int, guided: bool = True

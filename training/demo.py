@@ -142,7 +142,7 @@ def build_demo(options: DemoOptions, work: Path, install: Path) -> dict[str, Any
         report_path.write_text(json.dumps(report, indent=2) + "\n")
 
     _step(work, "evaluate", report_path, timings, evaluate)
-    report = json.loads(report_path.read_text())
+    report: dict[str, Any] = json.loads(report_path.read_text())
     install_demo(options, work, install, report, timings)
     return report
 

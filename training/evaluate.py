@@ -73,13 +73,13 @@ def match_boxes(pred: np.ndarray, pred_labels: Sequence[Any], truth: np.ndarray,
 
     Predictions must come best first; each takes the unused truth box it overlaps most.
     """
-    truth_labels = np.asarray(truth_labels)
+    truth_array = np.asarray(truth_labels)
     used = np.zeros(len(truth), bool)
     out = []
     for i, (b, label) in enumerate(zip(pred, pred_labels, strict=True)):
         if not len(truth):
             break
-        overlap = np.where((truth_labels == label) & ~used, box_iou(b[None], truth), 0.0)
+        overlap = np.where((truth_array == label) & ~used, box_iou(b[None], truth), 0.0)
         j = int(np.argmax(overlap))
         if overlap[j] >= iou:
             used[j] = True

@@ -28,9 +28,12 @@ from training.data.detections import (
 )
 from training.evaluate import match_boxes
 from training.export.onnx_export import export_detector
+from training.models.blocks import in_memory_format
 from training.models.detector import (
+    CenterDetector,
     DetectorConfig,
     DetectorWithDecoding,
+    LiteDetector,
     build_detector,
     detector_loss,
 )
@@ -69,18 +72,20 @@ class DetectorTrainConfig:
         return cls(**{"arch": "centernet-small", **raw})
 
 
-def _batch(items: list[DetectionTargets]) -> tuple[torch.Tensor, ...]:
-    """Images (B, 3, H, W) float in [0, 1], channels-last in memory, then the targets."""
+def _batch(items: list[DetectionTargets]
+           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Images (B, 3, H, W) in [0, 1], channels-last, then heatmap, size, offset, mask."""
     x = torch.tensor(np.stack([t.image for t in items])).permute(0, 3, 1, 2).float() / 255
     x = x.contiguous(memory_format=torch.channels_last)
-    return (x, *(torch.tensor(np.stack([getattr(t, k) for t in items]))
-                 for k in ("heatmap", "size", "offset", "mask")))
+    heatmap, size, offset, mask = (torch.tensor(np.stack([getattr(t, k) for t in items]))
+                                   for k in ("heatmap", "size", "offset", "mask"))
+    return x, heatmap, size, offset, mask
 
 
 def match_counts(pred_boxes: np.ndarray, pred_classes: np.ndarray, true_boxes: np.ndarray,
                  true_classes: np.ndarray, iou: float = 0.5) -> tuple[int, int, int]:
     """(true positives, detections, ground-truth boxes) of one frame (:func:`match_boxes`)."""
-    matches = match_boxes(pred_boxes, pred_classes, true_boxes, true_classes, iou)
+    matches = match_boxes(pred_boxes, list(pred_classes), true_boxes, list(true_classes), iou)
     return len(matches), len(pred_boxes), len(true_boxes)
 
 
@@ -116,15 +121,15 @@ def train_detector(config: DetectorTrainConfig, output: Path, show_progress: boo
     output.mkdir(parents=True, exist_ok=True)
     write_config(output, asdict(config))
     torch.manual_seed(config.seed)
-    net = build_net(config, len(labels)).to(memory_format=torch.channels_last)
+    net = in_memory_format(build_net(config, len(labels)), torch.channels_last)
     size = (config.input_width, config.input_height)
-    augment, images = AugmentOptions(), ImageCache()
+    augment, cache = AugmentOptions(), ImageCache()
 
     def loss_of(rng: np.random.Generator, indices: np.ndarray) -> torch.Tensor:
-        items = [make_example(train_set[j], size, len(labels), rng, images, augment)
+        items = [make_example(train_set[j], size, len(labels), rng, cache, augment)
                  for j in indices]
-        x, *targets = _batch(items)
-        return detector_loss(net(x), *targets)["total"]
+        x, heatmap, size_t, offset, mask = _batch(items)
+        return detector_loss(net(x), heatmap, size_t, offset, mask)["total"]
 
     def describe(line: dict[str, Any]) -> str:
         return (f"loss {line['loss']:.3f}  held-out recall {line['val_recall']:.3f} "
@@ -133,7 +138,7 @@ def train_detector(config: DetectorTrainConfig, output: Path, show_progress: boo
     opt = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=1e-4)
     last = fit(output, net, opt, config.epochs, config.seed, len(train_set), config.batch,
                loss_of, lambda: evaluate(DetectorWithDecoding(net), val_set, config,
-                                         len(labels), images), describe, show_progress,
+                                         len(labels), cache), describe, show_progress,
                config.min_epoch_items)
     path = export(net, config, output / "detector", last)
     if show_progress:
@@ -146,13 +151,14 @@ def scene_labels(scene: SceneMap) -> list[str]:
     return sorted(set(scene.category_id_to_label.values()))
 
 
-def build_net(config: DetectorTrainConfig, num_classes: int) -> torch.nn.Module:
+def build_net(config: DetectorTrainConfig, num_classes: int
+              ) -> LiteDetector | CenterDetector:
     """The network a run's configuration describes (fresh weights)."""
     return build_detector(DetectorConfig(config.input_width, config.input_height, num_classes,
                                          config.width, arch=config.arch))
 
 
-def export(net: torch.nn.Module, config: DetectorTrainConfig, folder: Path,
+def export(net: LiteDetector | CenterDetector, config: DetectorTrainConfig, folder: Path,
            metrics: dict[str, Any]) -> Path:
     """ONNX export (decoding included) with the metadata of the detector contract.
 
@@ -162,7 +168,7 @@ def export(net: torch.nn.Module, config: DetectorTrainConfig, folder: Path,
     scene = load_scene_map(config.map)
     warnings = quality_warnings(metrics)
     announce(warnings, f"the detector in {folder}")
-    return export_detector(DetectorWithDecoding(net.to(memory_format=torch.contiguous_format)),
+    return export_detector(DetectorWithDecoding(in_memory_format(net, torch.contiguous_format)),
                            folder, {
         "labels": scene_labels(scene), "scene": scene.name,
         "score_threshold": config.score_threshold, "training_commit": git_commit(),

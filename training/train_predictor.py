@@ -33,6 +33,7 @@ from service.scene.scene_map import load_scene_map
 from training.data.augment import AugmentOptions
 from training.data.crops import CropTargets, ImageCache, Sample, jitter_box, make_crop, samples
 from training.export.onnx_export import export_ellipse_net
+from training.models.blocks import in_memory_format
 from training.models.ellipse_net import EllipseNet, EllipseNetConfig
 from training.models.loss import multibin_loss
 from training.runs import (
@@ -135,13 +136,13 @@ def train_predictor(config: PredictorConfig, output: Path, show_progress: bool =
     output.mkdir(parents=True, exist_ok=True)
     write_config(output, asdict(config))
     torch.manual_seed(config.seed)
-    net = build_net(config, len(ids)).to(memory_format=torch.channels_last)
+    net = in_memory_format(build_net(config, len(ids)), torch.channels_last)
     mb = MultiBin(config.num_bins, config.overlap)
-    augment, images = AugmentOptions(), ImageCache()
+    augment, cache = AugmentOptions(), ImageCache()
 
     def loss_of(rng: np.random.Generator, indices: np.ndarray) -> torch.Tensor | None:
         crops = [c for c in (make_crop(train_set[j], config.size, mb, rng, augment,
-                                       config.margin, images=images) for j in indices)
+                                       config.margin, images=cache) for j in indices)
                  if c is not None]
         if len(crops) < 2:  # batch norm needs two
             return None
@@ -151,7 +152,7 @@ def train_predictor(config: PredictorConfig, output: Path, show_progress: bool =
 
     last = fit(output, net, torch.optim.Adam(net.parameters(), lr=config.lr), config.epochs,
                config.seed, len(train_set), config.batch, loss_of,
-               lambda: evaluate(net, val_set, config, images), describe_epoch, show_progress,
+               lambda: evaluate(net, val_set, config, cache), describe_epoch, show_progress,
                config.min_epoch_items)
     path = export_predictor(net, config, output / "ellipse_net", last)
     if show_progress:
@@ -175,7 +176,7 @@ def export_predictor(net: EllipseNet, config: PredictorConfig, folder: Path,
     scene = load_scene_map(config.map)
     warnings = quality_warnings(metrics)
     announce(warnings, f"the ellipse predictor in {folder}")
-    return export_ellipse_net(net.to(memory_format=torch.contiguous_format), folder, {
+    return export_ellipse_net(in_memory_format(net, torch.contiguous_format), folder, {
         "object_ids": scene.object_ids.tolist(),
         "labels": [scene.label(o.category_id) for o in scene.objects], "scene": scene.name,
         "margin": config.margin, "overlap": config.overlap, "training_commit": git_commit(),

@@ -1,6 +1,8 @@
-"""Resampling crops for the ellipse predictor (shared by the server and the training data)."""
+"""Reading frames and resampling crops (shared by the server, the tooling and training)."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -27,6 +29,18 @@ def warp_crop(image: np.ndarray, crop_from_image: FloatArray, out_size: int,
         crop = cv2.warpPerspective(image, H, size, dst=out, flags=cv2.INTER_LINEAR,
                                    borderMode=cv2.BORDER_REPLICATE)
     return np.asarray(crop)
+
+
+def read_image(path: Path | str, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
+    """The pixels of an image file as OpenCV decodes them (``flags``: ``cv2.IMREAD_*``).
+
+    Raises:
+        ValueError: the file is missing or not an image OpenCV reads, naming the file.
+    """
+    image = cv2.imread(str(path), flags)
+    if image is None:
+        raise ValueError(f"{path}: not a readable image (missing, or not JPEG/PNG)")
+    return np.asarray(image)
 
 
 def to_rgb(image: np.ndarray) -> np.ndarray:

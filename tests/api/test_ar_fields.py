@@ -11,6 +11,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from fastapi.testclient import TestClient
 from google.protobuf.json_format import ParseDict
@@ -56,13 +58,14 @@ def test_the_field_is_the_same_over_grpc() -> None:
     assert r.status_code == 422 and r.json()["code"] == "invalid_request"
 
 
-def _two_objects(view: int, roll_deg: float) -> tuple[np.ndarray, dict, np.ndarray] | None:
+def _two_objects(view: int, roll_deg: float
+                 ) -> tuple[np.ndarray, dict[str, Any], np.ndarray] | None:
     """A rolled tabletop frame cut to its first two detections of distinct labels.
 
     Returns the true camera centre, the request body and gravity in the camera frame (OpenCV).
     """
     cam, body = frame(view, roll_deg)
-    seen: dict[str, dict] = {}
+    seen: dict[str, dict[str, Any]] = {}
     for d in body["detections"]:
         seen.setdefault(d["label"], d)
     if len(seen) < 2:

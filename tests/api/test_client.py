@@ -11,6 +11,7 @@ import pytest
 
 from service.cli import main
 from service.client import GrpcClient, RestClient, ServiceError
+from service.inference.preprocess import read_image
 from tests.fixtures.api import Live, frame
 
 
@@ -64,7 +65,7 @@ def test_reloc_localize_prints_and_draws(servers: tuple[str, str], tmp_path: Pat
         assert code == 0
         printed = json.loads(capsys.readouterr().out)
         np.testing.assert_allclose(printed["position"], cam.origin_of_b_in_a, atol=1e-6)
-    drawn = cv2.imread(str(out))
+    drawn = read_image(out, cv2.IMREAD_COLOR)
     assert drawn is not None and np.count_nonzero(np.any(drawn != 90, axis=2)) > 500
     # Without detections the image is sent: the hand-made tabletop map has no detector...
     code = main(["localize", str(image), "--intrinsics", "600,600,319.5,239.5",

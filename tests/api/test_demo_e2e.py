@@ -131,6 +131,7 @@ def test_the_sample_frame_mirrored_is_not_localized_wrong(client: TestClient,
     import cv2
 
     pixels = cv2.imdecode(np.frombuffer(IMAGE, np.uint8), cv2.IMREAD_COLOR)
+    assert pixels is not None
     mirrored = cv2.imencode(".jpg", cv2.flip(pixels, flip))[1].tobytes()
     r = client.post("/v1/localize", files={"image": ("frame.jpg", mirrored, "image/jpeg")},
                     data={"request": json.dumps(REQUEST)})

@@ -64,7 +64,7 @@ def test_the_page_localizes_the_sample_like_the_rest_api(live: Live,
     assert {o.get_attribute("value") for o in select.options} == {"demo", "tabletop"}
     select.select_by_value("demo")
     for key in ("fx", "fy", "cx", "cy"):  # prefilled for the bundled sample
-        assert float(by_id(browser, key).get_attribute("value")) == REQUEST["camera"][key]
+        assert float(by_id(browser, key).get_attribute("value") or "nan") == REQUEST["camera"][key]
     by_id(browser, "image-input").send_keys(str(SAMPLE))
     by_id(browser, "localize-button").click()
     wait.until(lambda d: by_id(d, "status").text in ("localized", "not_localized", "error"))

@@ -68,7 +68,7 @@ def test_localize_matches_rest(channel: grpc.Channel) -> None:
         (lambda m: setattr(m, "scene", "nowhere"), grpc.StatusCode.NOT_FOUND, "unknown_scene"),
         (lambda m: m.camera.__setattr__("fx", -1.0), grpc.StatusCode.INVALID_ARGUMENT,
          "invalid_request"),
-        (lambda m: m.ClearField("detections") or setattr(m, "has_detections", False),
+        (lambda m: (m.ClearField("detections"), m.__setattr__("has_detections", False)),
          grpc.StatusCode.INVALID_ARGUMENT, "image_required"),
         (lambda m: m.detections.extend([pb.Detection(label="mug", box=[0, 0, 1, 1])] * 21),
          grpc.StatusCode.RESOURCE_EXHAUSTED, "too_many_detections"),

@@ -26,6 +26,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from service.api.grpc.proto import pb, pb_grpc
 from service.api.settings import Settings
+from service.inference.preprocess import read_image
 from tests.fixtures.api import Live, running
 from tests.fixtures.server import served
 
@@ -79,7 +80,8 @@ def assert_status(exc: pytest.ExceptionInfo[grpc.RpcError], code: grpc.StatusCod
 def message(body: dict[str, Any]) -> pb.LocalizeRequest:
     from google.protobuf.json_format import ParseDict
 
-    return ParseDict(body, pb.LocalizeRequest())
+    parsed: pb.LocalizeRequest = ParseDict(body, pb.LocalizeRequest())
+    return parsed
 
 
 def counted(servers: Live, transport: str, method: str, status: str) -> float:
@@ -98,7 +100,7 @@ def million_label_only_detections() -> bytes:
     """A LocalizeRequest of a million ``{label: "mug"}`` detections, ~7 MB on the wire."""
     head = pb.LocalizeRequest(scene="tabletop", camera=pb.Camera(**CAMERA)).SerializeToString()
     one = pb.LocalizeRequest(detections=[pb.Detection(label="mug")]).SerializeToString()
-    return head + one * 1_000_000
+    return bytes(head + one * 1_000_000)
 
 
 @pytest.mark.slow
@@ -196,8 +198,7 @@ def test_idle_streams_do_not_starve_unary_calls_or_health(servers: Live,
 
     def idle(gate: threading.Event) -> Iterator[pb.LocalizeRequest]:
         gate.wait(30)
-        return
-        yield
+        yield from ()  # a stream that sends nothing
 
     calls = [stub.LocalizeStream(idle(g)) for g in gates]
     try:
@@ -238,8 +239,7 @@ def test_a_stream_idle_too_long_ends_and_streams_are_capped() -> None:
 
         def held(e: threading.Event) -> Iterator[pb.LocalizeRequest]:
             e.wait(10)
-            return
-            yield
+            yield from ()  # a stream that sends nothing
 
         open_calls = [stub.LocalizeStream(held(e)) for e in holds]
         time.sleep(0.2)
@@ -278,7 +278,7 @@ def test_answers_stay_smaller_than_the_limits(servers: Live) -> None:
 
 # --- 500 / UNKNOWN instead of a clear error ------------------------------------------------
 
-INVALID_VALUES = {
+INVALID_VALUES: dict[str, dict[str, Any]] = {
     "orientation 1e200": {"orientation": {"x": 1e200, "y": 0, "z": 0, "w": 1}},
     "k1 -1.5": {"camera": {**CAMERA, "distortion": [-1.5, 0, 0, 0]}},
     "k2 -100": {"camera": {**CAMERA, "distortion": [0, -100, 0, 0]}},
@@ -509,8 +509,8 @@ def test_a_long_scene_name_is_refused_alike(servers: Live, channel: grpc.Channel
 
 def many_scans_jpeg() -> bytes:
     """The sample frame as a progressive JPEG with its last scan repeated 200 times."""
-    ok, buf = cv2.imencode(".jpg", cv2.imread(str(ROOT / "examples" / "demo_frame.jpg")),
-                           [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])
+    frame = read_image(ROOT / "examples" / "demo_frame.jpg", cv2.IMREAD_COLOR)
+    ok, buf = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])
     assert ok
     data = buf.tobytes()
     last = data.rindex(b"\xff\xda")
@@ -567,8 +567,7 @@ def test_streams_are_capped_per_key_and_cancelled_calls_are_not_computed(
 
         def held() -> Iterator[pb.LocalizeRequest]:
             gate.wait(10)
-            return
-            yield
+            yield from ()  # a stream that sends nothing
 
         mine = [stub.LocalizeStream(held(), metadata=alice) for _ in range(2)]
         time.sleep(0.2)

@@ -124,6 +124,9 @@ def test_a_grpc_frame_whose_deadline_passes_while_waiting_is_not_computed(
                         max_queue=4, warm_up=False)
     with running(settings) as live, grpc.insecure_channel(live.grpc) as channel:
         calls: list[float] = []
+        from service.pipeline.localizer import Localizer
+
+        assert isinstance(live.localizer, Localizer)
         original = live.localizer.localize
 
         def slow(query: object) -> object:

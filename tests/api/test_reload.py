@@ -61,7 +61,8 @@ def test_reloads_under_load_fail_no_request(scenes: Path,
     metrics = Metrics()
     registry = build_registry(scenes, None, PoseOptions(), 1, False, metrics)
     settings = Settings(scenes_dir=scenes, onnx_threads=1, warm_up=False)
-    stop, failures, counts = threading.Event(), [], [0]
+    stop, counts = threading.Event(), [0]
+    failures: list[tuple[object, ...]] = []
     with running(settings, registry) as live, grpc.insecure_channel(live.grpc) as channel:
         stub = pb_grpc.RelocalizerStub(channel)
 

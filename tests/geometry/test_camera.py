@@ -62,7 +62,7 @@ def test_undistorted_ellipse_fits_the_undistorted_boundary() -> None:
 
 
 def test_projection_matrix() -> None:
-    cam_from_world = Rigid3(np.eye(3), [0.1, -0.2, 2.0])
+    cam_from_world = Rigid3(np.eye(3), np.array([0.1, -0.2, 2.0]))
     P = projection_matrix(DISTORTED.K, cam_from_world)
     X = np.array([0.3, 0.4, 1.0, 1.0])
     x = P @ X

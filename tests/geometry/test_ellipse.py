@@ -9,15 +9,20 @@ from hypothesis import strategies as st
 
 from service.geometry.ellipse import Ellipse, fit_ellipse, wrap_half_pi
 
-finite = {"allow_nan": False, "allow_infinity": False}
-centers = st.tuples(st.floats(-2000, 2000, **finite), st.floats(-2000, 2000, **finite))
-angles = st.floats(-10, 10, **finite)
+
+def finite(lo: float, hi: float) -> st.SearchStrategy[float]:
+    """Floats in [lo, hi], neither NaN nor infinite."""
+    return st.floats(lo, hi, allow_nan=False, allow_infinity=False)
+
+
+centers = st.tuples(finite(-2000, 2000), finite(-2000, 2000))
+angles = finite(-10, 10)
 
 
 @st.composite
 def ellipses(draw: st.DrawFn, max_ratio: float = 1e3) -> Ellipse:
-    b = draw(st.floats(0.5, 500, **finite))
-    a = b * draw(st.floats(1.0, max_ratio, **finite))
+    b = draw(finite(0.5, 500))
+    a = b * draw(finite(1.0, max_ratio))
     return Ellipse(draw(centers), [a, b], draw(angles))
 
 
@@ -47,7 +52,7 @@ def test_params_dual_params_round_trip(e: Ellipse) -> None:
     assert_same_ellipse(e, Ellipse.from_dual(e.as_dual()))
 
 
-@given(ellipses(max_ratio=50), st.floats(-1e3, 1e3, **finite).filter(lambda s: abs(s) > 1e-3))
+@given(ellipses(max_ratio=50), finite(-1e3, 1e3).filter(lambda s: abs(s) > 1e-3))
 def test_conic_scale_and_sign_do_not_matter(e: Ellipse, s: float) -> None:
     assert_same_ellipse(e, Ellipse.from_conic(s * e.as_conic()))
     assert_same_ellipse(e, Ellipse.from_dual(s * e.as_dual()))
@@ -108,7 +113,7 @@ def test_inscribed_ellipse_of_a_box_touches_its_four_sides() -> None:
     np.testing.assert_allclose(e.axes, [50.0, 20.0])
     assert float(e.angle) == 0.0
     np.testing.assert_allclose(e.box(), box)
-    tall = Ellipse.inscribed_in_box([0.0, 0.0, 10.0, 30.0])
+    tall = Ellipse.inscribed_in_box(np.array([0.0, 0.0, 10.0, 30.0]))
     np.testing.assert_allclose(tall.axes, [15.0, 5.0])
     assert float(tall.angle) == pytest.approx(-np.pi / 2)
     np.testing.assert_allclose(tall.box(), [0, 0, 10, 30], atol=1e-12)
@@ -117,7 +122,7 @@ def test_inscribed_ellipse_of_a_box_touches_its_four_sides() -> None:
 # ------------------------------------------------------------------ transforms
 def _apply_h(H: np.ndarray, p: np.ndarray) -> np.ndarray:
     h = np.concatenate([p, np.ones((*p.shape[:-1], 1))], -1) @ H.T
-    return h[..., :2] / h[..., 2:]
+    return np.asarray(h[..., :2] / h[..., 2:])
 
 
 @given(ellipses(max_ratio=20), st.integers(0, 2**32 - 1))
@@ -222,7 +227,7 @@ def test_invalid_inputs_raise_clear_errors() -> None:
     with pytest.raises(ValueError, match="finite"):
         Ellipse([np.inf, 0], [1.0, 1.0], 0.0)
     with pytest.raises(ValueError, match="box"):
-        Ellipse.inscribed_in_box([10, 0, 5, 5])
+        Ellipse.inscribed_in_box(np.array([10.0, 0, 5, 5]))
     hyperbola = np.diag([1.0, -1.0, -1.0])
     with pytest.raises(ValueError, match="not a real"):
         Ellipse.from_conic(hyperbola)

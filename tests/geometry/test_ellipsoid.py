@@ -105,7 +105,8 @@ def test_sphere_in_front_projects_to_the_known_circle() -> None:
     # Sphere of radius r at distance d on the optical axis: image radius f r / sqrt(d² - r²).
     r, d = 0.2, 2.0
     sphere = Ellipsoid([0.0, 0.0, 0.0], [r, r, r], np.eye(3))
-    cam_from_world = Rigid3(np.eye(3), [0.0, 0.0, d])  # camera at (0, 0, -d), looking at +z
+    # the camera at (0, 0, -d), looking at +z
+    cam_from_world = Rigid3(np.eye(3), np.array([0.0, 0.0, d]))
     e = project_ellipsoids(sphere, VGA.K, cam_from_world).ellipses
     np.testing.assert_allclose(e.center, [VGA.cx, VGA.cy], atol=1e-9)
     np.testing.assert_allclose(e.axes, VGA.fx * r / np.sqrt(d**2 - r**2), rtol=1e-12)
@@ -148,9 +149,9 @@ def test_visibility_flags() -> None:
 # ------------------------------------------------------------------ conventions
 def test_cam_from_world_convention() -> None:
     # A camera at world (0, 0, -2) with identity rotation looks along +z at the origin.
-    cam_from_world = Rigid3(np.eye(3), [0.0, 0.0, 2.0])
+    cam_from_world = Rigid3(np.eye(3), np.array([0.0, 0.0, 2.0]))
     np.testing.assert_allclose(cam_from_world.origin_of_b_in_a, [0.0, 0.0, -2.0])
-    np.testing.assert_allclose(cam_from_world.apply([0.0, 0.0, 0.0]), [0.0, 0.0, 2.0])
+    np.testing.assert_allclose(cam_from_world.apply(np.zeros(3)), np.array([0.0, 0.0, 2.0]))
     # A point at +x in the world appears right of the principal point; +y appears below it.
     np.testing.assert_array_less([VGA.cx, VGA.cy], pixels(cam_from_world, np.array([0.1, 0.1, 0])))
 

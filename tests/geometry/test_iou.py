@@ -100,7 +100,8 @@ def test_tangent_ellipses() -> None:
 @settings(max_examples=50)
 def test_iou_is_invariant_under_affine_maps_and_symmetric(seed: int) -> None:
     rng = np.random.default_rng(seed)
-    a, b = random_ellipses(rng, 2, spread=50)
+    pair = random_ellipses(rng, 2, spread=50)
+    a, b = pair[0], pair[1]
     A = np.hstack([rng.normal(size=(2, 2)), rng.normal(scale=100, size=(2, 1))])
     if abs(np.linalg.det(A[:, :2])) < 0.05:
         return
@@ -123,8 +124,9 @@ def test_batching_broadcasting_and_placeholders(rng: np.random.Generator) -> Non
 
 
 def test_box_iou() -> None:
-    assert float(box_iou([0, 0, 2, 2], [1, 1, 3, 3])) == pytest.approx(1 / 7)
-    assert float(box_iou([0, 0, 1, 1], [2, 2, 3, 3])) == 0.0
+    one, other = np.array([0.0, 0, 2, 2]), np.array([1.0, 1, 3, 3])
+    assert float(box_iou(one, other)) == pytest.approx(1 / 7)
+    assert float(box_iou(np.array([0.0, 0, 1, 1]), np.array([2.0, 2, 3, 3]))) == 0.0
     unit = np.array([0.0, 0.0, 1.0, 1.0])
     assert box_iou(np.tile(unit, (3, 1, 1)), np.tile(unit, (5, 1))).shape == (3, 5)
 

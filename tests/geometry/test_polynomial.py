@@ -37,7 +37,7 @@ def test_random_quartics_match_numpy_roots(rng: np.random.Generator) -> None:
     [0.3, 0.3 + 1e-7, 2.0, 4.0],  # clustered
 ])
 def test_quartics_built_from_known_real_roots(expected: list[float]) -> None:
-    c = np.poly(expected)
+    c = np.asarray(np.poly(expected), np.float64)
     found = real_roots(c[None])[0]
     found = found[np.isfinite(found)]
     assert len(found) == 4

@@ -46,7 +46,8 @@ def test_letterbox_maps_the_frame_into_the_input_centred() -> None:
     corners = np.array([[-0.5, -0.5, 1.0], [639.5, 479.5, 1.0]]) @ A.T
     np.testing.assert_allclose(corners[:, :2], [[-0.5, 39.5], [319.5, 279.5]], atol=1e-12)
     boxes = np.array([[10.0, 20.0, 110.0, 220.0]])
-    np.testing.assert_allclose(map_boxes(map_boxes(boxes, A), np.linalg.inv(A)), boxes)
+    A_inv = np.asarray(np.linalg.inv(A), np.float64)
+    np.testing.assert_allclose(map_boxes(map_boxes(boxes, A), A_inv), boxes)
 
 
 def test_yolo_layout_is_decoded_nms_and_thresholded(tmp_path: Path) -> None:
@@ -66,7 +67,7 @@ def test_yolo_layout_is_decoded_nms_and_thresholded(tmp_path: Path) -> None:
     np.testing.assert_allclose(found.scores, [0.9, 0.6], rtol=1e-6)
     A = letterbox_matrix(640, 480, (320, 320))
     expected = map_boxes(np.array([[80, 110, 120, 170], [81, 112, 123, 170]], float),
-                         np.linalg.inv(A))
+                         np.asarray(np.linalg.inv(A), np.float64))
     np.testing.assert_allclose(found.boxes, expected, atol=1e-4)
     # the transposed YOLO output (1, N, 4 + C) decodes the same
     path_t = constant_graph(tmp_path / "yolo_t", {"output0": cands[None].copy()}, (320, 320),
@@ -87,16 +88,17 @@ def test_boxes_scores_labels_layout_and_stretch(tmp_path: Path) -> None:
     found = Detector(path, threads=1).detect(np.zeros((960, 1280, 3), np.uint8))
     assert found.labels == ("can", "book")  # best first; 0.1 is under the default 0.3
     A = letterbox_matrix(1280, 960, (320, 240), stretch=True)
-    np.testing.assert_allclose(found.boxes, map_boxes(boxes[0, [1, 0]], np.linalg.inv(A)),
+    np.testing.assert_allclose(found.boxes, map_boxes(np.asarray(boxes[0, [1, 0]], np.float64),
+                                                     np.asarray(np.linalg.inv(A), np.float64)),
                                atol=1e-4)
 
 
 def test_outputs_are_found_by_name_whatever_their_order(tmp_path: Path) -> None:
     # torchvision's exported detectors return boxes, labels, scores (in that order)
-    outputs = {"boxes": np.array([[10, 20, 50, 80]], np.float32),
+    outputs: dict[str, np.ndarray] = {"boxes": np.array([[10, 20, 50, 80]], np.float32),
                "labels": np.array([1], np.int64), "scores": np.array([0.9], np.float32)}
-    meta = {"kind": "detector", "layout": "boxes_scores_labels", "input_size": [640, 480],
-            "labels": ["can", "book"]}
+    meta: dict[str, object] = {"kind": "detector", "layout": "boxes_scores_labels",
+                               "input_size": [640, 480], "labels": ["can", "book"]}
     found = Detector(constant_graph(tmp_path / "tv", outputs, (480, 640), meta)).detect(FRAME)
     assert found.labels == ("book",) and found.scores.tolist() == pytest.approx([0.9])
     renamed = {"dets": outputs["boxes"], "cls": outputs["labels"], "conf": outputs["scores"]}

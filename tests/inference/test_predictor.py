@@ -12,7 +12,7 @@ from service.geometry.crop import crop_from_image
 from service.geometry.ellipse import Ellipse
 from service.geometry.multibin import MultiBin
 from service.inference.predictor import EllipsePredictor, decode_ellipses
-from service.inference.preprocess import to_rgb
+from service.inference.preprocess import read_image, to_rgb
 from training.data.crops import Sample, make_crop
 from training.export.onnx_export import export_ellipse_net
 from training.models.ellipse_net import EllipseNet, EllipseNetConfig
@@ -52,7 +52,7 @@ def test_server_predictions_equal_the_training_path(tmp_path: Path,
                        margin=0.1, box=boxes[i]) for i in range(3)]
     expected = predict_in_image(net, [c for c in crops if c is not None], MultiBin(4, 0.2))
     predictor = EllipsePredictor(path, threads=1)
-    frame = to_rgb(cv2.imread(str(image), cv2.IMREAD_UNCHANGED))
+    frame = to_rgb(read_image(image, cv2.IMREAD_UNCHANGED))
     got = predictor.predict(frame, boxes, [11, 12, 11])
     every = predictor.predict_heads(frame, boxes)
     assert every.shape == (3, 2)

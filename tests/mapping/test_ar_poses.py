@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -16,7 +17,7 @@ from tests.fixtures import tabletop
 from tooling.mapping.ar_poses import ZUP_FROM_YUP
 
 
-def as_ar(views: list, column_major: bool = False, noise: float = 0.0,
+def as_ar(views: list[Any], column_major: bool = False, noise: float = 0.0,
           rng: np.random.Generator | None = None) -> list[dict[str, object]]:
     """What an AR session reports for these OpenCV/z-up poses (the inverse conversion)."""
     K = tabletop.CAMERA

@@ -14,6 +14,7 @@ from service.cli import main
 from service.geometry.ellipse import Ellipse
 from service.geometry.ellipsoid import Ellipsoid
 from service.geometry.rigid import Rigid3
+from service.inference.preprocess import read_image
 from service.scene.dataset import PosedImage, load_dataset
 from service.scene.scene_map import SceneMap, SceneObject, load_scene_map
 from service.scene.validation import DocumentError
@@ -97,8 +98,8 @@ def test_annotate_flags_behind_truncated_and_visible_fraction() -> None:
     ), {0: "ball"})
     image = PosedImage("a.jpg", Path("a.jpg"), VGA, Rigid3.identity())
     out = annotate_image(scene, image, keep_hidden=True)
-    by_id = {a.object_id: a for a in out.annotations}
-    assert sorted(by_id) == [0, 1, 2]
+    by_id = {a.object_id: a for a in out.annotations if a.object_id is not None}
+    assert sorted(by_id) == [0, 1, 2] and len(by_id) == len(out.annotations)
     assert by_id[0].extra == {"behind_camera": False, "truncated": False, "visible_fraction": 1.0}
     assert by_id[1].extra == {"behind_camera": True} and by_id[1].ellipse is None
     assert by_id[2].extra["truncated"] and 0.3 < by_id[2].extra["visible_fraction"] < 0.7
@@ -114,7 +115,7 @@ def test_show_writes_a_png_with_both_panels(tmp_path: Path) -> None:
     photo = replace(images[0], path=tmp_path / "000.jpg")
     cv2.imwrite(str(photo.path), np.full((480, 640, 3), 200, np.uint8))
     out = show_map(scene, tmp_path / "map.png", images, photo)
-    png = cv2.imread(str(out))
+    png = read_image(out, cv2.IMREAD_COLOR)
     assert png is not None and png.shape[0] == 700 and png.shape[1] > 900
     # Something was drawn in both panels: colours other than the backgrounds.
     assert np.count_nonzero(np.any(png[:, :900] != 255, axis=2)) > 2000
@@ -146,6 +147,7 @@ def test_the_demo_map_rebuilds_from_its_sources(tmp_path: Path) -> None:
     # every mapping camera stood above the table: the floor is just under the objects
     assert report["support"]["side"] == "above" and rebuilt.ceiling is None
     assert rebuilt.floor == pytest.approx(bundled.floor, abs=1e-6)
+    assert rebuilt.floor is not None
     assert report["support"]["object_bottom_m"] - 0.06 < rebuilt.floor < 0.0
 
 

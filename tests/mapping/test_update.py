@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from service.cli import main
+from service.inference.preprocess import read_image
 from service.pipeline.localizer import LocalizeQuery, Localizer
 from service.pipeline.models import load_scene_models
 from service.scene.dataset import load_dataset
@@ -63,9 +64,9 @@ def test_a_moved_object_is_found_where_it_now_is(new_layout: Path, tmp_path: Pat
     # Frames of the new layout localize against the updated map (image mode, no prior).
     localizer = Localizer({new.name: new}, models={new.name: load_scene_models(new, 1)})
     image = load_dataset(new_layout)[-1]
-    frame = cv2.imread(str(image.path), cv2.IMREAD_UNCHANGED)
+    frame = read_image(image.path, cv2.IMREAD_UNCHANGED)
     result = localizer.localize(LocalizeQuery(image.camera, None, new.name, image=frame))
-    assert result.localized
+    assert result.localized and result.world_from_cam is not None
     assert np.linalg.norm(result.world_from_cam.t - image.cam_from_world.origin_of_b_in_a) < 0.05
 
 

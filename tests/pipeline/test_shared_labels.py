@@ -57,7 +57,7 @@ def test_each_mug_gets_its_own_head_and_the_pose_is_exact() -> None:
                      for i, b in zip(seen, boxes, strict=True))
         result = localizer.localize(LocalizeQuery(K, dets, "tabletop",
                                                   image=np.zeros((480, 640, 3), np.uint8)))
-        assert result.localized
+        assert result.localized and result.world_from_cam is not None
         np.testing.assert_allclose(result.world_from_cam.t, cam.inverse().t, atol=1e-6)
         assert [e.object_id for e in result.ellipses] == [scene.objects[i].object_id
                                                           for i in seen]

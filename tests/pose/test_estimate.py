@@ -90,7 +90,7 @@ def test_degenerate_inputs_return_failure_reports(rng: np.random.Generator) -> N
     # Placeholder (NaN) and needle-thin ellipses are unusable, not fatal.
     weird = Ellipse([[np.nan, np.nan], [300.0, 200.0], [100.0, 100.0]],
                     [[np.nan, np.nan], [200.0, 1e-9], [5.0, 5.0]], [np.nan, 0.3, 0.0])
-    bad = PoseProblem(weird, [0, 0, 1], p.ellipsoids, p.object_labels, p.K)
+    bad = PoseProblem(weird, np.array([0, 0, 1]), p.ellipsoids, p.object_labels, p.K)
     assert not estimate_pose(bad).success
     # Collinear ellipsoid centres (P3P cannot resolve them) and an ellipsoid behind the camera.
     line = Ellipsoid(np.c_[np.linspace(-1, 1, 4), np.zeros((4, 2))], np.full((4, 3), 0.1),
@@ -126,11 +126,11 @@ def test_p2e_fallback_is_bounded(rng: np.random.Generator, monkeypatch: pytest.M
     import service.pose.estimate as estimate_module
 
     calls = []
-    real = estimate_module.p2e
+    real = getattr(estimate_module, "p2e")  # noqa: B009  (the name estimate calls)
 
     def counting(*args: object, **kwargs: object) -> object:
         calls.append(1)
-        return real(*args, **kwargs)  # type: ignore[arg-type]
+        return real(*args, **kwargs)
 
     monkeypatch.setattr(estimate_module, "p2e", counting)
     scene = make_ellipsoid_scene(rng, SceneOptions(num_objects=10, num_labels=2))
@@ -189,7 +189,7 @@ def test_pair_ellipses_must_cover_every_pair() -> None:
     e = Ellipse([[1.0, 2.0]], [[3.0, 2.0]], [0.0])
     ellipsoids = Ellipsoid([[0, 0, 1.0], [0, 1, 1.0]], [[0.1, 0.1, 0.1]] * 2, [np.eye(3)] * 2)
     with pytest.raises(ValueError, match="pair_ellipses"):
-        PoseProblem(e, [0], ellipsoids, [0, 0], VGA.K, pair_ellipses=e)
+        PoseProblem(e, np.array([0]), ellipsoids, np.array([0, 0]), VGA.K, pair_ellipses=e)
 
 
 def test_scoring_cascade_matches_brute_force(rng: np.random.Generator) -> None:

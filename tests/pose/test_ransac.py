@@ -39,7 +39,7 @@ class LineEstimator:
 
     def generate(self, samples: np.ndarray) -> np.ndarray:
         self.seen.extend(tuple(sorted(s)) for s in samples.tolist())
-        return self.values[samples].mean(1)
+        return np.asarray(self.values[samples].mean(1))
 
     def score(self, models: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         inliers = np.abs(self.values[None, :] - models[:, None]) < self.tol
@@ -63,7 +63,7 @@ def test_exhaustive_enumeration_visits_every_sample_once() -> None:
     assert report.exhaustive and report.success
     assert sorted(est.seen) == list(combinations(range(6), 2))
     assert report.num_samples == 15 and report.num_inliers == 4
-    assert abs(float(report.model[0])) < 0.1
+    assert report.model is not None and abs(float(report.model[0])) < 0.1
 
 
 def test_random_sampling_stops_by_the_rule() -> None:

@@ -81,8 +81,8 @@ def test_few_true_detections_among_as_many_spurious_still_localize(
             if not report.success:
                 continue
             pose, truth = report.cam_from_world, frame.cam_from_world
-            right = (np.linalg.norm(pose.origin_of_b_in_a - truth.origin_of_b_in_a) < 0.1
-                     and rotation_angle_deg(pose.R, truth.R) < 5)
+            right = int(np.linalg.norm(pose.origin_of_b_in_a - truth.origin_of_b_in_a) < 0.1
+                        and rotation_angle_deg(pose.R, truth.R) < 5)
             if counter == "with":
                 right_with += right
                 assert report.log10_nfa <= PoseOptions().max_log10_nfa

@@ -19,17 +19,17 @@ from service.pose.estimate import estimate_pose, pairs_in_reach
 from service.pose.scoring import candidate_pairs
 from service.pose.types import LocationPrior
 from tests.fixtures.api import SETTINGS, frame, shared_localizer
-from tooling.venue import make_venue, venue_frame
+from tooling.venue import VenueFrame, make_venue, venue_frame
 
 
 @pytest.fixture(scope="module")
-def frames() -> list:
+def frames() -> list[VenueFrame]:
     rng = np.random.default_rng(3)
     venue = make_venue(rng)
     return [venue_frame(rng, venue) for _ in range(6)]
 
 
-def test_the_prior_keeps_every_true_pair_and_drops_most_others(frames: list) -> None:
+def test_the_prior_keeps_every_true_pair_and_drops_most_others(frames: list[VenueFrame]) -> None:
     rng = np.random.default_rng(0)
     kept, before = [], []
     for f in frames:
@@ -44,7 +44,7 @@ def test_the_prior_keeps_every_true_pair_and_drops_most_others(frames: list) -> 
     assert np.median(kept) < 0.4 * np.median(before)  # measured: ~95 of ~365
 
 
-def test_no_pose_outside_the_prior_is_answered(frames: list) -> None:
+def test_no_pose_outside_the_prior_is_answered(frames: list[VenueFrame]) -> None:
     right = 0
     for f in frames:
         truth = f.cam_from_world.origin_of_b_in_a
@@ -52,7 +52,7 @@ def test_no_pose_outside_the_prior_is_answered(frames: list) -> None:
         if near.success:
             found = near.cam_from_world.origin_of_b_in_a
             assert np.linalg.norm(found - truth - [2.0, 0.0, 0.0]) <= 5.0
-            right += np.linalg.norm(found - truth) < 0.1
+            right += int(np.linalg.norm(found - truth) < 0.1)
         far = estimate_pose(f.problem, location=LocationPrior(truth + [12.0, 0.0, 0.0], 3.0))
         assert not far.success or np.linalg.norm(
             far.cam_from_world.origin_of_b_in_a - truth - [12.0, 0.0, 0.0]) <= 3.0

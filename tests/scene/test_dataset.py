@@ -30,8 +30,8 @@ def test_reference_entries_load_and_paths_resolve(tmp_path: Path) -> None:
     assert images[0].path == tmp_path / "data" / "images" / "000.jpg"
     assert images[0].camera.fx == 600 and images[0].cam_from_world.t.tolist() == [0, 0, 2]
     ann = images[0].annotations[0]
-    assert ann.object_id == 3 and ann.bbox == (10, 20, 110, 80) and ann.extra == {
-        "truncated": False}
+    assert ann.object_id == 3 and ann.bbox == (10.0, 20.0, 110.0, 80.0)
+    assert ann.extra == {"truncated": False}
     assert ann.ellipse is not None and float(ann.ellipse.angle) == pytest.approx(0.1)
     assert images[1].annotations == ()
 

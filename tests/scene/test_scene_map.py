@@ -15,7 +15,8 @@ from service.scene.validation import DocumentError
 
 ROOT = Path(__file__).resolve().parents[2]
 
-REFERENCE = {  # the shape of the reference implementation's files (no format_version)
+# the shape of the reference implementation's files (no format_version)
+REFERENCE: dict[str, Any] = {
     "category_id_to_label": {"0": "0", "1": "1"},
     "objects": [
         {"category_id": 0, "object_id": 0,

@@ -12,6 +12,7 @@ import pytest
 import trimesh
 
 from service.geometry.rigid import Rigid3, rotation_angle_deg
+from service.inference.preprocess import read_image
 from service.scene.dataset import load_dataset
 from tooling.synth import room, tabletop
 from tooling.synth.world import RenderOptions, generate
@@ -39,8 +40,8 @@ def test_dataset_loads_and_boxes_contain_their_masks(rendered: Path) -> None:
     world = json.loads((rendered / "world.json").read_text())
     assert len(world["objects"]) == 5
     for k, im in enumerate(images):
-        assert cv2.imread(str(im.path)).shape == (180, 240, 3)
-        ids = cv2.imread(str(rendered / f"masks/{k:06d}.png"), cv2.IMREAD_UNCHANGED)
+        assert read_image(im.path, cv2.IMREAD_COLOR).shape == (180, 240, 3)
+        ids = read_image(rendered / f"masks/{k:06d}.png", cv2.IMREAD_UNCHANGED)
         assert ids.dtype == np.uint16
         assert {a.object_id for a in im.annotations} == {int(i) - 1 for i in np.unique(ids) if i}
         for a in im.annotations:
@@ -58,12 +59,13 @@ def test_visible_mesh_vertices_project_onto_their_mask(rendered: Path) -> None:
     world = json.loads((rendered / "world.json").read_text())
     checked = 0
     for k, im in enumerate(images):
-        ids = cv2.imread(str(rendered / f"masks/{k:06d}.png"), cv2.IMREAD_UNCHANGED)
-        depth = cv2.imread(str(rendered / f"depth/{k:06d}.png"), cv2.IMREAD_UNCHANGED) / 1000.0
+        ids = read_image(rendered / f"masks/{k:06d}.png", cv2.IMREAD_UNCHANGED)
+        depth = read_image(rendered / f"depth/{k:06d}.png", cv2.IMREAD_UNCHANGED) / 1000.0
         for obj in world["objects"]:
             mesh = trimesh.load(rendered / obj["mesh"], force="mesh", process=False)
             pose = Rigid3.from_matrix(np.array(obj["world_from_object"]))
-            x_cam = im.cam_from_world.apply(pose.apply(np.asarray(mesh.vertices)))
+            vertices = np.asarray(getattr(mesh, "vertices"))  # noqa: B009  (force="mesh")
+            x_cam = im.cam_from_world.apply(pose.apply(vertices))
             uv = im.camera.project(x_cam)
             cols, rows = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
             inside = (cols >= 1) & (cols < 239) & (rows >= 1) & (rows < 179) & (x_cam[:, 2] > 0)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from service.cli import main
+from service.inference.preprocess import read_image
 from service.pipeline.localizer import LocalizeQuery, Localizer
 from service.pipeline.models import load_scene_models
 from service.scene.dataset import load_dataset
@@ -37,8 +38,8 @@ def test_quick_recipe_installs_models_a_map_and_a_sample(tmp_path: Path,
     truth = json.loads((install / "examples" / "demo_frame_truth.json").read_text())
     views = {im.file_name: im for im in load_dataset(work / "annotated.json")}
     assert truth["source"] in views
-    frame = cv2.imread(str(install / "examples" / "demo_frame.jpg"))
-    np.testing.assert_array_equal(frame, cv2.imread(str(views[truth["source"]].path)))
+    frame = read_image(install / "examples" / "demo_frame.jpg", cv2.IMREAD_COLOR)
+    np.testing.assert_array_equal(frame, read_image(views[truth["source"]].path, cv2.IMREAD_COLOR))
     result = Localizer({"demo": scene}, models={"demo": models}).localize(
         LocalizeQuery(views[truth["source"]].camera, None, request["scene"], image=frame))
     assert {"detect", "ellipses", "pose"} <= set(result.timings_ms)

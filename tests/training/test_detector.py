@@ -59,8 +59,9 @@ def test_it_learns_a_few_frames_and_exports_the_same_boxes(tmp_path: Path, arch:
         images.append(img)
         targets.append(t)
     x = torch.tensor(np.stack(images)).permute(0, 3, 1, 2).float() / 255
-    stacked = [torch.tensor(np.stack([getattr(t, k) for t in targets]))
-               for k in ("heatmap", "size", "offset", "mask")]
+    heatmap, sizes, offset, mask = (torch.tensor(np.stack([getattr(t, k) for t in targets]))
+                                    for k in ("heatmap", "size", "offset", "mask"))
+    stacked = (heatmap, sizes, offset, mask)
     net = build_detector(DetectorConfig(96, 64, 1, width=16 if arch == "lite" else 8,
                                         max_detections=10, arch=arch))
     opt = torch.optim.Adam(net.parameters(), lr=3e-3)

@@ -51,6 +51,7 @@ import numpy as np
 from service.geometry.camera import CameraIntrinsics
 from service.geometry.rigid import Rigid3, basis_with_last
 from service.geometry.types import FloatArray
+from service.inference.preprocess import read_image
 from service.scene.dataset import PosedImage
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
@@ -197,9 +198,7 @@ def extract_and_match(folder: Path, names: list[str], options: SfmOptions, work:
     if options.focal_px is not None:
         import cv2
 
-        first = cv2.imread(str(folder / names[0]), cv2.IMREAD_UNCHANGED)
-        if first is None:
-            raise ValueError(f"{folder / names[0]}: not a readable image")
+        first = read_image(folder / names[0], cv2.IMREAD_UNCHANGED)
         h, w = first.shape[:2]
         reader.camera_model = "SIMPLE_PINHOLE"
         # COLMAP's pixel centres are at +0.5: its image centre is (w/2, h/2), ours

@@ -20,6 +20,7 @@ from service.geometry.camera import CameraIntrinsics
 from service.geometry.ellipsoid import project_ellipsoids
 from service.geometry.rigid import Rigid3
 from service.geometry.types import FloatArray
+from service.inference.preprocess import read_image
 from service.scene.dataset import PosedImage
 from service.scene.scene_map import SceneMap
 
@@ -96,9 +97,7 @@ def _draw_frustum(canvas: np.ndarray, viewer: CameraIntrinsics, pose: Rigid3, im
 
 def render_overlay(scene: SceneMap, image: PosedImage) -> np.ndarray:
     """The dataset image with the map's outlines drawn over it (BGR)."""
-    canvas = cv2.imread(str(image.path), cv2.IMREAD_COLOR)
-    if canvas is None:
-        raise FileNotFoundError(f"cannot read image {image.path}")
+    canvas = read_image(image.path, cv2.IMREAD_COLOR)
     proj = project_ellipsoids(scene.ellipsoids, image.camera.K, image.cam_from_world)
     labels = [f"{scene.label(o.category_id)} #{o.object_id}" for o in scene.objects]
     colors = [_COLORS[o.category_id % len(_COLORS)] for o in scene.objects]

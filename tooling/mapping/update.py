@@ -24,7 +24,7 @@ from service.geometry.camera import projection_matrix
 from service.geometry.ellipse import Ellipse
 from service.geometry.ellipsoid import Ellipsoid, project_ellipsoids
 from service.geometry.iou import box_iou
-from service.inference.preprocess import to_rgb
+from service.inference.preprocess import read_image, to_rgb
 from service.pipeline.models import SceneModels
 from service.scene.dataset import PosedImage
 from service.scene.scene_map import SceneMap
@@ -80,9 +80,7 @@ def update_objects(scene: SceneMap, models: SceneModels, images: list[PosedImage
     still = [k for k in range(len(scene.objects)) if k not in moving]
     seen: dict[int, list[tuple[PosedImage, Ellipse]]] = {k: [] for k in moving}
     for im in images:
-        bgr = cv2.imread(str(im.path), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise ValueError(f"{im.path}: not a readable image")
+        bgr = read_image(im.path, cv2.IMREAD_COLOR)
         rgb = to_rgb(bgr)
         found = models.detector.detect(rgb)
         taken: set[int] = set()

@@ -113,7 +113,7 @@ def photometric(rng: np.random.Generator, image: np.ndarray, options: AugmentOpt
                                    ).astype(np.float32)
     if rng.random() < options.p:
         sigma = rng.uniform(0.3, options.max_blur_sigma)
-        img = cv2.GaussianBlur(img, (0, 0), sigma)
+        img = np.asarray(cv2.GaussianBlur(img, (0, 0), sigma), np.float32)
     if options.max_noise > 0 and rng.random() < options.p_degrade:
         img += rng.normal(0.0, rng.uniform(0.5, options.max_noise), img.shape
                           ).astype(np.float32)
@@ -130,6 +130,7 @@ def jpeg_roundtrip(image: np.ndarray, quality: int) -> np.ndarray:
     if not ok:  # pragma: no cover - OpenCV encodes any uint8 image
         return image
     out = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    assert out is not None  # OpenCV decodes what it encoded
     return np.asarray(out.reshape(image.shape))
 
 

@@ -18,7 +18,7 @@ import numpy as np
 from service.geometry.crop import crop_from_image
 from service.geometry.ellipse import Ellipse
 from service.geometry.multibin import MultiBin
-from service.inference.preprocess import warp_crop
+from service.inference.preprocess import read_image, warp_crop
 from service.scene.dataset import PosedImage, load_dataset
 from training.data.augment import (
     AugmentOptions,
@@ -81,9 +81,7 @@ class ImageCache:
         """The BGR image at ``path`` (H, W, 3) uint8."""
         image = self._images.get(path)
         if image is None:
-            image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-            if image is None:
-                raise FileNotFoundError(f"cannot read {path}")
+            image = read_image(path, cv2.IMREAD_COLOR)
             if len(self._images) >= self.max_images:
                 self._images.pop(next(iter(self._images)))
             self._images[path] = image
@@ -97,7 +95,7 @@ def jitter_box(box: np.ndarray, rng: np.random.Generator, sigma: float) -> np.nd
     """A detector-like box: each side moved by N(0, sigma × the box's width or height)."""
     w, h = box[2] - box[0], box[3] - box[1]
     noise = rng.normal(0.0, sigma, 4) * np.array([w, h, w, h])
-    out = box + noise
+    out: np.ndarray = box + noise
     if out[2] - out[0] < 2 or out[3] - out[1] < 2:
         return box
     return out

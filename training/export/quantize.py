@@ -29,7 +29,7 @@ import numpy as np
 
 from service.inference.detector import Detector
 from service.inference.predictor import EllipsePredictor
-from service.inference.preprocess import to_rgb
+from service.inference.preprocess import read_image, to_rgb
 from service.scene.dataset import PosedImage, load_dataset
 from training.runs import held_out_split
 
@@ -41,9 +41,7 @@ def calibration_inputs(model_dir: Path, images: list[PosedImage]) -> Iterator[di
     detector = Detector(path, threads=1) if kind == "detector" else None
     predictor = None if detector is not None else EllipsePredictor(path, threads=1)
     for im in images:
-        bgr = cv2.imread(str(im.path), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise ValueError(f"{im.path}: not a readable image")
+        bgr = read_image(im.path, cv2.IMREAD_COLOR)
         rgb = to_rgb(bgr)
         if detector is not None:
             x, _ = detector.input_tensor(rgb)

@@ -9,7 +9,20 @@ the plain-convolution ones at the same depth.
 
 from __future__ import annotations
 
+from typing import TypeVar
+
+import torch
 from torch import Tensor, nn
+
+NetT = TypeVar("NetT", bound=nn.Module)
+
+
+def in_memory_format(net: NetT, memory_format: torch.memory_format) -> NetT:
+    """``net.to(memory_format=...)`` (channels-last for training, contiguous for export).
+
+    The call is torch's own; its type stubs do not declare that overload.
+    """
+    return net.to(memory_format=memory_format)  # type: ignore[call-overload,no-any-return]
 
 
 def conv_bn(cin: int, cout: int, kernel: int = 3, stride: int = 1, groups: int = 1,
@@ -45,7 +58,7 @@ class InvertedResidual(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         """(B, cin, H, W) → (B, cout, H / stride, W / stride)."""
-        y = self.body(x)
+        y: Tensor = self.body(x)
         return x + y if self.skip else y
 
 

@@ -53,7 +53,7 @@ class DetectorConfig:
     arch: str = "lite"
 
 
-def build_detector(config: DetectorConfig) -> nn.Module:
+def build_detector(config: DetectorConfig) -> LiteDetector | CenterDetector:
     """The network of a configuration (fresh weights): forward gives (logits, size, offset)."""
     if config.input_width % STRIDE or config.input_height % STRIDE:
         raise ValueError(f"input size {config.input_width}x{config.input_height}: width and "
@@ -74,6 +74,9 @@ LITE_STAGES = ((24, 2, 4), (40, 3, 4), (80, 3, 4), (128, 2, 4))
 class LiteDetector(nn.Module):
     """Inverted-residual encoder, a separable feature pyramid to stride 4, one shared head."""
 
+    mean: torch.Tensor  # (1, 3, 1, 1) buffers: ImageNet's normalization
+    std: torch.Tensor
+
     def __init__(self, config: DetectorConfig) -> None:
         super().__init__()
         self.config = config
@@ -89,8 +92,10 @@ class LiteDetector(nn.Module):
         self.stages = nn.ModuleList(stages)
         self.lateral = nn.ModuleList(nn.Conv2d(c, w, 1) for c in chans)
         self.smooth = nn.ModuleList(separable(w, w) for _ in chans[:-1])
-        self.head = nn.Sequential(separable(w, w), nn.Conv2d(w, config.num_classes + 4, 1))
-        nn.init.constant_(self.head[-1].bias[: config.num_classes], -2.19)  # prior 0.1
+        out = nn.Conv2d(w, config.num_classes + 4, 1)
+        assert out.bias is not None
+        nn.init.constant_(out.bias[: config.num_classes], -2.19)  # prior 0.1
+        self.head = nn.Sequential(separable(w, w), out)
         self.register_buffer("mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1))
         self.register_buffer("std", torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1))
 
@@ -120,6 +125,9 @@ def _block(cin: int, cout: int, stride: int) -> nn.Sequential:
 class CenterDetector(nn.Module):
     """Encoder (stride 32) with a U-Net-like decoder back to stride 4, then three heads."""
 
+    mean: torch.Tensor  # (1, 3, 1, 1) buffers: ImageNet's normalization
+    std: torch.Tensor
+
     def __init__(self, config: DetectorConfig) -> None:
         super().__init__()
         self.config = config
@@ -131,9 +139,11 @@ class CenterDetector(nn.Module):
         self.top = nn.Conv2d(chans[4], 4 * w, 1)
         self.smooth = nn.ModuleList(_block(4 * w, 4 * w, 1) for _ in range(3))
         self.heatmap = self._head(4 * w, config.num_classes)
+        heat_out = self.heatmap[-1]
+        assert isinstance(heat_out, nn.Conv2d) and heat_out.bias is not None
         self.size = self._head(4 * w, 2)
         self.offset = self._head(4 * w, 2)
-        nn.init.constant_(self.heatmap[-1].bias, -2.19)  # prior 0.1, as CenterNet
+        nn.init.constant_(heat_out.bias, -2.19)  # prior 0.1, as CenterNet
         self.register_buffer("mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1))
         self.register_buffer("std", torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1))
 
@@ -159,7 +169,7 @@ class CenterDetector(nn.Module):
 class DetectorWithDecoding(nn.Module):
     """The detector plus peak picking: ``boxes`` (B, K, 4), ``scores`` (B, K), ``labels``."""
 
-    def __init__(self, net: nn.Module) -> None:
+    def __init__(self, net: LiteDetector | CenterDetector) -> None:
         super().__init__()
         self.net = net
         c = net.config
@@ -168,7 +178,8 @@ class DetectorWithDecoding(nn.Module):
 
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Images (B, 3, H, W) → the K best peaks as boxes in input px, scores and labels."""
-        return decode_peaks(*self.net(images), self.k)
+        logits, log_size, offset = self.net(images)
+        return decode_peaks(logits, log_size, offset, self.k)
 
 
 def decode_peaks(logits: torch.Tensor, log_size: torch.Tensor, offset: torch.Tensor, k: int

@@ -77,16 +77,16 @@ def _lite_backbone(width: int, grid: int, squeeze: int) -> tuple[nn.Module, int]
 
 
 def _vgg19_backbone(grid: int, squeeze: int) -> tuple[nn.Module, int]:
-    cfg = [64, 64, "M", 128, 128, "M", 256, 256, 256, 256, "M", 512, 512, 512, 512, "M",
-           512, 512, 512, 512, "M"]
+    cfg: list[int | str] = [64, 64, "M", 128, 128, "M", 256, 256, 256, 256, "M",
+                            512, 512, 512, 512, "M", 512, 512, 512, 512, "M"]
     layers: list[nn.Module] = []
     cin = 3
     for v in cfg:
-        if v == "M":
+        if isinstance(v, str):  # "M"
             layers.append(nn.MaxPool2d(2))
         else:
-            layers += [nn.Conv2d(cin, int(v), 3, padding=1), nn.ReLU(inplace=True)]
-            cin = int(v)
+            layers += [nn.Conv2d(cin, v, 3, padding=1), nn.ReLU(inplace=True)]
+            cin = v
     tail, features = _squeeze(512, squeeze, grid)
     return nn.Sequential(*layers, *tail), features
 
@@ -98,6 +98,9 @@ def _mlp(cin: int, hidden: int, cout: int) -> nn.Sequential:
 
 class EllipseNet(nn.Module):
     """Crops (B, 3, S, S) in [0, 1] → per object: centre, axes, bin scores, corrections."""
+
+    mean: torch.Tensor  # (1, 3, 1, 1) buffers: ImageNet's normalization
+    std: torch.Tensor
 
     def __init__(self, config: EllipseNetConfig) -> None:
         super().__init__()

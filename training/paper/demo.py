@@ -27,6 +27,7 @@ import numpy as np
 from service.geometry.ellipse import Ellipse
 from service.geometry.rigid import Rigid3
 from service.inference.predictor import EllipsePredictor
+from service.inference.preprocess import read_image
 from service.pipeline.localizer import Detection, EllipseMode
 from service.pipeline.models import load_scene_models
 from service.scene.dataset import PosedImage, load_dataset
@@ -160,9 +161,10 @@ def _box_methods(ctx: Context, frames: list[PosedImage], noise_px: float = 0.0,
             shifted = np.asarray(box) + rng.uniform(-noise_px, noise_px, 4)
             if shifted[2] - shifted[0] < 2 or shifted[3] - shifted[1] < 2:
                 shifted = np.asarray(box)
-            dets.append(Detection(_label(ctx.scene, oid), tuple(float(v) for v in shifted)))
+            x0, y0, x1, y1 = (float(v) for v in shifted)
+            dets.append(Detection(_label(ctx.scene, oid), (x0, y0, x1, y1)))
             oids.append(oid)
-        image = cv2.imread(str(im.path), cv2.IMREAD_UNCHANGED)
+        image = read_image(im.path, cv2.IMREAD_UNCHANGED)
         for mode in (EllipseMode.PREDICTED, EllipseMode.INSCRIBED):
             out[mode.value].append(frame_errors(localizer, ctx.scene, im, image, tuple(dets),
                                                 mode))
@@ -226,7 +228,7 @@ def mask_fit(ctx: Context) -> dict[str, Any]:
             e = None if mask is None else _mask_ellipse(mask, oid)
             if e is not None:
                 dets.append(Detection(_label(ctx.scene, oid), None, e))
-        image = cv2.imread(str(im.path), cv2.IMREAD_UNCHANGED)
+        image = read_image(im.path, cv2.IMREAD_UNCHANGED)
         fitted.append(frame_errors(localizer, ctx.scene, im, image, tuple(dets),
                               EllipseMode.PREDICTED))
     return {**_box_methods(ctx, ctx.frames), "mask_fit": summary(fitted),
@@ -278,7 +280,7 @@ def linemod_tests(ctx: Context, scene: SceneMap, predictor: EllipsePredictor,
     rows: dict[str, list[dict[str, float]]] = {"predicted": [], "inscribed": []}
     served = {"predicted": 0, "inscribed": 0}
     for im in ctx.frames:
-        rgb = cv2.cvtColor(cv2.imread(str(im.path), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        rgb = cv2.cvtColor(read_image(im.path, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
         truth = im.cam_from_world
         for oid, box in whole_mask_boxes(im):
             tilt = Rotation.from_euler("xyz", rng.uniform(-2, 2, 3), degrees=True).as_matrix()
@@ -286,7 +288,8 @@ def linemod_tests(ctx: Context, scene: SceneMap, predictor: EllipsePredictor,
             k = by_id[oid]
             if own_boxes:
                 projected = project_ellipsoids(scene.ellipsoids[[k]], im.camera.K, truth)
-                box = tuple(float(v) for v in projected.ellipses.box()[0])
+                x0, y0, x1, y1 = (float(v) for v in projected.ellipses.box()[0])
+                box = (x0, y0, x1, y1)
             ellipses = {"predicted": predictor.predict(rgb, np.array([box]), [oid]),
                         "inscribed": Ellipse.inscribed_in_box(np.array([box]))}
             vertices = meshes[oid]

@@ -35,6 +35,7 @@ from typing import Any
 
 import cv2
 
+from service.inference.preprocess import read_image
 from service.pipeline.localizer import Detection, EllipseMode, Localizer, box_detections
 from service.pipeline.models import SceneModels
 from service.scene.dataset import PosedImage, load_dataset, save_dataset
@@ -193,7 +194,7 @@ def _pipeline_errors(scene: SceneMap, models: SceneModels, frames: list[PosedIma
     out: dict[str, list[tuple[float, float]]] = {
         f"{m}{k}": [] for m in ("predicted", "inscribed") for k in (*SETTINGS, "_true_boxes")}
     for im in frames:
-        image = cv2.imread(str(im.path), cv2.IMREAD_UNCHANGED)
+        image = read_image(im.path, cv2.IMREAD_UNCHANGED)
         boxes = box_detections(models.detector.detect(to_rgb(image)))
         prior = im.cam_from_world.R.T  # world_from_cam
         for mode in (EllipseMode.PREDICTED, EllipseMode.INSCRIBED):
