@@ -320,13 +320,19 @@ def _search(problem: PoseProblem, scorer: FrameScorer, options: PoseOptions, sol
     return (report.model if report.success else None), report.num_models, estimator.pool
 
 
-def _plan(n_dets: int, prior: bool, gravity: bool) -> list[Solver]:
-    """The solvers to try, in order, for a frame with n_dets detections that have candidates."""
+def _plan(n_dets: int, prior: bool, gravity: bool,
+          solvers: tuple[Solver, ...] | None = None) -> list[Solver]:
+    """The solvers to try, in order, for a frame with n_dets detections that have candidates.
+
+    ``solvers`` (:attr:`PoseOptions.solvers`) replaces the free-pose choice.
+    """
     if prior:
         return [Solver.P1E] if n_dets >= 1 else []
     if gravity:
         return ([Solver.GRAVITY, Solver.GRAVITY_1E] if n_dets >= 2
                 else [Solver.GRAVITY_1E] if n_dets == 1 else [])
+    if solvers is not None:
+        return [s for s in solvers if n_dets >= MIN_INLIERS[s]]
     return [Solver.P3P, Solver.P2E] if n_dets >= 3 else [Solver.P2E] if n_dets == 2 else []
 
 
@@ -393,7 +399,7 @@ def _estimate(problem: PoseProblem, options: PoseOptions, prior: FloatArray | No
     if location is not None:
         pairs = pairs_in_reach(problem, pairs, location)
     seen = len(set(pairs[:, 0].tolist()))
-    plan = _plan(seen, prior is not None, down_cam is not None)
+    plan = _plan(seen, prior is not None, down_cam is not None, options.solvers)
     if not plan:
         return PoseReport.failure(FailureReason.TOO_FEW_CORRESPONDENCES, D), seen
     problem, pairs, objects = _candidates_only(problem, pairs)

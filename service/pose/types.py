@@ -179,6 +179,9 @@ class PoseOptions:
             this many times the winner's makes the answer ``ambiguous``.
         labels_margin: a label-blind assignment must score this much more (relative) than
             the labelled answer to refute its labels.
+        solvers: without a prior or gravity, the solvers to try in order (each needs its
+            minimal sample: P3P three detections, P2E two); None: P3P then P2E from three
+            detections, P2E from two. ``(Solver.P2E,)`` is the paper's full-pose solver.
     """
 
     min_inlier_iou: float = 0.5
@@ -198,6 +201,7 @@ class PoseOptions:
     verify: bool = True
     ambiguity_ratio: float = 1.5
     labels_margin: float = 0.05
+    solvers: tuple[Solver, ...] | None = None
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first option out of range."""
@@ -215,6 +219,9 @@ class PoseOptions:
             (self.gravity_sigma_deg > 0, "gravity_sigma_deg must be > 0"),
             (self.ambiguity_ratio >= 0, "ambiguity_ratio must be >= 0"),
             (self.labels_margin >= 0, "labels_margin must be >= 0"),
+            (self.solvers is None or (len(self.solvers) > 0 and set(self.solvers) <= {
+                Solver.P3P, Solver.P2E}), "solvers must be None or a non-empty tuple of "
+             "Solver.P3P and Solver.P2E"),
         ]
         for ok, message in checks:
             if not ok:

@@ -120,6 +120,20 @@ def test_greedy_assignment_is_one_to_one() -> None:
 def test_invalid_options_raise() -> None:
     with pytest.raises(ValueError, match="min_inlier_iou"):
         PoseOptions(min_inlier_iou=0.0).validate()
+    with pytest.raises(ValueError, match="solvers"):
+        PoseOptions(solvers=(Solver.P1E,)).validate()
+    with pytest.raises(ValueError, match="solvers"):
+        PoseOptions(solvers=()).validate()
+
+
+def test_the_solvers_option_poses_a_full_frame_with_p2e_alone(rng: np.random.Generator) -> None:
+    # The paper's full pose: P2E on pairs, where the served choice would be P3P.
+    scene = make_ellipsoid_scene(rng, SceneOptions(roll_deg=0, min_visible=5))
+    assert estimate_pose(scene.problem).solver is Solver.P3P
+    report = estimate_pose(scene.problem, PoseOptions(solvers=(Solver.P2E,)))
+    assert report.success and report.solver is Solver.P2E
+    position, angle = errors(report, scene)
+    assert position < 1e-3 and angle < 0.1
 
 
 def test_p2e_fallback_is_bounded(rng: np.random.Generator, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -28,8 +28,9 @@ from service.geometry.ellipse import Ellipse
 from service.geometry.rigid import Rigid3
 from service.inference.predictor import EllipsePredictor
 from service.inference.preprocess import read_image
-from service.pipeline.localizer import Detection, EllipseMode
+from service.pipeline.localizer import Detection, EllipseMode, Localizer
 from service.pipeline.models import load_scene_models
+from service.pose.types import PoseOptions, Solver
 from service.scene.dataset import PosedImage, load_dataset
 from service.scene.scene_map import SceneMap, load_scene_map
 from tooling.mapping.update import update_objects
@@ -139,20 +140,22 @@ def _label(scene: SceneMap, oid: int) -> str:
 
 
 def _box_methods(ctx: Context, frames: list[PosedImage], noise_px: float = 0.0,
-                 seed: int = 0) -> dict[str, dict[str, Any]]:
+                 seed: int = 0, localizer: Localizer | None = None
+                 ) -> dict[str, dict[str, Any]]:
     """Predicted and inscribed ellipses on the same (optionally shifted) mask boxes.
 
     Also ``centre_only``, the ablation: the predicted ellipse's centre (the head of the box's
     true object) with the inscribed ellipse's axes and angle — what the predicted shape adds
     beyond a better centre. ``per_frame`` holds every frame's errors per method, and
-    ``differences`` predicted minus inscribed with bootstrap intervals.
+    ``differences`` predicted minus inscribed with bootstrap intervals. ``localizer``: the
+    context's (the served pose options) unless given.
     """
     from service.inference.preprocess import to_rgb
 
     rng = np.random.default_rng(seed)
     predictor = ctx.models.predictor
     assert predictor is not None
-    localizer = ctx.localizer
+    localizer = localizer or ctx.localizer
     out: dict[str, list[tuple[float, float]]] = {"predicted": [], "inscribed": [],
                                                   "centre_only": []}
     for im in frames:
@@ -186,8 +189,17 @@ def _box_methods(ctx: Context, frames: list[PosedImage], noise_px: float = 0.0,
 
 
 def full_6dof(ctx: Context) -> dict[str, Any]:
-    """§6.3: the full pose, no prior, predicted vs inscribed ellipses on the mask boxes."""
-    return {**_box_methods(ctx, ctx.frames), "paper": PAPER["full_6dof"]}
+    """§6.3: the full pose, no prior, predicted vs inscribed ellipses on the mask boxes.
+
+    Twice: with the served solvers (P3P on the centres, then P2E), and under ``p2e`` with
+    P2E alone, the paper's solver (every pair of detections up to 64 pairs a frame).
+    """
+    p2e = Localizer({ctx.scene.name: ctx.scene},
+                    PoseOptions(solvers=(Solver.P2E,), max_p2e_samples=64),
+                    {ctx.scene.name: ctx.models})
+    return {**_box_methods(ctx, ctx.frames), "p2e": _box_methods(ctx, ctx.frames,
+                                                                 localizer=p2e),
+            "paper": PAPER["full_6dof"]}
 
 
 NOISE_LEVELS = (0.0, 2.0, 5.0, 10.0, 15.0, 20.0)

@@ -120,7 +120,15 @@ def _section(name: str, r: dict[str, Any]) -> list[str]:
         lines += ["", f"![box noise]({r['plot']})"]
     else:
         methods = [m for m in ("predicted", "inscribed", "centre_only", "mask_fit") if m in r]
-        lines += _rate_table({m: r[m] for m in methods}, POSE_KEYS, paper)
+        rows = {m: r[m] for m in methods}
+        if "p2e" in r:  # the paper's solver: its figures beside these rows, not the P3P ones
+            rows = {f"{m}, P3P (served)": v for m, v in rows.items()}
+            rows.update({m: r["p2e"][m] for m in ("predicted", "inscribed", "centre_only")
+                         if m in r["p2e"]})
+        lines += _rate_table(rows, POSE_KEYS, paper)
+        if "p2e" in r:
+            lines += ["", "Rows without a solver name: P2E alone, the paper's solver; "
+                      "`P3P (served)`: the service's own choice on the same frames."]
         if name == "new_configuration":
             truth = r.get("true_moves_m", {})
             lines += ["", "With the old map: predicted " + _cell(r["old_map"]["predicted"])
@@ -129,7 +137,11 @@ def _section(name: str, r: dict[str, Any]) -> list[str]:
                           f"object {m['object_id']} {100 * m['moved_m']:.1f} / "
                           f"{100 * truth.get(str(m['object_id']), float('nan')):.1f} cm"
                           for m in r["moved"]) + "."]
-        lines += _differences(r.get("differences", {}), PREDICTED_MINUS_INSCRIBED)
+        lines += _differences(r.get("differences", {}), PREDICTED_MINUS_INSCRIBED + (
+            ", P3P (served)" if "p2e" in r else ""))
+        if "p2e" in r:
+            lines += _differences(r["p2e"].get("differences", {}),
+                                  PREDICTED_MINUS_INSCRIBED + ", P2E")
         lines += _differences(r.get("differences_centre_only", {}),
                               "Predicted minus centre only (the predicted shape's share)")
     if paper.get("why_different"):
