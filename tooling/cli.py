@@ -191,13 +191,18 @@ def _map_update(args: argparse.Namespace) -> int:
     from service.pipeline.models import load_scene_models
     from tooling.mapping.update import update_objects
 
-    try:
-        ids = [int(v) for v in args.objects.split(",") if v.strip()]
-    except ValueError as exc:
-        raise ValueError(f"--objects must be ID,ID,... got {args.objects!r}") from exc
+    ids = None
+    if args.objects is not None:
+        try:
+            ids = [int(v) for v in args.objects.split(",") if v.strip()]
+        except ValueError as exc:
+            raise ValueError(f"--objects must be ID,ID,... got {args.objects!r}") from exc
     scene = load_scene_map(args.map)
     updated, moved = update_objects(scene, load_scene_models(scene, 0),
                                     load_dataset(args.dataset), ids)
+    if not moved:
+        sys.stderr.write("no object moved: every object's predicted ellipses match its "
+                         "projection (median IoU >= 0.6)\n")
     save_scene_map(updated, args.output)
     if args.report:
         Path(args.report).write_text(json.dumps({"map": str(args.output), "objects": [
@@ -376,7 +381,9 @@ def _add_map_commands(sub: Any) -> None:
                     "Rubino's closed form; write the map with them (the others unchanged).")
     update.add_argument("--map", required=True, help="scene map JSON (with its models)")
     update.add_argument("--dataset", required=True, help="posed frames of the new layout")
-    update.add_argument("--objects", required=True, help="moved object ids: ID,ID,...")
+    update.add_argument("--objects", help="moved object ids: ID,ID,... (default: found from "
+                        "the frames, each object whose predicted ellipses no longer match its "
+                        "projection)")
     update.add_argument("--output", required=True, help="the updated scene map to write "
                         "(over --map: the service reloads it with --watch or SIGHUP)")
     update.add_argument("--report", help="also write the per-object report (JSON) here")

@@ -70,6 +70,21 @@ def test_a_moved_object_is_found_where_it_now_is(new_layout: Path, tmp_path: Pat
     assert np.linalg.norm(result.world_from_cam.t - image.cam_from_world.origin_of_b_in_a) < 0.05
 
 
+def test_the_moved_object_is_found_without_being_named(new_layout: Path, tmp_path: Path) -> None:
+    from tooling.mapping.update import find_moved
+
+    old = load_scene_map(ROOT / "scene_maps" / "demo.json")
+    images = load_dataset(new_layout)
+    evidence = find_moved(old, load_scene_models(old, 1), images)
+    print(f"found moved (object: median best ellipse IoU): {evidence}")
+    assert sorted(evidence) == [OBJECT]
+    out = tmp_path / "demo.json"
+    assert main(["map", "update", "--map", str(ROOT / "scene_maps" / "demo.json"),
+                 "--dataset", str(new_layout), "--output", str(out)]) == 0
+    found = load_scene_map(out).objects[OBJECT].ellipsoid.center
+    assert np.linalg.norm(found - old.objects[OBJECT].ellipsoid.center - MOVE) < 0.02
+
+
 def test_bad_requests_are_data_errors(tmp_path: Path) -> None:
     demo = str(ROOT / "scene_maps" / "demo.json")
     tabletop = str(ROOT / "scene_maps" / "tabletop.json")

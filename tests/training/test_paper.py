@@ -55,6 +55,14 @@ def test_quick_paper_run_writes_its_tables_and_resumes(tmp_path: Path) -> None:
     for name, result in experiments.items():
         train, test = set(result["splits"]["train"]), set(result["splits"]["test"])
         assert train and test and not train & test, name
+    # The paper's own solver beside the served one; the moved objects found, not named.
+    assert "median_position_cm" in experiments["full_6dof"]["p2e"]["predicted"]
+    assert "median_position_cm" in experiments["full_6dof"]["p2e"]["differences"]
+    moved = experiments["new_configuration"]
+    assert set(moved["truly_moved"]) == {0, 4, 7}
+    assert {str(k) for k in moved["found_moved"]} <= {"0", "4", "7"}
+    assert set(moved["single_object"]) == {"0", "4", "7"}
+    assert "inscribed" in moved["box_rebuilt_map"]
     for name in ("full_6dof", "mask_fit", "new_configuration"):
         diff = experiments[name]["differences"]["median_position_cm"]
         assert set(diff) == {"difference", "low", "high"}, name

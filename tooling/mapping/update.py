@@ -6,8 +6,18 @@ projects to — the outline, not the inscribed ellipse — so Rubino's closed fo
 (:mod:`tooling.mapping.reconstruct`) on those ellipses rebuilds each moved ellipsoid
 directly, with no box refinement and no new training. The other objects stay as they are.
 
+Which objects moved (:func:`find_moved`), unless the caller names them: in each frame, every
+object whose projection lies whole in the image is compared with the detections of its
+label — the predictor's ellipse for that object on each box, against the object's projected
+ellipse; an object whose best ellipse IoU has a median under ``min_iou`` over those frames,
+or that no detection matches in most of them, has moved (or turned: the 3D-aware ellipse
+follows the object's outline, which a turned object changes even where its box stays).
+
 Which detection is the moved object, in each frame: a box of its label that no unmoved
 object of that label explains (box IoU >= 0.5 with its projection), the best-scored one.
+``from_boxes=True`` rebuilds from the ellipses inscribed in those boxes instead of the
+predicted ones: the box-based update (Gaudillière et al.'s ellipsoids from boxes), the
+baseline the paper compares with.
 The report gives, per object, the views used and how far its centre moved; the output is a
 new scene-map file that the service picks up on reload (``SIGHUP`` or ``--watch``).
 """
@@ -62,9 +72,56 @@ def _unexplained(boxes: np.ndarray, labels: tuple[str, ...], label: str, scene: 
                                          known).max() < 0.5]
 
 
+def _whole_in_view(scene: SceneMap, image: PosedImage) -> tuple[np.ndarray, Ellipse]:
+    """Indices of the objects projected whole inside ``image``, and their ellipses."""
+    proj = project_ellipsoids(scene.ellipsoids, image.camera.K, image.cam_from_world)
+    boxes = proj.ellipses.box()
+    w, h = image.camera.width, image.camera.height
+    inside = (np.asarray(proj.valid, bool) & (boxes[:, 0] >= 0) & (boxes[:, 1] >= 0)
+              & (boxes[:, 2] <= w) & (boxes[:, 3] <= h))
+    return np.flatnonzero(inside), proj.ellipses
+
+
+def find_moved(scene: SceneMap, models: SceneModels, images: list[PosedImage],
+               min_iou: float = 0.6) -> dict[int, float]:
+    """Object id -> median best ellipse IoU, for the objects that moved (see the module).
+
+    An object seen whole in fewer than three frames is not judged (it stays).
+    """
+    from service.geometry.iou import ellipse_iou
+
+    if models.detector is None or models.predictor is None:
+        raise ValueError(f"scene {scene.name!r}: map update needs its detector and predictor")
+    best: dict[int, list[float]] = {k: [] for k in range(len(scene.objects))}
+    for im in images:
+        rgb = to_rgb(read_image(im.path, cv2.IMREAD_COLOR))
+        found = models.detector.detect(rgb)
+        seen, projected = _whole_in_view(scene, im)
+        for k in seen:
+            obj = scene.objects[k]
+            picks = [i for i, lab in enumerate(found.labels)
+                     if lab == scene.label(obj.category_id)]
+            if not picks:
+                best[int(k)].append(0.0)
+                continue
+            ellipses = models.predictor.predict(rgb, found.boxes[picks],
+                                                [int(obj.object_id)] * len(picks))
+            if im.camera.has_distortion:
+                ellipses = Ellipse.stack([im.camera.undistort_ellipse(ellipses[j])
+                                          for j in range(len(picks))])
+            ious = ellipse_iou(ellipses, projected[int(k)])
+            best[int(k)].append(float(np.max(ious)))
+    return {int(scene.objects[k].object_id): float(np.median(v)) for k, v in best.items()
+            if len(v) >= 3 and float(np.median(v)) < min_iou}
+
+
 def update_objects(scene: SceneMap, models: SceneModels, images: list[PosedImage],
-                   object_ids: list[int]) -> tuple[SceneMap, list[MovedObject]]:
-    """The scene with ``object_ids`` rebuilt from the predictor's ellipses in ``images``.
+                   object_ids: list[int] | None = None, from_boxes: bool = False
+                   ) -> tuple[SceneMap, list[MovedObject]]:
+    """The scene with ``object_ids`` (None: :func:`find_moved`'s) rebuilt from ``images``.
+
+    From the predictor's ellipses, or with ``from_boxes`` from the ellipses inscribed in the
+    detector's boxes (the box-based baseline).
 
     Raises:
         ValueError: an unknown object, a scene without detector or predictor, or an object
@@ -72,6 +129,8 @@ def update_objects(scene: SceneMap, models: SceneModels, images: list[PosedImage
     """
     if models.detector is None or models.predictor is None:
         raise ValueError(f"scene {scene.name!r}: map update needs its detector and predictor")
+    if object_ids is None:
+        object_ids = sorted(find_moved(scene, models, images))
     index = {int(o.object_id): k for k, o in enumerate(scene.objects)}
     unknown = sorted(set(object_ids) - set(index))
     if unknown:
@@ -91,8 +150,9 @@ def update_objects(scene: SceneMap, models: SceneModels, images: list[PosedImage
             if not free:
                 continue
             taken.add(free[0])
-            ellipse = models.predictor.predict(rgb, found.boxes[free[0]][None],
-                                               [int(scene.objects[k].object_id)])
+            ellipse = (Ellipse.inscribed_in_box(found.boxes[free[0]][None]) if from_boxes
+                       else models.predictor.predict(rgb, found.boxes[free[0]][None],
+                                                     [int(scene.objects[k].object_id)]))
             if im.camera.has_distortion:
                 ellipse = Ellipse.stack([im.camera.undistort_ellipse(ellipse[0])])
             seen[k].append((im, ellipse))

@@ -29,7 +29,7 @@ from service.geometry.rigid import Rigid3
 from service.inference.predictor import EllipsePredictor
 from service.inference.preprocess import read_image
 from service.pipeline.localizer import Detection, EllipseMode, Localizer
-from service.pipeline.models import load_scene_models
+from service.pipeline.models import SceneModels, load_scene_models
 from service.pose.types import PoseOptions, Solver
 from service.scene.dataset import PosedImage, load_dataset
 from service.scene.scene_map import SceneMap, load_scene_map
@@ -101,18 +101,39 @@ def prepare(output: Path, quick: bool) -> Context:
     return Context(output, quick, scene, load_scene_models(scene, 0), frames)
 
 
-def render_demo(cameras: list[Rigid3], out: Path, moved: dict[int, np.ndarray] | None = None
-                ) -> list[PosedImage]:
-    """The demo world (objects moved by ``moved``: id -> translation) seen from cameras."""
+#: An object's move: a translation (m, world) and a turn (deg) about the vertical through its
+#: origin; a bare translation is accepted too.
+Move = tuple[np.ndarray, float] | np.ndarray
+
+
+def _move(move: Move) -> Rigid3:
+    """The world-frame motion of a :data:`Move` about the object's origin (its rotation, shift)."""
+    from scipy.spatial.transform import Rotation
+
+    shift, yaw = (move, 0.0) if isinstance(move, np.ndarray) else move
+    return Rigid3(Rotation.from_euler("z", yaw, degrees=True).as_matrix(),
+                  np.asarray(shift, np.float64))
+
+
+def _demo_world() -> Any:
+    """The demo recipe's world (``reloc synth tabletop --views 400 --seed 7``)."""
     from tooling.synth import tabletop
+
+    return tabletop.build_world(tabletop.TabletopOptions(DEMO_VIEWS, seed=DEMO_SEED))
+
+
+def render_demo(cameras: list[Rigid3], out: Path, moved: dict[int, Move] | None = None
+                ) -> list[PosedImage]:
+    """The demo world (objects moved by ``moved``: id -> :data:`Move`) seen from cameras."""
     from tooling.synth.world import RenderOptions, generate
 
     if not (out / "dataset.json").exists():
-        world = tabletop.build_world(tabletop.TabletopOptions(DEMO_VIEWS, seed=DEMO_SEED))
-        for oid, shift in (moved or {}).items():
+        world = _demo_world()
+        for oid, move in (moved or {}).items():
             o = world.objects[oid]
-            pose = o.world_from_object
-            world.objects[oid] = replace(o, world_from_object=Rigid3(pose.R, pose.t + shift))
+            pose, motion = o.world_from_object, _move(move)
+            world.objects[oid] = replace(o, world_from_object=Rigid3(
+                motion.R @ pose.R, pose.t + motion.t))
         generate(world, cameras, RenderOptions(640, 480, 580.0, seed=DEMO_SEED), out,
                  progress=False)
     return load_dataset(out / "dataset.json")
@@ -139,6 +160,9 @@ def _label(scene: SceneMap, oid: int) -> str:
     return scene.label(obj.category_id)
 
 
+Errors = dict[str, list[tuple[float, float]]]
+
+
 def _box_methods(ctx: Context, frames: list[PosedImage], noise_px: float = 0.0,
                  seed: int = 0, localizer: Localizer | None = None
                  ) -> dict[str, dict[str, Any]]:
@@ -150,6 +174,21 @@ def _box_methods(ctx: Context, frames: list[PosedImage], noise_px: float = 0.0,
     ``differences`` predicted minus inscribed with bootstrap intervals. ``localizer``: the
     context's (the served pose options) unless given.
     """
+    return _summarized(_box_errors(ctx, frames, noise_px, seed, localizer), seed)
+
+
+def _summarized(out: Errors, seed: int) -> dict[str, dict[str, Any]]:
+    """:func:`_box_errors`' lists as summaries, per-frame values and paired differences."""
+    return {**{k: summary(v) for k, v in out.items()},
+            "per_frame": {k: per_frame(v) for k, v in out.items()},
+            "differences": paired_differences(out["predicted"], out["inscribed"], seed),
+            "differences_centre_only": paired_differences(out["predicted"],
+                                                          out["centre_only"], seed)}
+
+
+def _box_errors(ctx: Context, frames: list[PosedImage], noise_px: float = 0.0,
+                seed: int = 0, localizer: Localizer | None = None) -> Errors:
+    """Each frame's (position cm, orientation deg) per method of :func:`_box_methods`."""
     from service.inference.preprocess import to_rgb
 
     rng = np.random.default_rng(seed)
@@ -181,11 +220,7 @@ def _box_methods(ctx: Context, frames: list[PosedImage], noise_px: float = 0.0,
                           for i, d in enumerate(dets))
         out["centre_only"].append(frame_errors(localizer, ctx.scene, im, image, mixed,
                                                EllipseMode.PREDICTED))
-    return {**{k: summary(v) for k, v in out.items()},
-            "per_frame": {k: per_frame(v) for k, v in out.items()},
-            "differences": paired_differences(out["predicted"], out["inscribed"], seed),
-            "differences_centre_only": paired_differences(out["predicted"],
-                                                          out["centre_only"], seed)}
+    return out
 
 
 def full_6dof(ctx: Context) -> dict[str, Any]:
@@ -339,31 +374,98 @@ def linemod_tests(ctx: Context, scene: SceneMap, predictor: EllipsePredictor,
     return out
 
 
-MOVED = {0: np.array([0.06, -0.08, 0.0]), 4: np.array([-0.05, 0.07, 0.0])}
+#: The new layout: two objects slid across the board, the bunny turned 90° where it sits
+#: (its footprint is twice as long as it is wide, so its outline changes; the book's, nearly
+#: square, would hardly change).
+MOVED: dict[int, Move] = {0: (np.array([0.06, -0.08, 0.0]), 0.0),
+                          4: (np.array([-0.05, 0.07, 0.0]), 0.0),
+                          7: (np.zeros(3), 90.0)}
+
+
+def _true_centres(scene: SceneMap) -> dict[int, np.ndarray]:
+    """Where the map's old ellipsoid centre of each moved object went (m, world)."""
+    world = _demo_world()
+    by_id = {int(o.object_id): o for o in scene.objects}
+    out = {}
+    for oid, move in MOVED.items():
+        origin, motion = world.objects[oid].world_from_object.t, _move(move)
+        out[oid] = motion.R @ (by_id[oid].ellipsoid.center - origin) + origin + motion.t
+    return out
+
+
+def _single_object(scene: SceneMap, models: SceneModels, frames: list[PosedImage], oid: int,
+                   mode: EllipseMode) -> dict[str, Any]:
+    """One moved object alone per frame (its mask box), the orientation exact: P1E's errors."""
+    localizer = Localizer({scene.name: scene}, PoseOptions(max_log10_nfa=float("inf"),
+                                                           verify=False),
+                          {scene.name: models})
+    errors = []
+    for im in frames:
+        boxes = dict(whole_mask_boxes(im))
+        if oid not in boxes:
+            continue
+        x0, y0, x1, y1 = (float(v) for v in boxes[oid])
+        det = (Detection(_label(scene, oid), (x0, y0, x1, y1)),)
+        errors.append(frame_errors(localizer, scene, im, read_image(im.path), det, mode,
+                                   orientation=im.cam_from_world.R.T))
+    return summary(errors)
 
 
 def new_configuration(ctx: Context) -> dict[str, Any]:
     """§6.4.4: objects moved after training; the map updated from the predictor, no retraining.
 
-    The demo world with two objects moved; ``reloc map update`` on a few posed frames of the
-    new layout (training views of the recipe), then held-out views of the new layout
-    localized with the old map and with the updated one, predicted vs inscribed.
+    The demo world with two objects slid and one turned (:data:`MOVED`). ``reloc map update``
+    on posed frames of the new layout (training views of the recipe) finds by itself which
+    objects moved (:func:`~tooling.mapping.update.find_moved`) and rebuilds them from the
+    predicted ellipses; the baseline's map is rebuilt from the detector's boxes (their
+    inscribed ellipses), as a box-based method would. Held-out views of the new layout are
+    localized with the old map and with each rebuilt one; the experiment's rows pair the
+    predicted ellipses on the predictor-rebuilt map with the inscribed ones on the
+    box-rebuilt map. ``single_object``: each moved object alone, orientation exact.
     """
+    from tooling.mapping.update import find_moved
+
     cameras = demo_cameras()
     train = [c for i, c in enumerate(cameras) if i % HELD_OUT_EVERY][: 16 if ctx.quick else 24]
     held = cameras[::HELD_OUT_EVERY][: 12 if ctx.quick else 80]
-    posed = render_demo(train, ctx.output / "moved_update", MOVED)
-    test = render_demo(held, ctx.output / "moved_test", MOVED)
-    updated, moves = update_objects(ctx.scene, ctx.models, posed, sorted(MOVED))
-    out: dict[str, Any] = {"moved": [m.as_dict() for m in moves],
-                           "true_moves_m": {str(k): float(np.linalg.norm(v))
-                                            for k, v in MOVED.items()}}
-    for name, scene in (("old_map", ctx.scene), ("updated_map", updated)):
-        sub = Context(ctx.output, ctx.quick, scene, ctx.models, test)
-        out[name] = _box_methods(sub, test)
-    for key in ("predicted", "inscribed", "centre_only", "per_frame", "differences",
-                "differences_centre_only"):
-        out[key] = out["updated_map"][key]  # the experiment's result: with the updated map
+    posed = render_demo(train, ctx.output / "moved_layout_update", MOVED)
+    test = render_demo(held, ctx.output / "moved_layout_test", MOVED)
+    found = find_moved(ctx.scene, ctx.models, posed)
+    updated, moves = update_objects(ctx.scene, ctx.models, posed, sorted(found))
+    boxed, box_moves = update_objects(ctx.scene, ctx.models, posed, sorted(found),
+                                      from_boxes=True)
+    truth = _true_centres(ctx.scene)
+    old_centres = {int(o.object_id): o.ellipsoid.center for o in ctx.scene.objects}
+
+    def centre_error_cm(scene: SceneMap, oid: int) -> float:
+        centre = next(o.ellipsoid.center for o in scene.objects if int(o.object_id) == oid)
+        return round(100 * float(np.linalg.norm(centre - truth[oid])), 2)
+
+    out: dict[str, Any] = {
+        "truly_moved": sorted(MOVED), "found_moved": {str(k): round(v, 3)
+                                                      for k, v in found.items()},
+        "moved": [m.as_dict() for m in moves], "moved_from_boxes": [m.as_dict()
+                                                                    for m in box_moves],
+        "true_moves_m": {str(k): float(np.linalg.norm(truth[k] - old_centres[k]))
+                         for k in MOVED},
+        "centre_error_cm": {str(k): {"predicted": centre_error_cm(updated, k),
+                                     "from_boxes": centre_error_cm(boxed, k),
+                                     "old_map": centre_error_cm(ctx.scene, k)}
+                            for k in MOVED}}
+    errors = {name: _box_errors(Context(ctx.output, ctx.quick, scene, ctx.models, test), test)
+              for name, scene in (("old_map", ctx.scene), ("updated_map", updated),
+                                  ("box_rebuilt_map", boxed))}
+    for name, e in errors.items():
+        out[name] = {k: summary(v) for k, v in e.items()}
+    paired = {"predicted": errors["updated_map"]["predicted"],
+              "inscribed": errors["box_rebuilt_map"]["inscribed"],
+              "centre_only": errors["updated_map"]["centre_only"]}
+    out.update(_summarized(paired, 0))
+    out["single_object"] = {str(k): {
+        "predicted": _single_object(updated, ctx.models, test, k, EllipseMode.PREDICTED),
+        "inscribed": _single_object(boxed, ctx.models, test, k, EllipseMode.INSCRIBED),
+        "predicted_old_map": _single_object(ctx.scene, ctx.models, test, k,
+                                            EllipseMode.PREDICTED)} for k in MOVED}
     return out
 
 

@@ -89,6 +89,33 @@ def _near_far(r: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _new_configuration(r: dict[str, Any]) -> list[str]:
+    """The moved-objects experiment's text: what the update found, and each object alone."""
+    truth = r.get("true_moves_m", {})
+    found = r.get("found_moved", {})
+    lines = ["", "Predicted rows: the map rebuilt from the predicted ellipses; inscribed rows: "
+             "the map rebuilt from the detector's boxes. With the old map: predicted "
+             + _cell(r["old_map"]["predicted"]) + ", inscribed "
+             + _cell(r["old_map"]["inscribed"]) + ".",
+             "", f"Truly moved: objects {', '.join(map(str, r.get('truly_moved', [])))}; "
+             "found by the update (median ellipse IoU with the old projection): "
+             + (", ".join(f"{k} ({v:.2f})" for k, v in found.items()) or "none") + "."]
+    errors = r.get("centre_error_cm", {})
+    if errors:
+        lines += ["", "| moved object | true move cm | centre error, predicted rebuild cm | "
+                  "from boxes cm | old map cm |", "|---:|---:|---:|---:|---:|"]
+        lines += [f"| {k} | {100 * truth.get(k, float('nan')):.1f} | {e['predicted']:.2f} | "
+                  f"{e['from_boxes']:.2f} | {e['old_map']:.2f} |" for k, e in errors.items()]
+    single = r.get("single_object", {})
+    if single:
+        lines += ["", "Each moved object alone, orientation exact (P1E, significance test off):",
+                  "", "| object | predicted, rebuilt | inscribed, rebuilt from boxes | "
+                  "predicted, old map |", "|---:|---|---|---|"]
+        lines += [f"| {k} | {_cell(v['predicted'])} | {_cell(v['inscribed'])} | "
+                  f"{_cell(v['predicted_old_map'])} |" for k, v in single.items()]
+    return lines
+
+
 def _section(name: str, r: dict[str, Any]) -> list[str]:
     """One experiment's markdown section (after its heading)."""
     lines: list[str] = []
@@ -130,13 +157,7 @@ def _section(name: str, r: dict[str, Any]) -> list[str]:
             lines += ["", "Rows without a solver name: P2E alone, the paper's solver; "
                       "`P3P (served)`: the service's own choice on the same frames."]
         if name == "new_configuration":
-            truth = r.get("true_moves_m", {})
-            lines += ["", "With the old map: predicted " + _cell(r["old_map"]["predicted"])
-                      + ", inscribed " + _cell(r["old_map"]["inscribed"]) + ". Moved "
-                      "(estimated by the update / true): " + ", ".join(
-                          f"object {m['object_id']} {100 * m['moved_m']:.1f} / "
-                          f"{100 * truth.get(str(m['object_id']), float('nan')):.1f} cm"
-                          for m in r["moved"]) + "."]
+            lines += _new_configuration(r)
         lines += _differences(r.get("differences", {}), PREDICTED_MINUS_INSCRIBED + (
             ", P3P (served)" if "p2e" in r else ""))
         if "p2e" in r:
