@@ -24,7 +24,7 @@ TRUTH = json.loads((ROOT / "examples" / "demo_frame_truth.json").read_text())
 def curl_block() -> str:
     """The first ``sh`` block of the README that posts with curl."""
     blocks = re.findall(r"^```sh\n(.*?)^```", README, re.MULTILINE | re.DOTALL)
-    return next(b for b in blocks if b.lstrip().startswith("curl"))
+    return str(next(b for b in blocks if b.lstrip().startswith("curl")))
 
 
 def quoted(name: str) -> str:
