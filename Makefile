@@ -7,7 +7,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 DEV    := $(VENV)/.installed-dev
 
-.PHONY: run test check lint typecheck unit browser image image-test bench bench-geometry bench-pose bench-pipeline bench-mapping bench-load bench-int8 bench-venue bench-trust recipe proto demo-models clean
+.PHONY: run test check lint typecheck unit browser image image-test bench bench-geometry bench-pose bench-pipeline bench-mapping bench-load bench-int8 bench-venue bench-trust bench-session recipe proto demo-models clean
 
 $(DEV): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -111,7 +111,11 @@ recipe: $(DEV)
 bench-trust: $(DEV)
 	$(BIN)/python -m bench.trust
 
-bench: bench-geometry bench-pose bench-pipeline bench-mapping bench-venue bench-trust
+## bench-session: AR sessions (several frames, one alignment) beside single frames -> bench/results/session.{md,json}
+bench-session: $(DEV)
+	$(BIN)/python -m bench.session
+
+bench: bench-geometry bench-pose bench-pipeline bench-mapping bench-venue bench-trust bench-session
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache .hypothesis

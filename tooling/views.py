@@ -85,9 +85,8 @@ def frames_of(scene: SceneMap, n: int, rng: np.random.Generator, min_objects: in
 
 def mirrored(e: Ellipse, horizontal: bool) -> Ellipse:
     """The ellipses of the frame flipped left-right (or top-bottom)."""
-    c = e.center.copy()
     if horizontal:
-        c[:, 0] = WIDTH - 1 - c[:, 0]
-    else:
-        c[:, 1] = HEIGHT - 1 - c[:, 1]
+        return e.mirrored_x((WIDTH - 1) / 2)
+    c = e.center.copy()
+    c[:, 1] = HEIGHT - 1 - c[:, 1]
     return Ellipse(c, e.axes, -e.angle)

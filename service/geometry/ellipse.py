@@ -327,6 +327,17 @@ class Ellipse:
         return np.asarray(np.sqrt(np.einsum("...pi,...ij,...pj->...p", d, D, d)))
 
     # ----------------------------------------------------------------- transforms
+    def mirrored_x(self, cx: float) -> Ellipse:
+        """The ellipses flipped left-right about the column ``cx`` (px): a mirrored image.
+
+        >>> e = Ellipse([10.0, 5.0], [4.0, 2.0], 0.3).mirrored_x(0.0)
+        >>> e.center.tolist(), round(float(e.angle), 6)
+        ([-10.0, 5.0], -0.3)
+        """
+        center = self.center.copy()
+        center[..., 0] = 2.0 * cx - center[..., 0]
+        return Ellipse(center, self.axes, -self.angle)
+
     def transform(self, H: FloatArray, *, strict: bool = True) -> Ellipse:
         """The exact image of these ellipses under a homography or an affine map.
 

@@ -446,11 +446,11 @@ def _labels_contradicted(problem: PoseProblem, options: PoseOptions, prior: Floa
     return not same and other.score > report.score * (1 + options.labels_margin)
 
 
-def _mirrored(e: Ellipse, cx: float) -> Ellipse:
-    """Ellipses (...) flipped left-right about the column ``cx`` (px)."""
-    center = e.center.copy()
-    center[..., 0] = 2.0 * cx - center[..., 0]
-    return Ellipse(center, e.axes, -e.angle)
+def mirrored_problem(problem: PoseProblem) -> PoseProblem:
+    """The problem with its detections flipped left-right about the principal point."""
+    cx = float(problem.K[0, 2])
+    pair = None if problem.pair_ellipses is None else problem.pair_ellipses.mirrored_x(cx)
+    return replace(problem, ellipses=problem.ellipses.mirrored_x(cx), pair_ellipses=pair)
 
 
 def _mirror_fits_better(problem: PoseProblem, options: PoseOptions,
@@ -467,9 +467,7 @@ def _mirror_fits_better(problem: PoseProblem, options: PoseOptions,
     mirrored and the answer is refused (``implausible_pose``). Only without an orientation
     or gravity prior, which the prior checks cover.
     """
-    cx = float(problem.K[0, 2])
-    pair = None if problem.pair_ellipses is None else _mirrored(problem.pair_ellipses, cx)
-    flipped = replace(problem, ellipses=_mirrored(problem.ellipses, cx), pair_ellipses=pair)
+    flipped = mirrored_problem(problem)
     other, _ = _estimate(flipped, replace(options, verify=False), None, None, location)
     return (other.success and other.score > report.score * (1 + options.labels_margin)
             and other.log10_nfa < report.log10_nfa)

@@ -1,0 +1,206 @@
+"""AR sessions: several frames of 1-2 objects aligned together, beside single frames.
+
+Run: ``make bench-session`` (``--quick`` for fewer sessions). Writes
+``bench/results/session.{json,md}``.
+
+Sessions of the bundled maps (``scene_maps/tabletop.json``, ``scene_maps/demo.json``):
+3-8 views from above (those of :func:`tooling.views.frames_of`), each keeping 1-2 of the
+objects it sees whole, with 0.5-2 px of ellipse noise (the views' 1 px plus up to 1.5 px more
+on centres and axes); a random session frame; the tracker's poses drift by up to 1 cm and
+0.5° per frame (a random walk). Each session is aligned with ``session_up`` (4 degrees of
+freedom) and without it (6), and each of its frames is posed alone without a prior and with
+gravity, on the same ellipses. Right: the last frame's camera within 5 cm and 2°; wrong:
+answered, and farther. Hostile sessions (every frame mirrored left-right, two labels
+swapped in every frame, random ellipses of the map's labels) must not be answered wrong.
+Time: the pose stage of one request (``align_session``), median.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from collections.abc import Callable
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from bench.common import write_results
+from service.geometry.ellipse import Ellipse
+from service.geometry.rigid import Rigid3, rotation_angle_deg
+from service.pose.estimate import estimate_pose
+from service.pose.session import SessionFrame, SessionReport, align_session
+from service.scene.scene_map import SceneMap, load_scene_map
+from tooling.views import Frame, frames_of, mirrored
+
+COMMAND = "make bench-session"
+#: The tracker's drift per frame, at most (a random walk over the session).
+DRIFT_M, DRIFT_DEG = 0.01, 0.5
+ROOT = Path(__file__).resolve().parents[1]
+
+
+class Session:
+    """One generated session: its frames, the truth and the session's up."""
+
+    def __init__(self, scene: SceneMap, rng: np.random.Generator) -> None:
+        views = frames_of(scene, int(rng.integers(3, 9)), rng)
+        session_from_map = Rigid3(Rotation.random(random_state=rng).as_matrix(),
+                                  rng.normal(size=3))
+        drift = Rigid3.identity()
+        self.scene, self.views, self.frames, self.keep = scene, views, [], []
+        for v in views:
+            step = Rigid3(Rotation.from_rotvec(np.radians(rng.uniform(0, DRIFT_DEG)) * _unit(rng)
+                                               ).as_matrix(), rng.uniform(0, DRIFT_M) * _unit(rng))
+            drift = step * drift
+            keep = rng.choice(len(v.objects), size=int(rng.integers(1, 3)), replace=False)
+            extra = rng.uniform(0.0, 1.5)
+            e = v.ellipses[keep]
+            noisy = Ellipse(e.center + rng.normal(0, extra, e.center.shape),
+                            np.maximum(e.axes + rng.normal(0, extra, e.axes.shape), 1.0),
+                            e.angle)
+            self.keep.append((noisy, v.labels[keep]))
+            tracker = session_from_map * v.cam_from_world.inverse() * drift
+            self.frames.append(SessionFrame(v.problem(noisy, v.labels[keep]), tracker))
+        self.session_up = session_from_map.R @ scene.up
+        self.last_truth = views[-1].cam_from_world.inverse()  # map_from_cam of the last frame
+
+    def genuine(self) -> list[SessionFrame]:
+        """The session as generated."""
+        return self.frames
+
+    def with_problems(self, make: Callable[[Frame, Ellipse, np.ndarray], Any]
+                      ) -> list[SessionFrame]:
+        """The same session with each frame's problem replaced by ``make(view, e, labels)``."""
+        return [SessionFrame(make(v, e, lab), f.session_from_cam) for v, (e, lab), f in
+                zip(self.views, self.keep, self.frames, strict=True)]
+
+
+def _unit(rng: np.random.Generator) -> np.ndarray:
+    v = rng.normal(size=3)
+    return np.asarray(v / np.linalg.norm(v))
+
+
+def _verdict(report: SessionReport, session: Session, frames: list[SessionFrame]
+             ) -> tuple[str, float]:
+    """``right`` / ``wrong`` / the refusal, and the position error (m) when answered."""
+    if not report.success or report.map_from_session is None:
+        return str(report.failure_reason), float("nan")
+    assert report.last_cam_from_map is not None
+    est = report.last_cam_from_map.inverse()
+    error = float(np.linalg.norm(est.t - session.last_truth.t))
+    angle = rotation_angle_deg(est.R, session.last_truth.R)
+    return ("right" if error <= 0.05 and angle <= 2.0 else "wrong"), error
+
+
+def _single(view: Frame, e: Ellipse, labels: np.ndarray, gravity: bool) -> str:
+    """One frame alone: ``right`` (5 cm, 2°), ``wrong`` or ``refused``."""
+    r = estimate_pose(view.problem(e, labels), None, None, view.gravity if gravity else None)
+    if not r.success:
+        return "refused"
+    truth = view.cam_from_world
+    error = np.linalg.norm(r.cam_from_world.inverse().t - truth.inverse().t)
+    return "right" if error <= 0.05 and rotation_angle_deg(r.cam_from_world.R,
+                                                          truth.R) <= 2 else "wrong"
+
+
+def _mirrored(view: Frame, e: Ellipse, labels: np.ndarray) -> Any:
+    """The frame's detections flipped left-right (a selfie camera)."""
+    return view.problem(mirrored(e, True), labels)
+
+
+def _swapped(view: Frame, e: Ellipse, labels: np.ndarray) -> Any:
+    """The frame with its labels turned by one place (a swap when it keeps two)."""
+    return view.problem(e, np.roll(labels, 1) if len(set(labels.tolist())) > 1 else labels)
+
+
+def _random(rng: np.random.Generator) -> Callable[[Frame, Ellipse, np.ndarray], Any]:
+    def make(view: Frame, e: Ellipse, labels: np.ndarray) -> Any:
+        n = len(labels)
+        fake = Ellipse(rng.uniform([40, 40], [600, 440], (n, 2)), rng.uniform(8, 80, (n, 2)),
+                       rng.uniform(-np.pi / 2, np.pi / 2, n))
+        return view.problem(fake, rng.choice(view.scene.category_ids, n))
+    return make
+
+
+def run(n: int, seed: int) -> list[dict[str, Any]]:
+    """Every case on ``n`` sessions of each bundled map."""
+    rows = []
+    for name in ("tabletop", "demo"):
+        scene = load_scene_map(ROOT / "scene_maps" / f"{name}.json")
+        rng = np.random.default_rng(seed)
+        sessions = [Session(scene, rng) for _ in range(n)]
+        fake = _random(rng)
+        cases: dict[str, tuple[bool, Callable[[Session], list[SessionFrame]]]] = {
+            "genuine": (False, Session.genuine),
+            "mirrored left-right": (True, lambda s: s.with_problems(_mirrored)),
+            "labels swapped": (True, lambda s: s.with_problems(_swapped)),
+            "random ellipses": (True, partial(Session.with_problems, make=fake)),
+        }
+        for case, (hostile, frames_of_case) in cases.items():
+            for up in (True, False):
+                verdicts, errors, times = [], [], []
+                for s in sessions:
+                    frames = frames_of_case(s)
+                    start = time.perf_counter()
+                    report = align_session(frames, s.session_up if up else None)
+                    times.append(time.perf_counter() - start)
+                    verdict, error = _verdict(report, s, frames)
+                    verdicts.append(verdict)
+                    if verdict in ("right", "wrong"):
+                        errors.append(error)
+                row = {"scene": name, "case": case, "hostile": hostile,
+                       "session_up": up, "sessions": n,
+                       "frames": float(np.mean([len(s.frames) for s in sessions])),
+                       "right": verdicts.count("right") / n,
+                       "wrong": verdicts.count("wrong") / n,
+                       "refused": {v: verdicts.count(v) for v in sorted(set(verdicts))
+                                   if v not in ("right", "wrong")},
+                       "median_error_cm": 100 * statistics.median(errors) if errors else None,
+                       "median_ms": 1e3 * statistics.median(times)}
+                if case == "genuine":
+                    for gravity in (False, True):
+                        single = [_single(v, e, lab, gravity) for s in sessions
+                                  for v, (e, lab) in zip(s.views, s.keep, strict=True)]
+                        key = "single_gravity" if gravity else "single"
+                        row[f"{key}_right"] = single.count("right") / len(single)
+                        row[f"{key}_wrong"] = single.count("wrong") / len(single)
+                rows.append(row)
+    return rows
+
+
+def markdown(rows: list[dict[str, Any]], n: int) -> str:
+    """The table of :func:`run`."""
+    lines = [f"## AR sessions: {n} sessions of each bundled map (3-8 frames, 1-2 objects each)",
+             "", "Right = the last frame's camera within 5 cm and 2°; wrong = answered, "
+             "farther. Single frames: the same frames posed alone (no prior / gravity).", "",
+             "| map | input | session_up | frames | right | wrong | refused | median cm | "
+             "ms | single right (no prior / gravity) |",
+             "|---|---|---|---:|---:|---:|---|---:|---:|---|"]
+    for r in rows:
+        refused = ", ".join(f"{k} {v}" for k, v in r["refused"].items()) or "-"
+        med = "-" if r["median_error_cm"] is None else f"{r['median_error_cm']:.2f}"
+        single = (f"{100 * r['single_right']:.0f} % / {100 * r['single_gravity_right']:.0f} %"
+                  if "single_right" in r else "")
+        lines.append(f"| {r['scene']} | {r['case']} | {'yes' if r['session_up'] else 'no'} | "
+                     f"{r['frames']:.1f} | {100 * r['right']:.0f} % | {100 * r['wrong']:.0f} % | "
+                     f"{refused} | {med} | {r['median_ms']:.0f} | {single} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``make bench-session``."""
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--quick", action="store_true", help="10 sessions a map instead of 40")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    n = 10 if args.quick else 40
+    rows = run(n, args.seed)
+    print(write_results("session", COMMAND + (" --quick" if args.quick else ""),
+                        {"sessions": rows}, markdown(rows, n)))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,533 @@
+"""AR sessions: one alignment of a tracker's session frame to the map, from several frames.
+
+An AR app tracks its camera in a *session* frame of its own (ARKit, ARCore, odometry): frame
+``i`` comes with ``session_from_cam_i`` (``x_session = R x_cam + t``, OpenCV camera axes).
+What it needs is ``map_from_session`` (``x_map = R x_session + t``); the camera of frame ``i``
+is then at ``map_from_cam_i = map_from_session ∘ session_from_cam_i`` in the map. Frames that
+each see one or two objects — too few alone — give the alignment together.
+
+Hypotheses (:func:`align_session`):
+
+* with ``session_up`` (the session frame's up, e.g. ``[0, 1, 0]`` for ARKit): the alignment
+  keeps it, 4 degrees of freedom (a yaw about the map's up, and a translation). Every
+  ellipse–ellipsoid pair of every frame, with that frame's gravity (``session_up`` seen from
+  its camera), gives one alignment per yaw of :data:`~service.pose.solvers.gravity.YAW_GRID`
+  (P1E at each yaw, :func:`~service.pose.solvers.gravity.gravity_one_ellipse`);
+* without it, 6 degrees of freedom: each frame with two or more detections is posed on its
+  own (P3P, P2E; no significance test) and lifted to the session.
+
+Every hypothesis is scored on every frame at once (a centre pre-score, then the exact
+ellipse IoU of the best :data:`EXACT` per hypothesis batch, summed over frames), the best is
+refined jointly on all frames' inliers (4 or 6 parameters, the level-set residuals of the
+single-frame refinement on 16 boundary points per ellipse), and it is answered only when:
+
+* its evidence over all frames is more than chance (:func:`session_log10_nfa`: the
+  single-frame a-contrario test of :mod:`service.pose.significance` over the detections of
+  every frame, the tests counted over all frames' pairs and yaws), so that a session is no
+  easier to fool than a frame;
+* every frame's camera is plausible (in front of its inliers, outside every ellipsoid, above
+  the map's floor, below its ceiling);
+* no distinct alignment explains the detections nearly as well (``ambiguous``, with the
+  single-frame ``ambiguity_ratio``);
+* with ``session_up``, a free (6-degree) alignment that explains them better does not tilt
+  the session's up away from the map's by more than the tolerance of the gravity prior
+  (``prior_inconsistent``).
+
+The tracker's poses are trusted as given (their drift over a window of 16 frames is a few cm
+and a degree, inside the noise the refinement absorbs); they are not refined.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from service.geometry.ellipse import Ellipse
+from service.geometry.rigid import Rigid3, basis_with_last, rotation_angle_deg
+from service.geometry.types import FloatArray
+from service.pose.estimate import estimate_pose, mirrored_problem
+from service.pose.refine import Priors, refine_pose
+from service.pose.scoring import FrameScorer, candidate_pairs
+from service.pose.significance import (
+    chance_probabilities,
+    implausible,
+    log10_tail,
+    log10_tests,
+)
+from service.pose.solvers.gravity import YAW_GRID, gravity_one_ellipse
+from service.pose.types import FailureReason, IntArray, PoseOptions, PoseProblem
+
+#: Frames a session may hold (the contract's window).
+MAX_FRAMES = 16
+#: Hypotheses scored exactly on every frame, after the centre pre-score.
+EXACT = 48
+#: Boundary points per ellipse in the joint refinement's residuals.
+BOUNDARY_POINTS = 16
+#: Frames weigh ``exp(-age / RECENCY)`` in the joint refinement (age 0: the last frame):
+#: the tracker drifts, so the answer (the last frame's pose) leans on the recent frames.
+RECENCY = 4.0
+#: Spread (deg) of the aligned orientation of the last frame, as a prior of its own
+#: refinement: the tracker's drift over the window.
+DRIFT_SIGMA_DEG = 1.0
+#: Alignments closer than this (the last camera's centre, m; its rotation, deg) are the same.
+DISTINCT_M, DISTINCT_DEG = 0.05, 3.0
+
+
+@dataclass(frozen=True, eq=False)
+class SessionFrame:
+    """One frame of a session: its correspondence problem and the tracker's camera pose.
+
+    Attributes:
+        problem: the frame's detections (undistorted ellipses, labels) and the map.
+        session_from_cam: ``x_session = R x_cam + t`` (OpenCV camera axes).
+    """
+
+    problem: PoseProblem
+    session_from_cam: Rigid3
+
+
+@dataclass(frozen=True)
+class SessionReport:
+    """The alignment of a session, or why there is none.
+
+    Attributes:
+        success: whether ``map_from_session`` is answered.
+        map_from_session: ``x_map = R x_session + t``; None when not successful.
+        failure_reason: why not, else None.
+        solver: ``session_up`` (4 degrees of freedom) or ``frame_lifted`` (6).
+        matches: per frame, the ellipsoid matched to each detection (-1: none).
+        ious: per frame, each detection's IoU with its match.
+        num_inliers: inliers over all frames.
+        mean_iou: their mean IoU.
+        log10_nfa: the session's significance (:func:`session_log10_nfa`).
+        num_hypotheses: alignments scored.
+        last_cam_from_map: the last frame's ``cam_from_map``: the alignment's, refined on
+            that frame's own inliers with the alignment's orientation as a prior of
+            :data:`DRIFT_SIGMA_DEG` (the tracker's drift, which no one alignment removes).
+        position_std_m: 1-sigma radius of the last frame's camera centre in the map.
+        orientation_std_deg: the same for the alignment's rotation.
+    """
+
+    success: bool
+    map_from_session: Rigid3 | None
+    failure_reason: FailureReason | None
+    solver: str | None = None
+    matches: list[IntArray] = field(default_factory=list)
+    ious: list[FloatArray] = field(default_factory=list)
+    num_inliers: int = 0
+    mean_iou: float = 0.0
+    log10_nfa: float = math.nan
+    num_hypotheses: int = 0
+    last_cam_from_map: Rigid3 | None = None
+    position_std_m: float | None = None
+    orientation_std_deg: float | None = None
+
+    @classmethod
+    def failure(cls, reason: FailureReason, tried: int = 0,
+                log10_nfa: float = math.nan) -> SessionReport:
+        """A report that does not align."""
+        return cls(False, None, reason, num_hypotheses=tried, log10_nfa=log10_nfa)
+
+
+@dataclass(frozen=True, eq=False)
+class _Frames:
+    """What scoring needs of each frame, prepared once."""
+
+    frames: list[SessionFrame]
+    pairs: list[IntArray]
+    scorers: list[FrameScorer]
+
+    @classmethod
+    def of(cls, frames: list[SessionFrame]) -> _Frames:
+        pairs = [candidate_pairs(f.problem) for f in frames]
+        return cls(frames, pairs, [FrameScorer.for_problem(f.problem, p)
+                                   for f, p in zip(frames, pairs, strict=True)])
+
+    def cameras(self, R: FloatArray, t: FloatArray, i: int) -> tuple[FloatArray, FloatArray]:
+        """``cam_from_map`` (H, 3, 3), (H, 3) of frame ``i`` under alignments (R, t)."""
+        S = self.frames[i].session_from_cam
+        R_mc = R @ S.R
+        t_mc = np.einsum("hij,j->hi", R, S.t) + t
+        R_cm = np.swapaxes(R_mc, -1, -2)
+        return R_cm, -np.einsum("hij,hj->hi", R_cm, t_mc)
+
+
+def align_session(frames: list[SessionFrame], session_up: FloatArray | None = None,
+                  options: PoseOptions | None = None) -> SessionReport:
+    """``map_from_session`` from every frame's ellipses (see the module); never raises.
+
+    Args:
+        frames: 1 to :data:`MAX_FRAMES` frames of one session, all of the same map.
+        session_up: (3,) the session frame's up, any norm; None for 6 degrees of freedom.
+        options: the pose options (thresholds, ambiguity, significance).
+    """
+    options = options or PoseOptions()
+    options.validate()
+    if not frames or len(frames) > MAX_FRAMES:
+        return SessionReport.failure(FailureReason.INVALID_INPUT)
+    up_s = None
+    if session_up is not None:
+        up_s = np.asarray(session_up, float).reshape(3)
+        if not np.all(np.isfinite(up_s)) or np.linalg.norm(up_s) < 1e-9:
+            return SessionReport.failure(FailureReason.INVALID_INPUT)
+        up_s = up_s / np.linalg.norm(up_s)
+    data = _Frames.of(frames)
+    if sum(len(p) for p in data.pairs) == 0:
+        return SessionReport.failure(FailureReason.NO_OBJECTS_DETECTED if not any(
+            f.problem.num_detections for f in frames) else FailureReason.TOO_FEW_CORRESPONDENCES)
+    report = _align(data, up_s, options)
+    if report.success and options.verify and _mirror_fits_better(frames, up_s, options,
+                                                                 report):
+        return SessionReport.failure(FailureReason.IMPLAUSIBLE_POSE, report.num_hypotheses,
+                                     report.log10_nfa)
+    if report.success and up_s is not None and options.verify:
+        free = _align(data, None, replace(options, verify=False))
+        if free.success and free.mean_iou * free.num_inliers > report.mean_iou * \
+                report.num_inliers * (1 + options.labels_margin):
+            assert free.map_from_session is not None
+            tilt = rotation_angle_deg(np.eye(3), _up_rotation(
+                free.map_from_session.R @ up_s, frames[0].problem.up))
+            if tilt > max(5.0, 4.0 * options.gravity_sigma_deg):
+                return SessionReport.failure(FailureReason.PRIOR_INCONSISTENT,
+                                             report.num_hypotheses, report.log10_nfa)
+    return report
+
+
+def _mirror_fits_better(frames: list[SessionFrame], up_s: FloatArray | None,
+                        options: PoseOptions, report: SessionReport) -> bool:
+    """Whether every frame flipped left-right aligns clearly better: a mirrored session.
+
+    As for one frame (:func:`~service.pose.estimate.mirrored_problem`): a flipped
+    alignment scoring ``labels_margin`` more and less likely by chance refuses the answer.
+    """
+    flipped = [SessionFrame(mirrored_problem(f.problem), f.session_from_cam) for f in frames]
+    other = _align(_Frames.of(flipped), up_s, replace(options, verify=False))
+    return (other.success and other.num_inliers * other.mean_iou
+            > report.num_inliers * report.mean_iou * (1 + options.labels_margin)
+            and other.log10_nfa < report.log10_nfa)
+
+
+def _up_rotation(a: FloatArray, b: FloatArray) -> FloatArray:
+    """A rotation (3, 3) taking the unit vector ``a`` to ``b`` (the shortest one)."""
+    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+    axis = np.cross(a, b)
+    s, c = np.linalg.norm(axis), float(np.clip(a @ b, -1.0, 1.0))
+    if s < 1e-12:
+        if c > 0:
+            return np.eye(3)
+        return np.asarray(Rotation.from_rotvec(np.pi * basis_with_last(a)[0]).as_matrix())
+    return np.asarray(Rotation.from_rotvec(axis / s * math.atan2(s, c)).as_matrix())
+
+
+def _hypotheses(data: _Frames, up_s: FloatArray | None, options: PoseOptions
+                ) -> tuple[FloatArray, FloatArray, float]:
+    """Alignments (H, 3, 3), (H, 3) and the number of tests they stand for (log10)."""
+    Rs: list[FloatArray] = []
+    ts: list[FloatArray] = []
+    if up_s is not None:
+        for f, pairs in zip(data.frames, data.pairs, strict=True):
+            if not len(pairs):
+                continue
+            p = f.problem
+            ell = p.ellipsoids[pairs[:, 1]]
+            down_cam = -(f.session_from_cam.R.T @ up_s)
+            R_cw, t_cw = gravity_one_ellipse(ell.center, ell.R, ell.axes,
+                                             p.pair_params(pairs).reshape(-1, 5), p.K,
+                                             down_cam, p.up)
+            _lift(Rs, ts, R_cw, t_cw, f.session_from_cam)
+        tests = log10_tests(sum(len(p) for p in data.pairs), 1) + math.log10(len(YAW_GRID))
+    else:
+        free = replace(options, verify=False, max_log10_nfa=math.inf)
+        for f in data.frames:
+            if f.problem.num_detections < 2:
+                continue
+            r = estimate_pose(f.problem, free)
+            if r.success:
+                _lift(Rs, ts, r.cam_from_world.R[None], r.cam_from_world.t[None],
+                      f.session_from_cam)
+        tests = log10_tests(sum(len(p) for p in data.pairs), 3)
+    if not Rs:
+        return np.zeros((0, 3, 3)), np.zeros((0, 3)), 0.0
+    return np.concatenate(Rs), np.concatenate(ts), tests
+
+
+def _lift(Rs: list[FloatArray], ts: list[FloatArray], R_cw: FloatArray, t_cw: FloatArray,
+          S: Rigid3) -> None:
+    """Append ``map_from_session = inverse(cam_from_map) ∘ inverse(session_from_cam)``."""
+    R_wc = np.swapaxes(R_cw, -1, -2)
+    c = -np.einsum("hij,hj->hi", R_wc, t_cw)  # camera centres in the map
+    R = R_wc @ S.R.T
+    Rs.append(R)
+    ts.append(c - np.einsum("hij,j->hi", R, S.t))
+
+
+def _prescore(data: _Frames, R: FloatArray, t: FloatArray) -> FloatArray:
+    """(H,): detections whose centre lies within half its minor axis of a candidate's."""
+    total = np.zeros(len(R))
+    for i, (f, pairs) in enumerate(zip(data.frames, data.pairs, strict=True)):
+        if not len(pairs):
+            continue
+        R_cm, t_cm = data.cameras(R, t, i)
+        X = np.einsum("hij,mj->hmi", R_cm, f.problem.ellipsoids.center) + t_cm[:, None]
+        z = X[..., 2]
+        uv = np.einsum("ij,hmj->hmi", f.problem.K, X)[..., :2] / np.where(z > 1e-6, z, np.nan
+                                                                         )[..., None]
+        params = f.problem.pair_params(pairs).reshape(-1, 5)
+        d = np.linalg.norm(uv[:, pairs[:, 1]] - params[None, :, :2], axis=-1)
+        close = np.nan_to_num(np.exp(-(d / (0.5 * params[None, :, 3])) ** 2))
+        best = np.zeros((len(R), f.problem.num_detections))
+        np.maximum.at(best.T, pairs[:, 0], close.T)
+        total += best.sum(1)
+    return total
+
+
+def _exact(data: _Frames, R: FloatArray, t: FloatArray, threshold: float
+           ) -> tuple[FloatArray, list[IntArray], list[FloatArray]]:
+    """Summed exact scores (H,) and per frame the matches and IoUs (H, D_i)."""
+    total = np.zeros(len(R))
+    matches, ious = [], []
+    for i, f in enumerate(data.frames):
+        D = f.problem.num_detections
+        if not len(data.pairs[i]):
+            matches.append(-np.ones((len(R), D), np.int64))
+            ious.append(np.zeros((len(R), D)))
+            continue
+        R_cm, t_cm = data.cameras(R, t, i)
+        s = data.scorers[i].score(R_cm, t_cm, threshold, len(R))
+        total += np.where(np.isfinite(s.score), s.score, 0.0)
+        matches.append(s.matches)
+        ious.append(np.where(s.matches >= 0, s.ious, 0.0))
+    return total, matches, ious
+
+
+def _params_to_alignment(x: FloatArray, R0: FloatArray, t0: FloatArray,
+                         axis: FloatArray | None) -> tuple[FloatArray, FloatArray]:
+    """Alignment from parameters: a yaw about ``axis`` (or a rotation vector) and a shift."""
+    if axis is not None:
+        turn = Rotation.from_rotvec(x[0] * axis).as_matrix()
+        return turn @ R0, t0 + x[1:4]
+    return Rotation.from_rotvec(x[:3]).as_matrix() @ R0, t0 + x[3:6]
+
+
+def _refine(data: _Frames, R0: FloatArray, t0: FloatArray, matches: list[IntArray],
+            axis: FloatArray | None) -> tuple[FloatArray, FloatArray, FloatArray | None]:
+    """Joint refinement on the inliers of every frame; also the parameters' covariance."""
+    angles = np.linspace(0.0, 2 * np.pi, BOUNDARY_POINTS, endpoint=False)
+    pts, rows = [], []
+    for i, (f, m) in enumerate(zip(data.frames, matches, strict=True)):
+        for d in np.flatnonzero(m >= 0):
+            e = f.problem.pair_ellipse(np.array([[d, m[d]]]))
+            pts.append(e.points(angles)[0])
+            rows.append((i, int(m[d])))
+    if not rows:
+        return R0, t0, None
+    points = np.stack(pts)  # (n, T, 2)
+    last = len(data.frames) - 1
+    weight = np.sqrt(np.exp(-np.array([last - i for i, _ in rows]) / RECENCY))[:, None]
+
+    def residuals(x: FloatArray) -> FloatArray:
+        R, t = _params_to_alignment(x, R0, t0, axis)
+        out = np.empty((len(rows), BOUNDARY_POINTS))
+        for k, (i, obj) in enumerate(rows):
+            R_cm, t_cm = data.cameras(R[None], t[None], i)
+            p = data.scorers[i].project(R_cm, t_cm)[0, obj]
+            if not np.all(np.isfinite(p)):
+                out[k] = 10.0
+                continue
+            e = Ellipse(p[:2], p[2:4], p[4])
+            out[k] = e.normalized_radius(points[k])[..., :] - 1.0
+        return (weight * out).reshape(-1)
+
+    n = 4 if axis is not None else 6
+    fit = least_squares(residuals, np.zeros(n), method="lm", x_scale=np.r_[
+        [0.01] * (1 if axis is not None else 3), [0.01] * 3], max_nfev=200)
+    R, t = _params_to_alignment(fit.x, R0, t0, axis)
+    covariance = None
+    dof = fit.fun.size - n
+    if dof > 0:
+        jac = np.asarray(fit.jac, float)
+        JtJ = jac.T @ jac
+        if np.linalg.cond(JtJ) < 1e12:
+            covariance = np.linalg.inv(JtJ) * float(fit.fun @ fit.fun) / dof
+    return R, t, covariance
+
+
+def session_log10_nfa(data: _Frames, R: FloatArray, t: FloatArray, matches: list[IntArray],
+                      ious: list[FloatArray], sample_size: int, tests: float) -> float:
+    """log10 NFA of an alignment: the single-frame test over every frame's detections."""
+    inl = np.concatenate([m >= 0 for m in matches])
+    k = int(inl.sum())
+    u = float(np.concatenate(ious)[inl].min()) if k else 1.0
+    p_all, q_all = [], []
+    for i, (f, pairs) in enumerate(zip(data.frames, data.pairs, strict=True)):
+        D = f.problem.num_detections
+        if not len(pairs):
+            p_all.append(np.zeros(D))
+            q_all.append(np.zeros(D))
+            continue
+        R_cm, t_cm = data.cameras(R[None], t[None], i)
+        projected = data.scorers[i].project(R_cm, t_cm)[0]
+        size = f.problem.image_size or (2 * f.problem.K[0, 2], 2 * f.problem.K[1, 2])
+        p, q = chance_probabilities(pairs, projected, D, size, u, scale_fitted=True)
+        p_all.append(p)
+        q_all.append(q)
+    p, q = np.concatenate(p_all), np.concatenate(q_all)
+    s = min(sample_size, k)
+    order = np.argsort(-np.where(inl, q, -1.0))[:s]
+    sample = np.zeros(len(q), bool)
+    sample[order] = True
+    log_sample = float(np.sum(np.log10(np.maximum(q[sample], 1e-300))))
+    return tests + log_sample + log10_tail(p[~sample], k - s)
+
+
+def _plausible(data: _Frames, R: FloatArray, t: FloatArray, matches: list[IntArray]) -> bool:
+    """Every frame's camera is plausible for its inliers (:func:`implausible`)."""
+    for i, f in enumerate(data.frames):
+        R_cm, t_cm = data.cameras(R[None], t[None], i)
+        objects = np.unique(matches[i][matches[i] >= 0])
+        p = f.problem
+        if implausible(R_cm[0], t_cm[0], p.ellipsoids.center, data.scorers[i].frames,
+                       objects, p.up, p.floor, p.ceiling) is not None:
+            return False
+    return True
+
+
+def _align(data: _Frames, up_s: FloatArray | None, options: PoseOptions) -> SessionReport:
+    """Hypotheses, scoring, refinement and the tests (see the module)."""
+    R, t, tests = _hypotheses(data, up_s, options)
+    if not len(R):
+        return SessionReport.failure(FailureReason.NO_CONSISTENT_POSE)
+    H = len(R)
+    top = np.argsort(-_prescore(data, R, t), kind="stable")[:EXACT]
+    score, matches, _ = _exact(data, R[top], t[top], options.min_inlier_iou)
+    best = int(np.argmax(score))
+    axis = data.frames[0].problem.up if up_s is not None else None
+    fitted = _fit(data, R[top][best], t[top][best],
+                  [m[best] for m in matches], axis, options)
+    if fitted is None:
+        return SessionReport.failure(FailureReason.NO_CONSISTENT_POSE, H)
+    R1, t1, m1, i1, cov = fitted
+    k = int(sum(int((m >= 0).sum()) for m in m1))
+    sample = 1 if up_s is not None else 3
+    if k < sample + 1:
+        return SessionReport.failure(FailureReason.INSUFFICIENT_EVIDENCE, H)
+    nfa = session_log10_nfa(data, R1, t1, m1, i1, sample, tests)
+    if nfa > options.max_log10_nfa:
+        return SessionReport.failure(FailureReason.INSUFFICIENT_EVIDENCE, H, nfa)
+    if not _plausible(data, R1, t1, m1):
+        return SessionReport.failure(FailureReason.IMPLAUSIBLE_POSE, H, nfa)
+    if options.verify and _rival(data, R[top], t[top], score, R1, t1, m1, i1, axis, options):
+        return SessionReport.failure(FailureReason.AMBIGUOUS, H, nfa)
+    pos_std, rot_std = _spread(data, R1, t1, cov, axis)
+    inlier_ious = np.concatenate([v[m >= 0] for v, m in zip(i1, m1, strict=True)])
+    last = _last_camera(data, R1, t1, m1[-1], up_s, options)
+    return SessionReport(True, Rigid3.trusted(R1, t1), None,
+                         "session_up" if up_s is not None else "frame_lifted", m1, i1, k,
+                         float(inlier_ious.mean()), nfa, H, last, pos_std, rot_std)
+
+
+def _last_camera(data: _Frames, R: FloatArray, t: FloatArray, matches: IntArray,
+                 up_s: FloatArray | None, options: PoseOptions) -> Rigid3:
+    """The last frame's ``cam_from_map``, refined on its own inliers (see the report)."""
+    R_cm, t_cm = (v[0] for v in data.cameras(R[None], t[None], len(data.frames) - 1))
+    inl = np.flatnonzero(matches >= 0)
+    if not len(inl):
+        return Rigid3.trusted(R_cm, t_cm)
+    scorer = data.scorers[-1]
+    rows = scorer.pair_row[inl, matches[inl]]
+    problem = data.frames[-1].problem
+    priors = Priors(rotation=R_cm, rotation_sigma=math.radians(DRIFT_SIGMA_DEG))
+    if up_s is not None:  # the tracker's gravity: the session's up seen from this camera
+        priors = replace(priors, down_world=-problem.up,
+                         down_cam=-(data.frames[-1].session_from_cam.R.T @ up_s),
+                         gravity_sigma=math.radians(options.gravity_sigma_deg))
+    fit = refine_pose(scorer.K, scorer.duals[matches[inl]], scorer.det_params[rows], R_cm,
+                      t_cm, priors=priors)
+    before = scorer.score(R_cm[None], t_cm[None], options.min_inlier_iou, 1)
+    after = scorer.score(fit.R[None], fit.t[None], options.min_inlier_iou, 1)
+    if np.all(np.isfinite([fit.R.sum(), fit.t.sum()])) and after.score[0] >= before.score[0]:
+        return Rigid3.trusted(fit.R, fit.t)
+    return Rigid3.trusted(R_cm, t_cm)
+
+
+def _fit(data: _Frames, R0: FloatArray, t0: FloatArray, matches: list[IntArray],
+         axis: FloatArray | None, options: PoseOptions
+         ) -> tuple[FloatArray, FloatArray, list[IntArray], list[FloatArray],
+                    FloatArray | None] | None:
+    """Refine, re-match, and refine again when the inliers changed; None: no inliers."""
+    if not any((m >= 0).any() for m in matches):
+        return None
+    R, t, cov = R0, t0, None
+    for _ in range(2):
+        R, t, cov = _refine(data, R, t, matches, axis)
+        _, again, ious = _exact(data, R[None], t[None], options.min_inlier_iou)
+        new = [m[0] for m in again]
+        same = all(np.array_equal(a, b) for a, b in zip(new, matches, strict=True))
+        matches = new
+        if same:
+            break
+    if not any((m >= 0).any() for m in matches):
+        return None
+    return R, t, matches, [v[0] for v in ious], cov
+
+
+def _misfit(ious: list[FloatArray], other: list[FloatArray]) -> float:
+    """``Σ (1 - IoU)`` over the detections either alignment explains."""
+    total = 0.0
+    for a, b in zip(ious, other, strict=True):
+        either = (a > 0) | (b > 0)
+        total += float(np.sum(1 - a[either]))
+    return total
+
+
+def _rival(data: _Frames, R: FloatArray, t: FloatArray, score: FloatArray, R1: FloatArray,
+           t1: FloatArray, m1: list[IntArray], i1: list[FloatArray], axis: FloatArray | None,
+           options: PoseOptions) -> bool:
+    """Whether a distinct alignment, refined, misfits about as little as the winner."""
+    last = data.frames[-1].session_from_cam
+    centre = R1 @ last.t + t1
+    order = np.argsort(-score)
+    tried = 0
+    for h in order:
+        if score[h] <= 0 or tried >= 3:
+            break
+        if (np.linalg.norm(R[h] @ last.t + t[h] - centre) < DISTINCT_M
+                and rotation_angle_deg(R[h], R1) < DISTINCT_DEG):
+            continue
+        tried += 1
+        _, matches, _ = _exact(data, R[h][None], t[h][None], options.min_inlier_iou)
+        fitted = _fit(data, R[h], t[h], [m[0] for m in matches], axis, options)
+        if fitted is None:
+            continue
+        R2, t2, _, i2, _ = fitted
+        if (np.linalg.norm(R2 @ last.t + t2 - centre) < DISTINCT_M
+                and rotation_angle_deg(R2, R1) < DISTINCT_DEG):
+            continue
+        n = sum(int(((a > 0) | (b > 0)).sum()) for a, b in zip(i1, i2, strict=True))
+        if _misfit(i2, i1) <= options.ambiguity_ratio * _misfit(i1, i2) + 0.01 * n:
+            return True
+    return False
+
+
+def _spread(data: _Frames, R: FloatArray, t: FloatArray, cov: FloatArray | None,
+            axis: FloatArray | None) -> tuple[float | None, float | None]:
+    """1-sigma radius of the last camera's centre (m) and of the rotation (deg)."""
+    if cov is None:
+        return None, None
+    last = data.frames[-1].session_from_cam
+    n = cov.shape[0]
+    J = np.zeros((3, n))
+    eps = 1e-6
+    for j in range(n):
+        dx = np.zeros(n)
+        dx[j] = eps
+        Rj, tj = _params_to_alignment(dx, R, t, axis)
+        J[:, j] = ((Rj @ last.t + tj) - (R @ last.t + t)) / eps
+    pos = float(np.sqrt(max(np.trace(J @ cov @ J.T), 0.0)))
+    rot_block = cov[:1, :1] if axis is not None else cov[:3, :3]
+    rot = float(np.degrees(np.sqrt(max(np.trace(rot_block), 0.0))))
+    return pos, rot

@@ -1,0 +1,96 @@
+"""AR sessions: one alignment from several frames of one or two objects each.
+
+Frames of the bundled demo map (exact ellipses with 1 px of noise, ``tooling.views``),
+a random session frame and the tracker's exact poses; the alignment must be right with
+and without ``session_up`` where the frames alone are too few, and hostile sessions
+(mirrored, random ellipses) must not align.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from service.geometry.ellipse import Ellipse
+from service.geometry.rigid import Rigid3, rotation_angle_deg
+from service.pose.estimate import estimate_pose
+from service.pose.session import MAX_FRAMES, SessionFrame, SessionReport, align_session
+from service.pose.types import FailureReason
+from service.scene.scene_map import load_scene_map
+from tooling.views import Frame, frames_of, mirrored
+
+ROOT = Path(__file__).resolve().parents[2]
+SCENE = load_scene_map(ROOT / "scene_maps" / "demo.json")
+
+
+def session(seed: int, n: int = 6, per_frame: int = 1
+            ) -> tuple[list[Frame], list[SessionFrame], Rigid3, np.ndarray]:
+    """``n`` views keeping ``per_frame`` objects each, tracked in a random session frame."""
+    rng = np.random.default_rng(seed)
+    views = frames_of(SCENE, n, rng)
+    session_from_map = Rigid3(Rotation.random(random_state=seed).as_matrix(),
+                              rng.normal(size=3))
+    frames = []
+    for v in views:
+        keep = np.arange(per_frame)
+        frames.append(SessionFrame(v.problem(v.ellipses[keep], v.labels[keep]),
+                                   session_from_map * v.cam_from_world.inverse()))
+    return views, frames, session_from_map, session_from_map.R @ SCENE.up
+
+
+def last_error(report: SessionReport, views: list[Frame]) -> tuple[float, float]:
+    assert report.success and report.last_cam_from_map is not None
+    est, truth = report.last_cam_from_map, views[-1].cam_from_world
+    return (float(np.linalg.norm(est.inverse().t - truth.inverse().t)),
+            rotation_angle_deg(est.R, truth.R))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_one_object_a_frame_aligns_with_session_up(seed: int) -> None:
+    views, frames, session_from_map, up = session(seed)
+    assert not any(estimate_pose(f.problem).success for f in frames)  # too few alone
+    report = align_session(frames, up)
+    assert report.solver == "session_up" and report.log10_nfa <= -2
+    position, angle = last_error(report, views)
+    assert position < 0.02 and angle < 1.0
+    assert report.map_from_session is not None
+    found = report.map_from_session * session_from_map
+    assert rotation_angle_deg(found.R, np.eye(3)) < 1.0 and np.linalg.norm(found.t) < 0.05
+
+
+def test_two_objects_a_frame_align_in_six_degrees_without_up() -> None:
+    views, frames, _, _ = session(3, n=5, per_frame=2)
+    report = align_session(frames)
+    assert report.solver == "frame_lifted"
+    position, angle = last_error(report, views)
+    assert position < 0.02 and angle < 1.0
+
+
+def test_mirrored_or_random_sessions_do_not_align() -> None:
+    rng = np.random.default_rng(0)
+    for seed in range(3):
+        views, frames, _, up = session(seed, per_frame=2)
+        flipped = [SessionFrame(v.problem(mirrored(f.problem.ellipses, True),
+                                          f.problem.detection_labels), f.session_from_cam)
+                   for v, f in zip(views, frames, strict=True)]
+        report = align_session(flipped, up)
+        if report.success:  # only if right: a mirror image of a near-planar layout
+            assert last_error(report, views)[0] < 0.05
+        fake = [SessionFrame(v.problem(Ellipse(rng.uniform([40, 40], [600, 440], (2, 2)),
+                                               rng.uniform(8, 80, (2, 2)),
+                                               rng.uniform(-1.5, 1.5, 2)),
+                                       rng.choice(SCENE.category_ids, 2)),
+                             f.session_from_cam) for v, f in zip(views, frames, strict=True)]
+        assert not align_session(fake, up).success
+
+
+def test_bad_sessions_are_invalid_input() -> None:
+    _, frames, _, up = session(0)
+    assert align_session([]).failure_reason is FailureReason.INVALID_INPUT
+    assert align_session(frames * 3).failure_reason is FailureReason.INVALID_INPUT  # > 16
+    assert len(frames * 3) > MAX_FRAMES
+    assert align_session(frames, np.zeros(3)).failure_reason is FailureReason.INVALID_INPUT
+    assert align_session(frames, [np.nan, 1, 0]).failure_reason is FailureReason.INVALID_INPUT
