@@ -329,18 +329,22 @@ def _refine(data: _Frames, R0: FloatArray, t0: FloatArray, matches: list[IntArra
     last = len(data.frames) - 1
     weight = np.sqrt(np.exp(-np.array([last - i for i, _ in rows]) / RECENCY))[:, None]
 
+    by_frame = [(i, np.array([k for k, (j, _) in enumerate(rows) if j == i]),
+                 np.array([obj for j, obj in rows if j == i]))
+                for i in sorted({i for i, _ in rows})]
+
     def residuals(x: FloatArray) -> FloatArray:
         R, t = _params_to_alignment(x, R0, t0, axis)
-        out = np.empty((len(rows), BOUNDARY_POINTS))
-        for k, (i, obj) in enumerate(rows):
+        params = np.empty((len(rows), 5))
+        for i, where, objects in by_frame:  # one projection per frame
             R_cm, t_cm = data.cameras(R[None], t[None], i)
-            p = data.scorers[i].project(R_cm, t_cm)[0, obj]
-            if not np.all(np.isfinite(p)):
-                out[k] = 10.0
-                continue
-            e = Ellipse(p[:2], p[2:4], p[4])
-            out[k] = e.normalized_radius(points[k])[..., :] - 1.0
-        return (weight * out).reshape(-1)
+            params[where] = data.scorers[i].project(R_cm, t_cm)[0, objects]
+        ok = np.isfinite(params).all(axis=1)
+        out = np.full((len(rows), BOUNDARY_POINTS), 10.0)
+        if ok.any():
+            e = Ellipse(params[ok, :2], params[ok, 2:4], params[ok, 4])
+            out[ok] = e.normalized_radius(points[ok]) - 1.0
+        return np.asarray((weight * out).reshape(-1), float)
 
     n = 4 if axis is not None else 6
     fit = least_squares(residuals, np.zeros(n), method="lm", x_scale=np.r_[
