@@ -88,9 +88,10 @@ def test_mirrored_or_random_sessions_do_not_align() -> None:
 
 
 def test_bad_sessions_are_invalid_input() -> None:
-    _, frames, _, up = session(0)
+    _, frames, _, _ = session(0)
     assert align_session([]).failure_reason is FailureReason.INVALID_INPUT
     assert align_session(frames * 3).failure_reason is FailureReason.INVALID_INPUT  # > 16
     assert len(frames * 3) > MAX_FRAMES
     assert align_session(frames, np.zeros(3)).failure_reason is FailureReason.INVALID_INPUT
-    assert align_session(frames, [np.nan, 1, 0]).failure_reason is FailureReason.INVALID_INPUT
+    nan_up = np.array([np.nan, 1.0, 0.0])
+    assert align_session(frames, nan_up).failure_reason is FailureReason.INVALID_INPUT
