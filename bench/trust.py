@@ -1,7 +1,7 @@
 """Trust: how often the pose is wrong when the evidence cannot decide, and right when it can.
 
-Run: ``make bench-trust`` (``--quick`` for fewer frames; ``make bench-pose`` includes its
-table). Writes ``bench/results/trust.{json,md}``.
+Run: ``make bench-trust`` (seconds; ``--quick`` for fewer frames). Writes
+``bench/results/trust.{json,md}``.
 
 Frames are views of the bundled maps (``scene_maps/tabletop.json``, ``scene_maps/demo.json``)
 as their mapping cameras saw them: from above the table, 0.35–0.9 m away, 25–70° of
