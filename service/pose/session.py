@@ -29,6 +29,9 @@ single-frame refinement on 16 boundary points per ellipse), and it is answered o
   the map's floor, below its ceiling);
 * no distinct alignment explains the detections nearly as well (``ambiguous``, with the
   single-frame ``ambiguity_ratio``);
+* the same search with every label ignored finds no other assignment that fits clearly
+  better (``labels_inconsistent``), and the frames flipped left-right do not fit clearly
+  better either (``implausible_pose``: a mirrored session);
 * with ``session_up``, a free (6-degree) alignment that explains them better does not tilt
   the session's up away from the map's by more than the tolerance of the gravity prior
   (``prior_inconsistent``).
@@ -73,6 +76,8 @@ RECENCY = 4.0
 #: Spread (deg) of the aligned orientation of the last frame, as a prior of its own
 #: refinement: the tracker's drift over the window.
 DRIFT_SIGMA_DEG = 1.0
+#: The label-blind check runs up to this many (detection, object) pairs over a session.
+MAX_BLIND_PAIRS = 300
 #: Alignments closer than this (the last camera's centre, m; its rotation, deg) are the same.
 DISTINCT_M, DISTINCT_DEG = 0.05, 3.0
 
@@ -184,6 +189,10 @@ def align_session(frames: list[SessionFrame], session_up: FloatArray | None = No
                                                                  report):
         return SessionReport.failure(FailureReason.IMPLAUSIBLE_POSE, report.num_hypotheses,
                                      report.log10_nfa)
+    if report.success and options.verify and _labels_contradicted(frames, up_s, options,
+                                                                  report):
+        return SessionReport.failure(FailureReason.LABELS_INCONSISTENT, report.num_hypotheses,
+                                     report.log10_nfa)
     if report.success and up_s is not None and options.verify:
         free = _align(data, None, replace(options, verify=False))
         if free.success and free.mean_iou * free.num_inliers > report.mean_iou * \
@@ -195,6 +204,31 @@ def align_session(frames: list[SessionFrame], session_up: FloatArray | None = No
                 return SessionReport.failure(FailureReason.PRIOR_INCONSISTENT,
                                              report.num_hypotheses, report.log10_nfa)
     return report
+
+
+def _labels_contradicted(frames: list[SessionFrame], up_s: FloatArray | None,
+                         options: PoseOptions, report: SessionReport) -> bool:
+    """Whether the detections fit other objects clearly better than their labels allow.
+
+    As for one frame (``estimate._labels_contradicted``): the same alignment with every
+    label ignored (any detection may be any object; at most :data:`MAX_BLIND_PAIRS` pairs
+    over the session); another assignment scoring ``labels_margin`` more refutes the labels.
+    """
+    if sum(f.problem.num_detections for f in frames) * len(frames[0].problem.ellipsoids) \
+            > MAX_BLIND_PAIRS:
+        return False
+    blind = [SessionFrame(replace(f.problem,
+                                  detection_labels=np.zeros_like(f.problem.detection_labels),
+                                  object_labels=np.zeros_like(f.problem.object_labels)),
+                          f.session_from_cam) for f in frames]
+    other = _align(_Frames.of(blind), up_s, replace(options, verify=False,
+                                                    max_log10_nfa=math.inf))
+    if not other.success:
+        return False
+    same = all(np.array_equal(a[a >= 0], b[a >= 0])
+               for a, b in zip(report.matches, other.matches, strict=True))
+    return not same and other.num_inliers * other.mean_iou > \
+        report.num_inliers * report.mean_iou * (1 + options.labels_margin)
 
 
 def _mirror_fits_better(frames: list[SessionFrame], up_s: FloatArray | None,

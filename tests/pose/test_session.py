@@ -8,6 +8,7 @@ and without ``session_up`` where the frames alone are too few, and hostile sessi
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -85,6 +86,19 @@ def test_mirrored_or_random_sessions_do_not_align() -> None:
                                        rng.choice(SCENE.category_ids, 2)),
                              f.session_from_cam) for v, f in zip(views, frames, strict=True)]
         assert not align_session(fake, up).success
+
+
+def test_labels_swapped_in_every_frame_give_no_confident_wrong_alignment() -> None:
+    # Each two-object frame with its labels exchanged: an alignment that explains the
+    # swapped labels exists only with few inliers; the label-blind check refutes it.
+    for seed in range(6):
+        views, frames, _, up = session(seed, n=4, per_frame=2)
+        swapped = [SessionFrame(replace(f.problem,
+                                        detection_labels=f.problem.detection_labels[::-1].copy()),
+                                f.session_from_cam) for f in frames]
+        report = align_session(swapped, up)
+        if report.success:
+            assert last_error(report, views)[0] < 0.1, seed
 
 
 def test_bad_sessions_are_invalid_input() -> None:
