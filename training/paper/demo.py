@@ -44,7 +44,9 @@ from training.paper.measures import (
 )
 from training.paper.report import plot_cdf, plot_noise
 
-ROOT = Path(__file__).resolve().parents[2]
+#: The bundled demo scene, relative to the working directory (the checkout), as the server's
+#: ``scenes_dir`` is.
+DEMO_MAP = Path("scene_maps") / "demo.json"
 DEMO_VIEWS, DEMO_SEED, HELD_OUT_EVERY = 400, 7, 5
 
 #: The paper's own figures, where it has one for an experiment (its tables, §6).
@@ -95,7 +97,7 @@ PAPER = {
 
 def prepare(output: Path, quick: bool) -> Context:
     """The scene, its models and the held-out frames (rendered once into ``output``)."""
-    scene = load_scene_map(ROOT / "scene_maps" / "demo.json")
+    scene = load_scene_map(DEMO_MAP)
     held = demo_cameras()[::HELD_OUT_EVERY]
     frames = render_demo(held[:12] if quick else held, output / "held_out")
     return Context(output, quick, scene, load_scene_models(scene, 0), frames)
