@@ -502,9 +502,9 @@ def ellipsoid_variants(scene: SceneMap, render: Path) -> dict[str, SceneMap]:
                 o.ellipsoid.R @ turn.as_matrix()))}
 
 
-#: Epochs of each ``ellipsoid_choice`` predictor (the demo's 40 would take ~30 min each on
-#: this machine; the three are trained alike, so they stay comparable with each other).
-CHOICE_EPOCHS = 10
+#: Epochs of each ``ellipsoid_choice`` predictor: the demo's 40 (the lite predictor takes
+#: ~7 min for them here; at 10 it stayed below the inscribed ellipses' held-out IoU).
+CHOICE_EPOCHS = 40
 
 
 def _variant_predictor(ctx: Context, name: str, scene: SceneMap) -> EllipsePredictor:
