@@ -75,9 +75,10 @@ PAPER = {
         "source": "Table 4 (LINEMOD, one object; reprojection 5 px, position 5 cm, ADD 10 %)",
         "why_different": "the paper's is one LINEMOD object (real images, VGG-19); ours every "
         "object of the demo tabletop, rendered, each predictor trained alike and as long as "
-        "the demo's (40 epochs); the paper's third ellipsoid is stretched by hand, ours by fixed factors "
-        "and a turn. On the objects' mask boxes a predictor must learn where an ellipsoid "
-        "larger than its object lies beyond the object's box; on each ellipsoid's own boxes "
+        "the demo's (40 epochs); the paper's third ellipsoid is stretched by hand, ours by "
+        "fixed factors and a turn. On the objects' mask boxes a predictor must learn where an "
+        "ellipsoid larger than its object lies beyond the object's box; on each ellipsoid's own "
+        "boxes "
         "(what a detector trained on that map's annotations gives) the box already holds "
         "the ellipse's centre and extent, which also helps the inscribed ellipse",
         "reconstructed": {"reprojection_within_5px": 0.9677, "position_within_5cm": 0.9447,
