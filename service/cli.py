@@ -41,6 +41,7 @@ from service.geometry.ellipse import Ellipse
 from service.geometry.ellipsoid import Ellipsoid, project_ellipsoids, visibility
 from service.geometry.rigid import Quaternion, Rigid3
 from service.help_format import Parser
+from service.inference.preprocess import read_image
 from service.scene.validation import read_json
 
 
@@ -129,9 +130,7 @@ def _keys_new(args: argparse.Namespace) -> int:
 
 
 def _localize(args: argparse.Namespace) -> int:
-    frame = cv2.imread(str(args.image), cv2.IMREAD_COLOR)
-    if frame is None:
-        raise ValueError(f"cannot read image {args.image}")
+    frame = read_image(args.image, cv2.IMREAD_COLOR)
     fx, fy, cx, cy = _floats(args.intrinsics, (4,), "--intrinsics")
     camera = {"width": frame.shape[1], "height": frame.shape[0], "fx": fx, "fy": fy, "cx": cx,
               "cy": cy}
@@ -153,11 +152,38 @@ def _localize(args: argparse.Namespace) -> int:
     summary = {"status": answer.status, "failure_reason": answer.failure_reason,
                "position": answer.position, "orientation": answer.orientation,
                "quality": vars(answer.quality), "scene": answer.scene}
+    if args.truth:
+        summary["error"] = _error_against(answer, Path(args.truth), Path(args.image).name)
     json.dump(summary, sys.stdout, indent=2)
     sys.stdout.write("\n")
     if args.draw:
         _draw_answer(frame, answer, Path(args.draw))
     return 0  # the server answered: whether it localized is the answer's status
+
+
+def _error_against(answer: LocalizeAnswer, dataset: Path, name: str) -> dict[str, Any]:
+    """The answer's camera against the pose ``dataset`` holds for the image ``name``.
+
+    ``{"position_cm", "orientation_deg"}`` (None when not localized).
+
+    Raises:
+        ValueError: the dataset has no image of that name.
+    """
+    from service.geometry.rigid import rotation_angle_deg
+    from service.scene.dataset import load_dataset
+
+    posed = {im.file_name: im for im in load_dataset(dataset)}
+    base = {Path(k).name: v for k, v in posed.items()}
+    truth = posed.get(name) or base.get(name)
+    if truth is None:
+        raise ValueError(f"--truth {dataset}: no image named {name!r} in it")
+    if answer.position is None or answer.orientation is None:
+        return {"position_cm": None, "orientation_deg": None}
+    world_from_cam = truth.cam_from_world.inverse()
+    R = Quaternion.from_dict(answer.orientation).as_matrix()
+    return {"position_cm": round(100 * float(np.linalg.norm(
+                np.asarray(answer.position) - world_from_cam.t)), 3),
+            "orientation_deg": round(rotation_angle_deg(R, world_from_cam.R), 3)}
 
 
 def _draw_answer(frame: np.ndarray, answer: LocalizeAnswer, output: Path) -> None:
@@ -239,6 +265,8 @@ def build_parser(plugins: bool = True) -> argparse.ArgumentParser:
     loc.add_argument("--server", default="http://127.0.0.1:8000", help="REST base URL")
     loc.add_argument("--grpc", metavar="HOST:PORT", help="use gRPC at this target instead")
     loc.add_argument("--draw", help="save the frame with the answer's ellipses (PNG)")
+    loc.add_argument("--truth", metavar="DATASET", help="a posed dataset holding this image "
+                     "(by file name): also print the answer's error against its pose")
     loc.set_defaults(func=_localize)
     if plugins:
         _add_plugin_commands(sub)

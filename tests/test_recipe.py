@@ -40,3 +40,6 @@ def test_the_recipe_runs_as_documented(tmp_path: Path) -> None:
     printed = steps[-1].output  # the server's JSON log lines are in it too
     answer, _ = json.JSONDecoder().raw_decode(printed[printed.index('{\n  "status"'):])
     assert answer["scene"] == "myscene" and answer["status"] in ("localized", "not_localized")
+    # the error against the capture's pose of that photo, printed beside the pose
+    assert set(answer["error"]) == {"position_cm", "orientation_deg"}
+    assert (answer["error"]["position_cm"] is None) == (answer["status"] != "localized")
