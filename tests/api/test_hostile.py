@@ -495,7 +495,9 @@ def test_millions_of_numbers_in_a_repeated_field_cost_nothing(tmp_path: Path) ->
             seen.append(server.rss_mib - before)
         # 18 messages of 20 MB, one after the other: the growth levels off (buffers in
         # flight, collected at most a second later), where it was ~140 MB more per message
-        assert max(seen) < 350 and seen[-1] - seen[2] < 120, seen
+        # (2.5 GB after these 18). One clean run saw 73 -> 257 MB between rounds 3 and 6 as
+        # the collection lagged; a leak of that size per message would be ~1.3 GB there.
+        assert max(seen) < 350 and seen[-1] - seen[2] < 200, seen
 
 
 def test_a_long_scene_name_is_refused_alike(servers: Live, channel: grpc.Channel) -> None:
