@@ -9,13 +9,13 @@ map's ellipsoids for every object seen whole, with 1 px of noise on centres and 
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from service.geometry.ellipse import Ellipse
 from service.geometry.ellipsoid import project_ellipsoids, visibility
 from service.geometry.rigid import Rigid3
 from service.pose.types import PoseProblem
 from service.scene.scene_map import SceneMap
+from tooling.synth.world import look_from
 
 WIDTH, HEIGHT, FOCAL = 640, 480, 580.0
 K = np.array([[FOCAL, 0, (WIDTH - 1) / 2], [0, FOCAL, (HEIGHT - 1) / 2], [0, 0, 1.0]])
@@ -49,15 +49,6 @@ class Frame:
                            ceiling=s.ceiling)
 
 
-def _look_at(eye: np.ndarray, target: np.ndarray, roll_deg: float) -> Rigid3:
-    z = (target - eye) / np.linalg.norm(target - eye)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    R = np.stack([x, np.cross(z, x), z])
-    R = Rotation.from_euler("z", roll_deg, degrees=True).as_matrix() @ R
-    return Rigid3(R, -R @ eye)
-
-
 def frames_of(scene: SceneMap, n: int, rng: np.random.Generator, min_objects: int = 3
               ) -> list[Frame]:
     """``n`` views from above with at least ``min_objects`` objects seen whole, 1 px noise."""
@@ -69,7 +60,7 @@ def frames_of(scene: SceneMap, n: int, rng: np.random.Generator, min_objects: in
         direction = np.array([np.cos(azimuth) * np.cos(elevation),
                               np.sin(azimuth) * np.cos(elevation), np.sin(elevation)])
         target = centre + rng.uniform(-0.05, 0.05, 3)
-        pose = _look_at(target + distance * direction, target, rng.uniform(-20, 20))
+        pose = look_from(target + distance * direction, target, rng.uniform(-20, 20))
         proj = project_ellipsoids(scene.ellipsoids, K, pose)
         vis = visibility(proj, WIDTH, HEIGHT)
         seen = np.flatnonzero(vis.in_image & ~vis.truncated & proj.valid)

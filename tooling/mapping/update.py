@@ -32,7 +32,7 @@ import numpy as np
 
 from service.geometry.camera import projection_matrix
 from service.geometry.ellipse import Ellipse
-from service.geometry.ellipsoid import Ellipsoid, project_ellipsoids
+from service.geometry.ellipsoid import Ellipsoid, project_ellipsoids, visibility
 from service.geometry.iou import box_iou
 from service.inference.preprocess import read_image, to_rgb
 from service.pipeline.models import SceneModels
@@ -75,11 +75,8 @@ def _unexplained(boxes: np.ndarray, labels: tuple[str, ...], label: str, scene: 
 def _whole_in_view(scene: SceneMap, image: PosedImage) -> tuple[np.ndarray, Ellipse]:
     """Indices of the objects projected whole inside ``image``, and their ellipses."""
     proj = project_ellipsoids(scene.ellipsoids, image.camera.K, image.cam_from_world)
-    boxes = proj.ellipses.box()
-    w, h = image.camera.width, image.camera.height
-    inside = (np.asarray(proj.valid, bool) & (boxes[:, 0] >= 0) & (boxes[:, 1] >= 0)
-              & (boxes[:, 2] <= w) & (boxes[:, 3] <= h))
-    return np.flatnonzero(inside), proj.ellipses
+    seen = visibility(proj, image.camera.width, image.camera.height)
+    return np.flatnonzero(seen.in_image & ~seen.truncated), proj.ellipses
 
 
 def find_moved(scene: SceneMap, models: SceneModels, images: list[PosedImage],
