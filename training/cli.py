@@ -72,6 +72,9 @@ def register(sub: Any) -> None:
     det.add_argument("--lr", type=float, default=dc.lr, help="peak learning rate")
     det.add_argument("--min-epoch-items", type=int, default=dc.min_epoch_items,
                      help="an epoch draws at least this many frames (small scenes)")
+    det.add_argument("--zoom-min", type=float, default=dc.zoom_min,
+                     help="smallest random zoom about an object (objects seen up to 1/ZOOM "
+                     "times farther away than in the photos are trained on)")
     det.set_defaults(func=_train_detector)
     demo = kinds.add_parser("demo", help="the bundled demo scene's models, from nothing",
                             formatter_class=HELP)
@@ -179,7 +182,8 @@ def _train_detector(args: argparse.Namespace) -> int:
     w, h = _size(args.input_size)
     config = DetectorTrainConfig(args.dataset, args.map, args.epochs, w, h, batch=args.batch,
                                  lr=args.lr, val_every=args.val_every, seed=args.seed,
-                                 arch=args.arch, min_epoch_items=args.min_epoch_items)
+                                 arch=args.arch, min_epoch_items=args.min_epoch_items,
+                                 zoom_min=args.zoom_min)
     return _finish(train_detector(config, args.output, not args.quiet),
                    args.output / "detector" / "model.onnx", args.allow_unfit)
 

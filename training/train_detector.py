@@ -65,11 +65,19 @@ class DetectorTrainConfig:
     seed: int = 0
     arch: str = "lite"
     min_epoch_items: int = 512
+    #: The random zoom about an object (log-uniform, :func:`training.data.augment.random_zoom`):
+    #: down to 0.2× so that objects seen from 2–3× farther than in training are trained on.
+    zoom_min: float = 0.2
+    zoom_max: float = 2.5
 
     @classmethod
     def from_json(cls, raw: dict[str, Any]) -> DetectorTrainConfig:
-        """A run folder's ``config.json``; runs from before ``arch`` are centernet-small."""
-        return cls(**{"arch": "centernet-small", **raw})
+        """A run folder's ``config.json``, older runs' defaults filled in.
+
+        Runs from before ``arch`` are centernet-small; from before ``zoom_min``, they zoomed
+        over 0.4–2.5×.
+        """
+        return cls(**{"arch": "centernet-small", "zoom_min": 0.4, **raw})
 
 
 def _batch(items: list[DetectionTargets]
@@ -123,7 +131,7 @@ def train_detector(config: DetectorTrainConfig, output: Path, show_progress: boo
     torch.manual_seed(config.seed)
     net = in_memory_format(build_net(config, len(labels)), torch.channels_last)
     size = (config.input_width, config.input_height)
-    augment, cache = AugmentOptions(), ImageCache()
+    augment, cache = AugmentOptions(zoom=(config.zoom_min, config.zoom_max)), ImageCache()
 
     def loss_of(rng: np.random.Generator, indices: np.ndarray) -> torch.Tensor:
         items = [make_example(train_set[j], size, len(labels), rng, cache, augment)
