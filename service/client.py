@@ -3,9 +3,12 @@
 >>> client = RestClient("http://127.0.0.1:8000")          # doctest: +SKIP
 >>> answer = client.localize(camera, detections=[...])    # doctest: +SKIP
 >>> answer.position, answer.quality.num_inliers            # doctest: +SKIP
+>>> session = client.localize_session(frames, session_up=[0, 1, 0])  # doctest: +SKIP
+>>> session.map_from_session                               # doctest: +SKIP
 
 Both clients take the request fields of ``docs/conventions.md`` as plain Python values and return
-the same :class:`LocalizeAnswer`; errors raise :class:`ServiceError` with the problem code.
+the same :class:`LocalizeAnswer` (one frame) or :class:`SessionAnswer` (an AR session); errors
+raise :class:`ServiceError` with the problem code.
 """
 
 from __future__ import annotations
@@ -14,11 +17,12 @@ import base64
 import json
 import urllib.error
 import urllib.request
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
 import grpc
-from google.protobuf.json_format import MessageToDict
+from google.protobuf.json_format import MessageToDict, ParseDict
 
 from service.api.grpc.proto import pb, pb_grpc
 
@@ -76,6 +80,39 @@ class LocalizeAnswer:
                    d["scene"], d["timings_ms"])
 
 
+@dataclass(frozen=True)
+class SessionAnswer:
+    """An AR session's answer (the same whichever transport carried it).
+
+    ``map_from_session`` is the 4×4 row-major ``x_map = R x_session + t``; ``world_from_cam``
+    the last frame's camera in the map; ``frames`` each frame's ``{ellipses, num_inliers}``.
+    """
+
+    status: str
+    failure_reason: str | None
+    map_from_session: list[list[float]] | None
+    position: tuple[float, float, float] | None
+    world_from_cam: list[list[float]] | None
+    frames: list[dict[str, Any]]
+    quality: dict[str, Any]
+    scene: str
+    timings_ms: dict[str, float]
+
+    @property
+    def localized(self) -> bool:
+        """Whether the session was aligned."""
+        return self.status == "localized"
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> SessionAnswer:
+        """From the REST response body."""
+        pose, m = d.get("pose"), d.get("map_from_session")
+        return cls(d["status"], d.get("failure_reason"), m["matrix"] if m else None,
+                   tuple(pose["position"]) if pose else None,
+                   pose["world_from_cam"] if pose else None, d["frames"], d["quality"],
+                   d["scene"], d["timings_ms"])
+
+
 def _request_body(camera: dict[str, Any], detections: list[dict[str, Any]] | None,
                   **fields: Any) -> dict[str, Any]:
     body: dict[str, Any] = {"camera": camera}
@@ -116,6 +153,20 @@ class RestClient:
         if image is not None:
             body["image"] = base64.b64encode(image).decode()
         return LocalizeAnswer.from_json(self._call("POST", "/v1/localize", body))
+
+    def localize_session(self, frames: list[dict[str, Any]],
+                         images: list[bytes | None] | None = None, **fields: Any
+                         ) -> SessionAnswer:
+        """Align an AR session.
+
+        ``frames``: ``{camera, session_from_camera, detections?}`` each, oldest first;
+        ``images``: each frame's JPEG/PNG or None; ``fields``: ``scene``, ``camera_axes``,
+        ``session_up``...
+        """
+        body = {**{k: v for k, v in fields.items() if v is not None}, "frames": [
+            {**f, **({"image": base64.b64encode(img).decode()} if img is not None else {})}
+            for f, img in zip(frames, images or [None] * len(frames), strict=True)]}
+        return SessionAnswer.from_json(self._call("POST", "/v1/localize/session", body))
 
     def scenes(self) -> list[dict[str, Any]]:
         """The loaded scenes."""
@@ -163,6 +214,58 @@ class GrpcClient:
             code = detail.split(":", 1)[0] if ":" in detail else "?"
             raise ServiceError(exc.code().name, code, detail) from exc
         return _answer_from_message(reply)
+
+
+    def localize_session(self, frames: Iterable[dict[str, Any]], **fields: Any
+                         ) -> Iterator[SessionAnswer | ServiceError]:
+        """An AR session as a stream: one answer per frame sent, the alignment so far.
+
+        ``frames`` as for :meth:`RestClient.localize_session`, each with an optional
+        ``image`` (bytes); ``fields`` (``scene``, ``camera_axes``, ``session_up``...) go with
+        the first frame. A frame the service cannot use yields its :class:`ServiceError`
+        (the stream goes on); a failure of the whole stream raises it.
+        """
+
+        def messages() -> Iterator[pb.SessionFrame]:
+            for i, frame in enumerate(frames):
+                body = {k: v for k, v in frame.items() if k != "image"}
+                if i == 0:
+                    body.update({k: v for k, v in fields.items() if v is not None})
+                msg = ParseDict(body, pb.SessionFrame())
+                msg.has_detections = "detections" in body
+                msg.image = frame.get("image") or b""
+                yield msg
+
+        try:
+            for reply in self.stub.LocalizeSession(messages(), timeout=self.timeout_s):
+                if reply.WhichOneof("result") == "problem":
+                    yield ServiceError(reply.problem.status, reply.problem.code,
+                                       reply.problem.detail)
+                else:
+                    yield _session_from_message(reply.response)
+        except grpc.RpcError as exc:
+            detail = exc.details() or ""
+            code = detail.split(":", 1)[0] if ":" in detail else "?"
+            raise ServiceError(exc.code().name, code, detail) from exc
+
+
+def _session_from_message(r: pb.SessionResponse) -> SessionAnswer:
+    """A session answer from its protobuf message."""
+    d = MessageToDict(r, preserving_proto_field_name=True,
+                      always_print_fields_with_no_presence=True)
+    pose = None
+    if r.HasField("pose"):
+        m = list(r.pose.world_from_cam)
+        pose = {"position": list(r.pose.position),
+                "world_from_cam": [m[i : i + 4] for i in range(0, 16, 4)]}
+    transform = None
+    if r.HasField("map_from_session"):
+        m = list(r.map_from_session.matrix)
+        transform = {"matrix": [m[i : i + 4] for i in range(0, 16, 4)]}
+    return SessionAnswer.from_json({
+        "status": r.status, "failure_reason": r.failure_reason or None, "pose": pose,
+        "map_from_session": transform, "frames": d.get("frames", []), "quality": d["quality"],
+        "scene": r.scene, "timings_ms": dict(r.timings_ms)})
 
 
 def _answer_from_message(r: pb.LocalizeResponse) -> LocalizeAnswer:

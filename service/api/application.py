@@ -18,6 +18,7 @@ from __future__ import annotations
 import gc
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
@@ -27,14 +28,27 @@ import numpy as np
 from service.api import logs
 from service.api.access import Keys, Principal
 from service.api.admission import Admission, Cancelled, Ticket
-from service.api.convert import to_query, to_response
+from service.api.convert import (
+    to_query,
+    to_response,
+    to_session_query,
+    to_session_response,
+)
 from service.api.errors import ApiError
 from service.api.images import decode_image
 from service.api.metrics import Metrics
 from service.api.registry import Registry, fixed
-from service.api.schemas import LocalizeFields, LocalizeResponse, SceneSummary
+from service.api.schemas import (
+    MAX_SESSION_FRAMES,
+    LocalizeFields,
+    LocalizeResponse,
+    LocalizeSessionFields,
+    LocalizeSessionResponse,
+    SceneSummary,
+    SessionFrameFields,
+)
 from service.api.settings import Settings
-from service.pipeline.localizer import LocalizeError, Localizer
+from service.pipeline.localizer import LocalizeError, Localizer, PreparedFrame
 from service.scene.scene_map import SceneMap
 
 
@@ -57,14 +71,46 @@ def checked_image(req: LocalizeFields, raw_image: bytes | None,
     """Enforce the per-request limits and decode the image, if any."""
     if req.detections is not None:
         check_detection_count(len(req.detections), settings)
+    return decoded(raw_image, (req.camera.width, req.camera.height), settings)
+
+
+def check_session_size(frames: int, detections: int, settings: Settings) -> None:
+    """413 before anything is converted or decoded: frames or detections past the limits.
+
+    ``too_many_frames`` past :data:`MAX_SESSION_FRAMES`; ``too_many_detections`` past
+    ``max_detections`` over all the frames.
+    """
+    if frames > MAX_SESSION_FRAMES:
+        raise ApiError(413, "too_many_frames",
+                       f"{frames} frames: a session holds at most {MAX_SESSION_FRAMES}")
+    check_detection_count(detections, settings)
+
+
+def decoded(raw_image: bytes | None, camera: tuple[int, int], settings: Settings,
+            where: str = "image") -> np.ndarray | None:
+    """A frame's raw image decoded within the limits, checked against its camera's size."""
     if raw_image is None:
         return None
-    image = decode_image(raw_image, settings, (req.camera.width, req.camera.height))
-    if image.shape[1] != req.camera.width or image.shape[0] != req.camera.height:
+    image = decode_image(raw_image, settings, camera)
+    if image.shape[1] != camera[0] or image.shape[0] != camera[1]:
         raise ApiError(422, "image_size_mismatch",
-                       f"image is {image.shape[1]}x{image.shape[0]} but camera says "
-                       f"{req.camera.width}x{req.camera.height}")
+                       f"{where} is {image.shape[1]}x{image.shape[0]} but its camera says "
+                       f"{camera[0]}x{camera[1]}")
     return image
+
+
+class SessionWindow:
+    """What one session stream keeps between its frames (its only state; the server none).
+
+    Attributes:
+        fields: the session's fields, from its first frame (scene resolved); None before.
+        frames: the last :data:`MAX_SESSION_FRAMES` frames, prepared, with their fields.
+    """
+
+    def __init__(self) -> None:
+        self.fields: LocalizeSessionFields | None = None
+        self.frames: deque[tuple[PreparedFrame, SessionFrameFields]] = deque(
+            maxlen=MAX_SESSION_FRAMES)
 
 
 #: Requests this large make the process collect its cyclic garbage after them.
@@ -137,6 +183,89 @@ class Application:
                 raise ApiError.from_localize(exc) from exc
             self.metrics.localized(result)
             return to_response(result, req)
+
+    def localize_session(self, ticket: Ticket, caller: Principal, req: LocalizeSessionFields,
+                         images: list[bytes | None], deadline: float | None = None,
+                         cancelled: Callable[[], bool] | None = None
+                         ) -> LocalizeSessionResponse:
+        """Align one AR session once a slot is free (blocking, as :meth:`localize`).
+
+        Args:
+            ticket: the session's admission (one, whatever its frames).
+            caller: who sent it.
+            req: the validated session.
+            images: each frame's raw image bytes, or None (as many as ``req.frames``).
+            deadline: ``time.monotonic()`` after which it is dropped uncomputed.
+            cancelled: tells whether the caller went away.
+
+        Raises:
+            ApiError: the session cannot be served.
+            Cancelled: the caller went away while it waited.
+        """
+        check_session_size(len(req.frames), sum(len(f.detections or ()) for f in req.frames),
+                           self.settings)
+        with ticket.slot(deadline):
+            if cancelled is not None and cancelled():
+                raise Cancelled
+            localizer = self.registry.now.localizer
+            req = req.model_copy(update={"scene": caller.scene(req.scene, localizer.scenes)})
+            frames = [decoded(raw, (f.camera.width, f.camera.height), self.settings,
+                              f"frames[{i}].image")
+                      for i, (f, raw) in enumerate(zip(req.frames, images, strict=True))]
+            try:
+                result = localizer.localize_session(to_session_query(req, frames))
+            except LocalizeError as exc:
+                raise ApiError.from_localize(exc) from exc
+            return to_session_response(result, req)
+
+    def session_frame(self, ticket: Ticket, caller: Principal, req: LocalizeSessionFields,
+                      image: bytes | None, window: SessionWindow,
+                      cancelled: Callable[[], bool] | None = None) -> LocalizeSessionResponse:
+        """One more frame of a session stream, and the alignment of its window (blocking).
+
+        The frame (``req.frames``, exactly one) runs through the networks once and joins the
+        window; the alignment is computed over the window's frames. Frames prepared against
+        a map that was reloaded since leave the window. A frame that fails joins nothing.
+
+        Args:
+            ticket: the frame's admission.
+            caller: who sent it.
+            req: the session's fields with this one frame.
+            image: the frame's raw image, if any.
+            window: the stream's state (changed only when the frame is used).
+            cancelled: tells whether the caller went away.
+
+        Raises:
+            ApiError: the frame cannot be used (422 ``session_changed``: another scene).
+            Cancelled: the caller went away while the frame waited.
+        """
+        (frame,) = req.frames
+        check_session_size(1, len(frame.detections or ()), self.settings)
+        with ticket.slot():
+            if cancelled is not None and cancelled():
+                raise Cancelled
+            localizer = self.registry.now.localizer
+            req = req.model_copy(update={"scene": caller.scene(req.scene, localizer.scenes)})
+            if window.fields is not None and req.scene != window.fields.scene:
+                raise ApiError(422, "session_changed", f"scene {req.scene!r}: this session "
+                               f"is of scene {window.fields.scene!r}")
+            pixels = decoded(image, (frame.camera.width, frame.camera.height), self.settings)
+            query = to_session_query(req, [pixels])
+            try:
+                prepared = localizer.prepare_frame(query, query.frames[0])
+            except LocalizeError as exc:
+                raise ApiError.from_localize(exc) from exc
+            window.fields = window.fields or req
+            kept = [(p, f) for p, f in window.frames if p.scene is prepared.scene]
+            window.frames.clear()
+            window.frames.extend([*kept, (prepared, frame)])
+            session = req.model_copy(update={"frames": [f for _, f in window.frames]})
+            try:
+                result = localizer.align(to_session_query(session, [None] * len(window.frames)),
+                                         [p for p, _ in window.frames])
+            except LocalizeError as exc:
+                raise ApiError.from_localize(exc) from exc
+            return to_session_response(result, session)
 
     def scenes(self, caller: Principal) -> list[SceneSummary]:
         """The loaded scenes the caller may use."""

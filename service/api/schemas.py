@@ -181,6 +181,86 @@ class LocalizeMultipart(BaseModel):
                                 json_schema_extra={"format": "binary"})
 
 
+#: Frames an AR session request may hold (``docs/conventions.md``, AR sessions).
+MAX_SESSION_FRAMES = 16
+
+
+class RigidIn(Strict):
+    """A rigid pose: ``position`` (m) and a unit ``orientation`` quaternion."""
+
+    position: tuple[Bounded, Bounded, Bounded] = Field(description="m",
+                                                       examples=[[0.0, 1.4, 0.0]])
+    orientation: QuaternionIO
+
+
+class SessionFrameFields(Strict):
+    """One frame of an AR session: its camera, the tracker's pose of it, its detections."""
+
+    camera: CameraIn
+    session_from_camera: RigidIn = Field(
+        description="the tracker's camera pose in its session frame (ARKit/ARCore "
+        "`camera.transform`), the camera in camera_axes: x_session = R x_cam + t")
+    detections: list[DetectionIn] | None = Field(
+        None, description="as for one frame; omitted: the scene's detector runs on the "
+        "frame's image")
+    capture_timestamp: float | Annotated[str, Field(max_length=200)] | None = Field(
+        None, description="echoed back as sent")
+
+
+class SessionFrameRequest(SessionFrameFields):
+    """A JSON session frame: the fields, and its image as base64 if there is one."""
+
+    image: str | None = Field(
+        None, description="base64 JPEG or PNG (JSON requests only)",
+        json_schema_extra={"contentEncoding": "base64", "pattern": BASE64})
+
+
+class LocalizeSessionFields(Strict):
+    """An AR session: frames tracked in one session frame (the ``request`` part of multipart)."""
+
+    scene: str | None = Field(None, max_length=SCENE_NAME_MAX, examples=["tabletop"],
+                              description="may be omitted when exactly one scene is loaded")
+    camera_axes: Literal["opencv", "opengl"] = Field(
+        "opencv", description="axes of every camera pose in and out (ARKit/ARCore: opengl)")
+    session_up: tuple[Bounded, Bounded, Bounded] | None = Field(
+        None, description="the session frame's up, any norm > 0 (ARKit/ARCore: [0, 1, 0]): "
+        "the alignment keeps it (yaw and translation); omitted: 6 degrees of freedom",
+        examples=[[0.0, 1.0, 0.0]])
+    ellipse_mode: Literal["predicted", "inscribed"] = "predicted"
+    location_prior: LocationPriorIn | None = Field(
+        None, description="the last camera is within radius_m of position (map frame): an "
+        "alignment that puts it elsewhere is refused (prior_inconsistent)")
+    request_id: str | None = Field(None, max_length=200)
+    frames: list[SessionFrameFields] = Field(
+        min_length=1, description=f"1 to {MAX_SESSION_FRAMES} frames, oldest first "
+        f"(more: 413 too_many_frames); the last one's pose is answered")
+
+    @model_validator(mode="after")
+    def _up_not_zero(self) -> LocalizeSessionFields:
+        if self.session_up is not None and not any(self.session_up):
+            raise ValueError("session_up must not be the zero vector")
+        return self
+
+
+class LocalizeSessionRequest(LocalizeSessionFields):
+    """``POST /v1/localize/session`` as JSON: each frame's image as base64, if any."""
+
+    frames: list[SessionFrameRequest] = Field(  # type: ignore[assignment]
+        min_length=1, description=f"1 to {MAX_SESSION_FRAMES} frames, oldest first "
+        f"(more: 413 too_many_frames); the last one's pose is answered")
+
+
+class LocalizeSessionMultipart(BaseModel):
+    """``POST /v1/localize/session`` as ``multipart/form-data`` (documentation only)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    request: LocalizeSessionFields = Field(description="the session as a JSON part")
+    image_0: bytes | None = Field(None, description="frame 0's image (a JPEG or PNG file "
+                                  "part); image_1, ... the next frames'",
+                                  json_schema_extra={"format": "binary"})
+
+
 class PoseOut(Answer):
     """The camera pose in the scene's world frame."""
 
@@ -245,6 +325,57 @@ class LocalizeResponse(Answer):
     conventions: Conventions
     warnings: list[str] = Field(default_factory=list, description="what the client may want "
                                 "to fix, e.g. a detection label the scene does not know")
+
+
+class TransformOut(Answer):
+    """A rigid transform: ``x_out = R x_in + t``."""
+
+    position: Vec3 = Field(description="t (m)")
+    orientation: QuaternionIO = Field(description="R")
+    matrix: list[list[float]] = Field(description="4x4, row-major")
+
+
+class SessionFrameOut(Answer):
+    """One frame of a session's answer: its detections, matched under the alignment."""
+
+    ellipses: list[EllipseOut]
+    num_inliers: int
+    capture_timestamp: float | str | None = None
+
+
+class SessionQuality(Answer):
+    """How well the alignment is supported, over all the frames."""
+
+    num_frames: int
+    num_detections: int
+    num_inliers: int
+    num_objects: int = Field(description="distinct map objects among the inliers")
+    solver: str | None = Field(None, description="session_up (4 degrees of freedom) or "
+                               "frame_lifted (6)")
+    mean_iou: float
+    log10_nfa: float | None = Field(None, description="the significance of all frames' "
+                                    "evidence together (answered only below -2)")
+    position_std_m: float | None = Field(None, ge=0, description="1-sigma radius of the "
+                                         "last camera's centre in the map (m)")
+    orientation_std_deg: float | None = Field(None, ge=0, description="the same for the "
+                                              "alignment's rotation (deg)")
+
+
+class LocalizeSessionResponse(Answer):
+    """The session's answer; HTTP 200 whether or not it aligned."""
+
+    status: Literal["localized", "not_localized"]
+    failure_reason: str | None = None
+    map_from_session: TransformOut | None = Field(
+        None, description="x_map = R x_session + t: place session content in the map")
+    pose: PoseOut | None = Field(None, description="the last frame's camera in the map")
+    frames: list[SessionFrameOut]
+    quality: SessionQuality
+    timings_ms: dict[str, float]
+    scene: str
+    request_id: str | None = None
+    conventions: Conventions
+    warnings: list[str] = Field(default_factory=list)
 
 
 class SceneSummary(BaseModel):
@@ -322,5 +453,6 @@ class Problem(BaseModel):
 
 #: Every field name a request may carry (for "did you mean" on an unknown one).
 FIELD_NAMES = sorted({name for model in (LocalizeRequest, DetectionIn, CameraIn, EllipseIO,
-                                         QuaternionIO, LocationPriorIn)
+                                         QuaternionIO, LocationPriorIn,
+                                         LocalizeSessionRequest, SessionFrameRequest, RigidIn)
                       for name in model.model_fields})

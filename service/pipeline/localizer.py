@@ -32,7 +32,15 @@ from service.inference.detector import Detections
 from service.inference.preprocess import to_rgb
 from service.pipeline.models import SceneModels
 from service.pose.estimate import estimate_pose
-from service.pose.types import LocationPrior, PoseOptions, PoseProblem, PoseReport
+from service.pose.session import SessionFrame, SessionReport, align_session
+from service.pose.types import (
+    FailureReason,
+    IntArray,
+    LocationPrior,
+    PoseOptions,
+    PoseProblem,
+    PoseReport,
+)
 from service.scene.scene_map import SceneMap
 
 
@@ -139,6 +147,96 @@ class LocalizeResult:
         return self.report.success
 
 
+@dataclass(frozen=True)
+class SessionFrameQuery:
+    """One frame of an AR session, validated at the edge.
+
+    Attributes:
+        camera: the frame's intrinsics.
+        session_from_camera: the tracker's camera pose (``x_session = R x_cam + t``), the
+            camera in the session's ``camera_axes``.
+        detections: the client's detections, or None when the image must be detected.
+        image: the decoded frame, when sent.
+    """
+
+    camera: CameraIntrinsics
+    session_from_camera: Rigid3
+    detections: tuple[Detection, ...] | None = None
+    image: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class SessionQuery:
+    """An AR session: frames tracked in one session frame, to align to one scene's map.
+
+    Attributes:
+        frames: 1 to 16 frames, oldest first (the last one's pose is answered).
+        scene: scene name; may be None when exactly one scene is loaded.
+        camera_axes: axes of every camera pose in and out.
+        session_up: (3,) the session frame's up (4 degrees of freedom), or None (6).
+        ellipse_mode: predicted or inscribed ellipses for box detections.
+        location: where the last camera is known to be (map frame): an answer outside it
+            is refused (``prior_inconsistent``).
+    """
+
+    frames: tuple[SessionFrameQuery, ...]
+    scene: str | None = None
+    camera_axes: CameraAxes = CameraAxes.OPENCV
+    session_up: FloatArray | None = None
+    ellipse_mode: EllipseMode = EllipseMode.PREDICTED
+    location: LocationPrior | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class PreparedFrame:
+    """A session frame after its networks ran: what the alignment needs, and the answer's parts.
+
+    Attributes:
+        scene: the map it was prepared against (a reload makes it stale).
+        frame: the pose stage's frame (OpenCV axes).
+        detections: the frame's detections.
+        ellipses: the observed ellipse of each (D,).
+        per_object: the predicted ellipse of each for each object (D, M), when a label is
+            shared (see :meth:`Localizer._ellipses`).
+        timings_ms: what its stages cost.
+    """
+
+    scene: SceneMap
+    frame: SessionFrame
+    detections: tuple[Detection, ...]
+    ellipses: Ellipse
+    per_object: Ellipse | None
+    timings_ms: dict[str, float]
+
+
+@dataclass(frozen=True)
+class SessionResult:
+    """The answer to a session: the alignment, the last frame's pose, every frame's ellipses.
+
+    Attributes:
+        scene: the scene's name.
+        report: the pose stage's report.
+        map_from_session: ``x_map = R x_session + t``; None when not aligned.
+        world_from_cam: the last frame's camera pose in the map (``camera_axes``), or None.
+        frames: per frame, its detections with the ellipse used, match and inlier flag.
+        timings_ms: per stage, summed over the frames.
+        warnings: as for one frame.
+    """
+
+    scene: str
+    report: SessionReport
+    map_from_session: Rigid3 | None
+    world_from_cam: Rigid3 | None
+    frames: tuple[tuple[LocalizedEllipse, ...], ...]
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    warnings: tuple[str, ...] = ()
+
+    @property
+    def localized(self) -> bool:
+        """Whether the session was aligned."""
+        return self.report.success
+
+
 class Localizer:
     """Serves queries against a fixed set of loaded scenes (thread-safe: no mutable state).
 
@@ -191,6 +289,73 @@ class Localizer:
             match = np.maximum(report.matches, 0)
             ellipses = per_object[np.arange(len(match)), match]
         return self._result(scene, query, detections, ellipses, report, timings)
+
+    def prepare_frame(self, query: SessionQuery, frame: SessionFrameQuery) -> PreparedFrame:
+        """One session frame through the networks (detector, predictor) to its pose problem."""
+        scene = self.scene(query.scene)
+        models = self.models.get(scene.name, SceneModels())
+        timings: dict[str, float] = {}
+        rgb = None
+        if frame.image is not None:
+            try:
+                rgb = to_rgb(frame.image)
+            except ValueError as exc:
+                raise LocalizeError("unsupported_image", str(exc)) from exc
+        detections = frame.detections
+        if detections is None:
+            detections = self._detect(scene, models, rgb, timings)
+        start = time.perf_counter()
+        single = LocalizeQuery(frame.camera, detections, scene.name,
+                               ellipse_mode=query.ellipse_mode)
+        ellipses, per_object = self._ellipses(scene, models, single, detections, rgb)
+        timings["ellipses"] = 1e3 * (time.perf_counter() - start)
+        S = frame.session_from_camera
+        if query.camera_axes is CameraAxes.OPENGL:
+            S = Rigid3(S.R @ CV_FROM_GL, S.t)
+        problem = _problem(scene, frame.camera, detections, ellipses, per_object)
+        return PreparedFrame(scene, SessionFrame(problem, S), detections, ellipses, per_object,
+                             timings)
+
+    def align(self, query: SessionQuery, prepared: list[PreparedFrame]) -> SessionResult:
+        """The session's alignment from its prepared frames (oldest first).
+
+        Raises:
+            LocalizeError: ``scene_changed`` when a frame was prepared against another map
+                than the scene's current one (a reload in between).
+        """
+        scene = self.scene(query.scene)
+        if any(p.scene is not scene for p in prepared):
+            raise LocalizeError("scene_changed", f"scene {scene.name!r} was reloaded while "
+                                "the session's frames were prepared: send them again")
+        start = time.perf_counter()
+        report = align_session([p.frame for p in prepared], query.session_up, self.options)
+        timings = {k: sum(p.timings_ms.get(k, 0.0) for p in prepared)
+                   for k in ("detect", "ellipses") if any(k in p.timings_ms for p in prepared)}
+        timings["pose"] = 1e3 * (time.perf_counter() - start)
+        last = report.last_cam_from_map
+        if report.success and last is not None and query.location is not None and \
+                np.linalg.norm(last.inverse().t - query.location.position) > \
+                query.location.radius_m:
+            report = SessionReport.failure(FailureReason.PRIOR_INCONSISTENT,
+                                           report.num_hypotheses, report.log10_nfa)
+            last = None
+        world_from_cam = last.inverse() if report.success and last is not None else None
+        if world_from_cam is not None and query.camera_axes is CameraAxes.OPENGL:
+            world_from_cam = Rigid3(world_from_cam.R @ CV_FROM_GL, world_from_cam.t)
+        frames = []
+        for i, p in enumerate(prepared):
+            matches = report.matches[i] if report.success else np.full(len(p.detections), -1)
+            ellipses = p.ellipses
+            if p.per_object is not None:  # the ellipse of the object each one matched
+                ellipses = p.per_object[np.arange(len(matches)), np.maximum(matches, 0)]
+            frames.append(_localized(scene, p.detections, ellipses, matches, matches >= 0))
+        warnings = sorted({w for p in prepared for w in _label_warnings(scene, p.detections)})
+        return SessionResult(scene.name, report, report.map_from_session if report.success
+                             else None, world_from_cam, tuple(frames), timings, tuple(warnings))
+
+    def localize_session(self, query: SessionQuery) -> SessionResult:
+        """Every frame through the networks, then the alignment (:meth:`align`)."""
+        return self.align(query, [self.prepare_frame(query, f) for f in query.frames])
 
     @staticmethod
     def _detect(scene: SceneMap, models: SceneModels, rgb: np.ndarray | None,
@@ -288,23 +453,7 @@ class Localizer:
 
     def _pose(self, scene: SceneMap, query: LocalizeQuery, detections: tuple[Detection, ...],
               ellipses: Ellipse, per_object: Ellipse | None) -> PoseReport:
-        label_to_category = {label: cid for cid, label in scene.category_id_to_label.items()}
-        labels = np.array([label_to_category.get(d.label, -1) for d in detections],
-                          dtype=np.int64)
-        camera = query.camera
-        ideal, usable = _undistorted(camera, ellipses)
-        labels[~usable] = -1  # an outline the lens model cannot undistort matches nothing
-        ideal_pairs = None
-        if per_object is not None:
-            D, M = per_object.shape
-            flat = per_object[np.arange(D * M) // M, np.arange(D * M) % M]
-            pairs, pair_usable = _undistorted(camera, flat)
-            labels[~pair_usable.reshape(D, M).all(axis=1)] = -1
-            ideal_pairs = Ellipse.from_params(pairs.as_params().reshape(D, M, 5))
-        problem = PoseProblem(ideal, labels, scene.ellipsoids, scene.category_ids, camera.K,
-                              scene.up, pair_ellipses=ideal_pairs,
-                              image_size=(camera.width, camera.height), floor=scene.floor,
-                              ceiling=scene.ceiling)
+        problem = _problem(scene, query.camera, detections, ellipses, per_object)
         prior = query.orientation
         if prior is not None and query.camera_axes is CameraAxes.OPENGL:
             prior = prior @ CV_FROM_GL
@@ -322,17 +471,48 @@ class Localizer:
         world_from_cam = report.cam_from_world.inverse() if report.success else None
         if world_from_cam is not None and query.camera_axes is CameraAxes.OPENGL:
             world_from_cam = Rigid3(world_from_cam.R @ CV_FROM_GL, world_from_cam.t)
-        ids = scene.object_ids
-        out = []
-        for i, det in enumerate(detections):
-            e = ellipses[i]
-            box = det.box if det.box is not None else tuple(float(v) for v in e.box())
-            match = int(report.matches[i])
-            out.append(LocalizedEllipse(det.label, det.score, (box[0], box[1], box[2], box[3]),
-                                        e, int(ids[match]) if match >= 0 else None,
-                                        bool(report.inlier_mask[i])))
-        return LocalizeResult(scene.name, report, world_from_cam, tuple(out), timings,
+        out = _localized(scene, detections, ellipses, report.matches, report.inlier_mask)
+        return LocalizeResult(scene.name, report, world_from_cam, out, timings,
                               _label_warnings(scene, detections))
+
+
+def _localized(scene: SceneMap, detections: tuple[Detection, ...], ellipses: Ellipse,
+               matches: IntArray, inliers: np.ndarray) -> tuple[LocalizedEllipse, ...]:
+    """The answer's detections: each with the ellipse used (D,), its match (D,) and flag (D,)."""
+    ids = scene.object_ids
+    out = []
+    for i, det in enumerate(detections):
+        e = ellipses[i]
+        box = det.box if det.box is not None else tuple(float(v) for v in e.box())
+        match = int(matches[i])
+        out.append(LocalizedEllipse(det.label, det.score, (box[0], box[1], box[2], box[3]), e,
+                                    int(ids[match]) if match >= 0 else None, bool(inliers[i])))
+    return tuple(out)
+
+
+def _problem(scene: SceneMap, camera: CameraIntrinsics, detections: tuple[Detection, ...],
+             ellipses: Ellipse, per_object: Ellipse | None) -> PoseProblem:
+    """A frame's correspondence problem: its ideal-pinhole ellipses (D,) and labels vs the map.
+
+    Labels the scene does not know, and outlines the lens model cannot undistort, match
+    nothing (label -1).
+    """
+    label_to_category = {label: cid for cid, label in scene.category_id_to_label.items()}
+    labels = np.array([label_to_category.get(d.label, -1) for d in detections],
+                      dtype=np.int64)
+    ideal, usable = _undistorted(camera, ellipses)
+    labels[~usable] = -1  # an outline the lens model cannot undistort matches nothing
+    ideal_pairs = None
+    if per_object is not None:
+        D, M = per_object.shape
+        flat = per_object[np.arange(D * M) // M, np.arange(D * M) % M]
+        pairs, pair_usable = _undistorted(camera, flat)
+        labels[~pair_usable.reshape(D, M).all(axis=1)] = -1
+        ideal_pairs = Ellipse.from_params(pairs.as_params().reshape(D, M, 5))
+    return PoseProblem(ideal, labels, scene.ellipsoids, scene.category_ids, camera.K,
+                       scene.up, pair_ellipses=ideal_pairs,
+                       image_size=(camera.width, camera.height), floor=scene.floor,
+                       ceiling=scene.ceiling)
 
 
 def _label_warnings(scene: SceneMap, detections: tuple[Detection, ...]) -> tuple[str, ...]:

@@ -14,6 +14,8 @@ from service.client import GrpcClient, RestClient, ServiceError
 from service.inference.preprocess import read_image
 from tests.fixtures.api import Live, frame
 
+ROOT = Path(__file__).resolve().parents[2]
+
 
 @pytest.fixture(scope="module")
 def servers(live: Live) -> tuple[str, str]:
@@ -82,3 +84,23 @@ def test_reloc_localize_prints_and_draws(servers: tuple[str, str], tmp_path: Pat
         printed = json.loads(capsys.readouterr().out)
         error_cm = 100 * np.linalg.norm(np.array(printed["position"]) - truth["position"])
         assert error_cm <= stated["predicted"]["p90_position_cm"]
+
+
+def test_a_session_over_both_transports(servers: tuple[str, str]) -> None:
+    """The example ARKit session: one REST call, and a gRPC stream answering each frame."""
+    example = json.loads((ROOT / "examples" / "localize_session_demo.json").read_text())
+    fields = {k: v for k, v in example.items() if k != "frames"}
+    rest = RestClient(servers[0]).localize_session(example["frames"], **fields)
+    assert rest.localized and rest.quality["solver"] == "session_up"
+    grpc_client = GrpcClient(servers[1])
+    bad = dict(example["frames"][1], camera=dict(example["frames"][1]["camera"], fx=-1))
+    answers = list(grpc_client.localize_session(
+        [example["frames"][0], bad, *example["frames"][1:]], **fields))
+    grpc_client.close()
+    assert isinstance(answers[1], ServiceError) and answers[1].code == "invalid_request"
+    last = answers[-1]
+    assert not isinstance(last, ServiceError) and last.localized and len(last.frames) == 3
+    assert rest.map_from_session is not None and last.map_from_session is not None
+    np.testing.assert_allclose(last.map_from_session, rest.map_from_session, atol=1e-6)
+    assert last.world_from_cam is not None and rest.world_from_cam is not None
+    np.testing.assert_allclose(last.world_from_cam, rest.world_from_cam, atol=1e-6)

@@ -75,6 +75,20 @@ def test_bodies_errors_and_examples_are_documented(live: Live,
         assert r.json()["status"] == expected, name
 
 
+def test_the_session_body_and_example_are_documented(live: Live,
+                                                      document: dict[str, Any]) -> None:
+    op = document["paths"]["/v1/localize/session"]["post"]
+    content = op["requestBody"]["content"]
+    assert set(content) == {"application/json", "multipart/form-data"}
+    parts = document["components"]["schemas"]["LocalizeSessionMultipart"]["properties"]
+    assert set(parts) == {"request", *(f"image_{i}" for i in range(16))}
+    frames = document["components"]["schemas"]["LocalizeSessionRequest"]["properties"]["frames"]
+    assert frames["maxItems"] == 16
+    example = content["application/json"]["examples"]["arkit"]["value"]
+    r = httpx.post(f"{live.rest}/v1/localize/session", json=example, timeout=60)
+    assert r.status_code == 200 and r.json()["status"] == "localized", r.text
+
+
 def test_unknown_routes_and_methods_answer_problems(live: Live) -> None:
     r = httpx.get(f"{live.rest}/v2/nothing", timeout=10)
     assert r.status_code == 404 and r.headers["content-type"] == "application/problem+json"
@@ -127,6 +141,18 @@ def test_a_generated_client_localizes_ready_ellipses(live: Live,
         refused = localize.sync(client=client, body=models.LocalizeRequest(
             scene="nowhere", camera=body.camera, detections=body.detections))
         assert isinstance(refused, models.Problem) and refused.code == "unknown_scene"
+
+
+def test_a_generated_client_aligns_a_session(live: Live, generated: ModuleType) -> None:
+    models = importlib.import_module("reloc_client.models")
+    align = importlib.import_module("reloc_client.api.default.localize_session")
+    example = json.loads((ROOT / "examples" / "localize_session_demo.json").read_text())
+    body = models.LocalizeSessionRequest.from_dict(example)
+    with generated.Client(base_url=live.rest, timeout=httpx.Timeout(60)) as client:
+        answer = align.sync(client=client, body=body)
+        assert isinstance(answer, models.LocalizeSessionResponse), answer
+        assert answer.status == models.LocalizeSessionResponseStatus.LOCALIZED
+        assert len(answer.frames) == 3 and answer.quality.solver == "session_up"
 
 
 def test_schemathesis_with_every_check_finds_nothing(live: Live, tmp_path: Path) -> None:

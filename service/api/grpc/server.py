@@ -42,6 +42,7 @@ from service.api.admission import Admission, Cancelled, Ticket
 from service.api.application import (
     Application,
     CancelFlag,
+    SessionWindow,
     application_of,
     check_detection_count,
 )
@@ -49,7 +50,15 @@ from service.api.errors import GRPC_CODE, INTERNAL, ApiError, as_api_error
 from service.api.grpc.proto import pb
 from service.api.metrics import Metrics
 from service.api.registry import Registry
-from service.api.schemas import SCENE_NAME_MAX, LocalizeFields, LocalizeResponse
+from service.api.schemas import (
+    SCENE_NAME_MAX,
+    EllipseOut,
+    LocalizeFields,
+    LocalizeResponse,
+    LocalizeSessionFields,
+    LocalizeSessionResponse,
+    PoseOut,
+)
 from service.api.settings import Settings
 from service.pipeline.localizer import Localizer
 from service.scene.scene_map import SceneMap
@@ -93,26 +102,106 @@ def request_model(msg: pb.LocalizeRequest, settings: Settings) -> LocalizeFields
     if msg.HasField("capture_timestamp"):
         fields["capture_timestamp"] = MessageToDict(msg.capture_timestamp)
     if msg.HasField("camera"):
-        c = msg.camera
-        fields["camera"] = {"width": c.width, "height": c.height, "fx": c.fx, "fy": c.fy,
-                            "cx": c.cx, "cy": c.cy}
-        if len(c.distortion):
-            fields["camera"]["distortion"] = _numbers(c.distortion, "camera.distortion", 8)
+        fields["camera"] = _camera(msg.camera)
     if msg.HasField("orientation"):
-        q = msg.orientation
-        fields["orientation"] = {"x": q.x, "y": q.y, "z": q.z, "w": q.w}
+        fields["orientation"] = _quaternion(msg.orientation)
     if len(msg.gravity):
         fields["gravity"] = _numbers(msg.gravity, "gravity", 3)
     if msg.HasField("location_prior"):
-        fields["location_prior"] = {
-            "position": _numbers(msg.location_prior.position, "location_prior.position", 3),
-            "radius_m": msg.location_prior.radius_m}
+        fields["location_prior"] = _location(msg.location_prior)
     if len(msg.detections) or msg.has_detections:
         fields["detections"] = [_detection(det) for det in msg.detections]
     try:
         return LocalizeFields.model_validate(fields)
     except ValidationError as exc:
         raise ApiError.from_validation(exc) from exc
+
+
+def _camera(c: pb.Camera) -> dict[str, Any]:
+    """The REST fields of a protobuf camera (its scalars as sent, zero included)."""
+    out: dict[str, Any] = {"width": c.width, "height": c.height, "fx": c.fx, "fy": c.fy,
+                           "cx": c.cx, "cy": c.cy}
+    if len(c.distortion):
+        out["distortion"] = _numbers(c.distortion, "camera.distortion", 8)
+    return out
+
+
+def _quaternion(q: pb.Quaternion) -> dict[str, float]:
+    """The REST fields of a protobuf quaternion."""
+    return {"x": q.x, "y": q.y, "z": q.z, "w": q.w}
+
+
+def _location(prior: pb.LocationPrior) -> dict[str, Any]:
+    """The REST fields of a protobuf location prior."""
+    return {"position": _numbers(prior.position, "location_prior.position", 3),
+            "radius_m": prior.radius_m}
+
+
+#: The session fields of a ``SessionFrame`` that count from the stream's first message.
+SESSION_FIELDS = ("scene", "camera_axes", "session_up", "ellipse_mode", "location_prior")
+
+
+def session_model(msg: pb.SessionFrame, first: LocalizeSessionFields | None, settings: Settings
+                  ) -> LocalizeSessionFields:
+    """The REST session model of one stream message, holding its one frame.
+
+    The session's fields come from the stream's ``first`` frame when this message leaves
+    them unset; set to another value, they are refused (422 ``session_changed``).
+    """
+    check_detection_count(len(msg.detections), settings)
+    sent = _session_fields(msg)
+    fields: dict[str, Any] = {**sent, "frames": [_session_frame(msg)]}
+    if msg.HasField("request_id"):
+        fields["request_id"] = msg.request_id
+    try:
+        model = LocalizeSessionFields.model_validate(fields)
+    except ValidationError as exc:
+        raise ApiError.from_validation(exc) from exc
+    if first is None:
+        return model
+    changed = [k for k in SESSION_FIELDS if k in sent and k != "scene"
+               and getattr(model, k) != getattr(first, k)]
+    if changed:
+        raise ApiError(422, "session_changed", f"{', '.join(changed)}: a session keeps the "
+                       "values of its first frame")
+    inherited = {k: getattr(first, k) for k in SESSION_FIELDS if k not in sent}
+    if "request_id" not in fields:
+        inherited["request_id"] = first.request_id
+    return model.model_copy(update=inherited)
+
+
+def _session_fields(msg: pb.SessionFrame) -> dict[str, Any]:
+    """The session fields a message sets (proto3: empty strings and lists are unset)."""
+    sent: dict[str, Any] = {}
+    if msg.HasField("scene"):
+        sent["scene"] = msg.scene
+    if msg.camera_axes:
+        sent["camera_axes"] = msg.camera_axes
+    if len(msg.session_up):
+        sent["session_up"] = _numbers(msg.session_up, "session_up", 3)
+    if msg.ellipse_mode:
+        sent["ellipse_mode"] = msg.ellipse_mode
+    if msg.HasField("location_prior"):
+        sent["location_prior"] = _location(msg.location_prior)
+    return sent
+
+
+def _session_frame(msg: pb.SessionFrame) -> dict[str, Any]:
+    """The REST fields of a message's frame."""
+    frame: dict[str, Any] = {}
+    if msg.HasField("camera"):
+        frame["camera"] = _camera(msg.camera)
+    if msg.HasField("session_from_camera"):
+        pose = msg.session_from_camera
+        frame["session_from_camera"] = {
+            "position": _numbers(pose.position, "session_from_camera.position", 3)}
+        if pose.HasField("orientation"):
+            frame["session_from_camera"]["orientation"] = _quaternion(pose.orientation)
+    if len(msg.detections) or msg.has_detections:
+        frame["detections"] = [_detection(det) for det in msg.detections]
+    if msg.HasField("capture_timestamp"):
+        frame["capture_timestamp"] = MessageToDict(msg.capture_timestamp)
+    return frame
 
 
 def _detection(det: pb.Detection) -> dict[str, Any]:
@@ -141,12 +230,15 @@ def response_message(r: LocalizeResponse) -> pb.LocalizeResponse:
     if r.capture_timestamp is not None:
         ParseDict(r.capture_timestamp, msg.capture_timestamp)
     if r.pose is not None:
-        msg.pose.CopyFrom(pb.Pose(
-            position=list(r.pose.position),
-            orientation=pb.Quaternion(**r.pose.orientation.model_dump()),
-            world_from_cam=[v for row in r.pose.world_from_cam for v in row],
-            cam_from_world=[v for row in r.pose.cam_from_world for v in row]))
-    for e in r.ellipses:
+        msg.pose.CopyFrom(_pose_message(r.pose))
+    msg.ellipses.extend(_ellipse_results(r.ellipses))
+    return msg
+
+
+def _ellipse_results(items: list[EllipseOut]) -> list[pb.EllipseResult]:
+    """The protobuf detections of an answer."""
+    out = []
+    for e in items:
         item = pb.EllipseResult(label=e.label, box=list(e.box), inlier=e.inlier,
                                 ellipse=pb.Ellipse(center=list(e.ellipse.center),
                                                    axes=list(e.ellipse.axes),
@@ -155,7 +247,39 @@ def response_message(r: LocalizeResponse) -> pb.LocalizeResponse:
             item.score = e.score
         if e.object_id is not None:
             item.object_id = e.object_id
-        msg.ellipses.append(item)
+        out.append(item)
+    return out
+
+
+def _pose_message(p: PoseOut) -> pb.Pose:
+    """The protobuf pose of an answer."""
+    return pb.Pose(position=list(p.position),
+                   orientation=pb.Quaternion(**p.orientation.model_dump()),
+                   world_from_cam=[v for row in p.world_from_cam for v in row],
+                   cam_from_world=[v for row in p.cam_from_world for v in row])
+
+
+def session_message(r: LocalizeSessionResponse) -> pb.SessionResponse:
+    """The protobuf answer of a REST session response."""
+    msg = pb.SessionResponse(status=r.status, failure_reason=r.failure_reason or "",
+                             scene=r.scene, timings_ms=r.timings_ms, warnings=r.warnings,
+                             quality=pb.SessionQuality(**r.quality.model_dump(exclude_none=True)),
+                             conventions=pb.Conventions(**r.conventions.model_dump()))
+    if r.request_id is not None:
+        msg.request_id = r.request_id
+    if r.map_from_session is not None:
+        m = r.map_from_session
+        msg.map_from_session.CopyFrom(pb.RigidTransform(
+            position=list(m.position), orientation=pb.Quaternion(**m.orientation.model_dump()),
+            matrix=[v for row in m.matrix for v in row]))
+    if r.pose is not None:
+        msg.pose.CopyFrom(_pose_message(r.pose))
+    for f in r.frames:
+        item = pb.SessionFrameResult(ellipses=_ellipse_results(f.ellipses),
+                                     num_inliers=f.num_inliers)
+        if f.capture_timestamp is not None:
+            ParseDict(f.capture_timestamp, item.capture_timestamp)
+        msg.frames.append(item)
     return msg
 
 
@@ -206,6 +330,8 @@ class Relocalizer:
                    self._counted("Localize", self.localize), response_serializer=_bytes),
                "LocalizeStream": grpc.stream_stream_rpc_method_handler(
                    self.localize_stream, response_serializer=_bytes),
+               "LocalizeSession": grpc.stream_stream_rpc_method_handler(
+                   self.localize_session, response_serializer=_bytes),
                "ListScenes": grpc.unary_unary_rpc_method_handler(
                    self._counted("ListScenes", self.list_scenes), response_serializer=_bytes),
                "GetScene": grpc.unary_unary_rpc_method_handler(
@@ -307,16 +433,27 @@ class Relocalizer:
                               context: grpc.aio.ServicerContext
                               ) -> AsyncIterator[pb.LocalizeStreamResponse]:
         """One answer per frame, in order; a bad frame gets its problem, the stream goes on."""
+        caller = await self._open_stream("LocalizeStream", context)
+        cancelled = CancelFlag()
+        context.add_done_callback(cancelled.set)
+        try:
+            async for reply in self._pipelined(requests, caller, context, cancelled):
+                yield reply
+        finally:
+            self._close_stream(caller)
+
+    async def _open_stream(self, method: str, context: grpc.aio.ServicerContext) -> Principal:
+        """The caller of a new stream, within the stream limits (else the call is aborted)."""
         try:
             caller = self._caller(context)
         except ApiError as exc:
-            self._count("LocalizeStream", grpc.StatusCode.UNAUTHENTICATED, time.perf_counter())
+            self._count(method, grpc.StatusCode.UNAUTHENTICATED, time.perf_counter())
             context.set_trailing_metadata((("problem-code", exc.code),))
             await context.abort(grpc.StatusCode.UNAUTHENTICATED, exc.message)
         mine = self.streams_of.get(caller.name, 0)
         if (self.open_streams >= self.settings.max_streams
                 or mine >= self.settings.max_streams_per_key):
-            self._count("LocalizeStream", grpc.StatusCode.RESOURCE_EXHAUSTED, time.perf_counter(),
+            self._count(method, grpc.StatusCode.RESOURCE_EXHAUSTED, time.perf_counter(),
                         key=caller.name)
             context.set_trailing_metadata((("problem-code", "too_many_streams"),))
             limit = ("" if self.open_streams >= self.settings.max_streams else " for this key")
@@ -325,16 +462,91 @@ class Relocalizer:
                                 f"{limit}")
         self.open_streams += 1
         self.streams_of[caller.name] = mine + 1
+        return caller
+
+    def _close_stream(self, caller: Principal) -> None:
+        """A stream of ``caller`` ended."""
+        self.open_streams -= 1
+        self.streams_of[caller.name] -= 1
+        if not self.streams_of[caller.name]:
+            del self.streams_of[caller.name]
+
+    async def localize_session(self, requests: AsyncIterator[bytes],
+                               context: grpc.aio.ServicerContext
+                               ) -> AsyncIterator[pb.SessionAnswer]:
+        """One answer per frame: the alignment of the stream's window (the last 16 frames).
+
+        Frames are computed one at a time, in order (each answer depends on the frames
+        before it); a frame that cannot be used gets its problem and the stream goes on.
+        """
+        caller = await self._open_stream("LocalizeSession", context)
+        window = SessionWindow()
         cancelled = CancelFlag()
         context.add_done_callback(cancelled.set)
         try:
-            async for reply in self._pipelined(requests, caller, context, cancelled):
-                yield reply
+            while True:
+                try:
+                    data = await asyncio.wait_for(anext(requests),
+                                                  timeout=self.settings.stream_idle_s)
+                except StopAsyncIteration:
+                    return
+                except TimeoutError:
+                    context.set_trailing_metadata((("problem-code", "stream_idle"),))
+                    await context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, "stream_idle: no "
+                                        f"frame for {self.settings.stream_idle_s} s")
+                yield await self._session_frame(data, caller, window, cancelled)
         finally:
-            self.open_streams -= 1
-            self.streams_of[caller.name] -= 1
-            if not self.streams_of[caller.name]:
-                del self.streams_of[caller.name]
+            self._close_stream(caller)
+
+    async def _session_frame(self, data: bytes, caller: Principal, window: SessionWindow,
+                             cancelled: CancelFlag) -> pb.SessionAnswer:
+        """One frame of a session stream: the window's alignment, or the frame's problem."""
+        start = time.perf_counter()
+        ticket: Ticket | None = None
+        outcome: pb.SessionResponse | ApiError | Cancelled
+        try:
+            ticket = self.application.admit("grpc")
+            outcome = await asyncio.get_running_loop().run_in_executor(
+                self.pool, self._session_blocking, ticket, data, caller, window, cancelled)
+        except ApiError as exc:  # refused at admission
+            outcome = _detached(exc)
+        finally:
+            if ticket is not None:
+                ticket.abandon()
+        if isinstance(outcome, Cancelled):
+            self._count("LocalizeSession", grpc.StatusCode.CANCELLED, start, key=caller.name)
+            return pb.SessionAnswer()
+        if isinstance(outcome, ApiError):
+            self._count("LocalizeSession", status_code(outcome), start, problem=outcome.code,
+                        key=caller.name)
+            return pb.SessionAnswer(problem=pb.Problem(
+                code=outcome.code, status=int(outcome.status), detail=outcome.detail))
+        self._count("LocalizeSession", grpc.StatusCode.OK, start, key=caller.name)
+        return pb.SessionAnswer(response=outcome)
+
+    def _session_blocking(self, ticket: Ticket, data: bytes, caller: Principal,
+                          window: SessionWindow, cancelled: CancelFlag
+                          ) -> pb.SessionResponse | ApiError | Cancelled:
+        """A session frame's answer, or its problem returned (see :meth:`_frame_blocking`)."""
+        size = len(data)
+        try:
+            try:
+                msg = pb.SessionFrame.FromString(data)
+            except DecodeError as exc:
+                raise ApiError(400, "malformed_message", "the bytes are not a "
+                               "reloc.v1.SessionFrame") from exc
+            del data
+            req = session_model(msg, window.fields, self.settings)
+            return session_message(self.application.session_frame(
+                ticket, caller, req, msg.image or None, window, cancelled))
+        except Cancelled:
+            return Cancelled()
+        except Exception as exc:  # answered as a problem; a bug is logged as INTERNAL
+            failure = _detached(_problem(exc, "LocalizeSession"))
+            _forget(exc)
+            return failure
+        finally:
+            self.application.collect_after(size)
 
     async def _pipelined(self, requests: AsyncIterator[bytes], caller: Principal,
                          context: grpc.aio.ServicerContext, cancelled: CancelFlag

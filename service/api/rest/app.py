@@ -27,8 +27,9 @@ import base64
 import binascii
 import contextlib
 import logging
+import re
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from pathlib import Path as FilePath
 from typing import Annotated, Any
 
@@ -44,17 +45,26 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.api import logs
 from service.api.admission import OverloadedError, Ticket
-from service.api.application import Application, application_of, check_detection_count
+from service.api.application import (
+    Application,
+    application_of,
+    check_detection_count,
+    check_session_size,
+)
 from service.api.errors import TITLES, ApiError
 from service.api.metrics import Metrics
 from service.api.registry import Registry
 from service.api.rest.openapi import PROBLEM, install_openapi, problem_responses
 from service.api.schemas import (
+    MAX_SESSION_FRAMES,
     SCENE_NAME_MAX,
     Live,
     LocalizeFields,
     LocalizeRequest,
     LocalizeResponse,
+    LocalizeSessionFields,
+    LocalizeSessionRequest,
+    LocalizeSessionResponse,
     Problem,
     Ready,
     SceneDocument,
@@ -97,7 +107,9 @@ SMALL_BODY_BYTES = 1 << 20
 #: The routes whose caller is authenticated from the headers, before any body is read.
 KEYED_PREFIX = "/v1/"
 #: The routes whose frame is admitted (or refused) once its body is in, before it is parsed.
-ADMITTED = {("POST", "/v1/localize")}
+ADMITTED = {("POST", "/v1/localize"), ("POST", "/v1/localize/session")}
+#: The file parts of a session's multipart body: ``image_0``, ``image_1``, ... (no zero padding).
+IMAGE_PART = re.compile(r"image_(0|[1-9][0-9]{0,5})")
 
 
 class Intake:
@@ -324,13 +336,68 @@ async def _read(request: Request, settings: Settings
         req, image = await run_in_threadpool(parse_json, body, settings)
     elif ctype == "multipart/form-data":
         text, image = await _multipart(request)
-        req = await run_in_threadpool(parse_request_part, text, settings)
+        part = await run_in_threadpool(parse_request_part, text, settings)
+        assert isinstance(part, LocalizeFields)
+        req = part
     else:
         raise ApiError(415, "unsupported_media_type",
                        "send application/json or multipart/form-data")
     if req.detections is not None:  # before the scene is resolved, as gRPC counts
         check_detection_count(len(req.detections), settings)
     return req, image
+
+
+async def _read_session(request: Request, settings: Settings
+                        ) -> tuple[LocalizeSessionFields, list[bytes | None]]:
+    """A session's request model and each frame's raw image (JSON or multipart)."""
+    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if ctype == "application/json":
+        body = await request.body()
+        return await run_in_threadpool(parse_session_json, body, settings)
+    if ctype == "multipart/form-data":
+        text, files = await _multipart_parts(
+            request, lambda name: IMAGE_PART.fullmatch(name) is not None, MAX_SESSION_FRAMES,
+            "a file part 'image_i' per frame i with an image")
+        if len(files) > MAX_SESSION_FRAMES:
+            raise ApiError(413, "too_many_frames", f"{len(files)} image parts: a session "
+                           f"holds at most {MAX_SESSION_FRAMES} frames")
+        req = await run_in_threadpool(parse_request_part, text, settings,
+                                      LocalizeSessionFields)
+        assert isinstance(req, LocalizeSessionFields)
+        check_session_size(len(req.frames), sum(len(f.detections or ()) for f in req.frames),
+                           settings)
+        index = {int(name.removeprefix("image_")): data for name, data in files.items()}
+        extra = sorted(i for i in index if i >= len(req.frames))
+        if extra:
+            names = [f"image_{i}" for i in extra]
+            raise ApiError(422, "image_without_frame", f"image parts {names} have no frame: "
+                           f"the request holds {len(req.frames)} frames (image_0 is "
+                           "frames[0]'s)")
+        return req, [index.get(i) for i in range(len(req.frames))]
+    raise ApiError(415, "unsupported_media_type", "send application/json or multipart/form-data")
+
+
+def parse_session_json(body: bytes, settings: Settings
+                       ) -> tuple[LocalizeSessionFields, list[bytes | None]]:
+    """A JSON session's request model and each frame's raw image (blocking)."""
+    _check_value_budget(body.count(b","), settings)
+    try:
+        req = LocalizeSessionRequest.model_validate_json(body)
+    except ValidationError as exc:
+        raise ApiError.from_validation(exc) from exc
+    check_session_size(len(req.frames), sum(len(f.detections or ()) for f in req.frames),
+                       settings)
+    images: list[bytes | None] = []
+    for i, frame in enumerate(req.frames):
+        try:
+            images.append(None if frame.image is None
+                          else base64.b64decode(frame.image, validate=True))
+        except (binascii.Error, ValueError) as exc:
+            raise ApiError(400, "malformed_image", f"frames[{i}].image is not valid base64"
+                           ) from exc
+    fields = LocalizeSessionFields.model_validate(
+        req.model_dump(exclude={"frames": {i: {"image"} for i in range(len(req.frames))}}))
+    return fields, images
 
 
 def _check_value_budget(commas: int, settings: Settings) -> None:
@@ -360,24 +427,35 @@ def parse_json(body: bytes, settings: Settings) -> tuple[LocalizeFields, bytes |
     return req, raw_image
 
 
-def parse_request_part(data: bytes, settings: Settings) -> LocalizeFields:
-    """The multipart ``request`` part: UTF-8 JSON of the fields (blocking)."""
+def parse_request_part(data: bytes, settings: Settings,
+                       model: type[LocalizeFields | LocalizeSessionFields] = LocalizeFields
+                       ) -> LocalizeFields | LocalizeSessionFields:
+    """The multipart ``request`` part: UTF-8 JSON of the fields of ``model`` (blocking)."""
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise ApiError(400, "malformed_json", "the 'request' part is not UTF-8") from exc
     _check_value_budget(text.count(","), settings)
     try:
-        return LocalizeFields.model_validate_json(text)
+        return model.model_validate_json(text)
     except ValidationError as exc:
         raise ApiError.from_validation(exc) from exc
 
 
 async def _multipart(request: Request) -> tuple[bytes, bytes | None]:
-    """The raw ``request`` part and ``image`` file of a multipart body.
+    """The raw ``request`` part and ``image`` file of a multipart body."""
+    text, files = await _multipart_parts(request, lambda name: name == "image", 1,
+                                         "optionally 'image' (a file part)")
+    return text, files.get("image")
+
+
+async def _multipart_parts(request: Request, is_file: Callable[[str], bool], max_files: int,
+                           files_are: str) -> tuple[bytes, dict[str, bytes]]:
+    """The raw ``request`` part and the file parts (by name) of a multipart body.
 
     The body must end with its closing boundary: a body cut short would otherwise lose its
-    last part (the image) without a word.
+    last part (an image) without a word. Parts other than ``request`` and the names
+    ``is_file`` accepts are refused; so are repeated parts, and files sent as text fields.
     """
     boundary = _boundary(request.headers.get("content-type", ""))
     body = await request.body()
@@ -385,25 +463,30 @@ async def _multipart(request: Request) -> tuple[bytes, bytes | None]:
         raise ApiError(400, "malformed_multipart", "the multipart body does not end with its "
                        "closing boundary (--BOUNDARY--): it was cut short")
     try:
-        form = await request.form(max_files=2, max_fields=4)
+        form = await request.form(max_files=max_files + 1, max_fields=max_files + 3)
     except Exception as exc:  # the multipart parser's own errors
         raise ApiError(400, "malformed_multipart", "unreadable multipart body") from exc
-    unknown = sorted(set(form.keys()) - {"request", "image"})
+    unknown = sorted(k for k in set(form.keys()) if k != "request" and not is_file(k))
     if unknown:
-        raise ApiError(400, "malformed_multipart", f"unknown parts {unknown}: send 'request' "
-                       "(JSON) and optionally 'image' (a file part)")
-    for name in ("request", "image"):
+        raise ApiError(400, "malformed_multipart", f"unknown parts {unknown[:10]}: send "
+                       f"'request' (JSON) and {files_are}")
+    for name in form.keys():
         if len(form.getlist(name)) > 1:
             raise ApiError(400, "malformed_multipart", f"more than one {name!r} part")
     part = form.get("request")
     if part is None:
         raise ApiError(422, "invalid_request", "multipart body needs a 'request' part (JSON)")
     text = await part.read() if isinstance(part, UploadFile) else part.encode()
-    upload = form.get("image")
-    if isinstance(upload, str):
-        raise ApiError(400, "malformed_multipart", "'image' must be a file part (with a "
-                       "filename), not a text field")
-    return text, None if upload is None else await upload.read()
+    files: dict[str, bytes] = {}
+    for name in form.keys():
+        if name == "request":
+            continue
+        upload = form.get(name)
+        if not isinstance(upload, UploadFile):
+            raise ApiError(400, "malformed_multipart", f"{name!r} must be a file part (with "
+                           "a filename), not a text field")
+        files[name] = await upload.read()
+    return text, files
 
 
 def _boundary(content_type: str) -> bytes | None:
@@ -478,6 +561,24 @@ def _add_routes(app: FastAPI, application: Application) -> None:
         req, image = await _read(request, settings)
         answer = await run_in_threadpool(application.localize, ticket, caller, req, image)
         request.state.access = application.summary(answer)
+        return answer
+
+    @app.post("/v1/localize/session", response_model=LocalizeSessionResponse,
+              responses=problem_responses(400, 401, 404, 408, 413, 415, 422, 503),
+              summary="Align an AR session to the map", operation_id="localize_session",
+              description="Frames tracked in one session frame (ARKit, ARCore, odometry), "
+              "each with the tracker's camera pose: the transform from the session to the "
+              "map, and the last frame's pose. JSON (`LocalizeSessionRequest`, each frame's "
+              "image as base64) or multipart (`request` JSON part + an `image_i` file part "
+              "per frame i with an image). HTTP 200 whether or not it aligned.")
+    async def localize_session(request: Request) -> LocalizeSessionResponse:
+        caller, ticket = request.state.caller, request.state.ticket  # Intake's
+        req, images = await _read_session(request, settings)
+        answer = await run_in_threadpool(application.localize_session, ticket, caller, req,
+                                         images)
+        request.state.access = logs.summary(answer.request_id, answer.scene, answer.status,
+                                            answer.quality.solver, answer.quality.num_inliers,
+                                            answer.timings_ms)
         return answer
 
     @app.get("/v1/scenes", response_model=list[SceneSummary], operation_id="list_scenes",

@@ -11,6 +11,8 @@ limits that are settings (``max_detections``) are written into the served schema
 from __future__ import annotations
 
 import base64
+import json
+from pathlib import Path
 from typing import Any
 
 import cv2
@@ -19,7 +21,14 @@ from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 from pydantic.json_schema import models_json_schema
 
-from service.api.schemas import LocalizeMultipart, LocalizeRequest, Problem
+from service.api.schemas import (
+    MAX_SESSION_FRAMES,
+    LocalizeMultipart,
+    LocalizeRequest,
+    LocalizeSessionMultipart,
+    LocalizeSessionRequest,
+    Problem,
+)
 from service.api.settings import Settings
 
 PROBLEM = "application/problem+json"
@@ -35,11 +44,11 @@ ERROR_DESCRIPTIONS = {
     408: "`body_timeout`: the body did not arrive within `body_idle_timeout_s` a chunk or "
          "`body_timeout_s` in all",
     413: "over a limit: `body_too_large`, `image_too_large`, `image_too_complex`, "
-         "`too_many_detections`",
+         "`too_many_detections`, `too_many_frames` (sessions)",
     415: "`unsupported_media_type` (not JSON or multipart), `not_an_image`",
     422: "invalid values: `invalid_request` (with the failing fields), `image_size_mismatch`, "
          "`unsupported_image`, `image_required`, `scene_required`, `no_detector`, "
-         "`no_predictor`",
+         "`no_predictor`, `image_without_frame` (sessions)",
     503: "`overloaded` (with `Retry-After`), `shutting_down`, `no_scenes`",
 }
 
@@ -99,17 +108,43 @@ EXAMPLES: dict[str, dict[str, Any]] = {
 }
 
 
-def _request_body(max_detections: int) -> tuple[dict[str, Any], dict[str, Any]]:
-    """The localize request body and the component schemas it references."""
+def _session_example() -> dict[str, Any]:
+    """``examples/localize_session_demo.json``: three ARKit frames of one object each."""
+    path = Path(__file__).parent / "examples" / "localize_session_demo.json"
+    return {"arkit": {"summary": "Three frames of the demo map, one object each, as ARKit "
+                      "tracks them (OpenGL camera axes, y up)",
+                      "value": json.loads(path.read_text())}}
+
+
+def _request_bodies(max_detections: int
+                    ) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
+    """The localize and session request bodies and the component schemas they reference."""
     _, top = models_json_schema([(LocalizeRequest, "validation"),
                                  (LocalizeMultipart, "validation"),
+                                 (LocalizeSessionRequest, "validation"),
+                                 (LocalizeSessionMultipart, "validation"),
                                  (Problem, "serialization")], ref_template=REF)
     schemas: dict[str, Any] = top["$defs"]
-    for name in ("LocalizeRequest", "LocalizeFields"):
+    for name in ("LocalizeRequest", "LocalizeFields", "SessionFrameRequest",
+                 "SessionFrameFields"):
         detections = schemas[name]["properties"]["detections"]
         for option in detections["anyOf"]:
             if option.get("type") == "array":
                 option["maxItems"] = max_detections
+    for name in ("LocalizeSessionRequest", "LocalizeSessionFields"):
+        schemas[name]["properties"]["frames"]["maxItems"] = MAX_SESSION_FRAMES
+    images = [f"image_{i}" for i in range(MAX_SESSION_FRAMES)]
+    multipart = schemas["LocalizeSessionMultipart"]["properties"]
+    for name in images[1:]:
+        multipart[name] = {**multipart["image_0"], "description": f"frame {name[6:]}'s image"}
+    session = {"required": True, "content": {
+        "application/json": {"schema": {"$ref": REF.format(model="LocalizeSessionRequest")},
+                             "examples": _session_example()},
+        "multipart/form-data": {
+            "schema": {"$ref": REF.format(model="LocalizeSessionMultipart")},
+            "encoding": {"request": {"contentType": "application/json"},
+                         **{name: {"contentType": "image/jpeg, image/png"}
+                            for name in images}}}}}
     body = {"required": True, "content": {
         "application/json": {"schema": {"$ref": REF.format(model="LocalizeRequest")},
                              "examples": EXAMPLES},
@@ -117,11 +152,12 @@ def _request_body(max_detections: int) -> tuple[dict[str, Any], dict[str, Any]]:
             "schema": {"$ref": REF.format(model="LocalizeMultipart")},
             "encoding": {"request": {"contentType": "application/json"},
                          "image": {"contentType": "image/jpeg, image/png"}}}}}
-    return body, schemas
+    return body, session, schemas
 
 
 #: The operations that need an API key when keys are on.
-SECURED = (("/v1/localize", "post"), ("/v1/scenes", "get"), ("/v1/scenes/{name}", "get"))
+SECURED = (("/v1/localize", "post"), ("/v1/localize/session", "post"), ("/v1/scenes", "get"),
+           ("/v1/scenes/{name}", "get"))
 
 
 def build_openapi(app: FastAPI, settings: Settings, secured: bool = False) -> dict[str, Any]:
@@ -136,12 +172,13 @@ def build_openapi(app: FastAPI, settings: Settings, secured: bool = False) -> di
     doc = get_openapi(title=app.title, version=app.version, description=app.description,
                       routes=app.routes)
     schemas = doc.setdefault("components", {}).setdefault("schemas", {})
-    body, request_schemas = _request_body(settings.max_detections)
+    body, session, request_schemas = _request_bodies(settings.max_detections)
     for name, schema in request_schemas.items():
         if name in schemas and schemas[name] != schema:
             raise ValueError(f"OpenAPI schema {name!r} differs between request and response")
         schemas[name] = schema
     doc["paths"]["/v1/localize"]["post"]["requestBody"] = body
+    doc["paths"]["/v1/localize/session"]["post"]["requestBody"] = session
     for path in doc["paths"].values():
         for operation in path.values():
             responses = operation["responses"]

@@ -206,6 +206,117 @@ class LocalizeStreamResponse(_message.Message):
     problem: Problem
     def __init__(self, response: _Optional[_Union[LocalizeResponse, _Mapping]] = ..., problem: _Optional[_Union[Problem, _Mapping]] = ...) -> None: ...
 
+class RigidTransform(_message.Message):
+    __slots__ = ("position", "orientation", "matrix")
+    POSITION_FIELD_NUMBER: _ClassVar[int]
+    ORIENTATION_FIELD_NUMBER: _ClassVar[int]
+    MATRIX_FIELD_NUMBER: _ClassVar[int]
+    position: _containers.RepeatedScalarFieldContainer[float]
+    orientation: Quaternion
+    matrix: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, position: _Optional[_Iterable[float]] = ..., orientation: _Optional[_Union[Quaternion, _Mapping]] = ..., matrix: _Optional[_Iterable[float]] = ...) -> None: ...
+
+class SessionFrame(_message.Message):
+    __slots__ = ("scene", "camera_axes", "session_up", "ellipse_mode", "location_prior", "request_id", "camera", "session_from_camera", "has_detections", "detections", "image", "capture_timestamp")
+    SCENE_FIELD_NUMBER: _ClassVar[int]
+    CAMERA_AXES_FIELD_NUMBER: _ClassVar[int]
+    SESSION_UP_FIELD_NUMBER: _ClassVar[int]
+    ELLIPSE_MODE_FIELD_NUMBER: _ClassVar[int]
+    LOCATION_PRIOR_FIELD_NUMBER: _ClassVar[int]
+    REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
+    CAMERA_FIELD_NUMBER: _ClassVar[int]
+    SESSION_FROM_CAMERA_FIELD_NUMBER: _ClassVar[int]
+    HAS_DETECTIONS_FIELD_NUMBER: _ClassVar[int]
+    DETECTIONS_FIELD_NUMBER: _ClassVar[int]
+    IMAGE_FIELD_NUMBER: _ClassVar[int]
+    CAPTURE_TIMESTAMP_FIELD_NUMBER: _ClassVar[int]
+    scene: str
+    camera_axes: str
+    session_up: _containers.RepeatedScalarFieldContainer[float]
+    ellipse_mode: str
+    location_prior: LocationPrior
+    request_id: str
+    camera: Camera
+    session_from_camera: RigidTransform
+    has_detections: bool
+    detections: _containers.RepeatedCompositeFieldContainer[Detection]
+    image: bytes
+    capture_timestamp: _struct_pb2.Value
+    def __init__(self, scene: _Optional[str] = ..., camera_axes: _Optional[str] = ..., session_up: _Optional[_Iterable[float]] = ..., ellipse_mode: _Optional[str] = ..., location_prior: _Optional[_Union[LocationPrior, _Mapping]] = ..., request_id: _Optional[str] = ..., camera: _Optional[_Union[Camera, _Mapping]] = ..., session_from_camera: _Optional[_Union[RigidTransform, _Mapping]] = ..., has_detections: _Optional[bool] = ..., detections: _Optional[_Iterable[_Union[Detection, _Mapping]]] = ..., image: _Optional[bytes] = ..., capture_timestamp: _Optional[_Union[_struct_pb2.Value, _Mapping]] = ...) -> None: ...
+
+class SessionFrameResult(_message.Message):
+    __slots__ = ("ellipses", "num_inliers", "capture_timestamp")
+    ELLIPSES_FIELD_NUMBER: _ClassVar[int]
+    NUM_INLIERS_FIELD_NUMBER: _ClassVar[int]
+    CAPTURE_TIMESTAMP_FIELD_NUMBER: _ClassVar[int]
+    ellipses: _containers.RepeatedCompositeFieldContainer[EllipseResult]
+    num_inliers: int
+    capture_timestamp: _struct_pb2.Value
+    def __init__(self, ellipses: _Optional[_Iterable[_Union[EllipseResult, _Mapping]]] = ..., num_inliers: _Optional[int] = ..., capture_timestamp: _Optional[_Union[_struct_pb2.Value, _Mapping]] = ...) -> None: ...
+
+class SessionQuality(_message.Message):
+    __slots__ = ("num_frames", "num_detections", "num_inliers", "num_objects", "solver", "mean_iou", "log10_nfa", "position_std_m", "orientation_std_deg")
+    NUM_FRAMES_FIELD_NUMBER: _ClassVar[int]
+    NUM_DETECTIONS_FIELD_NUMBER: _ClassVar[int]
+    NUM_INLIERS_FIELD_NUMBER: _ClassVar[int]
+    NUM_OBJECTS_FIELD_NUMBER: _ClassVar[int]
+    SOLVER_FIELD_NUMBER: _ClassVar[int]
+    MEAN_IOU_FIELD_NUMBER: _ClassVar[int]
+    LOG10_NFA_FIELD_NUMBER: _ClassVar[int]
+    POSITION_STD_M_FIELD_NUMBER: _ClassVar[int]
+    ORIENTATION_STD_DEG_FIELD_NUMBER: _ClassVar[int]
+    num_frames: int
+    num_detections: int
+    num_inliers: int
+    num_objects: int
+    solver: str
+    mean_iou: float
+    log10_nfa: float
+    position_std_m: float
+    orientation_std_deg: float
+    def __init__(self, num_frames: _Optional[int] = ..., num_detections: _Optional[int] = ..., num_inliers: _Optional[int] = ..., num_objects: _Optional[int] = ..., solver: _Optional[str] = ..., mean_iou: _Optional[float] = ..., log10_nfa: _Optional[float] = ..., position_std_m: _Optional[float] = ..., orientation_std_deg: _Optional[float] = ...) -> None: ...
+
+class SessionResponse(_message.Message):
+    __slots__ = ("status", "failure_reason", "map_from_session", "pose", "frames", "quality", "timings_ms", "scene", "request_id", "conventions", "warnings")
+    class TimingsMsEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: float
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[float] = ...) -> None: ...
+    STATUS_FIELD_NUMBER: _ClassVar[int]
+    FAILURE_REASON_FIELD_NUMBER: _ClassVar[int]
+    MAP_FROM_SESSION_FIELD_NUMBER: _ClassVar[int]
+    POSE_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_FIELD_NUMBER: _ClassVar[int]
+    QUALITY_FIELD_NUMBER: _ClassVar[int]
+    TIMINGS_MS_FIELD_NUMBER: _ClassVar[int]
+    SCENE_FIELD_NUMBER: _ClassVar[int]
+    REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
+    CONVENTIONS_FIELD_NUMBER: _ClassVar[int]
+    WARNINGS_FIELD_NUMBER: _ClassVar[int]
+    status: str
+    failure_reason: str
+    map_from_session: RigidTransform
+    pose: Pose
+    frames: _containers.RepeatedCompositeFieldContainer[SessionFrameResult]
+    quality: SessionQuality
+    timings_ms: _containers.ScalarMap[str, float]
+    scene: str
+    request_id: str
+    conventions: Conventions
+    warnings: _containers.RepeatedScalarFieldContainer[str]
+    def __init__(self, status: _Optional[str] = ..., failure_reason: _Optional[str] = ..., map_from_session: _Optional[_Union[RigidTransform, _Mapping]] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., frames: _Optional[_Iterable[_Union[SessionFrameResult, _Mapping]]] = ..., quality: _Optional[_Union[SessionQuality, _Mapping]] = ..., timings_ms: _Optional[_Mapping[str, float]] = ..., scene: _Optional[str] = ..., request_id: _Optional[str] = ..., conventions: _Optional[_Union[Conventions, _Mapping]] = ..., warnings: _Optional[_Iterable[str]] = ...) -> None: ...
+
+class SessionAnswer(_message.Message):
+    __slots__ = ("response", "problem")
+    RESPONSE_FIELD_NUMBER: _ClassVar[int]
+    PROBLEM_FIELD_NUMBER: _ClassVar[int]
+    response: SessionResponse
+    problem: Problem
+    def __init__(self, response: _Optional[_Union[SessionResponse, _Mapping]] = ..., problem: _Optional[_Union[Problem, _Mapping]] = ...) -> None: ...
+
 class ListScenesRequest(_message.Message):
     __slots__ = ()
     def __init__(self) -> None: ...

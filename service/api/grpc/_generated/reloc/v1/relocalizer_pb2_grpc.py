@@ -44,6 +44,11 @@ class RelocalizerStub:
                 request_serializer=service_dot_api_dot_grpc_dot___generated_dot_reloc_dot_v1_dot_relocalizer__pb2.LocalizeRequest.SerializeToString,
                 response_deserializer=service_dot_api_dot_grpc_dot___generated_dot_reloc_dot_v1_dot_relocalizer__pb2.LocalizeStreamResponse.FromString,
                 _registered_method=True)
+        self.LocalizeSession = channel.stream_stream(
+                '/reloc.v1.Relocalizer/LocalizeSession',
+                request_serializer=service_dot_api_dot_grpc_dot___generated_dot_reloc_dot_v1_dot_relocalizer__pb2.SessionFrame.SerializeToString,
+                response_deserializer=service_dot_api_dot_grpc_dot___generated_dot_reloc_dot_v1_dot_relocalizer__pb2.SessionAnswer.FromString,
+                _registered_method=True)
         self.ListScenes = channel.unary_unary(
                 '/reloc.v1.Relocalizer/ListScenes',
                 request_serializer=service_dot_api_dot_grpc_dot___generated_dot_reloc_dot_v1_dot_relocalizer__pb2.ListScenesRequest.SerializeToString,
@@ -74,6 +79,16 @@ class RelocalizerServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def LocalizeSession(self, request_iterator, context):
+        """An AR session: each message one frame with the tracker's camera pose; each answer the
+        alignment of the session frame to the map from the frames received so far, over a
+        window of the last 16. A frame that cannot be used gets an answer carrying its problem
+        (it joins no window), and the stream goes on. State lives in the stream only.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
     def ListScenes(self, request, context):
         """Missing associated documentation comment in .proto file."""
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
@@ -98,6 +113,11 @@ def add_RelocalizerServicer_to_server(servicer, server):
                     servicer.LocalizeStream,
                     request_deserializer=service_dot_api_dot_grpc_dot___generated_dot_reloc_dot_v1_dot_relocalizer__pb2.LocalizeRequest.FromString,
                     response_serializer=service_dot_api_dot_grpc_dot___generated_dot_reloc_dot_v1_dot_relocalizer__pb2.LocalizeStreamResponse.SerializeToString,
+            ),
+            'LocalizeSession': grpc.stream_stream_rpc_method_handler(
+                    servicer.LocalizeSession,
+                    request_deserializer=service_dot_api_dot_grpc_dot___generated_dot_reloc_dot_v1_dot_relocalizer__pb2.SessionFrame.FromString,
+                    response_serializer=service_dot_api_dot_grpc_dot___generated_dot_reloc_dot_v1_dot_relocalizer__pb2.SessionAnswer.SerializeToString,
             ),
             'ListScenes': grpc.unary_unary_rpc_method_handler(
                     servicer.ListScenes,
@@ -164,6 +184,33 @@ class Relocalizer:
             '/reloc.v1.Relocalizer/LocalizeStream',
             service_dot_api_dot_grpc_dot___generated_dot_reloc_dot_v1_dot_relocalizer__pb2.LocalizeRequest.SerializeToString,
             service_dot_api_dot_grpc_dot___generated_dot_reloc_dot_v1_dot_relocalizer__pb2.LocalizeStreamResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def LocalizeSession(request_iterator,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.stream_stream(
+            request_iterator,
+            target,
+            '/reloc.v1.Relocalizer/LocalizeSession',
+            service_dot_api_dot_grpc_dot___generated_dot_reloc_dot_v1_dot_relocalizer__pb2.SessionFrame.SerializeToString,
+            service_dot_api_dot_grpc_dot___generated_dot_reloc_dot_v1_dot_relocalizer__pb2.SessionAnswer.FromString,
             options,
             channel_credentials,
             insecure,
