@@ -156,9 +156,9 @@ class _Frames:
         """``cam_from_map`` (H, 3, 3), (H, 3) of frame ``i`` under alignments (R, t)."""
         S = self.frames[i].session_from_cam
         R_mc = R @ S.R
-        t_mc = np.einsum("hij,j->hi", R, S.t) + t
+        t_mc = R @ S.t + t
         R_cm = np.swapaxes(R_mc, -1, -2)
-        return R_cm, -np.einsum("hij,hj->hi", R_cm, t_mc)
+        return R_cm, -(R_cm @ t_mc[..., None])[..., 0]
 
 
 def align_session(frames: list[SessionFrame], session_up: FloatArray | None = None,
@@ -306,16 +306,17 @@ def _prescore(data: _Frames, R: FloatArray, t: FloatArray) -> FloatArray:
         if not len(pairs):
             continue
         R_cm, t_cm = data.cameras(R, t, i)
-        X = np.einsum("hij,mj->hmi", R_cm, f.problem.ellipsoids.center) + t_cm[:, None]
-        z = X[..., 2]
-        uv = np.einsum("ij,hmj->hmi", f.problem.K, X)[..., :2] / np.where(z > 1e-6, z, np.nan
-                                                                         )[..., None]
+        objects, column = np.unique(pairs[:, 1], return_inverse=True)
+        X = R_cm @ f.problem.ellipsoids.center[objects].T + t_cm[:, :, None]  # (H, 3, O)
+        K = f.problem.K
+        z = np.where(X[:, 2] > 1e-6, X[:, 2], np.nan)
+        uv = np.stack([(K[0, 0] * X[:, 0] + K[0, 1] * X[:, 1]) / z + K[0, 2],
+                       K[1, 1] * X[:, 1] / z + K[1, 2]], -1)  # (H, O, 2)
         params = f.problem.pair_params(pairs).reshape(-1, 5)
-        d = np.linalg.norm(uv[:, pairs[:, 1]] - params[None, :, :2], axis=-1)
+        d = np.linalg.norm(uv[:, column] - params[None, :, :2], axis=-1)
         close = np.nan_to_num(np.exp(-(d / (0.5 * params[None, :, 3])) ** 2))
-        best = np.zeros((len(R), f.problem.num_detections))
-        np.maximum.at(best.T, pairs[:, 0], close.T)
-        total += best.sum(1)
+        for d in np.unique(pairs[:, 0]):  # each detection's best candidate
+            total += close[:, pairs[:, 0] == d].max(axis=1)
     return total
 
 
@@ -340,16 +341,29 @@ def _exact(data: _Frames, R: FloatArray, t: FloatArray, threshold: float
 
 def _params_to_alignment(x: FloatArray, R0: FloatArray, t0: FloatArray,
                          axis: FloatArray | None) -> tuple[FloatArray, FloatArray]:
-    """Alignment from parameters: a yaw about ``axis`` (or a rotation vector) and a shift."""
+    """Alignments (P, 3, 3), (P, 3) from parameters (P, n), applied to (R0, t0).
+
+    The parameters are a yaw about ``axis`` (n = 4) or a rotation vector (n = 6), then a
+    shift (m).
+    """
+    x = np.atleast_2d(x)
     if axis is not None:
-        turn = Rotation.from_rotvec(x[0] * axis).as_matrix()
-        return turn @ R0, t0 + x[1:4]
-    return Rotation.from_rotvec(x[:3]).as_matrix() @ R0, t0 + x[3:6]
+        turn = Rotation.from_rotvec(x[:, :1] * axis).as_matrix()
+        return turn @ R0, t0 + x[:, 1:4]
+    return Rotation.from_rotvec(x[:, :3]).as_matrix() @ R0, t0 + x[:, 3:6]
+
+
+#: Forward-difference step of the joint refinement's Jacobian (rad, m).
+JACOBIAN_STEP = 1e-6
 
 
 def _refine(data: _Frames, R0: FloatArray, t0: FloatArray, matches: list[IntArray],
             axis: FloatArray | None) -> tuple[FloatArray, FloatArray, FloatArray | None]:
-    """Joint refinement on the inliers of every frame; also the parameters' covariance."""
+    """Joint refinement on the inliers of every frame; also the parameters' covariance.
+
+    The residuals are evaluated for a batch of parameter vectors at once, so the Jacobian's
+    forward differences cost one batched projection per iteration, not one per parameter.
+    """
     angles = np.linspace(0.0, 2 * np.pi, BOUNDARY_POINTS, endpoint=False)
     pts, rows = [], []
     for i, (f, m) in enumerate(zip(data.frames, matches, strict=True)):
@@ -367,23 +381,35 @@ def _refine(data: _Frames, R0: FloatArray, t0: FloatArray, matches: list[IntArra
                  np.array([obj for j, obj in rows if j == i]))
                 for i in sorted({i for i, _ in rows})]
 
-    def residuals(x: FloatArray) -> FloatArray:
-        R, t = _params_to_alignment(x, R0, t0, axis)
-        params = np.empty((len(rows), 5))
+    def batch(X: FloatArray) -> FloatArray:
+        """Residuals (P, n·T) of parameter vectors (P, n)."""
+        R, t = _params_to_alignment(X, R0, t0, axis)
+        params = np.empty((len(X), len(rows), 5))
         for i, where, objects in by_frame:  # one projection per frame
-            R_cm, t_cm = data.cameras(R[None], t[None], i)
-            params[where] = data.scorers[i].project(R_cm, t_cm)[0, objects]
-        ok = np.isfinite(params).all(axis=1)
-        out = np.full((len(rows), BOUNDARY_POINTS), 10.0)
+            R_cm, t_cm = data.cameras(R, t, i)
+            params[:, where] = data.scorers[i].project(R_cm, t_cm)[:, objects]
+        ok = np.isfinite(params).all(axis=-1)
+        out = np.full((len(X), len(rows), BOUNDARY_POINTS), 10.0)
         if ok.any():
-            e = Ellipse(params[ok, :2], params[ok, 2:4], params[ok, 4])
-            out[ok] = e.normalized_radius(points[ok]) - 1.0
-        return np.asarray((weight * out).reshape(-1), float)
+            good = params[ok]
+            e = Ellipse(good[:, :2], good[:, 2:4], good[:, 4])
+            out[ok] = e.normalized_radius(np.broadcast_to(points, (len(X), *points.shape))[ok]
+                                          ) - 1.0
+        return np.asarray((weight * out).reshape(len(X), -1), float)
+
+    def jacobian(x: FloatArray) -> FloatArray:
+        X = np.vstack([x, x + JACOBIAN_STEP * np.eye(len(x))])
+        r = batch(X)
+        return np.asarray(((r[1:] - r[0]) / JACOBIAN_STEP).T)
+
+    def residuals(x: FloatArray) -> FloatArray:
+        return batch(x[None])[0]
 
     n = 4 if axis is not None else 6
-    fit = least_squares(residuals, np.zeros(n), method="lm", x_scale=np.r_[
-        [0.01] * (1 if axis is not None else 3), [0.01] * 3], max_nfev=200)
-    R, t = _params_to_alignment(fit.x, R0, t0, axis)
+    fit = least_squares(residuals, np.zeros(n), jac=jacobian, method="lm",
+                        x_scale=np.r_[[0.01] * (1 if axis is not None else 3), [0.01] * 3],
+                        max_nfev=200)
+    R, t = (v[0] for v in _params_to_alignment(fit.x, R0, t0, axis))
     covariance = None
     dof = fit.fun.size - n
     if dof > 0:
@@ -558,13 +584,9 @@ def _spread(data: _Frames, R: FloatArray, t: FloatArray, cov: FloatArray | None,
         return None, None
     last = data.frames[-1].session_from_cam
     n = cov.shape[0]
-    J = np.zeros((3, n))
     eps = 1e-6
-    for j in range(n):
-        dx = np.zeros(n)
-        dx[j] = eps
-        Rj, tj = _params_to_alignment(dx, R, t, axis)
-        J[:, j] = ((Rj @ last.t + tj) - (R @ last.t + t)) / eps
+    Rj, tj = _params_to_alignment(eps * np.eye(n), R, t, axis)
+    J = ((Rj @ last.t + tj) - (R @ last.t + t)).T / eps  # (3, n)
     pos = float(np.sqrt(max(np.trace(J @ cov @ J.T), 0.0)))
     rot_block = cov[:1, :1] if axis is not None else cov[:3, :3]
     rot = float(np.degrees(np.sqrt(max(np.trace(rot_block), 0.0))))
