@@ -403,7 +403,7 @@ def _refine(data: _Frames, R0: FloatArray, t0: FloatArray, matches: list[IntArra
         return np.asarray(((r[1:] - r[0]) / JACOBIAN_STEP).T)
 
     def residuals(x: FloatArray) -> FloatArray:
-        return batch(x[None])[0]
+        return np.asarray(batch(x[None])[0], float)
 
     n = 4 if axis is not None else 6
     fit = least_squares(residuals, np.zeros(n), jac=jacobian, method="lm",
