@@ -85,6 +85,34 @@ def test_the_moved_object_is_found_without_being_named(new_layout: Path, tmp_pat
     assert np.linalg.norm(found - old.objects[OBJECT].ellipsoid.center - MOVE) < 0.02
 
 
+def test_one_detector_pass_serves_finding_and_rebuilding(new_layout: Path) -> None:
+    """``update_objects`` without named objects detects each frame once, not twice."""
+    from dataclasses import replace
+    from typing import cast
+
+    from service.inference.detector import Detector
+    from tooling.mapping.update import update_objects
+
+    old = load_scene_map(ROOT / "scene_maps" / "demo.json")
+    models = load_scene_models(old, 1)
+    assert models.detector is not None
+    calls = []
+    detect = models.detector.detect
+
+    class Counted:
+        def __getattr__(self, name: str) -> object:
+            return getattr(models.detector, name)
+
+        def detect(self, rgb: np.ndarray) -> object:
+            calls.append(1)
+            return detect(rgb)
+
+    images = load_dataset(new_layout)
+    counted = cast(Detector, Counted())  # a Detector in all but the counting
+    _, moved = update_objects(old, replace(models, detector=counted), images)
+    assert [m.object_id for m in moved] == [OBJECT] and len(calls) == len(images)
+
+
 def test_bad_requests_are_data_errors(tmp_path: Path) -> None:
     demo = str(ROOT / "scene_maps" / "demo.json")
     tabletop = str(ROOT / "scene_maps" / "tabletop.json")

@@ -25,6 +25,7 @@ new scene-map file that the service picks up on reload (``SIGHUP`` or ``--watch`
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Any
 
 import cv2
@@ -34,6 +35,7 @@ from service.geometry.camera import projection_matrix
 from service.geometry.ellipse import Ellipse
 from service.geometry.ellipsoid import Ellipsoid, project_ellipsoids, visibility
 from service.geometry.iou import box_iou
+from service.inference.detector import Detections
 from service.inference.preprocess import read_image, to_rgb
 from service.pipeline.models import SceneModels
 from service.scene.dataset import PosedImage
@@ -79,20 +81,42 @@ def _whole_in_view(scene: SceneMap, image: PosedImage) -> tuple[np.ndarray, Elli
     return np.flatnonzero(seen.in_image & ~seen.truncated), proj.ellipses
 
 
+def detect_all(models: SceneModels, images: list[PosedImage]) -> dict[Path, Detections]:
+    """The scene detector's boxes of every frame, by image path (one pass, to share)."""
+    if models.detector is None:
+        raise ValueError("map update needs the scene's detector")
+    return {im.path: models.detector.detect(to_rgb(read_image(im.path, cv2.IMREAD_COLOR)))
+            for im in images}
+
+
+def _detections(models: SceneModels, images: list[PosedImage],
+                detections: dict[Path, Detections] | None) -> dict[Path, Detections]:
+    """``detections`` when given (every frame must be in it), else :func:`detect_all`'s."""
+    if detections is None:
+        return detect_all(models, images)
+    missing = [im.file_name for im in images if im.path not in detections]
+    if missing:
+        raise ValueError(f"no detections given for {missing[:5]}")
+    return detections
+
+
 def find_moved(scene: SceneMap, models: SceneModels, images: list[PosedImage],
-               min_iou: float = 0.6) -> dict[int, float]:
+               min_iou: float = 0.6, detections: dict[Path, Detections] | None = None
+               ) -> dict[int, float]:
     """Object id -> median best ellipse IoU, for the objects that moved (see the module).
 
     An object seen whole in fewer than three frames is not judged (it stays).
+    ``detections``: :func:`detect_all`'s, when the caller has them already.
     """
     from service.geometry.iou import ellipse_iou
 
     if models.detector is None or models.predictor is None:
         raise ValueError(f"scene {scene.name!r}: map update needs its detector and predictor")
+    detected = _detections(models, images, detections)
     best: dict[int, list[float]] = {k: [] for k in range(len(scene.objects))}
     for im in images:
         rgb = to_rgb(read_image(im.path, cv2.IMREAD_COLOR))
-        found = models.detector.detect(rgb)
+        found = detected[im.path]
         seen, projected = _whole_in_view(scene, im)
         for k in seen:
             obj = scene.objects[k]
@@ -113,12 +137,14 @@ def find_moved(scene: SceneMap, models: SceneModels, images: list[PosedImage],
 
 
 def update_objects(scene: SceneMap, models: SceneModels, images: list[PosedImage],
-                   object_ids: list[int] | None = None, from_boxes: bool = False
+                   object_ids: list[int] | None = None, from_boxes: bool = False,
+                   detections: dict[Path, Detections] | None = None
                    ) -> tuple[SceneMap, list[MovedObject]]:
     """The scene with ``object_ids`` (None: :func:`find_moved`'s) rebuilt from ``images``.
 
     From the predictor's ellipses, or with ``from_boxes`` from the ellipses inscribed in the
-    detector's boxes (the box-based baseline).
+    detector's boxes (the box-based baseline). ``detections``: :func:`detect_all`'s, when the
+    caller has them already (the detector then does not run again).
 
     Raises:
         ValueError: an unknown object, a scene without detector or predictor, or an object
@@ -126,8 +152,9 @@ def update_objects(scene: SceneMap, models: SceneModels, images: list[PosedImage
     """
     if models.detector is None or models.predictor is None:
         raise ValueError(f"scene {scene.name!r}: map update needs its detector and predictor")
+    detected = _detections(models, images, detections)
     if object_ids is None:
-        object_ids = sorted(find_moved(scene, models, images))
+        object_ids = sorted(find_moved(scene, models, images, detections=detected))
     index = {int(o.object_id): k for k, o in enumerate(scene.objects)}
     unknown = sorted(set(object_ids) - set(index))
     if unknown:
@@ -136,9 +163,8 @@ def update_objects(scene: SceneMap, models: SceneModels, images: list[PosedImage
     still = [k for k in range(len(scene.objects)) if k not in moving]
     seen: dict[int, list[tuple[PosedImage, Ellipse]]] = {k: [] for k in moving}
     for im in images:
-        bgr = read_image(im.path, cv2.IMREAD_COLOR)
-        rgb = to_rgb(bgr)
-        found = models.detector.detect(rgb)
+        rgb = to_rgb(read_image(im.path, cv2.IMREAD_COLOR))
+        found = detected[im.path]
         taken: set[int] = set()
         for k in moving:
             label = scene.label(scene.objects[k].category_id)

@@ -426,17 +426,19 @@ def new_configuration(ctx: Context) -> dict[str, Any]:
     predicted ellipses on the predictor-rebuilt map with the inscribed ones on the
     box-rebuilt map. ``single_object``: each moved object alone, orientation exact.
     """
-    from tooling.mapping.update import find_moved
+    from tooling.mapping.update import detect_all, find_moved
 
     cameras = demo_cameras()
     train = [c for i, c in enumerate(cameras) if i % HELD_OUT_EVERY][: 16 if ctx.quick else 24]
     held = cameras[::HELD_OUT_EVERY][: 12 if ctx.quick else 80]
     posed = render_demo(train, ctx.output / "moved_layout_update", MOVED)
     test = render_demo(held, ctx.output / "moved_layout_test", MOVED)
-    found = find_moved(ctx.scene, ctx.models, posed)
-    updated, moves = update_objects(ctx.scene, ctx.models, posed, sorted(found))
+    detected = detect_all(ctx.models, posed)  # one detector pass for all three steps
+    found = find_moved(ctx.scene, ctx.models, posed, detections=detected)
+    updated, moves = update_objects(ctx.scene, ctx.models, posed, sorted(found),
+                                    detections=detected)
     boxed, box_moves = update_objects(ctx.scene, ctx.models, posed, sorted(found),
-                                      from_boxes=True)
+                                      from_boxes=True, detections=detected)
     truth = _true_centres(ctx.scene)
     old_centres = {int(o.object_id): o.ellipsoid.center for o in ctx.scene.objects}
 
