@@ -1,5 +1,8 @@
 """AR sessions: several frames of 1-2 objects aligned together, beside single frames.
 
+Also walks in the thousand-object venue (:class:`tooling.venue.VenueWalk`, with a 5 m
+location prior on the last camera).
+
 Run: ``make bench-session`` (``--quick`` for fewer sessions). Writes
 ``bench/results/session.{json,md}``.
 
@@ -31,9 +34,11 @@ from scipy.spatial.transform import Rotation
 from bench.common import write_results
 from service.geometry.ellipse import Ellipse
 from service.geometry.rigid import Rigid3, rotation_angle_deg
-from service.pose.estimate import estimate_pose
+from service.pose.estimate import estimate_pose, mirrored_problem
 from service.pose.session import SessionFrame, SessionReport, align_session
+from service.pose.types import LocationPrior, PoseReport
 from service.scene.scene_map import SceneMap, load_scene_map
+from tooling.venue import VenueWalk, make_venue
 from tooling.views import Frame, frames_of, mirrored
 
 COMMAND = "make bench-session"
@@ -83,24 +88,33 @@ def _unit(rng: np.random.Generator) -> np.ndarray:
     return np.asarray(v / np.linalg.norm(v))
 
 
-def _verdict(report: SessionReport, session: Session, frames: list[SessionFrame]
-             ) -> tuple[str, float]:
-    """``right`` / ``wrong`` / the refusal, and the position error (m) when answered."""
+def _verdict(report: SessionReport, session: Session | VenueWalk) -> tuple[str, float]:
+    """``right`` / ``wrong`` / the refusal, and the position error (m) when answered.
+
+    ``right``: within 5 cm and 2°; ``wrong``: farther but within 10 cm and 5° (``make
+    bench-venue``'s right); ``gross``: farther still.
+    """
     if not report.success or report.map_from_session is None:
         return str(report.failure_reason), float("nan")
     assert report.last_cam_from_map is not None
     est = report.last_cam_from_map.inverse()
     error = float(np.linalg.norm(est.t - session.last_truth.t))
     angle = rotation_angle_deg(est.R, session.last_truth.R)
-    return ("right" if error <= 0.05 and angle <= 2.0 else "wrong"), error
+    if error <= 0.05 and angle <= 2.0:
+        return "right", error
+    return ("wrong" if error <= 0.10 and angle <= 5.0 else "gross"), error
 
 
 def _single(view: Frame, e: Ellipse, labels: np.ndarray, gravity: bool) -> str:
     """One frame alone: ``right`` (5 cm, 2°), ``wrong`` or ``refused``."""
     r = estimate_pose(view.problem(e, labels), None, None, view.gravity if gravity else None)
+    return _outcome(r, view.cam_from_world)
+
+
+def _outcome(r: PoseReport, truth: Rigid3) -> str:
+    """A single frame's ``right`` (5 cm, 2°), ``wrong`` or ``refused`` against the truth."""
     if not r.success:
         return "refused"
-    truth = view.cam_from_world
     error = np.linalg.norm(r.cam_from_world.inverse().t - truth.inverse().t)
     return "right" if error <= 0.05 and rotation_angle_deg(r.cam_from_world.R,
                                                           truth.R) <= 2 else "wrong"
@@ -147,17 +161,14 @@ def run(n: int, seed: int) -> list[dict[str, Any]]:
                     start = time.perf_counter()
                     report = align_session(frames, s.session_up if up else None)
                     times.append(time.perf_counter() - start)
-                    verdict, error = _verdict(report, s, frames)
+                    verdict, error = _verdict(report, s)
                     verdicts.append(verdict)
-                    if verdict in ("right", "wrong"):
+                    if verdict in ("right", "wrong", "gross"):
                         errors.append(error)
                 row = {"scene": name, "case": case, "hostile": hostile,
                        "session_up": up, "sessions": n,
                        "frames": float(np.mean([len(s.frames) for s in sessions])),
-                       "right": verdicts.count("right") / n,
-                       "wrong": verdicts.count("wrong") / n,
-                       "refused": {v: verdicts.count(v) for v in sorted(set(verdicts))
-                                   if v not in ("right", "wrong")},
+                       **_shares(verdicts),
                        "median_error_cm": 100 * statistics.median(errors) if errors else None,
                        "median_ms": 1e3 * statistics.median(times)}
                 if case == "genuine":
@@ -171,14 +182,78 @@ def run(n: int, seed: int) -> list[dict[str, Any]]:
     return rows
 
 
+def _shares(verdicts: list[str]) -> dict[str, Any]:
+    """The shares of ``right``, ``wrong`` (answered, not right) and ``gross``, and refusals.
+
+    ``gross``: answered beyond 10 cm or 5° (counted in ``wrong`` too).
+    """
+    n = len(verdicts)
+    return {"right": verdicts.count("right") / n,
+            "wrong": (verdicts.count("wrong") + verdicts.count("gross")) / n,
+            "gross": verdicts.count("gross") / n,
+            "refused": {v: verdicts.count(v) for v in sorted(set(verdicts))
+                        if v not in ("right", "wrong", "gross")}}
+
+
+def run_venue(n: int, seed: int) -> list[dict[str, Any]]:
+    """Walks in the thousand-object venue, with the 5 m location prior, with and without up.
+
+    Mirrored walks too (every frame flipped left-right): they must not align. Frames alone:
+    each posed with the same prior and gravity.
+    """
+    venue = make_venue(np.random.default_rng(seed))
+    rng = np.random.default_rng(seed + 1)
+    walks = [VenueWalk(venue, rng, DRIFT_M, DRIFT_DEG) for _ in range(n)]
+    rows = []
+    for case in ("genuine", "mirrored left-right"):
+        for up in (True, False):
+            verdicts, errors, times = [], [], []
+            for w in walks:
+                frames = w.frames if case == "genuine" else [
+                    SessionFrame(mirrored_problem(f.problem), f.session_from_cam)
+                    for f in w.frames]
+                start = time.perf_counter()
+                report = align_session(frames, w.session_up if up else None,
+                                       location=w.location)
+                times.append(time.perf_counter() - start)
+                verdict, error = _verdict(report, w)
+                verdicts.append(verdict)
+                if verdict in ("right", "wrong", "gross"):
+                    errors.append(error)
+            row = {"scene": "venue (1000 objects, 5 m prior)", "case": case,
+                   "hostile": case != "genuine", "session_up": up, "sessions": n,
+                   "frames": float(np.mean([len(w.frames) for w in walks])),
+                   **_shares(verdicts),
+                   "median_error_cm": 100 * statistics.median(errors) if errors else None,
+                   "median_ms": 1e3 * statistics.median(times)}
+            if case == "genuine":
+                for gravity in (False, True):
+                    single = []
+                    for w in walks:
+                        for f, truth in zip(w.frames, w.truths, strict=True):
+                            down = truth.R @ np.array([0.0, 0.0, -1.0]) if gravity else None
+                            r = estimate_pose(f.problem, None, None, down,
+                                              LocationPrior(truth.inverse().t, 5.0))
+                            single.append(_outcome(r, truth))
+                    key = "single_gravity" if gravity else "single"
+                    row[f"{key}_right"] = single.count("right") / len(single)
+                    row[f"{key}_wrong"] = single.count("wrong") / len(single)
+            rows.append(row)
+    return rows
+
+
 def markdown(rows: list[dict[str, Any]], n: int) -> str:
     """The table of :func:`run`."""
-    lines = [f"## AR sessions: {n} sessions of each bundled map (3-8 frames, 1-2 objects each)",
-             "", "Right = the last frame's camera within 5 cm and 2°; wrong = answered, "
-             "farther. Single frames: the same frames posed alone (no prior / gravity).", "",
-             "| map | input | session_up | frames | right | wrong | refused | median cm | "
-             "ms | single right (no prior / gravity) |",
-             "|---|---|---|---:|---:|---:|---|---:|---:|---|"]
+    lines = [f"## AR sessions: {n} sessions of each bundled map (3-8 frames, 1-2 objects each), "
+             f"{n // 2} walks in the thousand-object venue", "",
+             "Right = the last frame's camera within 5 cm and 2°; wrong = answered, farther; "
+             "gross = answered beyond 10 cm or 5° (`make bench-venue`'s wrong). Single "
+             "frames: the same frames posed alone (no prior / gravity; in the venue each with "
+             "a 5 m prior centred on its own camera). The venue's walks have a 5 m prior on "
+             "the last camera, centred up to 5 m off.", "",
+             "| map | input | session_up | frames | right | wrong | gross | refused | "
+             "median cm | ms | single right (no prior / gravity) |",
+             "|---|---|---|---:|---:|---:|---:|---|---:|---:|---|"]
     for r in rows:
         refused = ", ".join(f"{k} {v}" for k, v in r["refused"].items()) or "-"
         med = "-" if r["median_error_cm"] is None else f"{r['median_error_cm']:.2f}"
@@ -186,7 +261,8 @@ def markdown(rows: list[dict[str, Any]], n: int) -> str:
                   if "single_right" in r else "")
         lines.append(f"| {r['scene']} | {r['case']} | {'yes' if r['session_up'] else 'no'} | "
                      f"{r['frames']:.1f} | {100 * r['right']:.0f} % | {100 * r['wrong']:.0f} % | "
-                     f"{refused} | {med} | {r['median_ms']:.0f} | {single} |")
+                     f"{100 * r['gross']:.0f} % | {refused} | {med} | {r['median_ms']:.0f} | "
+                     f"{single} |")
     return "\n".join(lines) + "\n"
 
 
@@ -197,7 +273,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     n = 10 if args.quick else 40
-    rows = run(n, args.seed)
+    rows = run(n, args.seed) + run_venue(n // 2, args.seed)
     print(write_results("session", COMMAND + (" --quick" if args.quick else ""),
                         {"sessions": rows}, markdown(rows, n)))
 

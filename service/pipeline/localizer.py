@@ -34,7 +34,6 @@ from service.pipeline.models import SceneModels
 from service.pose.estimate import estimate_pose
 from service.pose.session import SessionFrame, SessionReport, align_session
 from service.pose.types import (
-    FailureReason,
     IntArray,
     LocationPrior,
     PoseOptions,
@@ -328,17 +327,12 @@ class Localizer:
             raise LocalizeError("scene_changed", f"scene {scene.name!r} was reloaded while "
                                 "the session's frames were prepared: send them again")
         start = time.perf_counter()
-        report = align_session([p.frame for p in prepared], query.session_up, self.options)
+        report = align_session([p.frame for p in prepared], query.session_up, self.options,
+                               query.location)
         timings = {k: sum(p.timings_ms.get(k, 0.0) for p in prepared)
                    for k in ("detect", "ellipses") if any(k in p.timings_ms for p in prepared)}
         timings["pose"] = 1e3 * (time.perf_counter() - start)
         last = report.last_cam_from_map
-        if report.success and last is not None and query.location is not None and \
-                np.linalg.norm(last.inverse().t - query.location.position) > \
-                query.location.radius_m:
-            report = SessionReport.failure(FailureReason.PRIOR_INCONSISTENT,
-                                           report.num_hypotheses, report.log10_nfa)
-            last = None
         world_from_cam = last.inverse() if report.success and last is not None else None
         if world_from_cam is not None and query.camera_axes is CameraAxes.OPENGL:
             world_from_cam = Rigid3(world_from_cam.R @ CV_FROM_GL, world_from_cam.t)

@@ -35,7 +35,7 @@ from service.geometry.types import BoolArray, FloatArray
 from service.pose.consistency import compatible_pairs, depth_bounds, guided_samples
 from service.pose.ransac import RansacOptions, ransac
 from service.pose.refine import Priors, pose_covariance, refine_pose
-from service.pose.scoring import FrameScorer, Scores, candidate_pairs
+from service.pose.scoring import FrameScorer, Scores, candidate_pairs, centre_prescore
 from service.pose.significance import implausible, log10_nfa, shape_table
 from service.pose.solvers.gravity import YAW_GRID, gravity_one_ellipse, gravity_two_point
 from service.pose.solvers.p1e import p1e_arrays
@@ -265,7 +265,7 @@ def pairs_in_reach(problem: PoseProblem, pairs: IntArray, location: LocationPrio
     return np.ascontiguousarray(pairs[keep])
 
 
-def _candidates_only(problem: PoseProblem, pairs: IntArray
+def candidates_only(problem: PoseProblem, pairs: IntArray
                      ) -> tuple[PoseProblem, IntArray, IntArray]:
     """The problem with only the objects of some candidate pair, its pairs, their indices.
 
@@ -402,7 +402,7 @@ def _estimate(problem: PoseProblem, options: PoseOptions, prior: FloatArray | No
     plan = _plan(seen, prior is not None, down_cam is not None, options.solvers)
     if not plan:
         return PoseReport.failure(FailureReason.TOO_FEW_CORRESPONDENCES, D), seen
-    problem, pairs, objects = _candidates_only(problem, pairs)
+    problem, pairs, objects = candidates_only(problem, pairs)
     scorer = FrameScorer.for_problem(problem, pairs)
     best, tried = None, 0
     pool: list[tuple[float, FloatArray, FloatArray]] = []
@@ -656,8 +656,9 @@ def warm_up() -> float:
     """Compile (or load from numba's cache) every pose kernel; returns the seconds it took.
 
     Runs P1E, P3P and P2E with refinement on a small generated frame (four ellipsoids seen
-    from 2 m), with the argument types the service uses, and builds the significance test's
-    shape tables (~1 s). Without numba's cache this takes tens of seconds.
+    from 2 m), with the argument types the service uses, and the sessions' centre pre-score,
+    and builds the significance test's shape tables (~1 s). Without numba's cache this takes
+    tens of seconds.
     """
     from service.geometry.ellipsoid import Ellipsoid, project_ellipsoids
 
@@ -678,4 +679,6 @@ def warm_up() -> float:
     down = R_cw @ np.array([0.0, 0.0, -1.0])
     estimate_pose(PoseProblem(ellipses[:2], labels[:2], ellipsoids, labels, K), gravity=down)
     estimate_pose(PoseProblem(ellipses[:1], labels[:1], ellipsoids, labels, K), gravity=down)
+    centre_prescore(R_cw[None].copy(), cam_from_world.t[None].copy(), K, centers,  # sessions
+                    np.arange(4), np.arange(4), ellipses.as_params(), 4)
     return time.perf_counter() - start

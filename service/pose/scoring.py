@@ -416,3 +416,49 @@ def _score_cascade(R: FloatArray, t: FloatArray, K: FloatArray, pairs: IntArray,
     for h in range(H):
         num_inliers[h] = np.sum(matches[h] >= 0)
     return score, num_inliers, matches, ious, exact
+
+
+@kernel
+def centre_prescore(R: FloatArray, t: FloatArray, K: FloatArray, centers: FloatArray,
+                    pair_object: IntArray, pair_detection: IntArray, pair_params: FloatArray,
+                    num_detections: int) -> FloatArray:
+    """(H,): how many detections have a candidate whose centre projects near theirs.
+
+    Per pose (``cam_from_world`` R (H, 3, 3), t (H, 3)) and detection, the best over its
+    candidate pairs of ``exp(-(d / (b / 2))²)``, summed over the detections: ``d`` the
+    distance (px) from the projected centre of the pair's object (``centers`` (O, 3),
+    ``pair_object`` (P,) indices into it) to the detection's ellipse centre, ``b`` its minor
+    semi-axis (``pair_params`` (P, 5)); ``pair_detection`` (P,) in ``[0, num_detections)``.
+    A centre behind the camera scores nothing. The cheap pre-score of a session's
+    hypotheses before the exact IoU.
+    """
+    H, n_objects, P = R.shape[0], centers.shape[0], pair_object.shape[0]
+    out = np.zeros(H)
+    uv = np.empty((n_objects, 2))
+    front = np.empty(n_objects, np.bool_)
+    best = np.empty(num_detections)
+    for h in range(H):
+        for o in range(n_objects):
+            x = R[h, 0, 0] * centers[o, 0] + R[h, 0, 1] * centers[o, 1] + \
+                R[h, 0, 2] * centers[o, 2] + t[h, 0]
+            y = R[h, 1, 0] * centers[o, 0] + R[h, 1, 1] * centers[o, 1] + \
+                R[h, 1, 2] * centers[o, 2] + t[h, 1]
+            z = R[h, 2, 0] * centers[o, 0] + R[h, 2, 1] * centers[o, 1] + \
+                R[h, 2, 2] * centers[o, 2] + t[h, 2]
+            front[o] = z > 1e-6
+            if front[o]:
+                uv[o, 0] = (K[0, 0] * x + K[0, 1] * y) / z + K[0, 2]
+                uv[o, 1] = K[1, 1] * y / z + K[1, 2]
+        best[:] = 0.0
+        for p in range(P):
+            o = pair_object[p]
+            if not front[o]:
+                continue
+            du, dv = uv[o, 0] - pair_params[p, 0], uv[o, 1] - pair_params[p, 1]
+            half = 0.5 * pair_params[p, 3]
+            s = np.exp(-(du * du + dv * dv) / (half * half))
+            d = pair_detection[p]
+            if s > best[d]:
+                best[d] = s
+        out[h] = best.sum()
+    return out

@@ -49,12 +49,16 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from service.geometry.ellipse import Ellipse
 from service.geometry.rigid import Rigid3, basis_with_last, rotation_angle_deg
 from service.geometry.types import FloatArray
-from service.pose.estimate import estimate_pose, mirrored_problem
+from service.pose.estimate import (
+    candidates_only,
+    estimate_pose,
+    mirrored_problem,
+    pairs_in_reach,
+)
 from service.pose.refine import Priors, refine_pose
-from service.pose.scoring import FrameScorer, candidate_pairs
+from service.pose.scoring import FrameScorer, candidate_pairs, centre_prescore
 from service.pose.significance import (
     chance_probabilities,
     implausible,
@@ -62,7 +66,13 @@ from service.pose.significance import (
     log10_tests,
 )
 from service.pose.solvers.gravity import YAW_GRID, gravity_one_ellipse
-from service.pose.types import FailureReason, IntArray, PoseOptions, PoseProblem
+from service.pose.types import (
+    FailureReason,
+    IntArray,
+    LocationPrior,
+    PoseOptions,
+    PoseProblem,
+)
 
 #: Frames a session may hold (the contract's window).
 MAX_FRAMES = 16
@@ -76,6 +86,10 @@ RECENCY = 4.0
 #: Spread (deg) of the aligned orientation of the last frame, as a prior of its own
 #: refinement: the tracker's drift over the window.
 DRIFT_SIGMA_DEG = 1.0
+#: The last frame's own refinement may move its camera this far from the alignment's (m):
+#: the tracker's drift over a window; farther is a frame of one or two small ellipses
+#: sliding along its depth, which its own IoU cannot tell from the truth.
+DRIFT_SHIFT_M = 0.05
 #: The label-blind check runs up to this many (detection, object) pairs over a session.
 MAX_BLIND_PAIRS = 300
 #: Alignments closer than this (the last camera's centre, m; its rotation, deg) are the same.
@@ -112,7 +126,8 @@ class SessionReport:
         num_hypotheses: alignments scored.
         last_cam_from_map: the last frame's ``cam_from_map``: the alignment's, refined on
             that frame's own inliers with the alignment's orientation as a prior of
-            :data:`DRIFT_SIGMA_DEG` (the tracker's drift, which no one alignment removes).
+            :data:`DRIFT_SIGMA_DEG` (the tracker's drift, which no one alignment removes),
+            kept only within :data:`DRIFT_SHIFT_M` of the alignment's camera.
         position_std_m: 1-sigma radius of the last frame's camera centre in the map.
         orientation_std_deg: the same for the alignment's rotation.
     """
@@ -145,12 +160,44 @@ class _Frames:
     frames: list[SessionFrame]
     pairs: list[IntArray]
     scorers: list[FrameScorer]
+    reach: list[LocationPrior | None]
+    objects: list[IntArray]  # per frame, the map index of each object of its problem
 
     @classmethod
-    def of(cls, frames: list[SessionFrame]) -> _Frames:
-        pairs = [candidate_pairs(f.problem) for f in frames]
-        return cls(frames, pairs, [FrameScorer.for_problem(f.problem, p)
-                                   for f, p in zip(frames, pairs, strict=True)])
+    def of(cls, frames: list[SessionFrame], location: LocationPrior | None = None) -> _Frames:
+        """The frames' candidate pairs and scorers; with ``location``, only pairs in reach.
+
+        The prior holds the last camera; frame ``i``'s camera is then within the prior's
+        radius plus its distance to the last camera in the session (a rigid alignment keeps
+        distances), and only the objects such a camera could see are its candidates
+        (:func:`~service.pose.estimate.pairs_in_reach`): what keeps a venue tractable.
+        Each frame's problem keeps only the objects of its candidate pairs
+        (:func:`~service.pose.estimate.candidates_only`): scoring projects those alone.
+        """
+        reach: list[LocationPrior | None] = [None] * len(frames)
+        if location is not None:
+            last = frames[-1].session_from_cam.t
+            reach = [LocationPrior(location.position, location.radius_m + float(
+                np.linalg.norm(f.session_from_cam.t - last))) for f in frames]
+        kept, pairs, objects = [], [], []
+        for f, r in zip(frames, reach, strict=True):
+            p = candidate_pairs(f.problem)
+            if r is not None:
+                p = pairs_in_reach(f.problem, p, r)
+            if len(p):
+                problem, p, index = candidates_only(f.problem, p)
+            else:
+                problem, index = f.problem, np.arange(len(f.problem.ellipsoids))
+            kept.append(SessionFrame(problem, f.session_from_cam))
+            pairs.append(p)
+            objects.append(index)
+        return cls(kept, pairs, [FrameScorer.for_problem(f.problem, p)
+                                 for f, p in zip(kept, pairs, strict=True)], reach, objects)
+
+    def in_map(self, matches: list[IntArray]) -> list[IntArray]:
+        """Per-frame matches (indices of the frames' problems) as indices of the map."""
+        return [np.where(m >= 0, index[np.maximum(m, 0)], -1)
+                for m, index in zip(matches, self.objects, strict=True)]
 
     def cameras(self, R: FloatArray, t: FloatArray, i: int) -> tuple[FloatArray, FloatArray]:
         """``cam_from_map`` (H, 3, 3), (H, 3) of frame ``i`` under alignments (R, t)."""
@@ -162,13 +209,17 @@ class _Frames:
 
 
 def align_session(frames: list[SessionFrame], session_up: FloatArray | None = None,
-                  options: PoseOptions | None = None) -> SessionReport:
+                  options: PoseOptions | None = None, location: LocationPrior | None = None
+                  ) -> SessionReport:
     """``map_from_session`` from every frame's ellipses (see the module); never raises.
 
     Args:
         frames: 1 to :data:`MAX_FRAMES` frames of one session, all of the same map.
         session_up: (3,) the session frame's up, any norm; None for 6 degrees of freedom.
         options: the pose options (thresholds, ambiguity, significance).
+        location: where the last frame's camera is (map frame): only objects in reach are
+            candidates, and an alignment that puts the camera outside is refused
+            (``prior_inconsistent``).
     """
     options = options or PoseOptions()
     options.validate()
@@ -180,17 +231,22 @@ def align_session(frames: list[SessionFrame], session_up: FloatArray | None = No
         if not np.all(np.isfinite(up_s)) or np.linalg.norm(up_s) < 1e-9:
             return SessionReport.failure(FailureReason.INVALID_INPUT)
         up_s = up_s / np.linalg.norm(up_s)
-    data = _Frames.of(frames)
+    data = _Frames.of(frames, location)
     if sum(len(p) for p in data.pairs) == 0:
         return SessionReport.failure(FailureReason.NO_OBJECTS_DETECTED if not any(
             f.problem.num_detections for f in frames) else FailureReason.TOO_FEW_CORRESPONDENCES)
     report = _align(data, up_s, options)
+    if report.success and location is not None and report.last_cam_from_map is not None and \
+            np.linalg.norm(report.last_cam_from_map.inverse().t - location.position) > \
+            location.radius_m:
+        return SessionReport.failure(FailureReason.PRIOR_INCONSISTENT, report.num_hypotheses,
+                                     report.log10_nfa)
     if report.success and options.verify and _mirror_fits_better(frames, up_s, options,
-                                                                 report):
+                                                                 report, location):
         return SessionReport.failure(FailureReason.IMPLAUSIBLE_POSE, report.num_hypotheses,
                                      report.log10_nfa)
     if report.success and options.verify and _labels_contradicted(frames, up_s, options,
-                                                                  report):
+                                                                  report, location):
         return SessionReport.failure(FailureReason.LABELS_INCONSISTENT, report.num_hypotheses,
                                      report.log10_nfa)
     if report.success and up_s is not None and options.verify:
@@ -207,7 +263,8 @@ def align_session(frames: list[SessionFrame], session_up: FloatArray | None = No
 
 
 def _labels_contradicted(frames: list[SessionFrame], up_s: FloatArray | None,
-                         options: PoseOptions, report: SessionReport) -> bool:
+                         options: PoseOptions, report: SessionReport,
+                         location: LocationPrior | None) -> bool:
     """Whether the detections fit other objects clearly better than their labels allow.
 
     As for one frame (``estimate._labels_contradicted``): the same alignment with every
@@ -221,7 +278,7 @@ def _labels_contradicted(frames: list[SessionFrame], up_s: FloatArray | None,
                                   detection_labels=np.zeros_like(f.problem.detection_labels),
                                   object_labels=np.zeros_like(f.problem.object_labels)),
                           f.session_from_cam) for f in frames]
-    other = _align(_Frames.of(blind), up_s, replace(options, verify=False,
+    other = _align(_Frames.of(blind, location), up_s, replace(options, verify=False,
                                                     max_log10_nfa=math.inf))
     if not other.success:
         return False
@@ -232,14 +289,15 @@ def _labels_contradicted(frames: list[SessionFrame], up_s: FloatArray | None,
 
 
 def _mirror_fits_better(frames: list[SessionFrame], up_s: FloatArray | None,
-                        options: PoseOptions, report: SessionReport) -> bool:
+                        options: PoseOptions, report: SessionReport,
+                        location: LocationPrior | None) -> bool:
     """Whether every frame flipped left-right aligns clearly better: a mirrored session.
 
     As for one frame (:func:`~service.pose.estimate.mirrored_problem`): a flipped
     alignment scoring ``labels_margin`` more and less likely by chance refuses the answer.
     """
     flipped = [SessionFrame(mirrored_problem(f.problem), f.session_from_cam) for f in frames]
-    other = _align(_Frames.of(flipped), up_s, replace(options, verify=False))
+    other = _align(_Frames.of(flipped, location), up_s, replace(options, verify=False))
     return (other.success and other.num_inliers * other.mean_iou
             > report.num_inliers * report.mean_iou * (1 + options.labels_margin)
             and other.log10_nfa < report.log10_nfa)
@@ -276,10 +334,10 @@ def _hypotheses(data: _Frames, up_s: FloatArray | None, options: PoseOptions
         tests = log10_tests(sum(len(p) for p in data.pairs), 1) + math.log10(len(YAW_GRID))
     else:
         free = replace(options, verify=False, max_log10_nfa=math.inf)
-        for f in data.frames:
+        for f, reach in zip(data.frames, data.reach, strict=True):
             if f.problem.num_detections < 2:
                 continue
-            r = estimate_pose(f.problem, free)
+            r = estimate_pose(f.problem, free, location=reach)
             if r.success:
                 _lift(Rs, ts, r.cam_from_world.R[None], r.cam_from_world.t[None],
                       f.session_from_cam)
@@ -307,16 +365,13 @@ def _prescore(data: _Frames, R: FloatArray, t: FloatArray) -> FloatArray:
             continue
         R_cm, t_cm = data.cameras(R, t, i)
         objects, column = np.unique(pairs[:, 1], return_inverse=True)
-        X = R_cm @ f.problem.ellipsoids.center[objects].T + t_cm[:, :, None]  # (H, 3, O)
-        K = f.problem.K
-        z = np.where(X[:, 2] > 1e-6, X[:, 2], np.nan)
-        uv = np.stack([(K[0, 0] * X[:, 0] + K[0, 1] * X[:, 1]) / z + K[0, 2],
-                       K[1, 1] * X[:, 1] / z + K[1, 2]], -1)  # (H, O, 2)
-        params = f.problem.pair_params(pairs).reshape(-1, 5)
-        d = np.linalg.norm(uv[:, column] - params[None, :, :2], axis=-1)
-        close = np.nan_to_num(np.exp(-(d / (0.5 * params[None, :, 3])) ** 2))
-        for d in np.unique(pairs[:, 0]):  # each detection's best candidate
-            total += close[:, pairs[:, 0] == d].max(axis=1)
+        total += centre_prescore(np.ascontiguousarray(R_cm), np.ascontiguousarray(t_cm),
+                                 f.problem.K, np.ascontiguousarray(
+                                     f.problem.ellipsoids.center[objects]),
+                                 column.astype(np.int64), np.ascontiguousarray(pairs[:, 0]),
+                                 np.ascontiguousarray(f.problem.pair_params(pairs)
+                                                      .reshape(-1, 5)),
+                                 f.problem.num_detections)
     return total
 
 
@@ -388,13 +443,13 @@ def _refine(data: _Frames, R0: FloatArray, t0: FloatArray, matches: list[IntArra
         for i, where, objects in by_frame:  # one projection per frame
             R_cm, t_cm = data.cameras(R, t, i)
             params[:, where] = data.scorers[i].project(R_cm, t_cm)[:, objects]
-        ok = np.isfinite(params).all(axis=-1)
-        out = np.full((len(X), len(rows), BOUNDARY_POINTS), 10.0)
-        if ok.any():
-            good = params[ok]
-            e = Ellipse(good[:, :2], good[:, 2:4], good[:, 4])
-            out[ok] = e.normalized_radius(np.broadcast_to(points, (len(X), *points.shape))[ok]
-                                          ) - 1.0
+        ok = np.asarray(np.isfinite(params).all(axis=-1) & (params[..., 2:4] > 0).all(axis=-1))
+        p = np.where(ok[..., None], params, np.array([0.0, 0.0, 1.0, 1.0, 0.0]))
+        d = points[None] - p[..., None, :2]  # (P, n, T, 2)
+        c, s = np.cos(p[..., 4])[..., None], np.sin(p[..., 4])[..., None]
+        u = (d[..., 0] * c + d[..., 1] * s) / p[..., 2, None]
+        v = (d[..., 1] * c - d[..., 0] * s) / p[..., 3, None]
+        out = np.where(ok[..., None], np.sqrt(u * u + v * v) - 1.0, 10.0)  # level set
         return np.asarray((weight * out).reshape(len(X), -1), float)
 
     def jacobian(x: FloatArray) -> FloatArray:
@@ -490,7 +545,8 @@ def _align(data: _Frames, up_s: FloatArray | None, options: PoseOptions) -> Sess
     inlier_ious = np.concatenate([v[m >= 0] for v, m in zip(i1, m1, strict=True)])
     last = _last_camera(data, R1, t1, m1[-1], up_s, options)
     return SessionReport(True, Rigid3.trusted(R1, t1), None,
-                         "session_up" if up_s is not None else "frame_lifted", m1, i1, k,
+                         "session_up" if up_s is not None else "frame_lifted",
+                         data.in_map(m1), i1, k,
                          float(inlier_ious.mean()), nfa, H, last, pos_std, rot_std)
 
 
@@ -513,7 +569,9 @@ def _last_camera(data: _Frames, R: FloatArray, t: FloatArray, matches: IntArray,
                       t_cm, priors=priors)
     before = scorer.score(R_cm[None], t_cm[None], options.min_inlier_iou, 1)
     after = scorer.score(fit.R[None], fit.t[None], options.min_inlier_iou, 1)
-    if np.all(np.isfinite([fit.R.sum(), fit.t.sum()])) and after.score[0] >= before.score[0]:
+    shift = float(np.linalg.norm(fit.R.T @ fit.t - R_cm.T @ t_cm)) if np.all(
+        np.isfinite([fit.R.sum(), fit.t.sum()])) else math.inf
+    if shift <= DRIFT_SHIFT_M and after.score[0] >= before.score[0]:
         return Rigid3.trusted(fit.R, fit.t)
     return Rigid3.trusted(R_cm, t_cm)
 

@@ -19,8 +19,9 @@ from service.geometry.ellipse import Ellipse
 from service.geometry.rigid import Rigid3, rotation_angle_deg
 from service.pose.estimate import estimate_pose
 from service.pose.session import MAX_FRAMES, SessionFrame, SessionReport, align_session
-from service.pose.types import FailureReason
+from service.pose.types import FailureReason, LocationPrior
 from service.scene.scene_map import load_scene_map
+from tooling.venue import VenueWalk, make_venue
 from tooling.views import Frame, frames_of, mirrored
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -109,3 +110,40 @@ def test_bad_sessions_are_invalid_input() -> None:
     assert align_session(frames, np.zeros(3)).failure_reason is FailureReason.INVALID_INPUT
     nan_up = np.array([np.nan, 1.0, 0.0])
     assert align_session(frames, nan_up).failure_reason is FailureReason.INVALID_INPUT
+
+
+@pytest.fixture(scope="module")
+def venue_walks() -> list[VenueWalk]:
+    venue = make_venue(np.random.default_rng(0))
+    rng = np.random.default_rng(1)
+    return [VenueWalk(venue, rng) for _ in range(4)]
+
+
+def test_a_venue_walk_aligns_with_a_location_prior(venue_walks: list[VenueWalk]) -> None:
+    """A thousand objects, ~40 of each label: frames of 1-2 objects align with a 5 m prior,
+    each detection matched to its own instance; the last camera within 10 cm."""
+    right = 0
+    for w in venue_walks:
+        report = align_session(w.frames, w.session_up, location=w.location)
+        if not report.success:
+            continue
+        assert report.last_cam_from_map is not None
+        error = np.linalg.norm(report.last_cam_from_map.inverse().t - w.last_truth.t)
+        assert error < 0.10, error  # never answered wrong
+        for m, truth in zip(report.matches, w.objects, strict=True):
+            assert all(a in (-1, b) for a, b in zip(m, truth, strict=True))
+        right += 1
+    assert right >= 3
+
+
+def test_a_location_prior_the_evidence_contradicts_is_refused(
+        venue_walks: list[VenueWalk]) -> None:
+    """The same walks with a 1 m prior 2 m across the aisle from the last camera: the objects
+    are in reach, the camera they place is not inside it (``prior_inconsistent``); 20 m away,
+    nothing aligns."""
+    for w in venue_walks:
+        beside = LocationPrior(w.last_truth.t + np.array([0.0, 2.0, 0.0]), 1.0)
+        report = align_session(w.frames, w.session_up, location=beside)
+        assert report.failure_reason is FailureReason.PRIOR_INCONSISTENT
+        far = LocationPrior(w.last_truth.t + np.array([0.0, 20.0, 0.0]), 5.0)
+        assert not align_session(w.frames, w.session_up, location=far).success
