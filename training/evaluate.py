@@ -5,7 +5,8 @@ It runs the ONNX models through the server's own code (:mod:`service.inference`,
 client would get:
 
 * detector: recall and precision at box IoU 0.5 (same label) against the boxes of the
-  projected ellipses of objects at least ``min_visible`` in the frame;
+  projected ellipses of objects at least ``min_visible`` in the frame, and the recall by
+  label and by box size (:data:`SIZE_BANDS`);
 * predictor: mean IoU with the ground-truth ellipse of the predicted ellipse and of the
   inscribed ellipse (the paper's baseline) on the same boxes — the exact boxes of the
   ground truth, and the detector's boxes matched to it;
@@ -96,6 +97,8 @@ def evaluate_models(scene: SceneMap, images: list[PosedImage], detector: Detecto
     """
     frames = ImageCache()
     tp = n_pred = n_true = 0
+    by_label: dict[str, list[int]] = {}
+    by_size: dict[str, list[int]] = {band: [0, 0] for band in SIZE_BANDS}
     iou_pred: dict[str, list[float]] = {"exact": [], "detector": []}
     iou_insc: dict[str, list[float]] = {"exact": [], "detector": []}
     for im in images:
@@ -107,6 +110,12 @@ def evaluate_models(scene: SceneMap, images: list[PosedImage], detector: Detecto
             pairs = match_boxes(found.boxes, found.labels, boxes, labels, options.match_iou)
             tp, n_pred, n_true = tp + len(pairs), n_pred + len(found.boxes), n_true + len(boxes)
             det_pairs = [(found.boxes[i], j) for i, j in pairs]
+            hit = {j for _, j in pairs}
+            for j, (box, label) in enumerate(zip(boxes, labels, strict=True)):
+                for counts in (by_label.setdefault(label, [0, 0]),
+                               by_size[size_band(box)]):
+                    counts[0] += j in hit
+                    counts[1] += 1
         if not len(boxes):
             continue
         sets = {"exact": [(boxes[j], j) for j in range(len(boxes))], "detector": det_pairs}
@@ -122,7 +131,10 @@ def evaluate_models(scene: SceneMap, images: list[PosedImage], detector: Detecto
     out: dict[str, Any] = {"views": len(images)}
     if detector is not None:
         out["detector"] = {"recall": tp / max(n_true, 1), "precision": tp / max(n_pred, 1),
-                           "boxes": n_true, "detections": n_pred}
+                           "boxes": n_true, "detections": n_pred,
+                           # [found, boxes]: which objects it misses
+                           "by_label": dict(sorted(by_label.items())),
+                           "by_size_px": {k: v for k, v in by_size.items() if v[1]}}
     out["ellipses"] = {
         name: {"count": len(iou_insc[name]),
                "inscribed_iou": _mean(iou_insc[name]),
@@ -131,6 +143,19 @@ def evaluate_models(scene: SceneMap, images: list[PosedImage], detector: Detecto
     if detector is not None and pose:
         out["pose"] = evaluate_pose(scene, images, SceneModels(detector, predictor), frames)
     return out
+
+
+#: Bands of a true box's size (the geometric mean of its sides, frame px) in the recall by size.
+SIZE_BANDS = ("0-16", "16-32", "32-64", "64-128", "128+")
+
+
+def size_band(box: np.ndarray) -> str:
+    """The :data:`SIZE_BANDS` entry of an ``[x1, y1, x2, y2]`` box (px)."""
+    side = float(np.sqrt(max(box[2] - box[0], 0.0) * max(box[3] - box[1], 0.0)))
+    for band in SIZE_BANDS[:-1]:
+        if side < float(band.split("-")[1]):
+            return band
+    return SIZE_BANDS[-1]
 
 
 def _mean(values: list[float]) -> float | None:

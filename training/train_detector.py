@@ -65,9 +65,10 @@ class DetectorTrainConfig:
     seed: int = 0
     arch: str = "lite"
     min_epoch_items: int = 512
-    #: The random zoom about an object (log-uniform, :func:`training.data.augment.random_zoom`):
-    #: down to 0.2× so that objects seen from 2–3× farther than in training are trained on.
-    zoom_min: float = 0.2
+    #: The random zoom about an object (log-uniform, :func:`training.data.augment.random_zoom`).
+    #: 0.2 was tried for near_far_hard (far objects 8-24 px): far recall 0.605 against 0.614
+    #: at 0.4, near held-out recall 0.868 against 0.912, so 0.4 stays the default.
+    zoom_min: float = 0.4
     zoom_max: float = 2.5
 
     @classmethod
@@ -75,9 +76,9 @@ class DetectorTrainConfig:
         """A run folder's ``config.json``, older runs' defaults filled in.
 
         Runs from before ``arch`` are centernet-small; from before ``zoom_min``, they zoomed
-        over 0.4–2.5×.
+        over 0.4–2.5× (the default).
         """
-        return cls(**{"arch": "centernet-small", "zoom_min": 0.4, **raw})
+        return cls(**{"arch": "centernet-small", **raw})
 
 
 def _batch(items: list[DetectionTargets]

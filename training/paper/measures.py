@@ -35,6 +35,28 @@ def seen_whole(a: Annotation) -> bool:
             and not a.extra.get("truncated", False))
 
 
+def elevations_deg(scene: SceneMap, images: list[PosedImage]) -> dict[str, float]:
+    """Percentiles (5 ... 95) of the angle (deg) under the horizon at which frames see objects.
+
+    From the camera centre to the centre of every object of the map annotated at least 30 %
+    visible (the detector's count). What a near and a far capture differ in besides
+    distance: from one eye height, near views look down on the objects, far ones from the
+    side.
+    """
+    centres = {int(o.object_id): o.ellipsoid.center for o in scene.objects}
+    angles = []
+    for im in images:
+        eye = im.cam_from_world.inverse().t
+        for a in im.annotations:
+            if (a.object_id is not None and int(a.object_id) in centres
+                    and float(a.extra.get("visible_fraction", 1.0)) >= 0.3):
+                d = centres[int(a.object_id)] - eye
+                angles.append(float(np.degrees(np.arcsin(-d @ scene.up / np.linalg.norm(d)))))
+    if not angles:
+        return {}
+    return {f"p{q}": round(float(np.percentile(angles, q)), 1) for q in (5, 25, 50, 75, 95)}
+
+
 def whole_mask_boxes(im: PosedImage) -> list[tuple[int, tuple[float, float, float, float]]]:
     """(object id, mask box) of the objects a rendered frame shows whole and large enough.
 

@@ -84,6 +84,16 @@ def _near_far(r: dict[str, Any]) -> list[str]:
               f"{ell.get('predicted_iou') or 0:.3f}, inscribed "
               f"{ell.get('inscribed_iou') or 0:.3f}. The main rows are the paper's protocol "
               "(orientation known, no significance test); `as served` has the test on."]
+    if det.get("by_size_px"):
+        lines += ["", "Detector recall by box size (geometric-mean side, frame px): " + ", ".join(
+            f"{band} {found}/{total}" for band, (found, total) in det["by_size_px"].items())
+            + "; by label: " + ", ".join(f"{label} {found}/{total}" for label, (found, total)
+                                         in det["by_label"].items()) + "."]
+    if r.get("elevation_deg"):
+        e = r["elevation_deg"]
+        lines += ["", "Objects seen at (deg under the horizon, median [5th, 95th percentile]): "
+                  + "; ".join(f"{split} {v['p50']} [{v['p5']}, {v['p95']}]"
+                              for split, v in e.items() if v) + "."]
     for setting, diffs in r.get("differences", {}).items():
         lines += _differences(diffs, f"{PREDICTED_MINUS_INSCRIBED}, {setting.strip('_')}")
     return lines

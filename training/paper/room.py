@@ -43,6 +43,7 @@ from service.scene.scene_map import SceneMap, load_scene_map, save_scene_map
 from training.evaluate import EvalOptions, evaluate_models
 from training.paper.context import Context
 from training.paper.measures import (
+    elevations_deg,
     frame_errors,
     paired_differences,
     per_frame,
@@ -285,7 +286,10 @@ def near_far(output: Path, quick: bool, name: str) -> dict[str, Any]:
     splits = {"train": sorted(str(im.path.relative_to(root)) for im in train),
               "test": sorted(str(im.path.relative_to(root)) for part in tests.values()
                              for im in part)}
+    test_frames = [im for part in tests.values() for im in part]
     return {**_scenario(name, scene, models, tests), "splits": splits,
+            "elevation_deg": {"train": elevations_deg(scene, train),
+                              "test": elevations_deg(scene, test_frames)},
             "objects": len(scene.objects),
             "labels": len(set(scene.category_id_to_label.values())),
             "trained_on": dataset.name, "training_seconds": trained,
