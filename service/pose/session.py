@@ -34,7 +34,9 @@ single-frame refinement on 16 boundary points per ellipse), and it is answered o
   better either (``implausible_pose``: a mirrored session);
 * with ``session_up``, a free (6-degree) alignment that explains them better does not tilt
   the session's up away from the map's by more than the tolerance of the gravity prior
-  (``prior_inconsistent``).
+  (``prior_inconsistent``);
+* no frame that the alignment leaves without an inlier localizes on its own
+  (``prior_inconsistent``: the tracker's pose of that frame contradicts its image).
 
 The tracker's poses are trusted as given (their drift over a window of 16 frames is a few cm
 and a degree, inside the noise the refinement absorbs); they are not refined.
@@ -241,6 +243,10 @@ def align_session(frames: list[SessionFrame], session_up: FloatArray | None = No
             location.radius_m:
         return SessionReport.failure(FailureReason.PRIOR_INCONSISTENT, report.num_hypotheses,
                                      report.log10_nfa)
+    if report.success and options.verify and _tracker_contradicted(frames, up_s, options,
+                                                                   report):
+        return SessionReport.failure(FailureReason.PRIOR_INCONSISTENT, report.num_hypotheses,
+                                     report.log10_nfa)
     if report.success and options.verify and _mirror_fits_better(frames, up_s, options,
                                                                  report, location):
         return SessionReport.failure(FailureReason.IMPLAUSIBLE_POSE, report.num_hypotheses,
@@ -260,6 +266,24 @@ def align_session(frames: list[SessionFrame], session_up: FloatArray | None = No
                 return SessionReport.failure(FailureReason.PRIOR_INCONSISTENT,
                                              report.num_hypotheses, report.log10_nfa)
     return report
+
+
+def _tracker_contradicted(frames: list[SessionFrame], up_s: FloatArray | None,
+                          options: PoseOptions, report: SessionReport) -> bool:
+    """Whether a frame's own evidence places its camera where the tracker's pose does not.
+
+    A frame whose detections the alignment leaves all unmatched, but which localizes on its
+    own (significantly, with the session's gravity when there is one), has a tracker pose
+    the image contradicts: the session's relative poses are not to be trusted.
+    """
+    for f, m in zip(frames, report.matches, strict=True):
+        if f.problem.num_detections < 2 or (m >= 0).any():
+            continue
+        down = None if up_s is None else -(f.session_from_cam.R.T @ up_s)
+        alone = estimate_pose(f.problem, options, gravity=down)
+        if alone.success:
+            return True
+    return False
 
 
 def _labels_contradicted(frames: list[SessionFrame], up_s: FloatArray | None,

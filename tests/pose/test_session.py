@@ -147,3 +147,16 @@ def test_a_location_prior_the_evidence_contradicts_is_refused(
         assert report.failure_reason is FailureReason.PRIOR_INCONSISTENT
         far = LocationPrior(w.last_truth.t + np.array([0.0, 20.0, 0.0]), 5.0)
         assert not align_session(w.frames, w.session_up, location=far).success
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_tracker_pose_the_image_contradicts_is_refused(seed: int) -> None:
+    """One frame's session pose 40 cm off: its two objects localize it alone elsewhere."""
+    _, frames, _, up = session(seed, n=6, per_frame=2)
+    assert align_session(frames, up).success
+    bad = list(frames)
+    S = frames[3].session_from_cam
+    bad[3] = SessionFrame(frames[3].problem, Rigid3(S.R, S.t + np.array([0.4, 0.0, 0.1])))
+    for session_up in (up, None):
+        report = align_session(bad, session_up)
+        assert report.failure_reason is FailureReason.PRIOR_INCONSISTENT
