@@ -99,6 +99,43 @@ def _near_far(r: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _num(value: float | None, spec: str = ".2f") -> str:
+    """A number formatted by ``spec``, or a dash when there is none."""
+    return "—" if value is None else format(value, spec)
+
+
+def _seeds(r: dict[str, Any], first: dict[str, Any] | None) -> list[str]:
+    """The hard scenario over training seeds: each seed's headline figures, then their spread.
+
+    ``first``: the ``near_far_hard`` result (seed 0), shown as the first row when present.
+    """
+    runs = ([{**first, "seed": first.get("seed", 0)}] if first else []) + list(r["seeds"])
+    lines = ["The near-trained models retrained with other seeds, tested on the same far "
+             "frames (the paper's protocol: orientation known, no significance test).", "",
+             "| seed | predicted median cm | inscribed median cm | predicted minus inscribed "
+             "[95 %] | within 10 cm, predicted / inscribed | true boxes, predicted / "
+             "inscribed median cm | detector recall |", "|---:|---:|---:|---|---|---|---:|"]
+    gains = []
+    for run in runs:
+        p, i = run["predicted"], run["inscribed"]
+        d = run["differences"]["paper_protocol"]["median_position_cm"]
+        if d.get("difference") is not None:
+            gains.append(d["difference"])
+        tp, ti = run.get("predicted_true_boxes", {}), run.get("inscribed_true_boxes", {})
+        lines.append(f"| {run['seed']} | {_num(p['median_position_cm'])} | "
+                     f"{_num(i['median_position_cm'])} | {_num(d.get('difference'), '+.2f')} "
+                     f"[{_num(d.get('low'), '+.2f')}, {_num(d.get('high'), '+.2f')}] | "
+                     f"{_num(p['within_10cm'], '.1%')} / {_num(i['within_10cm'], '.1%')} | "
+                     f"{_num(tp.get('median_position_cm'))} / "
+                     f"{_num(ti.get('median_position_cm'))} | "
+                     f"{_num((run.get('detector') or {}).get('recall'), '.3f')} |")
+    if len(gains) > 1:
+        lines += ["", f"Over {len(gains)} seeds the median-position difference is "
+                  f"{np.mean(gains):+.2f} cm (sd {np.std(gains, ddof=1):.2f}; each seed's "
+                  f"interval above is over frames)."]
+    return lines
+
+
 def _new_configuration(r: dict[str, Any]) -> list[str]:
     """The moved-objects experiment's text: what the update found, and each object alone."""
     truth = r.get("true_moves_m", {})
@@ -126,8 +163,9 @@ def _new_configuration(r: dict[str, Any]) -> list[str]:
     return lines
 
 
-def _section(name: str, r: dict[str, Any]) -> list[str]:
-    """One experiment's markdown section (after its heading)."""
+def _section(name: str, r: dict[str, Any], results: dict[str, dict[str, Any]]
+             ) -> list[str]:
+    """One experiment's markdown section (after its heading); ``results``: all of them."""
     lines: list[str] = []
     paper = r.get("paper") or {}
     if paper:
@@ -146,6 +184,8 @@ def _section(name: str, r: dict[str, Any]) -> list[str]:
             if isinstance(figures, dict)})
         lines += ["", "Volume of each ellipsoid over the reconstructed one (mean): " + ", ".join(
             f"{v} {r['variants'][v]['mean_volume_ratio']:.2f}" for v in r["variants"]) + "."]
+    elif name == "near_far_hard_seeds":
+        lines += _seeds(r, results.get("near_far_hard"))
     elif name.startswith("near_far"):
         lines += _near_far(r)
     elif name == "box_noise":
@@ -188,7 +228,7 @@ def markdown(results: dict[str, dict[str, Any]], quick: bool) -> str:
              "figures (its table numbers). `centre only` is the ablation: the predicted "
              "centre with the inscribed ellipse's axes and angle.", ""]
     for name, r in results.items():
-        lines += [f"## {name}", "", *_section(name, r), ""]
+        lines += [f"## {name}", "", *_section(name, r, results), ""]
     return "\n".join(lines)
 
 

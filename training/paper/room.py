@@ -153,8 +153,12 @@ def annotated_sets(root: Path, scene: SceneMap, captures: dict[str, Path]) -> di
     return out
 
 
-def train_models(run: Path, dataset: Path, map_path: Path, plan: RoomPlan) -> dict[str, Path]:
-    """Train (or resume) a predictor and a detector on ``dataset``; their ONNX files."""
+def train_models(run: Path, dataset: Path, map_path: Path, plan: RoomPlan, seed: int = 0
+                 ) -> dict[str, Path]:
+    """Train (or resume) a predictor and a detector on ``dataset``; their ONNX files.
+
+    ``seed``: both trainings' (initial weights, batches, augmentation).
+    """
     from training.train_detector import DetectorTrainConfig, train_detector
     from training.train_predictor import PredictorConfig, train_predictor
 
@@ -162,12 +166,12 @@ def train_models(run: Path, dataset: Path, map_path: Path, plan: RoomPlan) -> di
     detector = run / "detector" / "detector" / "model.onnx"
     if not predictor.exists():
         pconf = PredictorConfig(str(dataset), str(map_path), plan.predictor_epochs,
-                                plan.predictor_size, val_every=VAL_EVERY)
+                                plan.predictor_size, val_every=VAL_EVERY, seed=seed)
         train_predictor(pconf if plan.min_epoch_items else replace(pconf, min_epoch_items=0),
                         run / "predictor", show_progress=False)
     if not detector.exists():
         dconf = DetectorTrainConfig(str(dataset), str(map_path), plan.detector_epochs,
-                                    val_every=VAL_EVERY)
+                                    val_every=VAL_EVERY, seed=seed)
         train_detector(dconf if plan.min_epoch_items else replace(dconf, min_epoch_items=0),
                        run / "detector", show_progress=False)
     return {"predictor": predictor, "detector": detector}
@@ -256,8 +260,12 @@ def _shows_an_object(im: PosedImage) -> bool:
     return any(seen_whole(a) for a in im.annotations)
 
 
-def near_far(output: Path, quick: bool, name: str) -> dict[str, Any]:
-    """One WatchPose scenario (``near_far_easy`` or ``near_far_hard``), trained as needed."""
+def near_far(output: Path, quick: bool, name: str, seed: int = 0) -> dict[str, Any]:
+    """One WatchPose scenario (``near_far_easy`` or ``near_far_hard``), trained as needed.
+
+    ``seed`` > 0 trains another pair of models (``DIR/room/NAME_seedN/``) on the same
+    frames, tested on the same frames: the spread that training alone gives.
+    """
     from service.inference.detector import Detector
     from service.inference.predictor import EllipsePredictor
 
@@ -278,9 +286,10 @@ def near_far(output: Path, quick: bool, name: str) -> dict[str, Any]:
                       if name == "near_far_easy" else (sets["near"], {"far": far}))
     tests = {capture: [im for im in frames if _shows_an_object(im)]
              for capture, frames in tests.items()}
-    paths = train_models(root / name, dataset, map_path, plan)
+    run = root / (name if not seed else f"{name}_seed{seed}")
+    paths = train_models(run, dataset, map_path, plan, seed)
     models = SceneModels(Detector(paths["detector"]), EllipsePredictor(paths["predictor"]))
-    trained = {kind: round(sum(m.get("seconds", 0.0) for m in read_metrics(root / name / kind)))
+    trained = {kind: round(sum(m.get("seconds", 0.0) for m in read_metrics(run / kind)))
                for kind in ("predictor", "detector")}
     train, _ = held_out_split(load_dataset(dataset), lambda im: im.path, VAL_EVERY)
     splits = {"train": sorted(str(im.path.relative_to(root)) for im in train),
@@ -292,7 +301,7 @@ def near_far(output: Path, quick: bool, name: str) -> dict[str, Any]:
                               "test": elevations_deg(scene, test_frames)},
             "objects": len(scene.objects),
             "labels": len(set(scene.category_id_to_label.values())),
-            "trained_on": dataset.name, "training_seconds": trained,
+            "trained_on": dataset.name, "training_seconds": trained, "seed": seed,
             "epochs": {"predictor": plan.predictor_epochs, "detector": plan.detector_epochs}}
 
 
@@ -304,3 +313,18 @@ def near_far_easy(ctx: Context) -> dict[str, Any]:
 def near_far_hard(ctx: Context) -> dict[str, Any]:
     """§6.5, hard: trained on near only, tested on every far frame."""
     return near_far(ctx.output, ctx.quick, "near_far_hard")
+
+
+#: Training seeds of the hard scenario beyond the first (the spread training gives).
+HARD_SEEDS = (1, 2)
+
+
+def near_far_hard_seeds(ctx: Context) -> dict[str, Any]:
+    """The hard scenario retrained with :data:`HARD_SEEDS`: each seed's headline rows."""
+    keep = ("predicted", "inscribed", "predicted_true_boxes", "inscribed_true_boxes",
+            "detector", "ellipses", "differences", "training_seconds", "seed", "splits")
+    runs = [near_far(ctx.output, ctx.quick, "near_far_hard", seed) for seed in HARD_SEEDS]
+    return {"seeds": [{k: r[k] for k in keep if k in r} for r in runs],
+            "splits": runs[0]["splits"],
+            "training_seconds": {kind: sum(r["training_seconds"][kind] for r in runs)
+                                 for kind in ("predictor", "detector")}}

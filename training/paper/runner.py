@@ -28,6 +28,7 @@ EXPERIMENTS: dict[str, Callable[[Context], dict[str, Any]]] = {
     "box_noise": demo.box_noise, "mask_fit": demo.mask_fit,
     "new_configuration": demo.new_configuration,
     "near_far_easy": room.near_far_easy, "near_far_hard": room.near_far_hard,
+    "near_far_hard_seeds": room.near_far_hard_seeds,
     "ellipsoid_choice": demo.ellipsoid_choice,
 }
 
