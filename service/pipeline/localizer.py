@@ -267,20 +267,9 @@ class Localizer:
     def localize(self, query: LocalizeQuery) -> LocalizeResult:
         """Run the stages the query needs and estimate the pose."""
         scene = self.scene(query.scene)
-        models = self.models.get(scene.name, SceneModels())
         timings: dict[str, float] = {}
-        rgb = None
-        if query.image is not None:
-            try:
-                rgb = to_rgb(query.image)
-            except ValueError as exc:
-                raise LocalizeError("unsupported_image", str(exc)) from exc
-        detections = query.detections
-        if detections is None:
-            detections = self._detect(scene, models, rgb, timings)
-        start = time.perf_counter()
-        ellipses, per_object = self._ellipses(scene, models, query, detections, rgb)
-        timings["ellipses"] = 1e3 * (time.perf_counter() - start)
+        detections, ellipses, per_object = self._networks(
+            scene, query.camera, query.detections, query.image, query.ellipse_mode, timings)
         start = time.perf_counter()
         report = self._pose(scene, query, detections, ellipses, per_object)
         timings["pose"] = 1e3 * (time.perf_counter() - start)
@@ -292,28 +281,37 @@ class Localizer:
     def prepare_frame(self, query: SessionQuery, frame: SessionFrameQuery) -> PreparedFrame:
         """One session frame through the networks (detector, predictor) to its pose problem."""
         scene = self.scene(query.scene)
-        models = self.models.get(scene.name, SceneModels())
         timings: dict[str, float] = {}
-        rgb = None
-        if frame.image is not None:
-            try:
-                rgb = to_rgb(frame.image)
-            except ValueError as exc:
-                raise LocalizeError("unsupported_image", str(exc)) from exc
-        detections = frame.detections
-        if detections is None:
-            detections = self._detect(scene, models, rgb, timings)
-        start = time.perf_counter()
-        single = LocalizeQuery(frame.camera, detections, scene.name,
-                               ellipse_mode=query.ellipse_mode)
-        ellipses, per_object = self._ellipses(scene, models, single, detections, rgb)
-        timings["ellipses"] = 1e3 * (time.perf_counter() - start)
+        detections, ellipses, per_object = self._networks(
+            scene, frame.camera, frame.detections, frame.image, query.ellipse_mode, timings)
         S = frame.session_from_camera
         if query.camera_axes is CameraAxes.OPENGL:
             S = Rigid3(S.R @ CV_FROM_GL, S.t)
         problem = _problem(scene, frame.camera, detections, ellipses, per_object)
         return PreparedFrame(scene, SessionFrame(problem, S), detections, ellipses, per_object,
                              timings)
+
+    def _networks(self, scene: SceneMap, camera: CameraIntrinsics,
+                  detections: tuple[Detection, ...] | None, image: np.ndarray | None,
+                  mode: EllipseMode, timings: dict[str, float]
+                  ) -> tuple[tuple[Detection, ...], Ellipse, Ellipse | None]:
+        """A frame's detections (the detector's when None) and their ellipses.
+
+        The ellipses are those of :meth:`_ellipses`; the stages' times go into ``timings``.
+        """
+        models = self.models.get(scene.name, SceneModels())
+        rgb = None
+        if image is not None:
+            try:
+                rgb = to_rgb(image)
+            except ValueError as exc:
+                raise LocalizeError("unsupported_image", str(exc)) from exc
+        if detections is None:
+            detections = self._detect(scene, models, rgb, timings)
+        start = time.perf_counter()
+        ellipses, per_object = self._ellipses(scene, models, camera, mode, detections, rgb)
+        timings["ellipses"] = 1e3 * (time.perf_counter() - start)
+        return detections, ellipses, per_object
 
     def align(self, query: SessionQuery, prepared: list[PreparedFrame]) -> SessionResult:
         """The session's alignment from its prepared frames (oldest first).
@@ -367,8 +365,8 @@ class Localizer:
         timings["detect"] = 1e3 * (time.perf_counter() - start)
         return box_detections(found)
 
-    def _ellipses(self, scene: SceneMap, models: SceneModels, query: LocalizeQuery,
-                  detections: tuple[Detection, ...], rgb: np.ndarray | None
+    def _ellipses(self, scene: SceneMap, models: SceneModels, camera: CameraIntrinsics,
+                  mode: EllipseMode, detections: tuple[Detection, ...], rgb: np.ndarray | None
                   ) -> tuple[Ellipse, Ellipse | None]:
         """The observed ellipse of every detection (D,) and, when needed, per object (D, M).
 
@@ -384,9 +382,9 @@ class Localizer:
             elif det.box is None:
                 raise LocalizeError("invalid_detection", f"detections[{i}]: needs a box or an "
                                     "ellipse")
-            elif (query.ellipse_mode is EllipseMode.INSCRIBED
+            elif (mode is EllipseMode.INSCRIBED
                   or not self._has_head(scene, models, det.label)
-                  or not predictable(det.box, query.camera)):
+                  or not predictable(det.box, camera)):
                 out.append(Ellipse.inscribed_in_box(np.array(det.box)))
             else:
                 out.append(None)
