@@ -65,6 +65,21 @@ class ReflectionClient:
                 for r in call(iter(messages), timeout=60)]
 
 
+    def session(self, body: dict[str, Any]) -> list[dict[str, Any]]:
+        """``LocalizeSession`` over a REST session body: one message a frame, the session's
+        fields on the first."""
+        request_type, response_type = self._types("LocalizeSession")
+        call = self.channel.stream_stream(f"/{SERVICE}/LocalizeSession",
+                                          request_serializer=request_type.SerializeToString,
+                                          response_deserializer=response_type.FromString)
+        fields = {k: v for k, v in body.items() if k != "frames"}
+        messages = [json_format.ParseDict({**(fields if i == 0 else {}), **frame},
+                                          request_type())
+                    for i, frame in enumerate(body["frames"])]
+        return [json_format.MessageToDict(r, preserving_proto_field_name=True)
+                for r in call(iter(messages), timeout=60)]
+
+
 @pytest.fixture(scope="module")
 def reflection(live: Live) -> Iterator[ReflectionClient]:
     with grpc.insecure_channel(live.grpc) as channel:
@@ -149,3 +164,18 @@ def test_the_stream_takes_parsedict_frames(live: Live, reflection: ReflectionCli
     replies = reflection.stream(bodies)
     assert [r["response"]["request_id"] for r in replies] == ["f0", "f1", "f2"]
     assert all(r["response"]["status"] == "localized" for r in replies)
+
+
+def test_a_session_from_the_rest_json_aligns_as_over_rest(live: Live,
+                                                          reflection: ReflectionClient) -> None:
+    """The example ARKit session, its frames sent one by one: the last answer is REST's."""
+    body = json.loads((ROOT / "examples" / "localize_session_demo.json").read_text())
+    answers = reflection.session(body)
+    assert len(answers) == len(body["frames"])
+    last = answers[-1]["response"]
+    rest = httpx.post(f"{live.rest}/v1/localize/session", json=body, timeout=60).json()
+    assert last["status"] == rest["status"] == "localized"
+    np.testing.assert_allclose(last["map_from_session"]["position"],
+                               rest["map_from_session"]["position"], atol=1e-6)
+    assert [f["num_inliers"] for f in last["frames"]] == [f["num_inliers"]
+                                                          for f in rest["frames"]]
