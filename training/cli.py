@@ -100,6 +100,9 @@ def register(sub: Any) -> None:
     export.add_argument("--calibration-frames", type=int, default=32)
     export.add_argument("--val-every", type=int, default=5,
                         help="calibration skips every n-th view (the ones reloc eval holds out)")
+    export.add_argument("--input-size", help="detector runs: export for another input WxH "
+                        "(multiples of 4), e.g. 640x480 to see small, far objects at the "
+                        "frame's own resolution (4x the FLOPs of 320x240)")
     export.set_defaults(func=_export)
 
     ev = sub.add_parser("eval", help="evaluate ONNX models on an annotated dataset; "
@@ -203,7 +206,8 @@ def _export(args: argparse.Namespace) -> int:
     from training.export.from_run import export_run
 
     if not args.int8:
-        path = export_run(args.run, args.output)
+        size = None if args.input_size is None else _size(args.input_size)
+        path = export_run(args.run, args.output, size)
         sys.stderr.write(f"wrote {path}\n")
         return 0
     from training.export.quantize import quantize

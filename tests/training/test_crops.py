@@ -105,3 +105,27 @@ def test_a_short_training_run_learns_and_resumes(annotated: tuple[Path, list[int
     for a, b in zip(first, second, strict=True):
         np.testing.assert_allclose(a, b, atol=1e-6)
     assert main(["export", str(tmp_path), "--output", str(tmp_path / "x")]) == 1  # no run
+
+
+@pytest.mark.slow
+def test_a_detector_run_exports_for_another_input_size(annotated: tuple[Path, list[int]],
+                                                       tmp_path: Path) -> None:
+    """``reloc export RUN --input-size``: the same weights for a larger input (small, far
+    objects seen at more pixels); a predictor run refuses it."""
+    import onnx
+
+    from service.inference.detector import Detector
+    from training.train_detector import DetectorTrainConfig, train_detector
+
+    path, _ = annotated
+    run = tmp_path / "det"
+    train_detector(DetectorTrainConfig(str(path), str(path.parent.parent / "map.json"),
+                                       epochs=1, input_width=96, input_height=64, width=16,
+                                       min_epoch_items=0), run, show_progress=False)
+    assert main(["export", str(run), "--output", str(tmp_path / "big"),
+                 "--input-size", "192x128"]) == 0
+    graph = onnx.load(str(tmp_path / "big" / "model.onnx")).graph
+    assert [d.dim_value for d in graph.input[0].type.tensor_type.shape.dim] == [1, 128, 192, 3]
+    assert Detector(tmp_path / "big" / "model.onnx").info.input_size == (192, 128)
+    assert main(["export", str(run), "--output", str(tmp_path / "bad"),
+                 "--input-size", "190x128"]) == 1  # not a multiple of 4

@@ -89,6 +89,16 @@ def _near_far(r: dict[str, Any]) -> list[str]:
             f"{band} {found}/{total}" for band, (found, total) in det["by_size_px"].items())
             + "; by label: " + ", ".join(f"{label} {found}/{total}" for label, (found, total)
                                          in det["by_label"].items()) + "."]
+    native = r.get("detector_native") or {}
+    if native.get("detector"):
+        nd, ne = native["detector"], native["ellipses"]
+        size = "x".join(map(str, native["input_size"]))
+        lines += ["", f"The same detector exported for {size} (the frames' own resolution, "
+                  f"4 times the FLOPs): recall {nd['recall']:.3f}, precision {nd['precision']:.3f}"
+                  f"; ellipse IoU on its boxes: predicted {ne.get('predicted_iou') or 0:.3f}, "
+                  f"inscribed {ne.get('inscribed_iou') or 0:.3f}; by box size: " + ", ".join(
+                      f"{band} {found}/{total}"
+                      for band, (found, total) in nd["by_size_px"].items()) + "."]
     if r.get("elevation_deg"):
         e = r["elevation_deg"]
         lines += ["", "Objects seen at (deg under the horizon, median [5th, 95th percentile]): "

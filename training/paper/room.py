@@ -296,13 +296,39 @@ def near_far(output: Path, quick: bool, name: str, seed: int = 0) -> dict[str, A
               "test": sorted(str(im.path.relative_to(root)) for part in tests.values()
                              for im in part)}
     test_frames = [im for part in tests.values() for im in part]
+    native = _native_detector(run, scene, test_frames, models)
     return {**_scenario(name, scene, models, tests), "splits": splits,
+            "detector_native": native,
             "elevation_deg": {"train": elevations_deg(scene, train),
                               "test": elevations_deg(scene, test_frames)},
             "objects": len(scene.objects),
             "labels": len(set(scene.category_id_to_label.values())),
             "trained_on": dataset.name, "training_seconds": trained, "seed": seed,
             "epochs": {"predictor": plan.predictor_epochs, "detector": plan.detector_epochs}}
+
+
+#: The captures' own resolution: the detector exported again at it (same weights).
+NATIVE_SIZE = (640, 480)
+
+
+def _native_detector(run: Path, scene: SceneMap, frames: list[PosedImage], models: SceneModels
+                     ) -> dict[str, Any]:
+    """The trained detector exported for the frames' full resolution, on the test frames.
+
+    The network is fully convolutional: at 640×480 instead of 320×240 a far object of
+    16-32 px keeps its pixels (4× the FLOPs). Its recall and precision, and the ellipse IoUs
+    on its boxes, beside the served size's.
+    """
+    from service.inference.detector import Detector
+    from training.export.from_run import export_run
+
+    path = run / "detector_native" / "model.onnx"
+    if not path.exists():
+        export_run(run / "detector", path.parent, NATIVE_SIZE)
+    quality = evaluate_models(scene, frames, Detector(path), models.predictor, EvalOptions(),
+                              pose=False)
+    return {"input_size": list(NATIVE_SIZE), "detector": quality.get("detector"),
+            "ellipses": quality["ellipses"]["detector"]}
 
 
 def near_far_easy(ctx: Context) -> dict[str, Any]:
