@@ -12,6 +12,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterable, Iterator
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -84,21 +85,26 @@ def draw_curves(lines: list[dict[str, Any]], path: Path) -> None:
     plt.close(fig)
 
 
-def write_config(folder: Path, config: dict[str, Any]) -> None:
-    """Write ``config.json``; on resume it must describe the same run (epochs may grow).
+def write_config(folder: Path, config: Any) -> None:
+    """Write a run's dataclass ``config`` as ``config.json``; on resume the same run.
+
+    Epochs may grow. A setting added since the folder's run was written counts as the value
+    older runs had (the config class's ``LEGACY``: name -> value).
 
     Raises:
         ValueError: the folder holds a run with another configuration.
     """
     path = folder / "config.json"
+    new = asdict(config)
     if path.exists():
         old = json.loads(path.read_text())
-        changed = sorted(k for k in set(old) | set(config)
-                         if k != "epochs" and old.get(k) != config.get(k))
+        legacy = getattr(config, "LEGACY", {})
+        changed = sorted(k for k in set(old) | set(new)
+                         if k != "epochs" and old.get(k, legacy.get(k)) != new.get(k))
         if changed:
             raise ValueError(f"{folder} holds a run with other settings ({', '.join(changed)}): "
                              "use a new output folder")
-    path.write_text(json.dumps(config, indent=2) + "\n")
+    path.write_text(json.dumps(new, indent=2) + "\n")
 
 
 def held_out_images(images: Iterable[Path], val_every: int) -> set[Path]:

@@ -9,9 +9,9 @@ at box IoU 0.5 of the decoded detections above the score threshold.
 from __future__ import annotations
 
 import sys
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -71,14 +71,14 @@ class DetectorTrainConfig:
     zoom_min: float = 0.4
     zoom_max: float = 2.5
 
+    #: What settings added since meant for the runs written before them.
+    LEGACY: ClassVar[dict[str, Any]] = {"arch": "centernet-small", "zoom_min": 0.4,
+                                        "zoom_max": 2.5}
+
     @classmethod
     def from_json(cls, raw: dict[str, Any]) -> DetectorTrainConfig:
-        """A run folder's ``config.json``, older runs' defaults filled in.
-
-        Runs from before ``arch`` are centernet-small; from before ``zoom_min``, they zoomed
-        over 0.4–2.5× (the default).
-        """
-        return cls(**{"arch": "centernet-small", **raw})
+        """A run folder's ``config.json``, older runs' settings filled in (:data:`LEGACY`)."""
+        return cls(**{**cls.LEGACY, **raw})
 
 
 def _batch(items: list[DetectionTargets]
@@ -128,7 +128,7 @@ def train_detector(config: DetectorTrainConfig, output: Path, show_progress: boo
     if not train_set:
         raise ValueError(f"{config.dataset}: no frames to train on")
     output.mkdir(parents=True, exist_ok=True)
-    write_config(output, asdict(config))
+    write_config(output, config)
     torch.manual_seed(config.seed)
     net = in_memory_format(build_net(config, len(labels)), torch.channels_last)
     size = (config.input_width, config.input_height)

@@ -17,9 +17,9 @@ no better than the inscribed ellipses is announced as unfit
 from __future__ import annotations
 
 import sys
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -65,6 +65,10 @@ class PredictorConfig:
     margin: float = 0.1
     seed: int = 0
     min_epoch_items: int = 2048
+    crop_boxes: str = "ellipse"  # or "annotation" (:func:`training.data.crops.samples`)
+
+    #: What settings added since meant for the runs written before them.
+    LEGACY: ClassVar[dict[str, Any]] = {"crop_boxes": "ellipse"}
 
 
 def _batch(items: list[CropTargets]) -> tuple[torch.Tensor, ...]:
@@ -109,7 +113,7 @@ def evaluate(net: EllipseNet, items: list[Sample], config: PredictorConfig,
         return out
     truth = Ellipse.stack([s.ellipse for s in items])
     for tag, jitter in (("", 0.0), ("_jittered", config.val_jitter)):
-        boxes = [jitter_box(s.ellipse.box(), rng, jitter) if jitter else s.ellipse.box()
+        boxes = [jitter_box(s.crop_box(), rng, jitter) if jitter else s.crop_box()
                  for s in items]
         crops = [make_crop(s, config.size, mb, None, margin=config.margin, box=b, images=images)
                  for s, b in zip(items, boxes, strict=True)]
@@ -129,12 +133,13 @@ def train_predictor(config: PredictorConfig, output: Path, show_progress: bool =
     scene = load_scene_map(config.map)
     ids = scene.object_ids.tolist()
     images = load_dataset(Path(config.dataset))
-    train_set, val_set = held_out_split(samples(images, ids), lambda s: s.image,
+    train_set, val_set = held_out_split(samples(images, ids, crop_boxes=config.crop_boxes),
+                                        lambda s: s.image,
                                         config.val_every, [im.path for im in images])
     if not train_set:
         raise ValueError(f"{config.dataset}: no usable annotation of the map's objects")
     output.mkdir(parents=True, exist_ok=True)
-    write_config(output, asdict(config))
+    write_config(output, config)
     torch.manual_seed(config.seed)
     net = in_memory_format(build_net(config, len(ids)), torch.channels_last)
     mb = MultiBin(config.num_bins, config.overlap)

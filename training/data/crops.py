@@ -28,13 +28,22 @@ from training.data.augment import (
 )
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Sample:
-    """One object in one image."""
+    """One object in one image: its ellipse, and the box its crop is taken around.
+
+    ``box`` (4,) ``[x1, y1, x2, y2]`` px, or None for the ellipse's own box (the paper's
+    step vi).
+    """
 
     image: Path
     ellipse: Ellipse
     object_index: int
+    box: np.ndarray | None = None
+
+    def crop_box(self) -> np.ndarray:
+        """The box (4,) the sample's crop is taken around."""
+        return self.ellipse.box() if self.box is None else self.box
 
 
 @dataclass(frozen=True)
@@ -52,12 +61,17 @@ class CropTargets:
     crop_from_image: np.ndarray  # (3, 3) image px -> crop px (augmentation included)
 
 
-def samples(dataset: Path | list[PosedImage], object_ids: list[int], min_visible: float = 0.6
-            ) -> list[Sample]:
+def samples(dataset: Path | list[PosedImage], object_ids: list[int], min_visible: float = 0.6,
+            crop_boxes: str = "ellipse") -> list[Sample]:
     """Every annotation with an ellipse, enough of it in the image, of a known object.
 
     ``dataset``: an annotated dataset's path, or its images already loaded.
+    ``crop_boxes``: ``ellipse`` (crops around the box of the annotated ellipse) or
+    ``annotation`` (around the annotation's own ``bbox``: a mask's box, a person's, a
+    detector's, so that the predictor learns from crops defined as its test boxes are).
     """
+    if crop_boxes not in ("ellipse", "annotation"):
+        raise ValueError(f"crop_boxes: 'ellipse' or 'annotation', not {crop_boxes!r}")
     index = {oid: i for i, oid in enumerate(object_ids)}
     out = []
     for im in load_dataset(dataset) if isinstance(dataset, Path) else dataset:
@@ -66,7 +80,8 @@ def samples(dataset: Path | list[PosedImage], object_ids: list[int], min_visible
                 continue
             if float(a.extra.get("visible_fraction", 1.0)) < min_visible:
                 continue
-            out.append(Sample(im.path, a.ellipse, index[a.object_id]))
+            box = np.array(a.bbox, float) if crop_boxes == "annotation" else None
+            out.append(Sample(im.path, a.ellipse, index[a.object_id], box))
     return out
 
 
@@ -107,11 +122,11 @@ def make_crop(sample: Sample, size: int, multibin: MultiBin, rng: np.random.Gene
               ) -> CropTargets | None:
     """The (augmented) crop and targets of a sample; None if augmentation broke the ellipse.
 
-    ``box`` is the detection the crop is taken around (default: the box of the ground-truth
-    ellipse, the paper's step vi).
+    ``box`` is the detection the crop is taken around (default: the sample's,
+    :meth:`Sample.crop_box`).
     """
     image = images(sample.image)
-    H = crop_from_image(sample.ellipse.box() if box is None else box, size, margin)
+    H = crop_from_image(sample.crop_box() if box is None else box, size, margin)
     if rng is not None and augment is not None:
         H = random_homography(rng, size, augment) @ H
     target = sample.ellipse.transform(H, strict=False)

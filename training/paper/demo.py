@@ -511,7 +511,11 @@ CHOICE_EPOCHS = 40
 
 
 def _variant_predictor(ctx: Context, name: str, scene: SceneMap) -> EllipsePredictor:
-    """A predictor trained as the demo's (same views, split, crop size; CHOICE_EPOCHS)."""
+    """A predictor trained as the demo's (same views, split, crop size; CHOICE_EPOCHS).
+
+    Its crops are taken around the objects' mask boxes (the boxes it is tested on:
+    :func:`with_mask_boxes`), its targets are the ellipses of ``scene``'s ellipsoids.
+    """
     from service.scene.dataset import save_dataset
     from service.scene.scene_map import save_scene_map
     from tooling.mapping.annotate import annotate_dataset
@@ -519,31 +523,51 @@ def _variant_predictor(ctx: Context, name: str, scene: SceneMap) -> EllipsePredi
     from training.train_predictor import train_predictor
 
     recipe = DemoOptions.quick() if ctx.quick else DemoOptions()
-    work = ctx.output / "ellipsoid_choice" / name
+    work = ctx.output / "ellipsoid_choice" / "mask_boxes" / name
     model = work / "predictor" / "ellipse_net" / "model.onnx"
     if not model.exists():
         cameras = demo_cameras()[: recipe.views]
         images = render_demo(cameras, ctx.output / "demo_views")
         map_path, annotated = work / "map.json", work / "annotated.json"
+        work.mkdir(parents=True, exist_ok=True)
         save_scene_map(scene, map_path)
-        save_dataset(annotate_dataset(scene, images), annotated)
+        save_dataset(with_mask_boxes(annotate_dataset(scene, images), images), annotated)
         epochs = recipe.predictor_epochs if ctx.quick else CHOICE_EPOCHS
         config = replace(recipe.predictor_config(annotated, map_path), epochs=epochs,
-                         val_every=HELD_OUT_EVERY)
+                         val_every=HELD_OUT_EVERY, crop_boxes="annotation")
         train_predictor(config, work / "predictor", show_progress=False)
     return EllipsePredictor(model)
+
+
+def with_mask_boxes(annotated: list[PosedImage], rendered: list[PosedImage]
+                    ) -> list[PosedImage]:
+    """Each annotated frame with its boxes replaced by the rendered objects' mask boxes.
+
+    Only the objects a frame shows whole (:func:`whole_mask_boxes`, the tests' own rule)
+    keep an annotation: the ellipse of the map, the box of the object's pixels.
+    """
+    by_path = {im.path: dict(whole_mask_boxes(im)) for im in rendered}
+    out = []
+    for im in annotated:
+        boxes = by_path.get(im.path, {})
+        kept = tuple(replace(a, bbox=boxes[int(a.object_id)]) for a in im.annotations
+                     if a.object_id is not None and int(a.object_id) in boxes)
+        out.append(replace(im, annotations=kept))
+    return out
 
 
 def ellipsoid_choice(ctx: Context) -> dict[str, Any]:
     """§6.4.2: the same protocol (LINEMOD's) with three ellipsoids per object.
 
     One predictor per ellipsoid, each trained alike (``reloc train demo``'s views, held-out
-    split and crop size, :data:`CHOICE_EPOCHS` epochs) on the ellipses of its own
-    ellipsoid; each is tested with the ellipsoids it learnt, on the same frames, boxes and
-    orientation draws: the objects' mask boxes, and (``*_own_boxes``) the boxes of each
-    ellipsoid's own projection — the predictors learn from crops around those, which for an
-    ellipsoid larger than its object are larger than the object's box. ``demo_predictor``
-    is the demo's own (40 epochs, reconstructed ellipsoids), for scale.
+    split and crop size, :data:`CHOICE_EPOCHS` epochs) on crops around the objects' mask
+    boxes with the ellipses of its own ellipsoid as targets (the paper's setup: the crops are
+    defined as the test boxes are); each is tested with the ellipsoids it learnt, on the
+    same frames, boxes and orientation draws: the objects' mask boxes, and
+    (``*_own_boxes``) the boxes of each ellipsoid's own projection, which for an ellipsoid
+    larger than its object are larger than the object's box. ``demo_predictor`` is the
+    demo's own (40 epochs, reconstructed ellipsoids, crops around the ellipses' boxes), for
+    scale.
     """
     predictor = ctx.models.predictor
     assert predictor is not None
