@@ -141,3 +141,20 @@ def test_the_page_works_with_api_keys(browser: webdriver.Chrome, tmp_path: Path)
         errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"
                   and "401" not in e["message"]]  # the refused list before the key, by design
         assert not errors, errors
+
+
+def test_the_page_aligns_the_example_session_like_the_rest_api(
+        live: Live, browser: webdriver.Chrome) -> None:
+    browser.get(f"{live.rest}/demo")
+    wait = WebDriverWait(browser, 30)
+    wait.until(lambda d: len(Select(by_id(d, "scene-select")).options) >= 2)
+    by_id(browser, "session-button").click()
+    wait.until(lambda d: by_id(d, "status").text in ("localized", "not_localized", "error"))
+    body = json.loads((ROOT / "examples" / "localize_session_demo.json").read_text())
+    rest = httpx.post(f"{live.rest}/v1/localize/session", json=body, timeout=60).json()
+    assert by_id(browser, "status").text == rest["status"] == "localized"
+    shown = [float(v) for v in by_id(browser, "position").text.split(",")]
+    assert shown == [round(v, 3) for v in rest["pose"]["position"]]
+    assert browser.find_element(By.ID, "solver").text == "session_up"
+    errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
+    assert errors == []

@@ -634,7 +634,7 @@ DEMO_FILES = {"demo.html": "text/html; charset=utf-8",
 
 
 def _add_demo(app: FastAPI, settings: Settings) -> None:
-    """``GET /demo`` (the page, its script and style) and the sample frame it sends.
+    """``GET /demo`` (the page, its script and style), the sample frame and session it sends.
 
     Nothing inline: the policy allows scripts and styles from this server only.
     """
@@ -656,6 +656,12 @@ def _add_demo(app: FastAPI, settings: Settings) -> None:
     @app.get("/demo/demo.css", include_in_schema=False)
     async def demo_css() -> Response:
         return serve_file("demo.css")
+
+    session = (FilePath(__file__).parent / "examples" / "localize_session_demo.json").read_bytes()
+
+    @app.get("/demo/session.json", include_in_schema=False)
+    async def demo_session() -> Response:
+        return Response(session, media_type="application/json")
 
     @app.get("/demo/sample.jpg", include_in_schema=False)
     async def sample() -> Response:

@@ -1,6 +1,7 @@
 "use strict";
 const $ = (id) => document.getElementById(id);
 const SAMPLE = "demo/sample.jpg";
+const SESSION = "demo/session.json";
 let frameBitmap = null;
 
 function headers() {
@@ -72,6 +73,41 @@ async function localize() {
     showAnswer(answer);
     drawFrame(answer);
     drawMap(await getJson("v1/scenes/" + encodeURIComponent(answer.scene)), answer);
+  } catch (e) {
+    showError(e);
+  } finally {
+    button.disabled = false;
+  }
+}
+
+// x_map of a session point: the row-major 4x4 map_from_session applied to it.
+function toMap(m, p) {
+  return [0, 1, 2].map((i) => m[i][0] * p[0] + m[i][1] * p[1] + m[i][2] * p[2] + m[i][3]);
+}
+
+async function alignSession() {
+  const button = $("session");
+  button.disabled = true;
+  $("status").textContent = "…";
+  $("status").className = "";
+  try {
+    const request = await getJson(SESSION);
+    const r = await fetch("v1/localize/session", {
+      method: "POST", body: JSON.stringify(request),
+      headers: { ...headers(), "Content-Type": "application/json" } });
+    const answer = await r.json();
+    if (!r.ok) throw new Error(`${answer.code}: ${answer.detail}`);
+    showAnswer(answer);
+    const c = $("frame"), g = c.getContext("2d");
+    g.clearRect(0, 0, c.width, c.height);
+    g.fillStyle = "#333";
+    g.font = "16px system-ui";
+    g.fillText(`${answer.frames.length} frames of ready ellipses, no image: ` +
+               answer.frames.map((f) => `${f.num_inliers} inlier(s)`).join(", "), 20, 30);
+    const trail = answer.map_from_session
+      ? request.frames.map((f) => toMap(answer.map_from_session.matrix, f.session_from_camera.position))
+      : [];
+    drawMap(await getJson("v1/scenes/" + encodeURIComponent(answer.scene)), answer, trail);
   } catch (e) {
     showError(e);
   } finally {
@@ -151,7 +187,8 @@ function footprint(ell, u, v) {
            angle: 0.5 * Math.atan2(2 * suv, suu - svv) };
 }
 
-function drawMap(scene, a) {
+// The map from above, the answer's camera (and a session's earlier cameras, `trail`).
+function drawMap(scene, a, trail = []) {
   const c = $("map");
   const g = c.getContext("2d");
   g.clearRect(0, 0, c.width, c.height);
@@ -162,10 +199,13 @@ function drawMap(scene, a) {
   let cam = null;
   if (a.pose) {
     const p = a.pose.position, m = a.pose.world_from_cam;
-    const look = [m[0][2], m[1][2], m[2][2]];
+    const back = a.conventions && a.conventions.camera_axes === "opengl" ? -1 : 1;  // GL: -z
+    const look = [back * m[0][2], back * m[1][2], back * m[2][2]];
     cam = { at: [dot3(u, p), dot3(v, p)], dir: [dot3(u, look), dot3(v, look)] };
     points.push(cam.at);
   }
+  const earlier = trail.map((p) => [dot3(u, p), dot3(v, p)]);
+  points.push(...earlier);
   const xs = points.map((p) => p[0]), ys = points.map((p) => p[1]);
   const lo = [Math.min(...xs), Math.min(...ys)], hi = [Math.max(...xs), Math.max(...ys)];
   const span = Math.max(hi[0] - lo[0], hi[1] - lo[1], 1e-6);
@@ -183,6 +223,10 @@ function drawMap(scene, a) {
     g.fillText(scene.category_id_to_label[String(o.category_id)] || String(o.object_id),
                X(f.center) + 3, Y(f.center) - 3);
   }
+  g.fillStyle = "rgba(31,111,235,0.45)";
+  for (const p of earlier) {
+    g.beginPath(); g.arc(X(p), Y(p), 4, 0, 2 * Math.PI); g.fill();
+  }
   if (cam) {
     const n = Math.hypot(...cam.dir) || 1;
     const tip = [cam.at[0] + 0.15 * span * cam.dir[0] / n, cam.at[1] + 0.15 * span * cam.dir[1] / n];
@@ -199,5 +243,6 @@ $("image").addEventListener("change", () => {
   $("image-hint").textContent = f ? `${f.name} will be sent.` : "No file chosen: the bundled sample frame is sent.";
 });
 $("go").addEventListener("click", localize);
+$("session").addEventListener("click", alignSession);
 $("api-key").addEventListener("change", loadScenes);
 loadScenes();
