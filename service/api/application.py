@@ -225,7 +225,9 @@ class Application:
 
         The frame (``req.frames``, exactly one) runs through the networks once and joins the
         window; the alignment is computed over the window's frames. Frames prepared against
-        a map that was reloaded since leave the window. A frame that fails joins nothing.
+        a map that was reloaded since leave the window, and the oldest leave while the
+        window holds more than ``max_detections`` detections (a request's bound, so that a
+        stream costs no more than one session). A frame that fails joins nothing.
 
         Args:
             ticket: the frame's admission.
@@ -257,8 +259,11 @@ class Application:
                 raise ApiError.from_localize(exc) from exc
             window.fields = window.fields or req
             kept = [(p, f) for p, f in window.frames if p.scene is prepared.scene]
+            kept.append((prepared, frame))
+            while sum(len(p.detections) for p, _ in kept) > self.settings.max_detections:
+                kept.pop(0)  # as for one request: max_detections over the frames aligned
             window.frames.clear()
-            window.frames.extend([*kept, (prepared, frame)])
+            window.frames.extend(kept)
             session = req.model_copy(update={"frames": [f for _, f in window.frames]})
             try:
                 result = localizer.align(to_session_query(session, [None] * len(window.frames)),

@@ -238,3 +238,13 @@ def test_the_documented_session_command_aligns() -> None:
     body = json.loads(done.stdout)
     assert body["status"] == "localized" and body["quality"]["solver"] == "session_up"
     assert errors(body, session_case(SCENE, 0))[0] < 0.03
+
+
+def test_grpc_window_holds_at_most_max_detections(stub: pb_grpc.RelocalizerStub) -> None:
+    """Frames of 2 detections each with max_detections 20 (the tests' setting): the window
+    keeps the last 10 frames, the bound one REST session has."""
+    case = session_case(SCENE, 4, frames=14, per_frame=2)
+    messages = [frame_message(case.request, f, i == 0)
+                for i, f in enumerate(case.request["frames"])]
+    sizes = [len(a.response.frames) for a in stub.LocalizeSession(iter(messages))]
+    assert SETTINGS.max_detections == 20 and max(sizes) == 10 and sizes[-1] == 10
