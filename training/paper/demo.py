@@ -76,11 +76,12 @@ PAPER = {
         "why_different": "the paper's is one LINEMOD object (real images, VGG-19); ours every "
         "object of the demo tabletop, rendered, each predictor trained alike and as long as "
         "the demo's (40 epochs); the paper's third ellipsoid is stretched by hand, ours by "
-        "fixed factors and a turn. On the objects' mask boxes a predictor must learn where an "
-        "ellipsoid larger than its object lies beyond the object's box; on each ellipsoid's own "
-        "boxes "
-        "(what a detector trained on that map's annotations gives) the box already holds "
-        "the ellipse's centre and extent, which also helps the inscribed ellipse",
+        "fixed factors and a turn. Each variant's predictor learns from crops around the "
+        "objects' mask boxes, the boxes of the main rows (the paper's setup); on each "
+        "ellipsoid's own boxes (what a detector trained on that map's annotations gives) its "
+        "crops are unlike its training ones, while the box itself holds the ellipse's centre "
+        "and extent, which helps the inscribed ellipse there. The demo's own predictor learnt "
+        "from the reconstructed ellipses' own boxes, hence the reverse",
         "reconstructed": {"reprojection_within_5px": 0.9677, "position_within_5cm": 0.9447,
                           "add_within_10pct": 0.8479},
         "mesh_fit": {"reprojection_within_5px": 0.9677, "position_within_5cm": 0.9493,
