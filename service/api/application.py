@@ -216,6 +216,7 @@ class Application:
                 result = localizer.localize_session(to_session_query(req, frames))
             except LocalizeError as exc:
                 raise ApiError.from_localize(exc) from exc
+            self.metrics.localized(result)
             return to_session_response(result, req)
 
     def session_frame(self, ticket: Ticket, caller: Principal, req: LocalizeSessionFields,
@@ -270,6 +271,7 @@ class Application:
                                          [p for p, _ in window.frames])
             except LocalizeError as exc:
                 raise ApiError.from_localize(exc) from exc
+            self.metrics.localized(result)
             return to_session_response(result, session)
 
     def scenes(self, caller: Principal) -> list[SceneSummary]:

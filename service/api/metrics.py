@@ -38,7 +38,7 @@ from prometheus_client import (
     generate_latest,
 )
 
-from service.pipeline.localizer import Localizer, LocalizeResult
+from service.pipeline.localizer import Localizer, LocalizeResult, SessionResult
 
 _LATENCY = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 0.75, 1.0, 2.5, 5.0)
 #: The (transport, method) pairs that answer frames: their OK answers are ``answered`` frames.
@@ -97,8 +97,11 @@ class Metrics:
         if status in ("200", "OK") and (transport, method) in FRAME_METHODS:
             self.phases.labels("answered").observe(seconds)
 
-    def localized(self, result: LocalizeResult) -> None:
-        """Count a pose outcome and observe its stage times."""
+    def localized(self, result: LocalizeResult | SessionResult) -> None:
+        """Count a pose outcome and observe its stage times.
+
+        A frame's, or a session's (its solver ``session_up`` or ``frame_lifted``).
+        """
         report = result.report
         scene = scene_label(result.scene) if self.hide_scenes else result.scene
         self.localizations.labels(scene, "localized" if report.success

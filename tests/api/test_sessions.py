@@ -248,3 +248,20 @@ def test_grpc_window_holds_at_most_max_detections(stub: pb_grpc.RelocalizerStub)
                 for i, f in enumerate(case.request["frames"])]
     sizes = [len(a.response.frames) for a in stub.LocalizeSession(iter(messages))]
     assert SETTINGS.max_detections == 20 and max(sizes) == 10 and sizes[-1] == 10
+
+
+def test_sessions_are_counted_in_the_metrics() -> None:
+    """``reloc_localizations_total`` with the session's solver, per route and outcome."""
+    client = TestClient(create_app(SETTINGS, shared_localizer()))
+    case = session_case(SCENE, 0)
+    assert client.post("/v1/localize/session", json=case.request).json()["status"] == \
+        "localized"
+    samples = {}
+    for line in client.get("/metrics").text.splitlines():
+        if line and not line.startswith("#"):
+            name, value = line.rsplit(" ", 1)
+            samples[name] = float(value)
+    assert samples['reloc_localizations_total{scene="demo",solver="session_up",'
+                   'status="localized"}'] == 1
+    assert samples['reloc_requests_total{method="POST /v1/localize/session",status="200",'
+                   'transport="rest"}'] == 1
