@@ -25,7 +25,7 @@ def test_quick_paper_run_writes_its_tables_and_resumes(tmp_path: Path) -> None:
                                 "new_configuration", "ellipsoid_choice", "near_far_easy",
                                 "near_far_hard", "near_far_hard_seeds"}
     seeds = experiments["near_far_hard_seeds"]["seeds"]
-    assert [r["seed"] for r in seeds] == [1]
+    assert [r["seed"] for r in seeds] == [1, 2]
     assert "| seed |" in (out / "paper.md").read_text()
     assert experiments["position_prior_2deg"]["predicted"]["tests"] > 0
     assert (out / experiments["position_prior_2deg"]["plot"]).exists()

@@ -341,9 +341,9 @@ def near_far_hard(ctx: Context) -> dict[str, Any]:
     return near_far(ctx.output, ctx.quick, "near_far_hard")
 
 
-#: Training seeds of the hard scenario beyond the first (the spread training gives); one
-#: more is what the committed run's machine time allowed (each costs ~35 min of 2 cores).
-HARD_SEEDS = (1,)
+#: Training seeds of the hard scenario beyond the first (the spread training gives); each
+#: costs ~25 min of 2 cores here.
+HARD_SEEDS = (1, 2)
 
 
 def near_far_hard_seeds(ctx: Context) -> dict[str, Any]:
