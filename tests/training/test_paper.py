@@ -23,10 +23,17 @@ def test_quick_paper_run_writes_its_tables_and_resumes(tmp_path: Path) -> None:
     experiments = doc["experiments"]
     assert set(experiments) == {"position_prior_2deg", "full_6dof", "box_noise", "mask_fit",
                                 "new_configuration", "ellipsoid_choice", "near_far_easy",
-                                "near_far_hard", "near_far_hard_seeds"}
+                                "near_far_hard", "near_far_hard_seeds",
+                                "ellipsoid_choice_seeds"}
     seeds = experiments["near_far_hard_seeds"]["seeds"]
     assert [r["seed"] for r in seeds] == [1, 2]
-    assert "| seed |" in (out / "paper.md").read_text()
+    assert all("recall" in r["detector_native"]["detector"] for r in seeds)
+    choice = experiments["ellipsoid_choice_seeds"]["seeds"]
+    assert [r["seed"] for r in choice] == [1, 2]
+    assert all(set(r["variants"]) == {"reconstructed", "mesh_fit", "stretched_rotated"}
+               for r in choice)
+    table = (out / "paper.md").read_text()
+    assert "| seed |" in table and "| ellipsoid | seed |" in table
     assert experiments["position_prior_2deg"]["predicted"]["tests"] > 0
     assert (out / experiments["position_prior_2deg"]["plot"]).exists()
     for name in ("full_6dof", "mask_fit", "new_configuration"):

@@ -511,11 +511,33 @@ def ellipsoid_variants(scene: SceneMap, render: Path) -> dict[str, SceneMap]:
 CHOICE_EPOCHS = 40
 
 
-def _variant_predictor(ctx: Context, name: str, scene: SceneMap) -> EllipsePredictor:
+#: Training seeds of each ``ellipsoid_choice`` predictor beyond the first (the spread that
+#: training alone gives); the six cost ~45 min of 2 cores here.
+CHOICE_SEEDS = (1, 2)
+
+
+def _variant_work(ctx: Context, name: str, seed: int = 0) -> Path:
+    """Where ``ellipsoid_choice``'s predictor of variant ``name`` (and ``seed``) trains."""
+    return ctx.output / "ellipsoid_choice" / "mask_boxes" / (
+        name if not seed else f"{name}_seed{seed}")
+
+
+def _training_seconds(ctx: Context, name: str, seed: int = 0) -> int:
+    """The logged epoch times of a variant's predictor run (whichever run trained it)."""
+    from training.runs import read_metrics
+
+    logged = read_metrics(_variant_work(ctx, name, seed) / "predictor")
+    return int(round(sum(float(m.get("seconds", 0.0)) for m in logged)))
+
+
+def _variant_predictor(ctx: Context, name: str, scene: SceneMap, seed: int = 0
+                       ) -> EllipsePredictor:
     """A predictor trained as the demo's (same views, split, crop size; CHOICE_EPOCHS).
 
     Its crops are taken around the objects' mask boxes (the boxes it is tested on:
     :func:`with_mask_boxes`), its targets are the ellipses of ``scene``'s ellipsoids.
+    ``seed`` > 0: another training (initial weights, batches, augmentation) on the same
+    frames, in ``mask_boxes/NAME_seedN/``.
     """
     from service.scene.dataset import save_dataset
     from service.scene.scene_map import save_scene_map
@@ -524,7 +546,7 @@ def _variant_predictor(ctx: Context, name: str, scene: SceneMap) -> EllipsePredi
     from training.train_predictor import train_predictor
 
     recipe = DemoOptions.quick() if ctx.quick else DemoOptions()
-    work = ctx.output / "ellipsoid_choice" / "mask_boxes" / name
+    work = _variant_work(ctx, name, seed)
     model = work / "predictor" / "ellipse_net" / "model.onnx"
     if not model.exists():
         cameras = demo_cameras()[: recipe.views]
@@ -535,7 +557,7 @@ def _variant_predictor(ctx: Context, name: str, scene: SceneMap) -> EllipsePredi
         save_dataset(with_mask_boxes(annotate_dataset(scene, images), images), annotated)
         epochs = recipe.predictor_epochs if ctx.quick else CHOICE_EPOCHS
         config = replace(recipe.predictor_config(annotated, map_path), epochs=epochs,
-                         val_every=HELD_OUT_EVERY, crop_boxes="annotation")
+                         val_every=HELD_OUT_EVERY, crop_boxes="annotation", seed=seed)
         train_predictor(config, work / "predictor", show_progress=False)
     return EllipsePredictor(model)
 
@@ -586,13 +608,29 @@ def ellipsoid_choice(ctx: Context) -> dict[str, Any]:
             **tests, "mean_volume_ratio": float(np.mean(
                 np.prod(scene.ellipsoids.axes, axis=1)
                 / np.prod(ctx.scene.ellipsoids.axes, axis=1)))}
-    from training.runs import read_metrics
-
-    out["training_seconds"] = {name: round(sum(
-        m.get("seconds", 0.0) for m in read_metrics(ctx.output / "ellipsoid_choice" / name
-                                                    / "predictor"))) for name in variants}
+    out["training_seconds"] = {name: _training_seconds(ctx, name) for name in variants}
     out["predicted"] = out["variants"]["reconstructed"]["predicted"]
     out["inscribed"] = out["variants"]["reconstructed"]["inscribed"]
     return out
 
 
+
+
+def ellipsoid_choice_seeds(ctx: Context) -> dict[str, Any]:
+    """``ellipsoid_choice`` with each variant's predictor retrained with :data:`CHOICE_SEEDS`.
+
+    Each seed's predicted rows on the objects' mask boxes, per variant (the inscribed rows do
+    not depend on training: they are ``ellipsoid_choice``'s).
+    """
+    variants = ellipsoid_variants(ctx.scene, ctx.frames[0].path.parent.parent)
+    seeds, seconds = [], {}
+    for seed in CHOICE_SEEDS:
+        rows = {}
+        for name, scene in variants.items():
+            trained = _variant_predictor(ctx, name, scene, seed)
+            row = linemod_tests(ctx, scene, trained)["predicted"]
+            row.pop("position_cdf_cm")
+            rows[name] = row
+            seconds[f"{name}_seed{seed}"] = _training_seconds(ctx, name, seed)
+        seeds.append({"seed": seed, "variants": rows})
+    return {"seeds": seeds, "training_seconds": seconds}

@@ -124,7 +124,8 @@ def _seeds(r: dict[str, Any], first: dict[str, Any] | None) -> list[str]:
              "frames (the paper's protocol: orientation known, no significance test).", "",
              "| seed | predicted median cm | inscribed median cm | predicted minus inscribed "
              "[95 %] | within 10 cm, predicted / inscribed | true boxes, predicted / "
-             "inscribed median cm | detector recall |", "|---:|---:|---:|---|---|---|---:|"]
+             "inscribed median cm | detector recall | recall at 640×480 |",
+             "|---:|---:|---:|---|---|---|---:|---:|"]
     gains = []
     for run in runs:
         p, i = run["predicted"], run["inscribed"]
@@ -132,17 +133,46 @@ def _seeds(r: dict[str, Any], first: dict[str, Any] | None) -> list[str]:
         if d.get("difference") is not None:
             gains.append(d["difference"])
         tp, ti = run.get("predicted_true_boxes", {}), run.get("inscribed_true_boxes", {})
+        native = (run.get("detector_native") or {}).get("detector") or {}
         lines.append(f"| {run['seed']} | {_num(p['median_position_cm'])} | "
                      f"{_num(i['median_position_cm'])} | {_num(d.get('difference'), '+.2f')} "
                      f"[{_num(d.get('low'), '+.2f')}, {_num(d.get('high'), '+.2f')}] | "
                      f"{_num(p['within_10cm'], '.1%')} / {_num(i['within_10cm'], '.1%')} | "
                      f"{_num(tp.get('median_position_cm'))} / "
                      f"{_num(ti.get('median_position_cm'))} | "
-                     f"{_num((run.get('detector') or {}).get('recall'), '.3f')} |")
+                     f"{_num((run.get('detector') or {}).get('recall'), '.3f')} | "
+                     f"{_num(native.get('recall'), '.3f')} |")
     if len(gains) > 1:
         lines += ["", f"Over {len(gains)} seeds the median-position difference is "
                   f"{np.mean(gains):+.2f} cm (sd {np.std(gains, ddof=1):.2f}; each seed's "
                   f"interval above is over frames)."]
+    return lines
+
+
+def _choice_seeds(r: dict[str, Any], first: dict[str, Any] | None) -> list[str]:
+    """Each ellipsoid's predictor over training seeds: its predicted rates, then their spread.
+
+    ``first``: the ``ellipsoid_choice`` result (seed 0), the first row when present.
+    """
+    runs = ([{"seed": 0, "variants": {v: m["predicted"] for v, m in first["variants"].items()
+                                      if v != "demo_predictor"}}] if first else [])
+    runs += list(r["seeds"])
+    keys = ("reprojection_within_5px", "position_within_5cm", "add_within_10pct")
+    lines = ["Each variant's predictor retrained with other seeds, tested on the same mask "
+             "boxes (significance test off).", "",
+             "| ellipsoid | seed | " + " | ".join(keys) + " |", "|---|---:|---:|---:|---:|"]
+    spread = []
+    for variant in runs[0]["variants"] if runs else []:
+        values = {k: [run["variants"][variant][k] for run in runs] for k in keys}
+        lines += [f"| {variant} | {run['seed']} | "
+                  + " | ".join(_fmt(k, run["variants"][variant][k]) for k in keys) + " |"
+                  for run in runs]
+        if len(runs) > 1:
+            spread.append(f"{variant} {np.mean(values[keys[0]]):.1%} "
+                          f"(sd {np.std(values[keys[0]], ddof=1):.1%})")
+    if spread:
+        lines += ["", f"Within 5 px over {len(runs)} seeds, mean (sd): " + ", ".join(spread)
+                  + "."]
     return lines
 
 
@@ -196,6 +226,8 @@ def _section(name: str, r: dict[str, Any], results: dict[str, dict[str, Any]]
             f"{v} {r['variants'][v]['mean_volume_ratio']:.2f}" for v in r["variants"]) + "."]
     elif name == "near_far_hard_seeds":
         lines += _seeds(r, results.get("near_far_hard"))
+    elif name == "ellipsoid_choice_seeds":
+        lines += _choice_seeds(r, results.get("ellipsoid_choice"))
     elif name.startswith("near_far"):
         lines += _near_far(r)
     elif name == "box_noise":

@@ -349,7 +349,8 @@ HARD_SEEDS = (1, 2)
 def near_far_hard_seeds(ctx: Context) -> dict[str, Any]:
     """The hard scenario retrained with :data:`HARD_SEEDS`: each seed's headline rows."""
     keep = ("predicted", "inscribed", "predicted_true_boxes", "inscribed_true_boxes",
-            "detector", "ellipses", "differences", "training_seconds", "seed", "splits")
+            "detector", "detector_native", "ellipses", "differences", "training_seconds",
+            "seed", "splits")
     runs = [near_far(ctx.output, ctx.quick, "near_far_hard", seed) for seed in HARD_SEEDS]
     return {"seeds": [{k: r[k] for k in keep if k in r} for r in runs],
             "splits": runs[0]["splits"],
