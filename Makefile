@@ -7,7 +7,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 DEV    := $(VENV)/.installed-dev
 
-.PHONY: run test check lint typecheck unit browser image image-test bench bench-geometry bench-pose bench-pipeline bench-mapping bench-load bench-int8 bench-venue bench-trust bench-session recipe proto demo-models clean
+.PHONY: run test check lint typecheck unit browser image image-test bench bench-geometry bench-pose bench-pipeline bench-mapping bench-load bench-int8 bench-venue bench-trust bench-session recipe proto demo-models wrk clean
 
 $(DEV): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -65,7 +65,7 @@ lint: $(DEV)
 typecheck: $(DEV)
 	$(BIN)/mypy
 
-unit: $(DEV) browser
+unit: $(DEV) browser wrk
 	$(BIN)/pytest
 
 ## browser: Debian's chromium + chromium-driver for the demo page's test (apt-get, as root)
@@ -73,6 +73,12 @@ browser:
 	@command -v chromedriver >/dev/null || { [ "$$(id -u)" = 0 ] && \
 		apt-get update -qq && apt-get install -y -qq chromium chromium-driver >/dev/null; } || \
 		echo "chromium-driver missing and not root: the demo page test will be skipped"
+
+## wrk: the C load generator of bench-load's wrk points (apt-get, as root)
+wrk:
+	@command -v wrk >/dev/null || { [ "$$(id -u)" = 0 ] && \
+		apt-get update -qq && apt-get install -y -qq wrk >/dev/null; } || \
+		echo "wrk missing and not root: the wrk load test will be skipped"
 
 ## bench-geometry: IoU and projection throughput -> bench/results/geometry.{md,json}
 bench-geometry: $(DEV)
@@ -90,8 +96,8 @@ bench-pipeline: $(DEV)
 bench-mapping: $(DEV)
 	$(BIN)/python -m bench.mapping
 
-## bench-load: locust against a real server, 1-32 users, REST / gRPC / stream -> bench/results/load.{md,json}
-bench-load: $(DEV)
+## bench-load: locust and wrk against a real server, 1-32 users, REST / gRPC / stream -> bench/results/load.{md,json}
+bench-load: $(DEV) wrk
 	$(BIN)/python -m bench.load --overload --against 720bf95
 
 ## bench-int8: float vs INT8 demo models, accuracy by reloc eval (~3 min) -> bench/results/int8.{md,json}

@@ -53,3 +53,22 @@ def write_results(name: str, command: str, data: dict[str, Any], markdown: str) 
     path = RESULTS / f"{name}.md"
     path.write_text(header + markdown)
     return path
+
+
+#: The multipart boundary of the load generators' frames (bench/locustfile.py, wrk).
+BOUNDARY = "relocbenchboundary"
+
+
+def localize_multipart(request: dict[str, Any], image: bytes) -> bytes:
+    """A ``POST /v1/localize`` multipart body: the ``request`` JSON part, then ``image``.
+
+    Built once and sent many times by the load generators (boundary :data:`BOUNDARY`).
+    """
+    parts = [
+        (b'Content-Disposition: form-data; name="request"\r\n'
+         b"Content-Type: application/json\r\n\r\n" + json.dumps(request).encode()),
+        (b'Content-Disposition: form-data; name="image"; filename="f.jpg"\r\n'
+         b"Content-Type: image/jpeg\r\n\r\n" + image),
+    ]
+    sep = f"--{BOUNDARY}\r\n".encode()
+    return b"".join(sep + p + b"\r\n" for p in parts) + f"--{BOUNDARY}--\r\n".encode()

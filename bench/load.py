@@ -1,4 +1,4 @@
-"""Load on a real server with a real load generator (locust, headless): the concurrency sweep.
+"""Load on a real server with real load generators (locust, wrk): the concurrency sweep.
 
 Run: ``make bench-load`` (``--quick``: fewer points, shorter). Writes
 ``bench/results/load.{json,md}``.
@@ -9,9 +9,12 @@ own process on the same two cores, at nice 10 (it takes what the server leaves, 
 other machines would), with 1–32 closed-loop users: REST multipart frames, unary gRPC frames,
 one gRPC stream with one frame in flight and one sending up to 4 frames ahead (what
 ``stream_depth`` pipelines). Every user sends the bundled sample frame (detector, predictor,
-pose). Per point: frames answered and localized per second, their p50/p99 latency, the share shed
-(503 / UNAVAILABLE), and the CPU the server used (its process's user + system time over the
-wall time, in cores). The first 2 s of each point are left out (connections opening).
+pose). The ``wrk`` points send the same REST frames from wrk, a C load generator
+(``apt-get install wrk``; script ``bench/wrk_localize.lua``): its clients cost the shared
+cores a few percent where locust's take a quarter, so those points show what the server
+itself holds. Per point: frames answered and localized per second, their p50/p99 latency, the
+share shed (503 / UNAVAILABLE), and the CPU the server used (its process's user + system time
+over the wall time, in cores). The first 2 s of each point are left out (connections opening).
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -30,21 +34,26 @@ from typing import Any
 import httpx
 import numpy as np
 
-from bench.common import write_results
+from bench.common import localize_multipart, write_results
 
 COMMAND = "make bench-load"
 MAKE_AGAINST = "720bf95"  # the revision `make bench-load` is compared with
 ROOT = Path(__file__).resolve().parents[1]
 WARM_UP_S = 2.0
-SWEEP = [("RestUser", n) for n in (1, 2, 4, 8, 16, 32)] + [
+#: A point's generator: a locust user class of bench/locustfile.py, or ``wrk`` (REST frames
+#: as RestUser's, from :data:`WRK_SCRIPT`).
+WRK = "wrk"
+WRK_SCRIPT = ROOT / "bench" / "wrk_localize.lua"
+SWEEP = [("RestUser", n) for n in (1, 2, 4, 8, 16, 32)] + [(WRK, 1), (WRK, 8)] + [
     ("GrpcUser", 1), ("GrpcUser", 8), ("GrpcStreamUser", 1), ("GrpcStreamAheadUser", 1)]
-QUICK = [("RestUser", 1), ("RestUser", 8), ("GrpcStreamUser", 1), ("GrpcStreamAheadUser", 1)]
+QUICK = [("RestUser", 1), ("RestUser", 8), (WRK, 8), ("GrpcStreamUser", 1),
+         ("GrpcStreamAheadUser", 1)]
 STREAMS = [("GrpcStreamUser", 1), ("GrpcStreamAheadUser", 1)]
 #: The overload points (:func:`overload`): the load the server holds, then three times its
 #: frames (2 slots + 8 queued = 10 held: 96 clients), with and without clients that wait.
 OVERLOAD = [("RestUser", 8), ("RestRetryUser", 96), ("RestUser", 96)]
 #: The points ``--against`` measures on both servers (REST only: its contract is unchanged).
-AGAINST = [("RestUser", 8), ("RestUser", 1)]
+AGAINST = [("RestUser", 8), ("RestUser", 1), (WRK, 8), (WRK, 1)]
 
 
 def _free_port() -> int:
@@ -104,7 +113,9 @@ class Server:
 
 
 def run_point(server: Server, user: str, users: int, seconds: float) -> dict[str, Any]:
-    """One locust run; the figures of the requests after the warm-up."""
+    """One locust run (or :func:`run_wrk`); the figures of the requests after the warm-up."""
+    if user == WRK:
+        return run_wrk(server, users, seconds)
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "record.json"
         env = {**os.environ, "RELOC_BENCH_OUT": str(out),
@@ -129,6 +140,47 @@ def run_point(server: Server, user: str, users: int, seconds: float) -> dict[str
             "p99_ms": float(np.percentile(ok, 99) * 1e3) if len(ok) else None,
             "shed_share": shed / len(kept) if kept else 0.0, "errors": errors,
             "server_cpu_cores": cpu}
+
+
+def wrk_summary(url: str, users: int, seconds: float) -> dict[str, Any]:
+    """One wrk run of ``users`` connections (one thread, at nice 10) against REST ``url``.
+
+    Sends the bundled sample frame as multipart (RestUser's body). Returns the script's
+    summary: ``seconds``, ``requests``, ``localized``, ``shed``, ``other`` (answers neither),
+    ``socket_errors``, ``p50_ms``, ``p99_ms`` (over every answer).
+    """
+    request = json.loads((ROOT / "examples" / "localize_demo.json").read_text())
+    image = (ROOT / "examples" / "demo_frame.jpg").read_bytes()
+    with tempfile.TemporaryDirectory() as tmp:
+        body = Path(tmp) / "body.bin"
+        body.write_bytes(localize_multipart(request, image))
+        done = subprocess.run(
+            ["nice", "-n", "10", "wrk", "-t", "1", "-c", str(users), "-d", f"{seconds:.0f}s",
+             "--timeout", "10s", "-s", str(WRK_SCRIPT), f"{url}/v1/localize"],
+            env={**os.environ, "RELOC_BENCH_BODY": str(body)}, check=True,
+            capture_output=True, text=True, timeout=seconds + 60)
+    summary: dict[str, Any] = json.loads(done.stdout.strip().splitlines()[-1])
+    return summary
+
+
+def run_wrk(server: Server, users: int, seconds: float) -> dict[str, Any]:
+    """The point's REST frames from wrk (:func:`wrk_summary`) after :data:`WARM_UP_S` of it.
+
+    The figures of :func:`run_point`. A second's pause before each run lets the previous
+    run's last frames, still queued, finish first.
+    """
+    time.sleep(1.0)
+    wrk_summary(server.url, users, WARM_UP_S)
+    time.sleep(1.0)
+    cpu0, wall0 = _cpu_seconds(server.proc.pid), time.monotonic()
+    w = wrk_summary(server.url, users, seconds)
+    cpu = (_cpu_seconds(server.proc.pid) - cpu0) / (time.monotonic() - wall0)
+    errors = ([f"{w['other']} not localized"] if w["other"] else []) + (
+        [f"{w['socket_errors']} socket errors"] if w["socket_errors"] else [])
+    return {"user": WRK, "users": users, "requests": w["requests"],
+            "frames_per_s": w["localized"] / w["seconds"], "p50_ms": w["p50_ms"],
+            "p99_ms": w["p99_ms"], "shed_share": w["shed"] / max(w["requests"], 1),
+            "errors": errors, "server_cpu_cores": cpu}
 
 
 def sweep(settings: dict[str, str], points: list[tuple[str, int]], seconds: float,
@@ -302,6 +354,8 @@ def main(argv: list[str] | None = None) -> None:
                         help="then serve this tree and git revision REV in turn (8 and 1 "
                              "REST clients, 2 rounds) and report the ratio")
     args = parser.parse_args(argv)
+    if shutil.which(WRK) is None:
+        parser.error("wrk is not installed (its points need it): apt-get install wrk")
     seconds = args.seconds or (8.0 if args.quick else 15.0)
     points = STREAMS if args.streams else QUICK if args.quick else SWEEP
     configs = [dict(kv.split("=", 1) for kv in args.set)]

@@ -25,6 +25,7 @@ import grpc.experimental.gevent as grpc_gevent
 from google.protobuf.json_format import ParseDict
 from locust import FastHttpUser, User, events, task
 
+from bench.common import BOUNDARY, localize_multipart
 from service.api.grpc.proto import pb, pb_grpc
 
 grpc_gevent.init_gevent()  # gRPC's blocking calls must yield to locust's other users
@@ -72,23 +73,10 @@ def _fire(name: str, start: float, error: Exception | None, length: int = 0) -> 
                         response_length=length, exception=error, context={})
 
 
-_BOUNDARY = "relocbenchboundary"
-_HEADERS = {"content-type": f"multipart/form-data; boundary={_BOUNDARY}"}
+_HEADERS = {"content-type": f"multipart/form-data; boundary={BOUNDARY}"}
 
 
-def multipart_body() -> bytes:
-    """The multipart body (request part, then image part), built once and sent many times."""
-    parts = [
-        (b'Content-Disposition: form-data; name="request"\r\n'
-         b"Content-Type: application/json\r\n\r\n" + json.dumps(REQUEST).encode()),
-        (b'Content-Disposition: form-data; name="image"; filename="f.jpg"\r\n'
-         b"Content-Type: image/jpeg\r\n\r\n" + IMAGE),
-    ]
-    sep = f"--{_BOUNDARY}\r\n".encode()
-    return b"".join(sep + p + b"\r\n" for p in parts) + f"--{_BOUNDARY}--\r\n".encode()
-
-
-_BODY = multipart_body()
+_BODY = localize_multipart(REQUEST, IMAGE)
 
 
 def _post_frame(client: Any) -> float:

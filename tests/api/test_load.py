@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import threading
@@ -207,3 +208,20 @@ def test_forty_stalled_bodies_of_19_mb_hold_little_memory_and_no_one_up(tmp_path
         assert r.status_code == 200 and answered < 5
         assert peak - rest < 200, (rest, peak)  # was 537 -> 1248 MB, held for over 64 s
         assert set(statuses) <= {"408", "503", "closed"}, statuses
+
+
+@pytest.mark.skipif(shutil.which("wrk") is None, reason="wrk not installed (make wrk)")
+def test_wrk_frames_from_the_load_benchmark_are_localized(server: str) -> None:
+    """``make bench-load``'s wrk points: the C load generator's frames are answered localized.
+
+    wrk (an outside tool) sends the benchmark's multipart body through
+    ``bench/wrk_localize.lua`` from 4 connections for 2 s; every answer must be a localized
+    frame (no 503 at 4 clients, no socket error), counted by the script itself.
+    """
+    from bench.load import wrk_summary
+
+    summary = wrk_summary(server, 4, 2.0)
+    assert summary["localized"] > 4
+    assert summary["localized"] == summary["requests"]
+    assert summary["shed"] == summary["other"] == summary["socket_errors"] == 0
+    assert 0 < summary["p50_ms"] <= summary["p99_ms"]
