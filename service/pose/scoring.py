@@ -462,3 +462,49 @@ def centre_prescore(R: FloatArray, t: FloatArray, K: FloatArray, centers: FloatA
                 best[d] = s
         out[h] = best.sum()
     return out
+
+
+@kernel
+def session_residuals(R: FloatArray, t: FloatArray, row_frame: IntArray, S_R: FloatArray,
+                      S_t: FloatArray, K: FloatArray, centers: FloatArray, duals: FloatArray,
+                      frames: FloatArray, points: FloatArray, weight: FloatArray) -> FloatArray:
+    """Level-set residuals (H, n·T) of n matched ellipsoids under H session alignments.
+
+    Per alignment ``map_from_session`` (R (H, 3, 3), t (H, 3)) and row k (one inlier of
+    frame ``row_frame[k]``, whose ``session_from_cam`` is ``S_R``/``S_t`` (F, 3, 3)/(F, 3)
+    and intrinsics ``K`` (F, 3, 3)): the ellipsoid (``centers`` (n, 3), ``duals``
+    (n, 4, 4), ``frames`` (n, 3, 3), :func:`object_arrays`) is projected into that frame's
+    camera, and each of the detection's T boundary points (``points`` (n, T, 2)) gives
+    ``weight[k] · (|M (x - c)| - 1)``, M mapping the projected ellipse to the unit circle
+    (the single-frame refinement's residual); ``10 · weight[k]`` where the outline is not
+    an ellipse. The session refinement's residual function, compiled.
+    """
+    H, n, T = R.shape[0], centers.shape[0], points.shape[1]
+    out = np.empty((H, n * T))
+    q = np.empty(7)
+    R_cm, t_cm = np.empty((3, 3)), np.empty(3)
+    for h in range(H):
+        for k in range(n):
+            f = row_frame[k]
+            for i in range(3):  # cam_from_map = inverse(map_from_session ∘ session_from_cam)
+                for j in range(3):
+                    R_cm[j, i] = (R[h, i, 0] * S_R[f, 0, j] + R[h, i, 1] * S_R[f, 1, j]
+                                  + R[h, i, 2] * S_R[f, 2, j])
+            m0 = R[h, 0, 0] * S_t[f, 0] + R[h, 0, 1] * S_t[f, 1] + R[h, 0, 2] * S_t[f, 2] + t[h, 0]
+            m1 = R[h, 1, 0] * S_t[f, 0] + R[h, 1, 1] * S_t[f, 1] + R[h, 1, 2] * S_t[f, 2] + t[h, 1]
+            m2 = R[h, 2, 0] * S_t[f, 0] + R[h, 2, 1] * S_t[f, 1] + R[h, 2, 2] * S_t[f, 2] + t[h, 2]
+            for j in range(3):
+                t_cm[j] = -(R_cm[j, 0] * m0 + R_cm[j, 1] * m1 + R_cm[j, 2] * m2)
+            P = camera_matrix(K[f], R_cm, t_cm)
+            project_params(P, R_cm, t_cm, centers[k], duals[k], frames[k], q)
+            ok = np.isfinite(q[0]) and q[2] > 0 and q[3] > 0 and np.isfinite(q[4])
+            c, s = np.cos(q[4]), np.sin(q[4])
+            for p in range(T):
+                r = 10.0
+                if ok:
+                    dx, dy = points[k, p, 0] - q[0], points[k, p, 1] - q[1]
+                    u = (dx * c + dy * s) / q[2]
+                    v = (dy * c - dx * s) / q[3]
+                    r = np.sqrt(u * u + v * v) - 1.0
+                out[h, k * T + p] = weight[k] * r
+    return out

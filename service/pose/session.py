@@ -60,14 +60,25 @@ from service.pose.estimate import (
     pairs_in_reach,
 )
 from service.pose.refine import Priors, refine_pose
-from service.pose.scoring import FrameScorer, candidate_pairs, centre_prescore
+from service.pose.scoring import (
+    FrameScorer,
+    candidate_pairs,
+    centre_prescore,
+    session_residuals,
+)
 from service.pose.significance import (
     chance_probabilities,
     implausible,
     log10_tail,
     log10_tests,
 )
-from service.pose.solvers.gravity import YAW_GRID, gravity_one_ellipse
+from service.pose.solvers.gravity import (
+    YAW_GRID,
+    gravity_alignment,
+    gravity_one_ellipse,
+    yaw_rotations,
+)
+from service.pose.solvers.p1e import p1e_arrays
 from service.pose.types import (
     FailureReason,
     IntArray,
@@ -94,6 +105,34 @@ DRIFT_SIGMA_DEG = 1.0
 DRIFT_SHIFT_M = 0.05
 #: The label-blind check runs up to this many (detection, object) pairs over a session.
 MAX_BLIND_PAIRS = 300
+#: Two pairs whose objects' offsets, in the map and as their frames place them in the
+#: session, differ by more than this (m, plus a share of the depths) vertically or in
+#: horizontal length give no alignment.
+OFFSET_SLACK_M, OFFSET_SLACK_SHARE = 0.05, 0.15
+
+
+@dataclass(frozen=True)
+class _Search:
+    """How widely an alignment is searched for (:func:`_hypotheses`).
+
+    Attributes:
+        jitter: yaws (radians) tried about each two-pair alignment's own (with
+            ``session_up``): its yaw rests on two single-pair depths, a few degrees off for
+            small ellipses.
+        lifted: without ``session_up``, at most this many frames are posed alone and
+            lifted (those with the most detections, the latest first); None: every frame.
+    """
+
+    jitter: FloatArray
+    lifted: int | None
+
+
+#: The answer's own search.
+MAIN_SEARCH = _Search(np.radians([-3.0, 0.0, 3.0]), None)
+#: The checks' searches (labels ignored, mirrored, without ``session_up``): each looks for
+#: a clearly better fit than the answer's, which the two-pair yaws alone find, and which
+#: any frame posed alone gives (three such frames are enough to find one).
+CHECK_SEARCH = _Search(np.zeros(1), 3)
 #: Alignments closer than this (the last camera's centre, m; its rotation, deg) are the same.
 DISTINCT_M, DISTINCT_DEG = 0.05, 3.0
 
@@ -256,7 +295,7 @@ def align_session(frames: list[SessionFrame], session_up: FloatArray | None = No
         return SessionReport.failure(FailureReason.LABELS_INCONSISTENT, report.num_hypotheses,
                                      report.log10_nfa)
     if report.success and up_s is not None and options.verify:
-        free = _align(data, None, replace(options, verify=False))
+        free = _align(data, None, replace(options, verify=False), CHECK_SEARCH)
         if free.success and free.mean_iou * free.num_inliers > report.mean_iou * \
                 report.num_inliers * (1 + options.labels_margin):
             assert free.map_from_session is not None
@@ -303,7 +342,7 @@ def _labels_contradicted(frames: list[SessionFrame], up_s: FloatArray | None,
                                   object_labels=np.zeros_like(f.problem.object_labels)),
                           f.session_from_cam) for f in frames]
     other = _align(_Frames.of(blind, location), up_s, replace(options, verify=False,
-                                                    max_log10_nfa=math.inf))
+                                                    max_log10_nfa=math.inf), CHECK_SEARCH)
     if not other.success:
         return False
     same = all(np.array_equal(a[a >= 0], b[a >= 0])
@@ -321,7 +360,8 @@ def _mirror_fits_better(frames: list[SessionFrame], up_s: FloatArray | None,
     alignment scoring ``labels_margin`` more and less likely by chance refuses the answer.
     """
     flipped = [SessionFrame(mirrored_problem(f.problem), f.session_from_cam) for f in frames]
-    other = _align(_Frames.of(flipped, location), up_s, replace(options, verify=False))
+    other = _align(_Frames.of(flipped, location), up_s, replace(options, verify=False),
+                   CHECK_SEARCH)
     return (other.success and other.num_inliers * other.mean_iou
             > report.num_inliers * report.mean_iou * (1 + options.labels_margin)
             and other.log10_nfa < report.log10_nfa)
@@ -339,28 +379,41 @@ def _up_rotation(a: FloatArray, b: FloatArray) -> FloatArray:
     return np.asarray(Rotation.from_rotvec(axis / s * math.atan2(s, c)).as_matrix())
 
 
-def _hypotheses(data: _Frames, up_s: FloatArray | None, options: PoseOptions
-                ) -> tuple[FloatArray, FloatArray, float]:
-    """Alignments (H, 3, 3), (H, 3) and the number of tests they stand for (log10)."""
+def _hypotheses(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
+                search: _Search = MAIN_SEARCH) -> tuple[FloatArray, FloatArray, float]:
+    """Alignments (H, 3, 3), (H, 3) and the number of tests they stand for (log10).
+
+    With ``session_up``: the two-pair alignments (:func:`_two_pair_alignments`, each at
+    the yaws ``search.jitter`` about its own), or where no two pairs of distinct objects
+    give one, every pair over the yaw grid. Without: frames of two or more detections
+    (``search.lifted`` of them at most) posed alone, lifted to the session.
+    """
     Rs: list[FloatArray] = []
     ts: list[FloatArray] = []
     if up_s is not None:
-        for f, pairs in zip(data.frames, data.pairs, strict=True):
-            if not len(pairs):
-                continue
-            p = f.problem
-            ell = p.ellipsoids[pairs[:, 1]]
-            down_cam = -(f.session_from_cam.R.T @ up_s)
-            R_cw, t_cw = gravity_one_ellipse(ell.center, ell.R, ell.axes,
-                                             p.pair_params(pairs).reshape(-1, 5), p.K,
-                                             down_cam, p.up)
-            _lift(Rs, ts, R_cw, t_cw, f.session_from_cam)
+        R2, t2 = _two_pair_alignments(data, up_s, search.jitter)
+        if len(R2):
+            Rs, ts = [R2], [t2]
+        else:
+            for f, pairs in zip(data.frames, data.pairs, strict=True):
+                if not len(pairs):
+                    continue
+                p = f.problem
+                ell = p.ellipsoids[pairs[:, 1]]
+                down_cam = -(f.session_from_cam.R.T @ up_s)
+                R_cw, t_cw = gravity_one_ellipse(ell.center, ell.R, ell.axes,
+                                                 p.pair_params(pairs).reshape(-1, 5), p.K,
+                                                 down_cam, p.up)
+                _lift(Rs, ts, R_cw, t_cw, f.session_from_cam)
+        # Counted as the yaw grid's tests, which bound the two-pair ones (pairs² ≤ pairs ×
+        # yaws for the few dozen pairs of a session).
         tests = log10_tests(sum(len(p) for p in data.pairs), 1) + math.log10(len(YAW_GRID))
     else:
         free = replace(options, verify=False, max_log10_nfa=math.inf)
-        for f, reach in zip(data.frames, data.reach, strict=True):
-            if f.problem.num_detections < 2:
-                continue
+        posed = [i for i, f in enumerate(data.frames) if f.problem.num_detections >= 2]
+        posed.sort(key=lambda i: (-data.frames[i].problem.num_detections, -i))
+        for i in sorted(posed[:search.lifted]):
+            f, reach = data.frames[i], data.reach[i]
             r = estimate_pose(f.problem, free, location=reach)
             if r.success:
                 _lift(Rs, ts, r.cam_from_world.R[None], r.cam_from_world.t[None],
@@ -369,6 +422,103 @@ def _hypotheses(data: _Frames, up_s: FloatArray | None, options: PoseOptions
     if not Rs:
         return np.zeros((0, 3, 3)), np.zeros((0, 3)), 0.0
     return np.concatenate(Rs), np.concatenate(ts), tests
+
+
+
+
+@dataclass(frozen=True)
+class _Placed:
+    """Every usable pair of a session's frames, its object's centre placed in the session.
+
+    Each field is (Q,) or (Q, 3): the frame, the row into that frame's pairs, the
+    detection, the map object, its centre in the map, its centre in the session frame as
+    the pair places it, and its depth in the camera (m).
+    """
+
+    frame: IntArray
+    row: IntArray
+    detection: IntArray
+    obj: IntArray
+    centre_map: FloatArray
+    centre_session: FloatArray
+    depth: FloatArray
+
+
+def _session_centres(data: _Frames, up_s: FloatArray) -> _Placed:
+    """Every pair's object centre in the session frame (:class:`_Placed`).
+
+    Per pair: P1E at one yaw (the frame's gravity from ``up_s``) puts the ellipsoid's centre
+    in the camera frame; a yaw about the map's up turns the camera about the vertical, so
+    the centre's place in the camera frame, and in the session frame, hardly depends on it
+    (only through the ellipsoid's outline, which the yaw turns).
+    """
+    parts: list[tuple[np.ndarray, ...]] = []
+    for i, (f, pairs) in enumerate(zip(data.frames, data.pairs, strict=True)):
+        if not len(pairs):
+            continue
+        p, S = f.problem, f.session_from_cam
+        ell = p.ellipsoids[pairs[:, 1]]
+        A, U = gravity_alignment(-(S.R.T @ up_s), p.up)
+        R_cw = yaw_rotations(np.zeros(1), A, U)[0]
+        E, ok = p1e_arrays(R_cw.T, ell.center, ell.R, ell.axes,
+                           p.pair_params(pairs).reshape(-1, 5), p.K)
+        in_cam = (ell.center - E) @ R_cw.T  # (N, 3) the centres in the camera frame
+        keep = np.flatnonzero(ok & (in_cam[:, 2] > 0))
+        parts.append((np.full(len(keep), i), keep, pairs[keep, 0],
+                      data.objects[i][pairs[keep, 1]], ell.center[keep],
+                      in_cam[keep] @ S.R.T + S.t, np.linalg.norm(in_cam[keep], axis=1)))
+    if not parts:
+        no = np.zeros(0, np.int64)
+        return _Placed(no, no, no, no, np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
+    fr, r, d, o, cm, cs, z = (np.concatenate(column) for column in zip(*parts, strict=True))
+    return _Placed(fr.astype(np.int64), r.astype(np.int64), d.astype(np.int64),
+                   o.astype(np.int64), cm.astype(float), cs.astype(float), z.astype(float))
+
+
+def _two_pair_alignments(data: _Frames, up_s: FloatArray, jitter: FloatArray
+                         ) -> tuple[FloatArray, FloatArray]:
+    """4-DoF alignments (H, 3, 3), (H, 3) from two pairs of distinct objects, any frames.
+
+    Two ellipse–ellipsoid pairs, seen from two cameras whose relative pose the tracker
+    gives (a generalized camera), fix the yaw in closed form: their objects' offset in the
+    session frame (:func:`_session_centres`), turned so that ``up_s`` is the map's up, must
+    turn about the map's up onto their offset in the map. Two pairs whose offsets disagree
+    in height or horizontal length by more than :data:`OFFSET_SLACK_M` plus
+    :data:`OFFSET_SLACK_SHARE` of their depths give none. Each of the two pairs then gives
+    one alignment per yaw of ``jitter`` (radians) about the found one: P1E at that
+    orientation places its frame's camera.
+    """
+    q = _session_centres(data, up_s)
+    up_m = data.frames[0].problem.up / np.linalg.norm(data.frames[0].problem.up)
+    same_detection = (q.frame[:, None] == q.frame[None, :]) & \
+        (q.detection[:, None] == q.detection[None, :])
+    a, b = np.nonzero((q.obj[:, None] != q.obj[None, :]) & ~same_detection)
+    turn = _up_rotation(up_s, up_m)  # the session's axes turned so that its up is the map's
+    v_m = q.centre_map[a] - q.centre_map[b]
+    v_s = (q.centre_session[a] - q.centre_session[b]) @ turn.T
+    z_m, z_s = v_m @ up_m, v_s @ up_m
+    h_m, h_s = v_m - z_m[:, None] * up_m, v_s - z_s[:, None] * up_m
+    n_m, n_s = np.linalg.norm(h_m, axis=1), np.linalg.norm(h_s, axis=1)
+    slack = OFFSET_SLACK_M + OFFSET_SLACK_SHARE * (q.depth[a] + q.depth[b])
+    ok = (np.abs(z_m - z_s) <= slack) & (np.abs(n_m - n_s) <= slack) & (n_m > 1e-3) & \
+        (n_s > 1e-3)
+    a, h_m, h_s = a[ok], h_m[ok], h_s[ok]
+    yaw = np.arctan2(np.cross(h_s, h_m) @ up_m, np.sum(h_s * h_m, axis=1))
+    yaw = (yaw[:, None] + jitter).ravel()
+    a = np.repeat(a, len(jitter))
+    R_ms = np.asarray(Rotation.from_rotvec(yaw[:, None] * up_m).as_matrix()).reshape(-1, 3, 3) \
+        @ turn
+    Rs, ts = [np.zeros((0, 3, 3))], [np.zeros((0, 3))]
+    for i in np.unique(q.frame[a]):
+        mine = np.flatnonzero(q.frame[a] == i)
+        f = data.frames[i]
+        S, pairs = f.session_from_cam, data.pairs[i][q.row[a[mine]]]
+        ell = f.problem.ellipsoids[pairs[:, 1]]
+        E, good = p1e_arrays(R_ms[mine] @ S.R, ell.center, ell.R, ell.axes,
+                             f.problem.pair_params(pairs).reshape(-1, 5), f.problem.K)
+        Rs.append(R_ms[mine][good])
+        ts.append(E[good] - R_ms[mine][good] @ S.t)
+    return np.concatenate(Rs), np.concatenate(ts)
 
 
 def _lift(Rs: list[FloatArray], ts: list[FloatArray], R_cw: FloatArray, t_cw: FloatArray,
@@ -440,8 +590,9 @@ def _refine(data: _Frames, R0: FloatArray, t0: FloatArray, matches: list[IntArra
             axis: FloatArray | None) -> tuple[FloatArray, FloatArray, FloatArray | None]:
     """Joint refinement on the inliers of every frame; also the parameters' covariance.
 
-    The residuals are evaluated for a batch of parameter vectors at once, so the Jacobian's
-    forward differences cost one batched projection per iteration, not one per parameter.
+    The residuals (:func:`~service.pose.scoring.session_residuals`, compiled) are
+    evaluated for a batch of parameter vectors at once, so the Jacobian's forward
+    differences cost one kernel call per iteration, not one per parameter.
     """
     angles = np.linspace(0.0, 2 * np.pi, BOUNDARY_POINTS, endpoint=False)
     pts, rows = [], []
@@ -452,29 +603,23 @@ def _refine(data: _Frames, R0: FloatArray, t0: FloatArray, matches: list[IntArra
             rows.append((i, int(m[d])))
     if not rows:
         return R0, t0, None
-    points = np.stack(pts)  # (n, T, 2)
-    last = len(data.frames) - 1
-    weight = np.sqrt(np.exp(-np.array([last - i for i, _ in rows]) / RECENCY))[:, None]
-
-    by_frame = [(i, np.array([k for k, (j, _) in enumerate(rows) if j == i]),
-                 np.array([obj for j, obj in rows if j == i]))
-                for i in sorted({i for i, _ in rows})]
+    points = np.ascontiguousarray(np.stack(pts), dtype=float)  # (n, T, 2)
+    row_frame = np.array([i for i, _ in rows], np.int64)
+    weight = np.sqrt(np.exp(-(len(data.frames) - 1 - row_frame) / RECENCY))
+    scorers = [data.scorers[i] for i, _ in rows]
+    objects = [obj for _, obj in rows]
+    centers = np.ascontiguousarray([sc.centers[o] for sc, o in zip(scorers, objects, strict=True)])
+    duals = np.ascontiguousarray([sc.duals[o] for sc, o in zip(scorers, objects, strict=True)])
+    frames = np.ascontiguousarray([sc.frames[o] for sc, o in zip(scorers, objects, strict=True)])
+    S_R = np.ascontiguousarray([f.session_from_cam.R for f in data.frames], dtype=float)
+    S_t = np.ascontiguousarray([f.session_from_cam.t for f in data.frames], dtype=float)
+    K = np.ascontiguousarray([f.problem.K for f in data.frames], dtype=float)
 
     def batch(X: FloatArray) -> FloatArray:
-        """Residuals (P, n·T) of parameter vectors (P, n)."""
+        """Residuals (P, n·T) of parameter vectors (P, n) (:func:`session_residuals`)."""
         R, t = _params_to_alignment(X, R0, t0, axis)
-        params = np.empty((len(X), len(rows), 5))
-        for i, where, objects in by_frame:  # one projection per frame
-            R_cm, t_cm = data.cameras(R, t, i)
-            params[:, where] = data.scorers[i].project(R_cm, t_cm)[:, objects]
-        ok = np.asarray(np.isfinite(params).all(axis=-1) & (params[..., 2:4] > 0).all(axis=-1))
-        p = np.where(ok[..., None], params, np.array([0.0, 0.0, 1.0, 1.0, 0.0]))
-        d = points[None] - p[..., None, :2]  # (P, n, T, 2)
-        c, s = np.cos(p[..., 4])[..., None], np.sin(p[..., 4])[..., None]
-        u = (d[..., 0] * c + d[..., 1] * s) / p[..., 2, None]
-        v = (d[..., 1] * c - d[..., 0] * s) / p[..., 3, None]
-        out = np.where(ok[..., None], np.sqrt(u * u + v * v) - 1.0, 10.0)  # level set
-        return np.asarray((weight * out).reshape(len(X), -1), float)
+        return session_residuals(np.ascontiguousarray(R), np.ascontiguousarray(t), row_frame,
+                                 S_R, S_t, K, centers, duals, frames, points, weight)
 
     def jacobian(x: FloatArray) -> FloatArray:
         X = np.vstack([x, x + JACOBIAN_STEP * np.eye(len(x))])
@@ -539,9 +684,10 @@ def _plausible(data: _Frames, R: FloatArray, t: FloatArray, matches: list[IntArr
     return True
 
 
-def _align(data: _Frames, up_s: FloatArray | None, options: PoseOptions) -> SessionReport:
-    """Hypotheses, scoring, refinement and the tests (see the module)."""
-    R, t, tests = _hypotheses(data, up_s, options)
+def _align(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
+           search: _Search = MAIN_SEARCH) -> SessionReport:
+    """Hypotheses (``search``: :func:`_hypotheses`), scoring, refinement and the tests."""
+    R, t, tests = _hypotheses(data, up_s, options, search)
     if not len(R):
         return SessionReport.failure(FailureReason.NO_CONSISTENT_POSE)
     H = len(R)
