@@ -679,6 +679,7 @@ def warm_up() -> float:
     down = R_cw @ np.array([0.0, 0.0, -1.0])
     estimate_pose(PoseProblem(ellipses[:2], labels[:2], ellipsoids, labels, K), gravity=down)
     estimate_pose(PoseProblem(ellipses[:1], labels[:1], ellipsoids, labels, K), gravity=down)
-    centre_prescore(R_cw[None].copy(), cam_from_world.t[None].copy(), K, centers,  # sessions
-                    np.arange(4), np.arange(4), ellipses.as_params(), 4)
+    centre_prescore(R_cw.T[None].copy(), np.zeros((1, 3)), R_cw.T.copy(),  # sessions
+                    cam_from_world.inverse().t.copy(), K, centers, np.arange(4), np.arange(4),
+                    ellipses.as_params(), 4)
     return time.perf_counter() - start

@@ -419,47 +419,56 @@ def _score_cascade(R: FloatArray, t: FloatArray, K: FloatArray, pairs: IntArray,
 
 
 @kernel
-def centre_prescore(R: FloatArray, t: FloatArray, K: FloatArray, centers: FloatArray,
-                    pair_object: IntArray, pair_detection: IntArray, pair_params: FloatArray,
-                    num_detections: int) -> FloatArray:
-    """(H,): how many detections have a candidate whose centre projects near theirs.
+def centre_prescore(R: FloatArray, t: FloatArray, S_R: FloatArray, S_t: FloatArray,
+                    K: FloatArray, centers: FloatArray, pair_object: IntArray,
+                    pair_detection: IntArray, pair_params: FloatArray, num_detections: int
+                    ) -> FloatArray:
+    """(H,): how many of a frame's detections have a candidate projecting near their centre.
 
-    Per pose (``cam_from_world`` R (H, 3, 3), t (H, 3)) and detection, the best over its
-    candidate pairs of ``exp(-(d / (b / 2))²)``, summed over the detections: ``d`` the
-    distance (px) from the projected centre of the pair's object (``centers`` (O, 3),
-    ``pair_object`` (P,) indices into it) to the detection's ellipse centre, ``b`` its minor
-    semi-axis (``pair_params`` (P, 5)); ``pair_detection`` (P,) in ``[0, num_detections)``.
-    A centre behind the camera scores nothing. The cheap pre-score of a session's
-    hypotheses before the exact IoU.
+    Per session alignment ``map_from_session`` (R (H, 3, 3), t (H, 3)), the frame's camera
+    is ``cam_from_map = inverse(map_from_session ∘ session_from_cam)`` (``S_R`` (3, 3),
+    ``S_t`` (3,)); per detection, the best over its candidate pairs of
+    ``exp(-(d / (b / 2))²)``, summed over the detections: ``d`` the distance (px) from the
+    projected centre of the pair's object (``centers`` (O, 3), ``pair_object`` (P,) indices
+    into it) to the detection's ellipse centre, ``b`` its minor semi-axis (``pair_params``
+    (P, 5)); ``pair_detection`` (P,) in ``[0, num_detections)``. A centre behind the camera
+    scores nothing. The cheap pre-score of a session's hypotheses before the exact IoU.
     """
     H, n_objects, P = R.shape[0], centers.shape[0], pair_object.shape[0]
     out = np.zeros(H)
     uv = np.empty((n_objects, 2))
     front = np.empty(n_objects, np.bool_)
     best = np.empty(num_detections)
+    limit = np.empty(num_detections)  # -log(best): a pair farther than this cannot beat it
+    Rc, tc, m = np.empty((3, 3)), np.empty(3), np.empty(3)
     for h in range(H):
+        for i in range(3):
+            m[i] = R[h, i, 0] * S_t[0] + R[h, i, 1] * S_t[1] + R[h, i, 2] * S_t[2] + t[h, i]
+            for j in range(3):
+                Rc[j, i] = R[h, i, 0] * S_R[0, j] + R[h, i, 1] * S_R[1, j] + R[h, i, 2] * S_R[2, j]
+        for j in range(3):
+            tc[j] = -(Rc[j, 0] * m[0] + Rc[j, 1] * m[1] + Rc[j, 2] * m[2])
         for o in range(n_objects):
-            x = R[h, 0, 0] * centers[o, 0] + R[h, 0, 1] * centers[o, 1] + \
-                R[h, 0, 2] * centers[o, 2] + t[h, 0]
-            y = R[h, 1, 0] * centers[o, 0] + R[h, 1, 1] * centers[o, 1] + \
-                R[h, 1, 2] * centers[o, 2] + t[h, 1]
-            z = R[h, 2, 0] * centers[o, 0] + R[h, 2, 1] * centers[o, 1] + \
-                R[h, 2, 2] * centers[o, 2] + t[h, 2]
+            c0, c1, c2 = centers[o, 0], centers[o, 1], centers[o, 2]
+            x = Rc[0, 0] * c0 + Rc[0, 1] * c1 + Rc[0, 2] * c2 + tc[0]
+            y = Rc[1, 0] * c0 + Rc[1, 1] * c1 + Rc[1, 2] * c2 + tc[1]
+            z = Rc[2, 0] * c0 + Rc[2, 1] * c1 + Rc[2, 2] * c2 + tc[2]
             front[o] = z > 1e-6
             if front[o]:
                 uv[o, 0] = (K[0, 0] * x + K[0, 1] * y) / z + K[0, 2]
                 uv[o, 1] = K[1, 1] * y / z + K[1, 2]
         best[:] = 0.0
+        limit[:] = np.inf
         for p in range(P):
             o = pair_object[p]
             if not front[o]:
                 continue
             du, dv = uv[o, 0] - pair_params[p, 0], uv[o, 1] - pair_params[p, 1]
             half = 0.5 * pair_params[p, 3]
-            s = np.exp(-(du * du + dv * dv) / (half * half))
+            x2 = (du * du + dv * dv) / (half * half)
             d = pair_detection[p]
-            if s > best[d]:
-                best[d] = s
+            if x2 < limit[d]:
+                best[d], limit[d] = np.exp(-x2), x2
         out[h] = best.sum()
     return out
 

@@ -45,10 +45,10 @@ and a degree, inside the noise the refinement absorbs); they are not refined.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from service.geometry.rigid import Rigid3, basis_with_last, rotation_angle_deg
@@ -108,7 +108,7 @@ MAX_BLIND_PAIRS = 300
 #: Two pairs whose objects' offsets, in the map and as their frames place them in the
 #: session, differ by more than this (m, plus a share of the depths) vertically or in
 #: horizontal length give no alignment.
-OFFSET_SLACK_M, OFFSET_SLACK_SHARE = 0.05, 0.15
+OFFSET_SLACK_M, OFFSET_SLACK_SHARE = 0.05, 0.05
 
 
 @dataclass(frozen=True)
@@ -130,9 +130,11 @@ class _Search:
 #: The answer's own search.
 MAIN_SEARCH = _Search(np.radians([-3.0, 0.0, 3.0]), None)
 #: The checks' searches (labels ignored, mirrored, without ``session_up``): each looks for
-#: a clearly better fit than the answer's, which the two-pair yaws alone find, and which
-#: any frame posed alone gives (three such frames are enough to find one).
-CHECK_SEARCH = _Search(np.zeros(1), 3)
+#: a clearly better fit than the answer's, which the two-pair yaws alone find, and which a
+#: frame posed alone gives. Two such frames: on 80 generated sessions with ``session_up``
+#: turned 10°, 20° or 60°, the refusals were the same as with every frame posed; with one,
+#: 3-7 more sessions a case were answered wrong.
+CHECK_SEARCH = _Search(np.zeros(1), 2)
 #: Alignments closer than this (the last camera's centre, m; its rotation, deg) are the same.
 DISTINCT_M, DISTINCT_DEG = 0.05, 3.0
 
@@ -534,14 +536,15 @@ def _lift(Rs: list[FloatArray], ts: list[FloatArray], R_cw: FloatArray, t_cw: Fl
 def _prescore(data: _Frames, R: FloatArray, t: FloatArray) -> FloatArray:
     """(H,): detections whose centre lies within half its minor axis of a candidate's."""
     total = np.zeros(len(R))
-    for i, (f, pairs) in enumerate(zip(data.frames, data.pairs, strict=True)):
+    R, t = np.ascontiguousarray(R, dtype=float), np.ascontiguousarray(t, dtype=float)
+    for f, pairs in zip(data.frames, data.pairs, strict=True):
         if not len(pairs):
             continue
-        R_cm, t_cm = data.cameras(R, t, i)
+        S = f.session_from_cam
         objects, column = np.unique(pairs[:, 1], return_inverse=True)
-        total += centre_prescore(np.ascontiguousarray(R_cm), np.ascontiguousarray(t_cm),
-                                 f.problem.K, np.ascontiguousarray(
-                                     f.problem.ellipsoids.center[objects]),
+        total += centre_prescore(R, t, np.ascontiguousarray(S.R, dtype=float),
+                                 np.ascontiguousarray(S.t, dtype=float), f.problem.K,
+                                 np.ascontiguousarray(f.problem.ellipsoids.center[objects]),
                                  column.astype(np.int64), np.ascontiguousarray(pairs[:, 0]),
                                  np.ascontiguousarray(f.problem.pair_params(pairs)
                                                       .reshape(-1, 5)),
@@ -568,6 +571,18 @@ def _exact(data: _Frames, R: FloatArray, t: FloatArray, threshold: float
     return total, matches, ious
 
 
+def _rotations(v: FloatArray) -> FloatArray:
+    """Rotation matrices (P, 3, 3) of rotation vectors (P, 3) (Rodrigues' formula)."""
+    angle = np.linalg.norm(v, axis=1)
+    small = angle < 1e-12
+    k = v / np.where(small, 1.0, angle)[:, None]
+    K = np.zeros((len(v), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
+    s, c = np.sin(angle)[:, None, None], (1 - np.cos(angle))[:, None, None]
+    return np.asarray(np.eye(3) + s * K + c * (K @ K), float)
+
+
 def _params_to_alignment(x: FloatArray, R0: FloatArray, t0: FloatArray,
                          axis: FloatArray | None) -> tuple[FloatArray, FloatArray]:
     """Alignments (P, 3, 3), (P, 3) from parameters (P, n), applied to (R0, t0).
@@ -577,13 +592,56 @@ def _params_to_alignment(x: FloatArray, R0: FloatArray, t0: FloatArray,
     """
     x = np.atleast_2d(x)
     if axis is not None:
-        turn = Rotation.from_rotvec(x[:, :1] * axis).as_matrix()
-        return turn @ R0, t0 + x[:, 1:4]
-    return Rotation.from_rotvec(x[:, :3]).as_matrix() @ R0, t0 + x[:, 3:6]
+        return _rotations(x[:, :1] * axis) @ R0, t0 + x[:, 1:4]
+    return _rotations(x[:, :3]) @ R0, t0 + x[:, 3:6]
 
 
 #: Forward-difference step of the joint refinement's Jacobian (rad, m).
 JACOBIAN_STEP = 1e-6
+#: The joint refinement stops after this many steps, or when a step lowers the cost by
+#: less than :data:`LM_TOLERANCE` of it (or moves the parameters by less than it).
+LM_ITERATIONS, LM_TOLERANCE = 100, 1e-10
+
+
+def levenberg_marquardt(values: Callable[[FloatArray], FloatArray], x0: FloatArray
+                        ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Least squares ``min |r(x)|²`` by Levenberg–Marquardt (Marquardt's diagonal damping).
+
+    ``values(X)`` gives the residuals (P, m) of P parameter vectors (P, n) at once; each
+    step makes one such call, at the trial point and its n forward-difference neighbours
+    (:data:`JACOBIAN_STEP`), so the Jacobian comes with the residuals. Returns the
+    parameters (n,), their residuals (m,) and the Jacobian there (m, n).
+    """
+    n = len(x0)
+    step = JACOBIAN_STEP * np.eye(n)
+
+    def at(x: FloatArray) -> tuple[FloatArray, FloatArray]:
+        rows = values(np.vstack([x, x + step]))
+        return rows[0], ((rows[1:] - rows[0]) / JACOBIAN_STEP).T
+
+    x = np.asarray(x0, float)
+    r, J = at(x)
+    cost, damping = float(r @ r), 1e-3
+    for _ in range(LM_ITERATIONS):
+        A, g = J.T @ J, J.T @ r
+        try:
+            dx = -np.linalg.solve(A + damping * np.diag(np.maximum(np.diag(A), 1e-12)), g)
+        except np.linalg.LinAlgError:
+            break
+        r_new, J_new = at(x + dx)
+        new_cost = float(r_new @ r_new)
+        if new_cost < cost:
+            done = (cost - new_cost <= LM_TOLERANCE * cost
+                    or np.linalg.norm(dx) <= LM_TOLERANCE * (1.0 + np.linalg.norm(x)))
+            x, r, J, cost = x + dx, r_new, J_new, new_cost
+            damping = max(damping / 10, 1e-12)
+            if done:
+                break
+        else:
+            damping *= 10
+            if damping > 1e10:
+                break
+    return x, r, J
 
 
 def _refine(data: _Frames, R0: FloatArray, t0: FloatArray, matches: list[IntArray],
@@ -621,26 +679,15 @@ def _refine(data: _Frames, R0: FloatArray, t0: FloatArray, matches: list[IntArra
         return session_residuals(np.ascontiguousarray(R), np.ascontiguousarray(t), row_frame,
                                  S_R, S_t, K, centers, duals, frames, points, weight)
 
-    def jacobian(x: FloatArray) -> FloatArray:
-        X = np.vstack([x, x + JACOBIAN_STEP * np.eye(len(x))])
-        r = batch(X)
-        return np.asarray(((r[1:] - r[0]) / JACOBIAN_STEP).T)
-
-    def residuals(x: FloatArray) -> FloatArray:
-        return np.asarray(batch(x[None])[0], float)
-
     n = 4 if axis is not None else 6
-    fit = least_squares(residuals, np.zeros(n), jac=jacobian, method="lm",
-                        x_scale=np.r_[[0.01] * (1 if axis is not None else 3), [0.01] * 3],
-                        max_nfev=200)
-    R, t = (v[0] for v in _params_to_alignment(fit.x, R0, t0, axis))
+    x, r, jac = levenberg_marquardt(batch, np.zeros(n))
+    R, t = (v[0] for v in _params_to_alignment(x, R0, t0, axis))
     covariance = None
-    dof = fit.fun.size - n
+    dof = r.size - n
     if dof > 0:
-        jac = np.asarray(fit.jac, float)
         JtJ = jac.T @ jac
         if np.linalg.cond(JtJ) < 1e12:
-            covariance = np.linalg.inv(JtJ) * float(fit.fun @ fit.fun) / dof
+            covariance = np.linalg.inv(JtJ) * float(r @ r) / dof
     return R, t, covariance
 
 
