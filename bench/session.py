@@ -14,8 +14,9 @@ on centres and axes); a random session frame; the tracker's poses drift by up to
 freedom) and without it (6), and each of its frames is posed alone without a prior and with
 gravity, on the same ellipses. Right: the last frame's camera within 5 cm and 2°; wrong:
 answered, and farther. Hostile sessions (every frame mirrored left-right, two labels
-swapped in every frame, random ellipses of the map's labels) must not be answered wrong.
-Time: the pose stage of one request (``align_session``), median.
+swapped in every frame, random ellipses of the map's labels, and ``session_up`` turned 10°
+from the truth) must not be answered wrong. Time: the pose stage of one request
+(``align_session``), median over the sessions, and over those of 8 frames.
 """
 
 from __future__ import annotations
@@ -47,6 +48,10 @@ DRIFT_M, DRIFT_DEG = 0.01, 0.5
 ROOT = Path(__file__).resolve().parents[1]
 
 
+#: How far the ``session_up turned`` case turns the session's up (degrees).
+TURNED_DEG = 10.0
+
+
 class Session:
     """One generated session: its frames, the truth and the session's up."""
 
@@ -70,6 +75,12 @@ class Session:
             tracker = session_from_map * v.cam_from_world.inverse() * drift
             self.frames.append(SessionFrame(v.problem(noisy, v.labels[keep]), tracker))
         self.session_up = session_from_map.R @ scene.up
+        # The same up turned 10° about a horizontal axis of the session: a client's wrong
+        # gravity, which the evidence must refuse (no random draw: the sessions stay those
+        # of earlier runs).
+        side = np.cross(self.session_up, session_from_map.R[:, 0] + session_from_map.R[:, 1])
+        self.turned_up = Rotation.from_rotvec(np.radians(TURNED_DEG) * side
+                                              / np.linalg.norm(side)).apply(self.session_up)
         self.last_truth = views[-1].cam_from_world.inverse()  # map_from_cam of the last frame
 
     def genuine(self) -> list[SessionFrame]:
@@ -153,14 +164,18 @@ def run(n: int, seed: int) -> list[dict[str, Any]]:
             "labels swapped": (True, lambda s: s.with_problems(_swapped)),
             "random ellipses": (True, partial(Session.with_problems, make=fake)),
         }
+        cases["session_up turned 10°"] = (True, Session.genuine)
         for case, (hostile, frames_of_case) in cases.items():
-            for up in (True, False):
-                verdicts, errors, times = [], [], []
+            for up in (True, False) if case != "session_up turned 10°" else (True,):
+                verdicts, errors, times, eight = [], [], [], []
                 for s in sessions:
                     frames = frames_of_case(s)
+                    given = s.turned_up if case == "session_up turned 10°" else s.session_up
                     start = time.perf_counter()
-                    report = align_session(frames, s.session_up if up else None)
+                    report = align_session(frames, given if up else None)
                     times.append(time.perf_counter() - start)
+                    if len(frames) == 8:
+                        eight.append(times[-1])
                     verdict, error = _verdict(report, s)
                     verdicts.append(verdict)
                     if verdict in ("right", "wrong", "gross"):
@@ -170,7 +185,8 @@ def run(n: int, seed: int) -> list[dict[str, Any]]:
                        "frames": float(np.mean([len(s.frames) for s in sessions])),
                        **_shares(verdicts),
                        "median_error_cm": 100 * statistics.median(errors) if errors else None,
-                       "median_ms": 1e3 * statistics.median(times)}
+                       "median_ms": 1e3 * statistics.median(times),
+                       "median_ms_8_frames": 1e3 * statistics.median(eight) if eight else None}
                 if case == "genuine":
                     for gravity in (False, True):
                         single = [_single(v, e, lab, gravity) for s in sessions
@@ -252,17 +268,18 @@ def markdown(rows: list[dict[str, Any]], n: int) -> str:
              "a 5 m prior centred on its own camera). The venue's walks have a 5 m prior on "
              "the last camera, centred up to 5 m off.", "",
              "| map | input | session_up | frames | right | wrong | gross | refused | "
-             "median cm | ms | single right (no prior / gravity) |",
-             "|---|---|---|---:|---:|---:|---:|---|---:|---:|---|"]
+             "median cm | ms | ms, 8 frames | single right (no prior / gravity) |",
+             "|---|---|---|---:|---:|---:|---:|---|---:|---:|---:|---|"]
     for r in rows:
         refused = ", ".join(f"{k} {v}" for k, v in r["refused"].items()) or "-"
         med = "-" if r["median_error_cm"] is None else f"{r['median_error_cm']:.2f}"
         single = (f"{100 * r['single_right']:.0f} % / {100 * r['single_gravity_right']:.0f} %"
                   if "single_right" in r else "")
+        eight = r.get("median_ms_8_frames")
         lines.append(f"| {r['scene']} | {r['case']} | {'yes' if r['session_up'] else 'no'} | "
                      f"{r['frames']:.1f} | {100 * r['right']:.0f} % | {100 * r['wrong']:.0f} % | "
                      f"{100 * r['gross']:.0f} % | {refused} | {med} | {r['median_ms']:.0f} | "
-                     f"{single} |")
+                     f"{'-' if eight is None else f'{eight:.0f}'} | {single} |")
     return "\n".join(lines) + "\n"
 
 

@@ -135,6 +135,12 @@ MAIN_SEARCH = _Search(np.radians([-3.0, 0.0, 3.0]), None)
 #: turned 10°, 20° or 60°, the refusals were the same as with every frame posed; with one,
 #: 3-7 more sessions a case were answered wrong.
 CHECK_SEARCH = _Search(np.zeros(1), 2)
+#: The 16 boundary points of an ellipse carry about its 5 parameters' worth of independent
+#: noise: covariances from the residuals are scaled by this before a significance test.
+RESIDUAL_CORRELATION = BOUNDARY_POINTS / 5
+#: A tilt of ``session_up`` beyond this squared Mahalanobis distance (two degrees of
+#: freedom: p = 0.001) in the 6-degree refinement is significant.
+TILT_CHI2 = 13.8
 #: Alignments closer than this (the last camera's centre, m; its rotation, deg) are the same.
 DISTINCT_M, DISTINCT_DEG = 0.05, 3.0
 
@@ -296,17 +302,46 @@ def align_session(frames: list[SessionFrame], session_up: FloatArray | None = No
                                                                   report, location):
         return SessionReport.failure(FailureReason.LABELS_INCONSISTENT, report.num_hypotheses,
                                      report.log10_nfa)
-    if report.success and up_s is not None and options.verify:
-        free = _align(data, None, replace(options, verify=False), CHECK_SEARCH)
-        if free.success and free.mean_iou * free.num_inliers > report.mean_iou * \
-                report.num_inliers * (1 + options.labels_margin):
-            assert free.map_from_session is not None
-            tilt = rotation_angle_deg(np.eye(3), _up_rotation(
-                free.map_from_session.R @ up_s, frames[0].problem.up))
-            if tilt > max(5.0, 4.0 * options.gravity_sigma_deg):
-                return SessionReport.failure(FailureReason.PRIOR_INCONSISTENT,
-                                             report.num_hypotheses, report.log10_nfa)
+    if report.success and up_s is not None and options.verify and _up_contradicted(
+            data, up_s, options, report):
+        return SessionReport.failure(FailureReason.PRIOR_INCONSISTENT, report.num_hypotheses,
+                                     report.log10_nfa)
     return report
+
+
+def _up_contradicted(data: _Frames, up_s: FloatArray, options: PoseOptions,
+                     report: SessionReport) -> bool:
+    """Whether the evidence wants another up than ``session_up``, clearly.
+
+    Two alignments free of ``session_up`` are tried: the free search (frames posed alone,
+    lifted), which refutes it when it scores ``labels_margin`` more (IoUs summed) and turns
+    the session's up farther than the gravity prior's tolerance from the map's; and the
+    answer itself refined in 6 degrees of freedom on its inliers (which finds the tilt of a
+    session of one object a frame, where no frame can be posed alone), which refutes it
+    when it turns the up farther than the tolerance and the turn is significant: beyond
+    :data:`TILT_CHI2` in its own covariance (scaled by :data:`RESIDUAL_CORRELATION`).
+    """
+    assert report.map_from_session is not None
+    tolerance = max(5.0, 4.0 * options.gravity_sigma_deg)
+    up_m = data.frames[0].problem.up / np.linalg.norm(data.frames[0].problem.up)
+    free = _align(data, None, replace(options, verify=False), CHECK_SEARCH)
+    if free.success and free.map_from_session is not None and \
+            free.mean_iou * free.num_inliers > \
+            report.mean_iou * report.num_inliers * (1 + options.labels_margin) and \
+            rotation_angle_deg(np.eye(3), _up_rotation(free.map_from_session.R @ up_s,
+                                                       up_m)) > tolerance:
+        return True
+    R, t = report.map_from_session.R, report.map_from_session.t
+    _, matches, _ = _exact(data, R[None], t[None], options.min_inlier_iou)
+    fitted = _fit(data, R, t, [m[0] for m in matches], None, options)
+    if fitted is None or fitted[4] is None:
+        return False
+    R6, cov = fitted[0], fitted[4] * RESIDUAL_CORRELATION
+    horizontal = np.eye(3) - np.outer(up_m, up_m)
+    turn = horizontal @ Rotation.from_matrix(R6 @ R.T).as_rotvec()  # the tilt, about a
+    spread = horizontal @ cov[:3, :3] @ horizontal  # horizontal axis
+    significance = float(turn @ np.linalg.pinv(spread, rcond=1e-9) @ turn)
+    return math.degrees(float(np.linalg.norm(turn))) > tolerance and significance > TILT_CHI2
 
 
 def _tracker_contradicted(frames: list[SessionFrame], up_s: FloatArray | None,
