@@ -167,7 +167,7 @@ def run(n: int, seed: int) -> list[dict[str, Any]]:
         cases["session_up turned 10°"] = (True, Session.genuine)
         for case, (hostile, frames_of_case) in cases.items():
             for up in (True, False) if case != "session_up turned 10°" else (True,):
-                verdicts, errors, times, eight = [], [], [], []
+                verdicts, errors, times, eight, ratios = [], [], [], [], []
                 for s in sessions:
                     frames = frames_of_case(s)
                     given = s.turned_up if case == "session_up turned 10°" else s.session_up
@@ -180,13 +180,16 @@ def run(n: int, seed: int) -> list[dict[str, Any]]:
                     verdicts.append(verdict)
                     if verdict in ("right", "wrong", "gross"):
                         errors.append(error)
+                        if report.position_std_m:
+                            ratios.append(error / report.position_std_m)
                 row = {"scene": name, "case": case, "hostile": hostile,
                        "session_up": up, "sessions": n,
                        "frames": float(np.mean([len(s.frames) for s in sessions])),
                        **_shares(verdicts),
                        "median_error_cm": 100 * statistics.median(errors) if errors else None,
                        "median_ms": 1e3 * statistics.median(times),
-                       "median_ms_8_frames": 1e3 * statistics.median(eight) if eight else None}
+                       "median_ms_8_frames": 1e3 * statistics.median(eight) if eight else None,
+                       "median_error_over_std": statistics.median(ratios) if ratios else None}
                 if case == "genuine":
                     for gravity in (False, True):
                         single = [_single(v, e, lab, gravity) for s in sessions
@@ -223,7 +226,7 @@ def run_venue(n: int, seed: int) -> list[dict[str, Any]]:
     rows = []
     for case in ("genuine", "mirrored left-right"):
         for up in (True, False):
-            verdicts, errors, times = [], [], []
+            verdicts, errors, times, ratios = [], [], [], []
             for w in walks:
                 frames = w.frames if case == "genuine" else [
                     SessionFrame(mirrored_problem(f.problem), f.session_from_cam)
@@ -236,12 +239,15 @@ def run_venue(n: int, seed: int) -> list[dict[str, Any]]:
                 verdicts.append(verdict)
                 if verdict in ("right", "wrong", "gross"):
                     errors.append(error)
+                    if report.position_std_m:
+                        ratios.append(error / report.position_std_m)
             row = {"scene": "venue (1000 objects, 5 m prior)", "case": case,
                    "hostile": case != "genuine", "session_up": up, "sessions": n,
                    "frames": float(np.mean([len(w.frames) for w in walks])),
                    **_shares(verdicts),
                    "median_error_cm": 100 * statistics.median(errors) if errors else None,
-                   "median_ms": 1e3 * statistics.median(times)}
+                   "median_ms": 1e3 * statistics.median(times),
+                   "median_error_over_std": statistics.median(ratios) if ratios else None}
             if case == "genuine":
                 for gravity in (False, True):
                     single = []
@@ -266,19 +272,22 @@ def markdown(rows: list[dict[str, Any]], n: int) -> str:
              "gross = answered beyond 10 cm or 5° (`make bench-venue`'s wrong). Single "
              "frames: the same frames posed alone (no prior / gravity; in the venue each with "
              "a 5 m prior centred on its own camera). The venue's walks have a 5 m prior on "
-             "the last camera, centred up to 5 m off.", "",
+             "the last camera, centred up to 5 m off. Error / std: the last camera's position "
+             "error over the answer's `position_std_m`, median (about 0.9 if it were a "
+             "calibrated 3-D spread; the tracker's drift is not in it).", "",
              "| map | input | session_up | frames | right | wrong | gross | refused | "
-             "median cm | ms | ms, 8 frames | single right (no prior / gravity) |",
-             "|---|---|---|---:|---:|---:|---:|---|---:|---:|---:|---|"]
+             "median cm | error / std | ms | ms, 8 frames | single right (no prior / gravity) |",
+             "|---|---|---|---:|---:|---:|---:|---|---:|---:|---:|---:|---|"]
     for r in rows:
         refused = ", ".join(f"{k} {v}" for k, v in r["refused"].items()) or "-"
         med = "-" if r["median_error_cm"] is None else f"{r['median_error_cm']:.2f}"
         single = (f"{100 * r['single_right']:.0f} % / {100 * r['single_gravity_right']:.0f} %"
                   if "single_right" in r else "")
-        eight = r.get("median_ms_8_frames")
+        eight, ratio = r.get("median_ms_8_frames"), r.get("median_error_over_std")
         lines.append(f"| {r['scene']} | {r['case']} | {'yes' if r['session_up'] else 'no'} | "
                      f"{r['frames']:.1f} | {100 * r['right']:.0f} % | {100 * r['wrong']:.0f} % | "
-                     f"{100 * r['gross']:.0f} % | {refused} | {med} | {r['median_ms']:.0f} | "
+                     f"{100 * r['gross']:.0f} % | {refused} | {med} | "
+                     f"{'-' if ratio is None else f'{ratio:.1f}'} | {r['median_ms']:.0f} | "
                      f"{'-' if eight is None else f'{eight:.0f}'} | {single} |")
     return "\n".join(lines) + "\n"
 

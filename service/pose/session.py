@@ -136,7 +136,8 @@ MAIN_SEARCH = _Search(np.radians([-3.0, 0.0, 3.0]), None)
 #: 3-7 more sessions a case were answered wrong.
 CHECK_SEARCH = _Search(np.zeros(1), 2)
 #: The 16 boundary points of an ellipse carry about its 5 parameters' worth of independent
-#: noise: covariances from the residuals are scaled by this before a significance test.
+#: noise: the refinement's covariance (from its residuals, as if independent) is scaled by
+#: this.
 RESIDUAL_CORRELATION = BOUNDARY_POINTS / 5
 #: A tilt of ``session_up`` beyond this squared Mahalanobis distance (two degrees of
 #: freedom: p = 0.001) in the 6-degree refinement is significant.
@@ -319,7 +320,7 @@ def _up_contradicted(data: _Frames, up_s: FloatArray, options: PoseOptions,
     answer itself refined in 6 degrees of freedom on its inliers (which finds the tilt of a
     session of one object a frame, where no frame can be posed alone), which refutes it
     when it turns the up farther than the tolerance and the turn is significant: beyond
-    :data:`TILT_CHI2` in its own covariance (scaled by :data:`RESIDUAL_CORRELATION`).
+    :data:`TILT_CHI2` in its own covariance.
     """
     assert report.map_from_session is not None
     tolerance = max(5.0, 4.0 * options.gravity_sigma_deg)
@@ -336,7 +337,7 @@ def _up_contradicted(data: _Frames, up_s: FloatArray, options: PoseOptions,
     fitted = _fit(data, R, t, [m[0] for m in matches], None, options)
     if fitted is None or fitted[4] is None:
         return False
-    R6, cov = fitted[0], fitted[4] * RESIDUAL_CORRELATION
+    R6, cov = fitted[0], fitted[4]
     horizontal = np.eye(3) - np.outer(up_m, up_m)
     turn = horizontal @ Rotation.from_matrix(R6 @ R.T).as_rotvec()  # the tilt, about a
     spread = horizontal @ cov[:3, :3] @ horizontal  # horizontal axis
@@ -722,7 +723,7 @@ def _refine(data: _Frames, R0: FloatArray, t0: FloatArray, matches: list[IntArra
     if dof > 0:
         JtJ = jac.T @ jac
         if np.linalg.cond(JtJ) < 1e12:
-            covariance = np.linalg.inv(JtJ) * float(r @ r) / dof
+            covariance = np.linalg.inv(JtJ) * float(r @ r) / dof * RESIDUAL_CORRELATION
     return R, t, covariance
 
 
