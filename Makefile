@@ -98,7 +98,7 @@ bench-mapping: $(DEV)
 
 ## bench-load: locust and wrk against a real server, 1-32 users, REST / gRPC / stream -> bench/results/load.{md,json}
 bench-load: $(DEV) wrk
-	$(BIN)/python -m bench.load --overload --against 720bf95
+	$(BIN)/python -m bench.load --overload --against 720bf95 --scaled 2
 
 ## bench-int8: float vs INT8 demo models, accuracy by reloc eval (~3 min) -> bench/results/int8.{md,json}
 bench-int8: $(DEV)

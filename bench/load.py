@@ -20,6 +20,7 @@ over the wall time, in cores). The first 2 s of each point are left out (connect
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shutil
@@ -27,6 +28,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -38,6 +40,7 @@ from bench.common import localize_multipart, write_results
 
 COMMAND = "make bench-load"
 MAKE_AGAINST = "720bf95"  # the revision `make bench-load` is compared with
+MAKE_SCALED = 2  # and the server processes of each tree in its second comparison
 ROOT = Path(__file__).resolve().parents[1]
 WARM_UP_S = 2.0
 #: A point's generator: a locust user class of bench/locustfile.py, or ``wrk`` (REST frames
@@ -183,6 +186,65 @@ def run_wrk(server: Server, users: int, seconds: float) -> dict[str, Any]:
             "errors": errors, "server_cpu_cores": cpu}
 
 
+def run_wrk_across(servers: list[Server], users: int, seconds: float) -> dict[str, Any]:
+    """:func:`run_wrk` against several servers at once, the connections split evenly.
+
+    What a balancer in front of that many server processes (or pods) gives: frames/s and
+    server CPU summed over the servers, p50 the median of theirs, p99 the largest.
+    """
+    if len(servers) == 1:
+        return run_wrk(servers[0], users, seconds)
+    share = users // len(servers)
+    time.sleep(1.0)
+    for server in servers:
+        wrk_summary(server.url, share, WARM_UP_S)
+    time.sleep(1.0)
+    out: list[dict[str, Any]] = [{} for _ in servers]
+
+    def one(k: int) -> None:
+        out[k] = wrk_summary(servers[k].url, share, seconds)
+
+    cpu0, wall0 = [_cpu_seconds(s.proc.pid) for s in servers], time.monotonic()
+    threads = [threading.Thread(target=one, args=(k,)) for k in range(len(servers))]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    cpu = sum(_cpu_seconds(s.proc.pid) - c for s, c in zip(servers, cpu0, strict=True)) / (
+        time.monotonic() - wall0)
+    errors = [f"{w['other']} not localized" for w in out if w["other"]] + [
+        f"{w['socket_errors']} socket errors" for w in out if w["socket_errors"]]
+    return {"user": WRK, "users": share * len(servers), "processes": len(servers),
+            "requests": sum(w["requests"] for w in out),
+            "frames_per_s": sum(w["localized"] / w["seconds"] for w in out),
+            "p50_ms": float(np.median([w["p50_ms"] for w in out])),
+            "p99_ms": max(w["p99_ms"] for w in out),
+            "shed_share": sum(w["shed"] for w in out) / max(sum(w["requests"] for w in out), 1),
+            "errors": errors, "server_cpu_cores": cpu}
+
+
+def scaled(rev: str, processes: int, seconds: float, rounds: int = 2) -> dict[str, Any]:
+    """:func:`against` with ``processes`` server processes of each tree.
+
+    wrk's 8 connections are split among them (:func:`run_wrk_across`): one Python process
+    holds its GIL and event loop alone, so a server scales out by processes (or pods).
+    """
+    with tempfile.TemporaryDirectory(prefix="bench-load-") as tmp:
+        _extract(rev, Path(tmp))
+        rounds_out = []
+        for _ in range(rounds):
+            one_round = {}
+            for name, root in (("this", ROOT), (rev, Path(tmp))):
+                with contextlib.ExitStack() as stack:
+                    servers = [stack.enter_context(Server({}, root)) for _ in range(processes)]
+                    one_round[name] = [run_wrk_across(servers, 8, seconds)]
+            rounds_out.append(one_round)
+    ratios = {f"wrk x8, {processes} processes": float(np.median([
+        r["this"][0]["frames_per_s"] / max(r[rev][0]["frames_per_s"], 1e-9)
+        for r in rounds_out]))}
+    return {"rev": rev, "processes": processes, "rounds": rounds_out, "ratios": ratios}
+
+
 def sweep(settings: dict[str, str], points: list[tuple[str, int]], seconds: float,
           root: Path = ROOT) -> list[dict[str, Any]]:
     """Every point against one server started with ``settings`` from the tree ``root``."""
@@ -283,6 +345,13 @@ def overload_markdown(rows: list[dict[str, Any]], seconds: float) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _extract(rev: str, folder: Path) -> None:
+    """The tree of git revision ``rev`` written into ``folder``."""
+    archive = subprocess.run(["git", "archive", rev], cwd=ROOT, check=True,
+                             capture_output=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(folder)], input=archive, check=True)
+
+
 def against(rev: str, seconds: float, rounds: int = 2) -> dict[str, Any]:
     """This tree and git revision ``rev`` (its code, models and maps) served in turn.
 
@@ -291,9 +360,7 @@ def against(rev: str, seconds: float, rounds: int = 2) -> dict[str, Any]:
     points per round and server, and the median ratio of this tree's frames/s to ``rev``'s.
     """
     with tempfile.TemporaryDirectory(prefix="bench-load-") as tmp:
-        archive = subprocess.run(["git", "archive", rev], cwd=ROOT, check=True,
-                                 capture_output=True).stdout
-        subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
+        _extract(rev, Path(tmp))
         rounds_out = []
         for _ in range(rounds):
             rounds_out.append({"this": sweep({}, AGAINST, seconds),
@@ -306,8 +373,11 @@ def against(rev: str, seconds: float, rounds: int = 2) -> dict[str, Any]:
 
 def against_markdown(result: dict[str, Any], seconds: float) -> str:
     rev = result["rev"]
+    processes = result.get("processes", 1)
+    each = f", {processes} server processes of each, wrk's connections split" if \
+        processes > 1 else ""
     lines = [f"## Side by side with {rev} (its server, models and maps; servers in turn, "
-             f"{len(result['rounds'])} rounds, {seconds:.0f} s per point)", "",
+             f"{len(result['rounds'])} rounds, {seconds:.0f} s per point{each})", "",
              "| round | server | users | kind | frames/s | p50 ms | p99 ms | server CPU |",
              "|---:|---|---:|---|---:|---:|---:|---:|"]
     for k, r in enumerate(result["rounds"], 1):
@@ -350,6 +420,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--name", default="load", help="results file name (bench/results/)")
     parser.add_argument("--overload", action="store_true",
                         help="then the overload points (8, then 96 clients, 25 s each)")
+    parser.add_argument("--scaled", type=int, default=0, metavar="N",
+                        help="with --against: then both trees again as N server processes "
+                             "each, wrk's 8 connections split among them")
     parser.add_argument("--against", metavar="REV",
                         help="then serve this tree and git revision REV in turn (8 and 1 "
                              "REST clients, 2 rounds) and report the ratio")
@@ -369,22 +442,28 @@ def main(argv: list[str] | None = None) -> None:
     side = against(args.against, seconds) if args.against else None
     if side:
         text += "\n" + against_markdown(side, seconds)
+    wide = scaled(args.against, args.scaled, seconds) if args.against and args.scaled > 1 \
+        else None
+    if wide:
+        text += "\n" + against_markdown(wide, seconds)
     extra = bool(args.quick or args.streams or args.set or args.compare or args.seconds
                  or args.name != "load" or args.against != MAKE_AGAINST
-                 or not args.overload)
+                 or not args.overload or args.scaled != MAKE_SCALED)
     command = " ".join([COMMAND if not extra else ".venv/bin/python -m bench.load",
                         *(["--quick"] if args.quick else []),
                         *(["--streams"] if args.streams else []),
                         *(f"--set {kv}" for kv in args.set),
                         *(f"--compare {kv}" for kv in args.compare),
                         *(["--overload"] if extra and args.overload else []),
-                        *([f"--against {args.against}"] if extra and args.against else [])])
+                        *([f"--against {args.against}"] if extra and args.against else []),
+                        *([f"--scaled {args.scaled}"] if extra and args.scaled else [])])
     if args.name != "load":
         command += f" --name {args.name}"
     if args.seconds:
         command += f" --seconds {args.seconds:g}"
     path = write_results(args.name, command, {"seconds_per_point": seconds, "runs": runs,
-                                              "overload": crowd, "against": side}, text)
+                                              "overload": crowd, "against": side,
+                                              "scaled": wide}, text)
     print(text)
     print(f"written to {path}")
 

@@ -1,14 +1,17 @@
 # The relocalization service: REST on 8000 (`http`), gRPC on 50051 (`grpc`).
-# CPU requests = limits = RELOC_ONNX_THREADS = RELOC_MAX_CONCURRENCY = 2: each pod computes two
-# frames at once on its two cores (docs/api.md, Overload). Memory: 320 MiB resident after
-# warm-up, 470 MiB at peak under the hostile-input tests (docs/api.md).
+# CPU requests = limits = RELOC_ONNX_THREADS = RELOC_MAX_CONCURRENCY = 1: each pod computes one
+# frame at a time on its core. One server process does not fill two cores (its event loop and
+# the Python between the kernels share one GIL: 1.64 of 2 under load), two fill them
+# (docs/benchmarks.md, bench-load's side by side with two processes), so the service scales
+# out by one-core pods. Memory: 320 MiB resident after warm-up, 470 MiB at peak under the
+# hostile-input tests (docs/api.md).
 apiVersion: apps/v1
 kind: Deployment
 metadata:
   name: reloc
   labels: {app.kubernetes.io/name: reloc}
 spec:
-  replicas: 2
+  replicas: 4
   selector:
     matchLabels: {app.kubernetes.io/name: reloc}
   template:
@@ -52,14 +55,14 @@ spec:
             - {name: RELOC_PORT, value: "8000"}
             - {name: RELOC_GRPC_PORT, value: "50051"}
             - {name: RELOC_SCENES_DIR, value: /app/scene_maps}
-            - {name: RELOC_ONNX_THREADS, value: "2"}
-            - {name: RELOC_MAX_CONCURRENCY, value: "2"}
-            - {name: RELOC_MAX_QUEUE, value: "8"}
+            - {name: RELOC_ONNX_THREADS, value: "1"}
+            - {name: RELOC_MAX_CONCURRENCY, value: "1"}
+            - {name: RELOC_MAX_QUEUE, value: "4"}
             - {name: NUMBA_CACHE_DIR, value: /cache/numba}
             - {name: TMPDIR, value: /tmp}
           resources:
-            requests: {cpu: "2", memory: 512Mi}
-            limits: {cpu: "2", memory: 1Gi}
+            requests: {cpu: "1", memory: 512Mi}
+            limits: {cpu: "1", memory: 1Gi}
           startupProbe:  # first start: model warm-up, or a kernel compile on a new CPU model
             httpGet: {path: /health/ready, port: http}
             periodSeconds: 5

@@ -5,8 +5,8 @@ metadata:
   labels: {app.kubernetes.io/name: reloc}
 spec:
   scaleTargetRef: {apiVersion: apps/v1, kind: Deployment, name: reloc}
-  minReplicas: 2
-  maxReplicas: 10
+  minReplicas: 4
+  maxReplicas: 20
   metrics:
     - type: Resource
       resource:
