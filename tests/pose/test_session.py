@@ -106,7 +106,7 @@ def test_labels_swapped_in_every_frame_give_no_confident_wrong_alignment() -> No
 def test_a_session_up_turned_10_degrees_is_refused(seed: int) -> None:
     # One object a frame: no frame can be posed alone, so only the answer refined in six
     # degrees of freedom can show that the evidence wants another up.
-    views, frames, _, up = session(seed)
+    _, frames, _, up = session(seed)
     axis = np.cross(up, [1.0, 0.0, 0.0])
     turned = Rotation.from_rotvec(np.radians(10.0) * axis / np.linalg.norm(axis)).apply(up)
     assert align_session(frames, up).success

@@ -527,7 +527,7 @@ def _training_seconds(ctx: Context, name: str, seed: int = 0) -> int:
     from training.runs import read_metrics
 
     logged = read_metrics(_variant_work(ctx, name, seed) / "predictor")
-    return int(round(sum(float(m.get("seconds", 0.0)) for m in logged)))
+    return round(sum(float(m.get("seconds", 0.0)) for m in logged))
 
 
 def _variant_predictor(ctx: Context, name: str, scene: SceneMap, seed: int = 0

@@ -8,6 +8,7 @@ each table. Explanations are the ``why_different`` texts, which hold no measured
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -124,7 +125,7 @@ def _seeds(r: dict[str, Any], first: dict[str, Any] | None) -> list[str]:
              "frames (the paper's protocol: orientation known, no significance test).", "",
              "| seed | predicted median cm | inscribed median cm | predicted minus inscribed "
              "[95 %] | within 10 cm, predicted / inscribed | true boxes, predicted / "
-             "inscribed median cm | detector recall | recall at 640×480 |",
+             "inscribed median cm | detector recall | recall at 640x480 |",
              "|---:|---:|---:|---|---|---|---:|---:|"]
     gains = []
     for run in runs:
@@ -154,8 +155,9 @@ def _choice_seeds(r: dict[str, Any], first: dict[str, Any] | None) -> list[str]:
 
     ``first``: the ``ellipsoid_choice`` result (seed 0), the first row when present.
     """
-    runs = ([{"seed": 0, "variants": {v: m["predicted"] for v, m in first["variants"].items()
-                                      if v != "demo_predictor"}}] if first else [])
+    runs: list[dict[str, Any]] = (
+        [{"seed": 0, "variants": {v: m["predicted"] for v, m in first["variants"].items()
+                                  if v != "demo_predictor"}}] if first else [])
     runs += list(r["seeds"])
     keys = ("reprojection_within_5px", "position_within_5cm", "add_within_10pct")
     lines = ["Each variant's predictor retrained with other seeds, tested on the same mask "
@@ -174,6 +176,13 @@ def _choice_seeds(r: dict[str, Any], first: dict[str, Any] | None) -> list[str]:
         lines += ["", f"Within 5 px over {len(runs)} seeds, mean (sd): " + ", ".join(spread)
                   + "."]
     return lines
+
+
+#: The experiments retrained with more seeds: their table, and the experiment of seed 0.
+SEED_SECTIONS: dict[str, tuple[Callable[[dict[str, Any], dict[str, Any] | None], list[str]],
+                               str]] = {"near_far_hard_seeds": (_seeds, "near_far_hard"),
+                                        "ellipsoid_choice_seeds": (_choice_seeds,
+                                                                   "ellipsoid_choice")}
 
 
 def _new_configuration(r: dict[str, Any]) -> list[str]:
@@ -224,10 +233,9 @@ def _section(name: str, r: dict[str, Any], results: dict[str, dict[str, Any]]
             if isinstance(figures, dict)})
         lines += ["", "Volume of each ellipsoid over the reconstructed one (mean): " + ", ".join(
             f"{v} {r['variants'][v]['mean_volume_ratio']:.2f}" for v in r["variants"]) + "."]
-    elif name == "near_far_hard_seeds":
-        lines += _seeds(r, results.get("near_far_hard"))
-    elif name == "ellipsoid_choice_seeds":
-        lines += _choice_seeds(r, results.get("ellipsoid_choice"))
+    elif name in SEED_SECTIONS:
+        table, first = SEED_SECTIONS[name]
+        lines += table(r, results.get(first))
     elif name.startswith("near_far"):
         lines += _near_far(r)
     elif name == "box_noise":
