@@ -170,8 +170,8 @@ def _choice_seeds(r: dict[str, Any], first: dict[str, Any] | None) -> list[str]:
                   + " | ".join(_fmt(k, run["variants"][variant][k]) for k in keys) + " |"
                   for run in runs]
         if len(runs) > 1:
-            spread.append(f"{variant} {np.mean(values[keys[0]]):.1%} "
-                          f"(sd {np.std(values[keys[0]], ddof=1):.1%})")
+            spread.append(f"{variant} {_fmt(keys[0], float(np.mean(values[keys[0]])))} "
+                          f"(sd {_fmt(keys[0], float(np.std(values[keys[0]], ddof=1)))})")
     if spread:
         lines += ["", f"Within 5 px over {len(runs)} seeds, mean (sd): " + ", ".join(spread)
                   + "."]
