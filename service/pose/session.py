@@ -9,17 +9,22 @@ each see one or two objects — too few alone — give the alignment together.
 Hypotheses (:func:`align_session`):
 
 * with ``session_up`` (the session frame's up, e.g. ``[0, 1, 0]`` for ARKit): the alignment
-  keeps it, 4 degrees of freedom (a yaw about the map's up, and a translation). Every
-  ellipse–ellipsoid pair of every frame, with that frame's gravity (``session_up`` seen from
-  its camera), gives one alignment per yaw of :data:`~service.pose.solvers.gravity.YAW_GRID`
-  (P1E at each yaw, :func:`~service.pose.solvers.gravity.gravity_one_ellipse`);
+  keeps it, 4 degrees of freedom (a yaw about the map's up, and a translation). Two
+  ellipse–ellipsoid pairs of distinct objects, from any frames (a generalized camera), give
+  the yaw in closed form: each pair places its object in the session frame (P1E with that
+  frame's gravity, ``session_up`` seen from its camera), and the two objects' offset there
+  must turn onto their offset in the map (:func:`_two_pair_alignments`); P1E at that yaw then
+  places each pair's camera. Sessions without two such pairs fall back to every pair over
+  the yaw grid :data:`~service.pose.solvers.gravity.YAW_GRID`
+  (:func:`~service.pose.solvers.gravity.gravity_one_ellipse`);
 * without it, 6 degrees of freedom: each frame with two or more detections is posed on its
   own (P3P, P2E; no significance test) and lifted to the session.
 
 Every hypothesis is scored on every frame at once (a centre pre-score, then the exact
 ellipse IoU of the best :data:`EXACT` per hypothesis batch, summed over frames), the best is
 refined jointly on all frames' inliers (4 or 6 parameters, the level-set residuals of the
-single-frame refinement on 16 boundary points per ellipse), and it is answered only when:
+single-frame refinement on 16 boundary points per ellipse, by Levenberg–Marquardt on one
+compiled kernel), and it is answered only when:
 
 * its evidence over all frames is more than chance (:func:`session_log10_nfa`: the
   single-frame a-contrario test of :mod:`service.pose.significance` over the detections of
@@ -32,9 +37,10 @@ single-frame refinement on 16 boundary points per ellipse), and it is answered o
 * the same search with every label ignored finds no other assignment that fits clearly
   better (``labels_inconsistent``), and the frames flipped left-right do not fit clearly
   better either (``implausible_pose``: a mirrored session);
-* with ``session_up``, a free (6-degree) alignment that explains them better does not tilt
-  the session's up away from the map's by more than the tolerance of the gravity prior
-  (``prior_inconsistent``);
+* with ``session_up``, neither a free (6-degree) alignment that explains them better, nor
+  the answer refined in 6 degrees with a significant tilt, turns the session's up away from
+  the map's by more than the tolerance of the gravity prior (``prior_inconsistent``,
+  :func:`_up_contradicted`);
 * no frame that the alignment leaves without an inlier localizes on its own
   (``prior_inconsistent``: the tracker's pose of that frame contradicts its image).
 
