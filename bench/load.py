@@ -118,7 +118,7 @@ class Server:
 def run_point(server: Server, user: str, users: int, seconds: float) -> dict[str, Any]:
     """One locust run (or :func:`run_wrk`); the figures of the requests after the warm-up."""
     if user == WRK:
-        return run_wrk(server, users, seconds)
+        return run_wrk([server], users, seconds)
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "record.json"
         env = {**os.environ, "RELOC_BENCH_OUT": str(out),
@@ -166,34 +166,15 @@ def wrk_summary(url: str, users: int, seconds: float) -> dict[str, Any]:
     return summary
 
 
-def run_wrk(server: Server, users: int, seconds: float) -> dict[str, Any]:
-    """The point's REST frames from wrk (:func:`wrk_summary`) after :data:`WARM_UP_S` of it.
+def run_wrk(servers: list[Server], users: int, seconds: float) -> dict[str, Any]:
+    """A point's REST frames from wrk (:func:`wrk_summary`) after :data:`WARM_UP_S` of it.
 
-    The figures of :func:`run_point`. A second's pause before each run lets the previous
-    run's last frames, still queued, finish first.
+    The figures of :func:`run_point`. With several servers the connections are split
+    evenly, at once, as a balancer in front of that many server processes (or pods) would:
+    frames/s and server CPU summed over the servers, p50 the median of theirs, p99 the
+    largest. A second's pause before each run lets the previous run's last frames, still
+    queued, finish first.
     """
-    time.sleep(1.0)
-    wrk_summary(server.url, users, WARM_UP_S)
-    time.sleep(1.0)
-    cpu0, wall0 = _cpu_seconds(server.proc.pid), time.monotonic()
-    w = wrk_summary(server.url, users, seconds)
-    cpu = (_cpu_seconds(server.proc.pid) - cpu0) / (time.monotonic() - wall0)
-    errors = ([f"{w['other']} not localized"] if w["other"] else []) + (
-        [f"{w['socket_errors']} socket errors"] if w["socket_errors"] else [])
-    return {"user": WRK, "users": users, "requests": w["requests"],
-            "frames_per_s": w["localized"] / w["seconds"], "p50_ms": w["p50_ms"],
-            "p99_ms": w["p99_ms"], "shed_share": w["shed"] / max(w["requests"], 1),
-            "errors": errors, "server_cpu_cores": cpu}
-
-
-def run_wrk_across(servers: list[Server], users: int, seconds: float) -> dict[str, Any]:
-    """:func:`run_wrk` against several servers at once, the connections split evenly.
-
-    What a balancer in front of that many server processes (or pods) gives: frames/s and
-    server CPU summed over the servers, p50 the median of theirs, p99 the largest.
-    """
-    if len(servers) == 1:
-        return run_wrk(servers[0], users, seconds)
     share = users // len(servers)
     time.sleep(1.0)
     for server in servers:
@@ -226,7 +207,7 @@ def run_wrk_across(servers: list[Server], users: int, seconds: float) -> dict[st
 def scaled(rev: str, processes: int, seconds: float, rounds: int = 2) -> dict[str, Any]:
     """:func:`against` with ``processes`` server processes of each tree.
 
-    wrk's 8 connections are split among them (:func:`run_wrk_across`): one Python process
+    wrk's 8 connections are split among them (:func:`run_wrk`): one Python process
     holds its GIL and event loop alone, so a server scales out by processes (or pods).
     """
     with tempfile.TemporaryDirectory(prefix="bench-load-") as tmp:
@@ -237,7 +218,7 @@ def scaled(rev: str, processes: int, seconds: float, rounds: int = 2) -> dict[st
             for name, root in (("this", ROOT), (rev, Path(tmp))):
                 with contextlib.ExitStack() as stack:
                     servers = [stack.enter_context(Server({}, root)) for _ in range(processes)]
-                    one_round[name] = [run_wrk_across(servers, 8, seconds)]
+                    one_round[name] = [run_wrk(servers, 8, seconds)]
             rounds_out.append(one_round)
     ratios = {f"wrk x8, {processes} processes": float(np.median([
         r["this"][0]["frames_per_s"] / max(r[rev][0]["frames_per_s"], 1e-9)

@@ -23,8 +23,8 @@ Hypotheses (:func:`align_session`):
 Every hypothesis is scored on every frame at once (a centre pre-score, then the exact
 ellipse IoU of the best :data:`EXACT` per hypothesis batch, summed over frames), the best is
 refined jointly on all frames' inliers (4 or 6 parameters, the level-set residuals of the
-single-frame refinement on 16 boundary points per ellipse, by Levenberg–Marquardt on one
-compiled kernel), and it is answered only when:
+single-frame refinement on 16 boundary points per ellipse, evaluated by one compiled
+kernel), and it is answered only when:
 
 * its evidence over all frames is more than chance (:func:`session_log10_nfa`: the
   single-frame a-contrario test of :mod:`service.pose.significance` over the detections of
@@ -51,10 +51,10 @@ and a degree, inside the noise the refinement absorbs); they are not refined.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from service.geometry.rigid import Rigid3, basis_with_last, rotation_angle_deg
@@ -78,12 +78,7 @@ from service.pose.significance import (
     log10_tail,
     log10_tests,
 )
-from service.pose.solvers.gravity import (
-    YAW_GRID,
-    gravity_alignment,
-    gravity_one_ellipse,
-    yaw_rotations,
-)
+from service.pose.solvers.gravity import YAW_GRID, gravity_alignment, gravity_one_ellipse
 from service.pose.solvers.p1e import p1e_arrays
 from service.pose.types import (
     FailureReason,
@@ -468,8 +463,6 @@ def _hypotheses(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
     return np.concatenate(Rs), np.concatenate(ts), tests
 
 
-
-
 @dataclass(frozen=True)
 class _Placed:
     """Every usable pair of a session's frames, its object's centre placed in the session.
@@ -503,7 +496,7 @@ def _session_centres(data: _Frames, up_s: FloatArray) -> _Placed:
         p, S = f.problem, f.session_from_cam
         ell = p.ellipsoids[pairs[:, 1]]
         A, U = gravity_alignment(-(S.R.T @ up_s), p.up)
-        R_cw = yaw_rotations(np.zeros(1), A, U)[0]
+        R_cw = A @ U  # the yaw 0 of R_cw(ψ) = A Rz(ψ) U
         E, ok = p1e_arrays(R_cw.T, ell.center, ell.R, ell.axes,
                            p.pair_params(pairs).reshape(-1, 5), p.K)
         in_cam = (ell.center - E) @ R_cw.T  # (N, 3) the centres in the camera frame
@@ -516,7 +509,7 @@ def _session_centres(data: _Frames, up_s: FloatArray) -> _Placed:
         return _Placed(no, no, no, no, np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
     fr, r, d, o, cm, cs, z = (np.concatenate(column) for column in zip(*parts, strict=True))
     return _Placed(fr.astype(np.int64), r.astype(np.int64), d.astype(np.int64),
-                   o.astype(np.int64), cm.astype(float), cs.astype(float), z.astype(float))
+                   o.astype(np.int64), cm, cs, z)
 
 
 def _two_pair_alignments(data: _Frames, up_s: FloatArray, jitter: FloatArray
@@ -613,18 +606,6 @@ def _exact(data: _Frames, R: FloatArray, t: FloatArray, threshold: float
     return total, matches, ious
 
 
-def _rotations(v: FloatArray) -> FloatArray:
-    """Rotation matrices (P, 3, 3) of rotation vectors (P, 3) (Rodrigues' formula)."""
-    angle = np.linalg.norm(v, axis=1)
-    small = angle < 1e-12
-    k = v / np.where(small, 1.0, angle)[:, None]
-    K = np.zeros((len(v), 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
-    s, c = np.sin(angle)[:, None, None], (1 - np.cos(angle))[:, None, None]
-    return np.asarray(np.eye(3) + s * K + c * (K @ K), float)
-
-
 def _params_to_alignment(x: FloatArray, R0: FloatArray, t0: FloatArray,
                          axis: FloatArray | None) -> tuple[FloatArray, FloatArray]:
     """Alignments (P, 3, 3), (P, 3) from parameters (P, n), applied to (R0, t0).
@@ -634,56 +615,13 @@ def _params_to_alignment(x: FloatArray, R0: FloatArray, t0: FloatArray,
     """
     x = np.atleast_2d(x)
     if axis is not None:
-        return _rotations(x[:, :1] * axis) @ R0, t0 + x[:, 1:4]
-    return _rotations(x[:, :3]) @ R0, t0 + x[:, 3:6]
+        turn = Rotation.from_rotvec(x[:, :1] * axis).as_matrix()
+        return turn @ R0, t0 + x[:, 1:4]
+    return Rotation.from_rotvec(x[:, :3]).as_matrix() @ R0, t0 + x[:, 3:6]
 
 
 #: Forward-difference step of the joint refinement's Jacobian (rad, m).
 JACOBIAN_STEP = 1e-6
-#: The joint refinement stops after this many steps, or when a step lowers the cost by
-#: less than :data:`LM_TOLERANCE` of it (or moves the parameters by less than it).
-LM_ITERATIONS, LM_TOLERANCE = 100, 1e-10
-
-
-def levenberg_marquardt(values: Callable[[FloatArray], FloatArray], x0: FloatArray
-                        ) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Least squares ``min |r(x)|²`` by Levenberg–Marquardt (Marquardt's diagonal damping).
-
-    ``values(X)`` gives the residuals (P, m) of P parameter vectors (P, n) at once; each
-    step makes one such call, at the trial point and its n forward-difference neighbours
-    (:data:`JACOBIAN_STEP`), so the Jacobian comes with the residuals. Returns the
-    parameters (n,), their residuals (m,) and the Jacobian there (m, n).
-    """
-    n = len(x0)
-    step = JACOBIAN_STEP * np.eye(n)
-
-    def at(x: FloatArray) -> tuple[FloatArray, FloatArray]:
-        rows = values(np.vstack([x, x + step]))
-        return rows[0], ((rows[1:] - rows[0]) / JACOBIAN_STEP).T
-
-    x = np.asarray(x0, float)
-    r, J = at(x)
-    cost, damping = float(r @ r), 1e-3
-    for _ in range(LM_ITERATIONS):
-        A, g = J.T @ J, J.T @ r
-        try:
-            dx = -np.linalg.solve(A + damping * np.diag(np.maximum(np.diag(A), 1e-12)), g)
-        except np.linalg.LinAlgError:
-            break
-        r_new, J_new = at(x + dx)
-        new_cost = float(r_new @ r_new)
-        if new_cost < cost:
-            done = (cost - new_cost <= LM_TOLERANCE * cost
-                    or np.linalg.norm(dx) <= LM_TOLERANCE * (1.0 + np.linalg.norm(x)))
-            x, r, J, cost = x + dx, r_new, J_new, new_cost
-            damping = max(damping / 10, 1e-12)
-            if done:
-                break
-        else:
-            damping *= 10
-            if damping > 1e10:
-                break
-    return x, r, J
 
 
 def _refine(data: _Frames, R0: FloatArray, t0: FloatArray, matches: list[IntArray],
@@ -721,8 +659,19 @@ def _refine(data: _Frames, R0: FloatArray, t0: FloatArray, matches: list[IntArra
         return session_residuals(np.ascontiguousarray(R), np.ascontiguousarray(t), row_frame,
                                  S_R, S_t, K, centers, duals, frames, points, weight)
 
+    def jacobian(x: FloatArray) -> FloatArray:
+        X = np.vstack([x, x + JACOBIAN_STEP * np.eye(len(x))])
+        r = batch(X)
+        return np.asarray(((r[1:] - r[0]) / JACOBIAN_STEP).T)
+
+    def residuals(x: FloatArray) -> FloatArray:
+        return np.asarray(batch(x[None])[0], float)
+
     n = 4 if axis is not None else 6
-    x, r, jac = levenberg_marquardt(batch, np.zeros(n))
+    fit = least_squares(residuals, np.zeros(n), jac=jacobian, method="lm",
+                        x_scale=np.r_[[0.01] * (1 if axis is not None else 3), [0.01] * 3],
+                        max_nfev=200)
+    x, r, jac = fit.x, np.asarray(fit.fun, float), np.asarray(fit.jac, float)
     R, t = (v[0] for v in _params_to_alignment(x, R0, t0, axis))
     covariance = None
     dof = r.size - n
