@@ -37,10 +37,10 @@ kernel), and it is answered only when:
 * the same search with every label ignored finds no other assignment that fits clearly
   better (``labels_inconsistent``), and the frames flipped left-right do not fit clearly
   better either (``implausible_pose``: a mirrored session);
-* with ``session_up``, neither a free (6-degree) alignment that explains them better, nor
-  the answer refined in 6 degrees with a significant tilt, turns the session's up away from
-  the map's by more than the tolerance of the gravity prior (``prior_inconsistent``,
-  :func:`_up_contradicted`);
+* with ``session_up``, neither the answer refined in 6 degrees with a significant tilt, nor
+  (where that refinement leaves doubt) a free 6-degree alignment that explains them better,
+  turns the session's up away from the map's by more than the tolerance of the gravity
+  prior (``prior_inconsistent``, :func:`_up_contradicted`);
 * no frame that the alignment leaves without an inlier localizes on its own
   (``prior_inconsistent``: the tracker's pose of that frame contradicts its image).
 
@@ -145,6 +145,14 @@ RESIDUAL_CORRELATION = BOUNDARY_POINTS / 5
 TILT_CHI2 = 13.8
 #: Alignments closer than this (the last camera's centre, m; its rotation, deg) are the same.
 DISTINCT_M, DISTINCT_DEG = 0.05, 3.0
+#: With ``session_up``, hypotheses closer than this to the refined answer, before their own
+#: refinement, lie in its basin and are not tried as rivals: the two-pair search scatters its
+#: own alignment by a few cm and degrees (the jitter, the depths of the pairs). On 80 genuine
+#: sessions of the bundled maps, every one of the 197 rivals tried beyond 5 cm or 3 degrees
+#: refined back onto the answer (within 5 cm and 3°), 194 of them from within 10 cm and 6°.
+#: (Without ``session_up``, where frames posed alone give the hypotheses, a rival from within
+#: 10 cm and 6° did find a second alignment: the plain :data:`DISTINCT_M` radius stays.)
+NEIGHBOUR_M, NEIGHBOUR_DEG = 2 * DISTINCT_M, 2 * DISTINCT_DEG
 
 
 @dataclass(frozen=True, eq=False)
@@ -173,7 +181,8 @@ class SessionReport:
         ious: per frame, each detection's IoU with its match.
         num_inliers: inliers over all frames.
         mean_iou: their mean IoU.
-        log10_nfa: the session's significance (:func:`session_log10_nfa`).
+        log10_nfa: the session's significance (:func:`session_log10_nfa`); NaN where the
+            options turn the test off (``max_log10_nfa`` infinite).
         num_hypotheses: alignments scored.
         last_cam_from_map: the last frame's ``cam_from_map``: the alignment's, refined on
             that frame's own inliers with the alignment's orientation as a prior of
@@ -315,35 +324,43 @@ def _up_contradicted(data: _Frames, up_s: FloatArray, options: PoseOptions,
                      report: SessionReport) -> bool:
     """Whether the evidence wants another up than ``session_up``, clearly.
 
-    Two alignments free of ``session_up`` are tried: the free search (frames posed alone,
-    lifted), which refutes it when it scores ``labels_margin`` more (IoUs summed) and turns
-    the session's up farther than the gravity prior's tolerance from the map's; and the
-    answer itself refined in 6 degrees of freedom on its inliers (which finds the tilt of a
-    session of one object a frame, where no frame can be posed alone), which refutes it
-    when it turns the up farther than the tolerance and the turn is significant: beyond
-    :data:`TILT_CHI2` in its own covariance.
+    The answer is refined in 6 degrees of freedom on its inliers (which finds the tilt of a
+    session of one object a frame, where no frame can be posed alone): it refutes the up
+    when it turns it farther than the gravity prior's tolerance from the map's and the turn
+    is significant, beyond :data:`TILT_CHI2` in its own covariance. Where that leaves doubt
+    — a detection the answer does not explain, or a tilt beyond half the tolerance — the
+    free search (frames posed alone, lifted: :data:`CHECK_SEARCH`) runs too, and refutes it
+    when it scores ``labels_margin`` more (IoUs summed) and turns the session's up farther
+    than the tolerance. (An answer that explains every detection and stays upright when
+    freed leaves the free search only a second basin to find: on 960 generated sessions,
+    3 seeds × both bundled maps × the up exact or turned 10°, 20° or 60°, the verdicts were
+    those of running it always, and genuine sessions took 0.7 times as long.)
     """
     assert report.map_from_session is not None
     tolerance = max(5.0, 4.0 * options.gravity_sigma_deg)
     up_m = data.frames[0].problem.up / np.linalg.norm(data.frames[0].problem.up)
-    free = _align(data, None, replace(options, verify=False), CHECK_SEARCH)
-    if free.success and free.map_from_session is not None and \
-            free.mean_iou * free.num_inliers > \
-            report.mean_iou * report.num_inliers * (1 + options.labels_margin) and \
-            rotation_angle_deg(np.eye(3), _up_rotation(free.map_from_session.R @ up_s,
-                                                       up_m)) > tolerance:
-        return True
     R, t = report.map_from_session.R, report.map_from_session.t
     _, matches, _ = _exact(data, R[None], t[None], options.min_inlier_iou)
     fitted = _fit(data, R, t, [m[0] for m in matches], None, options)
-    if fitted is None or fitted[4] is None:
+    tilt_deg = math.inf
+    if fitted is not None and fitted[4] is not None:
+        R6, cov = fitted[0], fitted[4]
+        horizontal = np.eye(3) - np.outer(up_m, up_m)
+        turn = horizontal @ Rotation.from_matrix(R6 @ R.T).as_rotvec()  # the tilt, about a
+        spread = horizontal @ cov[:3, :3] @ horizontal  # horizontal axis
+        significance = float(turn @ np.linalg.pinv(spread, rcond=1e-9) @ turn)
+        tilt_deg = math.degrees(float(np.linalg.norm(turn)))
+        if tilt_deg > tolerance and significance > TILT_CHI2:
+            return True
+    unexplained = report.num_inliers < sum(f.problem.num_detections for f in data.frames)
+    if not unexplained and tilt_deg <= tolerance / 2:
         return False
-    R6, cov = fitted[0], fitted[4]
-    horizontal = np.eye(3) - np.outer(up_m, up_m)
-    turn = horizontal @ Rotation.from_matrix(R6 @ R.T).as_rotvec()  # the tilt, about a
-    spread = horizontal @ cov[:3, :3] @ horizontal  # horizontal axis
-    significance = float(turn @ np.linalg.pinv(spread, rcond=1e-9) @ turn)
-    return math.degrees(float(np.linalg.norm(turn))) > tolerance and significance > TILT_CHI2
+    free = _align(data, None, replace(options, verify=False), CHECK_SEARCH)
+    return bool(free.success and free.map_from_session is not None and
+                free.mean_iou * free.num_inliers >
+                report.mean_iou * report.num_inliers * (1 + options.labels_margin) and
+                rotation_angle_deg(np.eye(3), _up_rotation(free.map_from_session.R @ up_s,
+                                                           up_m)) > tolerance)
 
 
 def _tracker_contradicted(frames: list[SessionFrame], up_s: FloatArray | None,
@@ -742,7 +759,8 @@ def _align(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
     sample = 1 if up_s is not None else 3
     if k < sample + 1:
         return SessionReport.failure(FailureReason.INSUFFICIENT_EVIDENCE, H)
-    nfa = session_log10_nfa(data, R1, t1, m1, i1, sample, tests)
+    nfa = session_log10_nfa(data, R1, t1, m1, i1, sample, tests) if math.isfinite(
+        options.max_log10_nfa) else math.nan  # no test: the label-blind check's search
     if nfa > options.max_log10_nfa:
         return SessionReport.failure(FailureReason.INSUFFICIENT_EVIDENCE, H, nfa)
     if not _plausible(data, R1, t1, m1):
@@ -820,13 +838,15 @@ def _rival(data: _Frames, R: FloatArray, t: FloatArray, score: FloatArray, R1: F
     """Whether a distinct alignment, refined, misfits about as little as the winner."""
     last = data.frames[-1].session_from_cam
     centre = R1 @ last.t + t1
+    near_m, near_deg = (NEIGHBOUR_M, NEIGHBOUR_DEG) if axis is not None else (DISTINCT_M,
+                                                                              DISTINCT_DEG)
     order = np.argsort(-score)
     tried = 0
     for h in order:
         if score[h] <= 0 or tried >= 3:
             break
-        if (np.linalg.norm(R[h] @ last.t + t[h] - centre) < DISTINCT_M
-                and rotation_angle_deg(R[h], R1) < DISTINCT_DEG):
+        if (np.linalg.norm(R[h] @ last.t + t[h] - centre) < near_m
+                and rotation_angle_deg(R[h], R1) < near_deg):
             continue
         tried += 1
         _, matches, _ = _exact(data, R[h][None], t[h][None], options.min_inlier_iou)
