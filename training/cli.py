@@ -75,6 +75,9 @@ def register(sub: Any) -> None:
     det.add_argument("--zoom-min", type=float, default=dc.zoom_min,
                      help="smallest random zoom about an object (objects seen up to 1/ZOOM "
                      "times farther away than in the photos are trained on)")
+    det.add_argument("--no-balance", dest="balance", action="store_false",
+                     help="draw every frame equally often (by default a frame is drawn more "
+                     "often when it shows a label that few frames show)")
     det.set_defaults(func=_train_detector)
     demo = kinds.add_parser("demo", help="the bundled demo scene's models, from nothing",
                             formatter_class=HELP)
@@ -186,7 +189,7 @@ def _train_detector(args: argparse.Namespace) -> int:
     config = DetectorTrainConfig(args.dataset, args.map, args.epochs, w, h, batch=args.batch,
                                  lr=args.lr, val_every=args.val_every, seed=args.seed,
                                  arch=args.arch, min_epoch_items=args.min_epoch_items,
-                                 zoom_min=args.zoom_min)
+                                 zoom_min=args.zoom_min, balance=args.balance)
     return _finish(train_detector(config, args.output, not args.quiet),
                    args.output / "detector" / "model.onnx", args.allow_unfit)
 

@@ -23,6 +23,7 @@ from training.data.crops import ImageCache
 from training.data.detections import (
     DetectionSample,
     DetectionTargets,
+    balanced_pool,
     detection_samples,
     make_example,
 )
@@ -70,10 +71,12 @@ class DetectorTrainConfig:
     #: at 0.4, near held-out recall 0.868 against 0.912, so 0.4 stays the default.
     zoom_min: float = 0.4
     zoom_max: float = 2.5
+    #: Draw the frames of rare labels more often (:func:`training.data.detections.balanced_pool`).
+    balance: bool = True
 
     #: What settings added since meant for the runs written before them.
     LEGACY: ClassVar[dict[str, Any]] = {"arch": "centernet-small", "zoom_min": 0.4,
-                                        "zoom_max": 2.5}
+                                        "zoom_max": 2.5, "balance": False}
 
     @classmethod
     def from_json(cls, raw: dict[str, Any]) -> DetectorTrainConfig:
@@ -134,8 +137,11 @@ def train_detector(config: DetectorTrainConfig, output: Path, show_progress: boo
     size = (config.input_width, config.input_height)
     augment, cache = AugmentOptions(zoom=(config.zoom_min, config.zoom_max)), ImageCache()
 
+    pool = (balanced_pool(train_set, len(labels)) if config.balance
+            else np.arange(len(train_set)))
+
     def loss_of(rng: np.random.Generator, indices: np.ndarray) -> torch.Tensor:
-        items = [make_example(train_set[j], size, len(labels), rng, cache, augment)
+        items = [make_example(train_set[pool[j]], size, len(labels), rng, cache, augment)
                  for j in indices]
         x, heatmap, size_t, offset, mask = _batch(items)
         return detector_loss(net(x), heatmap, size_t, offset, mask)["total"]
@@ -145,7 +151,7 @@ def train_detector(config: DetectorTrainConfig, output: Path, show_progress: boo
                 f"precision {line['val_precision']:.3f}  {line['seconds']} s")
 
     opt = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=1e-4)
-    last = fit(output, net, opt, config.epochs, config.seed, len(train_set), config.batch,
+    last = fit(output, net, opt, config.epochs, config.seed, len(pool), config.batch,
                loss_of, lambda: evaluate(DetectorWithDecoding(net), val_set, config,
                                          len(labels), cache), describe, show_progress,
                config.min_epoch_items)

@@ -9,7 +9,7 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from training.data.detections import centernet_targets
+from training.data.detections import DetectionSample, balanced_pool, centernet_targets
 from training.export.onnx_export import export_detector
 from training.models.detector import (
     DetectorConfig,
@@ -92,3 +92,18 @@ def test_match_counts_is_one_to_one_and_per_class() -> None:
     # the second prediction duplicates a matched box; the third has the wrong class
     assert match_counts(pred, np.array([0, 0, 0, 0]), truth, classes) == (1, 4, 2)
     assert match_counts(pred[[0, 2]], np.array([0, 1]), truth, classes) == (2, 2, 2)
+
+
+def test_balanced_pool_repeats_a_rare_labels_frames() -> None:
+    def frame(*classes: int) -> DetectionSample:
+        return DetectionSample(Path("f.png"), np.zeros((len(classes), 4)),
+                               np.array(classes, np.int64))
+
+    # label 0 in 16 frames, label 1 in 1 (16 times rarer), label 2 nowhere; one empty frame
+    samples = [frame(0) for _ in range(15)] + [frame(0, 1), frame()]
+    pool = balanced_pool(samples, 3)
+    counts = np.bincount(pool, minlength=len(samples))
+    assert counts[15] == 4  # sqrt(16): the rare label's frame, though it also shows label 0
+    assert set(counts[:15]) == {1} and counts[16] == 1
+    assert sum(1 in samples[j].classes for j in pool) == 4
+    assert np.array_equal(balanced_pool([frame(), frame()], 3), [0, 1])

@@ -72,6 +72,27 @@ def detection_samples(dataset: Path | list[PosedImage], labels: list[str],
     return out
 
 
+def balanced_pool(samples: list[DetectionSample], num_classes: int) -> np.ndarray:
+    """Sample indices (M,) with each frame repeated for the rarest label it shows.
+
+    Repeat-factor sampling (Gupta et al., LVIS, 2019): a label in a share ``f`` of the
+    frames repeats its frames ``round(sqrt(f_max / f))`` times, ``f_max`` the share of the
+    most common label, a frame taking its rarest label's factor (frames without an object
+    once). An object a capture saw in 16 times fewer frames than the most common one (the
+    room's can: 8 of 250 near frames) is then drawn 4 times as often — each draw with its own
+    zoom, background and colours — instead of being nearly absent from the training.
+    """
+    shows = np.zeros((len(samples), num_classes), bool)
+    for i, s in enumerate(samples):
+        shows[i, s.classes] = True
+    share = shows.mean(axis=0)
+    if not share.any():
+        return np.arange(len(samples))
+    factor = np.where(share > 0, np.round(np.sqrt(share.max() / np.maximum(share, 1e-12))), 1)
+    repeats = np.where(shows, factor, 1.0).max(axis=1, initial=1.0).astype(int)
+    return np.repeat(np.arange(len(samples)), repeats)
+
+
 def make_example(sample: DetectionSample, size: tuple[int, int], num_classes: int,
                  rng: np.random.Generator | None, images: ImageCache,
                  augment: AugmentOptions | None = None) -> DetectionTargets:
