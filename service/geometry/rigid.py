@@ -8,6 +8,7 @@ matrices. scipy's ``Rotation`` does the conversions.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -27,11 +28,18 @@ def basis_with_last(axis: FloatArray) -> FloatArray:
     ``axis`` (3,) any non-zero length, normalized; e₁ is the first of x or y (whichever is
     farther from ``axis``) made orthogonal to it, e₂ = a × e₁.
     """
-    a = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
-    helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = helper - (helper @ a) * a
-    e1 /= np.linalg.norm(e1)
-    return np.stack([e1, np.cross(a, e1), a])
+    x, y, z = (float(v) for v in np.asarray(axis, dtype=float).reshape(3))
+    n = math.sqrt(x * x + y * y + z * z)
+    x, y, z = x / n, y / n, z / n
+    # e1 = helper - (helper · a) a, helper = x or y; plain floats: this runs per frame and
+    # per check, where numpy's per-call overhead on 3-vectors dominated.
+    if abs(x) < 0.9:
+        u, v, w = 1.0 - x * x, -x * y, -x * z
+    else:
+        u, v, w = -y * x, 1.0 - y * y, -y * z
+    m = math.sqrt(u * u + v * v + w * w)
+    u, v, w = u / m, v / m, w / m
+    return np.array([[u, v, w], [y * w - z * v, z * u - x * w, x * v - y * u], [x, y, z]])
 
 
 @dataclass(frozen=True)

@@ -415,12 +415,21 @@ def _mirror_fits_better(frames: list[SessionFrame], up_s: FloatArray | None,
     As for one frame (:func:`~service.pose.estimate.mirrored_problem`): a flipped
     alignment scoring ``labels_margin`` more and less likely by chance refuses the answer.
     """
-    flipped = [SessionFrame(mirrored_problem(f.problem), f.session_from_cam) for f in frames]
-    other = _align(_Frames.of(flipped, location), up_s, replace(options, verify=False),
-                   CHECK_SEARCH)
-    return (other.success and other.num_inliers * other.mean_iou
-            > report.num_inliers * report.mean_iou * (1 + options.labels_margin)
-            and other.log10_nfa < report.log10_nfa)
+    flipped = _Frames.of([SessionFrame(mirrored_problem(f.problem), f.session_from_cam)
+                          for f in frames], location)
+
+    def fits_better(other: SessionReport) -> bool:
+        return other.success and other.num_inliers * other.mean_iou > \
+            report.num_inliers * report.mean_iou * (1 + options.labels_margin)
+
+    # First without the significance test (the same alignment, its NFA not computed): the
+    # test only matters for a flipped alignment that fits better, which genuine sessions
+    # rarely have.
+    quick = replace(options, verify=False, max_log10_nfa=math.inf)
+    if not fits_better(_align(flipped, up_s, quick, CHECK_SEARCH)):
+        return False
+    other = _align(flipped, up_s, replace(options, verify=False), CHECK_SEARCH)
+    return fits_better(other) and other.log10_nfa < report.log10_nfa
 
 
 def _up_rotation(a: FloatArray, b: FloatArray) -> FloatArray:
