@@ -137,8 +137,10 @@ def test_the_demo_map_rebuilds_from_its_sources(tmp_path: Path) -> None:
     assert code == 0
     rebuilt, bundled = load_scene_map(out), load_scene_map(ROOT / "scene_maps" / "tabletop.json")
     np.testing.assert_allclose(rebuilt.ellipsoids.center, bundled.ellipsoids.center, atol=1e-9)
+    # shape matrices (m², diagonal ~2e-3): an AMD EPYC and an Intel Xeon differ by up to 1e-9
+    # in the off-diagonal entries after the refinement
     np.testing.assert_allclose(rebuilt.ellipsoids.shape_matrix(),
-                               bundled.ellipsoids.shape_matrix(), atol=1e-9)
+                               bundled.ellipsoids.shape_matrix(), rtol=1e-5, atol=1e-8)
     # The map is close to the objects the boxes came from (1 px box jitter).
     _, truth = tabletop.ground_truth()
     assert np.max(np.linalg.norm(bundled.ellipsoids.center - truth.center, axis=1)) < 0.01
