@@ -28,6 +28,7 @@ def test_quick_paper_run_writes_its_tables_and_resumes(tmp_path: Path) -> None:
     seeds = experiments["near_far_hard_seeds"]["seeds"]
     assert [r["seed"] for r in seeds] == [1, 2]
     assert all("recall" in r["detector_native"]["detector"] for r in seeds)
+    assert all(r["detector_balanced"] is True for r in seeds)  # the trainer's default
     choice = experiments["ellipsoid_choice_seeds"]["seeds"]
     assert [r["seed"] for r in choice] == [1, 2]
     assert all(set(r["variants"]) == {"reconstructed", "mesh_fit", "stretched_rotated"}

@@ -84,7 +84,8 @@ def _near_far(r: dict[str, Any]) -> list[str]:
               f"{det.get('precision', 0):.3f}; ellipse IoU on its boxes: predicted "
               f"{ell.get('predicted_iou') or 0:.3f}, inscribed "
               f"{ell.get('inscribed_iou') or 0:.3f}. The main rows are the paper's protocol "
-              "(orientation known, no significance test); `as served` has the test on."]
+              "(orientation known, no significance test); `as served` has the test on. "
+              + _sampling(r)]
     if det.get("by_size_px"):
         lines += ["", "Detector recall by box size (geometric-mean side, frame px): " + ", ".join(
             f"{band} {found}/{total}" for band, (found, total) in det["by_size_px"].items())
@@ -108,6 +109,13 @@ def _near_far(r: dict[str, Any]) -> list[str]:
     for setting, diffs in r.get("differences", {}).items():
         lines += _differences(diffs, f"{PREDICTED_MINUS_INSCRIBED}, {setting.strip('_')}")
     return lines
+
+
+def _sampling(r: dict[str, Any]) -> str:
+    """How the detector drew its training frames (runs before the setting: uniformly)."""
+    if r.get("detector_balanced"):
+        return "The detector drew rare labels' frames more often (repeat factors)."
+    return "The detector drew every frame equally often (before repeat-factor sampling)."
 
 
 def _num(value: float | None, spec: str = ".2f") -> str:

@@ -298,13 +298,21 @@ def near_far(output: Path, quick: bool, name: str, seed: int = 0) -> dict[str, A
     test_frames = [im for part in tests.values() for im in part]
     native = _native_detector(run, scene, test_frames, models)
     return {**_scenario(name, scene, models, tests), "splits": splits,
-            "detector_native": native,
+            "detector_native": native, "detector_balanced": _balanced(run),
             "elevation_deg": {"train": elevations_deg(scene, train),
                               "test": elevations_deg(scene, test_frames)},
             "objects": len(scene.objects),
             "labels": len(set(scene.category_id_to_label.values())),
             "trained_on": dataset.name, "training_seconds": trained, "seed": seed,
             "epochs": {"predictor": plan.predictor_epochs, "detector": plan.detector_epochs}}
+
+
+def _balanced(run: Path) -> bool:
+    """Whether the run's detector drew rare labels' frames more often (its ``config.json``)."""
+    from training.train_detector import DetectorTrainConfig
+
+    raw = json.loads((run / "detector" / "config.json").read_text())
+    return DetectorTrainConfig.from_json(raw).balance
 
 
 #: The captures' own resolution: the detector exported again at it (same weights).
@@ -349,8 +357,8 @@ HARD_SEEDS = (1, 2)
 def near_far_hard_seeds(ctx: Context) -> dict[str, Any]:
     """The hard scenario retrained with :data:`HARD_SEEDS`: each seed's headline rows."""
     keep = ("predicted", "inscribed", "predicted_true_boxes", "inscribed_true_boxes",
-            "detector", "detector_native", "ellipses", "differences", "training_seconds",
-            "seed", "splits")
+            "detector", "detector_native", "detector_balanced", "ellipses", "differences",
+            "training_seconds", "seed", "splits")
     runs = [near_far(ctx.output, ctx.quick, "near_far_hard", seed) for seed in HARD_SEEDS]
     return {"seeds": [{k: r[k] for k in keep if k in r} for r in runs],
             "splits": runs[0]["splits"],
