@@ -286,7 +286,9 @@ def markdown(results: dict[str, dict[str, Any]], quick: bool) -> str:
              "figures (its table numbers). `centre only` is the ablation: the predicted "
              "centre with the inscribed ellipse's axes and angle.", ""]
     for name, r in results.items():
-        lines += [f"## {name}", "", *_section(name, r, results), ""]
+        ran = r.get("machine")
+        where = [f"Run on {ran['cpu']}, {ran['date']}.", ""] if ran else []
+        lines += [f"## {name}", "", *where, *_section(name, r, results), ""]
     return "\n".join(lines)
 
 

@@ -6,7 +6,8 @@ second run skips those) and writes ``DIR/paper.json`` (``{"experiments": {NAME: 
 ``DIR/paper.md`` and PNG plots (``DIR/paper/*.png``, linked from ``paper.md`` as
 ``paper/...``, so that the three can be copied into ``bench/results/`` as they are).
 ``--quick`` uses a few frames: it checks the code, not the method. Every result holds its
-``splits`` (the train and test frame ids, disjoint).
+``splits`` (the train and test frame ids, disjoint) and the ``machine`` it ran on (results
+run before that field have none; ``paper.json``'s own ``machine`` is the last run's).
 """
 
 from __future__ import annotations
@@ -65,6 +66,7 @@ def run_paper(output: Path, quick: bool = False) -> dict[str, Any]:
         result = experiment(ctx)
         result.setdefault("splits", demo.demo_split(len(ctx.frames)))
         result["seconds"] = round(time.perf_counter() - t0, 1)
+        result["machine"] = _machine()  # the CPU changes between sessions
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(result, indent=2) + "\n")
         results[name] = result
