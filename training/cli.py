@@ -75,9 +75,9 @@ def register(sub: Any) -> None:
     det.add_argument("--zoom-min", type=float, default=dc.zoom_min,
                      help="smallest random zoom about an object (objects seen up to 1/ZOOM "
                      "times farther away than in the photos are trained on)")
-    det.add_argument("--no-balance", dest="balance", action="store_false",
-                     help="draw every frame equally often (by default a frame is drawn more "
-                     "often when it shows a label that few frames show)")
+    det.add_argument("--balance", action="store_true",
+                     help="draw a frame more often when it shows a label that few frames show "
+                     "(repeat factors: rarely seen objects are learned, at some precision)")
     det.set_defaults(func=_train_detector)
     demo = kinds.add_parser("demo", help="the bundled demo scene's models, from nothing",
                             formatter_class=HELP)

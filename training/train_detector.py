@@ -72,7 +72,10 @@ class DetectorTrainConfig:
     zoom_min: float = 0.4
     zoom_max: float = 2.5
     #: Draw the frames of rare labels more often (:func:`training.data.detections.balanced_pool`).
-    balance: bool = True
+    #: Off by default: on near_far_hard (3 seeds) it found the rare labels (bunny 32-36 of 60
+    #: instead of 0-16, can 6-10 of 34 instead of 0) but cost precision (640x480: 0.70 against
+    #: 0.78 on average) and the pose (predicted median 3.32 cm against 3.02).
+    balance: bool = False
 
     #: What settings added since meant for the runs written before them.
     LEGACY: ClassVar[dict[str, Any]] = {"arch": "centernet-small", "zoom_min": 0.4,

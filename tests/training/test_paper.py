@@ -24,11 +24,15 @@ def test_quick_paper_run_writes_its_tables_and_resumes(tmp_path: Path) -> None:
     assert set(experiments) == {"position_prior_2deg", "full_6dof", "box_noise", "mask_fit",
                                 "new_configuration", "ellipsoid_choice", "near_far_easy",
                                 "near_far_hard", "near_far_hard_seeds",
-                                "ellipsoid_choice_seeds"}
+                                "near_far_hard_balanced", "ellipsoid_choice_seeds"}
     seeds = experiments["near_far_hard_seeds"]["seeds"]
     assert [r["seed"] for r in seeds] == [1, 2]
     assert all("recall" in r["detector_native"]["detector"] for r in seeds)
-    assert all(r["detector_balanced"] is True for r in seeds)  # the trainer's default
+    assert all(r["detector_balanced"] is False for r in seeds)  # the trainer's default
+    balanced = experiments["near_far_hard_balanced"]["seeds"]
+    assert [r["seed"] for r in balanced] == [0, 1, 2]
+    assert all(r["detector_balanced"] is True for r in balanced)
+    assert "| 0 | balanced |" in (out / "paper.md").read_text()
     choice = experiments["ellipsoid_choice_seeds"]["seeds"]
     assert [r["seed"] for r in choice] == [1, 2]
     assert all(set(r["variants"]) == {"reconstructed", "mesh_fit", "stretched_rotated"}

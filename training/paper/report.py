@@ -112,10 +112,10 @@ def _near_far(r: dict[str, Any]) -> list[str]:
 
 
 def _sampling(r: dict[str, Any]) -> str:
-    """How the detector drew its training frames (runs before the setting: uniformly)."""
+    """How the detector drew its training frames (runs before the setting: equally often)."""
     if r.get("detector_balanced"):
         return "The detector drew rare labels' frames more often (repeat factors)."
-    return "The detector drew every frame equally often (before repeat-factor sampling)."
+    return "The detector drew every frame equally often (the trainer's default)."
 
 
 def _num(value: float | None, spec: str = ".2f") -> str:
@@ -158,6 +158,42 @@ def _seeds(r: dict[str, Any], first: dict[str, Any] | None) -> list[str]:
     return lines
 
 
+#: The labels the room's near capture shows least (the can in 8 of 250 frames, the bunny 16).
+RARE_LABELS = ("bunny", "can")
+
+
+def _balanced_seeds(r: dict[str, Any], results: dict[str, dict[str, Any]]) -> list[str]:
+    """The hard scenario with rare labels' frames drawn more often, beside equal draws.
+
+    The equal rows are the same seeds' ``near_far_hard`` and ``near_far_hard_seeds``.
+    """
+    plain = {0: results.get("near_far_hard")} | {
+        s["seed"]: s for s in (results.get("near_far_hard_seeds") or {}).get("seeds", [])}
+    lines = ["The hard scenario again, the detector drawing the frames of rare labels more "
+             "often (repeat factors, `reloc train detector --balance`), beside the same seed "
+             "with every frame drawn equally often (the rows above). Recall / precision at "
+             "320x240 and at 640x480; found of the far boxes of the rarest labels (at "
+             "320x240); the predicted median (the paper's protocol). Each run trains its own "
+             "predictor too: the pose column differs by both networks' training, the "
+             "detector columns by the detector's alone.", "",
+             "| seed | sampling | recall / precision | at 640x480 | "
+             + " | ".join(RARE_LABELS) + " | predicted median cm |",
+             "|---:|---|---|---|" + "---:|" * len(RARE_LABELS) + "---:|"]
+    for run in r["seeds"]:
+        for sampling, row in (("equal", plain.get(run["seed"])), ("balanced", run)):
+            if not row:
+                continue
+            d = row.get("detector") or {}
+            n = (row.get("detector_native") or {}).get("detector") or {}
+            rare = " | ".join("{}/{}".format(*d.get("by_label", {}).get(label, ["—", "—"]))
+                              for label in RARE_LABELS)
+            lines.append(f"| {run['seed']} | {sampling} | {_num(d.get('recall'), '.3f')} / "
+                         f"{_num(d.get('precision'), '.3f')} | "
+                         f"{_num(n.get('recall'), '.3f')} / {_num(n.get('precision'), '.3f')}"
+                         f" | {rare} | {_num(row['predicted']['median_position_cm'])} |")
+    return lines
+
+
 def _choice_seeds(r: dict[str, Any], first: dict[str, Any] | None) -> list[str]:
     """Each ellipsoid's predictor over training seeds: its predicted rates, then their spread.
 
@@ -187,10 +223,12 @@ def _choice_seeds(r: dict[str, Any], first: dict[str, Any] | None) -> list[str]:
 
 
 #: The experiments retrained with more seeds: their table, and the experiment of seed 0.
-SEED_SECTIONS: dict[str, tuple[Callable[[dict[str, Any], dict[str, Any] | None], list[str]],
-                               str]] = {"near_far_hard_seeds": (_seeds, "near_far_hard"),
-                                        "ellipsoid_choice_seeds": (_choice_seeds,
-                                                                   "ellipsoid_choice")}
+SEED_SECTIONS: dict[str, Callable[[dict[str, Any], dict[str, dict[str, Any]]], list[str]]] = {
+    "near_far_hard_seeds": lambda r, results: _seeds(r, results.get("near_far_hard")),
+    "ellipsoid_choice_seeds": lambda r, results: _choice_seeds(
+        r, results.get("ellipsoid_choice")),
+    "near_far_hard_balanced": lambda r, results: _balanced_seeds(r, results),
+}
 
 
 def _new_configuration(r: dict[str, Any]) -> list[str]:
@@ -242,8 +280,7 @@ def _section(name: str, r: dict[str, Any], results: dict[str, dict[str, Any]]
         lines += ["", "Volume of each ellipsoid over the reconstructed one (mean): " + ", ".join(
             f"{v} {r['variants'][v]['mean_volume_ratio']:.2f}" for v in r["variants"]) + "."]
     elif name in SEED_SECTIONS:
-        table, first = SEED_SECTIONS[name]
-        lines += table(r, results.get(first))
+        lines += SEED_SECTIONS[name](r, results)
     elif name.startswith("near_far"):
         lines += _near_far(r)
     elif name == "box_noise":

@@ -153,11 +153,12 @@ def annotated_sets(root: Path, scene: SceneMap, captures: dict[str, Path]) -> di
     return out
 
 
-def train_models(run: Path, dataset: Path, map_path: Path, plan: RoomPlan, seed: int = 0
-                 ) -> dict[str, Path]:
+def train_models(run: Path, dataset: Path, map_path: Path, plan: RoomPlan, seed: int = 0,
+                 balance: bool = False) -> dict[str, Path]:
     """Train (or resume) a predictor and a detector on ``dataset``; their ONNX files.
 
-    ``seed``: both trainings' (initial weights, batches, augmentation).
+    ``seed``: both trainings' (initial weights, batches, augmentation); ``balance``: the
+    detector draws rare labels' frames more often (``DetectorTrainConfig.balance``).
     """
     from training.train_detector import DetectorTrainConfig, train_detector
     from training.train_predictor import PredictorConfig, train_predictor
@@ -171,7 +172,7 @@ def train_models(run: Path, dataset: Path, map_path: Path, plan: RoomPlan, seed:
                         run / "predictor", show_progress=False)
     if not detector.exists():
         dconf = DetectorTrainConfig(str(dataset), str(map_path), plan.detector_epochs,
-                                    val_every=VAL_EVERY, seed=seed)
+                                    val_every=VAL_EVERY, seed=seed, balance=balance)
         train_detector(dconf if plan.min_epoch_items else replace(dconf, min_epoch_items=0),
                        run / "detector", show_progress=False)
     return {"predictor": predictor, "detector": detector}
@@ -260,11 +261,13 @@ def _shows_an_object(im: PosedImage) -> bool:
     return any(seen_whole(a) for a in im.annotations)
 
 
-def near_far(output: Path, quick: bool, name: str, seed: int = 0) -> dict[str, Any]:
+def near_far(output: Path, quick: bool, name: str, seed: int = 0, balance: bool = False
+             ) -> dict[str, Any]:
     """One WatchPose scenario (``near_far_easy`` or ``near_far_hard``), trained as needed.
 
     ``seed`` > 0 trains another pair of models (``DIR/room/NAME_seedN/``) on the same
-    frames, tested on the same frames: the spread that training alone gives.
+    frames, tested on the same frames: the spread that training alone gives. ``balance``:
+    the detector draws rare labels' frames more often (``DIR/room/NAME_balanced...``).
     """
     from service.inference.detector import Detector
     from service.inference.predictor import EllipsePredictor
@@ -286,8 +289,9 @@ def near_far(output: Path, quick: bool, name: str, seed: int = 0) -> dict[str, A
                       if name == "near_far_easy" else (sets["near"], {"far": far}))
     tests = {capture: [im for im in frames if _shows_an_object(im)]
              for capture, frames in tests.items()}
-    run = root / (name if not seed else f"{name}_seed{seed}")
-    paths = train_models(run, dataset, map_path, plan, seed)
+    stem = f"{name}_balanced" if balance else name
+    run = root / (stem if not seed else f"{stem}_seed{seed}")
+    paths = train_models(run, dataset, map_path, plan, seed, balance)
     models = SceneModels(Detector(paths["detector"]), EllipsePredictor(paths["predictor"]))
     trained = {kind: round(sum(m.get("seconds", 0.0) for m in read_metrics(run / kind)))
                for kind in ("predictor", "detector")}
@@ -354,13 +358,31 @@ def near_far_hard(ctx: Context) -> dict[str, Any]:
 HARD_SEEDS = (1, 2)
 
 
+#: What each seed's row of the hard scenario's seed experiments keeps.
+SEED_KEEP = ("predicted", "inscribed", "predicted_true_boxes", "inscribed_true_boxes",
+             "detector", "detector_native", "detector_balanced", "ellipses", "differences",
+             "training_seconds", "seed", "splits")
+
+
 def near_far_hard_seeds(ctx: Context) -> dict[str, Any]:
     """The hard scenario retrained with :data:`HARD_SEEDS`: each seed's headline rows."""
-    keep = ("predicted", "inscribed", "predicted_true_boxes", "inscribed_true_boxes",
-            "detector", "detector_native", "detector_balanced", "ellipses", "differences",
-            "training_seconds", "seed", "splits")
     runs = [near_far(ctx.output, ctx.quick, "near_far_hard", seed) for seed in HARD_SEEDS]
-    return {"seeds": [{k: r[k] for k in keep if k in r} for r in runs],
+    return _seed_rows(runs)
+
+
+def near_far_hard_balanced(ctx: Context) -> dict[str, Any]:
+    """The hard scenario, rare labels' frames drawn more often, seed 0 and :data:`HARD_SEEDS`.
+
+    Does the detector then find the objects the near capture seldom shows?
+    """
+    runs = [near_far(ctx.output, ctx.quick, "near_far_hard", seed, balance=True)
+            for seed in (0, *HARD_SEEDS)]
+    return _seed_rows(runs)
+
+
+def _seed_rows(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """``seeds``: each run's :data:`SEED_KEEP` rows; the splits and the summed training."""
+    return {"seeds": [{k: r[k] for k in SEED_KEEP if k in r} for r in runs],
             "splits": runs[0]["splits"],
             "training_seconds": {kind: sum(r["training_seconds"][kind] for r in runs)
                                  for kind in ("predictor", "detector")}}

@@ -30,6 +30,7 @@ EXPERIMENTS: dict[str, Callable[[Context], dict[str, Any]]] = {
     "new_configuration": demo.new_configuration,
     "near_far_easy": room.near_far_easy, "near_far_hard": room.near_far_hard,
     "near_far_hard_seeds": room.near_far_hard_seeds,
+    "near_far_hard_balanced": room.near_far_hard_balanced,
     "ellipsoid_choice": demo.ellipsoid_choice,
     "ellipsoid_choice_seeds": demo.ellipsoid_choice_seeds,
 }
