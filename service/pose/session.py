@@ -140,6 +140,12 @@ CHECK_SEARCH = _Search(np.zeros(1), 2)
 #: noise: the refinement's covariance (from its residuals, as if independent) is scaled by
 #: this.
 RESIDUAL_CORRELATION = BOUNDARY_POINTS / 5
+#: The refinement's covariance is cluster-robust (per inlier ellipse) from this many ellipses
+#: per parameter on (:func:`_covariance`). On 160 generated sessions with ``session_up`` (both
+#: maps, 2 seeds) the last camera's error over ``position_std_m`` fell from a median 2.54 to
+#: 1.82 (its rotation's over ``orientation_std_deg`` from 2.0 to 1.46) against the
+#: residuals-times-16/5 estimate; from 2 ellipses per parameter on, 2.06 and 1.61.
+CLUSTER_MIN = 1
 #: A tilt of ``session_up`` beyond this squared Mahalanobis distance (two degrees of
 #: freedom: p = 0.001) in the 6-degree refinement is significant.
 TILT_CHI2 = 13.8
@@ -699,13 +705,33 @@ def _refine(data: _Frames, R0: FloatArray, t0: FloatArray, matches: list[IntArra
                         max_nfev=200)
     x, r, jac = fit.x, np.asarray(fit.fun, float), np.asarray(fit.jac, float)
     R, t = (v[0] for v in _params_to_alignment(x, R0, t0, axis))
-    covariance = None
-    dof = r.size - n
-    if dof > 0:
-        JtJ = jac.T @ jac
-        if np.linalg.cond(JtJ) < 1e12:
-            covariance = np.linalg.inv(JtJ) * float(r @ r) / dof * RESIDUAL_CORRELATION
-    return R, t, covariance
+    return R, t, _covariance(jac, r, len(rows))
+
+
+def _covariance(jac: FloatArray, r: FloatArray, ellipses: int) -> FloatArray | None:
+    """(n, n) covariance of the refined parameters from the Jacobian (m, n) and residuals (m,).
+
+    The residuals come in blocks of :data:`BOUNDARY_POINTS` per inlier ellipse, correlated
+    within a block (one ellipse's error moves all its points). With at least
+    :data:`CLUSTER_MIN` × n ellipses: the cluster-robust (sandwich) estimate over those
+    blocks, ``B (Σ_k J_kᵀ r_k r_kᵀ J_k) B`` with ``B = (JᵀJ)⁻¹`` and the small-sample factor
+    ``G/(G-1) · (m-1)/(m-n)``; with fewer (the estimate then lacks ranks): the residuals'
+    spread as if independent, times :data:`RESIDUAL_CORRELATION`. None when singular. (The
+    tracker's drift is in neither: the answer's spread stays below its error, see
+    ``docs/benchmarks.md``.)
+    """
+    m, n = jac.shape
+    if m <= n:
+        return None
+    JtJ = jac.T @ jac
+    if np.linalg.cond(JtJ) >= 1e12:
+        return None
+    bread = np.linalg.inv(JtJ)
+    if ellipses < CLUSTER_MIN * n:
+        return np.asarray(bread * float(r @ r) / (m - n) * RESIDUAL_CORRELATION)
+    blocks = (jac * r[:, None]).reshape(ellipses, BOUNDARY_POINTS, n).sum(axis=1)  # (G, n)
+    factor = ellipses / (ellipses - 1) * (m - 1) / (m - n)
+    return np.asarray(bread @ (blocks.T @ blocks) @ bread * factor)
 
 
 def session_log10_nfa(data: _Frames, R: FloatArray, t: FloatArray, matches: list[IntArray],
