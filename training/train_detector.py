@@ -79,7 +79,7 @@ class DetectorTrainConfig:
 
     #: What settings added since meant for the runs written before them.
     LEGACY: ClassVar[dict[str, Any]] = {"arch": "centernet-small", "zoom_min": 0.4,
-                                        "zoom_max": 2.5, "balance": False}
+                                        "zoom_max": 2.5}
 
     @classmethod
     def from_json(cls, raw: dict[str, Any]) -> DetectorTrainConfig:

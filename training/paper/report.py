@@ -227,7 +227,7 @@ SEED_SECTIONS: dict[str, Callable[[dict[str, Any], dict[str, dict[str, Any]]], l
     "near_far_hard_seeds": lambda r, results: _seeds(r, results.get("near_far_hard")),
     "ellipsoid_choice_seeds": lambda r, results: _choice_seeds(
         r, results.get("ellipsoid_choice")),
-    "near_far_hard_balanced": lambda r, results: _balanced_seeds(r, results),
+    "near_far_hard_balanced": _balanced_seeds,
 }
 
 

@@ -302,21 +302,13 @@ def near_far(output: Path, quick: bool, name: str, seed: int = 0, balance: bool 
     test_frames = [im for part in tests.values() for im in part]
     native = _native_detector(run, scene, test_frames, models)
     return {**_scenario(name, scene, models, tests), "splits": splits,
-            "detector_native": native, "detector_balanced": _balanced(run),
+            "detector_native": native, "detector_balanced": balance,
             "elevation_deg": {"train": elevations_deg(scene, train),
                               "test": elevations_deg(scene, test_frames)},
             "objects": len(scene.objects),
             "labels": len(set(scene.category_id_to_label.values())),
             "trained_on": dataset.name, "training_seconds": trained, "seed": seed,
             "epochs": {"predictor": plan.predictor_epochs, "detector": plan.detector_epochs}}
-
-
-def _balanced(run: Path) -> bool:
-    """Whether the run's detector drew rare labels' frames more often (its ``config.json``)."""
-    from training.train_detector import DetectorTrainConfig
-
-    raw = json.loads((run / "detector" / "config.json").read_text())
-    return DetectorTrainConfig.from_json(raw).balance
 
 
 #: The captures' own resolution: the detector exported again at it (same weights).
