@@ -78,6 +78,9 @@ def register(sub: Any) -> None:
     det.add_argument("--balance", action="store_true",
                      help="draw a frame more often when it shows a label that few frames show "
                      "(repeat factors: rarely seen objects are learned, at some precision)")
+    det.add_argument("--mosaic", type=float, default=dc.mosaic,
+                     help="share of training examples made of four frames in a 2x2 mosaic "
+                     "(objects smaller, as seen from farther away, among real neighbours)")
     det.set_defaults(func=_train_detector)
     demo = kinds.add_parser("demo", help="the bundled demo scene's models, from nothing",
                             formatter_class=HELP)
@@ -189,7 +192,8 @@ def _train_detector(args: argparse.Namespace) -> int:
     config = DetectorTrainConfig(args.dataset, args.map, args.epochs, w, h, batch=args.batch,
                                  lr=args.lr, val_every=args.val_every, seed=args.seed,
                                  arch=args.arch, min_epoch_items=args.min_epoch_items,
-                                 zoom_min=args.zoom_min, balance=args.balance)
+                                 zoom_min=args.zoom_min, balance=args.balance,
+                                 mosaic=args.mosaic)
     return _finish(train_detector(config, args.output, not args.quiet),
                    args.output / "detector" / "model.onnx", args.allow_unfit)
 

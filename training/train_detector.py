@@ -26,6 +26,7 @@ from training.data.detections import (
     balanced_pool,
     detection_samples,
     make_example,
+    make_mosaic,
 )
 from training.evaluate import match_boxes
 from training.export.onnx_export import export_detector
@@ -76,10 +77,14 @@ class DetectorTrainConfig:
     #: instead of 0-16, can 6-10 of 34 instead of 0) but cost precision (640x480: 0.70 against
     #: 0.78 on average) and the pose (predicted median 3.32 cm against 3.02).
     balance: bool = False
+    #: The share of examples that are a mosaic of four frames
+    #: (:func:`training.data.detections.make_mosaic`): objects at a quarter to three quarters
+    #: of their zoomed size, among real neighbours.
+    mosaic: float = 0.0
 
     #: What settings added since meant for the runs written before them.
     LEGACY: ClassVar[dict[str, Any]] = {"arch": "centernet-small", "zoom_min": 0.4,
-                                        "zoom_max": 2.5}
+                                        "zoom_max": 2.5, "mosaic": 0.0}
 
     @classmethod
     def from_json(cls, raw: dict[str, Any]) -> DetectorTrainConfig:
@@ -143,9 +148,16 @@ def train_detector(config: DetectorTrainConfig, output: Path, show_progress: boo
     pool = (balanced_pool(train_set, len(labels)) if config.balance
             else np.arange(len(train_set)))
 
+    def example(rng: np.random.Generator, j: int) -> DetectionTargets:
+        """The training example of pool item ``j``: a mosaic with it, or it alone."""
+        if config.mosaic > 0 and rng.random() < config.mosaic:
+            others = rng.integers(len(pool), size=3)
+            return make_mosaic([train_set[pool[k]] for k in (j, *others)], size, len(labels),
+                               rng, cache, augment)
+        return make_example(train_set[pool[j]], size, len(labels), rng, cache, augment)
+
     def loss_of(rng: np.random.Generator, indices: np.ndarray) -> torch.Tensor:
-        items = [make_example(train_set[pool[j]], size, len(labels), rng, cache, augment)
-                 for j in indices]
+        items = [example(rng, int(j)) for j in indices]
         x, heatmap, size_t, offset, mask = _batch(items)
         return detector_loss(net(x), heatmap, size_t, offset, mask)["total"]
 

@@ -4,12 +4,20 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 import onnxruntime as ort
 import pytest
 import torch
 
-from training.data.detections import DetectionSample, balanced_pool, centernet_targets
+from training.data.augment import AugmentOptions
+from training.data.crops import ImageCache
+from training.data.detections import (
+    DetectionSample,
+    balanced_pool,
+    centernet_targets,
+    make_mosaic,
+)
 from training.export.onnx_export import export_detector
 from training.models.detector import (
     DetectorConfig,
@@ -107,3 +115,32 @@ def test_balanced_pool_repeats_a_rare_labels_frames() -> None:
     assert set(counts[:15]) == {1} and counts[16] == 1
     assert sum(1 in samples[j].classes for j in pool) == 4
     assert np.array_equal(balanced_pool([frame(), frame()], 3), [0, 1])
+
+
+def test_a_mosaic_keeps_each_object_where_its_pixels_land(tmp_path: Path) -> None:
+    """Four frames, each one white square on black: every target box lies on white pixels,
+    and the objects come out smaller than letterboxing a frame alone would make them."""
+    samples = []
+    for k in range(4):
+        frame = np.zeros((240, 320, 3), np.uint8)
+        x, y = 60 + 40 * k, 50 + 30 * k
+        frame[y:y + 40, x:x + 40] = 255
+        path = tmp_path / f"{k}.png"
+        cv2.imwrite(str(path), frame)
+        samples.append(DetectionSample(path, np.array([[x - 0.5, y - 0.5, x + 39.5, y + 39.5]]),
+                                       np.array([k], np.int64)))
+    still = AugmentOptions(p=0.0, p_degrade=0.0, zoom=(1.0, 1.0))
+    sizes, found = [], set()
+    for seed in range(10):
+        t = make_mosaic(samples, (320, 240), 4, np.random.default_rng(seed), ImageCache(),
+                        still)
+        assert t.image.shape == (240, 320, 3) and len(t.boxes) == len(t.classes) <= 4
+        for box, label in zip(t.boxes, t.classes, strict=True):
+            c = np.round((box[:2] + box[2:]) / 2).astype(int)
+            assert 0 <= c[0] < 320 and 0 <= c[1] < 240
+            assert t.image[c[1], c[0]].min() > 200, "the box's centre is not on its square"
+            sizes.append(box[2] - box[0])
+            found.add(int(label))
+        assert t.mask.sum() == len(t.boxes)
+    assert found == {0, 1, 2, 3}
+    assert 0.2 * 40 < np.median(sizes) < 0.8 * 40

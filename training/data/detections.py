@@ -110,6 +110,42 @@ def make_example(sample: DetectionSample, size: tuple[int, int], num_classes: in
                              num_classes)
 
 
+def make_mosaic(samples: list[DetectionSample], size: tuple[int, int], num_classes: int,
+                rng: np.random.Generator, images: ImageCache, augment: AugmentOptions
+                ) -> DetectionTargets:
+    """Four frames in the four cells of a random 2×2 split of the input (YOLOv4's mosaic).
+
+    The split point falls in the middle half of the input; each frame is letterboxed into
+    its cell and zoomed about one of its objects there (:func:`random_zoom` over the cell),
+    so its objects come out at a cell's scale: 0.25-0.75 of a whole-input frame's, the sizes
+    of objects seen from farther away, among real neighbours rather than a blank border.
+    A cell keeps the objects whose box centre it holds; the rest of a cell is the random
+    background. Then the photometric changes, over the whole input.
+
+    ``samples``: 4 frames (the first is the one the epoch drew).
+    """
+    W, H = size
+    cx, cy = int(rng.uniform(0.25, 0.75) * W), int(rng.uniform(0.25, 0.75) * H)
+    canvas = random_background(rng, size)
+    cells = ((0, 0, cx, cy), (cx, 0, W, cy), (0, cy, cx, H), (cx, cy, W, H))
+    all_boxes, all_classes = [], []
+    for sample, (x0, y0, x1, y1) in zip(samples, cells, strict=True):
+        cell = (x1 - x0, y1 - y0)
+        rgb = np.ascontiguousarray(images(sample.image)[:, :, ::-1])
+        A = letterbox_matrix(rgb.shape[1], rgb.shape[0], cell)
+        boxes = map_boxes(sample.boxes, A)
+        A = random_zoom(rng, cell, (boxes[:, :2] + boxes[:, 2:]) / 2, augment) @ A
+        canvas[y0:y1, x0:x1] = warp_onto(rgb, A, np.ascontiguousarray(canvas[y0:y1, x0:x1]))
+        boxes = map_boxes(sample.boxes, A)
+        centres = (boxes[:, :2] + boxes[:, 2:]) / 2
+        inside = np.all((centres >= 0) & (centres < cell), axis=1)
+        all_boxes.append(boxes[inside] + (x0, y0, x0, y0))
+        all_classes.append(sample.classes[inside])
+    image = photometric(rng, canvas, augment)
+    return centernet_targets(image, np.concatenate(all_boxes).reshape(-1, 4),
+                             np.concatenate(all_classes).astype(np.int64), size, num_classes)
+
+
 def warp_onto(image: np.ndarray, A: FloatArray, background: np.ndarray) -> np.ndarray:
     """``image`` (h, w, 3) resampled through the axis-aligned map ``A`` onto ``background``.
 
