@@ -44,8 +44,11 @@ kernel), and it is answered only when:
 * no frame that the alignment leaves without an inlier localizes on its own
   (``prior_inconsistent``: the tracker's pose of that frame contradicts its image).
 
-The tracker's poses are trusted as given (their drift over a window of 16 frames is a few cm
-and a degree, inside the noise the refinement absorbs); they are not refined.
+The answer that passed every test is refined once more with the tracker's drift
+(:func:`_refine_with_drift`): every earlier frame's session pose gets a small correction
+under a random-walk prior, the last frame's staying the reference, so that the frames' drift
+neither tilts the alignment's yaw nor hides from its spread. The checks compare rigid fits
+(the tracker's poses as given, recent frames weighing more).
 """
 
 from __future__ import annotations
@@ -104,6 +107,16 @@ DRIFT_SIGMA_DEG = 1.0
 #: the tracker's drift over a window; farther is a frame of one or two small ellipses
 #: sliding along its depth, which its own IoU cannot tell from the truth.
 DRIFT_SHIFT_M = 0.05
+#: The tracker's drift per frame, 1 sigma per axis, of :func:`_refine_with_drift`'s
+#: random-walk prior: a third of the contract's design point (drift up to 1 cm and 0.5° per
+#: frame, docs/conventions.md "AR sessions"), the spread per axis of a step of uniform length
+#: up to those in a random direction.
+DRIFT_STEP_M, DRIFT_STEP_DEG = 0.01 / 3, 0.5 / 3
+#: Damped Gauss-Newton steps of :func:`_refine_with_drift` at most (it starts at the rigid
+#: fit's optimum, which the corrections move little).
+DRIFT_ITERATIONS = 4
+#: ... and stops once a step lowers the cost by less than this share.
+DRIFT_TOLERANCE = 1e-3
 #: The label-blind check runs up to this many (detection, object) pairs over a session.
 MAX_BLIND_PAIRS = 300
 #: Two pairs whose objects' offsets, in the map and as their frames place them in the
@@ -301,7 +314,7 @@ def align_session(frames: list[SessionFrame], session_up: FloatArray | None = No
     if sum(len(p) for p in data.pairs) == 0:
         return SessionReport.failure(FailureReason.NO_OBJECTS_DETECTED if not any(
             f.problem.num_detections for f in frames) else FailureReason.TOO_FEW_CORRESPONDENCES)
-    report = _align(data, up_s, options)
+    report = _align(data, up_s, options, drift=True)
     if report.success and location is not None and report.last_cam_from_map is not None and \
             np.linalg.norm(report.last_cam_from_map.inverse().t - location.position) > \
             location.radius_m:
@@ -656,6 +669,63 @@ def _params_to_alignment(x: FloatArray, R0: FloatArray, t0: FloatArray,
 JACOBIAN_STEP = 1e-6
 
 
+@dataclass(frozen=True)
+class _Rows:
+    """The inlier ellipses of a refinement, as the compiled residual kernel takes them.
+
+    Row ``k`` is one inlier of frame ``frame[k]``: its matched ellipsoid (``centers`` (n, 3),
+    ``duals`` (n, 4, 4), ``frames`` (n, 3, 3)) and the detection's boundary points
+    (``points`` (n, T, 2)); ``S_R``/``S_t`` (F, 3, 3)/(F, 3) are the frames'
+    ``session_from_cam`` and ``K`` (F, 3, 3) their intrinsics.
+    """
+
+    frame: IntArray
+    centers: FloatArray
+    duals: FloatArray
+    frames: FloatArray
+    points: FloatArray
+    S_R: FloatArray
+    S_t: FloatArray
+    K: FloatArray
+
+    @classmethod
+    def of(cls, data: _Frames, matches: list[IntArray]) -> _Rows | None:
+        """The rows of every frame's inliers (``matches`` >= 0); None when there are none."""
+        angles = np.linspace(0.0, 2 * np.pi, BOUNDARY_POINTS, endpoint=False)
+        pts, rows = [], []
+        for i, (f, m) in enumerate(zip(data.frames, matches, strict=True)):
+            for d in np.flatnonzero(m >= 0):
+                e = f.problem.pair_ellipse(np.array([[d, m[d]]]))
+                pts.append(e.points(angles)[0])
+                rows.append((i, int(m[d])))
+        if not rows:
+            return None
+        scorers = [data.scorers[i] for i, _ in rows]
+        objects = [obj for _, obj in rows]
+
+        def gather(name: str) -> FloatArray:
+            return np.ascontiguousarray([getattr(sc, name)[o] for sc, o in
+                                         zip(scorers, objects, strict=True)], dtype=float)
+
+        return cls(np.array([i for i, _ in rows], np.int64), gather("centers"),
+                   gather("duals"), gather("frames"),
+                   np.ascontiguousarray(np.stack(pts), dtype=float),
+                   np.ascontiguousarray([f.session_from_cam.R for f in data.frames], float),
+                   np.ascontiguousarray([f.session_from_cam.t for f in data.frames], float),
+                   np.ascontiguousarray([f.problem.K for f in data.frames], dtype=float))
+
+    def residuals(self, R: FloatArray, t: FloatArray, weight: FloatArray,
+                  S_R: FloatArray | None = None, S_t: FloatArray | None = None) -> FloatArray:
+        """Residuals (H, n·T) under alignments (H, 3, 3), (H, 3) (:func:`session_residuals`).
+
+        ``S_R``/``S_t``: the frames' session poses, when not the given ones.
+        """
+        return np.asarray(session_residuals(
+            np.ascontiguousarray(R), np.ascontiguousarray(t), self.frame,
+            self.S_R if S_R is None else S_R, self.S_t if S_t is None else S_t, self.K,
+            self.centers, self.duals, self.frames, self.points, weight))
+
+
 def _refine(data: _Frames, R0: FloatArray, t0: FloatArray, matches: list[IntArray],
             axis: FloatArray | None) -> tuple[FloatArray, FloatArray, FloatArray | None]:
     """Joint refinement on the inliers of every frame; also the parameters' covariance.
@@ -664,32 +734,14 @@ def _refine(data: _Frames, R0: FloatArray, t0: FloatArray, matches: list[IntArra
     evaluated for a batch of parameter vectors at once, so the Jacobian's forward
     differences cost one kernel call per iteration, not one per parameter.
     """
-    angles = np.linspace(0.0, 2 * np.pi, BOUNDARY_POINTS, endpoint=False)
-    pts, rows = [], []
-    for i, (f, m) in enumerate(zip(data.frames, matches, strict=True)):
-        for d in np.flatnonzero(m >= 0):
-            e = f.problem.pair_ellipse(np.array([[d, m[d]]]))
-            pts.append(e.points(angles)[0])
-            rows.append((i, int(m[d])))
-    if not rows:
+    rows = _Rows.of(data, matches)
+    if rows is None:
         return R0, t0, None
-    points = np.ascontiguousarray(np.stack(pts), dtype=float)  # (n, T, 2)
-    row_frame = np.array([i for i, _ in rows], np.int64)
-    weight = np.sqrt(np.exp(-(len(data.frames) - 1 - row_frame) / RECENCY))
-    scorers = [data.scorers[i] for i, _ in rows]
-    objects = [obj for _, obj in rows]
-    centers = np.ascontiguousarray([sc.centers[o] for sc, o in zip(scorers, objects, strict=True)])
-    duals = np.ascontiguousarray([sc.duals[o] for sc, o in zip(scorers, objects, strict=True)])
-    frames = np.ascontiguousarray([sc.frames[o] for sc, o in zip(scorers, objects, strict=True)])
-    S_R = np.ascontiguousarray([f.session_from_cam.R for f in data.frames], dtype=float)
-    S_t = np.ascontiguousarray([f.session_from_cam.t for f in data.frames], dtype=float)
-    K = np.ascontiguousarray([f.problem.K for f in data.frames], dtype=float)
+    weight = np.sqrt(np.exp(-(len(data.frames) - 1 - rows.frame) / RECENCY))
 
     def batch(X: FloatArray) -> FloatArray:
-        """Residuals (P, n·T) of parameter vectors (P, n) (:func:`session_residuals`)."""
-        R, t = _params_to_alignment(X, R0, t0, axis)
-        return session_residuals(np.ascontiguousarray(R), np.ascontiguousarray(t), row_frame,
-                                 S_R, S_t, K, centers, duals, frames, points, weight)
+        """Residuals (P, n·T) of parameter vectors (P, n)."""
+        return rows.residuals(*_params_to_alignment(X, R0, t0, axis), weight)
 
     def jacobian(x: FloatArray) -> FloatArray:
         X = np.vstack([x, x + JACOBIAN_STEP * np.eye(len(x))])
@@ -705,7 +757,113 @@ def _refine(data: _Frames, R0: FloatArray, t0: FloatArray, matches: list[IntArra
                         max_nfev=200)
     x, r, jac = fit.x, np.asarray(fit.fun, float), np.asarray(fit.jac, float)
     R, t = (v[0] for v in _params_to_alignment(x, R0, t0, axis))
-    return R, t, _covariance(jac, r, len(rows))
+    return R, t, _covariance(jac, r, len(rows.frame))
+
+
+def _refine_with_drift(data: _Frames, R0: FloatArray, t0: FloatArray,
+                       matches: list[IntArray], axis: FloatArray | None
+                       ) -> tuple[FloatArray, FloatArray, FloatArray | None]:
+    """The alignment refined with the tracker's drift; also the alignment's covariance.
+
+    Each earlier frame's session pose is corrected too, under a random-walk prior. The last
+    frame's session pose is the reference (its camera is the answer's); frame
+    ``i`` < F-1 gets a rotation ``ρ_i`` (about the session's axes) and a shift ``c_i`` (m) of
+    its ``session_from_cam``, and each step ``ρ_i - ρ_{i+1}``, ``c_i - c_{i+1}`` (with
+    ``ρ_{F-1} = c_{F-1} = 0``) costs as a Gaussian of :data:`DRIFT_STEP_DEG` /
+    :data:`DRIFT_STEP_M` per axis, against the ellipses' residuals at the spread of the rigid
+    fit's (correlated in blocks, :data:`RESIDUAL_CORRELATION`). Without drift the frames
+    disagree by up to the drift of the window, which tilts a rigid alignment's yaw by
+    degrees where the objects lie in few directions.
+
+    The Jacobian by forward differences: a correction changes only its frame's residuals,
+    so one kernel call perturbs the same component of every frame's correction at once
+    (6 calls for all of them). The covariance: the inverse of JᵀJ, prior rows included,
+    times the residuals' variance, the alignment's block (a Gaussian posterior's).
+    """
+    rows = _Rows.of(data, matches)
+    F = len(data.frames)
+    if rows is None or F < 2:
+        return _refine(data, R0, t0, matches, axis)
+    na = 4 if axis is not None else 6
+    nc = 6 * (F - 1)
+    ones = np.ones(len(rows.frame))
+    rigid = rows.residuals(R0[None], t0[None], ones)[0]
+    dof = max(rigid.size - na, 1)
+    sigma = math.sqrt(float(rigid @ rigid) / dof * RESIDUAL_CORRELATION)
+    steps = np.r_[[math.radians(DRIFT_STEP_DEG)] * 3, [DRIFT_STEP_M] * 3]
+    # prior rows: (x_i - x_{i+1}) / step · sigma for i < F-1, x_{F-1} = 0
+    D = np.eye(F - 1) - np.eye(F - 1, k=1)
+    prior = np.kron(D, np.diag(sigma / steps))  # (6(F-1), 6(F-1)), frame-major
+    cols = rows.frame < F - 1  # rows a correction moves
+
+    def poses(c: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """The frames' corrected session poses (F, 3, 3), (F, 3); ``c`` (F-1, 6)."""
+        S_R, S_t = rows.S_R.copy(), rows.S_t.copy()
+        S_R[:-1] = _rotations(c[:, :3]) @ rows.S_R[:-1]
+        S_t[:-1] += c[:, 3:]
+        return S_R, S_t
+
+    def residuals(x: FloatArray) -> FloatArray:
+        R, t = _params_to_alignment(x[None, :na], R0, t0, axis)
+        r = rows.residuals(R, t, ones, *poses(x[na:].reshape(F - 1, 6)))[0]
+        return np.concatenate([r, prior @ x[na:]])
+
+    per_row = np.repeat(rows.frame, BOUNDARY_POINTS)
+    moved = np.flatnonzero(np.repeat(cols, BOUNDARY_POINTS))
+    hats = np.array([[[0, 0, 0], [0, 0, -1], [0, 1, 0]], [[0, 0, 1], [0, 0, 0], [-1, 0, 0]],
+                     [[0, -1, 0], [1, 0, 0], [0, 0, 0]]], float)
+
+    def jacobian(x: FloatArray) -> FloatArray:
+        S_R, S_t = poses(x[na:].reshape(F - 1, 6))
+        X = np.vstack([x[:na], x[:na] + JACOBIAN_STEP * np.eye(na)])
+        R, t = _params_to_alignment(X, R0, t0, axis)
+        r = rows.residuals(R, t, ones, S_R, S_t)
+        m = r.shape[1]
+        J = np.zeros((m + nc, na + nc))
+        J[:m, :na] = ((r[1:] - r[0]) / JACOBIAN_STEP).T
+        for k in range(6):  # the k-th component of every earlier frame's correction at once
+            R_k, t_k = S_R.copy(), S_t.copy()
+            if k < 3:  # a turn of JACOBIAN_STEP about session axis k, to first order
+                R_k[:-1] += JACOBIAN_STEP * hats[k] @ S_R[:-1]
+            else:
+                t_k[:-1, k - 3] += JACOBIAN_STEP
+            rk = rows.residuals(R[:1], t[:1], ones, R_k, t_k)[0]
+            J[moved, na + 6 * per_row[moved] + k] = (rk[moved] - r[0, moved]) / JACOBIAN_STEP
+        J[m:, na:] = prior
+        return J
+
+    x, cost, lam = np.zeros(na + nc), float(rigid @ rigid), 1e-3
+    r = np.concatenate([rigid, np.zeros(nc)])
+    jac = jacobian(x)
+    for i in range(DRIFT_ITERATIONS):  # Levenberg-Marquardt from the rigid optimum
+        JtJ, g = jac.T @ jac, jac.T @ r
+        before = cost
+        while lam < 1e6:
+            step = np.linalg.solve(JtJ + lam * np.diag(np.diag(JtJ) + 1e-12), -g)
+            r_new = residuals(x + step)
+            if float(r_new @ r_new) < cost:
+                x, r, cost, lam = x + step, r_new, float(r_new @ r_new), lam / 10
+                break
+            lam *= 10
+        if cost > before * (1 - DRIFT_TOLERANCE) or i == DRIFT_ITERATIONS - 1:
+            break  # converged: the last Jacobian (at most a step away) gives the spread
+        jac = jacobian(x)
+    R, t = (v[0] for v in _params_to_alignment(x[:na], R0, t0, axis))
+    JtJ = jac.T @ jac
+    if np.linalg.cond(JtJ) >= 1e12:
+        return R, t, None
+    return R, t, np.asarray(np.linalg.inv(JtJ)[:na, :na] * sigma**2)
+
+
+def _rotations(v: FloatArray) -> FloatArray:
+    """Rotation matrices (N, 3, 3) of rotation vectors (N, 3) (Rodrigues' formula)."""
+    theta = np.linalg.norm(v, axis=1)[:, None, None]
+    small = theta < 1e-12
+    k = np.where(small[:, :, 0], 0.0, v / np.where(small[:, :, 0], 1.0, theta[:, :, 0]))
+    K = np.zeros((len(v), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    K -= np.swapaxes(K, 1, 2)
+    return np.asarray(np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * (K @ K))
 
 
 def _covariance(jac: FloatArray, r: FloatArray, ellipses: int) -> FloatArray | None:
@@ -717,8 +875,7 @@ def _covariance(jac: FloatArray, r: FloatArray, ellipses: int) -> FloatArray | N
     blocks, ``B (Σ_k J_kᵀ r_k r_kᵀ J_k) B`` with ``B = (JᵀJ)⁻¹`` and the small-sample factor
     ``G/(G-1) · (m-1)/(m-n)``; with fewer (the estimate then lacks ranks): the residuals'
     spread as if independent, times :data:`RESIDUAL_CORRELATION`. None when singular. (The
-    tracker's drift is in neither: the answer's spread stays below its error, see
-    ``docs/benchmarks.md``.)
+    tracker's drift is in neither: the answer's spread is :func:`_refine_with_drift`'s.)
     """
     m, n = jac.shape
     if m <= n:
@@ -775,8 +932,12 @@ def _plausible(data: _Frames, R: FloatArray, t: FloatArray, matches: list[IntArr
 
 
 def _align(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
-           search: _Search = MAIN_SEARCH) -> SessionReport:
-    """Hypotheses (``search``: :func:`_hypotheses`), scoring, refinement and the tests."""
+           search: _Search = MAIN_SEARCH, drift: bool = False) -> SessionReport:
+    """Hypotheses (``search``: :func:`_hypotheses`), scoring, refinement and the tests.
+
+    ``drift``: the answer, once it passed the tests, refined again with the tracker's
+    drift (:func:`_refine_with_drift`; the checks' alignments compare rigid fits).
+    """
     R, t, tests = _hypotheses(data, up_s, options, search)
     if not len(R):
         return SessionReport.failure(FailureReason.NO_CONSISTENT_POSE)
@@ -802,6 +963,8 @@ def _align(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
         return SessionReport.failure(FailureReason.IMPLAUSIBLE_POSE, H, nfa)
     if options.verify and _rival(data, R[top], t[top], score, R1, t1, m1, i1, axis, options):
         return SessionReport.failure(FailureReason.AMBIGUOUS, H, nfa)
+    if drift:
+        R1, t1, cov = _refine_with_drift(data, R1, t1, m1, axis)
     pos_std, rot_std = _spread(data, R1, t1, cov, axis)
     inlier_ious = np.concatenate([v[m >= 0] for v, m in zip(i1, m1, strict=True)])
     last = _last_camera(data, R1, t1, m1[-1], up_s, options)

@@ -173,3 +173,24 @@ def test_a_tracker_pose_the_image_contradicts_is_refused(seed: int) -> None:
     for session_up in (up, None):
         report = align_session(bad, session_up)
         assert report.failure_reason is FailureReason.PRIOR_INCONSISTENT
+
+
+def test_the_trackers_drift_is_refined_away() -> None:
+    """Earlier frames' tracker positions drift (4.5 mm a frame, back from the last): the
+    answer refined with the drift (the service's) beats the rigid fit of the same search."""
+    from service.pose.session import _align, _Frames
+    from service.pose.types import PoseOptions
+
+    rigid, drift = [], []
+    for seed in range(8):
+        views, frames, _, up = session(seed)
+        step = np.array([0.004, 0.002, 0.0])
+        drifted = [SessionFrame(f.problem, Rigid3(f.session_from_cam.R, f.session_from_cam.t
+                                                  + step * (len(frames) - 1 - i)))
+                   for i, f in enumerate(frames)]
+        data = _Frames.of(drifted)
+        for out, refine in ((rigid, False), (drift, True)):
+            out.append(last_error(_align(data, up / np.linalg.norm(up), PoseOptions(),
+                                         drift=refine), views)[1])
+    assert all(d <= r + 0.05 for d, r in zip(drift, rigid, strict=True))
+    assert np.median(drift) < 0.8 * np.median(rigid)
