@@ -112,8 +112,8 @@ DRIFT_SHIFT_M = 0.05
 #: frame, docs/conventions.md "AR sessions"), the spread per axis of a step of uniform length
 #: up to those in a random direction.
 DRIFT_STEP_M, DRIFT_STEP_DEG = 0.01 / 3, 0.5 / 3
-#: Damped Gauss-Newton steps of :func:`_refine_with_drift` at most (it starts at the rigid
-#: fit's optimum, which the corrections move little).
+#: Damped Gauss-Newton steps of :func:`_refine_with_drift` at most, on the Jacobian at the
+#: rigid fit's optimum (which the corrections move little).
 DRIFT_ITERATIONS = 4
 #: ... and stops once a step lowers the cost by less than this share.
 DRIFT_TOLERANCE = 1e-3
@@ -694,10 +694,10 @@ class _Rows:
         angles = np.linspace(0.0, 2 * np.pi, BOUNDARY_POINTS, endpoint=False)
         pts, rows = [], []
         for i, (f, m) in enumerate(zip(data.frames, matches, strict=True)):
-            for d in np.flatnonzero(m >= 0):
-                e = f.problem.pair_ellipse(np.array([[d, m[d]]]))
-                pts.append(e.points(angles)[0])
-                rows.append((i, int(m[d])))
+            inl = np.flatnonzero(m >= 0)
+            if len(inl):
+                pts.append(f.problem.pair_ellipse(np.stack([inl, m[inl]], 1)).points(angles))
+                rows += [(i, int(m[d])) for d in inl]
         if not rows:
             return None
         scorers = [data.scorers[i] for i, _ in rows]
@@ -709,7 +709,7 @@ class _Rows:
 
         return cls(np.array([i for i, _ in rows], np.int64), gather("centers"),
                    gather("duals"), gather("frames"),
-                   np.ascontiguousarray(np.stack(pts), dtype=float),
+                   np.ascontiguousarray(np.concatenate(pts), dtype=float),
                    np.ascontiguousarray([f.session_from_cam.R for f in data.frames], float),
                    np.ascontiguousarray([f.session_from_cam.t for f in data.frames], float),
                    np.ascontiguousarray([f.problem.K for f in data.frames], dtype=float))
@@ -775,9 +775,9 @@ def _refine_with_drift(data: _Frames, R0: FloatArray, t0: FloatArray,
     disagree by up to the drift of the window, which tilts a rigid alignment's yaw by
     degrees where the objects lie in few directions.
 
-    The Jacobian by forward differences: a correction changes only its frame's residuals,
-    so one kernel call perturbs the same component of every frame's correction at once
-    (6 calls for all of them). The covariance: the inverse of JᵀJ, prior rows included,
+    The Jacobian by forward differences, once, at the rigid optimum: a correction changes
+    only its frame's residuals, so one kernel call perturbs the same component of every
+    frame's correction at once (6 calls for all of them). The covariance: the inverse of JᵀJ, prior rows included,
     times the residuals' variance, the alignment's block (a Gaussian posterior's).
     """
     rows = _Rows.of(data, matches)
@@ -834,10 +834,10 @@ def _refine_with_drift(data: _Frames, R0: FloatArray, t0: FloatArray,
 
     x, cost, lam = np.zeros(na + nc), float(rigid @ rigid), 1e-3
     r = np.concatenate([rigid, np.zeros(nc)])
-    jac = jacobian(x)
-    for i in range(DRIFT_ITERATIONS):  # Levenberg-Marquardt from the rigid optimum
-        JtJ, g = jac.T @ jac, jac.T @ r
-        before = cost
+    jac = jacobian(x)  # once: the corrections are small, the residuals near linear in them
+    JtJ = jac.T @ jac
+    for _ in range(DRIFT_ITERATIONS):  # damped Gauss-Newton steps from the rigid optimum
+        g, before = jac.T @ r, cost
         while lam < 1e6:
             step = np.linalg.solve(JtJ + lam * np.diag(np.diag(JtJ) + 1e-12), -g)
             r_new = residuals(x + step)
@@ -845,11 +845,9 @@ def _refine_with_drift(data: _Frames, R0: FloatArray, t0: FloatArray,
                 x, r, cost, lam = x + step, r_new, float(r_new @ r_new), lam / 10
                 break
             lam *= 10
-        if cost > before * (1 - DRIFT_TOLERANCE) or i == DRIFT_ITERATIONS - 1:
-            break  # converged: the last Jacobian (at most a step away) gives the spread
-        jac = jacobian(x)
+        if cost > before * (1 - DRIFT_TOLERANCE):
+            break
     R, t = (v[0] for v in _params_to_alignment(x[:na], R0, t0, axis))
-    JtJ = jac.T @ jac
     if np.linalg.cond(JtJ) >= 1e12:
         return R, t, None
     return R, t, np.asarray(np.linalg.inv(JtJ)[:na, :na] * sigma**2)
