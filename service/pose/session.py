@@ -53,11 +53,12 @@ neither tilts the alignment's yaw nor hides from its spread. The checks compare 
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from service.geometry.rigid import Rigid3, basis_with_last, rotation_angle_deg
@@ -272,6 +273,13 @@ class _Frames:
             objects.append(index)
         return cls(kept, pairs, [FrameScorer.for_problem(f.problem, p)
                                  for f, p in zip(kept, pairs, strict=True)], reach, objects)
+
+    @functools.cached_property
+    def session_arrays(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The frames' ``session_from_cam`` (F, 3, 3), (F, 3) and intrinsics (F, 3, 3)."""
+        return (np.ascontiguousarray([f.session_from_cam.R for f in self.frames], float),
+                np.ascontiguousarray([f.session_from_cam.t for f in self.frames], float),
+                np.ascontiguousarray([f.problem.K for f in self.frames], float))
 
     def in_map(self, matches: list[IntArray]) -> list[IntArray]:
         """Per-frame matches (indices of the frames' problems) as indices of the map."""
@@ -659,8 +667,11 @@ def _params_to_alignment(x: FloatArray, R0: FloatArray, t0: FloatArray,
     shift (m).
     """
     x = np.atleast_2d(x)
-    if axis is not None:
-        turn = Rotation.from_rotvec(x[:, :1] * axis).as_matrix()
+    if axis is not None:  # Rodrigues about the one axis: I + sin θ [a]x + (1 - cos θ) [a]x²
+        a = np.asarray(axis, float)
+        K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+        theta = x[:, 0, None, None]
+        turn = np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * (K @ K)
         return turn @ R0, t0 + x[:, 1:4]
     return Rotation.from_rotvec(x[:, :3]).as_matrix() @ R0, t0 + x[:, 3:6]
 
@@ -692,27 +703,23 @@ class _Rows:
     def of(cls, data: _Frames, matches: list[IntArray]) -> _Rows | None:
         """The rows of every frame's inliers (``matches`` >= 0); None when there are none."""
         angles = np.linspace(0.0, 2 * np.pi, BOUNDARY_POINTS, endpoint=False)
-        pts, rows = [], []
-        for i, (f, m) in enumerate(zip(data.frames, matches, strict=True)):
+        parts: dict[str, list[FloatArray]] = {k: [] for k in
+                                              ("points", "centers", "duals", "frames")}
+        frame = []
+        for i, (f, sc, m) in enumerate(zip(data.frames, data.scorers, matches, strict=True)):
             inl = np.flatnonzero(m >= 0)
             if len(inl):
-                pts.append(f.problem.pair_ellipse(np.stack([inl, m[inl]], 1)).points(angles))
-                rows += [(i, int(m[d])) for d in inl]
-        if not rows:
+                obj = m[inl]
+                parts["points"].append(f.problem.pair_ellipse(np.stack([inl, obj], 1)
+                                                              ).points(angles))
+                for name in ("centers", "duals", "frames"):
+                    parts[name].append(getattr(sc, name)[obj])
+                frame.append(np.full(len(inl), i, np.int64))
+        if not frame:
             return None
-        scorers = [data.scorers[i] for i, _ in rows]
-        objects = [obj for _, obj in rows]
-
-        def gather(name: str) -> FloatArray:
-            return np.ascontiguousarray([getattr(sc, name)[o] for sc, o in
-                                         zip(scorers, objects, strict=True)], dtype=float)
-
-        return cls(np.array([i for i, _ in rows], np.int64), gather("centers"),
-                   gather("duals"), gather("frames"),
-                   np.ascontiguousarray(np.concatenate(pts), dtype=float),
-                   np.ascontiguousarray([f.session_from_cam.R for f in data.frames], float),
-                   np.ascontiguousarray([f.session_from_cam.t for f in data.frames], float),
-                   np.ascontiguousarray([f.problem.K for f in data.frames], dtype=float))
+        c, d, fr, pts = (np.ascontiguousarray(np.concatenate(parts[k]), dtype=float)
+                         for k in ("centers", "duals", "frames", "points"))
+        return cls(np.concatenate(frame), c, d, fr, pts, *data.session_arrays)
 
     def residuals(self, R: FloatArray, t: FloatArray, weight: FloatArray,
                   S_R: FloatArray | None = None, S_t: FloatArray | None = None) -> FloatArray:
@@ -743,21 +750,48 @@ def _refine(data: _Frames, R0: FloatArray, t0: FloatArray, matches: list[IntArra
         """Residuals (P, n·T) of parameter vectors (P, n)."""
         return rows.residuals(*_params_to_alignment(X, R0, t0, axis), weight)
 
-    def jacobian(x: FloatArray) -> FloatArray:
-        X = np.vstack([x, x + JACOBIAN_STEP * np.eye(len(x))])
-        r = batch(X)
-        return np.asarray(((r[1:] - r[0]) / JACOBIAN_STEP).T)
-
-    def residuals(x: FloatArray) -> FloatArray:
-        return np.asarray(batch(x[None])[0], float)
-
-    n = 4 if axis is not None else 6
-    fit = least_squares(residuals, np.zeros(n), jac=jacobian, method="lm",
-                        x_scale=np.r_[[0.01] * (1 if axis is not None else 3), [0.01] * 3],
-                        max_nfev=200)
-    x, r, jac = fit.x, np.asarray(fit.fun, float), np.asarray(fit.jac, float)
+    x, r, jac = _levenberg_marquardt(batch, 4 if axis is not None else 6)
     R, t = (v[0] for v in _params_to_alignment(x, R0, t0, axis))
     return R, t, _covariance(jac, r, len(rows.frame))
+
+
+#: The joint refinement stops after this many Levenberg-Marquardt iterations, or once a step
+#: lowers the cost by less than :data:`LM_FTOL` (relative) or moves no parameter by more
+#: than :data:`LM_XTOL` (rad, m).
+LM_ITERATIONS, LM_FTOL, LM_XTOL = 100, 1e-8, 1e-8
+
+
+def _levenberg_marquardt(batch: Callable[[FloatArray], FloatArray], n: int
+                         ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Minimize ``|batch(x)|²`` over x (n,) from 0; x, its residuals (m,) and Jacobian (m, n).
+
+    ``batch`` maps parameter vectors (P, n) to their residuals (P, m) in one call, so that
+    each iteration costs two calls: the residuals with their forward differences
+    (:data:`JACOBIAN_STEP`), and the trial step's (Marquardt's damping of the diagonal,
+    divided by 3 after a step that lowers the cost, times 4 after one that does not, as
+    :func:`service.pose.refine._levenberg_marquardt` does for one frame). The Jacobian
+    returned is the last one evaluated, at most one step from x.
+    """
+    x, lam = np.zeros(n), 1e-3
+    eye = JACOBIAN_STEP * np.eye(n)
+    for _ in range(LM_ITERATIONS):
+        out = batch(np.vstack([x, x + eye]))
+        r, jac = out[0], ((out[1:] - out[0]) / JACOBIAN_STEP).T
+        cost = float(r @ r)
+        JtJ, g = jac.T @ jac, jac.T @ r
+        for _ in range(10):
+            dx = np.linalg.solve(JtJ + lam * np.diag(np.diag(JtJ) + 1e-12), -g)
+            trial = batch((x + dx)[None])[0]
+            new = float(trial @ trial)
+            if new <= cost:
+                x, lam = x + dx, max(lam / 3, 1e-9)
+                break
+            lam *= 4
+        else:
+            return x, r, jac  # no step lowers the cost: a minimum
+        if cost - new <= LM_FTOL * cost or np.abs(dx).max() <= LM_XTOL:
+            return x, trial, jac
+    return x, trial, jac
 
 
 def _refine_with_drift(data: _Frames, R0: FloatArray, t0: FloatArray,
@@ -777,8 +811,9 @@ def _refine_with_drift(data: _Frames, R0: FloatArray, t0: FloatArray,
 
     The Jacobian by forward differences, once, at the rigid optimum: a correction changes
     only its frame's residuals, so one kernel call perturbs the same component of every
-    frame's correction at once (6 calls for all of them). The covariance: the inverse of JᵀJ, prior rows included,
-    times the residuals' variance, the alignment's block (a Gaussian posterior's).
+    frame's correction at once (6 calls for all of them). The covariance: the inverse of
+    JᵀJ, prior rows included, times the residuals' variance, the alignment's block (a
+    Gaussian posterior's).
     """
     rows = _Rows.of(data, matches)
     F = len(data.frames)
