@@ -24,7 +24,8 @@ def test_quick_paper_run_writes_its_tables_and_resumes(tmp_path: Path) -> None:
     assert set(experiments) == {"position_prior_2deg", "full_6dof", "box_noise", "mask_fit",
                                 "new_configuration", "ellipsoid_choice", "near_far_easy",
                                 "near_far_hard", "near_far_hard_seeds",
-                                "near_far_hard_balanced", "ellipsoid_choice_seeds"}
+                                "near_far_hard_balanced", "near_far_hard_mosaic",
+                                "ellipsoid_choice_seeds"}
     seeds = experiments["near_far_hard_seeds"]["seeds"]
     assert [r["seed"] for r in seeds] == [1, 2]
     assert all("recall" in r["detector_native"]["detector"] for r in seeds)
@@ -33,6 +34,11 @@ def test_quick_paper_run_writes_its_tables_and_resumes(tmp_path: Path) -> None:
     assert [r["seed"] for r in balanced] == [0, 1, 2]
     assert all(r["detector_balanced"] is True for r in balanced)
     assert "| 0 | balanced |" in (out / "paper.md").read_text()
+    mosaic = experiments["near_far_hard_mosaic"]["seeds"]
+    assert [r["seed"] for r in mosaic] == [0, 1, 2]
+    assert all(r["detector_balanced"] is True and r["detector_mosaic"] == 0.5 for r in mosaic)
+    assert all(r["detector_mosaic"] == 0.0 for r in balanced)
+    assert "| 0 | balanced + mosaic |" in (out / "paper.md").read_text()
     choice = experiments["ellipsoid_choice_seeds"]["seeds"]
     assert [r["seed"] for r in choice] == [1, 2]
     assert all(set(r["variants"]) == {"reconstructed", "mesh_fit", "stretched_rotated"}

@@ -162,36 +162,61 @@ def _seeds(r: dict[str, Any], first: dict[str, Any] | None) -> list[str]:
 RARE_LABELS = ("bunny", "can")
 
 
-def _balanced_seeds(r: dict[str, Any], results: dict[str, dict[str, Any]]) -> list[str]:
-    """The hard scenario with rare labels' frames drawn more often, beside equal draws.
-
-    The equal rows are the same seeds' ``near_far_hard`` and ``near_far_hard_seeds``.
-    """
-    plain = {0: results.get("near_far_hard")} | {
-        s["seed"]: s for s in (results.get("near_far_hard_seeds") or {}).get("seeds", [])}
-    lines = ["The hard scenario again, the detector drawing the frames of rare labels more "
-             "often (repeat factors, `reloc train detector --balance`), beside the same seed "
-             "with every frame drawn equally often (the rows above). Recall / precision at "
-             "320x240 and at 640x480; found of the far boxes of the rarest labels (at "
-             "320x240); the predicted median (the paper's protocol). Each run trains its own "
-             "predictor too: the pose column differs by both networks' training, the "
-             "detector columns by the detector's alone.", "",
-             "| seed | sampling | recall / precision | at 640x480 | "
+def _sampling_rows(seeds: list[dict[str, Any]],
+                   variants: list[tuple[str, dict[int, dict[str, Any]]]]) -> list[str]:
+    """Per seed, a row per detector training variant (name, rows by seed) that has it."""
+    lines = ["| seed | detector training | recall / precision | at 640x480 | "
              + " | ".join(RARE_LABELS) + " | predicted median cm |",
              "|---:|---|---|---|" + "---:|" * len(RARE_LABELS) + "---:|"]
-    for run in r["seeds"]:
-        for sampling, row in (("equal", plain.get(run["seed"])), ("balanced", run)):
+    for seed in [run["seed"] for run in seeds]:
+        for variant, rows in variants:
+            row = rows.get(seed)
             if not row:
                 continue
             d = row.get("detector") or {}
             n = (row.get("detector_native") or {}).get("detector") or {}
             rare = " | ".join("{}/{}".format(*d.get("by_label", {}).get(label, ["—", "—"]))
                               for label in RARE_LABELS)
-            lines.append(f"| {run['seed']} | {sampling} | {_num(d.get('recall'), '.3f')} / "
+            lines.append(f"| {seed} | {variant} | {_num(d.get('recall'), '.3f')} / "
                          f"{_num(d.get('precision'), '.3f')} | "
                          f"{_num(n.get('recall'), '.3f')} / {_num(n.get('precision'), '.3f')}"
                          f" | {rare} | {_num(row['predicted']['median_position_cm'])} |")
     return lines
+
+
+def _by_seed(result: dict[str, Any] | None) -> dict[int, dict[str, Any]]:
+    """A seeds experiment's rows by seed (empty when it did not run)."""
+    return {s["seed"]: s for s in (result or {}).get("seeds", [])}
+
+
+def _balanced_seeds(r: dict[str, Any], results: dict[str, dict[str, Any]]) -> list[str]:
+    """The hard scenario with rare labels' frames drawn more often, beside equal draws.
+
+    The equal rows are the same seeds' ``near_far_hard`` and ``near_far_hard_seeds``.
+    """
+    plain = {0: results.get("near_far_hard")} | _by_seed(results.get("near_far_hard_seeds"))
+    return ["The hard scenario again, the detector drawing the frames of rare labels more "
+            "often (repeat factors, `reloc train detector --balance`), beside the same seed "
+            "with every frame drawn equally often (the rows above). Recall / precision at "
+            "320x240 and at 640x480; found of the far boxes of the rarest labels (at "
+            "320x240); the predicted median (the paper's protocol). Each run trains its own "
+            "predictor too: the pose column differs by both networks' training, the "
+            "detector columns by the detector's alone.", "",
+            *_sampling_rows(r["seeds"], [("equal", {k: v for k, v in plain.items() if v}),
+                                         ("balanced", _by_seed(r))])]
+
+
+def _mosaic_seeds(r: dict[str, Any], results: dict[str, dict[str, Any]]) -> list[str]:
+    """The balanced hard scenario with mosaics, beside the balanced rows of each seed."""
+    share = next((s.get("detector_mosaic") for s in r["seeds"]), None)
+    return [f"The balanced hard scenario again, {_num(share, '.0%')} of the detector's "
+            "examples a 2x2 mosaic of near frames (`reloc train detector --balance --mosaic "
+            f"{share}`): objects at a quarter to three quarters of their zoomed size, among "
+            "real neighbours. Beside each seed's balanced run; the predictors are the same "
+            "seeds' (same configuration), so every column differs by the detector alone.", "",
+            *_sampling_rows(r["seeds"], [
+                ("balanced", _by_seed(results.get("near_far_hard_balanced"))),
+                ("balanced + mosaic", _by_seed(r))])]
 
 
 def _choice_seeds(r: dict[str, Any], first: dict[str, Any] | None) -> list[str]:
@@ -228,6 +253,7 @@ SEED_SECTIONS: dict[str, Callable[[dict[str, Any], dict[str, dict[str, Any]]], l
     "ellipsoid_choice_seeds": lambda r, results: _choice_seeds(
         r, results.get("ellipsoid_choice")),
     "near_far_hard_balanced": _balanced_seeds,
+    "near_far_hard_mosaic": _mosaic_seeds,
 }
 
 

@@ -154,11 +154,12 @@ def annotated_sets(root: Path, scene: SceneMap, captures: dict[str, Path]) -> di
 
 
 def train_models(run: Path, dataset: Path, map_path: Path, plan: RoomPlan, seed: int = 0,
-                 balance: bool = False) -> dict[str, Path]:
+                 balance: bool = False, mosaic: float = 0.0) -> dict[str, Path]:
     """Train (or resume) a predictor and a detector on ``dataset``; their ONNX files.
 
     ``seed``: both trainings' (initial weights, batches, augmentation); ``balance``: the
-    detector draws rare labels' frames more often (``DetectorTrainConfig.balance``).
+    detector draws rare labels' frames more often (``DetectorTrainConfig.balance``);
+    ``mosaic``: its share of four-frame mosaics (``DetectorTrainConfig.mosaic``).
     """
     from training.train_detector import DetectorTrainConfig, train_detector
     from training.train_predictor import PredictorConfig, train_predictor
@@ -172,7 +173,8 @@ def train_models(run: Path, dataset: Path, map_path: Path, plan: RoomPlan, seed:
                         run / "predictor", show_progress=False)
     if not detector.exists():
         dconf = DetectorTrainConfig(str(dataset), str(map_path), plan.detector_epochs,
-                                    val_every=VAL_EVERY, seed=seed, balance=balance)
+                                    val_every=VAL_EVERY, seed=seed, balance=balance,
+                                    mosaic=mosaic)
         train_detector(dconf if plan.min_epoch_items else replace(dconf, min_epoch_items=0),
                        run / "detector", show_progress=False)
     return {"predictor": predictor, "detector": detector}
@@ -261,13 +263,14 @@ def _shows_an_object(im: PosedImage) -> bool:
     return any(seen_whole(a) for a in im.annotations)
 
 
-def near_far(output: Path, quick: bool, name: str, seed: int = 0, balance: bool = False
-             ) -> dict[str, Any]:
+def near_far(output: Path, quick: bool, name: str, seed: int = 0, balance: bool = False,
+             mosaic: float = 0.0) -> dict[str, Any]:
     """One WatchPose scenario (``near_far_easy`` or ``near_far_hard``), trained as needed.
 
     ``seed`` > 0 trains another pair of models (``DIR/room/NAME_seedN/``) on the same
     frames, tested on the same frames: the spread that training alone gives. ``balance``:
-    the detector draws rare labels' frames more often (``DIR/room/NAME_balanced...``).
+    the detector draws rare labels' frames more often (``DIR/room/NAME_balanced...``);
+    ``mosaic`` > 0: that share of its examples are four-frame mosaics (``..._mosaic...``).
     """
     from service.inference.detector import Detector
     from service.inference.predictor import EllipsePredictor
@@ -289,9 +292,9 @@ def near_far(output: Path, quick: bool, name: str, seed: int = 0, balance: bool 
                       if name == "near_far_easy" else (sets["near"], {"far": far}))
     tests = {capture: [im for im in frames if _shows_an_object(im)]
              for capture, frames in tests.items()}
-    stem = f"{name}_balanced" if balance else name
+    stem = name + ("_balanced" if balance else "") + ("_mosaic" if mosaic else "")
     run = root / (stem if not seed else f"{stem}_seed{seed}")
-    paths = train_models(run, dataset, map_path, plan, seed, balance)
+    paths = train_models(run, dataset, map_path, plan, seed, balance, mosaic)
     models = SceneModels(Detector(paths["detector"]), EllipsePredictor(paths["predictor"]))
     trained = {kind: round(sum(m.get("seconds", 0.0) for m in read_metrics(run / kind)))
                for kind in ("predictor", "detector")}
@@ -303,6 +306,7 @@ def near_far(output: Path, quick: bool, name: str, seed: int = 0, balance: bool 
     native = _native_detector(run, scene, test_frames, models)
     return {**_scenario(name, scene, models, tests), "splits": splits,
             "detector_native": native, "detector_balanced": balance,
+            "detector_mosaic": mosaic,
             "elevation_deg": {"train": elevations_deg(scene, train),
                               "test": elevations_deg(scene, test_frames)},
             "objects": len(scene.objects),
@@ -352,7 +356,8 @@ HARD_SEEDS = (1, 2)
 
 #: What each seed's row of the hard scenario's seed experiments keeps.
 SEED_KEEP = ("predicted", "inscribed", "predicted_true_boxes", "inscribed_true_boxes",
-             "detector", "detector_native", "detector_balanced", "ellipses", "differences",
+             "detector", "detector_native", "detector_balanced", "detector_mosaic", "ellipses",
+             "differences",
              "training_seconds", "seed", "splits")
 
 
@@ -369,6 +374,21 @@ def near_far_hard_balanced(ctx: Context) -> dict[str, Any]:
     """
     runs = [near_far(ctx.output, ctx.quick, "near_far_hard", seed, balance=True)
             for seed in (0, *HARD_SEEDS)]
+    return _seed_rows(runs)
+
+
+#: The share of mosaics of ``near_far_hard_mosaic``'s detectors.
+MOSAIC = 0.5
+
+
+def near_far_hard_mosaic(ctx: Context) -> dict[str, Any]:
+    """The balanced hard scenario, half the detector's examples four-frame mosaics.
+
+    Seed 0 and :data:`HARD_SEEDS`. Do far objects, smaller than any near view shows them,
+    come out of training on near frames shrunk among their neighbours?
+    """
+    runs = [near_far(ctx.output, ctx.quick, "near_far_hard", seed, balance=True,
+                     mosaic=MOSAIC) for seed in (0, *HARD_SEEDS)]
     return _seed_rows(runs)
 
 

@@ -31,6 +31,7 @@ EXPERIMENTS: dict[str, Callable[[Context], dict[str, Any]]] = {
     "near_far_easy": room.near_far_easy, "near_far_hard": room.near_far_hard,
     "near_far_hard_seeds": room.near_far_hard_seeds,
     "near_far_hard_balanced": room.near_far_hard_balanced,
+    "near_far_hard_mosaic": room.near_far_hard_mosaic,
     "ellipsoid_choice": demo.ellipsoid_choice,
     "ellipsoid_choice_seeds": demo.ellipsoid_choice_seeds,
 }
