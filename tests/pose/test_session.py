@@ -181,7 +181,8 @@ def test_the_trackers_drift_is_refined_away() -> None:
     from service.pose.session import _align, _Frames
     from service.pose.types import PoseOptions
 
-    rigid, drift = [], []
+    rigid: list[float] = []
+    drift: list[float] = []
     for seed in range(8):
         views, frames, _, up = session(seed)
         step = np.array([0.004, 0.002, 0.0])
