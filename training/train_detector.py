@@ -79,7 +79,9 @@ class DetectorTrainConfig:
     balance: bool = False
     #: The share of examples that are a mosaic of four frames
     #: (:func:`training.data.detections.make_mosaic`): objects at a quarter to three quarters
-    #: of their zoomed size, among real neighbours.
+    #: of their zoomed size, among real neighbours. On near_far_hard (3 seeds, balanced) 0.5
+    #: found 0.70-0.78 of the far objects at 320x240 instead of 0.58-0.68, same precision;
+    #: off by default until the bundled scenes' models and the recipe are retrained with it.
     mosaic: float = 0.0
 
     #: What settings added since meant for the runs written before them.
