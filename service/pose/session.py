@@ -667,13 +667,9 @@ def _params_to_alignment(x: FloatArray, R0: FloatArray, t0: FloatArray,
     shift (m).
     """
     x = np.atleast_2d(x)
-    if axis is not None:  # Rodrigues about the one axis: I + sin θ [a]x + (1 - cos θ) [a]x²
-        a = np.asarray(axis, float)
-        K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-        theta = x[:, 0, None, None]
-        turn = np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * (K @ K)
-        return turn @ R0, t0 + x[:, 1:4]
-    return Rotation.from_rotvec(x[:, :3]).as_matrix() @ R0, t0 + x[:, 3:6]
+    if axis is not None:
+        return _rotations(x[:, :1] * axis) @ R0, t0 + x[:, 1:4]
+    return _rotations(x[:, :3]) @ R0, t0 + x[:, 3:6]
 
 
 #: Forward-difference step of the joint refinement's Jacobian (rad, m).
@@ -822,55 +818,48 @@ def _refine_with_drift(data: _Frames, R0: FloatArray, t0: FloatArray,
     na = 4 if axis is not None else 6
     nc = 6 * (F - 1)
     ones = np.ones(len(rows.frame))
-    rigid = rows.residuals(R0[None], t0[None], ones)[0]
-    dof = max(rigid.size - na, 1)
+    # The rigid optimum's residuals, and their forward differences in the alignment
+    R, t = _params_to_alignment(np.vstack([np.zeros(na), JACOBIAN_STEP * np.eye(na)]), R0, t0,
+                                axis)
+    out = rows.residuals(R, t, ones)
+    rigid, m = out[0], out.shape[1]
+    dof = max(m - na, 1)
     sigma = math.sqrt(float(rigid @ rigid) / dof * RESIDUAL_CORRELATION)
     steps = np.r_[[math.radians(DRIFT_STEP_DEG)] * 3, [DRIFT_STEP_M] * 3]
     # prior rows: (x_i - x_{i+1}) / step · sigma for i < F-1, x_{F-1} = 0
     D = np.eye(F - 1) - np.eye(F - 1, k=1)
     prior = np.kron(D, np.diag(sigma / steps))  # (6(F-1), 6(F-1)), frame-major
-    cols = rows.frame < F - 1  # rows a correction moves
 
-    def poses(c: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """The frames' corrected session poses (F, 3, 3), (F, 3); ``c`` (F-1, 6)."""
+    # The Jacobian, once, at the rigid optimum (the corrections are small, the residuals
+    # near linear in them): the k-th component of every earlier frame's correction at once.
+    jac = np.zeros((m + nc, na + nc))
+    jac[:m, :na] = ((out[1:] - rigid) / JACOBIAN_STEP).T
+    jac[m:, na:] = prior
+    moved = np.flatnonzero(np.repeat(rows.frame < F - 1, BOUNDARY_POINTS))
+    column = na + 6 * np.repeat(rows.frame, BOUNDARY_POINTS)[moved]
+    hats = np.array([[[0, 0, 0], [0, 0, -1], [0, 1, 0]], [[0, 0, 1], [0, 0, 0], [-1, 0, 0]],
+                     [[0, -1, 0], [1, 0, 0], [0, 0, 0]]], float)
+    for k in range(6):
+        S_R, S_t = rows.S_R.copy(), rows.S_t.copy()
+        if k < 3:  # a turn of JACOBIAN_STEP about session axis k, to first order
+            S_R[:-1] += JACOBIAN_STEP * hats[k] @ rows.S_R[:-1]
+        else:
+            S_t[:-1, k - 3] += JACOBIAN_STEP
+        rk = rows.residuals(R[:1], t[:1], ones, S_R, S_t)[0]
+        jac[moved, column + k] = (rk[moved] - rigid[moved]) / JACOBIAN_STEP
+    JtJ = jac.T @ jac
+
+    def residuals(x: FloatArray) -> FloatArray:
+        """Residuals (m + 6(F-1),) at parameters x: the ellipses', then the prior rows."""
+        c = x[na:].reshape(F - 1, 6)
         S_R, S_t = rows.S_R.copy(), rows.S_t.copy()
         S_R[:-1] = _rotations(c[:, :3]) @ rows.S_R[:-1]
         S_t[:-1] += c[:, 3:]
-        return S_R, S_t
-
-    def residuals(x: FloatArray) -> FloatArray:
-        R, t = _params_to_alignment(x[None, :na], R0, t0, axis)
-        r = rows.residuals(R, t, ones, *poses(x[na:].reshape(F - 1, 6)))[0]
-        return np.concatenate([r, prior @ x[na:]])
-
-    per_row = np.repeat(rows.frame, BOUNDARY_POINTS)
-    moved = np.flatnonzero(np.repeat(cols, BOUNDARY_POINTS))
-    hats = np.array([[[0, 0, 0], [0, 0, -1], [0, 1, 0]], [[0, 0, 1], [0, 0, 0], [-1, 0, 0]],
-                     [[0, -1, 0], [1, 0, 0], [0, 0, 0]]], float)
-
-    def jacobian(x: FloatArray) -> FloatArray:
-        S_R, S_t = poses(x[na:].reshape(F - 1, 6))
-        X = np.vstack([x[:na], x[:na] + JACOBIAN_STEP * np.eye(na)])
-        R, t = _params_to_alignment(X, R0, t0, axis)
-        r = rows.residuals(R, t, ones, S_R, S_t)
-        m = r.shape[1]
-        J = np.zeros((m + nc, na + nc))
-        J[:m, :na] = ((r[1:] - r[0]) / JACOBIAN_STEP).T
-        for k in range(6):  # the k-th component of every earlier frame's correction at once
-            R_k, t_k = S_R.copy(), S_t.copy()
-            if k < 3:  # a turn of JACOBIAN_STEP about session axis k, to first order
-                R_k[:-1] += JACOBIAN_STEP * hats[k] @ S_R[:-1]
-            else:
-                t_k[:-1, k - 3] += JACOBIAN_STEP
-            rk = rows.residuals(R[:1], t[:1], ones, R_k, t_k)[0]
-            J[moved, na + 6 * per_row[moved] + k] = (rk[moved] - r[0, moved]) / JACOBIAN_STEP
-        J[m:, na:] = prior
-        return J
+        A_R, A_t = _params_to_alignment(x[None, :na], R0, t0, axis)
+        return np.concatenate([rows.residuals(A_R, A_t, ones, S_R, S_t)[0], prior @ x[na:]])
 
     x, cost, lam = np.zeros(na + nc), float(rigid @ rigid), 1e-3
     r = np.concatenate([rigid, np.zeros(nc)])
-    jac = jacobian(x)  # once: the corrections are small, the residuals near linear in them
-    JtJ = jac.T @ jac
     for _ in range(DRIFT_ITERATIONS):  # damped Gauss-Newton steps from the rigid optimum
         g, before = jac.T @ r, cost
         while lam < 1e6:

@@ -11,6 +11,7 @@ and CenterNet targets at stride 4.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -102,12 +103,21 @@ def make_example(sample: DetectionSample, size: tuple[int, int], num_classes: in
     if rng is None or augment is None:
         return centernet_targets(letterbox(rgb, A, size), map_boxes(sample.boxes, A),
                                  sample.classes, size, num_classes)
-    boxes = map_boxes(sample.boxes, A)
-    A = random_zoom(rng, size, (boxes[:, :2] + boxes[:, 2:]) / 2, augment) @ A
-    image = warp_onto(rgb, A, random_background(rng, size))
-    image = photometric(rng, image, augment)
-    return centernet_targets(image, map_boxes(sample.boxes, A), sample.classes, size,
+    image, boxes = _zoomed(rgb, sample.boxes, A, size, rng, augment,
+                           lambda: random_background(rng, size))
+    return centernet_targets(photometric(rng, image, augment), boxes, sample.classes, size,
                              num_classes)
+
+
+def _zoomed(rgb: np.ndarray, boxes: FloatArray, A: FloatArray, size: tuple[int, int],
+            rng: np.random.Generator, augment: AugmentOptions,
+            background: Callable[[], np.ndarray]) -> tuple[np.ndarray, FloatArray]:
+    """A frame (H, W, 3) letterboxed by ``A`` into ``size``, then zoomed about one of its
+    objects (:func:`random_zoom`) onto ``background()`` (drawn after the zoom); its boxes
+    (N, 4) frame px as they land there."""
+    placed = map_boxes(boxes, A)
+    A = random_zoom(rng, size, (placed[:, :2] + placed[:, 2:]) / 2, augment) @ A
+    return warp_onto(rgb, A, background()), map_boxes(boxes, A)
 
 
 def make_mosaic(samples: list[DetectionSample], size: tuple[int, int], num_classes: int,
@@ -132,11 +142,9 @@ def make_mosaic(samples: list[DetectionSample], size: tuple[int, int], num_class
     for sample, (x0, y0, x1, y1) in zip(samples, cells, strict=True):
         cell = (x1 - x0, y1 - y0)
         rgb = np.ascontiguousarray(images(sample.image)[:, :, ::-1])
-        A = letterbox_matrix(rgb.shape[1], rgb.shape[0], cell)
-        boxes = map_boxes(sample.boxes, A)
-        A = random_zoom(rng, cell, (boxes[:, :2] + boxes[:, 2:]) / 2, augment) @ A
-        canvas[y0:y1, x0:x1] = warp_onto(rgb, A, np.ascontiguousarray(canvas[y0:y1, x0:x1]))
-        boxes = map_boxes(sample.boxes, A)
+        canvas[y0:y1, x0:x1], boxes = _zoomed(
+            rgb, sample.boxes, letterbox_matrix(rgb.shape[1], rgb.shape[0], cell), cell, rng,
+            augment, lambda: np.ascontiguousarray(canvas[y0:y1, x0:x1]))
         centres = (boxes[:, :2] + boxes[:, 2:]) / 2
         inside = np.all((centres >= 0) & (centres < cell), axis=1)
         all_boxes.append(boxes[inside] + (x0, y0, x0, y0))
