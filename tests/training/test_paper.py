@@ -25,7 +25,7 @@ def test_quick_paper_run_writes_its_tables_and_resumes(tmp_path: Path) -> None:
                                 "new_configuration", "ellipsoid_choice", "near_far_easy",
                                 "near_far_hard", "near_far_hard_seeds",
                                 "near_far_hard_balanced", "near_far_hard_mosaic",
-                                "ellipsoid_choice_seeds"}
+                                "ellipsoid_choice_seeds", "demo_seeds"}
     seeds = experiments["near_far_hard_seeds"]["seeds"]
     assert [r["seed"] for r in seeds] == [1, 2]
     assert all("recall" in r["detector_native"]["detector"] for r in seeds)
@@ -43,8 +43,15 @@ def test_quick_paper_run_writes_its_tables_and_resumes(tmp_path: Path) -> None:
     assert [r["seed"] for r in choice] == [1, 2]
     assert all(set(r["variants"]) == {"reconstructed", "mesh_fit", "stretched_rotated"}
                for r in choice)
+    demo_runs = experiments["demo_seeds"]["seeds"]
+    assert [r["seed"] for r in demo_runs] == [1, 2]
+    assert all(r["full_6dof"]["predicted"]["localized"] >= 0 and
+               "median_position_cm" in r["full_6dof"]["differences"] and
+               r["position_prior_2deg"]["tests"] == experiments["position_prior_2deg"][
+                   "predicted"]["tests"] for r in demo_runs)
     table = (out / "paper.md").read_text()
     assert "| seed |" in table and "| ellipsoid | seed |" in table
+    assert "| 0 | " in table.split("## demo_seeds")[1] and "Over 3 seeds" in table
     assert experiments["position_prior_2deg"]["predicted"]["tests"] > 0
     assert (out / experiments["position_prior_2deg"]["plot"]).exists()
     for name in ("full_6dof", "mask_fit", "new_configuration"):

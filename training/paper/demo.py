@@ -74,9 +74,9 @@ PAPER = {
     "ellipsoid_choice": {
         "source": "Table 4 (LINEMOD, one object; reprojection 5 px, position 5 cm, ADD 10 %)",
         "why_different": "the paper's is one LINEMOD object (real images, VGG-19); ours every "
-        "object of the demo tabletop, rendered, each predictor trained alike and as long as "
-        "the demo's (40 epochs); the paper's third ellipsoid is stretched by hand, ours by "
-        "fixed factors and a turn. Each variant's predictor learns from crops around the "
+        "object of the demo tabletop, rendered, each predictor trained alike, 40 epochs (the "
+        "demo's own predictor trains 60); the paper's third ellipsoid is stretched by hand, "
+        "ours by fixed factors and a turn. Each variant's predictor learns from crops around the "
         "objects' mask boxes, the boxes of the main rows (the paper's setup); on each "
         "ellipsoid's own boxes (what a detector trained on that map's annotations gives) its "
         "crops are unlike its training ones, while the box itself holds the ellipse's centre "
@@ -506,8 +506,9 @@ def ellipsoid_variants(scene: SceneMap, render: Path) -> dict[str, SceneMap]:
                 o.ellipsoid.R @ turn.as_matrix()))}
 
 
-#: Epochs of each ``ellipsoid_choice`` predictor: the demo's 40 (the lite predictor takes
-#: ~7 min for them here; at 10 it stayed below the inscribed ellipses' held-out IoU).
+#: Epochs of each ``ellipsoid_choice`` predictor (the demo's own trains 60): the lite
+#: predictor takes ~7 min for them here; at 10 it stayed below the inscribed ellipses'
+#: held-out IoU.
 CHOICE_EPOCHS = 40
 
 
@@ -524,10 +525,14 @@ def _variant_work(ctx: Context, name: str, seed: int = 0) -> Path:
 
 def _training_seconds(ctx: Context, name: str, seed: int = 0) -> int:
     """The logged epoch times of a variant's predictor run (whichever run trained it)."""
+    return _logged_seconds(_variant_work(ctx, name, seed) / "predictor")
+
+
+def _logged_seconds(run: Path) -> int:
+    """The sum of a training run's logged epoch times (s)."""
     from training.runs import read_metrics
 
-    logged = read_metrics(_variant_work(ctx, name, seed) / "predictor")
-    return round(sum(float(m.get("seconds", 0.0)) for m in logged))
+    return round(sum(float(m.get("seconds", 0.0)) for m in read_metrics(run)))
 
 
 def _variant_predictor(ctx: Context, name: str, scene: SceneMap, seed: int = 0
@@ -539,6 +544,19 @@ def _variant_predictor(ctx: Context, name: str, scene: SceneMap, seed: int = 0
     ``seed`` > 0: another training (initial weights, batches, augmentation) on the same
     frames, in ``mask_boxes/NAME_seedN/``.
     """
+    return _demo_views_predictor(ctx, scene, _variant_work(ctx, name, seed), seed,
+                                 mask_boxes=True)
+
+
+def _demo_views_predictor(ctx: Context, scene: SceneMap, work: Path, seed: int,
+                          mask_boxes: bool) -> EllipsePredictor:
+    """A predictor trained in ``work`` on the demo recipe's views, its held-out split.
+
+    The views are rendered again (once, ``output/demo_views``) and annotated with ``scene``'s
+    ellipses. ``mask_boxes``: crops around the objects' mask boxes, :data:`CHOICE_EPOCHS`
+    epochs (``ellipsoid_choice``); otherwise exactly the recipe's training (``reloc train
+    demo``: crops around the ellipses' boxes, its epochs). A finished run is reused.
+    """
     from service.scene.dataset import save_dataset
     from service.scene.scene_map import save_scene_map
     from tooling.mapping.annotate import annotate_dataset
@@ -546,18 +564,19 @@ def _variant_predictor(ctx: Context, name: str, scene: SceneMap, seed: int = 0
     from training.train_predictor import train_predictor
 
     recipe = DemoOptions.quick() if ctx.quick else DemoOptions()
-    work = _variant_work(ctx, name, seed)
     model = work / "predictor" / "ellipse_net" / "model.onnx"
     if not model.exists():
-        cameras = demo_cameras()[: recipe.views]
-        images = render_demo(cameras, ctx.output / "demo_views")
+        images = render_demo(demo_cameras()[: recipe.views], ctx.output / "demo_views")
         map_path, annotated = work / "map.json", work / "annotated.json"
         work.mkdir(parents=True, exist_ok=True)
         save_scene_map(scene, map_path)
-        save_dataset(with_mask_boxes(annotate_dataset(scene, images), images), annotated)
-        epochs = recipe.predictor_epochs if ctx.quick else CHOICE_EPOCHS
-        config = replace(recipe.predictor_config(annotated, map_path), epochs=epochs,
-                         val_every=HELD_OUT_EVERY, crop_boxes="annotation", seed=seed)
+        frames = annotate_dataset(scene, images)
+        save_dataset(with_mask_boxes(frames, images) if mask_boxes else frames, annotated)
+        config = replace(recipe.predictor_config(annotated, map_path),
+                         val_every=HELD_OUT_EVERY, seed=seed)
+        if mask_boxes:
+            config = replace(config, crop_boxes="annotation",
+                             epochs=recipe.predictor_epochs if ctx.quick else CHOICE_EPOCHS)
         train_predictor(config, work / "predictor", show_progress=False)
     return EllipsePredictor(model)
 
@@ -589,7 +608,7 @@ def ellipsoid_choice(ctx: Context) -> dict[str, Any]:
     same frames, boxes and orientation draws: the objects' mask boxes, and
     (``*_own_boxes``) the boxes of each ellipsoid's own projection, which for an ellipsoid
     larger than its object are larger than the object's box. ``demo_predictor`` is the
-    demo's own (40 epochs, reconstructed ellipsoids, crops around the ellipses' boxes), for
+    demo's own (60 epochs, reconstructed ellipsoids, crops around the ellipses' boxes), for
     scale.
     """
     predictor = ctx.models.predictor
@@ -614,6 +633,35 @@ def ellipsoid_choice(ctx: Context) -> dict[str, Any]:
     return out
 
 
+
+
+#: Training seeds of the demo's predictor beyond its own (``demo_seeds``: the spread that
+#: training alone gives to the experiments that test it); each costs ~20 min of 2 cores here.
+DEMO_SEEDS = (1, 2)
+
+
+def demo_seeds(ctx: Context) -> dict[str, Any]:
+    """The demo's predictor retrained with :data:`DEMO_SEEDS`, exactly as ``reloc train demo``.
+
+    Same views, held-out split, map and settings, another seed (initial weights, batches,
+    augmentation), in ``output/demo_seeds/seedN``. Per seed: ``full_6dof``'s predicted and
+    centre-only rows (served solver; the inscribed rows do not depend on training: they are
+    ``full_6dof``'s) with their paired differences from inscribed, and
+    ``position_prior_2deg``'s predicted rates.
+    """
+    seeds, seconds = [], {}
+    for seed in DEMO_SEEDS:
+        work = ctx.output / "demo_seeds" / f"seed{seed}"
+        predictor = _demo_views_predictor(ctx, ctx.scene, work, seed, mask_boxes=False)
+        trained = replace(ctx, models=replace(ctx.models, predictor=predictor))
+        six = _box_methods(trained, trained.frames)
+        prior = linemod_tests(trained, trained.scene, predictor)["predicted"]
+        prior.pop("position_cdf_cm")
+        seeds.append({"seed": seed, "full_6dof": {
+            "predicted": six["predicted"], "centre_only": six["centre_only"],
+            "differences": six["differences"]}, "position_prior_2deg": prior})
+        seconds[f"seed{seed}"] = _logged_seconds(work / "predictor")
+    return {"seeds": seeds, "training_seconds": seconds}
 
 
 def ellipsoid_choice_seeds(ctx: Context) -> dict[str, Any]:

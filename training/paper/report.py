@@ -247,6 +247,42 @@ def _choice_seeds(r: dict[str, Any], first: dict[str, Any] | None) -> list[str]:
     return lines
 
 
+def _demo_seeds(r: dict[str, Any], results: dict[str, dict[str, Any]]) -> list[str]:
+    """The demo's predictor over training seeds: ``full_6dof`` and ``position_prior_2deg``.
+
+    Seed 0 is the demo's own predictor (those two experiments' rows), when present.
+    """
+    six, prior = results.get("full_6dof"), results.get("position_prior_2deg")
+    runs = ([{"seed": 0, "full_6dof": six, "position_prior_2deg": prior["predicted"]}]
+            if six and prior else []) + list(r["seeds"])
+    lines = ["The demo's predictor retrained with other seeds as `reloc train demo` trains it "
+             "(same views, split and settings), tested on the same frames and mask boxes: "
+             "`full_6dof` (served solver) and `position_prior_2deg` (significance test off).",
+             "", "| seed | full 6-DoF, predicted | predicted minus inscribed, median cm "
+             "[95 %] | centre only | prior 2°, within 5 px | prior 2°, ADD 10 % |",
+             "|---:|---|---|---|---:|---:|"]
+    medians, within = [], []
+    for run in runs:
+        f, p = run["full_6dof"], run["position_prior_2deg"]
+        d = f["differences"]["median_position_cm"]
+        medians.append(f["predicted"]["median_position_cm"])
+        within.append(p["reprojection_within_5px"])
+        lines.append(f"| {run['seed']} | {_cell(f['predicted'])} | "
+                     f"{_num(d.get('difference'), '+.2f')} [{_num(d.get('low'), '+.2f')}, "
+                     f"{_num(d.get('high'), '+.2f')}] | {_cell(f['centre_only'])} | "
+                     f"{_fmt('rate', p['reprojection_within_5px'])} | "
+                     f"{_fmt('rate', p['add_within_10pct'])} |")
+    medians = [m for m in medians if m is not None and np.isfinite(m)]
+    if len(runs) > 1:
+        lines += ["", f"Over {len(runs)} seeds, mean (sd): full 6-DoF predicted median "
+                  + (f"{np.mean(medians):.2f} cm (sd {np.std(medians, ddof=1):.2f})"
+                     if len(medians) == len(runs) else "— (a seed localized too few frames)")
+                  + "; prior 2° "
+                  f"within 5 px {_fmt('rate', float(np.mean(within)))} (sd "
+                  f"{_fmt('rate', float(np.std(within, ddof=1)))})."]
+    return lines
+
+
 #: The experiments retrained with more seeds: their table, and the experiment of seed 0.
 SEED_SECTIONS: dict[str, Callable[[dict[str, Any], dict[str, dict[str, Any]]], list[str]]] = {
     "near_far_hard_seeds": lambda r, results: _seeds(r, results.get("near_far_hard")),
@@ -254,6 +290,7 @@ SEED_SECTIONS: dict[str, Callable[[dict[str, Any], dict[str, dict[str, Any]]], l
         r, results.get("ellipsoid_choice")),
     "near_far_hard_balanced": _balanced_seeds,
     "near_far_hard_mosaic": _mosaic_seeds,
+    "demo_seeds": _demo_seeds,
 }
 
 

@@ -34,6 +34,7 @@ EXPERIMENTS: dict[str, Callable[[Context], dict[str, Any]]] = {
     "near_far_hard_mosaic": room.near_far_hard_mosaic,
     "ellipsoid_choice": demo.ellipsoid_choice,
     "ellipsoid_choice_seeds": demo.ellipsoid_choice_seeds,
+    "demo_seeds": demo.demo_seeds,
 }
 
 
