@@ -25,7 +25,8 @@ def test_quick_paper_run_writes_its_tables_and_resumes(tmp_path: Path) -> None:
                                 "new_configuration", "ellipsoid_choice", "near_far_easy",
                                 "near_far_hard", "near_far_hard_seeds",
                                 "near_far_hard_balanced", "near_far_hard_mosaic",
-                                "ellipsoid_choice_seeds", "demo_seeds"}
+                                "near_far_hard_mosaic75", "ellipsoid_choice_seeds",
+                                "demo_seeds"}
     seeds = experiments["near_far_hard_seeds"]["seeds"]
     assert [r["seed"] for r in seeds] == [1, 2]
     assert all("recall" in r["detector_native"]["detector"] for r in seeds)
@@ -38,7 +39,11 @@ def test_quick_paper_run_writes_its_tables_and_resumes(tmp_path: Path) -> None:
     assert [r["seed"] for r in mosaic] == [0, 1, 2]
     assert all(r["detector_balanced"] is True and r["detector_mosaic"] == 0.5 for r in mosaic)
     assert all(r["detector_mosaic"] == 0.0 for r in balanced)
-    assert "| 0 | balanced + mosaic |" in (out / "paper.md").read_text()
+    assert "| 0 | balanced + mosaic 0.5 |" in (out / "paper.md").read_text()
+    more = experiments["near_far_hard_mosaic75"]["seeds"]
+    assert [r["detector_mosaic"] for r in more] == [0.75] * 3
+    assert (out / "paper.md").read_text().split("## near_far_hard_mosaic75")[1].count(
+        "| 0 | balanced + mosaic") == 2  # beside the half-mosaic run of the same seed
     choice = experiments["ellipsoid_choice_seeds"]["seeds"]
     assert [r["seed"] for r in choice] == [1, 2]
     assert all(set(r["variants"]) == {"reconstructed", "mesh_fit", "stretched_rotated"}

@@ -206,9 +206,19 @@ def _balanced_seeds(r: dict[str, Any], results: dict[str, dict[str, Any]]) -> li
                                          ("balanced", _by_seed(r))])]
 
 
+#: The experiments whose detectors train on mosaics, by share (smaller first).
+MOSAIC_EXPERIMENTS = ("near_far_hard_mosaic", "near_far_hard_mosaic75")
+
+
 def _mosaic_seeds(r: dict[str, Any], results: dict[str, dict[str, Any]]) -> list[str]:
-    """The balanced hard scenario with mosaics, beside the balanced rows of each seed."""
+    """The balanced hard scenario with mosaics, beside each seed's balanced run.
+
+    Also beside the mosaic experiments of a smaller share, when they ran.
+    """
     share = next((s.get("detector_mosaic") for s in r["seeds"]), None)
+    shares = [(name, results[name]) for name in MOSAIC_EXPERIMENTS if name in results]
+    shares = [(name, res) for name, res in shares if res is not r and next(
+        (s.get("detector_mosaic") for s in res["seeds"]), 1.0) < (share or 0.0)]
     return [f"The balanced hard scenario again, {_num(share, '.0%')} of the detector's "
             "examples a 2x2 mosaic of near frames (`reloc train detector --balance --mosaic "
             f"{share}`): objects at a quarter to three quarters of their zoomed size, among "
@@ -216,7 +226,9 @@ def _mosaic_seeds(r: dict[str, Any], results: dict[str, dict[str, Any]]) -> list
             "seeds' (same configuration), so every column differs by the detector alone.", "",
             *_sampling_rows(r["seeds"], [
                 ("balanced", _by_seed(results.get("near_far_hard_balanced"))),
-                ("balanced + mosaic", _by_seed(r))])]
+                *((f"balanced + mosaic {res['seeds'][0].get('detector_mosaic')}",
+                   _by_seed(res)) for _, res in shares),
+                (f"balanced + mosaic {share}", _by_seed(r))])]
 
 
 def _choice_seeds(r: dict[str, Any], first: dict[str, Any] | None) -> list[str]:
@@ -290,6 +302,7 @@ SEED_SECTIONS: dict[str, Callable[[dict[str, Any], dict[str, dict[str, Any]]], l
         r, results.get("ellipsoid_choice")),
     "near_far_hard_balanced": _balanced_seeds,
     "near_far_hard_mosaic": _mosaic_seeds,
+    "near_far_hard_mosaic75": _mosaic_seeds,
     "demo_seeds": _demo_seeds,
 }
 

@@ -292,7 +292,8 @@ def near_far(output: Path, quick: bool, name: str, seed: int = 0, balance: bool 
                       if name == "near_far_easy" else (sets["near"], {"far": far}))
     tests = {capture: [im for im in frames if _shows_an_object(im)]
              for capture, frames in tests.items()}
-    stem = name + ("_balanced" if balance else "") + ("_mosaic" if mosaic else "")
+    stem = name + ("_balanced" if balance else "") + (
+        "" if not mosaic else "_mosaic" if mosaic == MOSAIC else f"_mosaic{mosaic:g}")
     run = root / (stem if not seed else f"{stem}_seed{seed}")
     paths = train_models(run, dataset, map_path, plan, seed, balance, mosaic)
     models = SceneModels(Detector(paths["detector"]), EllipsePredictor(paths["predictor"]))
@@ -389,6 +390,21 @@ def near_far_hard_mosaic(ctx: Context) -> dict[str, Any]:
     """
     runs = [near_far(ctx.output, ctx.quick, "near_far_hard", seed, balance=True,
                      mosaic=MOSAIC) for seed in (0, *HARD_SEEDS)]
+    return _seed_rows(runs)
+
+
+#: The larger share of ``near_far_hard_mosaic75``.
+MORE_MOSAIC = 0.75
+
+
+def near_far_hard_mosaic75(ctx: Context) -> dict[str, Any]:
+    """``near_far_hard_mosaic`` with three quarters of the detector's examples mosaics.
+
+    Seed 0 and :data:`HARD_SEEDS`, the same predictors again. More of the small, crowded
+    far-like examples: how much far recall they buy, and what the near views cost.
+    """
+    runs = [near_far(ctx.output, ctx.quick, "near_far_hard", seed, balance=True,
+                     mosaic=MORE_MOSAIC) for seed in (0, *HARD_SEEDS)]
     return _seed_rows(runs)
 
 

@@ -32,6 +32,7 @@ EXPERIMENTS: dict[str, Callable[[Context], dict[str, Any]]] = {
     "near_far_hard_seeds": room.near_far_hard_seeds,
     "near_far_hard_balanced": room.near_far_hard_balanced,
     "near_far_hard_mosaic": room.near_far_hard_mosaic,
+    "near_far_hard_mosaic75": room.near_far_hard_mosaic75,
     "ellipsoid_choice": demo.ellipsoid_choice,
     "ellipsoid_choice_seeds": demo.ellipsoid_choice_seeds,
     "demo_seeds": demo.demo_seeds,
