@@ -80,8 +80,10 @@ class DetectorTrainConfig:
     #: The share of examples that are a mosaic of four frames
     #: (:func:`training.data.detections.make_mosaic`): objects at a quarter to three quarters
     #: of their zoomed size, among real neighbours. On near_far_hard (3 seeds, balanced) 0.5
-    #: found 0.70-0.78 of the far objects at 320x240 instead of 0.58-0.68, same precision;
-    #: off by default until the bundled scenes' models and the recipe are retrained with it.
+    #: found 0.70-0.78 of the far objects at 320x240 and 0.75 found 0.79-0.81, instead of
+    #: 0.58-0.68, at a precision of 0.80-0.81 and 0.83-0.85; near held-out precision 0.73-0.82
+    #: at 0.75 against 0.82-0.89. Off by default until the bundled scenes' models and the
+    #: recipe are retrained with it.
     mosaic: float = 0.0
 
     #: What settings added since meant for the runs written before them.
