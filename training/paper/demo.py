@@ -636,7 +636,7 @@ def ellipsoid_choice(ctx: Context) -> dict[str, Any]:
 
 
 #: Training seeds of the demo's predictor beyond its own (``demo_seeds``: the spread that
-#: training alone gives to the experiments that test it); each costs ~20 min of 2 cores here.
+#: training alone gives to the experiments that test it); each took 12 min of 2 cores here.
 DEMO_SEEDS = (1, 2)
 
 
