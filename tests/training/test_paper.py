@@ -50,7 +50,8 @@ def test_quick_paper_run_writes_its_tables_and_resumes(tmp_path: Path) -> None:
                for r in choice)
     demo_runs = experiments["demo_seeds"]["seeds"]
     assert [r["seed"] for r in demo_runs] == [1, 2]
-    assert all(r["full_6dof"]["predicted"]["localized"] >= 0 and
+    assert all(r["full_6dof"]["predicted"]["frames"] ==
+               experiments["full_6dof"]["predicted"]["frames"] > 0 and
                "median_position_cm" in r["full_6dof"]["differences"] and
                r["position_prior_2deg"]["tests"] == experiments["position_prior_2deg"][
                    "predicted"]["tests"] for r in demo_runs)

@@ -210,15 +210,19 @@ def _balanced_seeds(r: dict[str, Any], results: dict[str, dict[str, Any]]) -> li
 MOSAIC_EXPERIMENTS = ("near_far_hard_mosaic", "near_far_hard_mosaic75")
 
 
+def _mosaic_share(result: dict[str, Any]) -> float:
+    """The share of mosaics of a seeds experiment's detectors (0 without)."""
+    return float(next((s.get("detector_mosaic") for s in result["seeds"]), None) or 0.0)
+
+
 def _mosaic_seeds(r: dict[str, Any], results: dict[str, dict[str, Any]]) -> list[str]:
     """The balanced hard scenario with mosaics, beside each seed's balanced run.
 
     Also beside the mosaic experiments of a smaller share, when they ran.
     """
-    share = next((s.get("detector_mosaic") for s in r["seeds"]), None)
-    shares = [(name, results[name]) for name in MOSAIC_EXPERIMENTS if name in results]
-    shares = [(name, res) for name, res in shares if res is not r and next(
-        (s.get("detector_mosaic") for s in res["seeds"]), 1.0) < (share or 0.0)]
+    share = _mosaic_share(r)
+    smaller = [res for name in MOSAIC_EXPERIMENTS
+               if (res := results.get(name)) and 0 < _mosaic_share(res) < share]
     return [f"The balanced hard scenario again, {_num(share, '.0%')} of the detector's "
             "examples a 2x2 mosaic of near frames (`reloc train detector --balance --mosaic "
             f"{share}`): objects at a quarter to three quarters of their zoomed size, among "
@@ -226,8 +230,8 @@ def _mosaic_seeds(r: dict[str, Any], results: dict[str, dict[str, Any]]) -> list
             "seeds' (same configuration), so every column differs by the detector alone.", "",
             *_sampling_rows(r["seeds"], [
                 ("balanced", _by_seed(results.get("near_far_hard_balanced"))),
-                *((f"balanced + mosaic {res['seeds'][0].get('detector_mosaic')}",
-                   _by_seed(res)) for _, res in shares),
+                *((f"balanced + mosaic {_mosaic_share(res)}", _by_seed(res))
+                  for res in smaller),
                 (f"balanced + mosaic {share}", _by_seed(r))])]
 
 
