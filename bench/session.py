@@ -9,8 +9,8 @@ Run: ``make bench-session`` (``--quick`` for fewer sessions). Writes
 Sessions of the bundled maps (``scene_maps/tabletop.json``, ``scene_maps/demo.json``):
 3-8 views from above (those of :func:`tooling.views.frames_of`), each keeping 1-2 of the
 objects it sees whole, with 0.5-2 px of ellipse noise (the views' 1 px plus up to 1.5 px more
-on centres and axes); a random session frame; the tracker's poses drift by up to 1 cm and
-0.5° per frame (a random walk). Each session is aligned with ``session_up`` (4 degrees of
+on centres and axes); a random session frame; the tracker's poses drift as odometry does,
+consecutive frames' relative pose off by up to 1 cm and 0.5° (:mod:`tooling.odometry`). Each session is aligned with ``session_up`` (4 degrees of
 freedom) and without it (6), and each of its frames is posed alone without a prior and with
 gravity, on the same ellipses. Right: the last frame's camera within 5 cm and 2°; wrong:
 answered, and farther. Hostile sessions (every frame mirrored left-right, two labels
@@ -39,6 +39,7 @@ from service.pose.estimate import estimate_pose, mirrored_problem
 from service.pose.session import SessionFrame, SessionReport, align_session
 from service.pose.types import LocationPrior, PoseReport
 from service.scene.scene_map import SceneMap, load_scene_map
+from tooling.odometry import Odometry, drift_step
 from tooling.venue import VenueWalk, make_venue
 from tooling.views import Frame, frames_of, mirrored
 
@@ -59,12 +60,10 @@ class Session:
         views = frames_of(scene, int(rng.integers(3, 9)), rng)
         session_from_map = Rigid3(Rotation.random(random_state=rng).as_matrix(),
                                   rng.normal(size=3))
-        drift = Rigid3.identity()
         self.scene, self.views, self.frames, self.keep = scene, views, [], []
+        odometry = Odometry(session_from_map)
         for v in views:
-            step = Rigid3(Rotation.from_rotvec(np.radians(rng.uniform(0, DRIFT_DEG)) * _unit(rng)
-                                               ).as_matrix(), rng.uniform(0, DRIFT_M) * _unit(rng))
-            drift = step * drift
+            step = drift_step(rng, DRIFT_M, DRIFT_DEG)
             keep = rng.choice(len(v.objects), size=int(rng.integers(1, 3)), replace=False)
             extra = rng.uniform(0.0, 1.5)
             e = v.ellipses[keep]
@@ -72,8 +71,8 @@ class Session:
                             np.maximum(e.axes + rng.normal(0, extra, e.axes.shape), 1.0),
                             e.angle)
             self.keep.append((noisy, v.labels[keep]))
-            tracker = session_from_map * v.cam_from_world.inverse() * drift
-            self.frames.append(SessionFrame(v.problem(noisy, v.labels[keep]), tracker))
+            self.frames.append(SessionFrame(v.problem(noisy, v.labels[keep]),
+                                            odometry.next(v.cam_from_world, step)))
         self.session_up = session_from_map.R @ scene.up
         # The same up turned 10° about a horizontal axis of the session: a client's wrong
         # gravity, which the evidence must refuse (no random draw: the sessions stay those
@@ -92,11 +91,6 @@ class Session:
         """The same session with each frame's problem replaced by ``make(view, e, labels)``."""
         return [SessionFrame(make(v, e, lab), f.session_from_cam) for v, (e, lab), f in
                 zip(self.views, self.keep, self.frames, strict=True)]
-
-
-def _unit(rng: np.random.Generator) -> np.ndarray:
-    v = rng.normal(size=3)
-    return np.asarray(v / np.linalg.norm(v))
 
 
 def _verdict(report: SessionReport, session: Session | VenueWalk) -> tuple[str, float]:
@@ -274,7 +268,7 @@ def markdown(rows: list[dict[str, Any]], n: int) -> str:
              "a 5 m prior centred on its own camera). The venue's walks have a 5 m prior on "
              "the last camera, centred up to 5 m off. Error / std: the last camera's position "
              "error over the answer's `position_std_m`, median (about 0.9 if it were a "
-             "calibrated 3-D spread; the tracker's drift is not in it).", "",
+             "calibrated 3-D spread).", "",
              "| map | input | session_up | frames | right | wrong | gross | refused | "
              "median cm | error / std | ms | ms, 8 frames | single right (no prior / gravity) |",
              "|---|---|---|---:|---:|---:|---:|---|---:|---:|---:|---:|---|"]

@@ -69,7 +69,6 @@ from service.pose.estimate import (
     mirrored_problem,
     pairs_in_reach,
 )
-from service.pose.refine import Priors, refine_pose
 from service.pose.scoring import (
     FrameScorer,
     candidate_pairs,
@@ -101,13 +100,6 @@ BOUNDARY_POINTS = 16
 #: Frames weigh ``exp(-age / RECENCY)`` in the joint refinement (age 0: the last frame):
 #: the tracker drifts, so the answer (the last frame's pose) leans on the recent frames.
 RECENCY = 4.0
-#: Spread (deg) of the aligned orientation of the last frame, as a prior of its own
-#: refinement: the tracker's drift over the window.
-DRIFT_SIGMA_DEG = 1.0
-#: The last frame's own refinement may move its camera this far from the alignment's (m):
-#: the tracker's drift over a window; farther is a frame of one or two small ellipses
-#: sliding along its depth, which its own IoU cannot tell from the truth.
-DRIFT_SHIFT_M = 0.05
 #: The tracker's drift per frame, 1 sigma per axis, of :func:`_refine_with_drift`'s
 #: random-walk prior: a third of the contract's design point (drift up to 1 cm and 0.5° per
 #: frame, docs/conventions.md "AR sessions"), the spread per axis of a step of uniform length
@@ -118,6 +110,10 @@ DRIFT_STEP_M, DRIFT_STEP_DEG = 0.01 / 3, 0.5 / 3
 DRIFT_ITERATIONS = 4
 #: ... and stops once a step lowers the cost by less than this share.
 DRIFT_TOLERANCE = 1e-3
+#: :func:`_refine_with_drift` solves this many times, each with the ellipses' spread of the
+#: previous solution (the first: the rigid fit's, which the frames' drift inflates, so that
+#: the ellipses would pull the corrections too weakly).
+SIGMA_ROUNDS = 3
 #: The label-blind check runs up to this many (detection, object) pairs over a session.
 MAX_BLIND_PAIRS = 300
 #: Two pairs whose objects' offsets, in the map and as their frames place them in the
@@ -204,10 +200,9 @@ class SessionReport:
         log10_nfa: the session's significance (:func:`session_log10_nfa`); NaN where the
             options turn the test off (``max_log10_nfa`` infinite).
         num_hypotheses: alignments scored.
-        last_cam_from_map: the last frame's ``cam_from_map``: the alignment's, refined on
-            that frame's own inliers with the alignment's orientation as a prior of
-            :data:`DRIFT_SIGMA_DEG` (the tracker's drift, which no one alignment removes),
-            kept only within :data:`DRIFT_SHIFT_M` of the alignment's camera.
+        last_cam_from_map: the last frame's ``cam_from_map``: the alignment composed with
+            its ``session_from_cam`` (the reference of the drift refinement, whose evidence
+            is already in the alignment).
         position_std_m: 1-sigma radius of the last frame's camera centre in the map.
         orientation_std_deg: the same for the alignment's rotation.
     """
@@ -801,7 +796,8 @@ def _refine_with_drift(data: _Frames, R0: FloatArray, t0: FloatArray,
     its ``session_from_cam``, and each step ``ρ_i - ρ_{i+1}``, ``c_i - c_{i+1}`` (with
     ``ρ_{F-1} = c_{F-1} = 0``) costs as a Gaussian of :data:`DRIFT_STEP_DEG` /
     :data:`DRIFT_STEP_M` per axis, against the ellipses' residuals at the spread of the rigid
-    fit's (correlated in blocks, :data:`RESIDUAL_CORRELATION`). Without drift the frames
+    fit's (correlated in blocks, :data:`RESIDUAL_CORRELATION`), then at the spread of the fit
+    with drift (:data:`SIGMA_ROUNDS` solves). Without drift the frames
     disagree by up to the drift of the window, which tilts a rigid alignment's yaw by
     degrees where the objects lie in few directions.
 
@@ -816,7 +812,6 @@ def _refine_with_drift(data: _Frames, R0: FloatArray, t0: FloatArray,
     if rows is None or F < 2:
         return _refine(data, R0, t0, matches, axis)
     na = 4 if axis is not None else 6
-    nc = 6 * (F - 1)
     ones = np.ones(len(rows.frame))
     # The rigid optimum's residuals, and their forward differences in the alignment
     R, t = _params_to_alignment(np.vstack([np.zeros(na), JACOBIAN_STEP * np.eye(na)]), R0, t0,
@@ -825,56 +820,107 @@ def _refine_with_drift(data: _Frames, R0: FloatArray, t0: FloatArray,
     rigid, m = out[0], out.shape[1]
     dof = max(m - na, 1)
     sigma = math.sqrt(float(rigid @ rigid) / dof * RESIDUAL_CORRELATION)
-    steps = np.r_[[math.radians(DRIFT_STEP_DEG)] * 3, [DRIFT_STEP_M] * 3]
-    # prior rows: (x_i - x_{i+1}) / step · sigma for i < F-1, x_{F-1} = 0
-    D = np.eye(F - 1) - np.eye(F - 1, k=1)
-    prior = np.kron(D, np.diag(sigma / steps))  # (6(F-1), 6(F-1)), frame-major
+    basis, unit_prior = _drift_parameters(rows.S_t, None if axis is None else R0.T @ axis)
+    nc = basis.shape[1]
+    prior = sigma * unit_prior
 
     # The Jacobian, once, at the rigid optimum (the corrections are small, the residuals
-    # near linear in them): the k-th component of every earlier frame's correction at once.
-    jac = np.zeros((m + nc, na + nc))
-    jac[:m, :na] = ((out[1:] - rigid) / JACOBIAN_STEP).T
-    jac[m:, na:] = prior
-    moved = np.flatnonzero(np.repeat(rows.frame < F - 1, BOUNDARY_POINTS))
-    column = na + 6 * np.repeat(rows.frame, BOUNDARY_POINTS)[moved]
+    # near linear in them): the k-th component of every frame's correction at once.
+    per_frame = np.zeros((m, 6 * F))
+    column = 6 * np.repeat(rows.frame, BOUNDARY_POINTS)
     hats = np.array([[[0, 0, 0], [0, 0, -1], [0, 1, 0]], [[0, 0, 1], [0, 0, 0], [-1, 0, 0]],
                      [[0, -1, 0], [1, 0, 0], [0, 0, 0]]], float)
     for k in range(6):
         S_R, S_t = rows.S_R.copy(), rows.S_t.copy()
         if k < 3:  # a turn of JACOBIAN_STEP about session axis k, to first order
-            S_R[:-1] += JACOBIAN_STEP * hats[k] @ rows.S_R[:-1]
+            S_R += JACOBIAN_STEP * hats[k] @ rows.S_R
         else:
-            S_t[:-1, k - 3] += JACOBIAN_STEP
+            S_t[:, k - 3] += JACOBIAN_STEP
         rk = rows.residuals(R[:1], t[:1], ones, S_R, S_t)[0]
-        jac[moved, column + k] = (rk[moved] - rigid[moved]) / JACOBIAN_STEP
+        per_frame[np.arange(m), column + k] = (rk - rigid) / JACOBIAN_STEP
+    jac = np.zeros((m + len(prior), na + nc))
+    jac[:m, :na] = ((out[1:] - rigid) / JACOBIAN_STEP).T
+    jac[:m, na:] = per_frame @ basis
+    jac[m:, na:] = prior
     JtJ = jac.T @ jac
 
     def residuals(x: FloatArray) -> FloatArray:
-        """Residuals (m + 6(F-1),) at parameters x: the ellipses', then the prior rows."""
-        c = x[na:].reshape(F - 1, 6)
-        S_R, S_t = rows.S_R.copy(), rows.S_t.copy()
-        S_R[:-1] = _rotations(c[:, :3]) @ rows.S_R[:-1]
-        S_t[:-1] += c[:, 3:]
+        """Residuals at parameters x: the ellipses' (m,), then the prior rows."""
+        c = (basis @ x[na:]).reshape(F, 6)
+        S_R = _rotations(c[:, :3]) @ rows.S_R
+        S_t = rows.S_t + c[:, 3:]
         A_R, A_t = _params_to_alignment(x[None, :na], R0, t0, axis)
         return np.concatenate([rows.residuals(A_R, A_t, ones, S_R, S_t)[0], prior @ x[na:]])
 
-    x, cost, lam = np.zeros(na + nc), float(rigid @ rigid), 1e-3
-    r = np.concatenate([rigid, np.zeros(nc)])
-    for _ in range(DRIFT_ITERATIONS):  # damped Gauss-Newton steps from the rigid optimum
-        g, before = jac.T @ r, cost
-        while lam < 1e6:
-            step = np.linalg.solve(JtJ + lam * np.diag(np.diag(JtJ) + 1e-12), -g)
-            r_new = residuals(x + step)
-            if float(r_new @ r_new) < cost:
-                x, r, cost, lam = x + step, r_new, float(r_new @ r_new), lam / 10
+    x, r = np.zeros(na + nc), np.concatenate([rigid, np.zeros(len(prior))])
+    for round_ in range(SIGMA_ROUNDS):
+        if round_:  # the ellipses' spread again, at the fit with drift, over the degrees
+            # of freedom its parameters leave them (m minus the hat matrix's trace)
+            used = float(np.trace(np.linalg.solve(JtJ, jac[:m].T @ jac[:m])))
+            sigma = math.sqrt(float(r[:m] @ r[:m]) / max(m - used, 1.0)
+                              * RESIDUAL_CORRELATION)
+            prior = sigma * unit_prior
+            jac[m:, na:] = prior
+            JtJ = jac.T @ jac
+            r = np.concatenate([r[:m], prior @ x[na:]])
+        cost, lam = float(r @ r), 1e-3
+        for _ in range(DRIFT_ITERATIONS):  # damped Gauss-Newton steps from the rigid optimum
+            g, before = jac.T @ r, cost
+            while lam < 1e6:
+                step = np.linalg.solve(JtJ + lam * np.diag(np.diag(JtJ) + 1e-12), -g)
+                r_new = residuals(x + step)
+                if float(r_new @ r_new) < cost:
+                    x, r, cost, lam = x + step, r_new, float(r_new @ r_new), lam / 10
+                    break
+                lam *= 10
+            if cost > before * (1 - DRIFT_TOLERANCE):
                 break
-            lam *= 10
-        if cost > before * (1 - DRIFT_TOLERANCE):
-            break
     R, t = (v[0] for v in _params_to_alignment(x[:na], R0, t0, axis))
     if np.linalg.cond(JtJ) >= 1e12:
         return R, t, None
     return R, t, np.asarray(np.linalg.inv(JtJ)[:na, :na] * sigma**2)
+
+
+def _drift_parameters(centres: FloatArray, up_s: FloatArray | None
+                      ) -> tuple[FloatArray, FloatArray]:
+    """The drift corrections' free parameters and their random-walk prior, per unit spread.
+
+    Frame ``i``'s correction ``(ρ_i, c_i)`` (6,: a rotation about the session's axes, rad,
+    then a shift, m) is ``basis @ p`` (``basis`` (6F, n)). Every earlier frame's six
+    components are free; the last frame's yaw and shift are the alignment's own (its
+    session pose is the reference), and so is its tilt without ``session_up``. With
+    ``session_up`` (the session's up, (3,)) the last frame's tilt, about the session's two
+    horizontal axes, is free too: the alignment keeps the session's up, which the tracker's
+    drift tilts each camera away from.
+
+    The prior's rows (per unit of the ellipses' spread), ``(k, n)``: each step between
+    consecutive frames, ``(x_i - x_{i+1}) / step`` for :data:`DRIFT_STEP_DEG` and
+    :data:`DRIFT_STEP_M`, and with ``session_up`` the first frame's tilt over one step (the
+    session frame's up is the tracker's gravity, which the walk starts from).
+    """
+    F = len(centres)
+    steps = np.r_[[math.radians(DRIFT_STEP_DEG)] * 3, [DRIFT_STEP_M] * 3]
+    basis = np.eye(6 * F, 6 * (F - 1))
+    D = np.eye(F - 1, F) - np.eye(F - 1, F, k=1)
+    rows = np.kron(D, np.eye(6))  # (6(F-1), 6F), frame-major
+    for i in range(F - 1):  # odometry: a turn of frame i+1 moves frame i by ρ × (p_i - p_{i+1})
+        d = centres[i] - centres[i + 1]
+        rows[6 * i + 3:6 * i + 6, 6 * (i + 1):6 * (i + 1) + 3] = _skew(d)
+    rows = rows / np.tile(steps, F - 1)[:, None]
+    if up_s is not None:
+        tilt = basis_with_last(up_s)[:2].T  # (3, 2): the session's horizontal axes
+        last = np.zeros((6 * F, 2))
+        last[6 * (F - 1):6 * (F - 1) + 3] = tilt
+        basis = np.hstack([basis, last])
+        first = np.zeros((2, 6 * F))
+        first[:, :3] = tilt.T / steps[0]
+        rows = np.vstack([rows, first])
+    return basis, rows @ basis
+
+
+def _skew(v: FloatArray) -> FloatArray:
+    """The cross-product matrix (3, 3) of v (3,): ``_skew(v) @ w == v × w``."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 def _rotations(v: FloatArray) -> FloatArray:
@@ -989,37 +1035,12 @@ def _align(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
         R1, t1, cov = _refine_with_drift(data, R1, t1, m1, axis)
     pos_std, rot_std = _spread(data, R1, t1, cov, axis)
     inlier_ious = np.concatenate([v[m >= 0] for v, m in zip(i1, m1, strict=True)])
-    last = _last_camera(data, R1, t1, m1[-1], up_s, options)
+    R_cm, t_cm = (v[0] for v in data.cameras(R1[None], t1[None], len(data.frames) - 1))
     return SessionReport(True, Rigid3.trusted(R1, t1), None,
                          "session_up" if up_s is not None else "frame_lifted",
                          data.in_map(m1), i1, k,
-                         float(inlier_ious.mean()), nfa, H, last, pos_std, rot_std)
-
-
-def _last_camera(data: _Frames, R: FloatArray, t: FloatArray, matches: IntArray,
-                 up_s: FloatArray | None, options: PoseOptions) -> Rigid3:
-    """The last frame's ``cam_from_map``, refined on its own inliers (see the report)."""
-    R_cm, t_cm = (v[0] for v in data.cameras(R[None], t[None], len(data.frames) - 1))
-    inl = np.flatnonzero(matches >= 0)
-    if not len(inl):
-        return Rigid3.trusted(R_cm, t_cm)
-    scorer = data.scorers[-1]
-    rows = scorer.pair_row[inl, matches[inl]]
-    problem = data.frames[-1].problem
-    priors = Priors(rotation=R_cm, rotation_sigma=math.radians(DRIFT_SIGMA_DEG))
-    if up_s is not None:  # the tracker's gravity: the session's up seen from this camera
-        priors = replace(priors, down_world=-problem.up,
-                         down_cam=-(data.frames[-1].session_from_cam.R.T @ up_s),
-                         gravity_sigma=math.radians(options.gravity_sigma_deg))
-    fit = refine_pose(scorer.K, scorer.duals[matches[inl]], scorer.det_params[rows], R_cm,
-                      t_cm, priors=priors)
-    before = scorer.score(R_cm[None], t_cm[None], options.min_inlier_iou, 1)
-    after = scorer.score(fit.R[None], fit.t[None], options.min_inlier_iou, 1)
-    shift = float(np.linalg.norm(fit.R.T @ fit.t - R_cm.T @ t_cm)) if np.all(
-        np.isfinite([fit.R.sum(), fit.t.sum()])) else math.inf
-    if shift <= DRIFT_SHIFT_M and after.score[0] >= before.score[0]:
-        return Rigid3.trusted(fit.R, fit.t)
-    return Rigid3.trusted(R_cm, t_cm)
+                         float(inlier_ious.mean()), nfa, H, Rigid3.trusted(R_cm, t_cm),
+                         pos_std, rot_std)
 
 
 def _fit(data: _Frames, R0: FloatArray, t0: FloatArray, matches: list[IntArray],

@@ -21,6 +21,7 @@ from service.pose.estimate import estimate_pose
 from service.pose.session import MAX_FRAMES, SessionFrame, SessionReport, align_session
 from service.pose.types import FailureReason, LocationPrior
 from service.scene.scene_map import load_scene_map
+from tooling.odometry import Odometry, drift_step
 from tooling.venue import VenueWalk, make_venue
 from tooling.views import Frame, frames_of, mirrored
 
@@ -177,7 +178,10 @@ def test_a_tracker_pose_the_image_contradicts_is_refused(seed: int) -> None:
 
 def test_the_trackers_drift_is_refined_away() -> None:
     """Earlier frames' tracker positions drift (4.5 mm a frame, back from the last): the
-    answer refined with the drift (the service's) beats the rigid fit of the same search."""
+    answer refined with the drift (the service's) beats the rigid fit of the same search: by
+    a fifth in the median, and no session's orientation worse by a quarter of the 2° that
+    counts as right (the drift prior frees each frame's rotation too, which this drift leaves
+    alone)."""
     from service.pose.session import _align, _Frames
     from service.pose.types import PoseOptions
 
@@ -193,5 +197,61 @@ def test_the_trackers_drift_is_refined_away() -> None:
         for out, refine in ((rigid, False), (drift, True)):
             out.append(last_error(_align(data, up / np.linalg.norm(up), PoseOptions(),
                                          drift=refine), views)[1])
-    assert all(d <= r + 0.05 for d, r in zip(drift, rigid, strict=True))
+    assert all(d <= r + 0.5 for d, r in zip(drift, rigid, strict=True))
     assert np.median(drift) < 0.8 * np.median(rigid)
+
+
+def test_odometry_is_off_by_one_step_between_consecutive_frames() -> None:
+    """The generators' tracker: each relative pose is the true one composed with its step, so
+    that a frame's drift bounds consecutive frames' disagreement (the contract's 1 cm, 0.5°)
+    and a turn carries into the positions of the frames after it."""
+    rng = np.random.default_rng(3)
+    truths = [Rigid3(Rotation.random(random_state=rng).as_matrix(), rng.normal(size=3))
+              for _ in range(5)]
+    session_from_map = Rigid3(Rotation.random(random_state=rng).as_matrix(), rng.normal(size=3))
+    steps = [drift_step(rng, 0.01, 0.5) for _ in truths]
+    odometry = Odometry(session_from_map)
+    poses = [odometry.next(c, s) for c, s in zip(truths, steps, strict=True)]
+    for k in range(1, len(poses)):
+        given = poses[k - 1].inverse() * poses[k]
+        error = (truths[k - 1] * truths[k].inverse()).inverse() * given
+        assert np.allclose(error.R, steps[k].R, atol=1e-9)
+        assert np.allclose(error.t, steps[k].t, atol=1e-9)
+        assert np.linalg.norm(error.t) <= 0.01 and rotation_angle_deg(error.R, np.eye(3)) <= 0.5
+    first = session_from_map * truths[0].inverse()
+    assert rotation_angle_deg(poses[0].R, first.R) <= 0.5
+    # the accumulated error grows with the motion: one turn moves the later cameras
+    last = session_from_map * truths[-1].inverse()
+    assert np.linalg.norm(poses[-1].t - last.t) > np.linalg.norm(poses[0].t - first.t)
+
+
+def test_odometry_drift_is_refined_with_its_spread() -> None:
+    """Sessions whose tracker drifts as odometry does (1 cm and 0.5° a frame at most): the
+    drift-refined answer is right (5 cm, 2°) at least as often as the rigid fit, better in
+    the median orientation, and its error within 5 times its yaw spread."""
+    from service.pose.session import _align, _Frames
+    from service.pose.types import PoseOptions
+
+    errors: dict[bool, list[tuple[float, float]]] = {False: [], True: []}
+    ratios = []
+    for seed in range(8):
+        views, frames, session_from_map, up = session(seed)
+        rng = np.random.default_rng(100 + seed)
+        odometry = Odometry(session_from_map)
+        drifted = [SessionFrame(f.problem, odometry.next(v.cam_from_world,
+                                                         drift_step(rng, 0.01, 0.5)))
+                   for v, f in zip(views, frames, strict=True)]
+        data = _Frames.of(drifted)
+        for refine in (False, True):
+            report = _align(data, up / np.linalg.norm(up), PoseOptions(), drift=refine)
+            errors[refine].append(last_error(report, views))
+            if refine and report.orientation_std_deg:
+                ratios.append(errors[True][-1][1] / report.orientation_std_deg)
+
+    def right(e: list[tuple[float, float]]) -> int:
+        return sum(p <= 0.05 and a <= 2.0 for p, a in e)
+
+    assert right(errors[True]) >= right(errors[False])
+    assert right(errors[True]) >= 7
+    assert np.median([a for _, a in errors[True]]) < np.median([a for _, a in errors[False]])
+    assert max(ratios) < 5
