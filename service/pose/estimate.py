@@ -34,7 +34,7 @@ from service.geometry.rigid import Quaternion, Rigid3, rotation_angle_deg
 from service.geometry.types import BoolArray, FloatArray
 from service.pose.consistency import compatible_pairs, depth_bounds, guided_samples
 from service.pose.ransac import RansacOptions, ransac
-from service.pose.refine import Priors, pose_covariance, refine_pose
+from service.pose.refine import Priors, pose_covariance, refine_pose, rotation_matrices
 from service.pose.scoring import FrameScorer, Scores, candidate_pairs, centre_prescore
 from service.pose.significance import implausible, log10_nfa, shape_table
 from service.pose.solvers.gravity import YAW_GRID, gravity_one_ellipse, gravity_two_point
@@ -682,4 +682,5 @@ def warm_up() -> float:
     centre_prescore(R_cw.T[None].copy(), np.zeros((1, 3)), R_cw.T.copy(),  # sessions
                     cam_from_world.inverse().t.copy(), K, centers, np.arange(4), np.arange(4),
                     ellipses.as_params(), 4)
+    rotation_matrices(np.zeros((1, 3)))
     return time.perf_counter() - start

@@ -48,6 +48,17 @@ def rodrigues(wx: float, wy: float, wz: float) -> tuple[float, ...]:
             cos1 * kx * kz - sin * ky, cos1 * ky * kz + sin * kx, 1 + cos1 * (kz * kz - 1))
 
 
+@kernel
+def rotation_matrices(v: FloatArray) -> FloatArray:
+    """Rotation matrices (N, 3, 3) of rotation vectors (N, 3) (:func:`rodrigues` each)."""
+    out = np.empty((v.shape[0], 3, 3))
+    for i in range(v.shape[0]):
+        r = rodrigues(v[i, 0], v[i, 1], v[i, 2])
+        for j in range(9):
+            out[i, j // 3, j % 3] = r[j]
+    return out
+
+
 @dataclass(frozen=True)
 class RefineResult:
     """Refined ``cam_from_world`` (R, t), final cost ½‖r‖² and the iterations run."""

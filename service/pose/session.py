@@ -69,6 +69,7 @@ from service.pose.estimate import (
     mirrored_problem,
     pairs_in_reach,
 )
+from service.pose.refine import rotation_matrices
 from service.pose.scoring import (
     FrameScorer,
     candidate_pairs,
@@ -924,14 +925,8 @@ def _skew(v: FloatArray) -> FloatArray:
 
 
 def _rotations(v: FloatArray) -> FloatArray:
-    """Rotation matrices (N, 3, 3) of rotation vectors (N, 3) (Rodrigues' formula)."""
-    theta = np.linalg.norm(v, axis=1)[:, None, None]
-    small = theta < 1e-12
-    k = np.where(small[:, :, 0], 0.0, v / np.where(small[:, :, 0], 1.0, theta[:, :, 0]))
-    K = np.zeros((len(v), 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-    K -= np.swapaxes(K, 1, 2)
-    return np.asarray(np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * (K @ K))
+    """Rotation matrices (N, 3, 3) of rotation vectors (N, 3) (Rodrigues' formula, compiled)."""
+    return np.asarray(rotation_matrices(np.ascontiguousarray(v, dtype=float)))
 
 
 def _covariance(jac: FloatArray, r: FloatArray, ellipses: int) -> FloatArray | None:
