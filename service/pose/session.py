@@ -46,8 +46,9 @@ kernel), and it is answered only when:
 
 The answer that passed every test is refined once more with the tracker's drift
 (:func:`_refine_with_drift`): every earlier frame's session pose gets a small correction
-under a random-walk prior, the last frame's staying the reference, so that the frames' drift
-neither tilts the alignment's yaw nor hides from its spread. The checks compare rigid fits
+under an odometry random-walk prior, the last frame's staying the reference (with
+``session_up`` only its tilt is corrected), so that the frames' drift neither tilts the
+alignment's yaw nor hides from its spread. The checks compare rigid fits
 (the tracker's poses as given, recent frames weighing more).
 """
 
@@ -792,21 +793,23 @@ def _refine_with_drift(data: _Frames, R0: FloatArray, t0: FloatArray,
     """The alignment refined with the tracker's drift; also the alignment's covariance.
 
     Each earlier frame's session pose is corrected too, under a random-walk prior. The last
-    frame's session pose is the reference (its camera is the answer's); frame
-    ``i`` < F-1 gets a rotation ``ρ_i`` (about the session's axes) and a shift ``c_i`` (m) of
-    its ``session_from_cam``, and each step ``ρ_i - ρ_{i+1}``, ``c_i - c_{i+1}`` (with
-    ``ρ_{F-1} = c_{F-1} = 0``) costs as a Gaussian of :data:`DRIFT_STEP_DEG` /
-    :data:`DRIFT_STEP_M` per axis, against the ellipses' residuals at the spread of the rigid
-    fit's (correlated in blocks, :data:`RESIDUAL_CORRELATION`), then at the spread of the fit
-    with drift (:data:`SIGMA_ROUNDS` solves). Without drift the frames
-    disagree by up to the drift of the window, which tilts a rigid alignment's yaw by
-    degrees where the objects lie in few directions.
+    frame's session pose is the reference (its camera is the answer's): frame ``i`` < F-1
+    gets a rotation ``ρ_i`` (about the session's axes, about its camera's centre) and a
+    shift ``c_i`` (m) of its ``session_from_cam``, and with ``session_up`` the last frame a
+    tilt (:func:`_drift_parameters`, which also states the prior). Each step between
+    consecutive frames costs as an odometry error of :data:`DRIFT_STEP_DEG` /
+    :data:`DRIFT_STEP_M` per axis, against the ellipses' residuals at the spread of the
+    rigid fit's (correlated in blocks, :data:`RESIDUAL_CORRELATION`), then :data:`SIGMA_ROUNDS`
+    - 1 times at the spread of the fit with drift (the rigid fit's is inflated by the drift,
+    which would weigh the ellipses too little). Without drift the frames disagree by up to
+    the drift of the window, which tilts a rigid alignment's yaw by degrees where the
+    objects lie in few directions.
 
     The Jacobian by forward differences, once, at the rigid optimum: a correction changes
     only its frame's residuals, so one kernel call perturbs the same component of every
-    frame's correction at once (6 calls for all of them). The covariance: the inverse of
-    JᵀJ, prior rows included, times the residuals' variance, the alignment's block (a
-    Gaussian posterior's).
+    frame's correction at once (6 calls for all of them, the last frame's included). The
+    covariance: the inverse of JᵀJ, prior rows included, times the residuals' variance, the
+    alignment's block (a Gaussian posterior's).
     """
     rows = _Rows.of(data, matches)
     F = len(data.frames)
