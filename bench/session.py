@@ -10,12 +10,13 @@ Sessions of the bundled maps (``scene_maps/tabletop.json``, ``scene_maps/demo.js
 3-8 views from above (those of :func:`tooling.views.frames_of`), each keeping 1-2 of the
 objects it sees whole, with 0.5-2 px of ellipse noise (the views' 1 px plus up to 1.5 px more
 on centres and axes); a random session frame; the tracker's poses drift as odometry does,
-consecutive frames' relative pose off by up to 1 cm and 0.5° (:mod:`tooling.odometry`). Each session is aligned with ``session_up`` (4 degrees of
-freedom) and without it (6), and each of its frames is posed alone without a prior and with
-gravity, on the same ellipses. Right: the last frame's camera within 5 cm and 2°; wrong:
-answered, and farther. Hostile sessions (every frame mirrored left-right, two labels
-swapped in every frame, random ellipses of the map's labels, and ``session_up`` turned 10°
-from the truth) must not be answered wrong. Time: the pose stage of one request
+consecutive frames' relative pose off by up to 1 cm and 0.5° (:mod:`tooling.odometry`).
+Each session is aligned with ``session_up`` (4 degrees of freedom) and without it (6), and
+each of its frames is posed alone without a prior and with gravity, on the same ellipses.
+Right: the last frame's camera within 5 cm and 2°; wrong: answered, and farther. Hostile
+sessions (every frame mirrored left-right, two labels swapped in every frame, random
+ellipses of the map's labels, and ``session_up`` turned 10° from the truth) must not be
+answered wrong. Time: the pose stage of one request
 (``align_session``), median over the sessions, and over those of 8 frames.
 """
 
