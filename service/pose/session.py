@@ -47,8 +47,9 @@ kernel), and it is answered only when:
 The answer that passed every test is refined once more with the tracker's drift
 (:func:`_refine_with_drift`): every earlier frame's session pose gets a small correction
 under an odometry random-walk prior, the last frame's staying the reference (with
-``session_up`` only its tilt is corrected), so that the frames' drift neither tilts the
-alignment's yaw nor hides from its spread. The checks compare rigid fits
+``session_up`` its tilt is a parameter of the fit too, so that it does not bias the
+alignment; the answer's last camera keeps the tracker's tilt), so that the frames' drift
+neither tilts the alignment's yaw nor hides from its spread. The checks compare rigid fits
 (the tracker's poses as given, recent frames weighing more).
 """
 
@@ -796,14 +797,15 @@ def _refine_with_drift(data: _Frames, R0: FloatArray, t0: FloatArray,
     frame's session pose is the reference (its camera is the answer's): frame ``i`` < F-1
     gets a rotation ``ρ_i`` (about the session's axes, about its camera's centre) and a
     shift ``c_i`` (m) of its ``session_from_cam``, and with ``session_up`` the last frame a
-    tilt (:func:`_drift_parameters`, which also states the prior). Each step between
-    consecutive frames costs as an odometry error of :data:`DRIFT_STEP_DEG` /
-    :data:`DRIFT_STEP_M` per axis, against the ellipses' residuals at the spread of the
-    rigid fit's (correlated in blocks, :data:`RESIDUAL_CORRELATION`), then :data:`SIGMA_ROUNDS`
-    - 1 times at the spread of the fit with drift (the rigid fit's is inflated by the drift,
-    which would weigh the ellipses too little). Without drift the frames disagree by up to
-    the drift of the window, which tilts a rigid alignment's yaw by degrees where the
-    objects lie in few directions.
+    tilt (:func:`_drift_parameters`, which also states the prior), which only the alignment
+    returned carries (the answer's last camera is the alignment and the tracker's pose).
+    Each step between consecutive frames costs as an odometry error of
+    :data:`DRIFT_STEP_DEG` / :data:`DRIFT_STEP_M` per axis, against the ellipses' residuals
+    at the spread of the rigid fit's (correlated in blocks, :data:`RESIDUAL_CORRELATION`),
+    then :data:`SIGMA_ROUNDS` - 1 times at the spread of the fit with drift (the rigid fit's
+    is inflated by the drift, which would weigh the ellipses too little). Without drift the
+    frames disagree by up to the drift of the window, which tilts a rigid alignment's yaw by
+    degrees where the objects lie in few directions.
 
     The Jacobian by forward differences, once, at the rigid optimum: a correction changes
     only its frame's residuals, so one kernel call perturbs the same component of every
@@ -832,8 +834,7 @@ def _refine_with_drift(data: _Frames, R0: FloatArray, t0: FloatArray,
     # near linear in them): the k-th component of every frame's correction at once.
     per_frame = np.zeros((m, 6 * F))
     column = 6 * np.repeat(rows.frame, BOUNDARY_POINTS)
-    hats = np.array([[[0, 0, 0], [0, 0, -1], [0, 1, 0]], [[0, 0, 1], [0, 0, 0], [-1, 0, 0]],
-                     [[0, -1, 0], [1, 0, 0], [0, 0, 0]]], float)
+    hats = [_skew(axis_k) for axis_k in np.eye(3)]
     for k in range(6):
         S_R, S_t = rows.S_R.copy(), rows.S_t.copy()
         if k < 3:  # a turn of JACOBIAN_STEP about session axis k, to first order
