@@ -14,6 +14,8 @@ from typing import Any
 
 import numpy as np
 
+from training.paper.room import RoomPlan
+
 
 def _cell(m: dict[str, Any]) -> str:
     pos, rot = m.get("median_position_cm"), m.get("median_orientation_deg")
@@ -223,11 +225,16 @@ def _mosaic_seeds(r: dict[str, Any], results: dict[str, dict[str, Any]]) -> list
     share = _mosaic_share(r)
     smaller = [res for name in MOSAIC_EXPERIMENTS
                if (res := results.get(name)) and 0 < _mosaic_share(res) < share]
+    default = RoomPlan().detector_epochs
+    epochs = next((s["epochs"]["detector"] for s in r["seeds"] if "epochs" in s), None)
+    longer = f" --epochs {epochs}" if epochs and epochs != default else ""
     return [f"The balanced hard scenario again, {_num(share, '.0%')} of the detector's "
             "examples a 2x2 mosaic of near frames (`reloc train detector --balance --mosaic "
-            f"{share}`): objects at a quarter to three quarters of their zoomed size, among "
-            "real neighbours. Beside each seed's balanced run; the predictors are the same "
-            "seeds' (same configuration), so every column differs by the detector alone.", "",
+            f"{share}{longer}`): objects at a quarter to three quarters of their zoomed size, "
+            "among real neighbours. Beside each seed's balanced run; the predictors are the "
+            "same seeds' (same configuration), so every column differs by the detector "
+            "alone" + (f", here trained for {epochs} epochs instead of "
+                       f"{default}." if longer else "."), "",
             *_sampling_rows(r["seeds"], [
                 ("balanced", _by_seed(results.get("near_far_hard_balanced"))),
                 *((f"balanced + mosaic {_mosaic_share(res)}", _by_seed(res))

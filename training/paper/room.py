@@ -264,18 +264,22 @@ def _shows_an_object(im: PosedImage) -> bool:
 
 
 def near_far(output: Path, quick: bool, name: str, seed: int = 0, balance: bool = False,
-             mosaic: float = 0.0) -> dict[str, Any]:
+             mosaic: float = 0.0, detector_epochs: int | None = None) -> dict[str, Any]:
     """One WatchPose scenario (``near_far_easy`` or ``near_far_hard``), trained as needed.
 
     ``seed`` > 0 trains another pair of models (``DIR/room/NAME_seedN/``) on the same
     frames, tested on the same frames: the spread that training alone gives. ``balance``:
     the detector draws rare labels' frames more often (``DIR/room/NAME_balanced...``);
-    ``mosaic`` > 0: that share of its examples are four-frame mosaics (``..._mosaic...``).
+    ``mosaic`` > 0: that share of its examples are four-frame mosaics (``..._mosaic...``);
+    ``detector_epochs``: the detector's, instead of the plan's (``..._eN``; not in quick runs).
     """
     from service.inference.detector import Detector
     from service.inference.predictor import EllipsePredictor
 
     plan = RoomPlan.quick() if quick else RoomPlan()
+    longer = detector_epochs is not None and not quick
+    if longer:
+        plan = replace(plan, detector_epochs=detector_epochs)
     root = output / "room"
     captures = render_captures(root, plan)
     map_path = build_room_map(root, captures["near"], plan)
@@ -293,7 +297,8 @@ def near_far(output: Path, quick: bool, name: str, seed: int = 0, balance: bool 
     tests = {capture: [im for im in frames if _shows_an_object(im)]
              for capture, frames in tests.items()}
     stem = name + ("_balanced" if balance else "") + (
-        "" if not mosaic else "_mosaic" if mosaic == MOSAIC else f"_mosaic{mosaic:g}")
+        "" if not mosaic else "_mosaic" if mosaic == MOSAIC else f"_mosaic{mosaic:g}") + (
+        f"_e{plan.detector_epochs}" if longer else "")
     run = root / (stem if not seed else f"{stem}_seed{seed}")
     paths = train_models(run, dataset, map_path, plan, seed, balance, mosaic)
     models = SceneModels(Detector(paths["detector"]), EllipsePredictor(paths["predictor"]))
@@ -359,7 +364,7 @@ HARD_SEEDS = (1, 2)
 SEED_KEEP = ("predicted", "inscribed", "predicted_true_boxes", "inscribed_true_boxes",
              "detector", "detector_native", "detector_balanced", "detector_mosaic", "ellipses",
              "differences",
-             "training_seconds", "seed", "splits")
+             "training_seconds", "seed", "epochs", "splits")
 
 
 def near_far_hard_seeds(ctx: Context) -> dict[str, Any]:
@@ -396,15 +401,21 @@ def near_far_hard_mosaic(ctx: Context) -> dict[str, Any]:
 #: The larger share of ``near_far_hard_mosaic75``.
 MORE_MOSAIC = 0.75
 
+#: Its detectors' epochs: with three quarters mosaics, near and far recall and precision all
+#: still rose from 40 to 60 epochs (session 14's exploration, three seeds).
+MORE_MOSAIC_EPOCHS = 60
+
 
 def near_far_hard_mosaic75(ctx: Context) -> dict[str, Any]:
     """``near_far_hard_mosaic`` with three quarters of the detector's examples mosaics.
 
-    Seed 0 and :data:`HARD_SEEDS`, the same predictors again. More of the small, crowded
-    far-like examples: how much far recall they buy, and what the near views cost.
+    Seed 0 and :data:`HARD_SEEDS`, the same predictors again, the detectors trained for
+    :data:`MORE_MOSAIC_EPOCHS`. More of the small, crowded far-like examples: how much far
+    recall they buy, and what the near views cost.
     """
     runs = [near_far(ctx.output, ctx.quick, "near_far_hard", seed, balance=True,
-                     mosaic=MORE_MOSAIC) for seed in (0, *HARD_SEEDS)]
+                     mosaic=MORE_MOSAIC, detector_epochs=MORE_MOSAIC_EPOCHS)
+            for seed in (0, *HARD_SEEDS)]
     return _seed_rows(runs)
 
 
