@@ -48,7 +48,7 @@ The answer that passed every test is refined once more with the tracker's drift
 (:func:`_refine_with_drift`): every earlier frame's session pose gets a small correction
 under an odometry random-walk prior, the last frame's staying the reference (with
 ``session_up`` its tilt is a parameter of the fit too, so that it does not bias the
-alignment; the answer's last camera keeps the tracker's tilt), so that the frames' drift
+alignment, and the answer's last camera takes the fitted tilt), so that the frames' drift
 neither tilts the alignment's yaw nor hides from its spread. The checks compare rigid fits
 (the tracker's poses as given, recent frames weighing more).
 """
@@ -284,10 +284,15 @@ class _Frames:
         return [np.where(m >= 0, index[np.maximum(m, 0)], -1)
                 for m, index in zip(matches, self.objects, strict=True)]
 
-    def cameras(self, R: FloatArray, t: FloatArray, i: int) -> tuple[FloatArray, FloatArray]:
-        """``cam_from_map`` (H, 3, 3), (H, 3) of frame ``i`` under alignments (R, t)."""
+    def cameras(self, R: FloatArray, t: FloatArray, i: int, turn: FloatArray | None = None
+                ) -> tuple[FloatArray, FloatArray]:
+        """``cam_from_map`` (H, 3, 3), (H, 3) of frame ``i`` under alignments (R, t).
+
+        ``turn`` (3, 3): a correction of the frame's session orientation, about its camera's
+        centre (``turn @ session_from_cam.R``).
+        """
         S = self.frames[i].session_from_cam
-        R_mc = R @ S.R
+        R_mc = R @ (S.R if turn is None else turn @ S.R)
         t_mc = R @ S.t + t
         R_cm = np.swapaxes(R_mc, -1, -2)
         return R_cm, -(R_cm @ t_mc[..., None])[..., 0]
@@ -790,15 +795,16 @@ def _levenberg_marquardt(batch: Callable[[FloatArray], FloatArray], n: int
 
 def _refine_with_drift(data: _Frames, R0: FloatArray, t0: FloatArray,
                        matches: list[IntArray], axis: FloatArray | None
-                       ) -> tuple[FloatArray, FloatArray, FloatArray | None]:
-    """The alignment refined with the tracker's drift; also the alignment's covariance.
+                       ) -> tuple[FloatArray, FloatArray, FloatArray | None, FloatArray]:
+    """The alignment refined with the tracker's drift, its covariance, the last frame's turn.
 
     Each earlier frame's session pose is corrected too, under a random-walk prior. The last
     frame's session pose is the reference (its camera is the answer's): frame ``i`` < F-1
     gets a rotation ``ρ_i`` (about the session's axes, about its camera's centre) and a
     shift ``c_i`` (m) of its ``session_from_cam``, and with ``session_up`` the last frame a
-    tilt (:func:`_drift_parameters`, which also states the prior), which only the alignment
-    returned carries (the answer's last camera is the alignment and the tracker's pose).
+    tilt (:func:`_drift_parameters`, which also states the prior): the turn returned ((3,),
+    a rotation vector about the session's axes, zero without ``session_up``), which the
+    answer's last camera applies to the tracker's pose of it, about its centre.
     Each step between consecutive frames costs as an odometry error of
     :data:`DRIFT_STEP_DEG` / :data:`DRIFT_STEP_M` per axis, against the ellipses' residuals
     at the spread of the rigid fit's (correlated in blocks, :data:`RESIDUAL_CORRELATION`),
@@ -816,7 +822,7 @@ def _refine_with_drift(data: _Frames, R0: FloatArray, t0: FloatArray,
     rows = _Rows.of(data, matches)
     F = len(data.frames)
     if rows is None or F < 2:
-        return _refine(data, R0, t0, matches, axis)
+        return (*_refine(data, R0, t0, matches, axis), np.zeros(3))
     na = 4 if axis is not None else 6
     ones = np.ones(len(rows.frame))
     # The rigid optimum's residuals, and their forward differences in the alignment
@@ -881,9 +887,10 @@ def _refine_with_drift(data: _Frames, R0: FloatArray, t0: FloatArray,
             if cost > before * (1 - DRIFT_TOLERANCE):
                 break
     R, t = (v[0] for v in _params_to_alignment(x[:na], R0, t0, axis))
+    turn = (basis @ x[na:])[6 * (F - 1):6 * (F - 1) + 3]
     if np.linalg.cond(JtJ) >= 1e12:
-        return R, t, None
-    return R, t, np.asarray(np.linalg.inv(JtJ)[:na, :na] * sigma**2)
+        return R, t, None, turn
+    return R, t, np.asarray(np.linalg.inv(JtJ)[:na, :na] * sigma**2), turn
 
 
 def _drift_parameters(centres: FloatArray, up_s: FloatArray | None
@@ -1030,11 +1037,13 @@ def _align(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
         return SessionReport.failure(FailureReason.IMPLAUSIBLE_POSE, H, nfa)
     if options.verify and _rival(data, R[top], t[top], score, R1, t1, m1, i1, axis, options):
         return SessionReport.failure(FailureReason.AMBIGUOUS, H, nfa)
+    turn = np.zeros(3)
     if drift:
-        R1, t1, cov = _refine_with_drift(data, R1, t1, m1, axis)
+        R1, t1, cov, turn = _refine_with_drift(data, R1, t1, m1, axis)
     pos_std, rot_std = _spread(data, R1, t1, cov, axis)
     inlier_ious = np.concatenate([v[m >= 0] for v, m in zip(i1, m1, strict=True)])
-    R_cm, t_cm = (v[0] for v in data.cameras(R1[None], t1[None], len(data.frames) - 1))
+    R_cm, t_cm = (v[0] for v in data.cameras(R1[None], t1[None], len(data.frames) - 1,
+                                             _rotations(turn[None])[0]))
     return SessionReport(True, Rigid3.trusted(R1, t1), None,
                          "session_up" if up_s is not None else "frame_lifted",
                          data.in_map(m1), i1, k,

@@ -278,7 +278,7 @@ def near_far(output: Path, quick: bool, name: str, seed: int = 0, balance: bool 
 
     plan = RoomPlan.quick() if quick else RoomPlan()
     longer = detector_epochs is not None and not quick
-    if longer:
+    if detector_epochs is not None and longer:
         plan = replace(plan, detector_epochs=detector_epochs)
     root = output / "room"
     captures = render_captures(root, plan)
