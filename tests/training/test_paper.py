@@ -23,12 +23,16 @@ def test_quick_paper_run_writes_its_tables_and_resumes(tmp_path: Path) -> None:
     experiments = doc["experiments"]
     assert set(experiments) == {"position_prior_2deg", "full_6dof", "box_noise", "mask_fit",
                                 "new_configuration", "ellipsoid_choice", "near_far_easy",
-                                "near_far_hard", "near_far_hard_seeds",
+                                "near_far_easy_seeds", "near_far_hard", "near_far_hard_seeds",
                                 "near_far_hard_balanced", "near_far_hard_mosaic",
                                 "near_far_hard_mosaic75", "ellipsoid_choice_seeds",
                                 "demo_seeds"}
     seeds = experiments["near_far_hard_seeds"]["seeds"]
     assert [r["seed"] for r in seeds] == [1, 2]
+    easy_seeds = experiments["near_far_easy_seeds"]["seeds"]
+    assert [r["seed"] for r in easy_seeds] == [1]
+    assert all(set(r["by_capture"]) == {"near", "far"} for r in easy_seeds)
+    assert "| 1 | near (" in (out / "paper.md").read_text().split("## near_far_easy_seeds")[1]
     assert all("recall" in r["detector_native"]["detector"] for r in seeds)
     assert all(r["detector_balanced"] is False for r in seeds)  # the trainer's default
     balanced = experiments["near_far_hard_balanced"]["seeds"]

@@ -160,6 +160,37 @@ def _seeds(r: dict[str, Any], first: dict[str, Any] | None) -> list[str]:
     return lines
 
 
+def _easy_seeds(r: dict[str, Any], first: dict[str, Any] | None) -> list[str]:
+    """The easy scenario over training seeds: each seed's near and far rows, then the spread.
+
+    ``first``: the ``near_far_easy`` result (seed 0), shown first when present.
+    """
+    runs = ([{**first, "seed": first.get("seed", 0)}] if first else []) + list(r["seeds"])
+    lines = ["The models trained on near + far, retrained with other seeds, tested on the same "
+             "held-out frames of both captures (the paper's protocol: orientation known, no "
+             "significance test).", "",
+             "| seed | test frames | predicted median cm | inscribed median cm | within 10 cm, "
+             "predicted / inscribed | predicted minus inscribed, all test frames [95 %] |",
+             "|---:|---|---:|---:|---|---|"]
+    gains = []
+    for run in runs:
+        d = run["differences"]["paper_protocol"]["median_position_cm"]
+        if d.get("difference") is not None:
+            gains.append(d["difference"])
+        for capture, part in run.get("by_capture", {}).items():
+            p, i = part["predicted"], part["inscribed"]
+            lines.append(f"| {run['seed']} | {capture} ({p['frames']}) | "
+                         f"{_num(p['median_position_cm'])} | {_num(i['median_position_cm'])} | "
+                         f"{_num(p['within_10cm'], '.1%')} / {_num(i['within_10cm'], '.1%')} | "
+                         f"{_num(d.get('difference'), '+.2f')} [{_num(d.get('low'), '+.2f')}, "
+                         f"{_num(d.get('high'), '+.2f')}] |")
+    if len(gains) > 1:
+        lines += ["", f"Over {len(gains)} seeds the median-position difference is "
+                  f"{np.mean(gains):+.2f} cm (sd {np.std(gains, ddof=1):.2f}; each seed's "
+                  f"interval above is over frames)."]
+    return lines
+
+
 #: The labels the room's near capture shows least (the can in 8 of 250 frames, the bunny 16).
 RARE_LABELS = ("bunny", "can")
 
@@ -309,6 +340,7 @@ def _demo_seeds(r: dict[str, Any], results: dict[str, dict[str, Any]]) -> list[s
 #: The experiments retrained with more seeds: their table, and the experiment of seed 0.
 SEED_SECTIONS: dict[str, Callable[[dict[str, Any], dict[str, dict[str, Any]]], list[str]]] = {
     "near_far_hard_seeds": lambda r, results: _seeds(r, results.get("near_far_hard")),
+    "near_far_easy_seeds": lambda r, results: _easy_seeds(r, results.get("near_far_easy")),
     "ellipsoid_choice_seeds": lambda r, results: _choice_seeds(
         r, results.get("ellipsoid_choice")),
     "near_far_hard_balanced": _balanced_seeds,

@@ -360,16 +360,28 @@ def near_far_hard(ctx: Context) -> dict[str, Any]:
 HARD_SEEDS = (1, 2)
 
 
-#: What each seed's row of the hard scenario's seed experiments keeps.
+#: Training seeds of the easy scenario beyond the first: each costs ~1 h of 2 cores here (its
+#: predictor trains on near + far, 30 epochs), so one so far.
+EASY_SEEDS = (1,)
+
+
+#: What each seed's row of the near/far seed experiments keeps (``by_capture``: the easy
+#: scenario's near and far test frames apart).
 SEED_KEEP = ("predicted", "inscribed", "predicted_true_boxes", "inscribed_true_boxes",
              "detector", "detector_native", "detector_balanced", "detector_mosaic", "ellipses",
-             "differences",
+             "differences", "by_capture",
              "training_seconds", "seed", "epochs", "splits")
 
 
 def near_far_hard_seeds(ctx: Context) -> dict[str, Any]:
     """The hard scenario retrained with :data:`HARD_SEEDS`: each seed's headline rows."""
     runs = [near_far(ctx.output, ctx.quick, "near_far_hard", seed) for seed in HARD_SEEDS]
+    return _seed_rows(runs)
+
+
+def near_far_easy_seeds(ctx: Context) -> dict[str, Any]:
+    """The easy scenario retrained with :data:`EASY_SEEDS`: each seed's headline rows."""
+    runs = [near_far(ctx.output, ctx.quick, "near_far_easy", seed) for seed in EASY_SEEDS]
     return _seed_rows(runs)
 
 
