@@ -36,7 +36,8 @@ kernel), and it is answered only when:
   single-frame ``ambiguity_ratio``);
 * the same search with every label ignored finds no other assignment that fits clearly
   better (``labels_inconsistent``), and the frames flipped left-right do not fit clearly
-  better either (``implausible_pose``: a mirrored session);
+  better either (``implausible_pose``: a mirrored session), both on the
+  :data:`CHECK_FRAMES` frames of most detections;
 * with ``session_up``, neither the answer refined in 6 degrees with a significant tilt, nor
   (where that refinement leaves doubt) a free 6-degree alignment that explains them better,
   turns the session's up away from the map's by more than the tolerance of the gravity
@@ -149,6 +150,13 @@ MAIN_SEARCH = _Search(np.radians([-3.0, 0.0, 3.0]), None)
 #: turned 10°, 20° or 60°, the refusals were the same as with every frame posed; with one,
 #: 3-7 more sessions a case were answered wrong.
 CHECK_SEARCH = _Search(np.zeros(1), 2)
+#: The mirror and label checks search the session's frames of most detections, this many at
+#: most (:func:`_richest`): a mirrored or label-swapped session is so in every frame, and
+#: the frames of most detections show it best. On 400 generated sessions with
+#: ``session_up`` (seeds 0-4, both maps) and each hostile case, the verdicts were the same
+#: as with every frame (seeds 5-9 too; without ``session_up``, one label-swapped session
+#: of 400 more refused), and 8-frame sessions took 30-34 ms instead of 40-42.
+CHECK_FRAMES = 4
 #: The 16 boundary points of an ellipse carry about its 5 parameters' worth of independent
 #: noise: the refinement's covariance (from its residuals, as if independent) is scaled by
 #: this.
@@ -204,8 +212,8 @@ class SessionReport:
             options turn the test off (``max_log10_nfa`` infinite).
         num_hypotheses: alignments scored.
         last_cam_from_map: the last frame's ``cam_from_map``: the alignment composed with
-            its ``session_from_cam`` (the reference of the drift refinement, whose evidence
-            is already in the alignment).
+            its ``session_from_cam`` (the reference of the drift refinement), with
+            ``session_up`` turned about its centre by the tilt the refinement fitted.
         position_std_m: 1-sigma radius of the last frame's camera centre in the map.
         orientation_std_deg: the same for the alignment's rotation.
     """
@@ -335,12 +343,13 @@ def align_session(frames: list[SessionFrame], session_up: FloatArray | None = No
                                                                    report):
         return SessionReport.failure(FailureReason.PRIOR_INCONSISTENT, report.num_hypotheses,
                                      report.log10_nfa)
-    if report.success and options.verify and _mirror_fits_better(frames, up_s, options,
-                                                                 report, location):
+    richest, on_them = _richest(frames, report) if report.success else (frames, report)
+    if report.success and options.verify and _mirror_fits_better(richest, up_s, options,
+                                                                 on_them, location):
         return SessionReport.failure(FailureReason.IMPLAUSIBLE_POSE, report.num_hypotheses,
                                      report.log10_nfa)
-    if report.success and options.verify and _labels_contradicted(frames, up_s, options,
-                                                                  report, location):
+    if report.success and options.verify and _labels_contradicted(richest, up_s, options,
+                                                                  on_them, location):
         return SessionReport.failure(FailureReason.LABELS_INCONSISTENT, report.num_hypotheses,
                                      report.log10_nfa)
     if report.success and up_s is not None and options.verify and _up_contradicted(
@@ -409,6 +418,26 @@ def _tracker_contradicted(frames: list[SessionFrame], up_s: FloatArray | None,
         if alone.success:
             return True
     return False
+
+
+def _richest(frames: list[SessionFrame], report: SessionReport
+             ) -> tuple[list[SessionFrame], SessionReport]:
+    """The :data:`CHECK_FRAMES` frames of most detections (the latest first), in order.
+
+    Also ``report`` restricted to them (matches, IoUs, inliers and their mean IoU; its
+    alignment and significance unchanged): what the mirror and label checks compare with.
+    """
+    if len(frames) <= CHECK_FRAMES:
+        return frames, report
+    order = sorted(range(len(frames)), key=lambda i: (-frames[i].problem.num_detections, -i))
+    keep = sorted(order[:CHECK_FRAMES])
+    matches = [report.matches[i] for i in keep]
+    ious = [report.ious[i] for i in keep]
+    inliers = int(sum(int((m >= 0).sum()) for m in matches))
+    total = float(sum(v[m >= 0].sum() for v, m in zip(ious, matches, strict=True)))
+    return [frames[i] for i in keep], replace(report, matches=matches, ious=ious,
+                                              num_inliers=inliers,
+                                              mean_iou=total / max(inliers, 1))
 
 
 def _labels_contradicted(frames: list[SessionFrame], up_s: FloatArray | None,

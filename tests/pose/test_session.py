@@ -18,7 +18,14 @@ from scipy.spatial.transform import Rotation
 from service.geometry.ellipse import Ellipse
 from service.geometry.rigid import Rigid3, rotation_angle_deg
 from service.pose.estimate import estimate_pose
-from service.pose.session import MAX_FRAMES, SessionFrame, SessionReport, align_session
+from service.pose.session import (
+    CHECK_FRAMES,
+    MAX_FRAMES,
+    SessionFrame,
+    SessionReport,
+    _richest,
+    align_session,
+)
 from service.pose.types import FailureReason, LocationPrior
 from service.scene.scene_map import load_scene_map
 from tooling.odometry import Odometry, drift_step
@@ -93,14 +100,35 @@ def test_mirrored_or_random_sessions_do_not_align() -> None:
 def test_labels_swapped_in_every_frame_give_no_confident_wrong_alignment() -> None:
     # Each two-object frame with its labels exchanged: an alignment that explains the
     # swapped labels exists only with few inliers; the label-blind check refutes it.
-    for seed in range(6):
-        views, frames, _, up = session(seed, n=4, per_frame=2)
+    # Eight frames: the checks search the CHECK_FRAMES frames of most detections.
+    for seed, n in [*((seed, 4) for seed in range(6)), (6, 8), (7, 8)]:
+        views, frames, _, up = session(seed, n=n, per_frame=2)
         swapped = [SessionFrame(replace(f.problem,
                                         detection_labels=f.problem.detection_labels[::-1].copy()),
                                 f.session_from_cam) for f in frames]
         report = align_session(swapped, up)
         if report.success:
             assert last_error(report, views)[0] < 0.1, seed
+
+
+def test_the_checks_frames_are_the_richest_and_the_report_restricted_to_them() -> None:
+    views, frames, _, up = session(3, n=7)
+    two = [SessionFrame(v.problem(v.ellipses[:2], v.labels[:2]), f.session_from_cam)
+           for v, f in zip(views[4:6], frames[4:6], strict=True)]
+    frames[4:6] = two  # frames 4 and 5 see two objects, the others one
+    report = align_session(frames, up)
+    assert report.success
+    kept, on_them = _richest(frames, report)
+    assert len(kept) == CHECK_FRAMES
+    assert kept == [frames[i] for i in (3, 4, 5, 6)]  # the two-object ones, then the latest
+    assert [m.tolist() for m in on_them.matches] == [report.matches[i].tolist()
+                                                      for i in (3, 4, 5, 6)]
+    inliers = sum(int((m >= 0).sum()) for m in on_them.matches)
+    assert on_them.num_inliers == inliers < report.num_inliers
+    assert on_them.mean_iou == pytest.approx(sum(
+        float(v[m >= 0].sum()) for v, m in zip(on_them.ious, on_them.matches, strict=True))
+        / inliers)
+    assert on_them.map_from_session is report.map_from_session
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
