@@ -30,7 +30,7 @@ def test_quick_paper_run_writes_its_tables_and_resumes(tmp_path: Path) -> None:
     seeds = experiments["near_far_hard_seeds"]["seeds"]
     assert [r["seed"] for r in seeds] == [1, 2]
     easy_seeds = experiments["near_far_easy_seeds"]["seeds"]
-    assert [r["seed"] for r in easy_seeds] == [1]
+    assert [r["seed"] for r in easy_seeds] == [1, 2]
     assert all(set(r["by_capture"]) == {"near", "far"} for r in easy_seeds)
     assert "| 1 | near (" in (out / "paper.md").read_text().split("## near_far_easy_seeds")[1]
     assert all("recall" in r["detector_native"]["detector"] for r in seeds)

@@ -360,9 +360,9 @@ def near_far_hard(ctx: Context) -> dict[str, Any]:
 HARD_SEEDS = (1, 2)
 
 
-#: Training seeds of the easy scenario beyond the first: each costs ~1 h of 2 cores here (its
-#: predictor trains on near + far, 30 epochs), so one so far.
-EASY_SEEDS = (1,)
+#: Training seeds of the easy scenario beyond the first: each costs 40-60 min of 2 cores here
+#: (its predictor trains on near + far, 30 epochs).
+EASY_SEEDS = (1, 2)
 
 
 #: What each seed's row of the near/far seed experiments keeps (``by_capture``: the easy
