@@ -125,12 +125,32 @@ def _num(value: float | None, spec: str = ".2f") -> str:
     return "—" if value is None else format(value, spec)
 
 
+def _seed_runs(r: dict[str, Any], first: dict[str, Any] | None) -> list[dict[str, Any]]:
+    """A seeds experiment's runs, after ``first`` (the seed-0 experiment) when present."""
+    return ([{**first, "seed": first.get("seed", 0)}] if first else []) + list(r["seeds"])
+
+
+def _interval(d: dict[str, Any]) -> str:
+    """A paired difference and its 95 % interval: ``-1.63 [-2.32, -0.88]``."""
+    return (f"{_num(d.get('difference'), '+.2f')} [{_num(d.get('low'), '+.2f')}, "
+            f"{_num(d.get('high'), '+.2f')}]")
+
+
+def _spread(gains: list[float]) -> list[str]:
+    """The differences' mean and sd over seeds (nothing for fewer than two)."""
+    if len(gains) < 2:
+        return []
+    return ["", f"Over {len(gains)} seeds the median-position difference is "
+            f"{np.mean(gains):+.2f} cm (sd {np.std(gains, ddof=1):.2f}; each seed's "
+            f"interval above is over frames)."]
+
+
 def _seeds(r: dict[str, Any], first: dict[str, Any] | None) -> list[str]:
     """The hard scenario over training seeds: each seed's headline figures, then their spread.
 
     ``first``: the ``near_far_hard`` result (seed 0), shown as the first row when present.
     """
-    runs = ([{**first, "seed": first.get("seed", 0)}] if first else []) + list(r["seeds"])
+    runs = _seed_runs(r, first)
     lines = ["The near-trained models retrained with other seeds, tested on the same far "
              "frames (the paper's protocol: orientation known, no significance test).", "",
              "| seed | predicted median cm | inscribed median cm | predicted minus inscribed "
@@ -146,18 +166,13 @@ def _seeds(r: dict[str, Any], first: dict[str, Any] | None) -> list[str]:
         tp, ti = run.get("predicted_true_boxes", {}), run.get("inscribed_true_boxes", {})
         native = (run.get("detector_native") or {}).get("detector") or {}
         lines.append(f"| {run['seed']} | {_num(p['median_position_cm'])} | "
-                     f"{_num(i['median_position_cm'])} | {_num(d.get('difference'), '+.2f')} "
-                     f"[{_num(d.get('low'), '+.2f')}, {_num(d.get('high'), '+.2f')}] | "
+                     f"{_num(i['median_position_cm'])} | {_interval(d)} | "
                      f"{_num(p['within_10cm'], '.1%')} / {_num(i['within_10cm'], '.1%')} | "
                      f"{_num(tp.get('median_position_cm'))} / "
                      f"{_num(ti.get('median_position_cm'))} | "
                      f"{_num((run.get('detector') or {}).get('recall'), '.3f')} | "
                      f"{_num(native.get('recall'), '.3f')} |")
-    if len(gains) > 1:
-        lines += ["", f"Over {len(gains)} seeds the median-position difference is "
-                  f"{np.mean(gains):+.2f} cm (sd {np.std(gains, ddof=1):.2f}; each seed's "
-                  f"interval above is over frames)."]
-    return lines
+    return lines + _spread(gains)
 
 
 def _easy_seeds(r: dict[str, Any], first: dict[str, Any] | None) -> list[str]:
@@ -165,7 +180,7 @@ def _easy_seeds(r: dict[str, Any], first: dict[str, Any] | None) -> list[str]:
 
     ``first``: the ``near_far_easy`` result (seed 0), shown first when present.
     """
-    runs = ([{**first, "seed": first.get("seed", 0)}] if first else []) + list(r["seeds"])
+    runs = _seed_runs(r, first)
     lines = ["The models trained on near + far, retrained with other seeds, tested on the same "
              "held-out frames of both captures (the paper's protocol: orientation known, no "
              "significance test).", "",
@@ -182,13 +197,8 @@ def _easy_seeds(r: dict[str, Any], first: dict[str, Any] | None) -> list[str]:
             lines.append(f"| {run['seed']} | {capture} ({p['frames']}) | "
                          f"{_num(p['median_position_cm'])} | {_num(i['median_position_cm'])} | "
                          f"{_num(p['within_10cm'], '.1%')} / {_num(i['within_10cm'], '.1%')} | "
-                         f"{_num(d.get('difference'), '+.2f')} [{_num(d.get('low'), '+.2f')}, "
-                         f"{_num(d.get('high'), '+.2f')}] |")
-    if len(gains) > 1:
-        lines += ["", f"Over {len(gains)} seeds the median-position difference is "
-                  f"{np.mean(gains):+.2f} cm (sd {np.std(gains, ddof=1):.2f}; each seed's "
-                  f"interval above is over frames)."]
-    return lines
+                         f"{_interval(d)} |")
+    return lines + _spread(gains)
 
 
 #: The labels the room's near capture shows least (the can in 8 of 250 frames, the bunny 16).
