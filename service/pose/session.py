@@ -155,7 +155,8 @@ CHECK_SEARCH = _Search(np.zeros(1), 2)
 #: the frames of most detections show it best. On 400 generated sessions with
 #: ``session_up`` (seeds 0-4, both maps) and each hostile case, the verdicts were the same
 #: as with every frame (seeds 5-9 too; without ``session_up``, one label-swapped session
-#: of 400 more refused), and 8-frame sessions took 30-34 ms instead of 40-42.
+#: of 400 more refused); 8-frame sessions took 30-34 ms instead of 40-42 with a training
+#: beside, 25.9 instead of 36.3 on a quiet machine (docs/benchmarks.md, AR sessions).
 CHECK_FRAMES = 4
 #: The 16 boundary points of an ellipse carry about its 5 parameters' worth of independent
 #: noise: the refinement's covariance (from its residuals, as if independent) is scaled by
@@ -343,15 +344,14 @@ def align_session(frames: list[SessionFrame], session_up: FloatArray | None = No
                                                                    report):
         return SessionReport.failure(FailureReason.PRIOR_INCONSISTENT, report.num_hypotheses,
                                      report.log10_nfa)
-    richest, on_them = _richest(frames, report) if report.success else (frames, report)
-    if report.success and options.verify and _mirror_fits_better(richest, up_s, options,
-                                                                 on_them, location):
-        return SessionReport.failure(FailureReason.IMPLAUSIBLE_POSE, report.num_hypotheses,
-                                     report.log10_nfa)
-    if report.success and options.verify and _labels_contradicted(richest, up_s, options,
-                                                                  on_them, location):
-        return SessionReport.failure(FailureReason.LABELS_INCONSISTENT, report.num_hypotheses,
-                                     report.log10_nfa)
+    if report.success and options.verify:
+        richest, on_them = _richest(frames, report)
+        if _mirror_fits_better(richest, up_s, options, on_them, location):
+            return SessionReport.failure(FailureReason.IMPLAUSIBLE_POSE,
+                                         report.num_hypotheses, report.log10_nfa)
+        if _labels_contradicted(richest, up_s, options, on_them, location):
+            return SessionReport.failure(FailureReason.LABELS_INCONSISTENT,
+                                         report.num_hypotheses, report.log10_nfa)
     if report.success and up_s is not None and options.verify and _up_contradicted(
             data, up_s, options, report):
         return SessionReport.failure(FailureReason.PRIOR_INCONSISTENT, report.num_hypotheses,

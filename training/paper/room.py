@@ -277,9 +277,9 @@ def near_far(output: Path, quick: bool, name: str, seed: int = 0, balance: bool 
     from service.inference.predictor import EllipsePredictor
 
     plan = RoomPlan.quick() if quick else RoomPlan()
-    longer = detector_epochs is not None and not quick
-    if detector_epochs is not None and longer:
-        plan = replace(plan, detector_epochs=detector_epochs)
+    epochs = None if quick else detector_epochs
+    if epochs is not None:
+        plan = replace(plan, detector_epochs=epochs)
     root = output / "room"
     captures = render_captures(root, plan)
     map_path = build_room_map(root, captures["near"], plan)
@@ -298,7 +298,7 @@ def near_far(output: Path, quick: bool, name: str, seed: int = 0, balance: bool 
              for capture, frames in tests.items()}
     stem = name + ("_balanced" if balance else "") + (
         "" if not mosaic else "_mosaic" if mosaic == MOSAIC else f"_mosaic{mosaic:g}") + (
-        f"_e{plan.detector_epochs}" if longer else "")
+        "" if epochs is None else f"_e{epochs}")
     run = root / (stem if not seed else f"{stem}_seed{seed}")
     paths = train_models(run, dataset, map_path, plan, seed, balance, mosaic)
     models = SceneModels(Detector(paths["detector"]), EllipsePredictor(paths["predictor"]))
