@@ -45,13 +45,16 @@ kernel), and it is answered only when:
 * no frame that the alignment leaves without an inlier localizes on its own
   (``prior_inconsistent``: the tracker's pose of that frame contradicts its image).
 
-The answer that passed every test is refined once more with the tracker's drift
-(:func:`_refine_with_drift`): every earlier frame's session pose gets a small correction
+The answer is refined once more with the tracker's drift (:func:`_drift_fit`,
+:func:`_refine_with_drift`): every earlier frame's session pose gets a small correction
 under an odometry random-walk prior, the last frame's staying the reference (with
 ``session_up`` its tilt is a parameter of the fit too, so that it does not bias the
 alignment, and the answer's last camera takes the fitted tilt), so that the frames' drift
-neither tilts the alignment's yaw nor hides from its spread. The checks compare rigid fits
-(the tracker's poses as given, recent frames weighing more).
+neither tilts the alignment's yaw nor hides from its spread; every frame is then re-matched
+at its corrected camera. The rivals of the ambiguity test are fitted so too (rigid fits of
+a drifted session are decimetres apart and misfit alike); the significance test and the
+other checks compare rigid fits (the tracker's poses as given, recent frames weighing
+more).
 """
 
 from __future__ import annotations
@@ -216,7 +219,8 @@ class SessionReport:
             its ``session_from_cam`` (the reference of the drift refinement), with
             ``session_up`` turned about its centre by the tilt the refinement fitted.
         position_std_m: 1-sigma radius of the last frame's camera centre in the map.
-        orientation_std_deg: the same for the alignment's rotation.
+        orientation_std_deg: the same for the last camera's rotation (the alignment's,
+            and with ``session_up`` the last frame's fitted tilt).
     """
 
     success: bool
@@ -293,15 +297,22 @@ class _Frames:
         return [np.where(m >= 0, index[np.maximum(m, 0)], -1)
                 for m, index in zip(matches, self.objects, strict=True)]
 
-    def cameras(self, R: FloatArray, t: FloatArray, i: int, turn: FloatArray | None = None
-                ) -> tuple[FloatArray, FloatArray]:
-        """``cam_from_map`` (H, 3, 3), (H, 3) of frame ``i`` under alignments (R, t).
+    def drifted(self, corrections: FloatArray) -> _Frames:
+        """The frames with their session poses corrected (:func:`_refine_with_drift`).
 
-        ``turn`` (3, 3): a correction of the frame's session orientation, about its camera's
-        centre (``turn @ session_from_cam.R``).
+        ``corrections`` (F, 6): per frame a rotation vector (about the session's axes, about
+        the camera's centre) and a shift (m) of its ``session_from_cam``.
         """
+        turns = _rotations(corrections[:, :3])
+        frames = [SessionFrame(f.problem, Rigid3.trusted(turn @ f.session_from_cam.R,
+                                                         f.session_from_cam.t + c[3:]))
+                  for f, turn, c in zip(self.frames, turns, corrections, strict=True)]
+        return replace(self, frames=frames)
+
+    def cameras(self, R: FloatArray, t: FloatArray, i: int) -> tuple[FloatArray, FloatArray]:
+        """``cam_from_map`` (H, 3, 3), (H, 3) of frame ``i`` under alignments (R, t)."""
         S = self.frames[i].session_from_cam
-        R_mc = R @ (S.R if turn is None else turn @ S.R)
+        R_mc = R @ S.R
         t_mc = R @ S.t + t
         R_cm = np.swapaxes(R_mc, -1, -2)
         return R_cm, -(R_cm @ t_mc[..., None])[..., 0]
@@ -822,18 +833,38 @@ def _levenberg_marquardt(batch: Callable[[FloatArray], FloatArray], n: int
     return x, trial, jac
 
 
+@dataclass(frozen=True, eq=False)
+class _Drift:
+    """An alignment refined with the tracker's drift (:func:`_refine_with_drift`).
+
+    Attributes:
+        R: (3, 3) and ``t`` (3,): the alignment.
+        cov: (n, n) its parameters' covariance (:func:`_params_to_alignment`); None when
+            singular.
+        corrections: (F, 6) every frame's (:meth:`_Frames.drifted`).
+        turn_var: the variance of the last frame's fitted tilt (rad², summed over its axes;
+            0 without ``session_up``, where the last frame is the reference).
+    """
+
+    R: FloatArray
+    t: FloatArray
+    cov: FloatArray | None
+    corrections: FloatArray
+    turn_var: float = 0.0
+
+
 def _refine_with_drift(data: _Frames, R0: FloatArray, t0: FloatArray,
-                       matches: list[IntArray], axis: FloatArray | None
-                       ) -> tuple[FloatArray, FloatArray, FloatArray | None, FloatArray]:
-    """The alignment refined with the tracker's drift, its covariance, the last frame's turn.
+                       matches: list[IntArray], axis: FloatArray | None) -> _Drift:
+    """The alignment refined with the tracker's drift, its covariance, the corrections.
 
     Each earlier frame's session pose is corrected too, under a random-walk prior. The last
     frame's session pose is the reference (its camera is the answer's): frame ``i`` < F-1
     gets a rotation ``ρ_i`` (about the session's axes, about its camera's centre) and a
     shift ``c_i`` (m) of its ``session_from_cam``, and with ``session_up`` the last frame a
-    tilt (:func:`_drift_parameters`, which also states the prior): the turn returned ((3,),
-    a rotation vector about the session's axes, zero without ``session_up``), which the
-    answer's last camera applies to the tracker's pose of it, about its centre.
+    tilt (:func:`_drift_parameters`, which also states the prior). The corrections returned
+    are every frame's ``(ρ_i, c_i)`` (:meth:`_Frames.drifted` applies them); the last
+    frame's is its tilt alone (zero without ``session_up``), which the answer's last camera
+    takes.
     Each step between consecutive frames costs as an odometry error of
     :data:`DRIFT_STEP_DEG` / :data:`DRIFT_STEP_M` per axis, against the ellipses' residuals
     at the spread of the rigid fit's (correlated in blocks, :data:`RESIDUAL_CORRELATION`),
@@ -851,7 +882,7 @@ def _refine_with_drift(data: _Frames, R0: FloatArray, t0: FloatArray,
     rows = _Rows.of(data, matches)
     F = len(data.frames)
     if rows is None or F < 2:
-        return (*_refine(data, R0, t0, matches, axis), np.zeros(3))
+        return _Drift(*_refine(data, R0, t0, matches, axis), np.zeros((F, 6)))
     na = 4 if axis is not None else 6
     ones = np.ones(len(rows.frame))
     # The rigid optimum's residuals, and their forward differences in the alignment
@@ -916,10 +947,13 @@ def _refine_with_drift(data: _Frames, R0: FloatArray, t0: FloatArray,
             if cost > before * (1 - DRIFT_TOLERANCE):
                 break
     R, t = (v[0] for v in _params_to_alignment(x[:na], R0, t0, axis))
-    turn = (basis @ x[na:])[6 * (F - 1):6 * (F - 1) + 3]
+    corrections = (basis @ x[na:]).reshape(F, 6)
     if np.linalg.cond(JtJ) >= 1e12:
-        return R, t, None, turn
-    return R, t, np.asarray(np.linalg.inv(JtJ)[:na, :na] * sigma**2), turn
+        return _Drift(R, t, None, corrections)
+    cov = np.linalg.inv(JtJ) * sigma**2
+    last = basis[6 * (F - 1):6 * (F - 1) + 3]  # (3, nc): the last frame's turn
+    return _Drift(R, t, np.asarray(cov[:na, :na]), corrections,
+                  float(np.trace(last @ cov[na:, na:] @ last.T)))
 
 
 def _drift_parameters(centres: FloatArray, up_s: FloatArray | None
@@ -1038,8 +1072,8 @@ def _align(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
            search: _Search = MAIN_SEARCH, drift: bool = False) -> SessionReport:
     """Hypotheses (``search``: :func:`_hypotheses`), scoring, refinement and the tests.
 
-    ``drift``: the answer, once it passed the tests, refined again with the tracker's
-    drift (:func:`_refine_with_drift`; the checks' alignments compare rigid fits).
+    ``drift``: the answer, once significant and plausible, refined again with the
+    tracker's drift (:func:`_drift_fit`), and its rivals too (:func:`_rival`).
     """
     R, t, tests = _hypotheses(data, up_s, options, search)
     if not len(R):
@@ -1064,15 +1098,16 @@ def _align(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
         return SessionReport.failure(FailureReason.INSUFFICIENT_EVIDENCE, H, nfa)
     if not _plausible(data, R1, t1, m1):
         return SessionReport.failure(FailureReason.IMPLAUSIBLE_POSE, H, nfa)
-    if options.verify and _rival(data, R[top], t[top], score, R1, t1, m1, i1, axis, options):
-        return SessionReport.failure(FailureReason.AMBIGUOUS, H, nfa)
-    turn = np.zeros(3)
+    fit, answer, ma, ia = _Drift(R1, t1, cov, np.zeros((len(data.frames), 6))), data, m1, i1
     if drift:
-        R1, t1, cov, turn = _refine_with_drift(data, R1, t1, m1, axis)
-    pos_std, rot_std = _spread(data, R1, t1, cov, axis)
+        fit, answer, ma, ia = _drift_fit(data, R1, t1, m1, axis, options)
+    if options.verify and _rival(data, R[top], t[top], score, fit.R, fit.t, ma, ia, axis,
+                                 options, drift):
+        return SessionReport.failure(FailureReason.AMBIGUOUS, H, nfa)
+    R1, t1 = fit.R, fit.t
+    pos_std, rot_std = _spread(answer, fit, axis)
     inlier_ious = np.concatenate([v[m >= 0] for v, m in zip(i1, m1, strict=True)])
-    R_cm, t_cm = (v[0] for v in data.cameras(R1[None], t1[None], len(data.frames) - 1,
-                                             _rotations(turn[None])[0]))
+    R_cm, t_cm = (v[0] for v in answer.cameras(R1[None], t1[None], len(data.frames) - 1))
     return SessionReport(True, Rigid3.trusted(R1, t1), None,
                          "session_up" if up_s is not None else "frame_lifted",
                          data.in_map(m1), i1, k,
@@ -1101,6 +1136,30 @@ def _fit(data: _Frames, R0: FloatArray, t0: FloatArray, matches: list[IntArray],
     return R, t, matches, [v[0] for v in ious], cov
 
 
+def _drift_fit(data: _Frames, R: FloatArray, t: FloatArray, matches: list[IntArray],
+               axis: FloatArray | None, options: PoseOptions
+               ) -> tuple[_Drift, _Frames, list[IntArray], list[FloatArray]]:
+    """A rigid fit (:func:`_fit`) refined with the tracker's drift, and re-matched.
+
+    Each frame is re-matched at its corrected camera (:func:`_refine_with_drift`,
+    :meth:`_Frames.drifted`): a rigid alignment can leave the inliers of the frames far
+    from the recent ones unmatched, by up to the drift of the window. When the inliers
+    change, the rigid fit and the drift's again, once. Returns the fit, the corrected
+    frames, and the matches and IoUs there.
+    """
+    for round_ in range(2):
+        fit = _refine_with_drift(data, R, t, matches, axis)
+        drifted = data.drifted(fit.corrections)
+        _, again, ious = _exact(drifted, fit.R[None], fit.t[None], options.min_inlier_iou)
+        new = [m[0] for m in again]
+        if round_ or all(np.array_equal(a, b) for a, b in zip(new, matches, strict=True)) \
+                or not any((m >= 0).any() for m in new):
+            break
+        matches = new
+        R, t, _ = _refine(data, fit.R, fit.t, matches, axis)
+    return fit, drifted, new, [v[0] for v in ious]
+
+
 def _misfit(ious: list[FloatArray], other: list[FloatArray]) -> float:
     """``Σ (1 - IoU)`` over the detections either alignment explains."""
     total = 0.0
@@ -1112,8 +1171,14 @@ def _misfit(ious: list[FloatArray], other: list[FloatArray]) -> float:
 
 def _rival(data: _Frames, R: FloatArray, t: FloatArray, score: FloatArray, R1: FloatArray,
            t1: FloatArray, m1: list[IntArray], i1: list[FloatArray], axis: FloatArray | None,
-           options: PoseOptions) -> bool:
-    """Whether a distinct alignment, refined, misfits about as little as the winner."""
+           options: PoseOptions, drift: bool = False) -> bool:
+    """Whether a distinct alignment, refined, misfits about as little as the winner.
+
+    ``drift``: the winner's fit (``m1``, ``i1``) is :func:`_drift_fit`'s, and so is each
+    rival's: rigid fits of a session whose tracker drifted leave a few detections of the
+    early frames to whichever alignment leans toward them, and two such alignments a
+    decimetre apart then misfit alike.
+    """
     last = data.frames[-1].session_from_cam
     centre = R1 @ last.t + t1
     near_m, near_deg = (NEIGHBOUR_M, NEIGHBOUR_DEG) if axis is not None else (DISTINCT_M,
@@ -1131,7 +1196,10 @@ def _rival(data: _Frames, R: FloatArray, t: FloatArray, score: FloatArray, R1: F
         fitted = _fit(data, R[h], t[h], [m[0] for m in matches], axis, options)
         if fitted is None:
             continue
-        R2, t2, _, i2, _ = fitted
+        R2, t2, m2, i2, _ = fitted
+        if drift:
+            fit, _, _, i2 = _drift_fit(data, R2, t2, m2, axis, options)
+            R2, t2 = fit.R, fit.t
         if (np.linalg.norm(R2 @ last.t + t2 - centre) < DISTINCT_M
                 and rotation_angle_deg(R2, R1) < DISTINCT_DEG):
             continue
@@ -1141,9 +1209,14 @@ def _rival(data: _Frames, R: FloatArray, t: FloatArray, score: FloatArray, R1: F
     return False
 
 
-def _spread(data: _Frames, R: FloatArray, t: FloatArray, cov: FloatArray | None,
-            axis: FloatArray | None) -> tuple[float | None, float | None]:
-    """1-sigma radius of the last camera's centre (m) and of the rotation (deg)."""
+def _spread(data: _Frames, fit: _Drift, axis: FloatArray | None
+            ) -> tuple[float | None, float | None]:
+    """1-sigma radius of the last camera's centre (m) and of its rotation (deg).
+
+    The rotation's: the alignment's, and with ``session_up`` the last frame's fitted tilt
+    (about horizontal axes, the alignment's yaw about the vertical: the variances add).
+    """
+    R, t, cov = fit.R, fit.t, fit.cov
     if cov is None:
         return None, None
     last = data.frames[-1].session_from_cam
@@ -1153,5 +1226,5 @@ def _spread(data: _Frames, R: FloatArray, t: FloatArray, cov: FloatArray | None,
     J = ((Rj @ last.t + tj) - (R @ last.t + t)).T / eps  # (3, n)
     pos = float(np.sqrt(max(np.trace(J @ cov @ J.T), 0.0)))
     rot_block = cov[:1, :1] if axis is not None else cov[:3, :3]
-    rot = float(np.degrees(np.sqrt(max(np.trace(rot_block), 0.0))))
+    rot = float(np.degrees(np.sqrt(max(np.trace(rot_block) + fit.turn_var, 0.0))))
     return pos, rot
