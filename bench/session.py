@@ -23,6 +23,7 @@ answered wrong. Time: the pose stage of one request
 from __future__ import annotations
 
 import argparse
+import math
 import statistics
 import time
 from collections.abc import Callable
@@ -52,6 +53,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 #: How far the ``session_up turned`` case turns the session's up (degrees).
 TURNED_DEG = 10.0
+#: The spread limits of a client that wants its answer within 5 cm and 2° 95 % of the time:
+#: those over 1.6, the 95th percentile of a 3-D normal's radius over its 1-sigma radius.
+TIGHT_LIMITS = (0.031, 1.23)
 
 
 class Session:
@@ -186,6 +190,10 @@ def run(n: int, seed: int) -> list[dict[str, Any]]:
                        "median_ms_8_frames": 1e3 * statistics.median(eight) if eight else None,
                        "median_error_over_std": statistics.median(ratios) if ratios else None}
                 if case == "genuine":
+                    row.update(_by_limits([(align_session(frames_of_case(s), s.session_up
+                                                          if up else None, None, None,
+                                                          math.inf, math.inf), s)
+                                           for s in sessions]))
                     for gravity in (False, True):
                         single = [_single(v, e, lab, gravity) for s in sessions
                                   for v, (e, lab) in zip(s.views, s.keep, strict=True)]
@@ -194,6 +202,22 @@ def run(n: int, seed: int) -> list[dict[str, Any]]:
                         row[f"{key}_wrong"] = single.count("wrong") / len(single)
                 rows.append(row)
     return rows
+
+
+def _by_limits(runs: list[tuple[SessionReport, Session | VenueWalk]]) -> dict[str, Any]:
+    """Shares right and wrong with no spread limits, and with :data:`TIGHT_LIMITS`.
+
+    ``runs``: each session's report aligned without limits. A limit only refuses answers
+    (:func:`~service.pose.session.align_session` checks it on the answer alone), so the
+    limited verdicts follow from these.
+    """
+    out: dict[str, Any] = {}
+    for key, (pos, rot) in (("unlimited", (math.inf, math.inf)), ("tight", TIGHT_LIMITS)):
+        verdicts = [_verdict(r, s)[0] if r.success and (r.position_std_m or 0) <= pos and
+                    (r.orientation_std_deg or 0) <= rot else "refused" for r, s in runs]
+        out[f"{key}_right"] = verdicts.count("right") / len(runs)
+        out[f"{key}_wrong"] = (verdicts.count("wrong") + verdicts.count("gross")) / len(runs)
+    return out
 
 
 def _shares(verdicts: list[str]) -> dict[str, Any]:
@@ -244,6 +268,9 @@ def run_venue(n: int, seed: int) -> list[dict[str, Any]]:
                    "median_ms": 1e3 * statistics.median(times),
                    "median_error_over_std": statistics.median(ratios) if ratios else None}
             if case == "genuine":
+                row.update(_by_limits([(align_session(w.frames, w.session_up if up else None,
+                                                      None, w.location, math.inf, math.inf),
+                                        w) for w in walks]))
                 for gravity in (False, True):
                     single = []
                     for w in walks:
@@ -269,31 +296,39 @@ def markdown(rows: list[dict[str, Any]], n: int) -> str:
              "a 5 m prior centred on its own camera). The venue's walks have a 5 m prior on "
              "the last camera, centred up to 5 m off. Error / std: the last camera's position "
              "error over the answer's `position_std_m`, median (about 0.9 if it were a "
-             "calibrated 3-D spread).", "",
+             "calibrated 3-D spread). Answers whose spread (`position_std_m`, "
+             "`orientation_std_deg`) exceeds the request's limits, 5 cm and 2° by default, "
+             "are refused (`insufficient_evidence`); the genuine rows also give the right and "
+             "wrong shares with no limits, and with the limits of a client that wants 95 % "
+             f"within 5 cm and 2° ({100 * TIGHT_LIMITS[0]:.1f} cm, {TIGHT_LIMITS[1]}°).", "",
              "| map | input | session_up | frames | right | wrong | gross | refused | "
-             "median cm | error / std | ms | ms, 8 frames | single right (no prior / gravity) |",
-             "|---|---|---|---:|---:|---:|---:|---|---:|---:|---:|---:|---|"]
+             "median cm | error / std | ms | ms, 8 frames | single right (no prior / gravity) | "
+             "right / wrong: no limits; 95 % limits |",
+             "|---|---|---|---:|---:|---:|---:|---|---:|---:|---:|---:|---|---|"]
     for r in rows:
         refused = ", ".join(f"{k} {v}" for k, v in r["refused"].items()) or "-"
         med = "-" if r["median_error_cm"] is None else f"{r['median_error_cm']:.2f}"
         single = (f"{100 * r['single_right']:.0f} % / {100 * r['single_gravity_right']:.0f} %"
                   if "single_right" in r else "")
         eight, ratio = r.get("median_ms_8_frames"), r.get("median_error_over_std")
+        limits = (f"{100 * r['unlimited_right']:.0f} / {100 * r['unlimited_wrong']:.0f} %; "
+                  f"{100 * r['tight_right']:.0f} / {100 * r['tight_wrong']:.0f} %"
+                  if "tight_right" in r else "")
         lines.append(f"| {r['scene']} | {r['case']} | {'yes' if r['session_up'] else 'no'} | "
                      f"{r['frames']:.1f} | {100 * r['right']:.0f} % | {100 * r['wrong']:.0f} % | "
                      f"{100 * r['gross']:.0f} % | {refused} | {med} | "
                      f"{'-' if ratio is None else f'{ratio:.1f}'} | {r['median_ms']:.0f} | "
-                     f"{'-' if eight is None else f'{eight:.0f}'} | {single} |")
+                     f"{'-' if eight is None else f'{eight:.0f}'} | {single} | {limits} |")
     return "\n".join(lines) + "\n"
 
 
 def main(argv: list[str] | None = None) -> None:
     """``make bench-session``."""
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--quick", action="store_true", help="10 sessions a map instead of 40")
+    parser.add_argument("--quick", action="store_true", help="10 sessions a map instead of 200")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
-    n = 10 if args.quick else 40
+    n = 10 if args.quick else 200
     rows = run(n, args.seed) + run_venue(n // 2, args.seed)
     print(write_results("session", COMMAND + (" --quick" if args.quick else ""),
                         {"sessions": rows}, markdown(rows, n)))

@@ -91,7 +91,8 @@ def to_session_query(req: LocalizeSessionFields, images: list[np.ndarray | None]
         for f, image in zip(req.frames, images, strict=True))
     up = None if req.session_up is None else np.array(req.session_up, dtype=float)
     return SessionQuery(frames, req.scene, CameraAxes(req.camera_axes), up,
-                        EllipseMode(req.ellipse_mode), _location(req.location_prior))
+                        EllipseMode(req.ellipse_mode), _location(req.location_prior),
+                        req.max_position_std_m, req.max_orientation_std_deg)
 
 
 def _pose_out(w: Rigid3) -> PoseOut:

@@ -12,6 +12,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from service.geometry.camera import CameraIntrinsics
+from service.pose.session import MAX_FRAMES, MAX_ORIENTATION_STD_DEG, MAX_POSITION_STD_M
 
 #: Pixel quantities are bounded (far beyond any camera) so that derived sizes stay finite.
 PX = 1e6
@@ -182,7 +183,7 @@ class LocalizeMultipart(BaseModel):
 
 
 #: Frames an AR session request may hold (``docs/conventions.md``, AR sessions).
-MAX_SESSION_FRAMES = 16
+MAX_SESSION_FRAMES = MAX_FRAMES
 
 
 class RigidIn(Strict):
@@ -230,6 +231,12 @@ class LocalizeSessionFields(Strict):
     location_prior: LocationPriorIn | None = Field(
         None, description="the last camera is within radius_m of position (map frame): an "
         "alignment that puts it elsewhere is refused (prior_inconsistent)")
+    max_position_std_m: float = Field(
+        MAX_POSITION_STD_M, gt=0, le=1e6, description="refuse (insufficient_evidence) an "
+        "answer whose quality.position_std_m (the last camera's 1-sigma radius, m) is larger")
+    max_orientation_std_deg: float = Field(
+        MAX_ORIENTATION_STD_DEG, gt=0, le=360, description="the same for "
+        "quality.orientation_std_deg (the last camera's rotation, deg)")
     request_id: str | None = Field(None, max_length=200)
     frames: list[SessionFrameFields] = Field(
         min_length=1, description=f"1 to {MAX_SESSION_FRAMES} frames, oldest first "

@@ -32,7 +32,13 @@ from service.inference.detector import Detections
 from service.inference.preprocess import to_rgb
 from service.pipeline.models import SceneModels
 from service.pose.estimate import estimate_pose
-from service.pose.session import SessionFrame, SessionReport, align_session
+from service.pose.session import (
+    MAX_ORIENTATION_STD_DEG,
+    MAX_POSITION_STD_M,
+    SessionFrame,
+    SessionReport,
+    align_session,
+)
 from service.pose.types import (
     IntArray,
     LocationPrior,
@@ -176,6 +182,9 @@ class SessionQuery:
         ellipse_mode: predicted or inscribed ellipses for box detections.
         location: where the last camera is known to be (map frame): an answer outside it
             is refused (``prior_inconsistent``).
+        max_position_std_m: an answer whose last camera's position spread (1 sigma, m) is
+            larger is refused (``insufficient_evidence``).
+        max_orientation_std_deg: the same for its rotation's (deg).
     """
 
     frames: tuple[SessionFrameQuery, ...]
@@ -184,6 +193,8 @@ class SessionQuery:
     session_up: FloatArray | None = None
     ellipse_mode: EllipseMode = EllipseMode.PREDICTED
     location: LocationPrior | None = None
+    max_position_std_m: float = MAX_POSITION_STD_M
+    max_orientation_std_deg: float = MAX_ORIENTATION_STD_DEG
 
 
 @dataclass(frozen=True, eq=False)
@@ -326,7 +337,8 @@ class Localizer:
                                 "the session's frames were prepared: send them again")
         start = time.perf_counter()
         report = align_session([p.frame for p in prepared], query.session_up, self.options,
-                               query.location)
+                               query.location, query.max_position_std_m,
+                               query.max_orientation_std_deg)
         timings = {k: sum(p.timings_ms.get(k, 0.0) for p in prepared)
                    for k in ("detect", "ellipses") if any(k in p.timings_ms for p in prepared)}
         timings["pose"] = 1e3 * (time.perf_counter() - start)

@@ -26,6 +26,10 @@ refined jointly on all frames' inliers (4 or 6 parameters, the level-set residua
 single-frame refinement on 16 boundary points per ellipse, evaluated by one compiled
 kernel), and it is answered only when:
 
+* its spread (the last camera's: ``position_std_m``, ``orientation_std_deg``) is within
+  the caller's limits (:data:`MAX_POSITION_STD_M`, :data:`MAX_ORIENTATION_STD_DEG` by
+  default), else ``insufficient_evidence``: an answer that cannot say where it is within
+  an AR session's tolerance makes no claim;
 * its evidence over all frames is more than chance (:func:`session_log10_nfa`: the
   single-frame a-contrario test of :mod:`service.pose.significance` over the detections of
   every frame, the tests counted over all frames' pairs and yaws), so that a session is no
@@ -100,6 +104,14 @@ from service.pose.types import (
 
 #: Frames a session may hold (the contract's window).
 MAX_FRAMES = 16
+#: The default limits of the answer's spread (its last camera's 1-sigma position radius,
+#: m, and rotation, deg): an answer less precise is refused (``insufficient_evidence``).
+#: An AR session is aligned right within 5 cm and 2° (docs/conventions.md): a 1-sigma
+#: beyond that is no claim. On 3600 generated sessions (``make bench-session``'s, seeds
+#: 0-9, both maps and the venue, with and without ``session_up``, genuine and labels
+#: swapped), these refused 28 of the 29 answers beyond 10 cm or 5°, 18 of the 76 others
+#: beyond 5 cm or 2°, and 17 of the 2186 right ones (3 of them genuine).
+MAX_POSITION_STD_M, MAX_ORIENTATION_STD_DEG = 0.05, 2.0
 #: Hypotheses scored exactly on every frame, after the centre pre-score.
 EXACT = 48
 #: Boundary points per ellipse in the joint refinement's residuals.
@@ -319,8 +331,9 @@ class _Frames:
 
 
 def align_session(frames: list[SessionFrame], session_up: FloatArray | None = None,
-                  options: PoseOptions | None = None, location: LocationPrior | None = None
-                  ) -> SessionReport:
+                  options: PoseOptions | None = None, location: LocationPrior | None = None,
+                  max_position_std_m: float = MAX_POSITION_STD_M,
+                  max_orientation_std_deg: float = MAX_ORIENTATION_STD_DEG) -> SessionReport:
     """``map_from_session`` from every frame's ellipses (see the module); never raises.
 
     Args:
@@ -330,10 +343,14 @@ def align_session(frames: list[SessionFrame], session_up: FloatArray | None = No
         location: where the last frame's camera is (map frame): only objects in reach are
             candidates, and an alignment that puts the camera outside is refused
             (``prior_inconsistent``).
+        max_position_std_m: an answer whose ``position_std_m`` exceeds this (or has none)
+            is refused (``insufficient_evidence``); infinite: no limit.
+        max_orientation_std_deg: the same for ``orientation_std_deg``.
     """
     options = options or PoseOptions()
     options.validate()
-    if not frames or len(frames) > MAX_FRAMES:
+    if not frames or len(frames) > MAX_FRAMES or not (
+            max_position_std_m > 0 and max_orientation_std_deg > 0):
         return SessionReport.failure(FailureReason.INVALID_INPUT)
     up_s = None
     if session_up is not None:
@@ -346,6 +363,9 @@ def align_session(frames: list[SessionFrame], session_up: FloatArray | None = No
         return SessionReport.failure(FailureReason.NO_OBJECTS_DETECTED if not any(
             f.problem.num_detections for f in frames) else FailureReason.TOO_FEW_CORRESPONDENCES)
     report = _align(data, up_s, options, drift=True)
+    if report.success and not _precise(report, max_position_std_m, max_orientation_std_deg):
+        return SessionReport.failure(FailureReason.INSUFFICIENT_EVIDENCE, report.num_hypotheses,
+                                     report.log10_nfa)
     if report.success and location is not None and report.last_cam_from_map is not None and \
             np.linalg.norm(report.last_cam_from_map.inverse().t - location.position) > \
             location.radius_m:
@@ -368,6 +388,19 @@ def align_session(frames: list[SessionFrame], session_up: FloatArray | None = No
         return SessionReport.failure(FailureReason.PRIOR_INCONSISTENT, report.num_hypotheses,
                                      report.log10_nfa)
     return report
+
+
+def _precise(report: SessionReport, max_position_std_m: float,
+             max_orientation_std_deg: float) -> bool:
+    """Whether the answer's spread is within the limits.
+
+    An unknown spread (a singular covariance) is not, unless both limits are infinite.
+    """
+    if math.isinf(max_position_std_m) and math.isinf(max_orientation_std_deg):
+        return True
+    pos, rot = report.position_std_m, report.orientation_std_deg
+    return pos is not None and rot is not None and pos <= max_position_std_m and \
+        rot <= max_orientation_std_deg
 
 
 def _up_contradicted(data: _Frames, up_s: FloatArray, options: PoseOptions,

@@ -191,11 +191,37 @@ def test_bad_sessions_get_clear_errors(client: TestClient) -> None:
     assert post_session(client, dict(case.request, session_up=[0, 0, 0])) == \
         (422, "invalid_request")
     assert post_session(client, dict(case.request, scene="nowhere")) == (404, "unknown_scene")
+    for limit in ({"max_position_std_m": 0}, {"max_orientation_std_deg": -1.0},
+                  {"max_position_std_m": "5 cm"}):
+        assert post_session(client, dict(case.request, **limit)) == (422, "invalid_request")
     no_image = [{k: v for k, v in frames[0].items() if k != "detections"}]
     assert post_session(client, dict(case.request, frames=no_image)) == \
         (422, "image_required")
     assert post_session(client, dict(case.request, frames=[dict(frames[0], image="%%%")])) \
         == (400, "malformed_image")  # not base64, as for one frame
+
+
+def test_an_answer_less_precise_than_asked_is_refused_over_rest_and_grpc(
+        client: TestClient, stub: pb_grpc.RelocalizerStub) -> None:
+    """``max_position_std_m`` below the answer's spread: ``insufficient_evidence`` on both
+    transports; the gRPC stream keeps the first frame's limit, and refuses a change."""
+    case = session_case(SCENE, 0)
+    answer = client.post("/v1/localize/session", json=case.request).json()
+    assert answer["status"] == "localized"
+    spread = answer["quality"]["position_std_m"]
+    assert 0 < spread <= 0.05 and answer["quality"]["orientation_std_deg"] <= 2.0
+    strict = dict(case.request, max_position_std_m=spread / 2)
+    body = client.post("/v1/localize/session", json=strict).json()
+    assert (body["status"], body["failure_reason"]) == ("not_localized",
+                                                         "insufficient_evidence")
+    assert body["map_from_session"] is None and body["pose"] is None
+    frames = strict["frames"]
+    changed = frame_message(strict, frames[2], False)
+    changed.max_position_std_m = 1.0
+    messages = [frame_message(strict, f, i == 0) for i, f in enumerate(frames)] + [changed]
+    answers = list(stub.LocalizeSession(iter(messages)))
+    assert answers[2].response.failure_reason == "insufficient_evidence"
+    assert answers[3].problem.code == "session_changed"
 
 
 def test_multipart_image_parts_must_match_frames(client: TestClient) -> None:

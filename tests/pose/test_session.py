@@ -21,6 +21,8 @@ from service.pose.estimate import estimate_pose
 from service.pose.session import (
     CHECK_FRAMES,
     MAX_FRAMES,
+    MAX_ORIENTATION_STD_DEG,
+    MAX_POSITION_STD_M,
     SessionFrame,
     SessionReport,
     _richest,
@@ -144,6 +146,27 @@ def test_a_session_up_turned_10_degrees_is_refused(seed: int) -> None:
     assert report.failure_reason in {FailureReason.PRIOR_INCONSISTENT, FailureReason.AMBIGUOUS}
 
 
+def test_an_answer_less_precise_than_asked_is_refused() -> None:
+    """The spread limits: the default answers a genuine session, a limit below its spread
+    refuses it (``insufficient_evidence``), and infinite limits answer it as the default."""
+    views, frames, _, up = session(0)
+    answer = align_session(frames, up)
+    assert answer.success and answer.position_std_m is not None
+    assert answer.last_cam_from_map is not None
+    assert answer.orientation_std_deg is not None
+    assert answer.position_std_m <= MAX_POSITION_STD_M
+    assert answer.orientation_std_deg <= MAX_ORIENTATION_STD_DEG
+    for limits in ((0.5 * answer.position_std_m, 180.0),
+                   (1.0, 0.5 * answer.orientation_std_deg)):
+        refused = align_session(frames, up, None, None, *limits)
+        assert refused.failure_reason is FailureReason.INSUFFICIENT_EVIDENCE
+        assert refused.map_from_session is None
+    free = align_session(frames, up, None, None, np.inf, np.inf)
+    assert free.success and free.last_cam_from_map is not None
+    assert np.allclose(free.last_cam_from_map.t, answer.last_cam_from_map.t)
+    assert last_error(free, views)[0] < 0.03
+
+
 def test_bad_sessions_are_invalid_input() -> None:
     _, frames, _, _ = session(0)
     assert align_session([]).failure_reason is FailureReason.INVALID_INPUT
@@ -152,6 +175,9 @@ def test_bad_sessions_are_invalid_input() -> None:
     assert align_session(frames, np.zeros(3)).failure_reason is FailureReason.INVALID_INPUT
     nan_up = np.array([np.nan, 1.0, 0.0])
     assert align_session(frames, nan_up).failure_reason is FailureReason.INVALID_INPUT
+    for limits in ((0.0, 2.0), (0.05, -1.0), (np.nan, 2.0)):
+        assert align_session(frames, None, None, None, *limits).failure_reason is \
+            FailureReason.INVALID_INPUT
 
 
 @pytest.fixture(scope="module")

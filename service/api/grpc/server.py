@@ -138,7 +138,8 @@ def _location(prior: pb.LocationPrior) -> dict[str, Any]:
 
 
 #: The session fields of a ``SessionFrame`` that count from the stream's first message.
-SESSION_FIELDS = ("scene", "camera_axes", "session_up", "ellipse_mode", "location_prior")
+SESSION_FIELDS = ("scene", "camera_axes", "session_up", "ellipse_mode", "location_prior",
+                  "max_position_std_m", "max_orientation_std_deg")
 
 
 def session_model(msg: pb.SessionFrame, first: LocalizeSessionFields | None, settings: Settings
@@ -183,6 +184,9 @@ def _session_fields(msg: pb.SessionFrame) -> dict[str, Any]:
         sent["ellipse_mode"] = msg.ellipse_mode
     if msg.HasField("location_prior"):
         sent["location_prior"] = _location(msg.location_prior)
+    for limit in ("max_position_std_m", "max_orientation_std_deg"):
+        if msg.HasField(limit):
+            sent[limit] = getattr(msg, limit)
     return sent
 
 

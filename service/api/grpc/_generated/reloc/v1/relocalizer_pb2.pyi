@@ -217,7 +217,7 @@ class RigidTransform(_message.Message):
     def __init__(self, position: _Optional[_Iterable[float]] = ..., orientation: _Optional[_Union[Quaternion, _Mapping]] = ..., matrix: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class SessionFrame(_message.Message):
-    __slots__ = ("scene", "camera_axes", "session_up", "ellipse_mode", "location_prior", "request_id", "camera", "session_from_camera", "has_detections", "detections", "image", "capture_timestamp")
+    __slots__ = ("scene", "camera_axes", "session_up", "ellipse_mode", "location_prior", "request_id", "camera", "session_from_camera", "has_detections", "detections", "image", "capture_timestamp", "max_position_std_m", "max_orientation_std_deg")
     SCENE_FIELD_NUMBER: _ClassVar[int]
     CAMERA_AXES_FIELD_NUMBER: _ClassVar[int]
     SESSION_UP_FIELD_NUMBER: _ClassVar[int]
@@ -230,6 +230,8 @@ class SessionFrame(_message.Message):
     DETECTIONS_FIELD_NUMBER: _ClassVar[int]
     IMAGE_FIELD_NUMBER: _ClassVar[int]
     CAPTURE_TIMESTAMP_FIELD_NUMBER: _ClassVar[int]
+    MAX_POSITION_STD_M_FIELD_NUMBER: _ClassVar[int]
+    MAX_ORIENTATION_STD_DEG_FIELD_NUMBER: _ClassVar[int]
     scene: str
     camera_axes: str
     session_up: _containers.RepeatedScalarFieldContainer[float]
@@ -242,7 +244,9 @@ class SessionFrame(_message.Message):
     detections: _containers.RepeatedCompositeFieldContainer[Detection]
     image: bytes
     capture_timestamp: _struct_pb2.Value
-    def __init__(self, scene: _Optional[str] = ..., camera_axes: _Optional[str] = ..., session_up: _Optional[_Iterable[float]] = ..., ellipse_mode: _Optional[str] = ..., location_prior: _Optional[_Union[LocationPrior, _Mapping]] = ..., request_id: _Optional[str] = ..., camera: _Optional[_Union[Camera, _Mapping]] = ..., session_from_camera: _Optional[_Union[RigidTransform, _Mapping]] = ..., has_detections: _Optional[bool] = ..., detections: _Optional[_Iterable[_Union[Detection, _Mapping]]] = ..., image: _Optional[bytes] = ..., capture_timestamp: _Optional[_Union[_struct_pb2.Value, _Mapping]] = ...) -> None: ...
+    max_position_std_m: float
+    max_orientation_std_deg: float
+    def __init__(self, scene: _Optional[str] = ..., camera_axes: _Optional[str] = ..., session_up: _Optional[_Iterable[float]] = ..., ellipse_mode: _Optional[str] = ..., location_prior: _Optional[_Union[LocationPrior, _Mapping]] = ..., request_id: _Optional[str] = ..., camera: _Optional[_Union[Camera, _Mapping]] = ..., session_from_camera: _Optional[_Union[RigidTransform, _Mapping]] = ..., has_detections: _Optional[bool] = ..., detections: _Optional[_Iterable[_Union[Detection, _Mapping]]] = ..., image: _Optional[bytes] = ..., capture_timestamp: _Optional[_Union[_struct_pb2.Value, _Mapping]] = ..., max_position_std_m: _Optional[float] = ..., max_orientation_std_deg: _Optional[float] = ...) -> None: ...
 
 class SessionFrameResult(_message.Message):
     __slots__ = ("ellipses", "num_inliers", "capture_timestamp")
