@@ -186,6 +186,11 @@ CLUSTER_MIN = 1
 #: A tilt of ``session_up`` beyond this squared Mahalanobis distance (two degrees of
 #: freedom: p = 0.001) in the 6-degree refinement is significant.
 TILT_CHI2 = 13.8
+#: The answer's fit tries the detections it leaves unmatched whose ellipse overlaps an
+#: object's by this IoU (:func:`_grown`). On 200 venue walks with ``session_up`` (10 seeds)
+#: right 176 -> 184, wrong 9 -> 6 (0.2: 179 / 10; 0.1: 182 / 7; 0.02 as 0.05); on the
+#: 1600 sessions of the bundled maps with and without ``session_up``, the same verdicts.
+GROW_IOU = 0.05
 #: Alignments closer than this (the last camera's centre, m; its rotation, deg) are the same.
 DISTINCT_M, DISTINCT_DEG = 0.05, 3.0
 #: With ``session_up``, hypotheses closer than this to the refined answer, before their own
@@ -1177,8 +1182,9 @@ def _drift_fit(data: _Frames, R: FloatArray, t: FloatArray, matches: list[IntArr
     Each frame is re-matched at its corrected camera (:func:`_refine_with_drift`,
     :meth:`_Frames.drifted`): a rigid alignment can leave the inliers of the frames far
     from the recent ones unmatched, by up to the drift of the window. When the inliers
-    change, the rigid fit and the drift's again, once. Returns the fit, the corrected
-    frames, and the matches and IoUs there.
+    change, the rigid fit and the drift's again, once; then the detections it leaves out
+    are tried (:func:`_grown`). Returns the fit, the corrected frames, and the matches and
+    IoUs there.
     """
     for round_ in range(2):
         fit = _refine_with_drift(data, R, t, matches, axis)
@@ -1190,7 +1196,40 @@ def _drift_fit(data: _Frames, R: FloatArray, t: FloatArray, matches: list[IntArr
             break
         matches = new
         R, t, _ = _refine(data, fit.R, fit.t, matches, axis)
-    return fit, drifted, new, [v[0] for v in ious]
+    ious = [v[0] for v in ious]
+    if any((m < 0).any() for m in new):
+        grown = _grown(data, fit, drifted, new, ious, axis, options)
+        if grown is not None:
+            return grown
+    return fit, drifted, new, ious
+
+
+def _grown(data: _Frames, fit: _Drift, drifted: _Frames, matches: list[IntArray],
+           ious: list[FloatArray], axis: FloatArray | None, options: PoseOptions
+           ) -> tuple[_Drift, _Frames, list[IntArray], list[FloatArray]] | None:
+    """The fit again with the detections it leaves unmatched but overlaps, if it is better.
+
+    A detection of no inlier whose ellipse overlaps an object's by :data:`GROW_IOU` at the
+    fit's (corrected) camera joins the inliers; the rigid and drift fits run again on them,
+    and the result is kept when, re-matched at ``min_inlier_iou``, it has more inliers and
+    misfits less (:func:`_misfit`). The ellipses of distant objects constrain their depth
+    weakly: a fit on some frames can explain them well a decimetre off, leaving out the
+    frames that would have placed it. None: not better.
+    """
+    _, loose, _ = _exact(drifted, fit.R[None], fit.t[None], GROW_IOU)
+    start = [np.where(m >= 0, m, g[0]) for m, g in zip(matches, loose, strict=True)]
+    count = sum(int((m >= 0).sum()) for m in matches)
+    if sum(int((m >= 0).sum()) for m in start) == count:
+        return None
+    R, t, _ = _refine(data, fit.R, fit.t, start, axis)
+    other = _refine_with_drift(data, R, t, start, axis)
+    frames = data.drifted(other.corrections)
+    _, again, scores = _exact(frames, other.R[None], other.t[None], options.min_inlier_iou)
+    new, new_ious = [m[0] for m in again], [v[0] for v in scores]
+    if sum(int((m >= 0).sum()) for m in new) > count and \
+            _misfit(new_ious, ious) < _misfit(ious, new_ious):
+        return other, frames, new, new_ious
+    return None
 
 
 def _misfit(ious: list[FloatArray], other: list[FloatArray]) -> float:

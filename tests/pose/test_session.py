@@ -25,10 +25,14 @@ from service.pose.session import (
     MAX_POSITION_STD_M,
     SessionFrame,
     SessionReport,
+    _Drift,
+    _exact,
+    _Frames,
+    _grown,
     _richest,
     align_session,
 )
-from service.pose.types import FailureReason, LocationPrior
+from service.pose.types import FailureReason, LocationPrior, PoseOptions
 from service.scene.scene_map import load_scene_map
 from tooling.odometry import Odometry, drift_step
 from tooling.venue import VenueWalk, make_venue
@@ -165,6 +169,32 @@ def test_an_answer_less_precise_than_asked_is_refused() -> None:
     assert free.success and free.last_cam_from_map is not None
     assert np.allclose(free.last_cam_from_map.t, answer.last_cam_from_map.t)
     assert last_error(free, views)[0] < 0.03
+
+
+def test_a_fit_takes_back_the_detections_it_overlaps() -> None:
+    """``_grown``: a detection the fit left out, overlapping its object, joins the inliers
+    when the fit with it explains more; one that overlaps nothing changes nothing."""
+    _, frames, session_from_map, _ = session(0, n=4)
+    data = _Frames.of(frames)
+    truth = session_from_map.inverse()
+    options = PoseOptions()
+    _, matches, ious = _exact(data, truth.R[None], truth.t[None], options.min_inlier_iou)
+    full = [m[0] for m in matches]
+    assert all((m >= 0).all() for m in full)
+    left_out = [m.copy() for m in full]
+    left_out[0][0] = -1
+    partial = [v[0].copy() for v in ious]
+    partial[0][0] = 0.0
+    fit = _Drift(truth.R, truth.t, None, np.zeros((len(frames), 6)))
+    axis = data.frames[0].problem.up
+    grown = _grown(data, fit, data, left_out, partial, axis, options)
+    assert grown is not None
+    assert all(np.array_equal(a, b) for a, b in zip(grown[2], full, strict=True))
+    far = replace(frames[0].problem, ellipses=Ellipse(
+        frames[0].problem.ellipses.center + 400.0, frames[0].problem.ellipses.axes,
+        frames[0].problem.ellipses.angle))
+    moved = _Frames.of([SessionFrame(far, frames[0].session_from_cam), *frames[1:]])
+    assert _grown(moved, fit, moved, left_out, partial, axis, options) is None
 
 
 def test_bad_sessions_are_invalid_input() -> None:
