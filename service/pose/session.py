@@ -367,7 +367,7 @@ def align_session(frames: list[SessionFrame], session_up: FloatArray | None = No
     if sum(len(p) for p in data.pairs) == 0:
         return SessionReport.failure(FailureReason.NO_OBJECTS_DETECTED if not any(
             f.problem.num_detections for f in frames) else FailureReason.TOO_FEW_CORRESPONDENCES)
-    report = _align(data, up_s, options, drift=True)
+    report, rigid = _aligned(data, up_s, options)
     if report.success and not _precise(report, max_position_std_m, max_orientation_std_deg):
         return SessionReport.failure(FailureReason.INSUFFICIENT_EVIDENCE, report.num_hypotheses,
                                      report.log10_nfa)
@@ -377,11 +377,11 @@ def align_session(frames: list[SessionFrame], session_up: FloatArray | None = No
         return SessionReport.failure(FailureReason.PRIOR_INCONSISTENT, report.num_hypotheses,
                                      report.log10_nfa)
     if report.success and options.verify and _tracker_contradicted(frames, up_s, options,
-                                                                   report):
+                                                                   rigid):
         return SessionReport.failure(FailureReason.PRIOR_INCONSISTENT, report.num_hypotheses,
                                      report.log10_nfa)
     if report.success and options.verify:
-        richest, on_them = _richest(frames, report)
+        richest, on_them = _richest(frames, rigid)
         if _mirror_fits_better(richest, up_s, options, on_them, location):
             return SessionReport.failure(FailureReason.IMPLAUSIBLE_POSE,
                                          report.num_hypotheses, report.log10_nfa)
@@ -389,7 +389,7 @@ def align_session(frames: list[SessionFrame], session_up: FloatArray | None = No
             return SessionReport.failure(FailureReason.LABELS_INCONSISTENT,
                                          report.num_hypotheses, report.log10_nfa)
     if report.success and up_s is not None and options.verify and _up_contradicted(
-            data, up_s, options, report):
+            data, up_s, options, rigid, report.num_inliers):
         return SessionReport.failure(FailureReason.PRIOR_INCONSISTENT, report.num_hypotheses,
                                      report.log10_nfa)
     return report
@@ -409,7 +409,7 @@ def _precise(report: SessionReport, max_position_std_m: float,
 
 
 def _up_contradicted(data: _Frames, up_s: FloatArray, options: PoseOptions,
-                     report: SessionReport) -> bool:
+                     report: SessionReport, explained: int) -> bool:
     """Whether the evidence wants another up than ``session_up``, clearly.
 
     The answer is refined in 6 degrees of freedom on its inliers (which finds the tilt of a
@@ -440,7 +440,7 @@ def _up_contradicted(data: _Frames, up_s: FloatArray, options: PoseOptions,
         tilt_deg = math.degrees(float(np.linalg.norm(turn)))
         if tilt_deg > tolerance and significance > TILT_CHI2:
             return True
-    unexplained = report.num_inliers < sum(f.problem.num_detections for f in data.frames)
+    unexplained = explained < sum(f.problem.num_detections for f in data.frames)
     if not unexplained and tilt_deg <= tolerance / 2:
         return False
     free = _align(data, None, replace(options, verify=False), CHECK_SEARCH)
@@ -1107,15 +1107,27 @@ def _plausible(data: _Frames, R: FloatArray, t: FloatArray, matches: list[IntArr
 
 
 def _align(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
-           search: _Search = MAIN_SEARCH, drift: bool = False) -> SessionReport:
-    """Hypotheses (``search``: :func:`_hypotheses`), scoring, refinement and the tests.
+           search: _Search = MAIN_SEARCH) -> SessionReport:
+    """The checks' searches: :func:`_aligned` with a rigid fit, its answer."""
+    return _aligned(data, up_s, options, search, drift=False)[0]
 
+
+def _aligned(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
+             search: _Search = MAIN_SEARCH, drift: bool = True
+             ) -> tuple[SessionReport, SessionReport]:
+    """The answer, and the same answer with the rigid fit's evidence.
+
+    Hypotheses (``search``: :func:`_hypotheses`), scoring, refinement and the tests.
     ``drift``: the answer, once significant and plausible, refined again with the
-    tracker's drift (:func:`_drift_fit`), and its rivals too (:func:`_rival`).
+    tracker's drift (:func:`_drift_fit`), and its rivals too (:func:`_rival`); its matches,
+    IoUs and inliers are then that fit's. The second report keeps the rigid fit's (the
+    tracker's poses as given), which the checks compare with their own rigid fits; both
+    have the rigid fit's significance.
     """
+    failed = _align_failure
     R, t, tests = _hypotheses(data, up_s, options, search)
     if not len(R):
-        return SessionReport.failure(FailureReason.NO_CONSISTENT_POSE)
+        return failed(FailureReason.NO_CONSISTENT_POSE)
     H = len(R)
     top = np.argsort(-_prescore(data, R, t), kind="stable")[:EXACT]
     score, matches, _ = _exact(data, R[top], t[top], options.min_inlier_iou)
@@ -1124,33 +1136,48 @@ def _align(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
     fitted = _fit(data, R[top][best], t[top][best],
                   [m[best] for m in matches], axis, options)
     if fitted is None:
-        return SessionReport.failure(FailureReason.NO_CONSISTENT_POSE, H)
+        return failed(FailureReason.NO_CONSISTENT_POSE, H)
     R1, t1, m1, i1, cov = fitted
     k = int(sum(int((m >= 0).sum()) for m in m1))
     sample = 1 if up_s is not None else 3
     if k < sample + 1:
-        return SessionReport.failure(FailureReason.INSUFFICIENT_EVIDENCE, H)
+        return failed(FailureReason.INSUFFICIENT_EVIDENCE, H)
     nfa = session_log10_nfa(data, R1, t1, m1, i1, sample, tests) if math.isfinite(
         options.max_log10_nfa) else math.nan  # no test: the label-blind check's search
     if nfa > options.max_log10_nfa:
-        return SessionReport.failure(FailureReason.INSUFFICIENT_EVIDENCE, H, nfa)
+        return failed(FailureReason.INSUFFICIENT_EVIDENCE, H, nfa)
     if not _plausible(data, R1, t1, m1):
-        return SessionReport.failure(FailureReason.IMPLAUSIBLE_POSE, H, nfa)
+        return failed(FailureReason.IMPLAUSIBLE_POSE, H, nfa)
     fit, answer, ma, ia = _Drift(R1, t1, cov, np.zeros((len(data.frames), 6))), data, m1, i1
     if drift:
         fit, answer, ma, ia = _drift_fit(data, R1, t1, m1, axis, options)
     if options.verify and _rival(data, R[top], t[top], score, fit.R, fit.t, ma, ia, axis,
                                  options, drift):
-        return SessionReport.failure(FailureReason.AMBIGUOUS, H, nfa)
-    R1, t1 = fit.R, fit.t
+        return failed(FailureReason.AMBIGUOUS, H, nfa)
     pos_std, rot_std = _spread(answer, fit, axis)
-    inlier_ious = np.concatenate([v[m >= 0] for v, m in zip(i1, m1, strict=True)])
-    R_cm, t_cm = (v[0] for v in answer.cameras(R1[None], t1[None], len(data.frames) - 1))
-    return SessionReport(True, Rigid3.trusted(R1, t1), None,
-                         "session_up" if up_s is not None else "frame_lifted",
-                         data.in_map(m1), i1, k,
-                         float(inlier_ious.mean()), nfa, H, Rigid3.trusted(R_cm, t_cm),
-                         pos_std, rot_std)
+    R_cm, t_cm = (v[0] for v in answer.cameras(fit.R[None], fit.t[None],
+                                               len(data.frames) - 1))
+    report = SessionReport(True, Rigid3.trusted(fit.R, fit.t), None,
+                           "session_up" if up_s is not None else "frame_lifted",
+                           data.in_map(ma), ia, *_evidence(ma, ia), nfa, H,
+                           Rigid3.trusted(R_cm, t_cm), pos_std, rot_std)
+    return report, replace(report, matches=data.in_map(m1), ious=i1,
+                           num_inliers=k, mean_iou=_evidence(m1, i1)[1])
+
+
+def _align_failure(reason: FailureReason, tried: int = 0, log10_nfa: float = math.nan
+                   ) -> tuple[SessionReport, SessionReport]:
+    """A failure of :func:`_aligned`, twice."""
+    report = SessionReport.failure(reason, tried, log10_nfa)
+    return report, report
+
+
+def _evidence(matches: list[IntArray], ious: list[FloatArray]) -> tuple[int, float]:
+    """Inliers over all frames, and their mean IoU."""
+    inlier_ious = np.concatenate([v[m >= 0] for v, m in zip(ious, matches, strict=True)])
+    return len(inlier_ious), float(inlier_ious.mean()) if len(inlier_ious) else 0.0
+
+
 
 
 def _fit(data: _Frames, R0: FloatArray, t0: FloatArray, matches: list[IntArray],

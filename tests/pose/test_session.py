@@ -266,7 +266,7 @@ def test_the_trackers_drift_is_refined_away() -> None:
     a fifth in the median, and no session's orientation worse by a quarter of the 2° that
     counts as right (the drift prior frees each frame's rotation too, which this drift leaves
     alone)."""
-    from service.pose.session import _align, _Frames
+    from service.pose.session import _aligned
     from service.pose.types import PoseOptions
 
     rigid: list[float] = []
@@ -279,8 +279,8 @@ def test_the_trackers_drift_is_refined_away() -> None:
                    for i, f in enumerate(frames)]
         data = _Frames.of(drifted)
         for out, refine in ((rigid, False), (drift, True)):
-            out.append(last_error(_align(data, up / np.linalg.norm(up), PoseOptions(),
-                                         drift=refine), views)[1])
+            out.append(last_error(_aligned(data, up / np.linalg.norm(up), PoseOptions(),
+                                           drift=refine)[0], views)[1])
     assert all(d <= r + 0.5 for d, r in zip(drift, rigid, strict=True))
     assert np.median(drift) < 0.8 * np.median(rigid)
 
@@ -313,7 +313,7 @@ def test_odometry_drift_is_refined_with_its_spread() -> None:
     """Sessions whose tracker drifts as odometry does (1 cm and 0.5° a frame at most): the
     drift-refined answer is right (5 cm, 2°) at least as often as the rigid fit, better in
     the median orientation, and its error within 5 times its yaw spread."""
-    from service.pose.session import _align, _Frames
+    from service.pose.session import _aligned
     from service.pose.types import PoseOptions
 
     errors: dict[bool, list[tuple[float, float]]] = {False: [], True: []}
@@ -327,7 +327,7 @@ def test_odometry_drift_is_refined_with_its_spread() -> None:
                    for v, f in zip(views, frames, strict=True)]
         data = _Frames.of(drifted)
         for refine in (False, True):
-            report = _align(data, up / np.linalg.norm(up), PoseOptions(), drift=refine)
+            report = _aligned(data, up / np.linalg.norm(up), PoseOptions(), drift=refine)[0]
             errors[refine].append(last_error(report, views))
             if refine and report.orientation_std_deg:
                 ratios.append(errors[True][-1][1] / report.orientation_std_deg)
