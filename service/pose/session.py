@@ -109,8 +109,8 @@ MAX_FRAMES = 16
 #: An AR session is aligned right within 5 cm and 2° (docs/conventions.md): a 1-sigma
 #: beyond that is no claim. On 3600 generated sessions (``make bench-session``'s, seeds
 #: 0-9, both maps and the venue, with and without ``session_up``, genuine and labels
-#: swapped), these refused 28 of the 29 answers beyond 10 cm or 5°, 18 of the 76 others
-#: beyond 5 cm or 2°, and 17 of the 2186 right ones (3 of them genuine).
+#: swapped), these refused 27 of the 28 answers beyond 10 cm or 5°, 16 of the 73 others
+#: beyond 5 cm or 2°, and 19 of the 2187 right ones (4 of them genuine).
 MAX_POSITION_STD_M, MAX_ORIENTATION_STD_DEG = 0.05, 2.0
 #: Hypotheses scored exactly on every frame, after the centre pre-score.
 EXACT = 48
