@@ -38,7 +38,13 @@ from bench.common import write_results
 from service.geometry.ellipse import Ellipse
 from service.geometry.rigid import Rigid3, rotation_angle_deg
 from service.pose.estimate import estimate_pose, mirrored_problem
-from service.pose.session import SessionFrame, SessionReport, align_session
+from service.pose.session import (
+    SessionFrame,
+    SessionReport,
+    _Frames,
+    _refine_with_drift,
+    align_session,
+)
 from service.pose.types import LocationPrior, PoseReport
 from service.scene.scene_map import SceneMap, load_scene_map
 from tooling.odometry import Odometry, drift_step
@@ -66,6 +72,7 @@ class Session:
         session_from_map = Rigid3(Rotation.random(random_state=rng).as_matrix(),
                                   rng.normal(size=3))
         self.scene, self.views, self.frames, self.keep = scene, views, [], []
+        self.objects: list[np.ndarray] = []  # the true object of each detection kept
         odometry = Odometry(session_from_map)
         for v in views:
             step = drift_step(rng, DRIFT_M, DRIFT_DEG)
@@ -76,8 +83,10 @@ class Session:
                             np.maximum(e.axes + rng.normal(0, extra, e.axes.shape), 1.0),
                             e.angle)
             self.keep.append((noisy, v.labels[keep]))
+            self.objects.append(v.objects[keep])
             self.frames.append(SessionFrame(v.problem(noisy, v.labels[keep]),
                                             odometry.next(v.cam_from_world, step)))
+        self.map_from_session = session_from_map.inverse()
         self.session_up = session_from_map.R @ scene.up
         # The same up turned 10° about a horizontal axis of the session: a client's wrong
         # gravity, which the evidence must refuse (no random draw: the sessions stay those
@@ -194,6 +203,7 @@ def run(n: int, seed: int) -> list[dict[str, Any]]:
                                                           if up else None, None, None,
                                                           math.inf, math.inf), s)
                                            for s in sessions]))
+                    row.update(_evidence_limit(sessions, up))
                     for gravity in (False, True):
                         single = [_single(v, e, lab, gravity) for s in sessions
                                   for v, (e, lab) in zip(s.views, s.keep, strict=True)]
@@ -218,6 +228,32 @@ def _by_limits(runs: list[tuple[SessionReport, Session | VenueWalk]]) -> dict[st
         out[f"{key}_right"] = verdicts.count("right") / len(runs)
         out[f"{key}_wrong"] = (verdicts.count("wrong") + verdicts.count("gross")) / len(runs)
     return out
+
+
+def _evidence_limit(sessions: list[Session] | list[VenueWalk], up: bool) -> dict[str, Any]:
+    """Shares right and wrong of the fit from the truth on the true matches.
+
+    The answer's own fit (the tracker's drift refined, :func:`_refine_with_drift`) started
+    at the true alignment with every detection matched to its true object: what a search
+    that found them would answer. Its wrong answers are the evidence's, not the search's.
+    """
+    verdicts = []
+    for s in sessions:
+        data = _Frames.of(s.frames, s.location if isinstance(s, VenueWalk) else None)
+        matches = [np.array([int(np.flatnonzero(index == o)[0]) if (index == o).any() else -1
+                             for o in objects]) for index, objects in
+                   zip(data.objects, s.objects, strict=True)]
+        axis = data.frames[0].problem.up if up else None
+        truth = s.map_from_session
+        fit = _refine_with_drift(data, truth.R, truth.t, matches, axis)
+        R_cm, t_cm = (v[0] for v in data.drifted(fit.corrections).cameras(
+            fit.R[None], fit.t[None], len(data.frames) - 1))
+        verdicts.append(_verdict(SessionReport(True, Rigid3.trusted(fit.R, fit.t), None,
+                                               last_cam_from_map=Rigid3.trusted(R_cm, t_cm)),
+                                 s)[0])
+    n = len(verdicts)
+    return {"evidence_right": verdicts.count("right") / n,
+            "evidence_wrong": (n - verdicts.count("right")) / n}
 
 
 def _shares(verdicts: list[str]) -> dict[str, Any]:
@@ -271,6 +307,7 @@ def run_venue(n: int, seed: int) -> list[dict[str, Any]]:
                 row.update(_by_limits([(align_session(w.frames, w.session_up if up else None,
                                                       None, w.location, math.inf, math.inf),
                                         w) for w in walks]))
+                row.update(_evidence_limit(walks, up))
                 for gravity in (False, True):
                     single = []
                     for w in walks:
@@ -300,11 +337,14 @@ def markdown(rows: list[dict[str, Any]], n: int) -> str:
              "`orientation_std_deg`) exceeds the request's limits, 5 cm and 2° by default, "
              "are refused (`insufficient_evidence`); the genuine rows also give the right and "
              "wrong shares with no limits, and with the limits of a client that wants 95 % "
-             f"within 5 cm and 2° ({100 * TIGHT_LIMITS[0]:.1f} cm, {TIGHT_LIMITS[1]}°).", "",
+             f"within 5 cm and 2° ({100 * TIGHT_LIMITS[0]:.1f} cm, {TIGHT_LIMITS[1]}°). From "
+             "the truth: the answer's fit started at the true alignment, every detection "
+             "matched to its true object (its wrong answers are the evidence's, not the "
+             "search's).", "",
              "| map | input | session_up | frames | right | wrong | gross | refused | "
              "median cm | error / std | ms | ms, 8 frames | single right (no prior / gravity) | "
-             "right / wrong: no limits; 95 % limits |",
-             "|---|---|---|---:|---:|---:|---:|---|---:|---:|---:|---:|---|---|"]
+             "right / wrong: no limits; 95 % limits | from the truth: right / wrong |",
+             "|---|---|---|---:|---:|---:|---:|---|---:|---:|---:|---:|---|---|---|"]
     for r in rows:
         refused = ", ".join(f"{k} {v}" for k, v in r["refused"].items()) or "-"
         med = "-" if r["median_error_cm"] is None else f"{r['median_error_cm']:.2f}"
@@ -314,11 +354,14 @@ def markdown(rows: list[dict[str, Any]], n: int) -> str:
         limits = (f"{100 * r['unlimited_right']:.0f} / {100 * r['unlimited_wrong']:.0f} %; "
                   f"{100 * r['tight_right']:.0f} / {100 * r['tight_wrong']:.0f} %"
                   if "tight_right" in r else "")
+        truth = (f"{100 * r['evidence_right']:.1f} / {100 * r['evidence_wrong']:.1f} %"
+                 if "evidence_right" in r else "")
         lines.append(f"| {r['scene']} | {r['case']} | {'yes' if r['session_up'] else 'no'} | "
                      f"{r['frames']:.1f} | {100 * r['right']:.0f} % | {100 * r['wrong']:.0f} % | "
                      f"{100 * r['gross']:.0f} % | {refused} | {med} | "
                      f"{'-' if ratio is None else f'{ratio:.1f}'} | {r['median_ms']:.0f} | "
-                     f"{'-' if eight is None else f'{eight:.0f}'} | {single} | {limits} |")
+                     f"{'-' if eight is None else f'{eight:.0f}'} | {single} | {limits} | "
+                     f"{truth} |")
     return "\n".join(lines) + "\n"
 
 
