@@ -928,8 +928,7 @@ def _refine_with_drift(data: _Frames, R0: FloatArray, t0: FloatArray,
                                 axis)
     out = rows.residuals(R, t, ones)
     rigid, m = out[0], out.shape[1]
-    dof = max(m - na, 1)
-    sigma = math.sqrt(float(rigid @ rigid) / dof * RESIDUAL_CORRELATION)
+    sigma = _point_sigma(float(rigid @ rigid), m, na)
     basis, unit_prior = _drift_parameters(rows.S_t, None if axis is None else R0.T @ axis)
     nc = basis.shape[1]
     prior = sigma * unit_prior
@@ -966,8 +965,7 @@ def _refine_with_drift(data: _Frames, R0: FloatArray, t0: FloatArray,
         if round_:  # the ellipses' spread again, at the fit with drift, over the degrees
             # of freedom its parameters leave them (m minus the hat matrix's trace)
             used = float(np.trace(np.linalg.solve(JtJ, jac[:m].T @ jac[:m])))
-            sigma = math.sqrt(float(r[:m] @ r[:m]) / max(m - used, 1.0)
-                              * RESIDUAL_CORRELATION)
+            sigma = _point_sigma(float(r[:m] @ r[:m]), m, used)
             prior = sigma * unit_prior
             jac[m:, na:] = prior
             JtJ = jac.T @ jac
@@ -992,6 +990,21 @@ def _refine_with_drift(data: _Frames, R0: FloatArray, t0: FloatArray,
     last = basis[6 * (F - 1):6 * (F - 1) + 3]  # (3, nc): the last frame's turn
     return _Drift(R, t, np.asarray(cov[:na, :na]), corrections,
                   float(np.trace(last @ cov[na:, na:] @ last.T)))
+
+
+def _point_sigma(cost: float, m: int, used: float) -> float:
+    """The boundary points' residual spread (px) behind the covariance of a fit.
+
+    ``cost`` is the sum of the m squared point residuals, ``used`` the parameters the fit
+    spent on them (the hat matrix's trace). The points carry the ellipses' independent
+    noise, :data:`RESIDUAL_CORRELATION` points' worth to a component, and a parameter
+    absorbs a component, not a point: ``cost`` is spread over ``m / RESIDUAL_CORRELATION -
+    used`` components (at least one), each worth :data:`RESIDUAL_CORRELATION` points. (Over
+    ``m - used`` points, as before, a fit of 4 or 5 ellipses and 8-10 parameters came out
+    1.2 times too narrow.)
+    """
+    components = max(m / RESIDUAL_CORRELATION - used, 1.0)
+    return math.sqrt(cost / components)
 
 
 def _drift_parameters(centres: FloatArray, up_s: FloatArray | None
@@ -1049,8 +1062,9 @@ def _covariance(jac: FloatArray, r: FloatArray, ellipses: int) -> FloatArray | N
     :data:`CLUSTER_MIN` × n ellipses: the cluster-robust (sandwich) estimate over those
     blocks, ``B (Σ_k J_kᵀ r_k r_kᵀ J_k) B`` with ``B = (JᵀJ)⁻¹`` and the small-sample factor
     ``G/(G-1) · (m-1)/(m-n)``; with fewer (the estimate then lacks ranks): the residuals'
-    spread as if independent, times :data:`RESIDUAL_CORRELATION`. None when singular. (The
-    tracker's drift is in neither: the answer's spread is :func:`_refine_with_drift`'s.)
+    spread over the ellipses' independent components (:func:`_point_sigma`). None when
+    singular. (The tracker's drift is in neither: the answer's spread is
+    :func:`_refine_with_drift`'s.)
     """
     m, n = jac.shape
     if m <= n:
@@ -1060,7 +1074,7 @@ def _covariance(jac: FloatArray, r: FloatArray, ellipses: int) -> FloatArray | N
         return None
     bread = np.linalg.inv(JtJ)
     if ellipses < CLUSTER_MIN * n:
-        return np.asarray(bread * float(r @ r) / (m - n) * RESIDUAL_CORRELATION)
+        return np.asarray(bread * _point_sigma(float(r @ r), m, n) ** 2)
     blocks = (jac * r[:, None]).reshape(ellipses, BOUNDARY_POINTS, n).sum(axis=1)  # (G, n)
     factor = ellipses / (ellipses - 1) * (m - 1) / (m - n)
     return np.asarray(bread @ (blocks.T @ blocks) @ bread * factor)
