@@ -419,6 +419,47 @@ def _estimate(problem: PoseProblem, options: PoseOptions, prior: FloatArray | No
     return replace(report, matches=matches), seen
 
 
+def pose_candidates(problem: PoseProblem, options: PoseOptions,
+                    location: LocationPrior | None = None, keep: int = POOL
+                    ) -> tuple[FloatArray, FloatArray]:
+    """A frame's free poses (H, 3, 3), (H, 3) ``cam_from_world``, without any test.
+
+    The search of :func:`estimate_pose` without priors (P3P, P2E): its winner refined on
+    its inliers first, then up to ``keep - 1`` of the best-scored hypotheses it met (as
+    solved, each another answer than those before it, :func:`_distinct`):
+    the poses a frame cannot tell apart (a swap of two objects of one label, the P3P
+    ambiguities), for evidence beyond the frame to choose among (AR sessions lift them).
+    None when the frame gives no pose: (0, 3, 3), (0, 3).
+    """
+    none = np.zeros((0, 3, 3)), np.zeros((0, 3))
+    pairs = candidate_pairs(problem)
+    if location is not None:
+        pairs = pairs_in_reach(problem, pairs, location)
+    plan = _plan(len(set(pairs[:, 0].tolist())), False, False, options.solvers)
+    if not plan:
+        return none
+    problem, pairs, _ = candidates_only(problem, pairs)
+    scorer = FrameScorer.for_problem(problem, pairs)
+    for solver in plan:
+        best, _, pool = _search(problem, scorer, options, solver, None, None, location)
+        if best is not None:
+            break
+    if best is None:
+        return none
+    scores = best.scores or scorer.score(best.R, best.t, options.min_inlier_iou, 1)
+    R, t, *_ = _refined(scorer, options, best.R[0], best.t[0], scores.take(slice(0, 1)),
+                        _priors(options, None, None, problem.up), False, False)
+    depth = float(np.median((scorer.centers @ R.T + t)[:, 2]))
+    Rs, ts = [R], [t]
+    for _, R_h, t_h in sorted(pool, key=lambda e: -e[0]):
+        if len(Rs) >= keep:
+            break
+        if all(_distinct(R_k, t_k, R_h, t_h, depth) for R_k, t_k in zip(Rs, ts, strict=True)):
+            Rs.append(R_h)
+            ts.append(t_h)
+    return np.stack(Rs), np.stack(ts)
+
+
 def _labels_contradicted(problem: PoseProblem, options: PoseOptions, prior: FloatArray | None,
                          down_cam: FloatArray | None, location: LocationPrior | None,
                          report: PoseReport) -> bool:

@@ -18,11 +18,14 @@ Hypotheses (:func:`align_session`):
   the yaw grid :data:`~service.pose.solvers.gravity.YAW_GRID`
   (:func:`~service.pose.solvers.gravity.gravity_one_ellipse`);
 * without it, 6 degrees of freedom: each frame with two or more detections is posed on its
-  own (P3P, P2E; no significance test) and lifted to the session.
+  own (P3P, P2E; no significance test) and lifted to the session: its best pose, and the
+  distinct ones it cannot tell from it (:func:`~service.pose.estimate.pose_candidates`: two
+  objects of one label swapped, the P3P ambiguities), for the other frames to choose among.
 
 Every hypothesis is scored on every frame at once (a centre pre-score, then the exact
-ellipse IoU of the best :data:`EXACT` per hypothesis batch, summed over frames), the best is
-refined jointly on all frames' inliers (4 or 6 parameters, the level-set residuals of the
+ellipse IoU of the best :data:`EXACT` per hypothesis batch, summed over frames), the best
+whose every camera is plausible (:func:`_best_plausible`) is refined jointly on all frames'
+inliers (4 or 6 parameters, the level-set residuals of the
 single-frame refinement on 16 boundary points per ellipse, evaluated by one compiled
 kernel), and it is answered only when:
 
@@ -78,6 +81,7 @@ from service.pose.estimate import (
     estimate_pose,
     mirrored_problem,
     pairs_in_reach,
+    pose_candidates,
 )
 from service.pose.refine import rotation_matrices
 from service.pose.scoring import (
@@ -151,20 +155,24 @@ class _Search:
             small ellipses.
         lifted: without ``session_up``, at most this many frames are posed alone and
             lifted (those with the most detections, the latest first); None: every frame.
+        poses: ... each giving this many of its poses at most
+            (:func:`~service.pose.estimate.pose_candidates`): its refined best, and
+            distinct ones it cannot tell from it, which the other frames may.
     """
 
     jitter: FloatArray
     lifted: int | None
+    poses: int
 
 
 #: The answer's own search.
-MAIN_SEARCH = _Search(np.radians([-3.0, 0.0, 3.0]), None)
+MAIN_SEARCH = _Search(np.radians([-3.0, 0.0, 3.0]), None, 8)
 #: The checks' searches (labels ignored, mirrored, without ``session_up``): each looks for
 #: a clearly better fit than the answer's, which the two-pair yaws alone find, and which a
 #: frame posed alone gives. Two such frames: on 80 generated sessions with ``session_up``
 #: turned 10°, 20° or 60°, the refusals were the same as with every frame posed; with one,
 #: 3-7 more sessions a case were answered wrong.
-CHECK_SEARCH = _Search(np.zeros(1), 2)
+CHECK_SEARCH = _Search(np.zeros(1), 2, 1)
 #: The mirror and label checks search the session's frames of most detections, this many at
 #: most (:func:`_richest`): a mirrored or label-swapped session is so in every frame, and
 #: the frames of most detections show it best. On 400 generated sessions with
@@ -559,7 +567,8 @@ def _hypotheses(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
     With ``session_up``: the two-pair alignments (:func:`_two_pair_alignments`, each at
     the yaws ``search.jitter`` about its own), or where no two pairs of distinct objects
     give one, every pair over the yaw grid. Without: frames of two or more detections
-    (``search.lifted`` of them at most) posed alone, lifted to the session.
+    (``search.lifted`` of them at most) posed alone, ``search.poses`` of each frame's poses
+    lifted to the session.
     """
     Rs: list[FloatArray] = []
     ts: list[FloatArray] = []
@@ -587,10 +596,9 @@ def _hypotheses(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
         posed.sort(key=lambda i: (-data.frames[i].problem.num_detections, -i))
         for i in sorted(posed[:search.lifted]):
             f, reach = data.frames[i], data.reach[i]
-            r = estimate_pose(f.problem, free, location=reach)
-            if r.success:
-                _lift(Rs, ts, r.cam_from_world.R[None], r.cam_from_world.t[None],
-                      f.session_from_cam)
+            R_cw, t_cw = pose_candidates(f.problem, free, reach, search.poses)
+            if len(R_cw):
+                _lift(Rs, ts, R_cw, t_cw, f.session_from_cam)
         tests = log10_tests(sum(len(p) for p in data.pairs), 3)
     if not Rs:
         return np.zeros((0, 3, 3)), np.zeros((0, 3)), 0.0
@@ -1145,7 +1153,7 @@ def _aligned(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
     H = len(R)
     top = np.argsort(-_prescore(data, R, t), kind="stable")[:EXACT]
     score, matches, _ = _exact(data, R[top], t[top], options.min_inlier_iou)
-    best = int(np.argmax(score))
+    best = _best_plausible(data, R[top], t[top], score, matches)
     axis = data.frames[0].problem.up if up_s is not None else None
     fitted = _fit(data, R[top][best], t[top][best],
                   [m[best] for m in matches], axis, options)
@@ -1177,6 +1185,22 @@ def _aligned(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
                            Rigid3.trusted(R_cm, t_cm), pos_std, rot_std)
     return report, replace(report, matches=data.in_map(m1), ious=i1,
                            num_inliers=k, mean_iou=_evidence(m1, i1)[1])
+
+
+def _best_plausible(data: _Frames, R: FloatArray, t: FloatArray, score: FloatArray,
+                    matches: list[IntArray]) -> int:
+    """The hypothesis of highest score whose cameras are plausible (:func:`_plausible`).
+
+    ``R`` (H, 3, 3), ``t`` (H, 3), ``score`` (H,), ``matches`` per frame (H, D_i). A frame's
+    poses that it cannot tell apart (the lifted ones) include poses behind or inside its
+    objects, which can score more than the right one on the other frames' few ellipses;
+    none plausible: the highest (refused later).
+    """
+    order = np.argsort(-score, kind="stable")
+    for h in order:
+        if _plausible(data, R[h], t[h], [m[h] for m in matches]):
+            return int(h)
+    return int(order[0])
 
 
 def _align_failure(reason: FailureReason, tried: int = 0, log10_nfa: float = math.nan

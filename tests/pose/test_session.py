@@ -17,7 +17,7 @@ from scipy.spatial.transform import Rotation
 
 from service.geometry.ellipse import Ellipse
 from service.geometry.rigid import Rigid3, rotation_angle_deg
-from service.pose.estimate import estimate_pose
+from service.pose.estimate import estimate_pose, pose_candidates
 from service.pose.session import (
     CHECK_FRAMES,
     MAX_FRAMES,
@@ -82,6 +82,36 @@ def test_two_objects_a_frame_align_in_six_degrees_without_up() -> None:
     report = align_session(frames)
     assert report.solver == "frame_lifted"
     position, angle = last_error(report, views)
+    assert position < 0.02 and angle < 1.0
+
+
+@pytest.mark.parametrize("view", [2, 4])
+def test_a_frame_that_cannot_tell_two_poses_apart_gives_both(view: int) -> None:
+    """Without ``session_up``: one frame sees the tabletop's two objects of one label, the
+    others one other object each. Alone, that frame's best pose swaps the two (its only
+    other evidence is their shapes); the session lifts its poses that it cannot tell apart
+    too, and the other frames choose."""
+    scene = load_scene_map(ROOT / "scene_maps" / "tabletop.json")
+    assert scene.category_ids[0] == scene.category_ids[1]
+    rng = np.random.default_rng(38)
+    views = frames_of(scene, 8, rng)
+    session_from_map = Rigid3(Rotation.random(random_state=38).as_matrix(), rng.normal(size=3))
+    frames = []
+    for i in [*(i for i in range(8) if i != view), view]:
+        v, seen = views[i], list(views[i].objects)
+        others = [k for k, o in enumerate(seen) if o not in (0, 1)]
+        keep = np.array([seen.index(0), seen.index(1)] if i == view else [others[i % len(others)]])
+        frames.append(SessionFrame(v.problem(v.ellipses[keep], v.labels[keep]),
+                                   session_from_map * v.cam_from_world.inverse()))
+    truth = views[view].cam_from_world
+    alone = estimate_pose(frames[-1].problem, PoseOptions(verify=False, max_log10_nfa=np.inf))
+    assert alone.success and np.linalg.norm(alone.cam_from_world.inverse().t -
+                                            truth.inverse().t) > 0.05
+    candidates = pose_candidates(frames[-1].problem, PoseOptions())
+    assert len(candidates[0]) >= 2
+    report = align_session(frames)
+    assert report.success and report.solver == "frame_lifted"
+    position, angle = last_error(report, [views[view]])
     assert position < 0.02 and angle < 1.0
 
 
