@@ -111,10 +111,11 @@ MAX_FRAMES = 16
 #: The default limits of the answer's spread (its last camera's 1-sigma position radius,
 #: m, and rotation, deg): an answer less precise is refused (``insufficient_evidence``).
 #: An AR session is aligned right within 5 cm and 2° (docs/conventions.md): a 1-sigma
-#: beyond that is no claim. On 3600 generated sessions (``make bench-session``'s, seeds
-#: 0-9, both maps and the venue, with and without ``session_up``, genuine and labels
-#: swapped), these refused 27 of the 28 answers beyond 10 cm or 5°, 16 of the 73 others
-#: beyond 5 cm or 2°, and 19 of the 2187 right ones (4 of them genuine).
+#: beyond that is no claim. On 3600 generated sessions (``make bench-session``'s
+#: generators, seeds 0-9, 40 sessions a map and 20 venue walks a seed, with and without
+#: ``session_up``, genuine and, on the maps, labels swapped), these refused all 22 answers
+#: beyond 10 cm or 5°, 19 of the 80 others beyond 5 cm or 2°, and 33 of the 2204 right ones
+#: (9 of them genuine).
 MAX_POSITION_STD_M, MAX_ORIENTATION_STD_DEG = 0.05, 2.0
 #: Hypotheses scored exactly on every frame, after the centre pre-score.
 EXACT = 48
@@ -192,8 +193,12 @@ RESIDUAL_CORRELATION = BOUNDARY_POINTS / 5
 #: residuals-times-16/5 estimate; from 2 ellipses per parameter on, 2.06 and 1.61.
 CLUSTER_MIN = 1
 #: A tilt of ``session_up`` beyond this squared Mahalanobis distance (two degrees of
-#: freedom: p = 0.001) in the 6-degree refinement is significant.
-TILT_CHI2 = 13.8
+#: freedom: p = 0.01) in the 6-degree refinement is significant. On 2400 generated sessions
+#: (``bench/session.py``'s, seeds 0-5, both maps) with ``session_up`` turned 10°, 25 were
+#: answered beyond 10 cm with p = 0.001 (13.8), 16 with this, 11 with p = 0.05 (6.0); of the
+#: 2379 answered right with the true up, this refuses 3 more, p = 0.05 6. (With p = 0.001
+#: and a spread 1.15 times narrower, before :func:`_point_sigma`, 12 of the first 1200.)
+TILT_CHI2 = 9.21
 #: The answer's fit tries the detections it leaves unmatched whose ellipse overlaps an
 #: object's by this IoU (:func:`_grown`). On 200 venue walks with ``session_up`` (10 seeds)
 #: right 176 -> 184, wrong 9 -> 6 (0.2: 179 / 10; 0.1: 182 / 7; 0.02 as 0.05); on the
