@@ -42,7 +42,8 @@ kernel), and it is answered only when:
 * no distinct alignment explains the detections nearly as well (``ambiguous``, with the
   single-frame ``ambiguity_ratio``);
 * the same search with every label ignored finds no other assignment that fits clearly
-  better (``labels_inconsistent``), and the frames flipped left-right do not fit clearly
+  better (``labels_inconsistent``; without ``session_up`` only for answers of at most
+  :data:`FREE_BLIND_INLIERS` inliers), and the frames flipped left-right do not fit clearly
   better either (``implausible_pose``: a mirrored session), both on the
   :data:`CHECK_FRAMES` frames of most detections;
 * with ``session_up``, neither the answer refined in 6 degrees with a significant tilt, nor
@@ -140,6 +141,14 @@ DRIFT_TOLERANCE = 1e-3
 SIGMA_ROUNDS = 3
 #: The label-blind check runs up to this many (detection, object) pairs over a session.
 MAX_BLIND_PAIRS = 300
+#: Without ``session_up`` the label-blind check runs only for answers of this many inliers
+#: at most (over all frames; the 6-degree sample's 3, plus one), as a frame's does for its
+#: answers of little redundancy (:mod:`service.pose.estimate`): it poses frames by P2E over
+#: every pair of objects, 60 % of the time of 8-frame demo sessions in a profile. On 2400
+#: generated sessions (``bench/session.py``'s, seeds 0-2, both maps, genuine and labels
+#: swapped) it refused 3 when it always ran, all 3 answered right without it, and no wrong
+#: answer.
+FREE_BLIND_INLIERS = 4
 #: Two pairs whose objects' offsets, in the map and as their frames place them in the
 #: session, differ by more than this (m, plus a share of the depths) vertically or in
 #: horizontal length give no alignment.
@@ -398,7 +407,8 @@ def align_session(frames: list[SessionFrame], session_up: FloatArray | None = No
         if _mirror_fits_better(richest, up_s, options, on_them, location):
             return SessionReport.failure(FailureReason.IMPLAUSIBLE_POSE,
                                          report.num_hypotheses, report.log10_nfa)
-        if _labels_contradicted(richest, up_s, options, on_them, location):
+        if (up_s is not None or rigid.num_inliers <= FREE_BLIND_INLIERS) and \
+                _labels_contradicted(richest, up_s, options, on_them, location):
             return SessionReport.failure(FailureReason.LABELS_INCONSISTENT,
                                          report.num_hypotheses, report.log10_nfa)
     if report.success and up_s is not None and options.verify and _up_contradicted(

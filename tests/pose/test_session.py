@@ -115,6 +115,29 @@ def test_a_frame_that_cannot_tell_two_poses_apart_gives_both(view: int) -> None:
     assert position < 0.02 and angle < 1.0
 
 
+def test_the_label_blind_check_runs_without_up_only_for_few_inliers(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Without ``session_up`` the label-blind search (P2E over every pair of objects) runs
+    only for answers of at most FREE_BLIND_INLIERS inliers; with it, always."""
+    import service.pose.session as module
+    calls: list[bool] = []
+    original = module._labels_contradicted
+
+    def spy(frames, up_s, *rest):  # type: ignore[no-untyped-def]
+        calls.append(up_s is not None)
+        return original(frames, up_s, *rest)
+
+    monkeypatch.setattr(module, "_labels_contradicted", spy)
+    _, frames, _, up = session(3, n=5, per_frame=2)
+    free = align_session(frames)
+    assert free.success and free.num_inliers > module.FREE_BLIND_INLIERS and calls == []
+    assert align_session(frames, up).success and calls == [True]
+    _, few, _, _ = session(3, n=2, per_frame=2)
+    report = align_session(few)
+    assert report.success and report.num_inliers <= module.FREE_BLIND_INLIERS
+    assert calls == [True, False]
+
+
 def test_mirrored_or_random_sessions_do_not_align() -> None:
     rng = np.random.default_rng(0)
     for seed in range(3):
