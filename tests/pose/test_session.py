@@ -25,6 +25,7 @@ from service.pose.session import (
     MAX_POSITION_STD_M,
     SessionFrame,
     SessionReport,
+    _best_plausible,
     _Drift,
     _exact,
     _Frames,
@@ -136,6 +137,22 @@ def test_the_label_blind_check_runs_without_up_only_for_few_inliers(
     report = align_session(few)
     assert report.success and report.num_inliers <= module.FREE_BLIND_INLIERS
     assert calls == [True, False]
+
+
+def test_the_hypothesis_refined_is_the_best_plausible_one() -> None:
+    """A higher-scoring alignment that puts the cameras under the map's floor loses to the
+    plausible one; when none is plausible, the highest is kept (refused later)."""
+    _, frames, session_from_map, _ = session(0)
+    data = _Frames.of(frames)
+    truth = session_from_map.inverse()  # map_from_session
+    assert SCENE.floor is not None
+    under = np.max([(f.session_from_cam.t @ truth.R.T + truth.t) @ SCENE.up for f in frames])
+    sunk = truth.t - (under - SCENE.floor + 1.0) * SCENE.up  # every camera 1 m under the floor
+    R = np.stack([truth.R, truth.R])
+    t = np.stack([sunk, truth.t])
+    _, matches, _ = _exact(data, R, t, PoseOptions().min_inlier_iou)
+    assert _best_plausible(data, R, t, np.array([2.0, 1.0]), matches) == 1
+    assert _best_plausible(data, R[:1], t[:1], np.array([2.0]), [m[:1] for m in matches]) == 0
 
 
 def test_mirrored_or_random_sessions_do_not_align() -> None:
