@@ -203,3 +203,19 @@ def rotation_angle_deg(R_a: FloatArray, R_b: FloatArray) -> float:
     """Geodesic angle (degrees) between rotations (3, 3): ``arccos((tr(R_aᵀ R_b) - 1) / 2)``."""
     cos = (np.trace(np.asarray(R_a).T @ np.asarray(R_b)) - 1.0) / 2.0
     return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def rigid_from_points(x: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """The rotations (..., 3, 3) and translations (..., 3) best taking ``x`` onto ``y``.
+
+    ``x``, ``y`` (..., N, 3), N >= 3 corresponding points: least squares ``y ≈ R x + t``
+    (Kabsch; a proper rotation, the reflection removed). Degenerate (collinear) point sets
+    give one of the rotations that fit.
+    """
+    mx, my = x.mean(axis=-2), y.mean(axis=-2)
+    H = np.swapaxes(y - my[..., None, :], -1, -2) @ (x - mx[..., None, :])  # (..., 3, 3)
+    U, _, Vt = np.linalg.svd(H)
+    D = np.ones(H.shape[:-1])
+    D[..., 2] = np.sign(np.linalg.det(U @ Vt))
+    R = (U * D[..., None, :]) @ Vt
+    return R, my - np.einsum("...ij,...j->...i", R, mx)

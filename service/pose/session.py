@@ -21,6 +21,9 @@ Hypotheses (:func:`align_session`):
   own (P3P, P2E; no significance test) and lifted to the session: its best pose, and the
   distinct ones it cannot tell from it (:func:`~service.pose.estimate.pose_candidates`: two
   objects of one label swapped, the P3P ambiguities), for the other frames to choose among.
+  Where no frame poses alone (one detection each), three pairs of distinct objects from any
+  frames do: each placed at the depth its ellipse's size gives, then aligned
+  (:func:`_three_pair_alignments`).
 
 Every hypothesis is scored on every frame at once (a centre pre-score, then the exact
 ellipse IoU of the best :data:`EXACT` per hypothesis batch, summed over frames), the best
@@ -75,7 +78,12 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from service.geometry.rigid import Rigid3, basis_with_last, rotation_angle_deg
+from service.geometry.rigid import (
+    Rigid3,
+    basis_with_last,
+    rigid_from_points,
+    rotation_angle_deg,
+)
 from service.geometry.types import FloatArray
 from service.pose.estimate import (
     candidates_only,
@@ -149,6 +157,13 @@ MAX_BLIND_PAIRS = 300
 #: swapped) it refused 3 when it always ran, all 3 answered right without it, and no wrong
 #: answer.
 FREE_BLIND_INLIERS = 4
+#: Without ``session_up``, where no frame poses alone, three pairs of distinct objects from
+#: any frames give an alignment (:func:`_three_pair_alignments`) when the offsets their
+#: sizes' depths place them at agree with the map's within this share of their depths (plus
+#: :data:`OFFSET_SLACK_M`) ...
+DEPTH_SLACK_SHARE = 0.3
+#: ... and this many such triples at most are tried.
+MAX_TRIPLES = 2000
 #: Two pairs whose objects' offsets, in the map and as their frames place them in the
 #: session, differ by more than this (m, plus a share of the depths) vertically or in
 #: horizontal length give no alignment.
@@ -583,7 +598,8 @@ def _hypotheses(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
     the yaws ``search.jitter`` about its own), or where no two pairs of distinct objects
     give one, every pair over the yaw grid. Without: frames of two or more detections
     (``search.lifted`` of them at most) posed alone, ``search.poses`` of each frame's poses
-    lifted to the session.
+    lifted to the session; where none gives a pose, three pairs of any frames
+    (:func:`_three_pair_alignments`).
     """
     Rs: list[FloatArray] = []
     ts: list[FloatArray] = []
@@ -614,8 +630,11 @@ def _hypotheses(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
             R_cw, t_cw = pose_candidates(f.problem, free, reach, search.poses)
             if len(R_cw):
                 _lift(Rs, ts, R_cw, t_cw, f.session_from_cam)
+        if not Rs:
+            R3, t3 = _three_pair_alignments(data)
+            Rs, ts = [R3], [t3]
         tests = log10_tests(sum(len(p) for p in data.pairs), 3)
-    if not Rs:
+    if not Rs or not sum(len(R) for R in Rs):
         return np.zeros((0, 3, 3)), np.zeros((0, 3)), 0.0
     return np.concatenate(Rs), np.concatenate(ts), tests
 
@@ -713,6 +732,67 @@ def _two_pair_alignments(data: _Frames, up_s: FloatArray, jitter: FloatArray
         Rs.append(R_ms[mine][good])
         ts.append(E[good] - R_ms[mine][good] @ S.t)
     return np.concatenate(Rs), np.concatenate(ts)
+
+
+def _three_pair_alignments(data: _Frames) -> tuple[FloatArray, FloatArray]:
+    """6-DoF alignments (H, 3, 3), (H, 3) from three pairs of distinct objects, any frames.
+
+    For sessions without ``session_up`` where no frame poses alone (one detection each):
+    each pair places its object in the session frame on the ray through its ellipse's
+    centre, at the depth its size gives (``f r / sqrt(a b)``, ``r`` the ellipsoid's mean
+    semi-axis). Three pairs of distinct objects and detections whose placed offsets agree in
+    length with their map offsets, within :data:`DEPTH_SLACK_SHARE` of their mean depth plus
+    :data:`OFFSET_SLACK_M`, give an alignment (:func:`rigid_from_points`, at most
+    :data:`MAX_TRIPLES`); P1E at its orientation then places each pair's camera exactly, and
+    the objects so re-placed are aligned again.
+    """
+    parts = []
+    for i, (f, pairs) in enumerate(zip(data.frames, data.pairs, strict=True)):
+        if not len(pairs):
+            continue
+        p, S = f.problem, f.session_from_cam
+        params = p.pair_params(pairs).reshape(-1, 5)
+        axes = p.ellipsoids.axes[pairs[:, 1]]
+        ray = np.c_[params[:, :2], np.ones(len(params))] @ np.linalg.inv(p.K).T
+        ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+        focal = math.sqrt(float(p.K[0, 0] * p.K[1, 1]))
+        depth = focal * np.cbrt(np.prod(axes, axis=1)) / np.sqrt(params[:, 2] * params[:, 3])
+        parts.append((np.full(len(pairs), i), pairs[:, 0], data.objects[i][pairs[:, 1]],
+                      np.arange(len(pairs)), p.ellipsoids.center[pairs[:, 1]],
+                      S.t + (depth[:, None] * ray) @ S.R.T, depth))
+    none = np.zeros((0, 3, 3)), np.zeros((0, 3))
+    if not parts:
+        return none
+    fr, det, obj, row, c_m, c_s, z = (np.concatenate(c) for c in zip(*parts, strict=True))
+    gap_m = np.linalg.norm(c_m[:, None] - c_m[None], axis=2)
+    gap_s = np.linalg.norm(c_s[:, None] - c_s[None], axis=2)
+    slack = OFFSET_SLACK_M + DEPTH_SLACK_SHARE * (z[:, None] + z[None]) / 2
+    ok = (np.abs(gap_m - gap_s) <= slack) & (obj[:, None] != obj[None]) & (gap_m > 1e-3) & \
+        ~((fr[:, None] == fr[None]) & (det[:, None] == det[None]))
+    ok = np.triu(ok, 1)
+    ok |= ok.T
+    triples: list[tuple[int, int, int]] = []
+    for a, b in zip(*np.nonzero(np.triu(ok, 1)), strict=True):
+        c = np.flatnonzero(ok[a] & ok[b])
+        c = c[c > b]
+        triples.extend((a, b, k) for k in c)
+        if len(triples) >= MAX_TRIPLES:
+            break
+    if not triples:
+        return none
+    tri = np.asarray(triples[:MAX_TRIPLES])  # (T, 3) rows into the placed pairs
+    R = rigid_from_points(c_s[tri], c_m[tri])[0]
+    again = c_s[tri].copy()  # (T, 3, 3): the objects re-placed by P1E at R
+    for i in np.unique(fr[tri]):
+        at = np.nonzero(fr[tri] == i)
+        f = data.frames[i]
+        S, pairs = f.session_from_cam, data.pairs[i][row[tri][at]]
+        ell = f.problem.ellipsoids[pairs[:, 1]]
+        E, good = p1e_arrays(R[at[0]] @ S.R, ell.center, ell.R, ell.axes,
+                             f.problem.pair_params(pairs).reshape(-1, 5), f.problem.K)
+        placed = np.einsum("hji,hj->hi", R[at[0]], ell.center - E) + S.t
+        again[at] = np.where(good[:, None], placed, again[at])
+    return rigid_from_points(again, c_m[tri])
 
 
 def _lift(Rs: list[FloatArray], ts: list[FloatArray], R_cw: FloatArray, t_cw: FloatArray,
@@ -987,24 +1067,15 @@ def _refine_with_drift(data: _Frames, R0: FloatArray, t0: FloatArray,
     for round_ in range(SIGMA_ROUNDS):
         if round_:  # the ellipses' spread again, at the fit with drift, over the degrees
             # of freedom its parameters leave them (m minus the hat matrix's trace)
+            if np.linalg.cond(JtJ) >= 1e12:
+                break  # parameters the ellipses do not fix: no spread (below), no rounds
             used = float(np.trace(np.linalg.solve(JtJ, jac[:m].T @ jac[:m])))
             sigma = _point_sigma(float(r[:m] @ r[:m]), m, used)
             prior = sigma * unit_prior
             jac[m:, na:] = prior
             JtJ = jac.T @ jac
             r = np.concatenate([r[:m], prior @ x[na:]])
-        cost, lam = float(r @ r), 1e-3
-        for _ in range(DRIFT_ITERATIONS):  # damped Gauss-Newton steps from the rigid optimum
-            g, before = jac.T @ r, cost
-            while lam < 1e6:
-                step = np.linalg.solve(JtJ + lam * np.diag(np.diag(JtJ) + 1e-12), -g)
-                r_new = residuals(x + step)
-                if float(r_new @ r_new) < cost:
-                    x, r, cost, lam = x + step, r_new, float(r_new @ r_new), lam / 10
-                    break
-                lam *= 10
-            if cost > before * (1 - DRIFT_TOLERANCE):
-                break
+        x, r = _damped_steps(jac, JtJ, x, r, residuals)
     R, t = (v[0] for v in _params_to_alignment(x[:na], R0, t0, axis))
     corrections = (basis @ x[na:]).reshape(F, 6)
     if np.linalg.cond(JtJ) >= 1e12:
@@ -1013,6 +1084,31 @@ def _refine_with_drift(data: _Frames, R0: FloatArray, t0: FloatArray,
     last = basis[6 * (F - 1):6 * (F - 1) + 3]  # (3, nc): the last frame's turn
     return _Drift(R, t, np.asarray(cov[:na, :na]), corrections,
                   float(np.trace(last @ cov[na:, na:] @ last.T)))
+
+
+def _damped_steps(jac: FloatArray, JtJ: FloatArray, x: FloatArray, r: FloatArray,
+                  residuals: Callable[[FloatArray], FloatArray]
+                  ) -> tuple[FloatArray, FloatArray]:
+    """Damped Gauss-Newton steps on a fixed Jacobian (:func:`_refine_with_drift`'s).
+
+    ``jac`` (m, n) and ``JtJ`` (n, n) at the start, ``x`` (n,) the parameters and ``r`` their
+    residuals, ``residuals(x)`` the residuals anywhere: at most :data:`DRIFT_ITERATIONS`
+    steps, until one lowers the cost by less than :data:`DRIFT_TOLERANCE`. Returns the last
+    parameters and residuals.
+    """
+    cost, lam = float(r @ r), 1e-3
+    for _ in range(DRIFT_ITERATIONS):
+        g, before = jac.T @ r, cost
+        while lam < 1e6:
+            step = np.linalg.solve(JtJ + lam * np.diag(np.diag(JtJ) + 1e-12), -g)
+            r_new = residuals(x + step)
+            if float(r_new @ r_new) < cost:
+                x, r, cost, lam = x + step, r_new, float(r_new @ r_new), lam / 10
+                break
+            lam *= 10
+        if cost > before * (1 - DRIFT_TOLERANCE):
+            break
+    return x, r
 
 
 def _point_sigma(cost: float, m: int, used: float) -> float:

@@ -8,7 +8,13 @@ from hypothesis import given
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from service.geometry.rigid import CV_FROM_GL, Quaternion, Rigid3, rotation_angle_deg
+from service.geometry.rigid import (
+    CV_FROM_GL,
+    Quaternion,
+    Rigid3,
+    rigid_from_points,
+    rotation_angle_deg,
+)
 
 
 def random_rigid(seed: int) -> Rigid3:
@@ -81,3 +87,17 @@ def test_rigid_validation_and_angles() -> None:
         Rigid3.from_matrix(np.ones((4, 4)))
     R = Rotation.from_euler("z", 12.5, degrees=True).as_matrix()
     assert rotation_angle_deg(np.eye(3), R) == pytest.approx(12.5)
+
+
+@given(seeds)
+def test_rigid_from_points_recovers_the_transform_and_never_reflects(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    truth = [random_rigid(seed + k) for k in range(4)]
+    x = rng.normal(size=(4, 5, 3))
+    y = np.stack([p @ T.R.T + T.t for p, T in zip(x, truth, strict=True)])
+    R, t = rigid_from_points(x, y)
+    for k, T in enumerate(truth):
+        assert np.allclose(R[k], T.R, atol=1e-9) and np.allclose(t[k], T.t, atol=1e-9)
+    mirrored = y * np.array([1.0, 1.0, -1.0])  # no rotation fits: the best proper one
+    R_m, _ = rigid_from_points(x, mirrored)
+    assert np.allclose(np.linalg.det(R_m), 1.0)

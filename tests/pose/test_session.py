@@ -155,6 +155,26 @@ def test_the_hypothesis_refined_is_the_best_plausible_one() -> None:
     assert _best_plausible(data, R[:1], t[:1], np.array([2.0]), [m[:1] for m in matches]) == 0
 
 
+@pytest.mark.parametrize("seed", [1, 3, 5])
+def test_one_object_a_frame_aligns_without_up_from_three_pairs(seed: int) -> None:
+    """No frame sees two objects, so none poses alone; three single-object frames of
+    distinct objects, each placed at the depth its size gives, align in 6 degrees (right:
+    within 5 cm and 2°; one ellipse a frame of 1 px noise leaves about a degree)."""
+    rng = np.random.default_rng(seed)
+    views = frames_of(SCENE, 8, rng)
+    session_from_map = Rigid3(Rotation.random(random_state=seed).as_matrix(),
+                              rng.normal(size=3))
+    frames = [SessionFrame(v.problem(v.ellipses[[i % len(v.objects)]],
+                                     v.labels[[i % len(v.objects)]]),
+                           session_from_map * v.cam_from_world.inverse())
+              for i, v in enumerate(views)]
+    assert all(f.problem.num_detections == 1 for f in frames)
+    report = align_session(frames)
+    assert report.success and report.solver == "frame_lifted", report.failure_reason
+    position, angle = last_error(report, views)
+    assert position < 0.05 and angle < 2.0
+
+
 def test_mirrored_or_random_sessions_do_not_align() -> None:
     rng = np.random.default_rng(0)
     for seed in range(3):
@@ -285,6 +305,18 @@ def venue_walks() -> list[VenueWalk]:
     venue = make_venue(np.random.default_rng(0))
     rng = np.random.default_rng(1)
     return [VenueWalk(venue, rng) for _ in range(4)]
+
+
+def test_a_rival_whose_fit_is_singular_leaves_no_spread_and_raises_nothing() -> None:
+    """A venue walk without ``session_up`` (seed 0, walk 60) has a rival alignment whose
+    parameters its ellipses do not fix: the drift fit's covariance was exactly singular and
+    its spread round raised LinAlgError. Now that fit has no spread, and the walk answers."""
+    venue = make_venue(np.random.default_rng(0))
+    rng = np.random.default_rng(1)
+    walk = [VenueWalk(venue, rng, 0.01, 0.5) for _ in range(61)][60]
+    report = align_session(walk.frames, None, location=walk.location)
+    assert report.failure_reason in (None, FailureReason.INSUFFICIENT_EVIDENCE,
+                                     FailureReason.AMBIGUOUS)
 
 
 def test_a_venue_walk_aligns_with_a_location_prior(venue_walks: list[VenueWalk]) -> None:
