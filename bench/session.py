@@ -42,6 +42,7 @@ from service.pose.session import (
     SessionFrame,
     SessionReport,
     _Frames,
+    _precise,
     _refine_with_drift,
     align_session,
 )
@@ -218,13 +219,13 @@ def _by_limits(runs: list[tuple[SessionReport, Session | VenueWalk]]) -> dict[st
     """Shares right and wrong with no spread limits, and with :data:`TIGHT_LIMITS`.
 
     ``runs``: each session's report aligned without limits. A limit only refuses answers
-    (:func:`~service.pose.session.align_session` checks it on the answer alone), so the
-    limited verdicts follow from these.
+    (:func:`~service.pose.session.align_session` checks it on the answer alone, by
+    ``_precise``), so the limited verdicts follow from these.
     """
     out: dict[str, Any] = {}
     for key, (pos, rot) in (("unlimited", (math.inf, math.inf)), ("tight", TIGHT_LIMITS)):
-        verdicts = [_verdict(r, s)[0] if r.success and (r.position_std_m or 0) <= pos and
-                    (r.orientation_std_deg or 0) <= rot else "refused" for r, s in runs]
+        verdicts = [_verdict(r, s)[0] if r.success and _precise(r, pos, rot) else "refused"
+                    for r, s in runs]
         out[f"{key}_right"] = verdicts.count("right") / len(runs)
         out[f"{key}_wrong"] = (verdicts.count("wrong") + verdicts.count("gross")) / len(runs)
     return out

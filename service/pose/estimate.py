@@ -388,20 +388,41 @@ def estimate_pose(problem: PoseProblem, options: PoseOptions | None = None,
     return report
 
 
-def _estimate(problem: PoseProblem, options: PoseOptions, prior: FloatArray | None,
+@dataclass(frozen=True, eq=False)
+class _Searched:
+    """A frame's robust search (:func:`_searched`).
+
+    Attributes:
+        problem: the frame kept to its candidate objects (:func:`candidates_only`), and
+            ``objects`` (M,) the original index of each.
+        scorer: its scorer.
+        best: the winning hypothesis (unrefined), None when no solver found one.
+        tried: hypotheses scored.
+        pool: the best-scored hypotheses met, ``(score, R, t)``: the winner's rivals.
+    """
+
+    problem: PoseProblem
+    objects: IntArray
+    scorer: FrameScorer
+    best: Hypotheses | None
+    tried: int
+    pool: list[tuple[float, FloatArray, FloatArray]]
+
+
+def _searched(problem: PoseProblem, options: PoseOptions, prior: FloatArray | None,
               down_cam: FloatArray | None, location: LocationPrior | None
-              ) -> tuple[PoseReport, int]:
-    """The search, refinement and tests; also how many detections have candidates."""
-    D = problem.num_detections
-    if D == 0:
-        return PoseReport.failure(FailureReason.NO_OBJECTS_DETECTED, D), 0
+              ) -> tuple[_Searched | None, int]:
+    """The frame's candidate pairs and the search of its plan's solvers, in order.
+
+    Also how many detections have candidates; None (no search) when no solver has enough.
+    """
     pairs = candidate_pairs(problem)
     if location is not None:
         pairs = pairs_in_reach(problem, pairs, location)
     seen = len(set(pairs[:, 0].tolist()))
     plan = _plan(seen, prior is not None, down_cam is not None, options.solvers)
     if not plan:
-        return PoseReport.failure(FailureReason.TOO_FEW_CORRESPONDENCES, D), seen
+        return None, seen
     problem, pairs, objects = candidates_only(problem, pairs)
     scorer = FrameScorer.for_problem(problem, pairs)
     best, tried = None, 0
@@ -412,10 +433,24 @@ def _estimate(problem: PoseProblem, options: PoseOptions, prior: FloatArray | No
         tried += count
         if best is not None:
             break
-    if best is None:
-        return PoseReport.failure(FailureReason.NO_CONSISTENT_POSE, D, tried), seen
-    report = _finish(problem, scorer, options, best, prior, down_cam, location, tried, pool)
-    matches = np.where(report.matches >= 0, objects[np.maximum(report.matches, 0)], -1)
+    return _Searched(problem, objects, scorer, best, tried, pool), seen
+
+
+def _estimate(problem: PoseProblem, options: PoseOptions, prior: FloatArray | None,
+              down_cam: FloatArray | None, location: LocationPrior | None
+              ) -> tuple[PoseReport, int]:
+    """The search, refinement and tests; also how many detections have candidates."""
+    D = problem.num_detections
+    if D == 0:
+        return PoseReport.failure(FailureReason.NO_OBJECTS_DETECTED, D), 0
+    found, seen = _searched(problem, options, prior, down_cam, location)
+    if found is None:
+        return PoseReport.failure(FailureReason.TOO_FEW_CORRESPONDENCES, D), seen
+    if found.best is None:
+        return PoseReport.failure(FailureReason.NO_CONSISTENT_POSE, D, found.tried), seen
+    report = _finish(found.problem, found.scorer, options, found.best, prior, down_cam,
+                     location, found.tried, found.pool)
+    matches = np.where(report.matches >= 0, found.objects[np.maximum(report.matches, 0)], -1)
     return replace(report, matches=matches), seen
 
 
@@ -431,27 +466,16 @@ def pose_candidates(problem: PoseProblem, options: PoseOptions,
     ambiguities), for evidence beyond the frame to choose among (AR sessions lift them).
     None when the frame gives no pose: (0, 3, 3), (0, 3).
     """
-    none = np.zeros((0, 3, 3)), np.zeros((0, 3))
-    pairs = candidate_pairs(problem)
-    if location is not None:
-        pairs = pairs_in_reach(problem, pairs, location)
-    plan = _plan(len(set(pairs[:, 0].tolist())), False, False, options.solvers)
-    if not plan:
-        return none
-    problem, pairs, _ = candidates_only(problem, pairs)
-    scorer = FrameScorer.for_problem(problem, pairs)
-    for solver in plan:
-        best, _, pool = _search(problem, scorer, options, solver, None, None, location)
-        if best is not None:
-            break
-    if best is None:
-        return none
+    found, _ = _searched(problem, options, None, None, location)
+    if found is None or found.best is None:
+        return np.zeros((0, 3, 3)), np.zeros((0, 3))
+    best, scorer = found.best, found.scorer
     scores = best.scores or scorer.score(best.R, best.t, options.min_inlier_iou, 1)
     R, t, *_ = _refined(scorer, options, best.R[0], best.t[0], scores.take(slice(0, 1)),
                         _priors(options, None, None, problem.up), False, False)
-    depth = float(np.median((scorer.centers @ R.T + t)[:, 2]))
+    depth = _median_depth(scorer, R, t)
     Rs, ts = [R], [t]
-    for _, R_h, t_h in sorted(pool, key=lambda e: -e[0]):
+    for _, R_h, t_h in sorted(found.pool, key=lambda e: -e[0]):
         if len(Rs) >= keep:
             break
         if all(_distinct(R_k, t_k, R_h, t_h, depth) for R_k, t_k in zip(Rs, ts, strict=True)):
@@ -633,6 +657,11 @@ def _plausible(problem: PoseProblem, scorer: FrameScorer, location: LocationPrio
                        problem.floor, problem.ceiling) is None
 
 
+def _median_depth(scorer: FrameScorer, R: FloatArray, t: FloatArray) -> float:
+    """The median depth (m) of the frame's candidate objects under ``cam_from_world``."""
+    return float(np.median((scorer.centers @ R.T + t)[:, 2]))
+
+
 def _distinct(R_a: FloatArray, t_a: FloatArray, R_b: FloatArray, t_b: FloatArray,
               depth: float) -> bool:
     """Whether two poses are different answers.
@@ -658,7 +687,7 @@ def _rival(problem: PoseProblem, scorer: FrameScorer, options: PoseOptions,
     fit up to four P3P poses, two with gravity two, and objects of nearly symmetric shapes
     (cans, bottles, mugs) then look alike from both.
     """
-    depth = float(np.median((scorer.centers @ R.T + t)[:, 2]))
+    depth = _median_depth(scorer, R, t)
     score = float(ious.sum())
     checked = 0
     for value, R_h, t_h in sorted(pool, key=lambda e: -e[0]):

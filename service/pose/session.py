@@ -84,7 +84,7 @@ from service.geometry.rigid import (
     rigid_from_points,
     rotation_angle_deg,
 )
-from service.geometry.types import FloatArray
+from service.geometry.types import BoolArray, FloatArray
 from service.pose.estimate import (
     candidates_only,
     estimate_pose,
@@ -520,7 +520,7 @@ def _richest(frames: list[SessionFrame], report: SessionReport
     keep = sorted(order[:CHECK_FRAMES])
     matches = [report.matches[i] for i in keep]
     ious = [report.ious[i] for i in keep]
-    inliers = int(sum(int((m >= 0).sum()) for m in matches))
+    inliers = _inliers(matches)
     total = float(sum(v[m >= 0].sum() for v, m in zip(ious, matches, strict=True)))
     return [frames[i] for i in keep], replace(report, matches=matches, ious=ious,
                                               num_inliers=inliers,
@@ -632,9 +632,10 @@ def _hypotheses(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
                 _lift(Rs, ts, R_cw, t_cw, f.session_from_cam)
         if not Rs:
             R3, t3 = _three_pair_alignments(data)
-            Rs, ts = [R3], [t3]
+            if len(R3):
+                Rs, ts = [R3], [t3]
         tests = log10_tests(sum(len(p) for p in data.pairs), 3)
-    if not Rs or not sum(len(R) for R in Rs):
+    if not Rs:
         return np.zeros((0, 3, 3)), np.zeros((0, 3)), 0.0
     return np.concatenate(Rs), np.concatenate(ts), tests
 
@@ -655,6 +656,22 @@ class _Placed:
     centre_map: FloatArray
     centre_session: FloatArray
     depth: FloatArray
+
+    @classmethod
+    def of(cls, parts: list[tuple[np.ndarray, ...]]) -> _Placed:
+        """The frames' parts, each a tuple of the seven fields for that frame, joined."""
+        if not parts:
+            no = np.zeros(0, np.int64)
+            return cls(no, no, no, no, np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
+        fr, r, d, o, cm, cs, z = (np.concatenate(c) for c in zip(*parts, strict=True))
+        return cls(fr.astype(np.int64), r.astype(np.int64), d.astype(np.int64),
+                   o.astype(np.int64), cm, cs, z)
+
+    def distinct(self) -> BoolArray:
+        """(Q, Q) whether two pairs are of distinct objects and distinct detections."""
+        same_detection = (self.frame[:, None] == self.frame[None, :]) & \
+            (self.detection[:, None] == self.detection[None, :])
+        return np.asarray((self.obj[:, None] != self.obj[None, :]) & ~same_detection)
 
 
 def _session_centres(data: _Frames, up_s: FloatArray) -> _Placed:
@@ -680,12 +697,29 @@ def _session_centres(data: _Frames, up_s: FloatArray) -> _Placed:
         parts.append((np.full(len(keep), i), keep, pairs[keep, 0],
                       data.objects[i][pairs[keep, 1]], ell.center[keep],
                       in_cam[keep] @ S.R.T + S.t, np.linalg.norm(in_cam[keep], axis=1)))
-    if not parts:
-        no = np.zeros(0, np.int64)
-        return _Placed(no, no, no, no, np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
-    fr, r, d, o, cm, cs, z = (np.concatenate(column) for column in zip(*parts, strict=True))
-    return _Placed(fr.astype(np.int64), r.astype(np.int64), d.astype(np.int64),
-                   o.astype(np.int64), cm, cs, z)
+    return _Placed.of(parts)
+
+
+def _sized_centres(data: _Frames) -> _Placed:
+    """Every pair's object centre in the session frame at the depth its size gives.
+
+    Without an orientation: on the ray through the pair's ellipse centre, at the depth
+    ``f r / sqrt(a b)`` (``r`` the ellipsoid's mean semi-axis, ``a, b`` the ellipse's).
+    """
+    parts: list[tuple[np.ndarray, ...]] = []
+    for i, (f, pairs) in enumerate(zip(data.frames, data.pairs, strict=True)):
+        if not len(pairs):
+            continue
+        p, S, scorer = f.problem, f.session_from_cam, data.scorers[i]
+        params = scorer.det_params
+        ray = scorer.pair_rays / np.linalg.norm(scorer.pair_rays, axis=1, keepdims=True)
+        focal = math.sqrt(float(p.K[0, 0] * p.K[1, 1]))
+        depth = focal * np.cbrt(np.prod(p.ellipsoids.axes[pairs[:, 1]], axis=1)) / \
+            np.sqrt(params[:, 2] * params[:, 3])
+        parts.append((np.full(len(pairs), i), np.arange(len(pairs)), pairs[:, 0],
+                      data.objects[i][pairs[:, 1]], p.ellipsoids.center[pairs[:, 1]],
+                      S.t + (depth[:, None] * ray) @ S.R.T, depth))
+    return _Placed.of(parts)
 
 
 def _two_pair_alignments(data: _Frames, up_s: FloatArray, jitter: FloatArray
@@ -703,9 +737,7 @@ def _two_pair_alignments(data: _Frames, up_s: FloatArray, jitter: FloatArray
     """
     q = _session_centres(data, up_s)
     up_m = data.frames[0].problem.up / np.linalg.norm(data.frames[0].problem.up)
-    same_detection = (q.frame[:, None] == q.frame[None, :]) & \
-        (q.detection[:, None] == q.detection[None, :])
-    a, b = np.nonzero((q.obj[:, None] != q.obj[None, :]) & ~same_detection)
+    a, b = np.nonzero(q.distinct())
     turn = _up_rotation(up_s, up_m)  # the session's axes turned so that its up is the map's
     v_m = q.centre_map[a] - q.centre_map[b]
     v_s = (q.centre_session[a] - q.centre_session[b]) @ turn.T
@@ -738,39 +770,19 @@ def _three_pair_alignments(data: _Frames) -> tuple[FloatArray, FloatArray]:
     """6-DoF alignments (H, 3, 3), (H, 3) from three pairs of distinct objects, any frames.
 
     For sessions without ``session_up`` where no frame poses alone (one detection each):
-    each pair places its object in the session frame on the ray through its ellipse's
-    centre, at the depth its size gives (``f r / sqrt(a b)``, ``r`` the ellipsoid's mean
-    semi-axis). Three pairs of distinct objects and detections whose placed offsets agree in
-    length with their map offsets, within :data:`DEPTH_SLACK_SHARE` of their mean depth plus
-    :data:`OFFSET_SLACK_M`, give an alignment (:func:`rigid_from_points`, at most
-    :data:`MAX_TRIPLES`); P1E at its orientation then places each pair's camera exactly, and
-    the objects so re-placed are aligned again.
+    each pair places its object in the session frame at the depth its size gives
+    (:func:`_sized_centres`). Three pairs of distinct objects and detections whose placed
+    offsets agree in length with their map offsets, within :data:`DEPTH_SLACK_SHARE` of
+    their mean depth plus :data:`OFFSET_SLACK_M`, give an alignment
+    (:func:`rigid_from_points`, at most :data:`MAX_TRIPLES`); P1E at its orientation then
+    places each pair's camera exactly, and the objects so re-placed are aligned again.
     """
-    parts = []
-    for i, (f, pairs) in enumerate(zip(data.frames, data.pairs, strict=True)):
-        if not len(pairs):
-            continue
-        p, S = f.problem, f.session_from_cam
-        params = p.pair_params(pairs).reshape(-1, 5)
-        axes = p.ellipsoids.axes[pairs[:, 1]]
-        ray = np.c_[params[:, :2], np.ones(len(params))] @ np.linalg.inv(p.K).T
-        ray /= np.linalg.norm(ray, axis=1, keepdims=True)
-        focal = math.sqrt(float(p.K[0, 0] * p.K[1, 1]))
-        depth = focal * np.cbrt(np.prod(axes, axis=1)) / np.sqrt(params[:, 2] * params[:, 3])
-        parts.append((np.full(len(pairs), i), pairs[:, 0], data.objects[i][pairs[:, 1]],
-                      np.arange(len(pairs)), p.ellipsoids.center[pairs[:, 1]],
-                      S.t + (depth[:, None] * ray) @ S.R.T, depth))
-    none = np.zeros((0, 3, 3)), np.zeros((0, 3))
-    if not parts:
-        return none
-    fr, det, obj, row, c_m, c_s, z = (np.concatenate(c) for c in zip(*parts, strict=True))
+    q = _sized_centres(data)
+    c_m, c_s = q.centre_map, q.centre_session
     gap_m = np.linalg.norm(c_m[:, None] - c_m[None], axis=2)
     gap_s = np.linalg.norm(c_s[:, None] - c_s[None], axis=2)
-    slack = OFFSET_SLACK_M + DEPTH_SLACK_SHARE * (z[:, None] + z[None]) / 2
-    ok = (np.abs(gap_m - gap_s) <= slack) & (obj[:, None] != obj[None]) & (gap_m > 1e-3) & \
-        ~((fr[:, None] == fr[None]) & (det[:, None] == det[None]))
-    ok = np.triu(ok, 1)
-    ok |= ok.T
+    slack = OFFSET_SLACK_M + DEPTH_SLACK_SHARE * (q.depth[:, None] + q.depth[None]) / 2
+    ok = (np.abs(gap_m - gap_s) <= slack) & q.distinct() & (gap_m > 1e-3)  # symmetric
     triples: list[tuple[int, int, int]] = []
     for a, b in zip(*np.nonzero(np.triu(ok, 1)), strict=True):
         c = np.flatnonzero(ok[a] & ok[b])
@@ -779,17 +791,17 @@ def _three_pair_alignments(data: _Frames) -> tuple[FloatArray, FloatArray]:
         if len(triples) >= MAX_TRIPLES:
             break
     if not triples:
-        return none
+        return np.zeros((0, 3, 3)), np.zeros((0, 3))
     tri = np.asarray(triples[:MAX_TRIPLES])  # (T, 3) rows into the placed pairs
     R = rigid_from_points(c_s[tri], c_m[tri])[0]
     again = c_s[tri].copy()  # (T, 3, 3): the objects re-placed by P1E at R
-    for i in np.unique(fr[tri]):
-        at = np.nonzero(fr[tri] == i)
+    for i in np.unique(q.frame[tri]):
+        at = np.nonzero(q.frame[tri] == i)
         f = data.frames[i]
-        S, pairs = f.session_from_cam, data.pairs[i][row[tri][at]]
+        S, pairs = f.session_from_cam, data.pairs[i][q.row[tri][at]]
         ell = f.problem.ellipsoids[pairs[:, 1]]
         E, good = p1e_arrays(R[at[0]] @ S.R, ell.center, ell.R, ell.axes,
-                             f.problem.pair_params(pairs).reshape(-1, 5), f.problem.K)
+                             data.scorers[i].det_params[q.row[tri][at]], f.problem.K)
         placed = np.einsum("hji,hj->hi", R[at[0]], ell.center - E) + S.t
         again[at] = np.where(good[:, None], placed, again[at])
     return rigid_from_points(again, c_m[tri])
@@ -1119,8 +1131,8 @@ def _point_sigma(cost: float, m: int, used: float) -> float:
     noise, :data:`RESIDUAL_CORRELATION` points' worth to a component, and a parameter
     absorbs a component, not a point: ``cost`` is spread over ``m / RESIDUAL_CORRELATION -
     used`` components (at least one), each worth :data:`RESIDUAL_CORRELATION` points. (Over
-    ``m - used`` points, as before, a fit of 4 or 5 ellipses and 8-10 parameters came out
-    1.2 times too narrow.)
+    ``m - used`` points, as before, a fit of 4-6 ellipses and 8-10 parameters came out
+    about 1.15 times too narrow.)
     """
     components = max(m / RESIDUAL_CORRELATION - used, 1.0)
     return math.sqrt(cost / components)
@@ -1271,7 +1283,7 @@ def _aligned(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
     if fitted is None:
         return failed(FailureReason.NO_CONSISTENT_POSE, H)
     R1, t1, m1, i1, cov = fitted
-    k = int(sum(int((m >= 0).sum()) for m in m1))
+    k = _inliers(m1)
     sample = 1 if up_s is not None else 3
     if k < sample + 1:
         return failed(FailureReason.INSUFFICIENT_EVIDENCE, H)
@@ -1327,6 +1339,9 @@ def _evidence(matches: list[IntArray], ious: list[FloatArray]) -> tuple[int, flo
     return len(inlier_ious), float(inlier_ious.mean()) if len(inlier_ious) else 0.0
 
 
+def _inliers(matches: list[IntArray]) -> int:
+    """Detections matched over all frames."""
+    return sum(int((m >= 0).sum()) for m in matches)
 
 
 def _fit(data: _Frames, R0: FloatArray, t0: FloatArray, matches: list[IntArray],
@@ -1394,15 +1409,15 @@ def _grown(data: _Frames, fit: _Drift, drifted: _Frames, matches: list[IntArray]
     """
     _, loose, _ = _exact(drifted, fit.R[None], fit.t[None], GROW_IOU)
     start = [np.where(m >= 0, m, g[0]) for m, g in zip(matches, loose, strict=True)]
-    count = sum(int((m >= 0).sum()) for m in matches)
-    if sum(int((m >= 0).sum()) for m in start) == count:
+    count = _inliers(matches)
+    if _inliers(start) == count:
         return None
     R, t, _ = _refine(data, fit.R, fit.t, start, axis)
     other = _refine_with_drift(data, R, t, start, axis)
     frames = data.drifted(other.corrections)
     _, again, scores = _exact(frames, other.R[None], other.t[None], options.min_inlier_iou)
     new, new_ious = [m[0] for m in again], [v[0] for v in scores]
-    if sum(int((m >= 0).sum()) for m in new) > count and \
+    if _inliers(new) > count and \
             _misfit(new_ious, ious) < _misfit(ious, new_ious):
         return other, frames, new, new_ious
     return None
