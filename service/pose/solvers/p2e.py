@@ -35,10 +35,13 @@ from service.geometry.types import FloatArray
 from service.pose.scoring import camera_matrix, object_arrays, project_params
 from service.pose.solvers.p1e import p1e_one
 
-#: Pitch grid of the first scan (radians): -85° to 85° every 0.5°.
-PITCH_GRID = np.radians(np.arange(-85.0, 85.0 + 1e-9, 0.5))
-#: The re-scans after a centre correction look ±10° around the candidate's pitch, every 0.25°.
-LOCAL_WINDOW = np.radians(np.arange(-10.0, 10.0 + 1e-9, 0.25))
+#: Pitch grid of the first scan (radians): -85° to 85° every 2°. Its minima only seed the
+#: re-scans; on 4800 generated sessions without up (bench/session.py's, seeds 0-2) and
+#: bench-pose's P2E frames, a grid of 0.5° (and ±10° re-scans, 3 of them) gave the same
+#: verdicts and refined errors in 4 times the time.
+PITCH_GRID = np.radians(np.arange(-85.0, 85.0 + 1e-9, 2.0))
+#: The re-scans after a centre correction look ±3° around the candidate's pitch, every 0.25°.
+LOCAL_WINDOW = np.radians(np.arange(-3.0, 3.0 + 1e-9, 0.25))
 
 
 def zero_roll_rotation(yaw: FloatArray, pitch: FloatArray, up: FloatArray) -> FloatArray:
@@ -233,12 +236,12 @@ def _p2e(centers: FloatArray, R_e: FloatArray, axes: FloatArray, params: FloatAr
 
 
 def p2e(ellipsoids: Ellipsoid, ellipses: Ellipse, K: FloatArray, up: FloatArray,
-        max_candidates: int = 4, iterations: int = 3) -> tuple[FloatArray, FloatArray]:
+        max_candidates: int = 4, iterations: int = 2) -> tuple[FloatArray, FloatArray]:
     """Candidate poses from two pairs (ellipsoid i ↔ ellipse i, i = 0, 1).
 
     A2 is corrected iteratively: at each candidate pose, the offsets between the projected
     ellipse centres and the projected ellipsoid centres are removed from the detected centres
-    and the search is run again (±10° around the candidate's pitch), keeping the minimum
+    and the search is run again (±3° around the candidate's pitch), keeping the minimum
     closest to the candidate. At the true pose the corrected centres are exact, so the
     iteration has the truth as a fixed point. Compiled: one kernel call.
 
