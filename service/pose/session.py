@@ -1440,10 +1440,17 @@ def _rival(data: _Frames, R: FloatArray, t: FloatArray, score: FloatArray, R1: F
     ``drift``: the winner's fit (``m1``, ``i1``) is :func:`_drift_fit`'s, and so is each
     rival's: rigid fits of a session whose tracker drifted leave a few detections of the
     early frames to whichever alignment leans toward them, and two such alignments a
-    decimetre apart then misfit alike.
+    decimetre apart then misfit alike. A rival whose rigid fit lands on the winner is not
+    fitted with the drift (on 300 sessions without up, all 588 such rivals' drift fits
+    landed there too).
     """
     last = data.frames[-1].session_from_cam
     centre = R1 @ last.t + t1
+
+    def same_as_winner(R2: FloatArray, t2: FloatArray) -> bool:
+        return bool(np.linalg.norm(R2 @ last.t + t2 - centre) < DISTINCT_M
+                    and rotation_angle_deg(R2, R1) < DISTINCT_DEG)
+
     near_m, near_deg = (NEIGHBOUR_M, NEIGHBOUR_DEG) if axis is not None else (DISTINCT_M,
                                                                               DISTINCT_DEG)
     order = np.argsort(-score)
@@ -1460,12 +1467,13 @@ def _rival(data: _Frames, R: FloatArray, t: FloatArray, score: FloatArray, R1: F
         if fitted is None:
             continue
         R2, t2, m2, i2, _ = fitted
+        if same_as_winner(R2, t2):
+            continue  # the winner's basin (its drift fit would land there too)
         if drift:
             fit, _, _, i2 = _drift_fit(data, R2, t2, m2, axis, options)
             R2, t2 = fit.R, fit.t
-        if (np.linalg.norm(R2 @ last.t + t2 - centre) < DISTINCT_M
-                and rotation_angle_deg(R2, R1) < DISTINCT_DEG):
-            continue
+            if same_as_winner(R2, t2):
+                continue
         n = sum(int(((a > 0) | (b > 0)).sum()) for a, b in zip(i1, i2, strict=True))
         if _misfit(i2, i1) <= options.ambiguity_ratio * _misfit(i1, i2) + 0.01 * n:
             return True
