@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from threadpoolctl import threadpool_info
 
 RESULTS = Path(__file__).parent / "results"
 
@@ -36,10 +37,25 @@ def median_seconds(fn: Callable[[], Any], repeats: int = 7, min_time: float = 0.
     return statistics.median(samples)
 
 
+def as_served() -> None:
+    """Hold the BLAS to the server's threads (``Settings.blas_threads``), as ``reloc serve``."""
+    from service.api.serve import limit_blas_threads  # the server's stack: not for locust's
+    from service.api.settings import Settings
+
+    limit_blas_threads(Settings().blas_threads)
+
+
+def blas_threads() -> int:
+    """The BLAS threads numpy and scipy use now (the most of any of their BLAS)."""
+    return max((int(i["num_threads"]) for i in threadpool_info() if i["user_api"] == "blas"),
+               default=0)
+
+
 def machine() -> dict[str, Any]:
     """What the figures were measured on."""
     return {"python": platform.python_version(), "numpy": np.__version__,
-            "cpus": os.cpu_count(), "machine": platform.machine()}
+            "cpus": os.cpu_count(), "machine": platform.machine(),
+            "blas_threads": blas_threads()}
 
 
 def write_results(name: str, command: str, data: dict[str, Any], markdown: str) -> Path:

@@ -35,7 +35,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from bench.common import median_seconds, write_results
+from bench.common import as_served, median_seconds, write_results
 from service.geometry.camera import CameraIntrinsics
 from service.inference.preprocess import read_image
 from service.pipeline.localizer import LocalizeQuery, Localizer
@@ -368,6 +368,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--previous", metavar="REV",
                         help="also time the demo models committed at this git revision")
     args = parser.parse_args(argv)
+    as_served()
     scratch = Path(tempfile.mkdtemp(prefix="bench-pipeline-"))
     extra = previous_models(args.previous, scratch) if args.previous else []
     for spec in args.model:

@@ -49,7 +49,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from bench.common import write_results
+from bench.common import as_served, write_results
 from service.geometry.ellipse import Ellipse
 from service.geometry.rigid import Rigid3, rotation_angle_deg
 from service.geometry.types import FloatArray
@@ -430,6 +430,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--quick", action="store_true", help="10 frames per cell, not 40")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
+    as_served()
     n = 10 if args.quick else 40
     acc = accuracy_table(n, args.seed)
     timing = timing_table(2 * n, args.seed)

@@ -17,14 +17,19 @@ Right: the last frame's camera within 5 cm and 2°; wrong: answered, and farther
 sessions (every frame mirrored left-right, two labels swapped in every frame, random
 ellipses of the map's labels, and ``session_up`` turned 10° from the truth) must not be
 answered wrong. Time: the pose stage of one request
-(``align_session``), median over the sessions, and over those of 8 frames.
+(``align_session``, the BLAS at the server's threads), median over the sessions, and over
+those of 8 frames; and for 8 frames with the other CPUs busy, at one BLAS thread and at the
+library's default (:func:`contended`).
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import statistics
+import subprocess
+import sys
 import time
 from collections.abc import Callable
 from functools import partial
@@ -33,8 +38,9 @@ from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+from threadpoolctl import threadpool_limits
 
-from bench.common import write_results
+from bench.common import as_served, write_results
 from service.geometry.ellipse import Ellipse
 from service.geometry.rigid import Rigid3, rotation_angle_deg
 from service.pose.estimate import estimate_pose, mirrored_problem
@@ -324,6 +330,58 @@ def run_venue(n: int, seed: int) -> list[dict[str, Any]]:
     return rows
 
 
+def contended(n: int, seed: int) -> list[dict[str, Any]]:
+    """8-frame sessions of the tabletop timed with the other CPUs busy, as under load.
+
+    A process spins on every CPU but one meanwhile (a server under load computes other
+    requests there); each session is aligned with the BLAS at the server's one thread
+    (``Settings.blas_threads``) and at the library's default (one per CPU), in turn.
+    Returns, with and without ``session_up``, the median time of each and of their
+    per-session ratio.
+    """
+    scene = load_scene_map(ROOT / "scene_maps" / "tabletop.json")
+    rng = np.random.default_rng(seed + 7)
+    sessions = [s for s in (Session(scene, rng) for _ in range(8 * n)) if len(s.frames) == 8]
+    cpus = len(os.sched_getaffinity(0))
+    spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"])
+                for _ in range(cpus - 1)]
+    rows = []
+    try:
+        for up in (True, False):
+            times: dict[int, list[float]] = {1: [], cpus: []}
+            for s in sessions[:n]:
+                for threads in times:
+                    with threadpool_limits(limits=threads, user_api="blas"):
+                        start = time.perf_counter()
+                        align_session(s.frames, s.session_up if up else None)
+                        times[threads].append(time.perf_counter() - start)
+            rows.append({"session_up": up, "sessions": len(times[1]), "cpus": cpus,
+                         "median_ms_one_thread": 1e3 * statistics.median(times[1]),
+                         "median_ms_default": 1e3 * statistics.median(times[cpus]),
+                         "median_ratio": statistics.median(
+                             a / b for a, b in zip(times[1], times[cpus], strict=True))})
+    finally:
+        for p in spinners:
+            p.kill()
+            p.wait()
+    return rows
+
+
+def contended_markdown(rows: list[dict[str, Any]]) -> str:
+    """The table of :func:`contended`."""
+    lines = ["## Time with the other CPUs busy (tabletop, 8 frames)", "",
+             "A spinning process on every CPU but one, as a server under load computes other "
+             "requests there; each session aligned with the BLAS at one thread (the server's "
+             "`blas_threads`) and at the library's default (one per CPU), in turn.", "",
+             "| session_up | sessions | ms, 1 BLAS thread | ms, default | ratio (median) |",
+             "|---|---:|---:|---:|---:|"]
+    for r in rows:
+        lines.append(f"| {'yes' if r['session_up'] else 'no'} | {r['sessions']} | "
+                     f"{r['median_ms_one_thread']:.0f} | {r['median_ms_default']:.0f} "
+                     f"({r['cpus']} threads) | {r['median_ratio']:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
 def markdown(rows: list[dict[str, Any]], n: int) -> str:
     """The table of :func:`run`."""
     lines = [f"## AR sessions: {n} sessions of each bundled map (3-8 frames, 1-2 objects each), "
@@ -372,10 +430,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--quick", action="store_true", help="10 sessions a map instead of 200")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
+    as_served()
     n = 10 if args.quick else 200
     rows = run(n, args.seed) + run_venue(n // 2, args.seed)
+    busy = contended(5 if args.quick else 40, args.seed)
     print(write_results("session", COMMAND + (" --quick" if args.quick else ""),
-                        {"sessions": rows}, markdown(rows, n)))
+                        {"sessions": rows, "contended": busy},
+                        markdown(rows, n) + "\n" + contended_markdown(busy)))
 
 
 if __name__ == "__main__":

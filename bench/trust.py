@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from bench.common import write_results
+from bench.common import as_served, write_results
 from service.geometry.rigid import Rigid3, rotation_angle_deg
 from service.pose.estimate import estimate_pose
 from service.pose.types import PoseOptions, PoseProblem, PoseReport
@@ -137,6 +137,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--quick", action="store_true", help="20 frames a map instead of 60")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
+    as_served()
     n = 20 if args.quick else 60
     rows = trust_table(n, args.seed)
     print(write_results("trust", COMMAND + (" --quick" if args.quick else ""),

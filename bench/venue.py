@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from bench.common import write_results
+from bench.common import as_served, write_results
 from service.geometry.rigid import rotation_angle_deg
 from service.pose.estimate import estimate_pose, pairs_in_reach, warm_up
 from service.pose.scoring import candidate_pairs
@@ -70,6 +70,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--frames", type=int, default=80)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
+    as_served()
     warm_up()
     rng = np.random.default_rng(args.seed)
     venue = make_venue(rng)

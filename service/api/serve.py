@@ -17,6 +17,7 @@ from pathlib import Path
 from types import FrameType
 
 import uvicorn
+from threadpoolctl import threadpool_info, threadpool_limits
 
 import service
 from service.api.access import Keys
@@ -81,6 +82,20 @@ class _Uvicorn(uvicorn.Server):
         super().handle_exit(sig, frame)
 
 
+def limit_blas_threads(threads: int) -> list[dict[str, object]]:
+    """Every BLAS numpy and scipy load, held to ``threads`` threads (0: left as it is).
+
+    scipy's linear algebra is loaded first (numpy and scipy each ship an OpenBLAS), so
+    that both are limited. Returns threadpoolctl's description of them, as limited.
+    """
+    import scipy.linalg  # noqa: F401  (loads scipy's OpenBLAS)
+
+    if threads:
+        threadpool_limits(limits=threads, user_api="blas")
+    info: list[dict[str, object]] = threadpool_info()
+    return info
+
+
 def return_large_buffers_to_the_system() -> bool:
     """Glibc's allocator: buffers of 1 MiB and more mapped apart and returned when freed.
 
@@ -107,6 +122,7 @@ def serve(settings: Settings) -> None:
     if not (settings.rest or settings.grpc):
         raise ValueError("nothing to serve: both REST and gRPC are disabled")
     return_large_buffers_to_the_system()
+    limit_blas_threads(settings.blas_threads)
     metrics = Metrics()
     if settings.warm_up:
         _warm_pose_kernels()

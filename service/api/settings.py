@@ -61,6 +61,10 @@ class Settings(BaseSettings):
         onnx_threads: intra-op threads of each ONNX Runtime session; 0 (the default)
             adapts: the CPUs this process may use for a run alone, one thread for runs
             that overlap (:mod:`service.inference.runtime`).
+        blas_threads: threads of the BLAS (OpenBLAS) behind numpy and scipy; 0 keeps the
+            library's default (one per CPU). The pose stage's matrices are small (tens of
+            rows): with the other CPU busy, as under load, a second BLAS thread only waits
+            for it (``make bench-session``'s contended column).
         warm_up: run every model once before reporting ready.
         watch: reload whenever a map, a model or the keys file changes (also on SIGHUP).
         log_format: ``json`` (one object per line, an access line per request) or ``text``.
@@ -97,6 +101,7 @@ class Settings(BaseSettings):
     max_detections: int = Field(256, gt=0)
     min_inlier_iou: float = Field(0.5, gt=0, le=1)
     onnx_threads: int = Field(0, ge=0)
+    blas_threads: int = Field(1, ge=0)
     warm_up: bool = True
     api_keys_file: Path | None = None
     log_format: Literal["json", "text"] = "json"

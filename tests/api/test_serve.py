@@ -10,8 +10,9 @@ from pathlib import Path
 
 import pytest
 import uvicorn
+from threadpoolctl import threadpool_info, threadpool_limits
 
-from service.api.serve import _Uvicorn
+from service.api.serve import _Uvicorn, limit_blas_threads
 from tests.fixtures.server import served
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -23,6 +24,19 @@ def test_a_signal_flips_readiness_before_uvicorn_stops() -> None:
     assert not server.should_exit
     server.handle_exit(signal.SIGTERM, None)
     assert calls == ["drain"] and server.should_exit
+
+
+def test_the_blas_of_numpy_and_of_scipy_are_held_to_the_setting() -> None:
+    default = max(i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas")
+    try:
+        blas = [i for i in limit_blas_threads(1) if i["user_api"] == "blas"]
+        assert len({i["filepath"] for i in blas}) >= 2  # numpy's and scipy's OpenBLAS
+        assert all(i["num_threads"] == 1 for i in blas)
+        assert all(i["num_threads"] == 1 for i in threadpool_info() if i["user_api"] == "blas")
+        assert all(i["num_threads"] == 1 for i in limit_blas_threads(0)  # 0: left as it is
+                   if i["user_api"] == "blas")
+    finally:
+        threadpool_limits(limits=default, user_api="blas")
 
 
 @pytest.mark.slow
