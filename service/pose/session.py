@@ -53,8 +53,9 @@ kernel), and it is answered only when:
   (where that refinement leaves doubt) a free 6-degree alignment that explains them better,
   turns the session's up away from the map's by more than the tolerance of the gravity
   prior (``prior_inconsistent``, :func:`_up_contradicted`);
-* no frame that the alignment leaves without an inlier localizes on its own
-  (``prior_inconsistent``: the tracker's pose of that frame contradicts its image).
+* no frame that the alignment leaves without an inlier localizes on its own elsewhere
+  than the alignment puts it (``prior_inconsistent``: the tracker's pose of that frame
+  contradicts its image; :func:`_tracker_contradicted`).
 
 The answer is refined once more with the tracker's drift (:func:`_drift_fit`,
 :func:`_refine_with_drift`): every earlier frame's session pose gets a small correction
@@ -138,6 +139,11 @@ RECENCY = 4.0
 #: frame, docs/conventions.md "AR sessions"), the spread per axis of a step of uniform length
 #: up to those in a random direction.
 DRIFT_STEP_M, DRIFT_STEP_DEG = 0.01 / 3, 0.5 / 3
+#: How far a frame posed alone may be from the answer's camera of that frame before its
+#: tracker pose is contradicted (:func:`_tracker_contradicted`): a gross error of one frame
+#: (10 cm, 5°, ``make bench-venue``'s) plus, per frame back from the last, the contract's
+#: drift (1 cm, 0.5°): (m, deg, m per frame, deg per frame).
+TRACKER_SLACK = (0.10, 5.0, 3 * DRIFT_STEP_M, 3 * DRIFT_STEP_DEG)
 #: Damped Gauss-Newton steps of :func:`_refine_with_drift` at most, on the Jacobian at the
 #: rigid fit's optimum (which the corrections move little).
 DRIFT_ITERATIONS = 4
@@ -413,8 +419,8 @@ def align_session(frames: list[SessionFrame], session_up: FloatArray | None = No
             location.radius_m:
         return SessionReport.failure(FailureReason.PRIOR_INCONSISTENT, report.num_hypotheses,
                                      report.log10_nfa)
-    if report.success and options.verify and _tracker_contradicted(frames, up_s, options,
-                                                                   rigid):
+    if report.success and options.verify and _tracker_contradicted(frames, data.reach, up_s,
+                                                                   options, report):
         return SessionReport.failure(FailureReason.PRIOR_INCONSISTENT, report.num_hypotheses,
                                      report.log10_nfa)
     if report.success and options.verify:
@@ -489,20 +495,34 @@ def _up_contradicted(data: _Frames, up_s: FloatArray, options: PoseOptions,
                                                            up_m)) > tolerance)
 
 
-def _tracker_contradicted(frames: list[SessionFrame], up_s: FloatArray | None,
-                          options: PoseOptions, report: SessionReport) -> bool:
+def _tracker_contradicted(frames: list[SessionFrame], reach: list[LocationPrior | None],
+                          up_s: FloatArray | None, options: PoseOptions,
+                          report: SessionReport) -> bool:
     """Whether a frame's own evidence places its camera where the tracker's pose does not.
 
-    A frame whose detections the alignment leaves all unmatched, but which localizes on its
-    own (significantly, with the session's gravity when there is one), has a tracker pose
-    the image contradicts: the session's relative poses are not to be trusted.
+    A frame whose detections the answer leaves all unmatched, but which localizes on its
+    own (significantly, with the session's gravity when there is one, within its ``reach``
+    of the location prior) farther from the answer's camera of that frame than
+    :data:`TRACKER_SLACK` allows, has a tracker pose the image contradicts: the session's
+    relative poses are not to be trusted. (A frame alone that agrees with the answer only
+    lost its matches to the drift: on 200 venue walks with ``session_up``, two right
+    answers were refused so.)
     """
-    for f, m in zip(frames, report.matches, strict=True):
+    assert report.map_from_session is not None
+    A = report.map_from_session
+    last = len(frames) - 1
+    for i, (f, m) in enumerate(zip(frames, report.matches, strict=True)):
         if f.problem.num_detections < 2 or (m >= 0).any():
             continue
         down = None if up_s is None else -(f.session_from_cam.R.T @ up_s)
-        alone = estimate_pose(f.problem, options, gravity=down)
-        if alone.success:
+        alone = estimate_pose(f.problem, options, gravity=down, location=reach[i])
+        if not alone.success or alone.cam_from_world is None:
+            continue
+        aligned = (A * f.session_from_cam).inverse()  # the answer's cam_from_map of frame i
+        slack_m, slack_deg = (TRACKER_SLACK[0] + (last - i) * TRACKER_SLACK[2],
+                              TRACKER_SLACK[1] + (last - i) * TRACKER_SLACK[3])
+        if np.linalg.norm(alone.cam_from_world.inverse().t - aligned.inverse().t) > slack_m \
+                or rotation_angle_deg(alone.cam_from_world.R, aligned.R) > slack_deg:
             return True
     return False
 

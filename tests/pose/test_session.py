@@ -319,6 +319,21 @@ def test_a_rival_whose_fit_is_singular_leaves_no_spread_and_raises_nothing() -> 
                                      FailureReason.AMBIGUOUS)
 
 
+def test_a_frame_that_lost_its_matches_to_the_drift_does_not_contradict_the_tracker() -> None:
+    """A venue walk with ``session_up`` (seed 0, walk 40; the tracker drifting 1 cm and 0.5°
+    a frame) whose rigid fit leaves its first frame, of two objects, unmatched: that frame
+    localizes alone where the answer puts it, which was taken for a tracker pose the image
+    contradicts (``prior_inconsistent``). The answer is right."""
+    venue = make_venue(np.random.default_rng(0))
+    rng = np.random.default_rng(1)
+    walk = [VenueWalk(venue, rng, 0.01, 0.5) for _ in range(41)][40]
+    report = align_session(walk.frames, walk.session_up, location=walk.location)
+    assert report.success and report.last_cam_from_map is not None, report.failure_reason
+    camera = report.last_cam_from_map.inverse()
+    assert np.linalg.norm(camera.t - walk.last_truth.t) < 0.05
+    assert rotation_angle_deg(camera.R, walk.last_truth.R) < 2.0
+
+
 def test_a_venue_walk_aligns_with_a_location_prior(venue_walks: list[VenueWalk]) -> None:
     """A thousand objects, ~40 of each label: frames of 1-2 objects align with a 5 m prior,
     each detection matched to its own instance; the last camera within 10 cm."""
