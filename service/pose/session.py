@@ -144,14 +144,14 @@ DRIFT_STEP_M, DRIFT_STEP_DEG = 0.01 / 3, 0.5 / 3
 #: (10 cm, 5°, ``make bench-venue``'s) plus, per frame back from the last, the contract's
 #: drift (1 cm, 0.5°): (m, deg, m per frame, deg per frame).
 TRACKER_SLACK = (0.10, 5.0, 3 * DRIFT_STEP_M, 3 * DRIFT_STEP_DEG)
-#: Damped Gauss-Newton steps of :func:`_refine_with_drift` at most, on the Jacobian at the
-#: rigid fit's optimum (which the corrections move little).
+#: Damped Gauss-Newton steps of :func:`_refine_with_drift` at most in each round, on that
+#: round's Jacobian.
 DRIFT_ITERATIONS = 4
 #: ... and stops once a step lowers the cost by less than this share.
 DRIFT_TOLERANCE = 1e-3
-#: :func:`_refine_with_drift` solves this many times, each with the ellipses' spread of the
-#: previous solution (the first: the rigid fit's, which the frames' drift inflates, so that
-#: the ellipses would pull the corrections too weakly).
+#: :func:`_refine_with_drift` solves this many times, each linearized where the previous
+#: one ended and with the ellipses' spread there (the first: the rigid fit's, which the
+#: frames' drift inflates, so that the ellipses would pull the corrections too weakly).
 SIGMA_ROUNDS = 3
 #: The label-blind check runs up to this many (detection, object) pairs over a session.
 MAX_BLIND_PAIRS = 300
@@ -1046,11 +1046,14 @@ def _refine_with_drift(data: _Frames, R0: FloatArray, t0: FloatArray,
     frames disagree by up to the drift of the window, which tilts a rigid alignment's yaw by
     degrees where the objects lie in few directions.
 
-    The Jacobian by forward differences, once, at the rigid optimum: a correction changes
-    only its frame's residuals, so one kernel call perturbs the same component of every
-    frame's correction at once (6 calls for all of them, the last frame's included). The
-    covariance: the inverse of JᵀJ, prior rows included, times the residuals' variance, the
-    alignment's block (a Gaussian posterior's).
+    The Jacobian by forward differences, at the start of each round (where the last one
+    ended): a correction changes only its frame's residuals, so one kernel call perturbs the
+    same component of every frame's correction at once (6 calls for all of them, the last
+    frame's included). (Linearized once, at the rigid optimum, the fit stopped short of the
+    optimum: on a venue walk, started there it answered 5.7 cm off, started at the truth
+    1.2 cm, with the same matches; relinearized, both 1.8 cm.) The covariance: the inverse
+    of JᵀJ, prior rows included, times the residuals' variance, the alignment's block (a
+    Gaussian posterior's), at the last round's linearization.
     """
     rows = _Rows.of(data, matches)
     F = len(data.frames)
@@ -1058,56 +1061,66 @@ def _refine_with_drift(data: _Frames, R0: FloatArray, t0: FloatArray,
         return _Drift(*_refine(data, R0, t0, matches, axis), np.zeros((F, 6)))
     na = 4 if axis is not None else 6
     ones = np.ones(len(rows.frame))
-    # The rigid optimum's residuals, and their forward differences in the alignment
-    R, t = _params_to_alignment(np.vstack([np.zeros(na), JACOBIAN_STEP * np.eye(na)]), R0, t0,
-                                axis)
-    out = rows.residuals(R, t, ones)
-    rigid, m = out[0], out.shape[1]
-    sigma = _point_sigma(float(rigid @ rigid), m, na)
     basis, unit_prior = _drift_parameters(rows.S_t, None if axis is None else R0.T @ axis)
     nc = basis.shape[1]
-    prior = sigma * unit_prior
-
-    # The Jacobian, once, at the rigid optimum (the corrections are small, the residuals
-    # near linear in them): the k-th component of every frame's correction at once.
-    per_frame = np.zeros((m, 6 * F))
     column = 6 * np.repeat(rows.frame, BOUNDARY_POINTS)
     hats = [_skew(axis_k) for axis_k in np.eye(3)]
-    for k in range(6):
-        S_R, S_t = rows.S_R.copy(), rows.S_t.copy()
-        if k < 3:  # a turn of JACOBIAN_STEP about session axis k, to first order
-            S_R += JACOBIAN_STEP * hats[k] @ rows.S_R
-        else:
-            S_t[:, k - 3] += JACOBIAN_STEP
-        rk = rows.residuals(R[:1], t[:1], ones, S_R, S_t)[0]
-        per_frame[np.arange(m), column + k] = (rk - rigid) / JACOBIAN_STEP
-    jac = np.zeros((m + len(prior), na + nc))
-    jac[:m, :na] = ((out[1:] - rigid) / JACOBIAN_STEP).T
-    jac[:m, na:] = per_frame @ basis
-    jac[m:, na:] = prior
-    JtJ = jac.T @ jac
+
+    def poses(x: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """The frames' corrected session poses (F, 3, 3), (F, 3) at parameters x."""
+        c = (basis @ x[na:]).reshape(F, 6)
+        return _rotations(c[:, :3]) @ rows.S_R, rows.S_t + c[:, 3:]
+
+    def ellipses(x: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """The ellipses' residuals (m,) at x, and their Jacobian (m, na + nc) there.
+
+        Forward differences: the alignment's parameters in one kernel call, and the k-th
+        component of every frame's correction at once in one call each (a correction
+        changes only its frame's residuals), turned about the corrected pose (to first
+        order in the correction, which stays small).
+        """
+        S_R, S_t = poses(x)
+        A_R, A_t = _params_to_alignment(x[:na] + np.vstack([np.zeros(na), JACOBIAN_STEP *
+                                                            np.eye(na)]), R0, t0, axis)
+        out = rows.residuals(A_R, A_t, ones, S_R, S_t)
+        r, m = out[0], out.shape[1]
+        per_frame = np.zeros((m, 6 * F))
+        for k in range(6):
+            R_k, t_k = S_R.copy(), S_t.copy()
+            if k < 3:  # a turn of JACOBIAN_STEP about session axis k
+                R_k += JACOBIAN_STEP * hats[k] @ S_R
+            else:
+                t_k[:, k - 3] += JACOBIAN_STEP
+            rk = rows.residuals(A_R[:1], A_t[:1], ones, R_k, t_k)[0]
+            per_frame[np.arange(m), column + k] = (rk - r) / JACOBIAN_STEP
+        return r, np.hstack([((out[1:] - r) / JACOBIAN_STEP).T, per_frame @ basis])
 
     def residuals(x: FloatArray) -> FloatArray:
         """Residuals at parameters x: the ellipses' (m,), then the prior rows."""
-        c = (basis @ x[na:]).reshape(F, 6)
-        S_R = _rotations(c[:, :3]) @ rows.S_R
-        S_t = rows.S_t + c[:, 3:]
+        S_R, S_t = poses(x)
         A_R, A_t = _params_to_alignment(x[None, :na], R0, t0, axis)
         return np.concatenate([rows.residuals(A_R, A_t, ones, S_R, S_t)[0], prior @ x[na:]])
 
-    x, r = np.zeros(na + nc), np.concatenate([rigid, np.zeros(len(prior))])
+    x = np.zeros(na + nc)
+    r_e, J_e = ellipses(x)
+    m = len(r_e)
+    sigma = _point_sigma(float(r_e @ r_e), m, na)  # the rigid fit's spread, to start
+    prior = sigma * unit_prior
     for round_ in range(SIGMA_ROUNDS):
+        if round_:  # linearized again where the last round ended
+            r_e, J_e = ellipses(x)
+        jac = np.vstack([J_e, np.hstack([np.zeros((len(prior), na)), prior])])
+        JtJ = jac.T @ jac
         if round_:  # the ellipses' spread again, at the fit with drift, over the degrees
             # of freedom its parameters leave them (m minus the hat matrix's trace)
             if np.linalg.cond(JtJ) >= 1e12:
                 break  # parameters the ellipses do not fix: no spread (below), no rounds
-            used = float(np.trace(np.linalg.solve(JtJ, jac[:m].T @ jac[:m])))
-            sigma = _point_sigma(float(r[:m] @ r[:m]), m, used)
+            used = float(np.trace(np.linalg.solve(JtJ, J_e.T @ J_e)))
+            sigma = _point_sigma(float(r_e @ r_e), m, used)
             prior = sigma * unit_prior
             jac[m:, na:] = prior
             JtJ = jac.T @ jac
-            r = np.concatenate([r[:m], prior @ x[na:]])
-        x, r = _damped_steps(jac, JtJ, x, r, residuals)
+        x, _ = _damped_steps(jac, JtJ, x, np.concatenate([r_e, prior @ x[na:]]), residuals)
     R, t = (v[0] for v in _params_to_alignment(x[:na], R0, t0, axis))
     corrections = (basis @ x[na:]).reshape(F, 6)
     if np.linalg.cond(JtJ) >= 1e12:

@@ -30,6 +30,8 @@ from service.pose.session import (
     _exact,
     _Frames,
     _grown,
+    _refine,
+    _refine_with_drift,
     _richest,
     align_session,
 )
@@ -332,6 +334,31 @@ def test_a_frame_that_lost_its_matches_to_the_drift_does_not_contradict_the_trac
     camera = report.last_cam_from_map.inverse()
     assert np.linalg.norm(camera.t - walk.last_truth.t) < 0.05
     assert rotation_angle_deg(camera.R, walk.last_truth.R) < 2.0
+
+
+def test_the_drift_fit_ends_where_it_ends_whatever_its_start() -> None:
+    """A venue walk with ``session_up`` (seed 0, walk 98), every detection matched to its
+    true object: the fit with the tracker's drift started at the true alignment and at the
+    rigid fit's optimum answers the same last camera (linearized once, at its start, it
+    answered 1.2 cm and 5.7 cm off)."""
+    venue = make_venue(np.random.default_rng(0))
+    rng = np.random.default_rng(1)
+    walk = [VenueWalk(venue, rng, 0.01, 0.5) for _ in range(99)][98]
+    data = _Frames.of(walk.frames, walk.location)
+    matches = [np.array([int(np.flatnonzero(index == o)[0]) for o in objects])
+               for index, objects in zip(data.objects, walk.objects, strict=True)]
+    up = data.frames[0].problem.up
+    truth = walk.map_from_session
+    rigid_R, rigid_t, _ = _refine(data, truth.R, truth.t, matches, up)
+    cameras = []
+    for R0, t0 in ((truth.R, truth.t), (rigid_R, rigid_t)):
+        fit = _refine_with_drift(data, R0, t0, matches, up)
+        R_cm, t_cm = (v[0] for v in data.drifted(fit.corrections).cameras(
+            fit.R[None], fit.t[None], len(data.frames) - 1))
+        cameras.append(Rigid3(R_cm, t_cm).inverse())
+    assert np.linalg.norm(cameras[0].t - cameras[1].t) < 0.002
+    assert rotation_angle_deg(cameras[0].R, cameras[1].R) < 0.05
+    assert np.linalg.norm(cameras[0].t - walk.last_truth.t) < 0.05
 
 
 def test_a_venue_walk_aligns_with_a_location_prior(venue_walks: list[VenueWalk]) -> None:
