@@ -288,7 +288,7 @@ def run_venue(n: int, seed: int) -> list[dict[str, Any]]:
     rows = []
     for case in ("genuine", "mirrored left-right"):
         for up in (True, False):
-            verdicts, errors, times, ratios = [], [], [], []
+            verdicts, errors, times, eight, ratios = [], [], [], [], []
             for w in walks:
                 frames = w.frames if case == "genuine" else [
                     SessionFrame(mirrored_problem(f.problem), f.session_from_cam)
@@ -297,6 +297,8 @@ def run_venue(n: int, seed: int) -> list[dict[str, Any]]:
                 report = align_session(frames, w.session_up if up else None,
                                        location=w.location)
                 times.append(time.perf_counter() - start)
+                if len(frames) == 8:
+                    eight.append(times[-1])
                 verdict, error = _verdict(report, w)
                 verdicts.append(verdict)
                 if verdict in ("right", "wrong", "gross"):
@@ -309,6 +311,7 @@ def run_venue(n: int, seed: int) -> list[dict[str, Any]]:
                    **_shares(verdicts),
                    "median_error_cm": 100 * statistics.median(errors) if errors else None,
                    "median_ms": 1e3 * statistics.median(times),
+                   "median_ms_8_frames": 1e3 * statistics.median(eight) if eight else None,
                    "median_error_over_std": statistics.median(ratios) if ratios else None}
             if case == "genuine":
                 row.update(_by_limits([(align_session(w.frames, w.session_up if up else None,
