@@ -43,7 +43,8 @@ kernel), and it is answered only when:
 * every frame's camera is plausible (in front of its inliers, outside every ellipsoid, above
   the map's floor, below its ceiling);
 * no distinct alignment explains the detections nearly as well (``ambiguous``, with the
-  single-frame ``ambiguity_ratio``);
+  single-frame ``ambiguity_ratio``; a rival refined onto the answer's neighbourhood that
+  explains more detections and misfits less becomes the answer, :func:`_rival`);
 * the same search with every label ignored finds no other assignment that fits clearly
   better (``labels_inconsistent``; without ``session_up`` only for answers of at most
   :data:`FREE_BLIND_INLIERS` inliers), and the frames flipped left-right do not fit clearly
@@ -1329,9 +1330,14 @@ def _aligned(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
     fit, answer, ma, ia = _Drift(R1, t1, cov, np.zeros((len(data.frames), 6))), data, m1, i1
     if drift:
         fit, answer, ma, ia = _drift_fit(data, R1, t1, m1, axis, options)
-    if options.verify and _rival(data, R[top], t[top], score, fit.R, fit.t, ma, ia, axis,
-                                 options, drift):
-        return failed(FailureReason.AMBIGUOUS, H, nfa)
+    if options.verify:
+        rivals = _rival(data, R[top], t[top], score, fit.R, fit.t, ma, ia, axis, options, drift)
+        if rivals.better is not None:  # the same alignment, explaining more: the answer
+            fit, answer, ma, ia = rivals.better
+            rivals = _rival(data, R[top], t[top], score, fit.R, fit.t, ma, ia, axis, options,
+                            drift)
+        if rivals.ambiguous:
+            return failed(FailureReason.AMBIGUOUS, H, nfa)
     pos_std, rot_std = _spread(answer, fit, axis)
     R_cm, t_cm = (v[0] for v in answer.cameras(fit.R[None], fit.t[None],
                                                len(data.frames) - 1))
@@ -1442,18 +1448,23 @@ def _grown(data: _Frames, fit: _Drift, drifted: _Frames, matches: list[IntArray]
     """
     _, loose, _ = _exact(drifted, fit.R[None], fit.t[None], GROW_IOU)
     start = [np.where(m >= 0, m, g[0]) for m, g in zip(matches, loose, strict=True)]
-    count = _inliers(matches)
-    if _inliers(start) == count:
+    if _inliers(start) == _inliers(matches):
         return None
     R, t, _ = _refine(data, fit.R, fit.t, start, axis)
     other = _refine_with_drift(data, R, t, start, axis)
     frames = data.drifted(other.corrections)
     _, again, scores = _exact(frames, other.R[None], other.t[None], options.min_inlier_iou)
     new, new_ious = [m[0] for m in again], [v[0] for v in scores]
-    if _inliers(new) > count and \
-            _misfit(new_ious, ious) < _misfit(ious, new_ious):
+    if _explains_more(new, new_ious, matches, ious):
         return other, frames, new, new_ious
     return None
+
+
+def _explains_more(matches: list[IntArray], ious: list[FloatArray], other: list[IntArray],
+                   other_ious: list[FloatArray]) -> bool:
+    """Whether a fit has more inliers than another and misfits less (:func:`_misfit`)."""
+    return _inliers(matches) > _inliers(other) and \
+        _misfit(ious, other_ious) < _misfit(other_ious, ious)
 
 
 def _misfit(ious: list[FloatArray], other: list[FloatArray]) -> float:
@@ -1465,9 +1476,24 @@ def _misfit(ious: list[FloatArray], other: list[FloatArray]) -> float:
     return total
 
 
+@dataclass(frozen=True, eq=False)
+class _Rivals:
+    """What :func:`_rival` found.
+
+    Attributes:
+        ambiguous: a distinct alignment misfits about as little as the winner.
+        better: a rival fitted with the drift onto the winner's neighbourhood that explains
+            more than the winner (:func:`_explains_more`), as :func:`_drift_fit` returns it;
+            None if none.
+    """
+
+    ambiguous: bool
+    better: tuple[_Drift, _Frames, list[IntArray], list[FloatArray]] | None = None
+
+
 def _rival(data: _Frames, R: FloatArray, t: FloatArray, score: FloatArray, R1: FloatArray,
            t1: FloatArray, m1: list[IntArray], i1: list[FloatArray], axis: FloatArray | None,
-           options: PoseOptions, drift: bool = False) -> bool:
+           options: PoseOptions, drift: bool = False) -> _Rivals:
     """Whether a distinct alignment, refined, misfits about as little as the winner.
 
     ``drift``: the winner's fit (``m1``, ``i1``) is :func:`_drift_fit`'s, and so is each
@@ -1475,7 +1501,10 @@ def _rival(data: _Frames, R: FloatArray, t: FloatArray, score: FloatArray, R1: F
     early frames to whichever alignment leans toward them, and two such alignments a
     decimetre apart then misfit alike. A rival whose rigid fit lands on the winner is not
     fitted with the drift (on 300 sessions without up, all 588 such rivals' drift fits
-    landed there too).
+    landed there too). A rival whose drift fit lands within :data:`DISTINCT_M` and
+    :data:`DISTINCT_DEG` of the winner is the same alignment; when it explains more, it is
+    returned as ``better`` (a venue walk's winner left a detection of its oldest frame
+    unmatched 6.5 cm off; a rival 4 cm from it matched all five).
     """
     last = data.frames[-1].session_from_cam
     centre = R1 @ last.t + t1
@@ -1486,9 +1515,9 @@ def _rival(data: _Frames, R: FloatArray, t: FloatArray, score: FloatArray, R1: F
 
     near_m, near_deg = (NEIGHBOUR_M, NEIGHBOUR_DEG) if axis is not None else (DISTINCT_M,
                                                                               DISTINCT_DEG)
-    order = np.argsort(-score)
+    better = None
     tried = 0
-    for h in order:
+    for h in np.argsort(-score):
         if score[h] <= 0 or tried >= 3:
             break
         if (np.linalg.norm(R[h] @ last.t + t[h] - centre) < near_m
@@ -1503,14 +1532,16 @@ def _rival(data: _Frames, R: FloatArray, t: FloatArray, score: FloatArray, R1: F
         if same_as_winner(R2, t2):
             continue  # the winner's basin (its drift fit would land there too)
         if drift:
-            fit, _, _, i2 = _drift_fit(data, R2, t2, m2, axis, options)
-            R2, t2 = fit.R, fit.t
+            drifted = _drift_fit(data, R2, t2, m2, axis, options)
+            (R2, t2), i2 = (drifted[0].R, drifted[0].t), drifted[3]
             if same_as_winner(R2, t2):
+                if better is None and _explains_more(drifted[2], i2, m1, i1):
+                    better = drifted
                 continue
         n = sum(int(((a > 0) | (b > 0)).sum()) for a, b in zip(i1, i2, strict=True))
         if _misfit(i2, i1) <= options.ambiguity_ratio * _misfit(i1, i2) + 0.01 * n:
-            return True
-    return False
+            return _Rivals(True, better)
+    return _Rivals(False, better)
 
 
 def _spread(data: _Frames, fit: _Drift, axis: FloatArray | None

@@ -336,6 +336,21 @@ def test_a_frame_that_lost_its_matches_to_the_drift_does_not_contradict_the_trac
     assert rotation_angle_deg(camera.R, walk.last_truth.R) < 2.0
 
 
+def test_a_neighbour_of_the_answer_that_explains_more_becomes_the_answer() -> None:
+    """A venue walk with ``session_up`` (seed 0, walk 50): the refined winner leaves one
+    detection of its oldest frame unmatched and sits 6.5 cm off; a rival refined to within
+    4 cm of it matches all five detections and misfits less. That rival is the answer."""
+    venue = make_venue(np.random.default_rng(0))
+    rng = np.random.default_rng(1)
+    walk = [VenueWalk(venue, rng, 0.01, 0.5) for _ in range(51)][50]
+    report = align_session(walk.frames, walk.session_up, location=walk.location)
+    assert report.success and report.last_cam_from_map is not None, report.failure_reason
+    assert report.num_inliers == 5
+    camera = report.last_cam_from_map.inverse()
+    assert np.linalg.norm(camera.t - walk.last_truth.t) < 0.05
+    assert rotation_angle_deg(camera.R, walk.last_truth.R) < 2.0
+
+
 def test_the_drift_fit_ends_where_it_ends_whatever_its_start() -> None:
     """A venue walk with ``session_up`` (seed 0, walk 98), every detection matched to its
     true object: the fit with the tracker's drift started at the true alignment and at the
