@@ -64,7 +64,7 @@ class Settings(BaseSettings):
         blas_threads: threads of the BLAS (OpenBLAS) behind numpy and scipy; 0 keeps the
             library's default (one per CPU). The pose stage's matrices are small (tens of
             rows): with the other CPU busy, as under load, a second BLAS thread only waits
-            for it (``make bench-session``'s contended column).
+            for it (``make bench-session``, "Time with the other CPUs busy").
         warm_up: run every model once before reporting ready.
         watch: reload whenever a map, a model or the keys file changes (also on SIGHUP).
         log_format: ``json`` (one object per line, an access line per request) or ``text``.

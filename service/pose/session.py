@@ -143,8 +143,8 @@ DRIFT_STEP_M, DRIFT_STEP_DEG = 0.01 / 3, 0.5 / 3
 #: How far a frame posed alone may be from the answer's camera of that frame before its
 #: tracker pose is contradicted (:func:`_tracker_contradicted`): a gross error of one frame
 #: (10 cm, 5°, ``make bench-venue``'s) plus, per frame back from the last, the contract's
-#: drift (1 cm, 0.5°): (m, deg, m per frame, deg per frame).
-TRACKER_SLACK = (0.10, 5.0, 3 * DRIFT_STEP_M, 3 * DRIFT_STEP_DEG)
+#: drift (1 cm and 0.5°: three times :data:`DRIFT_STEP_M`, :data:`DRIFT_STEP_DEG`).
+TRACKER_SLACK_M, TRACKER_SLACK_DEG = 0.10, 5.0
 #: Damped Gauss-Newton steps of :func:`_refine_with_drift` at most in each round, on that
 #: round's Jacobian.
 DRIFT_ITERATIONS = 4
@@ -504,7 +504,8 @@ def _tracker_contradicted(frames: list[SessionFrame], reach: list[LocationPrior 
     A frame whose detections the answer leaves all unmatched, but which localizes on its
     own (significantly, with the session's gravity when there is one, within its ``reach``
     of the location prior) farther from the answer's camera of that frame than
-    :data:`TRACKER_SLACK` allows, has a tracker pose the image contradicts: the session's
+    :data:`TRACKER_SLACK_M` and :data:`TRACKER_SLACK_DEG` allow (plus the contract's drift
+    per frame back from the last), has a tracker pose the image contradicts: the session's
     relative poses are not to be trusted. (A frame alone that agrees with the answer only
     lost its matches to the drift: on 200 venue walks with ``session_up``, two right
     answers were refused so.)
@@ -519,11 +520,12 @@ def _tracker_contradicted(frames: list[SessionFrame], reach: list[LocationPrior 
         alone = estimate_pose(f.problem, options, gravity=down, location=reach[i])
         if not alone.success or alone.cam_from_world is None:
             continue
-        aligned = (A * f.session_from_cam).inverse()  # the answer's cam_from_map of frame i
-        slack_m, slack_deg = (TRACKER_SLACK[0] + (last - i) * TRACKER_SLACK[2],
-                              TRACKER_SLACK[1] + (last - i) * TRACKER_SLACK[3])
-        if np.linalg.norm(alone.cam_from_world.inverse().t - aligned.inverse().t) > slack_m \
-                or rotation_angle_deg(alone.cam_from_world.R, aligned.R) > slack_deg:
+        aligned = A * f.session_from_cam  # the answer's map_from_cam of frame i
+        found = alone.cam_from_world.inverse()
+        back = last - i
+        if np.linalg.norm(found.t - aligned.t) > TRACKER_SLACK_M + back * 3 * DRIFT_STEP_M \
+                or rotation_angle_deg(found.R, aligned.R) > \
+                TRACKER_SLACK_DEG + back * 3 * DRIFT_STEP_DEG:
             return True
     return False
 
@@ -1533,9 +1535,9 @@ def _rival(data: _Frames, R: FloatArray, t: FloatArray, score: FloatArray, R1: F
             continue  # the winner's basin (its drift fit would land there too)
         if drift:
             drifted = _drift_fit(data, R2, t2, m2, axis, options)
-            (R2, t2), i2 = (drifted[0].R, drifted[0].t), drifted[3]
-            if same_as_winner(R2, t2):
-                if better is None and _explains_more(drifted[2], i2, m1, i1):
+            fit, _, m2, i2 = drifted
+            if same_as_winner(fit.R, fit.t):
+                if better is None and _explains_more(m2, i2, m1, i1):
                     better = drifted
                 continue
         n = sum(int(((a > 0) | (b > 0)).sum()) for a, b in zip(i1, i2, strict=True))
