@@ -353,6 +353,21 @@ class _Frames:
                 np.ascontiguousarray([f.session_from_cam.t for f in self.frames], float),
                 np.ascontiguousarray([f.problem.K for f in self.frames], float))
 
+    @functools.cached_property
+    def boundary(self) -> list[tuple[FloatArray, IntArray]]:
+        """Per frame, the candidate pairs' boundary points and where each pair's are.
+
+        Points (P_i, T, 2) of each pair's ellipse (:data:`BOUNDARY_POINTS`), and the row
+        (D_i, M_i) of each (detection, ellipsoid) pair among them, -1 for a non-candidate.
+        """
+        angles = np.linspace(0.0, 2 * np.pi, BOUNDARY_POINTS, endpoint=False)
+        out = []
+        for f, pairs in zip(self.frames, self.pairs, strict=True):
+            row = -np.ones((f.problem.num_detections, len(f.problem.ellipsoids)), np.int64)
+            row[pairs[:, 0], pairs[:, 1]] = np.arange(len(pairs))
+            out.append((f.problem.pair_ellipse(pairs).points(angles), row))
+        return out
+
     def in_map(self, matches: list[IntArray]) -> list[IntArray]:
         """Per-frame matches (indices of the frames' problems) as indices of the map."""
         return [np.where(m >= 0, index[np.maximum(m, 0)], -1)
@@ -917,16 +932,18 @@ class _Rows:
     @classmethod
     def of(cls, data: _Frames, matches: list[IntArray]) -> _Rows | None:
         """The rows of every frame's inliers (``matches`` >= 0); None when there are none."""
-        angles = np.linspace(0.0, 2 * np.pi, BOUNDARY_POINTS, endpoint=False)
         parts: dict[str, list[FloatArray]] = {k: [] for k in
                                               ("points", "centers", "duals", "frames")}
         frame = []
-        for i, (f, sc, m) in enumerate(zip(data.frames, data.scorers, matches, strict=True)):
+        for i, (sc, m, (points, row)) in enumerate(zip(data.scorers, matches, data.boundary,
+                                                        strict=True)):
             inl = np.flatnonzero(m >= 0)
             if len(inl):
                 obj = m[inl]
-                parts["points"].append(f.problem.pair_ellipse(np.stack([inl, obj], 1)
-                                                              ).points(angles))
+                rows = row[inl, obj]
+                if (rows < 0).any():
+                    raise ValueError("matches: a pair that is not a candidate")
+                parts["points"].append(points[rows])
                 for name in ("centers", "duals", "frames"):
                     parts[name].append(getattr(sc, name)[obj])
                 frame.append(np.full(len(inl), i, np.int64))
