@@ -775,16 +775,20 @@ def _two_pair_alignments(data: _Frames, up_s: FloatArray, jitter: FloatArray
     """
     q = _session_centres(data, up_s)
     up_m = data.frames[0].problem.up / np.linalg.norm(data.frames[0].problem.up)
-    a, b = np.nonzero(q.distinct())
     turn = _up_rotation(up_s, up_m)  # the session's axes turned so that its up is the map's
-    v_m = q.centre_map[a] - q.centre_map[b]
-    v_s = (q.centre_session[a] - q.centre_session[b]) @ turn.T
-    z_m, z_s = v_m @ up_m, v_s @ up_m
-    h_m, h_s = v_m - z_m[:, None] * up_m, v_s - z_s[:, None] * up_m
+    c_m, c_s = q.centre_map, q.centre_session @ turn.T  # (Q, 3) each, up along up_m
+    z_m, z_s = c_m @ up_m, c_s @ up_m
+    depth = q.depth
+    # Heights first, as (Q, Q) scalars: most pairs of a venue's objects fail there.
+    rise = z_m - z_s
+    height_ok = np.abs(rise[:, None] - rise[None, :]) <= \
+        OFFSET_SLACK_M + OFFSET_SLACK_SHARE * (depth[:, None] + depth[None, :])
+    a, b = np.nonzero(height_ok & q.distinct())
+    h_m = (c_m[a] - c_m[b]) - (z_m[a] - z_m[b])[:, None] * up_m  # horizontal offsets
+    h_s = (c_s[a] - c_s[b]) - (z_s[a] - z_s[b])[:, None] * up_m
     n_m, n_s = np.linalg.norm(h_m, axis=1), np.linalg.norm(h_s, axis=1)
-    slack = OFFSET_SLACK_M + OFFSET_SLACK_SHARE * (q.depth[a] + q.depth[b])
-    ok = (np.abs(z_m - z_s) <= slack) & (np.abs(n_m - n_s) <= slack) & (n_m > 1e-3) & \
-        (n_s > 1e-3)
+    slack = OFFSET_SLACK_M + OFFSET_SLACK_SHARE * (depth[a] + depth[b])
+    ok = (np.abs(n_m - n_s) <= slack) & (n_m > 1e-3) & (n_s > 1e-3)
     a, h_m, h_s = a[ok], h_m[ok], h_s[ok]
     yaw = np.arctan2(np.cross(h_s, h_m) @ up_m, np.sum(h_s * h_m, axis=1))
     yaw = (yaw[:, None] + jitter).ravel()
