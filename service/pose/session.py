@@ -1354,11 +1354,13 @@ def _aligned(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
     if drift:
         fit, answer, ma, ia = _drift_fit(data, R1, t1, m1, axis, options)
     if options.verify:
-        rivals = _rival(data, R[top], t[top], score, fit.R, fit.t, ma, ia, axis, options, drift)
+        rigid = (R1, t1)
+        rivals = _rival(data, R[top], t[top], score, [(fit.R, fit.t), rigid], ma, ia, axis,
+                        options, drift)
         if rivals.better is not None:  # the same alignment, explaining more: the answer
             fit, answer, ma, ia = rivals.better
-            rivals = _rival(data, R[top], t[top], score, fit.R, fit.t, ma, ia, axis, options,
-                            drift)
+            rivals = _rival(data, R[top], t[top], score, [(fit.R, fit.t), rigid], ma, ia, axis,
+                            options, drift)
         if rivals.ambiguous:
             return failed(FailureReason.AMBIGUOUS, H, nfa)
     pos_std, rot_std = _spread(answer, fit, axis)
@@ -1514,10 +1516,15 @@ class _Rivals:
     better: tuple[_Drift, _Frames, list[IntArray], list[FloatArray]] | None = None
 
 
-def _rival(data: _Frames, R: FloatArray, t: FloatArray, score: FloatArray, R1: FloatArray,
-           t1: FloatArray, m1: list[IntArray], i1: list[FloatArray], axis: FloatArray | None,
-           options: PoseOptions, drift: bool = False) -> _Rivals:
+def _rival(data: _Frames, R: FloatArray, t: FloatArray, score: FloatArray,
+           winner: list[tuple[FloatArray, FloatArray]], m1: list[IntArray],
+           i1: list[FloatArray], axis: FloatArray | None, options: PoseOptions,
+           drift: bool = False) -> _Rivals:
     """Whether a distinct alignment, refined, misfits about as little as the winner.
+
+    ``winner``: the answer's alignment (R (3, 3), t (3,)), then its other fits (the rigid
+    one, before the drift): hypotheses near any of them are the winner's basin, not
+    rivals, and so is a rival whose rigid fit lands on one.
 
     ``drift``: the winner's fit (``m1``, ``i1``) is :func:`_drift_fit`'s, and so is each
     rival's: rigid fits of a session whose tracker drifted leave a few detections of the
@@ -1525,16 +1532,19 @@ def _rival(data: _Frames, R: FloatArray, t: FloatArray, score: FloatArray, R1: F
     decimetre apart then misfit alike. A rival whose rigid fit lands on the winner is not
     fitted with the drift (on 300 sessions without up, all 588 such rivals' drift fits
     landed there too). A rival whose drift fit lands within :data:`DISTINCT_M` and
-    :data:`DISTINCT_DEG` of the winner is the same alignment; when it explains more, it is
+    :data:`DISTINCT_DEG` of the answer is the same alignment; when it explains more, it is
     returned as ``better`` (a venue walk's winner left a detection of its oldest frame
     unmatched 6.5 cm off; a rival 4 cm from it matched all five).
     """
     last = data.frames[-1].session_from_cam
-    centre = R1 @ last.t + t1
+    centres = [(Rw, Rw @ last.t + tw) for Rw, tw in winner]
 
-    def same_as_winner(R2: FloatArray, t2: FloatArray) -> bool:
-        return bool(np.linalg.norm(R2 @ last.t + t2 - centre) < DISTINCT_M
-                    and rotation_angle_deg(R2, R1) < DISTINCT_DEG)
+    def near(R2: FloatArray, t2: FloatArray, metres: float, degrees: float,
+             of: list[tuple[FloatArray, FloatArray]]) -> bool:
+        """Whether the alignment's last camera is within the radii of one of ``of``."""
+        c = R2 @ last.t + t2
+        return any(np.linalg.norm(c - cw) < metres and rotation_angle_deg(R2, Rw) < degrees
+                   for Rw, cw in of)
 
     near_m, near_deg = (NEIGHBOUR_M, NEIGHBOUR_DEG) if axis is not None else (DISTINCT_M,
                                                                               DISTINCT_DEG)
@@ -1543,8 +1553,7 @@ def _rival(data: _Frames, R: FloatArray, t: FloatArray, score: FloatArray, R1: F
     for h in np.argsort(-score):
         if score[h] <= 0 or tried >= 3:
             break
-        if (np.linalg.norm(R[h] @ last.t + t[h] - centre) < near_m
-                and rotation_angle_deg(R[h], R1) < near_deg):
+        if near(R[h], t[h], near_m, near_deg, centres):
             continue
         tried += 1
         _, matches, _ = _exact(data, R[h][None], t[h][None], options.min_inlier_iou)
@@ -1552,12 +1561,12 @@ def _rival(data: _Frames, R: FloatArray, t: FloatArray, score: FloatArray, R1: F
         if fitted is None:
             continue
         R2, t2, m2, i2, _ = fitted
-        if same_as_winner(R2, t2):
+        if near(R2, t2, DISTINCT_M, DISTINCT_DEG, centres):
             continue  # the winner's basin (its drift fit would land there too)
         if drift:
             drifted = _drift_fit(data, R2, t2, m2, axis, options)
             fit, _, m2, i2 = drifted
-            if same_as_winner(fit.R, fit.t):
+            if near(fit.R, fit.t, DISTINCT_M, DISTINCT_DEG, centres[:1]):
                 if better is None and _explains_more(m2, i2, m1, i1):
                     better = drifted
                 continue
