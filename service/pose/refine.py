@@ -25,7 +25,8 @@ from service.geometry.distance import level_set_points_kernel
 from service.geometry.jit import inline_kernel, kernel
 from service.geometry.small import project_dual_quadric
 from service.geometry.types import FloatArray
-from service.pose.types import PoseCovariance
+from service.pose.scoring import session_residuals
+from service.pose.types import IntArray, PoseCovariance
 
 #: Residual given to an ellipsoid whose projection is not an ellipse under a trial pose.
 INVALID_RESIDUAL = 10.0
@@ -413,3 +414,91 @@ def pose_covariance(K: FloatArray, duals: FloatArray, observed: FloatArray, R: F
     rotation = (cov[3:, 3:] if not fix_rotation
                 else held_rotation_sigma ** 2 * np.eye(3))
     return PoseCovariance(position, rotation, float(np.sqrt(sigma2)))
+
+
+# ----------------------------------------------------------------- the session's rigid fit
+@inline_kernel
+def _session_alignment(x: FloatArray, R0: FloatArray, t0: FloatArray, axis: FloatArray,
+                       R: FloatArray, t: FloatArray) -> None:
+    """``map_from_session`` (R (3, 3), t (3,)), written, of parameters x applied to (R0, t0).
+
+    x (4,) is a yaw about ``axis`` then a shift (m); x (6,) a rotation vector then a shift
+    (as :func:`service.pose.session._params_to_alignment`).
+    """
+    if x.shape[0] == 4:
+        W = rodrigues(x[0] * axis[0], x[0] * axis[1], x[0] * axis[2])
+        shift = 1
+    else:
+        W = rodrigues(x[0], x[1], x[2])
+        shift = 3
+    for i in range(3):
+        for j in range(3):
+            R[i, j] = W[3 * i] * R0[0, j] + W[3 * i + 1] * R0[1, j] + W[3 * i + 2] * R0[2, j]
+        t[i] = t0[i] + x[shift + i]
+
+
+@kernel
+def session_levenberg_marquardt(n: int, R0: FloatArray, t0: FloatArray, axis: FloatArray,
+                                row_frame: IntArray, S_R: FloatArray, S_t: FloatArray,
+                                K: FloatArray, centers: FloatArray, duals: FloatArray,
+                                frames: FloatArray, points: FloatArray, weight: FloatArray,
+                                max_iterations: int, ftol: float, xtol: float, step: float
+                                ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Minimize ``|r(x)|²`` over the alignment's parameters x (n = 4 or 6,) from 0.
+
+    ``r`` is :func:`~service.pose.scoring.session_residuals` at the alignment
+    :func:`_session_alignment` gives (about ``axis`` when n = 4), the other arguments
+    theirs. Levenberg–Marquardt with Marquardt's diagonal scaling (damping divided by 3
+    after a step that lowers the cost, times 4 after one that does not, 10 tries), the
+    Jacobian by forward differences of ``step``; it stops after ``max_iterations``, or once
+    a step lowers the cost by less than ``ftol`` (relative) or moves no parameter by more
+    than ``xtol``. Returns x, the residuals there (m,) and the last Jacobian (m, n), at
+    most one step from x.
+    """
+    R, t = np.empty((n + 1, 3, 3)), np.empty((n + 1, 3))
+    x, xk = np.zeros(n), np.zeros(n)
+
+    def at(xs: FloatArray) -> FloatArray:
+        _session_alignment(xs, R0, t0, axis, R[0], t[0])
+        out: FloatArray = session_residuals(R[:1], t[:1], row_frame, S_R, S_t, K, centers,
+                                            duals, frames, points, weight)[0]
+        return out
+
+    r = at(x)
+    m = r.shape[0]
+    J = np.empty((m, n))
+    lam = 1e-3
+    for _ in range(max_iterations):
+        for k in range(n):
+            xk[:] = x
+            xk[k] += step
+            _session_alignment(xk, R0, t0, axis, R[k + 1], t[k + 1])
+        moved = session_residuals(R[1:], t[1:], row_frame, S_R, S_t, K, centers, duals,
+                                  frames, points, weight)
+        for k in range(n):
+            for i in range(m):
+                J[i, k] = (moved[k, i] - r[i]) / step
+        cost = float(r @ r)
+        JtJ, g = J.T @ J, J.T @ r
+        improved = False
+        for _ in range(10):
+            A = JtJ.copy()
+            for k in range(n):
+                A[k, k] += lam * (JtJ[k, k] + 1e-12)
+            dx, ok = _solve_small(A, -g)
+            if not ok:
+                lam *= 4
+                continue
+            xk[:] = x + dx
+            trial = at(xk)
+            new = float(trial @ trial)
+            if new <= cost:
+                x, lam, improved = xk.copy(), max(lam / 3, 1e-9), True
+                break
+            lam *= 4
+        if not improved:
+            return x, r, J  # no step lowers the cost: a minimum
+        r = trial
+        if cost - new <= ftol * cost or np.abs(dx).max() <= xtol:
+            return x, r, J
+    return x, r, J

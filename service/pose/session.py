@@ -94,7 +94,7 @@ from service.pose.estimate import (
     pairs_in_reach,
     pose_candidates,
 )
-from service.pose.refine import rotation_matrices
+from service.pose.refine import rotation_matrices, session_levenberg_marquardt
 from service.pose.scoring import (
     FrameScorer,
     candidate_pairs,
@@ -973,20 +973,21 @@ def _refine(data: _Frames, R0: FloatArray, t0: FloatArray, matches: list[IntArra
             axis: FloatArray | None) -> tuple[FloatArray, FloatArray, FloatArray | None]:
     """Joint refinement on the inliers of every frame; also the parameters' covariance.
 
-    The residuals (:func:`~service.pose.scoring.session_residuals`, compiled) are
-    evaluated for a batch of parameter vectors at once, so the Jacobian's forward
-    differences cost one kernel call per iteration, not one per parameter.
+    Levenberg–Marquardt on the residuals of :func:`~service.pose.scoring.session_residuals`,
+    the whole loop compiled (:func:`~service.pose.refine.session_levenberg_marquardt`;
+    :data:`LM_ITERATIONS`, :data:`LM_FTOL`, :data:`LM_XTOL`, :data:`JACOBIAN_STEP`), each
+    iteration's forward differences in one residual call.
     """
     rows = _Rows.of(data, matches)
     if rows is None:
         return R0, t0, None
     weight = np.sqrt(np.exp(-(len(data.frames) - 1 - rows.frame) / RECENCY))
-
-    def batch(X: FloatArray) -> FloatArray:
-        """Residuals (P, n·T) of parameter vectors (P, n)."""
-        return rows.residuals(*_params_to_alignment(X, R0, t0, axis), weight)
-
-    x, r, jac = _levenberg_marquardt(batch, 4 if axis is not None else 6)
+    n = 4 if axis is not None else 6
+    x, r, jac = session_levenberg_marquardt(
+        n, np.ascontiguousarray(R0, dtype=float), np.ascontiguousarray(t0, dtype=float),
+        np.zeros(3) if axis is None else np.ascontiguousarray(axis, dtype=float), rows.frame,
+        rows.S_R, rows.S_t, rows.K, rows.centers, rows.duals, rows.frames, rows.points,
+        weight, LM_ITERATIONS, LM_FTOL, LM_XTOL, JACOBIAN_STEP)
     R, t = (v[0] for v in _params_to_alignment(x, R0, t0, axis))
     return R, t, _covariance(jac, r, len(rows.frame))
 
@@ -995,39 +996,6 @@ def _refine(data: _Frames, R0: FloatArray, t0: FloatArray, matches: list[IntArra
 #: lowers the cost by less than :data:`LM_FTOL` (relative) or moves no parameter by more
 #: than :data:`LM_XTOL` (rad, m).
 LM_ITERATIONS, LM_FTOL, LM_XTOL = 100, 1e-8, 1e-8
-
-
-def _levenberg_marquardt(batch: Callable[[FloatArray], FloatArray], n: int
-                         ) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Minimize ``|batch(x)|²`` over x (n,) from 0; x, its residuals (m,) and Jacobian (m, n).
-
-    ``batch`` maps parameter vectors (P, n) to their residuals (P, m) in one call, so that
-    each iteration costs two calls: the residuals with their forward differences
-    (:data:`JACOBIAN_STEP`), and the trial step's (Marquardt's damping of the diagonal,
-    divided by 3 after a step that lowers the cost, times 4 after one that does not, as
-    :func:`service.pose.refine._levenberg_marquardt` does for one frame). The Jacobian
-    returned is the last one evaluated, at most one step from x.
-    """
-    x, lam = np.zeros(n), 1e-3
-    eye = JACOBIAN_STEP * np.eye(n)
-    for _ in range(LM_ITERATIONS):
-        out = batch(np.vstack([x, x + eye]))
-        r, jac = out[0], ((out[1:] - out[0]) / JACOBIAN_STEP).T
-        cost = float(r @ r)
-        JtJ, g = jac.T @ jac, jac.T @ r
-        for _ in range(10):
-            dx = np.linalg.solve(JtJ + lam * np.diag(np.diag(JtJ) + 1e-12), -g)
-            trial = batch((x + dx)[None])[0]
-            new = float(trial @ trial)
-            if new <= cost:
-                x, lam = x + dx, max(lam / 3, 1e-9)
-                break
-            lam *= 4
-        else:
-            return x, r, jac  # no step lowers the cost: a minimum
-        if cost - new <= LM_FTOL * cost or np.abs(dx).max() <= LM_XTOL:
-            return x, trial, jac
-    return x, trial, jac
 
 
 @dataclass(frozen=True, eq=False)
