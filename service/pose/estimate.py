@@ -34,7 +34,13 @@ from service.geometry.rigid import Quaternion, Rigid3, rotation_angle_deg
 from service.geometry.types import BoolArray, FloatArray
 from service.pose.consistency import compatible_pairs, depth_bounds, guided_samples
 from service.pose.ransac import RansacOptions, ransac
-from service.pose.refine import Priors, pose_covariance, refine_pose, rotation_matrices
+from service.pose.refine import (
+    Priors,
+    pose_covariance,
+    refine_pose,
+    rotation_matrices,
+    session_levenberg_marquardt,
+)
 from service.pose.scoring import FrameScorer, Scores, candidate_pairs, centre_prescore
 from service.pose.significance import implausible, log10_nfa, shape_table
 from service.pose.solvers.gravity import YAW_GRID, gravity_one_ellipse, gravity_two_point
@@ -726,9 +732,9 @@ def warm_up() -> float:
     """Compile (or load from numba's cache) every pose kernel; returns the seconds it took.
 
     Runs P1E, P3P and P2E with refinement on a small generated frame (four ellipsoids seen
-    from 2 m), with the argument types the service uses, and the sessions' centre pre-score,
-    and builds the significance test's shape tables (~1 s). Without numba's cache this takes
-    tens of seconds.
+    from 2 m), with the argument types the service uses, and the sessions' centre pre-score
+    and rigid fit, and builds the significance test's shape tables (~1 s). Without numba's
+    cache this takes tens of seconds.
     """
     from service.geometry.ellipsoid import Ellipsoid, project_ellipsoids
 
@@ -753,4 +759,11 @@ def warm_up() -> float:
                     cam_from_world.inverse().t.copy(), K, centers, np.arange(4), np.arange(4),
                     ellipses.as_params(), 4)
     rotation_matrices(np.zeros((1, 3)))
+    scorer = FrameScorer.for_problem(problem, candidate_pairs(problem))
+    for axis in (np.zeros(3), np.array([0.0, 0.0, 1.0])):  # the session's rigid fit
+        session_levenberg_marquardt(
+            6 if not axis.any() else 4, R_cw.T.copy(), np.zeros(3), axis,
+            np.zeros(4, np.int64), R_cw.T[None].copy(), cam_from_world.inverse().t[None].copy(),
+            K[None].copy(), scorer.centers, scorer.duals, scorer.frames,
+            np.ascontiguousarray(ellipses.sample(16)), np.ones(4), 5, 1e-8, 1e-8, 1e-6)
     return time.perf_counter() - start
