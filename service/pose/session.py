@@ -306,6 +306,36 @@ class SessionReport:
 
 
 @dataclass(frozen=True, eq=False)
+class _Stacked:
+    """A session's frames joined, frame after frame, for building refinement rows fast.
+
+    Attributes:
+        det_frame: (N,) the frame of each of the N detections, ``det_index`` (N,) its index
+            there.
+        num_objects: (F,) each frame's ellipsoids M_i.
+        pair_base: (F,) where frame i's (D_i, M_i) block starts in ``pair_of``.
+        pair_of: (Σ D_i M_i,) the row in ``points`` of each (detection, ellipsoid) pair
+            (row-major per frame), -1 for a pair that is not a candidate.
+        obj_base: (F,) where frame i's ellipsoids start in ``centers``, ``duals``, ``frames``.
+        centers: (Σ M_i, 3), ``duals`` (Σ M_i, 4, 4), ``frames`` (Σ M_i, 3, 3): the frames'
+            ellipsoids as their scorers hold them.
+        points: (P, T, 2) the boundary points of every candidate pair's ellipse
+            (:data:`BOUNDARY_POINTS`).
+    """
+
+    det_frame: IntArray
+    det_index: IntArray
+    num_objects: IntArray
+    pair_base: IntArray
+    pair_of: IntArray
+    obj_base: IntArray
+    centers: FloatArray
+    duals: FloatArray
+    frames: FloatArray
+    points: FloatArray
+
+
+@dataclass(frozen=True, eq=False)
 class _Frames:
     """What scoring needs of each frame, prepared once."""
 
@@ -354,19 +384,29 @@ class _Frames:
                 np.ascontiguousarray([f.problem.K for f in self.frames], float))
 
     @functools.cached_property
-    def boundary(self) -> list[tuple[FloatArray, IntArray]]:
-        """Per frame, the candidate pairs' boundary points and where each pair's are.
-
-        Points (P_i, T, 2) of each pair's ellipse (:data:`BOUNDARY_POINTS`), and the row
-        (D_i, M_i) of each (detection, ellipsoid) pair among them, -1 for a non-candidate.
-        """
+    def stacked(self) -> _Stacked:
+        """Every frame's detections, objects and candidate pairs, joined (:class:`_Stacked`)."""
         angles = np.linspace(0.0, 2 * np.pi, BOUNDARY_POINTS, endpoint=False)
-        out = []
+        D = np.array([f.problem.num_detections for f in self.frames], np.int64)
+        M = np.array([len(f.problem.ellipsoids) for f in self.frames], np.int64)
+        F = len(self.frames)
+        pair_of, points = [], []
+        base = 0
         for f, pairs in zip(self.frames, self.pairs, strict=True):
             row = -np.ones((f.problem.num_detections, len(f.problem.ellipsoids)), np.int64)
-            row[pairs[:, 0], pairs[:, 1]] = np.arange(len(pairs))
-            out.append((f.problem.pair_ellipse(pairs).points(angles), row))
-        return out
+            row[pairs[:, 0], pairs[:, 1]] = base + np.arange(len(pairs))
+            base += len(pairs)
+            pair_of.append(row.ravel())
+            points.append(f.problem.pair_ellipse(pairs).points(angles))
+        def joined(name: str) -> FloatArray:
+            return np.ascontiguousarray(np.concatenate([getattr(sc, name)
+                                                        for sc in self.scorers]), dtype=float)
+
+        return _Stacked(
+            np.repeat(np.arange(F), D), np.concatenate([np.arange(d) for d in D]), M,
+            np.r_[0, np.cumsum(D * M)[:-1]], np.concatenate(pair_of), np.r_[0, np.cumsum(M)[:-1]],
+            joined("centers"), joined("duals"), joined("frames"),
+            np.ascontiguousarray(np.concatenate(points), dtype=float))
 
     def in_map(self, matches: list[IntArray]) -> list[IntArray]:
         """Per-frame matches (indices of the frames' problems) as indices of the map."""
@@ -936,26 +976,18 @@ class _Rows:
     @classmethod
     def of(cls, data: _Frames, matches: list[IntArray]) -> _Rows | None:
         """The rows of every frame's inliers (``matches`` >= 0); None when there are none."""
-        parts: dict[str, list[FloatArray]] = {k: [] for k in
-                                              ("points", "centers", "duals", "frames")}
-        frame = []
-        for i, (sc, m, (points, row)) in enumerate(zip(data.scorers, matches, data.boundary,
-                                                        strict=True)):
-            inl = np.flatnonzero(m >= 0)
-            if len(inl):
-                obj = m[inl]
-                rows = row[inl, obj]
-                if (rows < 0).any():
-                    raise ValueError("matches: a pair that is not a candidate")
-                parts["points"].append(points[rows])
-                for name in ("centers", "duals", "frames"):
-                    parts[name].append(getattr(sc, name)[obj])
-                frame.append(np.full(len(inl), i, np.int64))
-        if not frame:
+        st = data.stacked
+        m = np.concatenate(matches)
+        inl = np.flatnonzero(m >= 0)
+        if not len(inl):
             return None
-        c, d, fr, pts = (np.ascontiguousarray(np.concatenate(parts[k]), dtype=float)
-                         for k in ("centers", "duals", "frames", "points"))
-        return cls(np.concatenate(frame), c, d, fr, pts, *data.session_arrays)
+        frame, obj = st.det_frame[inl], m[inl]
+        rows = st.pair_of[st.pair_base[frame] + st.det_index[inl] * st.num_objects[frame] + obj]
+        if (rows < 0).any():
+            raise ValueError("matches: a pair that is not a candidate")
+        at = st.obj_base[frame] + obj
+        return cls(frame, st.centers[at], st.duals[at], st.frames[at], st.points[rows],
+                   *data.session_arrays)
 
     def residuals(self, R: FloatArray, t: FloatArray, weight: FloatArray,
                   S_R: FloatArray | None = None, S_t: FloatArray | None = None) -> FloatArray:
