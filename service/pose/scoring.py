@@ -355,6 +355,28 @@ def _box_iou_one(a: FloatArray, b: FloatArray) -> float:
     return float(inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter))
 
 
+@inline_kernel
+def _exact_pair_ious(projected: FloatArray, pairs: IntArray, det_params: FloatArray,
+                     det_box: FloatArray, threshold: float, pair_iou: FloatArray) -> None:
+    """The exact ellipse IoU of each pair (P,), written to ``pair_iou``, under one pose.
+
+    ``projected`` (M, 7): every ellipsoid's :func:`project_params` there. Only IoUs reaching
+    the threshold count, and the IoU of two ellipses is at most (their boxes' intersection)
+    / (the larger ellipse's area): pairs below that bound are 0 without the exact
+    computation (same result, fewer crossings).
+    """
+    for p in range(pairs.shape[0]):
+        q = projected[pairs[p, 1]]
+        b = det_box[p]
+        bw = min(b[2], q[0] + q[5]) - max(b[0], q[0] - q[5])
+        bh = min(b[3], q[1] + q[6]) - max(b[1], q[1] - q[6])
+        larger = np.pi * max(det_params[p, 2] * det_params[p, 3], q[2] * q[3])
+        if bw > 0 and bh > 0 and bw * bh >= threshold * larger:
+            pair_iou[p] = iou_one(det_params[p], q)
+        else:
+            pair_iou[p] = 0.0
+
+
 @kernel
 def _score_cascade(R: FloatArray, t: FloatArray, K: FloatArray, pairs: IntArray,
                    num_detections: int, num_objects: int, det_params: FloatArray,
@@ -395,20 +417,9 @@ def _score_cascade(R: FloatArray, t: FloatArray, K: FloatArray, pairs: IntArray,
         top = top[box_score[top] > 0]
     else:
         top = np.arange(len(keep))
-    # Stage 3: the exact ellipse IoU. Only IoUs reaching the threshold count, and the IoU of
-    # two ellipses is at most (their boxes' intersection) / (the larger ellipse's area): pairs
-    # below that bound are 0 without the exact computation (same result, fewer crossings).
+    # Stage 3: the exact ellipse IoU.
     for i in top:
-        for p in range(P):
-            q = params[i, pairs[p, 1]]
-            b = det_box[p]
-            bw = min(b[2], q[0] + q[5]) - max(b[0], q[0] - q[5])
-            bh = min(b[3], q[1] + q[6]) - max(b[1], q[1] - q[6])
-            larger = np.pi * max(det_params[p, 2] * det_params[p, 3], q[2] * q[3])
-            if bw > 0 and bh > 0 and bw * bh >= threshold * larger:
-                pair_iou[p] = iou_one(det_params[p], q)
-            else:
-                pair_iou[p] = 0.0
+        _exact_pair_ious(params[i], pairs, det_params, det_box, threshold, pair_iou)
         h = keep[i]
         score[h] = greedy_assignment_one(pair_iou, pairs, threshold, det_used, obj_used,
                                          order, matches[h], ious[h])
@@ -471,6 +482,58 @@ def centre_prescore(R: FloatArray, t: FloatArray, S_R: FloatArray, S_t: FloatArr
                 best[d], limit[d] = np.exp(-x2), x2
         out[h] = best.sum()
     return out
+
+
+@kernel
+def session_exact(R: FloatArray, t: FloatArray, S_R: FloatArray, S_t: FloatArray,
+                  K: FloatArray, det_base: IntArray, obj_base: IntArray, pair_base: IntArray,
+                  pairs: IntArray, det_params: FloatArray, det_box: FloatArray,
+                  centers: FloatArray, duals: FloatArray, frames: FloatArray, threshold: float
+                  ) -> tuple[FloatArray, IntArray, FloatArray]:
+    """Exact scores of H session alignments over F frames, every frame in one call.
+
+    Per alignment ``map_from_session`` (R (H, 3, 3), t (H, 3)) and frame f (its
+    ``session_from_cam`` ``S_R[f]``, ``S_t[f]``, intrinsics ``K[f]``): the frame's camera
+    is posed, its ellipsoids (rows ``obj_base[f]:obj_base[f+1]`` of ``centers``,
+    ``duals``, ``frames``) projected, and its candidate pairs (rows
+    ``pair_base[f]:pair_base[f+1]`` of ``pairs``, indices within the frame, with their
+    observed ellipse ``det_params`` and box ``det_box``) scored by exact IoU with the
+    one-to-one assignment (:func:`greedy_assignment_one`), as
+    :meth:`FrameScorer.score` scores them exactly. The frames' detections are the columns
+    ``det_base[f]:det_base[f+1]``. Returns the summed scores (H,), the matched ellipsoid of
+    each detection (H, N) (within its frame, -1 for none) and its IoU (H, N) (0 for none).
+    """
+    H, F, N = R.shape[0], S_R.shape[0], det_base[-1]
+    total = np.zeros(H)
+    matches = -np.ones((H, N), np.int64)
+    ious = np.zeros((H, N))
+    R_cm, t_cm, first = np.empty((1, 3, 3)), np.empty((1, 3)), np.zeros(1, np.int64)
+    for f in range(F):
+        p0, p1, d0, d1 = pair_base[f], pair_base[f + 1], det_base[f], det_base[f + 1]
+        o0, o1 = obj_base[f], obj_base[f + 1]
+        if p1 == p0:
+            continue
+        det_used, obj_used = np.zeros(d1 - d0, np.bool_), np.zeros(o1 - o0, np.bool_)
+        order, pair_iou = np.zeros(p1 - p0, np.int64), np.empty(p1 - p0)
+        for h in range(H):
+            for i in range(3):  # cam_from_map = inverse(map_from_session ∘ session_from_cam)
+                for j in range(3):
+                    R_cm[0, j, i] = (R[h, i, 0] * S_R[f, 0, j] + R[h, i, 1] * S_R[f, 1, j]
+                                     + R[h, i, 2] * S_R[f, 2, j])
+            m = np.empty(3)
+            for i in range(3):
+                m[i] = (R[h, i, 0] * S_t[f, 0] + R[h, i, 1] * S_t[f, 1] + R[h, i, 2] * S_t[f, 2]
+                        + t[h, i])
+            for j in range(3):
+                t_cm[0, j] = -(R_cm[0, j, 0] * m[0] + R_cm[0, j, 1] * m[1] + R_cm[0, j, 2] * m[2])
+            projected = _project_rows(R_cm, t_cm, first, K[f], centers[o0:o1], duals[o0:o1],
+                                      frames[o0:o1])
+            _exact_pair_ious(projected[0], pairs[p0:p1], det_params[p0:p1], det_box[p0:p1],
+                             threshold, pair_iou)
+            total[h] += greedy_assignment_one(pair_iou, pairs[p0:p1], threshold, det_used,
+                                              obj_used, order, matches[h, d0:d1],
+                                              ious[h, d0:d1])
+    return total, matches, ious
 
 
 @kernel

@@ -80,6 +80,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from service.geometry.ellipse import Ellipse
 from service.geometry.rigid import (
     Rigid3,
     basis_with_last,
@@ -99,6 +100,7 @@ from service.pose.scoring import (
     FrameScorer,
     candidate_pairs,
     centre_prescore,
+    session_exact,
     session_residuals,
 )
 from service.pose.significance import (
@@ -307,32 +309,42 @@ class SessionReport:
 
 @dataclass(frozen=True, eq=False)
 class _Stacked:
-    """A session's frames joined, frame after frame, for building refinement rows fast.
+    """A session's frames joined, frame after frame, for the compiled kernels.
+
+    Frame i's detections are ``det_base[i]:det_base[i+1]`` of the N, its ellipsoids
+    ``obj_base[i]:obj_base[i+1]`` and its candidate pairs ``pair_base[i]:pair_base[i+1]``
+    (each (F + 1,)).
 
     Attributes:
-        det_frame: (N,) the frame of each of the N detections, ``det_index`` (N,) its index
-            there.
-        num_objects: (F,) each frame's ellipsoids M_i.
-        pair_base: (F,) where frame i's (D_i, M_i) block starts in ``pair_of``.
-        pair_of: (Σ D_i M_i,) the row in ``points`` of each (detection, ellipsoid) pair
-            (row-major per frame), -1 for a pair that is not a candidate.
-        obj_base: (F,) where frame i's ellipsoids start in ``centers``, ``duals``, ``frames``.
-        centers: (Σ M_i, 3), ``duals`` (Σ M_i, 4, 4), ``frames`` (Σ M_i, 3, 3): the frames'
-            ellipsoids as their scorers hold them.
-        points: (P, T, 2) the boundary points of every candidate pair's ellipse
-            (:data:`BOUNDARY_POINTS`).
+        det_frame: (N,) the frame of each detection, ``det_index`` (N,) its index there.
+        pairs: (P, 2) the candidate pairs ``[detection, ellipsoid]``, indices within their
+            frame; ``pair_params`` (P, 5) and ``pair_box`` (P, 4) their observed ellipse and
+            its box, ``points`` (P, T, 2) its boundary points (:data:`BOUNDARY_POINTS`).
+        lookup_base: (F,) where frame i's (D_i, M_i) block starts in ``pair_of``, which
+            holds the row in ``pairs`` of each (detection, ellipsoid) (row-major), -1 for a
+            pair that is not a candidate.
+        centers: (M, 3), ``duals`` (M, 4, 4), ``frames`` (M, 3, 3): the frames' ellipsoids
+            as their scorers hold them.
     """
 
+    det_base: IntArray
+    obj_base: IntArray
+    pair_base: IntArray
     det_frame: IntArray
     det_index: IntArray
-    num_objects: IntArray
-    pair_base: IntArray
+    pairs: IntArray
+    pair_params: FloatArray
+    pair_box: FloatArray
+    points: FloatArray
+    lookup_base: IntArray
     pair_of: IntArray
-    obj_base: IntArray
     centers: FloatArray
     duals: FloatArray
     frames: FloatArray
-    points: FloatArray
+
+    def num_objects(self, frame: IntArray) -> IntArray:
+        """M_i of each frame index (...)."""
+        return np.asarray(self.obj_base[frame + 1] - self.obj_base[frame])
 
 
 @dataclass(frozen=True, eq=False)
@@ -385,28 +397,37 @@ class _Frames:
 
     @functools.cached_property
     def stacked(self) -> _Stacked:
-        """Every frame's detections, objects and candidate pairs, joined (:class:`_Stacked`)."""
+        """Every frame's detections, objects and candidate pairs, joined (:class:`_Stacked`).
+
+        It does not depend on the session poses: :meth:`drifted` copies keep it.
+        """
         angles = np.linspace(0.0, 2 * np.pi, BOUNDARY_POINTS, endpoint=False)
         D = np.array([f.problem.num_detections for f in self.frames], np.int64)
         M = np.array([len(f.problem.ellipsoids) for f in self.frames], np.int64)
-        F = len(self.frames)
-        pair_of, points = [], []
-        base = 0
-        for f, pairs in zip(self.frames, self.pairs, strict=True):
+        P = np.array([len(p) for p in self.pairs], np.int64)
+        pair_of = []
+        for f, pairs, base in zip(self.frames, self.pairs, np.r_[0, np.cumsum(P)[:-1]],
+                                  strict=True):
             row = -np.ones((f.problem.num_detections, len(f.problem.ellipsoids)), np.int64)
             row[pairs[:, 0], pairs[:, 1]] = base + np.arange(len(pairs))
-            base += len(pairs)
             pair_of.append(row.ravel())
-            points.append(f.problem.pair_ellipse(pairs).points(angles))
-        def joined(name: str) -> FloatArray:
-            return np.ascontiguousarray(np.concatenate([getattr(sc, name)
-                                                        for sc in self.scorers]), dtype=float)
 
+        def joined(arrays: list[np.ndarray], dtype: type = float) -> np.ndarray:
+            return np.ascontiguousarray(np.concatenate(arrays), dtype=dtype)
+
+        def scorers(name: str) -> FloatArray:
+            return joined([getattr(sc, name) for sc in self.scorers])
+
+        params = scorers("det_params")
         return _Stacked(
-            np.repeat(np.arange(F), D), np.concatenate([np.arange(d) for d in D]), M,
-            np.r_[0, np.cumsum(D * M)[:-1]], np.concatenate(pair_of), np.r_[0, np.cumsum(M)[:-1]],
-            joined("centers"), joined("duals"), joined("frames"),
-            np.ascontiguousarray(np.concatenate(points), dtype=float))
+            np.r_[0, np.cumsum(D)], np.r_[0, np.cumsum(M)], np.r_[0, np.cumsum(P)],
+            np.repeat(np.arange(len(self.frames)), D),
+            np.concatenate([np.arange(d) for d in D]),
+            joined([p.reshape(-1, 2) for p in self.pairs], np.int64), params,
+            scorers("det_box"),
+            np.ascontiguousarray(Ellipse.from_params(params).points(angles), dtype=float),
+            np.r_[0, np.cumsum(D * M)[:-1]], np.concatenate(pair_of), scorers("centers"),
+            scorers("duals"), scorers("frames"))
 
     def in_map(self, matches: list[IntArray]) -> list[IntArray]:
         """Per-frame matches (indices of the frames' problems) as indices of the map."""
@@ -423,7 +444,10 @@ class _Frames:
         frames = [SessionFrame(f.problem, Rigid3.trusted(turn @ f.session_from_cam.R,
                                                          f.session_from_cam.t + c[3:]))
                   for f, turn, c in zip(self.frames, turns, corrections, strict=True)]
-        return replace(self, frames=frames)
+        moved = replace(self, frames=frames)
+        if "stacked" in self.__dict__:  # the problems' (cached_property's own storage)
+            moved.__dict__["stacked"] = self.stacked
+        return moved
 
     def cameras(self, R: FloatArray, t: FloatArray, i: int) -> tuple[FloatArray, FloatArray]:
         """``cam_from_map`` (H, 3, 3), (H, 3) of frame ``i`` under alignments (R, t)."""
@@ -920,21 +944,19 @@ def _prescore(data: _Frames, R: FloatArray, t: FloatArray) -> FloatArray:
 
 def _exact(data: _Frames, R: FloatArray, t: FloatArray, threshold: float
            ) -> tuple[FloatArray, list[IntArray], list[FloatArray]]:
-    """Summed exact scores (H,) and per frame the matches and IoUs (H, D_i)."""
-    total = np.zeros(len(R))
-    matches, ious = [], []
-    for i, f in enumerate(data.frames):
-        D = f.problem.num_detections
-        if not len(data.pairs[i]):
-            matches.append(-np.ones((len(R), D), np.int64))
-            ious.append(np.zeros((len(R), D)))
-            continue
-        R_cm, t_cm = data.cameras(R, t, i)
-        s = data.scorers[i].score(R_cm, t_cm, threshold, len(R))
-        total += np.where(np.isfinite(s.score), s.score, 0.0)
-        matches.append(s.matches)
-        ious.append(np.where(s.matches >= 0, s.ious, 0.0))
-    return total, matches, ious
+    """Summed exact scores (H,) and per frame the matches and IoUs (H, D_i).
+
+    Every frame in one compiled call (:func:`~service.pose.scoring.session_exact`).
+    """
+    st = data.stacked
+    S_R, S_t, K = data.session_arrays
+    total, matches, ious = session_exact(
+        np.ascontiguousarray(R, dtype=float).reshape(-1, 3, 3),
+        np.ascontiguousarray(t, dtype=float).reshape(-1, 3), S_R, S_t, K, st.det_base,
+        st.obj_base, st.pair_base, st.pairs, st.pair_params, st.pair_box, st.centers,
+        st.duals, st.frames, float(threshold))
+    cuts = list(zip(st.det_base[:-1], st.det_base[1:], strict=True))
+    return total, [matches[:, a:b] for a, b in cuts], [ious[:, a:b] for a, b in cuts]
 
 
 def _params_to_alignment(x: FloatArray, R0: FloatArray, t0: FloatArray,
@@ -982,7 +1004,8 @@ class _Rows:
         if not len(inl):
             return None
         frame, obj = st.det_frame[inl], m[inl]
-        rows = st.pair_of[st.pair_base[frame] + st.det_index[inl] * st.num_objects[frame] + obj]
+        rows = st.pair_of[st.lookup_base[frame] + st.det_index[inl] * st.num_objects(frame) +
+                          obj]
         if (rows < 0).any():
             raise ValueError("matches: a pair that is not a candidate")
         at = st.obj_base[frame] + obj
