@@ -41,7 +41,13 @@ from service.pose.refine import (
     rotation_matrices,
     session_levenberg_marquardt,
 )
-from service.pose.scoring import FrameScorer, Scores, candidate_pairs, centre_prescore
+from service.pose.scoring import (
+    FrameScorer,
+    Scores,
+    candidate_pairs,
+    centre_prescore,
+    session_exact,
+)
 from service.pose.significance import implausible, log10_nfa, shape_table
 from service.pose.solvers.gravity import YAW_GRID, gravity_one_ellipse, gravity_two_point
 from service.pose.solvers.p1e import p1e_arrays
@@ -732,9 +738,9 @@ def warm_up() -> float:
     """Compile (or load from numba's cache) every pose kernel; returns the seconds it took.
 
     Runs P1E, P3P and P2E with refinement on a small generated frame (four ellipsoids seen
-    from 2 m), with the argument types the service uses, and the sessions' centre pre-score
-    and rigid fit, and builds the significance test's shape tables (~1 s). Without numba's
-    cache this takes tens of seconds.
+    from 2 m), with the argument types the service uses, and the sessions' centre pre-score,
+    exact scores and rigid fit, and builds the significance test's shape tables (~1 s).
+    Without numba's cache this takes tens of seconds.
     """
     from service.geometry.ellipsoid import Ellipsoid, project_ellipsoids
 
@@ -766,4 +772,9 @@ def warm_up() -> float:
             np.zeros(4, np.int64), R_cw.T[None].copy(), cam_from_world.inverse().t[None].copy(),
             K[None].copy(), scorer.centers, scorer.duals, scorer.frames,
             np.ascontiguousarray(ellipses.sample(16)), np.ones(4), 5, 1e-8, 1e-8, 1e-6)
+    bases = np.array([0, 4], np.int64)
+    session_exact(R_cw.T[None].copy(), np.zeros((1, 3)), R_cw.T[None].copy(),
+                  cam_from_world.inverse().t[None].copy(), K[None].copy(), bases, bases, bases,
+                  scorer.pairs, scorer.det_params, scorer.det_box, scorer.centers, scorer.duals,
+                  scorer.frames, 0.1)
     return time.perf_counter() - start
