@@ -1160,7 +1160,7 @@ def _refine_with_drift(data: _Frames, R0: FloatArray, t0: FloatArray,
         JtJ = jac.T @ jac
         if round_:  # the ellipses' spread again, at the fit with drift, over the degrees
             # of freedom its parameters leave them (m minus the hat matrix's trace)
-            if np.linalg.cond(JtJ) >= 1e12:
+            if _singular(JtJ):
                 break  # parameters the ellipses do not fix: no spread (below), no rounds
             used = float(np.trace(np.linalg.solve(JtJ, J_e.T @ J_e)))
             sigma = _point_sigma(float(r_e @ r_e), m, used)
@@ -1170,7 +1170,7 @@ def _refine_with_drift(data: _Frames, R0: FloatArray, t0: FloatArray,
         x, _ = _damped_steps(jac, JtJ, x, np.concatenate([r_e, prior @ x[na:]]), residuals)
     R, t = (v[0] for v in _params_to_alignment(x[:na], R0, t0, axis))
     corrections = (basis @ x[na:]).reshape(F, 6)
-    if np.linalg.cond(JtJ) >= 1e12:
+    if _singular(JtJ):
         return _Drift(R, t, None, corrections)
     cov = np.linalg.inv(JtJ) * sigma**2
     last = basis[6 * (F - 1):6 * (F - 1) + 3]  # (3, nc): the last frame's turn
@@ -1189,10 +1189,11 @@ def _damped_steps(jac: FloatArray, JtJ: FloatArray, x: FloatArray, r: FloatArray
     parameters and residuals.
     """
     cost, lam = float(r @ r), 1e-3
+    scale = np.diag(JtJ) + 1e-12  # Marquardt's
     for _ in range(DRIFT_ITERATIONS):
         g, before = jac.T @ r, cost
         while lam < 1e6:
-            step = np.linalg.solve(JtJ + lam * np.diag(np.diag(JtJ) + 1e-12), -g)
+            step = np.linalg.solve(JtJ + np.diag(lam * scale), -g)
             r_new = residuals(x + step)
             if float(r_new @ r_new) < cost:
                 x, r, cost, lam = x + step, r_new, float(r_new @ r_new), lam / 10
@@ -1265,6 +1266,22 @@ def _rotations(v: FloatArray) -> FloatArray:
     return np.asarray(rotation_matrices(np.ascontiguousarray(v, dtype=float)))
 
 
+#: A normal matrix whose condition number reaches this is singular: it has parameters that
+#: the evidence does not fix.
+SINGULAR_CONDITION = 1e12
+
+
+def _singular(JtJ: FloatArray) -> bool:
+    """Whether a normal matrix (n, n) (symmetric, positive semi-definite) is singular.
+
+    Its condition number, the largest eigenvalue over the smallest (``np.linalg.cond``'s
+    for such a matrix, at 3/4 of its cost), reaches :data:`SINGULAR_CONDITION`; NaNs are
+    singular.
+    """
+    eig = np.linalg.eigvalsh(JtJ)
+    return not (eig[0] > 0 and eig[-1] < SINGULAR_CONDITION * eig[0])
+
+
 def _covariance(jac: FloatArray, r: FloatArray, ellipses: int) -> FloatArray | None:
     """(n, n) covariance of the refined parameters from the Jacobian (m, n) and residuals (m,).
 
@@ -1281,7 +1298,7 @@ def _covariance(jac: FloatArray, r: FloatArray, ellipses: int) -> FloatArray | N
     if m <= n:
         return None
     JtJ = jac.T @ jac
-    if np.linalg.cond(JtJ) >= 1e12:
+    if _singular(JtJ):
         return None
     bread = np.linalg.inv(JtJ)
     if ellipses < CLUSTER_MIN * n:
