@@ -20,10 +20,11 @@ Hypotheses (:func:`align_session`):
 * without it, 6 degrees of freedom: each frame with two or more detections is posed on its
   own (P3P, P2E; no significance test) and lifted to the session: its best pose, and the
   distinct ones it cannot tell from it (:func:`~service.pose.estimate.pose_candidates`: two
-  objects of one label swapped, the P3P ambiguities), for the other frames to choose among.
-  Where no frame poses alone (one detection each), three pairs of distinct objects from any
-  frames do: each placed at the depth its ellipse's size gives, then aligned
-  (:func:`_three_pair_alignments`).
+  objects of one label swapped, the P3P ambiguities), for the other frames to choose among;
+  and three pairs of distinct objects from any frames: each placed at the depth its
+  ellipse's size gives, then aligned (:func:`_three_pair_alignments`), which is all there is
+  where no frame poses alone (one detection each), and what finds a venue's alignment,
+  where a frame of two detections cannot tell its objects from their many namesakes.
 
 Every hypothesis is scored on every frame at once (a centre pre-score, then the exact
 ellipse IoU of the best :data:`EXACT` per hypothesis batch, summed over frames), the best
@@ -166,8 +167,8 @@ MAX_BLIND_PAIRS = 300
 #: swapped) it refused 3 when it always ran, all 3 answered right without it, and no wrong
 #: answer.
 FREE_BLIND_INLIERS = 4
-#: Without ``session_up``, where no frame poses alone, three pairs of distinct objects from
-#: any frames give an alignment (:func:`_three_pair_alignments`) when the offsets their
+#: Without ``session_up``, three pairs of distinct objects from any frames give an alignment
+#: (:func:`_three_pair_alignments`) when the offsets their
 #: sizes' depths place them at agree with the map's within this share of their depths (plus
 #: :data:`OFFSET_SLACK_M`) ...
 DEPTH_SLACK_SHARE = 0.3
@@ -192,15 +193,19 @@ class _Search:
         poses: ... each giving this many of its poses at most
             (:func:`~service.pose.estimate.pose_candidates`): its refined best, and
             distinct ones it cannot tell from it, which the other frames may.
+        triples: without ``session_up``, whether three pairs across frames give
+            alignments too (:func:`_three_pair_alignments`) where frames posed alone do;
+            they always do where none does.
     """
 
     jitter: FloatArray
     lifted: int | None
     poses: int
+    triples: bool = False
 
 
 #: The answer's own search.
-MAIN_SEARCH = _Search(np.radians([-3.0, 0.0, 3.0]), None, 8)
+MAIN_SEARCH = _Search(np.radians([-3.0, 0.0, 3.0]), None, 8, True)
 #: The checks' searches (labels ignored, mirrored, without ``session_up``): each looks for
 #: a clearly better fit than the answer's, which the two-pair yaws alone find, and which a
 #: frame posed alone gives. Two such frames: on 80 generated sessions with ``session_up``
@@ -700,8 +705,8 @@ def _hypotheses(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
     the yaws ``search.jitter`` about its own), or where no two pairs of distinct objects
     give one, every pair over the yaw grid. Without: frames of two or more detections
     (``search.lifted`` of them at most) posed alone, ``search.poses`` of each frame's poses
-    lifted to the session; where none gives a pose, three pairs of any frames
-    (:func:`_three_pair_alignments`).
+    lifted to the session; and three pairs of any frames (:func:`_three_pair_alignments`)
+    with ``search.triples`` or where no frame gives a pose.
     """
     Rs: list[FloatArray] = []
     ts: list[FloatArray] = []
@@ -732,10 +737,10 @@ def _hypotheses(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
             R_cw, t_cw = pose_candidates(f.problem, free, reach, search.poses)
             if len(R_cw):
                 _lift(Rs, ts, R_cw, t_cw, f.session_from_cam)
-        if not Rs:
+        if search.triples or not Rs:
             R3, t3 = _three_pair_alignments(data)
             if len(R3):
-                Rs, ts = [R3], [t3]
+                Rs, ts = [*Rs, R3], [*ts, t3]
         tests = log10_tests(sum(len(p) for p in data.pairs), 3)
     if not Rs:
         return np.zeros((0, 3, 3)), np.zeros((0, 3)), 0.0
@@ -875,8 +880,9 @@ def _two_pair_alignments(data: _Frames, up_s: FloatArray, jitter: FloatArray
 def _three_pair_alignments(data: _Frames) -> tuple[FloatArray, FloatArray]:
     """6-DoF alignments (H, 3, 3), (H, 3) from three pairs of distinct objects, any frames.
 
-    For sessions without ``session_up`` where no frame poses alone (one detection each):
-    each pair places its object in the session frame at the depth its size gives
+    For sessions without ``session_up`` (where no frame poses alone, one detection each,
+    the only hypotheses): each pair places its object in the session frame at the depth its
+    size gives
     (:func:`_sized_centres`). Three pairs of distinct objects and detections whose placed
     offsets agree in length with their map offsets, within :data:`DEPTH_SLACK_SHARE` of
     their mean depth plus :data:`OFFSET_SLACK_M`, give an alignment

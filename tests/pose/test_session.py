@@ -376,6 +376,23 @@ def test_the_drift_fit_ends_where_it_ends_whatever_its_start() -> None:
     assert np.linalg.norm(cameras[0].t - walk.last_truth.t) < 0.05
 
 
+def test_a_venue_walk_without_up_aligns_from_three_pairs_across_frames() -> None:
+    """A venue walk without ``session_up`` (seed 0, walk 2; detections 2, 1, 1, 1): its one
+    frame of two objects, posed alone, cannot tell them from their ~40 namesakes in reach,
+    and none of its 8 poses lifted was the right one (``insufficient_evidence``). Three
+    pairs across frames, each placed at its size's depth, now give the alignment too."""
+    venue = make_venue(np.random.default_rng(0))
+    rng = np.random.default_rng(1)
+    walk = [VenueWalk(venue, rng, 0.01, 0.5) for _ in range(3)][2]
+    assert [f.problem.num_detections for f in walk.frames] == [2, 1, 1, 1]
+    report = align_session(walk.frames, None, location=walk.location)
+    assert report.success, report.failure_reason
+    assert report.last_cam_from_map is not None
+    camera = report.last_cam_from_map.inverse()
+    assert np.linalg.norm(camera.t - walk.last_truth.t) < 0.05
+    assert rotation_angle_deg(camera.R, walk.last_truth.R) < 2.0
+
+
 def test_a_venue_walk_aligns_with_a_location_prior(venue_walks: list[VenueWalk]) -> None:
     """A thousand objects, ~40 of each label: frames of 1-2 objects align with a 5 m prior,
     each detection matched to its own instance; the last camera within 10 cm."""
