@@ -706,7 +706,11 @@ def _hypotheses(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
     give one, every pair over the yaw grid. Without: frames of two or more detections
     (``search.lifted`` of them at most) posed alone, ``search.poses`` of each frame's poses
     lifted to the session; and three pairs of any frames (:func:`_three_pair_alignments`)
-    with ``search.triples`` or where no frame gives a pose.
+    with ``search.triples`` or where no frame gives a pose. With ``search.triples``, a frame
+    of two detections (P2E's) is posed only when its search tries every couple of their
+    candidates (:func:`_couples`, at most ``max_p2e_samples``): in a venue, ~40 namesakes
+    each give ~1600 couples, of which the frame's 12 tries rarely hold the right one (on
+    300 venue walks, 198 right with them, 201 without, in half the time).
     """
     Rs: list[FloatArray] = []
     ts: list[FloatArray] = []
@@ -730,7 +734,9 @@ def _hypotheses(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
         tests = log10_tests(sum(len(p) for p in data.pairs), 1) + math.log10(len(YAW_GRID))
     else:
         free = replace(options, verify=False, max_log10_nfa=math.inf)
-        posed = [i for i, f in enumerate(data.frames) if f.problem.num_detections >= 2]
+        posed = [i for i, f in enumerate(data.frames) if f.problem.num_detections > 2 or (
+            f.problem.num_detections == 2 and (
+                not search.triples or _couples(data.pairs[i]) <= options.max_p2e_samples))]
         posed.sort(key=lambda i: (-data.frames[i].problem.num_detections, -i))
         for i in sorted(posed[:search.lifted]):
             f, reach = data.frames[i], data.reach[i]
@@ -745,6 +751,15 @@ def _hypotheses(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
     if not Rs:
         return np.zeros((0, 3, 3)), np.zeros((0, 3)), 0.0
     return np.concatenate(Rs), np.concatenate(ts), tests
+
+
+def _couples(pairs: IntArray) -> int:
+    """Couples of candidate pairs (P, 2) of two distinct detections and distinct objects."""
+    n = 0
+    for d in np.unique(pairs[:, 0]):
+        mine, others = pairs[pairs[:, 0] == d], pairs[pairs[:, 0] > d]
+        n += int(np.sum(mine[:, 1][:, None] != others[:, 1][None, :]))
+    return n
 
 
 @dataclass(frozen=True)
