@@ -1380,7 +1380,12 @@ def _aligned(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
              ) -> tuple[SessionReport, SessionReport]:
     """The answer, and the same answer with the rigid fit's evidence.
 
-    Hypotheses (``search``: :func:`_hypotheses`), scoring, refinement and the tests.
+    Hypotheses (``search``: :func:`_hypotheses`), scoring, refinement and the tests. A
+    winner whose fit keeps too few inliers for the test (its sample's size, plus one) is
+    fitted again from every detection it overlaps by :data:`GROW_IOU`: a hypothesis of
+    three pairs at their sizes' depths can be a decimetre off, its small ellipses short of
+    ``min_inlier_iou`` until refined (on 300 venue walks without ``session_up``, 198 ->
+    205 right, no more wrong).
     ``drift``: the answer, once significant and plausible, refined again with the
     tracker's drift (:func:`_drift_fit`), and its rivals too (:func:`_rival`); its matches,
     IoUs and inliers are then that fit's. The second report keeps the rigid fit's (the
@@ -1403,6 +1408,13 @@ def _aligned(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
     R1, t1, m1, i1, cov = fitted
     k = _inliers(m1)
     sample = 1 if up_s is not None else 3
+    if k < sample + 1:  # too few to test: fitted again from what it overlaps loosely
+        R0, t0 = R[top][best], t[top][best]
+        _, loose, _ = _exact(data, R0[None], t0[None], GROW_IOU)
+        again = _fit(data, R0, t0, [m[0] for m in loose], axis, options)
+        if again is not None and _inliers(again[2]) > k:
+            R1, t1, m1, i1, cov = again
+            k = _inliers(m1)
     if k < sample + 1:
         return failed(FailureReason.INSUFFICIENT_EVIDENCE, H)
     nfa = session_log10_nfa(data, R1, t1, m1, i1, sample, tests) if math.isfinite(

@@ -393,6 +393,24 @@ def test_a_venue_walk_without_up_aligns_from_three_pairs_across_frames() -> None
     assert rotation_angle_deg(camera.R, walk.last_truth.R) < 2.0
 
 
+def test_a_rough_winner_with_too_few_tight_matches_is_fitted_from_its_loose_ones() -> None:
+    """A venue walk without ``session_up`` (seed 0, walk 14; detections 1, 2, 1): its best
+    hypothesis (three pairs at their sizes' depths, 16 cm and 2.4° off) overlaps all four
+    detections, but only two by ``min_inlier_iou``; fitted on those two it kept two
+    (``insufficient_evidence``). Fitted from the four it overlaps by ``GROW_IOU``, it lands
+    1 cm off and answers right."""
+    venue = make_venue(np.random.default_rng(0))
+    rng = np.random.default_rng(1)
+    walk = [VenueWalk(venue, rng, 0.01, 0.5) for _ in range(15)][14]
+    assert [f.problem.num_detections for f in walk.frames] == [1, 2, 1]
+    report = align_session(walk.frames, None, location=walk.location)
+    assert report.success, report.failure_reason
+    assert report.last_cam_from_map is not None
+    camera = report.last_cam_from_map.inverse()
+    assert np.linalg.norm(camera.t - walk.last_truth.t) < 0.05
+    assert rotation_angle_deg(camera.R, walk.last_truth.R) < 2.0
+
+
 def test_a_venue_walk_aligns_with_a_location_prior(venue_walks: list[VenueWalk]) -> None:
     """A thousand objects, ~40 of each label: frames of 1-2 objects align with a 5 m prior,
     each detection matched to its own instance; the last camera within 10 cm."""
