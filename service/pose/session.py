@@ -172,8 +172,9 @@ FREE_BLIND_INLIERS = 4
 #: sizes' depths place them at agree with the map's within this share of their depths (plus
 #: :data:`OFFSET_SLACK_M`) ...
 DEPTH_SLACK_SHARE = 0.3
-#: ... and this many such triples at most are tried.
-MAX_TRIPLES = 2000
+#: ... and this many such triples at most are tried (found :data:`TRIPLE_CHUNK` couples of
+#: pairs at a time).
+MAX_TRIPLES, TRIPLE_CHUNK = 2000, 1024
 #: Two pairs whose objects' offsets, in the map and as their frames place them in the
 #: session, differ by more than this (m, plus a share of the depths) vertically or in
 #: horizontal length give no alignment.
@@ -910,16 +911,18 @@ def _three_pair_alignments(data: _Frames) -> tuple[FloatArray, FloatArray]:
     gap_s = np.linalg.norm(c_s[:, None] - c_s[None], axis=2)
     slack = OFFSET_SLACK_M + DEPTH_SLACK_SHARE * (q.depth[:, None] + q.depth[None]) / 2
     ok = (np.abs(gap_m - gap_s) <= slack) & q.distinct() & (gap_m > 1e-3)  # symmetric
-    triples: list[tuple[int, int, int]] = []
-    for a, b in zip(*np.nonzero(np.triu(ok, 1)), strict=True):
-        c = np.flatnonzero(ok[a] & ok[b])
-        c = c[c > b]
-        triples.extend((a, b, k) for k in c)
-        if len(triples) >= MAX_TRIPLES:
+    a, b = np.nonzero(np.triu(ok, 1))  # agreeing couples, then each's agreeing thirds c > b
+    parts, count = [], 0
+    for start in range(0, len(a), TRIPLE_CHUNK):
+        ab = slice(start, start + TRIPLE_CHUNK)
+        row, c = np.nonzero(ok[a[ab]] & ok[b[ab]] & (np.arange(len(ok)) > b[ab, None]))
+        parts.append(np.stack([a[ab][row], b[ab][row], c], 1))
+        count += len(c)
+        if count >= MAX_TRIPLES:
             break
-    if not triples:
+    tri = np.concatenate(parts)[:MAX_TRIPLES] if parts else np.zeros((0, 3), np.int64)
+    if not len(tri):  # (T, 3) rows into the placed pairs
         return np.zeros((0, 3, 3)), np.zeros((0, 3))
-    tri = np.asarray(triples[:MAX_TRIPLES])  # (T, 3) rows into the placed pairs
     R = rigid_from_points(c_s[tri], c_m[tri])[0]
     again = c_s[tri].copy()  # (T, 3, 3): the objects re-placed by P1E at R
     for i in np.unique(q.frame[tri]):
