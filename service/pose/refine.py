@@ -161,6 +161,15 @@ def _solve_small(A: FloatArray, b: FloatArray) -> tuple[FloatArray, bool]:
     return x, bool(np.all(np.isfinite(x)))
 
 
+@inline_kernel
+def _marquardt_step(JtJ: FloatArray, g: FloatArray, lam: float) -> tuple[FloatArray, bool]:
+    """The damped step ``-(JᵀJ + λ (diag(JᵀJ) + 1e-12))⁻¹ g`` (n,), and whether it is finite."""
+    A = JtJ.copy()
+    for k in range(JtJ.shape[0]):
+        A[k, k] += lam * (JtJ[k, k] + 1e-12)
+    return _solve_small(A, -g)
+
+
 @kernel
 def _levenberg_marquardt(x: FloatArray, steps: FloatArray, max_iterations: int,
                          K: FloatArray, duals: FloatArray, points: FloatArray,
@@ -185,10 +194,7 @@ def _levenberg_marquardt(x: FloatArray, steps: FloatArray, max_iterations: int,
         JtJ, g = J.T @ J, J.T @ r
         improved = False
         for _ in range(10):
-            A = JtJ.copy()
-            for k in range(n):
-                A[k, k] += lam * (JtJ[k, k] + 1e-12)
-            dx, ok = _solve_small(A, -g)
+            dx, ok = _marquardt_step(JtJ, g, lam)
             if not ok:
                 lam *= 10
                 continue
@@ -482,10 +488,7 @@ def session_levenberg_marquardt(n: int, R0: FloatArray, t0: FloatArray, axis: Fl
         JtJ, g = J.T @ J, J.T @ r
         improved = False
         for _ in range(10):
-            A = JtJ.copy()
-            for k in range(n):
-                A[k, k] += lam * (JtJ[k, k] + 1e-12)
-            dx, ok = _solve_small(A, -g)
+            dx, ok = _marquardt_step(JtJ, g, lam)
             if not ok:
                 lam *= 4
                 continue

@@ -302,6 +302,15 @@ def test_bad_sessions_are_invalid_input() -> None:
             FailureReason.INVALID_INPUT
 
 
+def _assert_right(report: SessionReport, walk: VenueWalk) -> None:
+    """The walk aligned right: its last camera within 5 cm and 2°."""
+    assert report.success, report.failure_reason
+    assert report.last_cam_from_map is not None
+    camera = report.last_cam_from_map.inverse()
+    assert np.linalg.norm(camera.t - walk.last_truth.t) < 0.05
+    assert rotation_angle_deg(camera.R, walk.last_truth.R) < 2.0
+
+
 @pytest.fixture(scope="module")
 def venue_walks() -> list[VenueWalk]:
     venue = make_venue(np.random.default_rng(0))
@@ -330,10 +339,7 @@ def test_a_frame_that_lost_its_matches_to_the_drift_does_not_contradict_the_trac
     rng = np.random.default_rng(1)
     walk = [VenueWalk(venue, rng, 0.01, 0.5) for _ in range(41)][40]
     report = align_session(walk.frames, walk.session_up, location=walk.location)
-    assert report.success and report.last_cam_from_map is not None, report.failure_reason
-    camera = report.last_cam_from_map.inverse()
-    assert np.linalg.norm(camera.t - walk.last_truth.t) < 0.05
-    assert rotation_angle_deg(camera.R, walk.last_truth.R) < 2.0
+    _assert_right(report, walk)
 
 
 def test_a_neighbour_of_the_answer_that_explains_more_becomes_the_answer() -> None:
@@ -344,11 +350,8 @@ def test_a_neighbour_of_the_answer_that_explains_more_becomes_the_answer() -> No
     rng = np.random.default_rng(1)
     walk = [VenueWalk(venue, rng, 0.01, 0.5) for _ in range(51)][50]
     report = align_session(walk.frames, walk.session_up, location=walk.location)
-    assert report.success and report.last_cam_from_map is not None, report.failure_reason
+    _assert_right(report, walk)
     assert report.num_inliers == 5
-    camera = report.last_cam_from_map.inverse()
-    assert np.linalg.norm(camera.t - walk.last_truth.t) < 0.05
-    assert rotation_angle_deg(camera.R, walk.last_truth.R) < 2.0
 
 
 def test_the_drift_fit_ends_where_it_ends_whatever_its_start() -> None:
@@ -386,11 +389,7 @@ def test_a_venue_walk_without_up_aligns_from_three_pairs_across_frames() -> None
     walk = [VenueWalk(venue, rng, 0.01, 0.5) for _ in range(3)][2]
     assert [f.problem.num_detections for f in walk.frames] == [2, 1, 1, 1]
     report = align_session(walk.frames, None, location=walk.location)
-    assert report.success, report.failure_reason
-    assert report.last_cam_from_map is not None
-    camera = report.last_cam_from_map.inverse()
-    assert np.linalg.norm(camera.t - walk.last_truth.t) < 0.05
-    assert rotation_angle_deg(camera.R, walk.last_truth.R) < 2.0
+    _assert_right(report, walk)
 
 
 def test_a_rough_winner_with_too_few_tight_matches_is_fitted_from_its_loose_ones() -> None:
@@ -404,11 +403,7 @@ def test_a_rough_winner_with_too_few_tight_matches_is_fitted_from_its_loose_ones
     walk = [VenueWalk(venue, rng, 0.01, 0.5) for _ in range(15)][14]
     assert [f.problem.num_detections for f in walk.frames] == [1, 2, 1]
     report = align_session(walk.frames, None, location=walk.location)
-    assert report.success, report.failure_reason
-    assert report.last_cam_from_map is not None
-    camera = report.last_cam_from_map.inverse()
-    assert np.linalg.norm(camera.t - walk.last_truth.t) < 0.05
-    assert rotation_angle_deg(camera.R, walk.last_truth.R) < 2.0
+    _assert_right(report, walk)
 
 
 def test_a_venue_walk_aligns_with_a_location_prior(venue_walks: list[VenueWalk]) -> None:
