@@ -429,6 +429,23 @@ def _score_cascade(R: FloatArray, t: FloatArray, K: FloatArray, pairs: IntArray,
     return score, num_inliers, matches, ious, exact
 
 
+@inline_kernel
+def _session_camera(R: FloatArray, t: FloatArray, S_R: FloatArray, S_t: FloatArray,
+                    R_cm: FloatArray, t_cm: FloatArray) -> None:
+    """``cam_from_map = inverse(map_from_session ∘ session_from_cam)``, written to R_cm, t_cm.
+
+    ``map_from_session`` R (3, 3), t (3,); ``session_from_cam`` S_R (3, 3), S_t (3,).
+    """
+    m0 = R[0, 0] * S_t[0] + R[0, 1] * S_t[1] + R[0, 2] * S_t[2] + t[0]
+    m1 = R[1, 0] * S_t[0] + R[1, 1] * S_t[1] + R[1, 2] * S_t[2] + t[1]
+    m2 = R[2, 0] * S_t[0] + R[2, 1] * S_t[1] + R[2, 2] * S_t[2] + t[2]
+    for i in range(3):
+        for j in range(3):
+            R_cm[j, i] = R[i, 0] * S_R[0, j] + R[i, 1] * S_R[1, j] + R[i, 2] * S_R[2, j]
+    for j in range(3):
+        t_cm[j] = -(R_cm[j, 0] * m0 + R_cm[j, 1] * m1 + R_cm[j, 2] * m2)
+
+
 @kernel
 def centre_prescore(R: FloatArray, t: FloatArray, S_R: FloatArray, S_t: FloatArray,
                     K: FloatArray, centers: FloatArray, pair_object: IntArray,
@@ -451,14 +468,9 @@ def centre_prescore(R: FloatArray, t: FloatArray, S_R: FloatArray, S_t: FloatArr
     front = np.empty(n_objects, np.bool_)
     best = np.empty(num_detections)
     limit = np.empty(num_detections)  # -log(best): a pair farther than this cannot beat it
-    Rc, tc, m = np.empty((3, 3)), np.empty(3), np.empty(3)
+    Rc, tc = np.empty((3, 3)), np.empty(3)
     for h in range(H):
-        for i in range(3):
-            m[i] = R[h, i, 0] * S_t[0] + R[h, i, 1] * S_t[1] + R[h, i, 2] * S_t[2] + t[h, i]
-            for j in range(3):
-                Rc[j, i] = R[h, i, 0] * S_R[0, j] + R[h, i, 1] * S_R[1, j] + R[h, i, 2] * S_R[2, j]
-        for j in range(3):
-            tc[j] = -(Rc[j, 0] * m[0] + Rc[j, 1] * m[1] + Rc[j, 2] * m[2])
+        _session_camera(R[h], t[h], S_R, S_t, Rc, tc)
         for o in range(n_objects):
             c0, c1, c2 = centers[o, 0], centers[o, 1], centers[o, 2]
             x = Rc[0, 0] * c0 + Rc[0, 1] * c1 + Rc[0, 2] * c2 + tc[0]
@@ -516,16 +528,7 @@ def session_exact(R: FloatArray, t: FloatArray, S_R: FloatArray, S_t: FloatArray
         det_used, obj_used = np.zeros(d1 - d0, np.bool_), np.zeros(o1 - o0, np.bool_)
         order, pair_iou = np.zeros(p1 - p0, np.int64), np.empty(p1 - p0)
         for h in range(H):
-            for i in range(3):  # cam_from_map = inverse(map_from_session ∘ session_from_cam)
-                for j in range(3):
-                    R_cm[0, j, i] = (R[h, i, 0] * S_R[f, 0, j] + R[h, i, 1] * S_R[f, 1, j]
-                                     + R[h, i, 2] * S_R[f, 2, j])
-            m = np.empty(3)
-            for i in range(3):
-                m[i] = (R[h, i, 0] * S_t[f, 0] + R[h, i, 1] * S_t[f, 1] + R[h, i, 2] * S_t[f, 2]
-                        + t[h, i])
-            for j in range(3):
-                t_cm[0, j] = -(R_cm[0, j, 0] * m[0] + R_cm[0, j, 1] * m[1] + R_cm[0, j, 2] * m[2])
+            _session_camera(R[h], t[h], S_R[f], S_t[f], R_cm[0], t_cm[0])
             projected = _project_rows(R_cm, t_cm, first, K[f], centers[o0:o1], duals[o0:o1],
                                       frames[o0:o1])
             _exact_pair_ious(projected[0], pairs[p0:p1], det_params[p0:p1], det_box[p0:p1],
@@ -558,15 +561,7 @@ def session_residuals(R: FloatArray, t: FloatArray, row_frame: IntArray, S_R: Fl
     for h in range(H):
         for k in range(n):
             f = row_frame[k]
-            for i in range(3):  # cam_from_map = inverse(map_from_session ∘ session_from_cam)
-                for j in range(3):
-                    R_cm[j, i] = (R[h, i, 0] * S_R[f, 0, j] + R[h, i, 1] * S_R[f, 1, j]
-                                  + R[h, i, 2] * S_R[f, 2, j])
-            m0 = R[h, 0, 0] * S_t[f, 0] + R[h, 0, 1] * S_t[f, 1] + R[h, 0, 2] * S_t[f, 2] + t[h, 0]
-            m1 = R[h, 1, 0] * S_t[f, 0] + R[h, 1, 1] * S_t[f, 1] + R[h, 1, 2] * S_t[f, 2] + t[h, 1]
-            m2 = R[h, 2, 0] * S_t[f, 0] + R[h, 2, 1] * S_t[f, 1] + R[h, 2, 2] * S_t[f, 2] + t[h, 2]
-            for j in range(3):
-                t_cm[j] = -(R_cm[j, 0] * m0 + R_cm[j, 1] * m1 + R_cm[j, 2] * m2)
+            _session_camera(R[h], t[h], S_R[f], S_t[f], R_cm, t_cm)
             P = camera_matrix(K[f], R_cm, t_cm)
             project_params(P, R_cm, t_cm, centers[k], duals[k], frames[k], q)
             ok = np.isfinite(q[0]) and q[2] > 0 and q[3] > 0 and np.isfinite(q[4])

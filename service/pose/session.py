@@ -411,12 +411,8 @@ class _Frames:
         D = np.array([f.problem.num_detections for f in self.frames], np.int64)
         M = np.array([len(f.problem.ellipsoids) for f in self.frames], np.int64)
         P = np.array([len(p) for p in self.pairs], np.int64)
-        pair_of = []
-        for f, pairs, base in zip(self.frames, self.pairs, np.r_[0, np.cumsum(P)[:-1]],
-                                  strict=True):
-            row = -np.ones((f.problem.num_detections, len(f.problem.ellipsoids)), np.int64)
-            row[pairs[:, 0], pairs[:, 1]] = base + np.arange(len(pairs))
-            pair_of.append(row.ravel())
+        pair_of = [np.where(sc.pair_row >= 0, sc.pair_row + base, -1).ravel()
+                   for sc, base in zip(self.scorers, np.r_[0, np.cumsum(P)[:-1]], strict=True)]
 
         def joined(arrays: list[np.ndarray], dtype: type = float) -> np.ndarray:
             return np.ascontiguousarray(np.concatenate(arrays), dtype=dtype)
