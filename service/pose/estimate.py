@@ -36,10 +36,13 @@ from service.pose.consistency import compatible_pairs, depth_bounds, guided_samp
 from service.pose.ransac import RansacOptions, ransac
 from service.pose.refine import (
     Priors,
+    point_sigma,
     pose_covariance,
     refine_pose,
     rotation_matrices,
+    session_drift_fit,
     session_levenberg_marquardt,
+    singular,
 )
 from service.pose.scoring import (
     FrameScorer,
@@ -739,7 +742,8 @@ def warm_up() -> float:
 
     Runs P1E, P3P and P2E with refinement on a small generated frame (four ellipsoids seen
     from 2 m), with the argument types the service uses, and the sessions' centre pre-score,
-    exact scores and rigid fit, and builds the significance test's shape tables (~1 s).
+    exact scores, rigid fit and fit with drift, and builds the significance test's shape
+    tables (~1 s).
     Without numba's cache this takes tens of seconds.
     """
     from service.geometry.ellipsoid import Ellipsoid, project_ellipsoids
@@ -772,6 +776,14 @@ def warm_up() -> float:
             np.zeros(4, np.int64), R_cw.T[None].copy(), cam_from_world.inverse().t[None].copy(),
             K[None].copy(), scorer.centers, scorer.duals, scorer.frames,
             np.ascontiguousarray(ellipses.sample(16)), np.ones(4), 5, 1e-8, 1e-8, 1e-6)
+        session_drift_fit(  # ... and the fit with the tracker's drift (two frames)
+            6 if not axis.any() else 4, R_cw.T.copy(), np.zeros(3), axis,
+            np.array([0, 0, 1, 1], np.int64), np.stack([R_cw.T, R_cw.T]),
+            np.stack([cam_from_world.inverse().t] * 2), np.stack([K, K]), scorer.centers,
+            scorer.duals, scorer.frames, np.ascontiguousarray(ellipses.sample(16)),
+            np.eye(12, 6), np.eye(6), 1, 1, 1e-3, 1e-6, 16 / 5, 1e12)
+    singular(np.eye(6), 1e12)
+    point_sigma(1.0, 16, 6.0, 16 / 5)
     bases = np.array([0, 4], np.int64)
     session_exact(R_cw.T[None].copy(), np.zeros((1, 3)), R_cw.T[None].copy(),
                   cam_from_world.inverse().t[None].copy(), K[None].copy(), bases, bases, bases,

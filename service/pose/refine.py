@@ -150,8 +150,10 @@ def _solve_small(A: FloatArray, b: FloatArray) -> tuple[FloatArray, bool]:
             return b, False
         for j in range(n + 1):
             M[col, j], M[pivot, j] = M[pivot, j], M[col, j]
-        for row in range(col + 1, n):
-            M[row] -= M[row, col] / M[col, col] * M[col]
+        for row in range(col + 1, n):  # in place: no temporary row (n = 50 in a session)
+            f = M[row, col] / M[col, col]
+            for j in range(col, n + 1):
+                M[row, j] -= f * M[col, j]
     x = np.empty(n)
     for row in range(n - 1, -1, -1):
         acc = M[row, n]
@@ -505,3 +507,208 @@ def session_levenberg_marquardt(n: int, R0: FloatArray, t0: FloatArray, axis: Fl
         if cost - new <= ftol * cost or np.abs(dx).max() <= xtol:
             return x, r, J
     return x, r, J
+
+
+# --------------------------------------------------------- the session's fit with drift
+@inline_kernel
+def point_sigma(cost: float, m: int, used: float, correlation: float) -> float:
+    """The boundary points' residual spread (px) behind the covariance of a fit.
+
+    ``cost`` is the sum of the m squared point residuals, ``used`` the parameters the fit
+    spent on them (the hat matrix's trace). The points carry the ellipses' independent
+    noise, ``correlation`` points' worth to a component, and a parameter absorbs a
+    component, not a point: ``cost`` is spread over ``m / correlation - used`` components
+    (at least one), each worth ``correlation`` points. (Over ``m - used`` points, as before,
+    a fit of 4-6 ellipses and 8-10 parameters came out about 1.15 times too narrow.)
+    """
+    components = max(m / correlation - used, 1.0)
+    return float(np.sqrt(cost / components))
+
+
+@inline_kernel
+def singular(JtJ: FloatArray, condition: float) -> bool:
+    """Whether a normal matrix (n, n) (symmetric, positive semi-definite) is singular.
+
+    Its condition number, the largest eigenvalue over the smallest (``np.linalg.cond``'s
+    for such a matrix, at 3/4 of its cost), reaches ``condition``; NaNs are singular.
+    """
+    if not np.all(np.isfinite(JtJ)):
+        return True
+    eig = np.linalg.eigvalsh(JtJ)
+    return not (eig[0] > 0 and eig[-1] < condition * eig[0])
+
+
+@inline_kernel
+def _drifted_poses(x: FloatArray, na: int, basis: FloatArray, S_R: FloatArray,
+                   S_t: FloatArray, R: FloatArray, t: FloatArray) -> None:
+    """The frames' session poses (F, 3, 3), (F, 3), written, corrected at parameters x.
+
+    Frame f's correction is rows ``6f:6f+6`` of ``basis @ x[na:]`` (``basis`` (6F, nc)): a
+    rotation vector about the session's axes, then a shift (m), so that
+    ``R[f] = exp([ρ]×) S_R[f]`` and ``t[f] = S_t[f] + shift``.
+    """
+    c = np.zeros(basis.shape[0])
+    for i in range(basis.shape[0]):
+        for j in range(basis.shape[1]):
+            c[i] += basis[i, j] * x[na + j]
+    for f in range(S_R.shape[0]):
+        W = rodrigues(c[6 * f], c[6 * f + 1], c[6 * f + 2])
+        for i in range(3):
+            for j in range(3):
+                R[f, i, j] = (W[3 * i] * S_R[f, 0, j] + W[3 * i + 1] * S_R[f, 1, j] +
+                              W[3 * i + 2] * S_R[f, 2, j])
+            t[f, i] = S_t[f, i] + c[6 * f + 3 + i]
+
+
+@inline_kernel
+def _turned(P_R: FloatArray, P_t: FloatArray, k: int, step: float
+            ) -> tuple[FloatArray, FloatArray]:
+    """Session poses (F, 3, 3), (F, 3) with component k of every frame's correction moved.
+
+    k < 3: each frame turned by ``step`` about session axis k; else shifted by ``step``
+    along axis k - 3.
+    """
+    R, t = P_R.copy(), P_t.copy()
+    if k >= 3:
+        t[:, k - 3] += step
+        return R, t
+    a, b = (k + 1) % 3, (k + 2) % 3  # [e_k]× P: row a gets -P[b], row b gets P[a]
+    for f in range(P_R.shape[0]):
+        for j in range(3):
+            R[f, a, j] -= step * P_R[f, b, j]
+            R[f, b, j] += step * P_R[f, a, j]
+    return R, t
+
+
+@kernel
+def _drift_linearized(x: FloatArray, na: int, fit: Any, S_R: FloatArray, S_t: FloatArray,
+                      basis: FloatArray, step: float) -> tuple[FloatArray, FloatArray]:
+    """The ellipses' residuals (m,) at parameters x and their Jacobian (m, na + nc).
+
+    ``fit`` is ``(R0, t0, axis, row_frame, K, centers, duals, frames, points)``
+    (:func:`session_drift_fit`'s). Forward differences of ``step``: the alignment's na
+    parameters in one residual call, then the k-th component of every frame's correction at
+    once in one call each (a correction changes only its frame's residuals), turned about
+    the corrected pose (to first order in the correction, which stays small).
+    """
+    R0, t0, axis, row_frame, K, centers, duals, frames, points = fit
+    F, T = S_R.shape[0], points.shape[1]
+    m, nc = centers.shape[0] * T, basis.shape[1]
+    ones = np.ones(centers.shape[0])
+    P_R, P_t = np.empty((F, 3, 3)), np.empty((F, 3))
+    _drifted_poses(x, na, basis, S_R, S_t, P_R, P_t)
+    A_R, A_t = np.empty((na + 1, 3, 3)), np.empty((na + 1, 3))
+    xk = np.empty(na)
+    for k in range(na + 1):
+        xk[:] = x[:na]
+        if k:
+            xk[k - 1] += step
+        _session_alignment(xk, R0, t0, axis, A_R[k], A_t[k])
+    out = session_residuals(A_R, A_t, row_frame, P_R, P_t, K, centers, duals, frames, points,
+                            ones)
+    r = out[0].copy()
+    J = np.zeros((m, na + nc))
+    for k in range(na):
+        J[:, k] = (out[k + 1] - r) / step
+    for k in range(6):
+        R_k, t_k = _turned(P_R, P_t, k, step)
+        moved = session_residuals(A_R[:1], A_t[:1], row_frame, R_k, t_k, K, centers, duals,
+                                  frames, points, ones)[0]
+        for i in range(m):
+            d, at = (moved[i] - r[i]) / step, 6 * row_frame[i // T] + k
+            for j in range(nc):
+                J[i, na + j] += d * basis[at, j]
+    return r, J
+
+
+@kernel
+def _drift_residuals(x: FloatArray, prior: FloatArray, na: int, fit: Any, S_R: FloatArray,
+                     S_t: FloatArray, basis: FloatArray) -> FloatArray:
+    """Every residual (m + p,) at parameters x: the ellipses', then ``prior @ x[na:]``."""
+    R0, t0, axis, row_frame, K, centers, duals, frames, points = fit
+    F, m = S_R.shape[0], centers.shape[0] * points.shape[1]
+    P_R, P_t = np.empty((F, 3, 3)), np.empty((F, 3))
+    _drifted_poses(x, na, basis, S_R, S_t, P_R, P_t)
+    A_R, A_t = np.empty((1, 3, 3)), np.empty((1, 3))
+    _session_alignment(x[:na], R0, t0, axis, A_R[0], A_t[0])
+    out = np.empty(m + prior.shape[0])
+    out[:m] = session_residuals(A_R, A_t, row_frame, P_R, P_t, K, centers, duals, frames,
+                                points, np.ones(centers.shape[0]))[0]
+    out[m:] = np.dot(prior, x[na:].copy())
+    return out
+
+
+@kernel
+def _drift_steps(jac: FloatArray, JtJ: FloatArray, x: FloatArray, r: FloatArray,
+                 prior: FloatArray, iterations: int, tolerance: float, na: int, fit: Any,
+                 S_R: FloatArray, S_t: FloatArray, basis: FloatArray) -> FloatArray:
+    """Damped Gauss-Newton steps on a fixed Jacobian; returns the last parameters (n,).
+
+    ``jac`` (m + p, n) and its normal matrix ``JtJ``; from x (n,), whose residuals are r
+    (:func:`_drift_residuals`). At most ``iterations`` steps, until one lowers the cost by
+    less than ``tolerance`` (relative); the damping (Marquardt's scaling) ×10 after a step
+    that does not lower the cost, ÷10 after one that does, up to 1e6.
+    """
+    cost, lam = float(r @ r), 1e-3
+    for _ in range(iterations):
+        g, before = np.dot(jac.T, r), cost
+        while lam < 1e6:
+            dx, ok = _marquardt_step(JtJ, g, lam)
+            trial = _drift_residuals(x + dx, prior, na, fit, S_R, S_t, basis) if ok else r
+            if ok and float(trial @ trial) < cost:
+                x, r, cost, lam = x + dx, trial, float(trial @ trial), lam / 10
+                break
+            lam *= 10
+        if cost > before * (1 - tolerance):
+            break
+    return x
+
+
+@kernel
+def session_drift_fit(na: int, R0: FloatArray, t0: FloatArray, axis: FloatArray,
+                      row_frame: IntArray, S_R: FloatArray, S_t: FloatArray, K: FloatArray,
+                      centers: FloatArray, duals: FloatArray, frames: FloatArray,
+                      points: FloatArray, basis: FloatArray, unit_prior: FloatArray,
+                      rounds: int, iterations: int, tolerance: float, step: float,
+                      correlation: float, condition: float
+                      ) -> tuple[FloatArray, FloatArray, float]:
+    """The alignment and the frames' drift corrections fitted together, in rounds.
+
+    Parameters x (na + nc,): the alignment's (na = 4 about ``axis``, or 6, as
+    :func:`session_levenberg_marquardt`'s, applied to (R0, t0)) then the corrections' free
+    parameters (``basis`` (6F, nc), :func:`_drifted_poses`). Residuals: the ellipses' (m,
+    :func:`~service.pose.scoring.session_residuals`, unweighted) at the alignment and the
+    corrected session poses, then the random-walk prior's rows ``σ · unit_prior @ x[na:]``
+    (``unit_prior`` (p, nc)), σ the ellipses' spread (:func:`point_sigma`).
+
+    Each of ``rounds`` rounds linearizes at the current x (:func:`_drift_linearized`), sets
+    σ (the first round: the rigid fit's, over na parameters; later ones: the fit's at x,
+    over the hat matrix's trace, and none when JᵀJ is ``singular``, which ends the rounds)
+    and takes :func:`_drift_steps` on that Jacobian. Returns x, the last round's JᵀJ (prior
+    rows included) and σ.
+    """
+    fit = (R0, t0, axis, row_frame, K, centers, duals, frames, points)
+    m, nc, p = centers.shape[0] * points.shape[1], basis.shape[1], unit_prior.shape[0]
+    x = np.zeros(na + nc)
+    r_e, J_e = _drift_linearized(x, na, fit, S_R, S_t, basis, step)
+    sigma = point_sigma(float(r_e @ r_e), m, na, correlation)  # the rigid fit's, to start
+    jac = np.zeros((m + p, na + nc))
+    JtJ = np.zeros((na + nc, na + nc))
+    for round_ in range(rounds):
+        if round_:  # linearized again where the last round ended
+            r_e, J_e = _drift_linearized(x, na, fit, S_R, S_t, basis, step)
+        jac[:m], jac[m:, na:] = J_e, sigma * unit_prior
+        JtJ = np.dot(jac.T, jac)
+        if round_:  # the ellipses' spread again, at the fit with drift, over the degrees
+            # of freedom its parameters leave them (m minus the hat matrix's trace)
+            if singular(JtJ, condition):
+                break  # parameters the ellipses do not fix: no spread, no more rounds
+            used = float(np.trace(np.linalg.solve(JtJ, np.dot(J_e.T, J_e))))
+            sigma = point_sigma(float(r_e @ r_e), m, used, correlation)
+            jac[m:, na:] = sigma * unit_prior
+            JtJ = np.dot(jac.T, jac)
+        prior = sigma * unit_prior
+        r = np.concatenate((r_e, np.dot(prior, x[na:].copy())))
+        x = _drift_steps(jac, JtJ, x, r, prior, iterations, tolerance, na, fit, S_R, S_t,
+                         basis)
+    return x, JtJ, sigma

@@ -75,7 +75,6 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -96,7 +95,13 @@ from service.pose.estimate import (
     pairs_in_reach,
     pose_candidates,
 )
-from service.pose.refine import rotation_matrices, session_levenberg_marquardt
+from service.pose.refine import (
+    point_sigma,
+    rotation_matrices,
+    session_drift_fit,
+    session_levenberg_marquardt,
+    singular,
+)
 from service.pose.scoring import (
     FrameScorer,
     candidate_pairs,
@@ -1113,81 +1118,29 @@ def _refine_with_drift(data: _Frames, R0: FloatArray, t0: FloatArray,
     frames disagree by up to the drift of the window, which tilts a rigid alignment's yaw by
     degrees where the objects lie in few directions.
 
-    The Jacobian by forward differences, at the start of each round (where the last one
-    ended): a correction changes only its frame's residuals, so one kernel call perturbs the
-    same component of every frame's correction at once (6 calls for all of them, the last
-    frame's included). (Linearized once, at the rigid optimum, the fit stopped short of the
-    optimum: on a venue walk, started there it answered 5.7 cm off, started at the truth
-    1.2 cm, with the same matches; relinearized, both 1.8 cm.) The covariance: the inverse
-    of JᵀJ, prior rows included, times the residuals' variance, the alignment's block (a
-    Gaussian posterior's), at the last round's linearization.
+    The rounds, steps and linearizations are one compiled call
+    (:func:`~service.pose.refine.session_drift_fit`). The Jacobian by forward differences,
+    at the start of each round (where the last one ended): a correction changes only its
+    frame's residuals, so one residual call perturbs the same component of every frame's
+    correction at once (6 calls for all of them, the last frame's included). (Linearized
+    once, at the rigid optimum, the fit stopped short of the optimum: on a venue walk,
+    started there it answered 5.7 cm off, started at the truth 1.2 cm, with the same
+    matches; relinearized, both 1.8 cm.) The covariance: the inverse of JᵀJ, prior rows
+    included, times the residuals' variance, the alignment's block (a Gaussian
+    posterior's), at the last round's linearization.
     """
     rows = _Rows.of(data, matches)
     F = len(data.frames)
     if rows is None or F < 2:
         return _Drift(*_refine(data, R0, t0, matches, axis), np.zeros((F, 6)))
     na = 4 if axis is not None else 6
-    ones = np.ones(len(rows.frame))
     basis, unit_prior = _drift_parameters(rows.S_t, None if axis is None else R0.T @ axis)
-    nc = basis.shape[1]
-    column = 6 * np.repeat(rows.frame, BOUNDARY_POINTS)
-    hats = [_skew(axis_k) for axis_k in np.eye(3)]
-
-    def poses(x: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """The frames' corrected session poses (F, 3, 3), (F, 3) at parameters x."""
-        c = (basis @ x[na:]).reshape(F, 6)
-        return _rotations(c[:, :3]) @ rows.S_R, rows.S_t + c[:, 3:]
-
-    def ellipses(x: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """The ellipses' residuals (m,) at x, and their Jacobian (m, na + nc) there.
-
-        Forward differences: the alignment's parameters in one kernel call, and the k-th
-        component of every frame's correction at once in one call each (a correction
-        changes only its frame's residuals), turned about the corrected pose (to first
-        order in the correction, which stays small).
-        """
-        S_R, S_t = poses(x)
-        A_R, A_t = _params_to_alignment(x[:na] + np.vstack([np.zeros(na), JACOBIAN_STEP *
-                                                            np.eye(na)]), R0, t0, axis)
-        out = rows.residuals(A_R, A_t, ones, S_R, S_t)
-        r, m = out[0], out.shape[1]
-        per_frame = np.zeros((m, 6 * F))
-        for k in range(6):
-            R_k, t_k = S_R.copy(), S_t.copy()
-            if k < 3:  # a turn of JACOBIAN_STEP about session axis k
-                R_k += JACOBIAN_STEP * hats[k] @ S_R
-            else:
-                t_k[:, k - 3] += JACOBIAN_STEP
-            rk = rows.residuals(A_R[:1], A_t[:1], ones, R_k, t_k)[0]
-            per_frame[np.arange(m), column + k] = (rk - r) / JACOBIAN_STEP
-        return r, np.hstack([((out[1:] - r) / JACOBIAN_STEP).T, per_frame @ basis])
-
-    def residuals(x: FloatArray) -> FloatArray:
-        """Residuals at parameters x: the ellipses' (m,), then the prior rows."""
-        S_R, S_t = poses(x)
-        A_R, A_t = _params_to_alignment(x[None, :na], R0, t0, axis)
-        return np.concatenate([rows.residuals(A_R, A_t, ones, S_R, S_t)[0], prior @ x[na:]])
-
-    x = np.zeros(na + nc)
-    r_e, J_e = ellipses(x)
-    m = len(r_e)
-    sigma = _point_sigma(float(r_e @ r_e), m, na)  # the rigid fit's spread, to start
-    prior = sigma * unit_prior
-    for round_ in range(SIGMA_ROUNDS):
-        if round_:  # linearized again where the last round ended
-            r_e, J_e = ellipses(x)
-        jac = np.vstack([J_e, np.hstack([np.zeros((len(prior), na)), prior])])
-        JtJ = jac.T @ jac
-        if round_:  # the ellipses' spread again, at the fit with drift, over the degrees
-            # of freedom its parameters leave them (m minus the hat matrix's trace)
-            if _singular(JtJ):
-                break  # parameters the ellipses do not fix: no spread (below), no rounds
-            used = float(np.trace(np.linalg.solve(JtJ, J_e.T @ J_e)))
-            sigma = _point_sigma(float(r_e @ r_e), m, used)
-            prior = sigma * unit_prior
-            jac[m:, na:] = prior
-            JtJ = jac.T @ jac
-        x, _ = _damped_steps(jac, JtJ, x, np.concatenate([r_e, prior @ x[na:]]), residuals)
+    x, JtJ, sigma = session_drift_fit(
+        na, np.ascontiguousarray(R0, dtype=float), np.ascontiguousarray(t0, dtype=float),
+        np.zeros(3) if axis is None else np.ascontiguousarray(axis, dtype=float), rows.frame,
+        rows.S_R, rows.S_t, rows.K, rows.centers, rows.duals, rows.frames, rows.points,
+        basis, unit_prior, SIGMA_ROUNDS, DRIFT_ITERATIONS, DRIFT_TOLERANCE, JACOBIAN_STEP,
+        RESIDUAL_CORRELATION, SINGULAR_CONDITION)
     R, t = (v[0] for v in _params_to_alignment(x[:na], R0, t0, axis))
     corrections = (basis @ x[na:]).reshape(F, 6)
     if _singular(JtJ):
@@ -1198,45 +1151,14 @@ def _refine_with_drift(data: _Frames, R0: FloatArray, t0: FloatArray,
                   float(np.trace(last @ cov[na:, na:] @ last.T)))
 
 
-def _damped_steps(jac: FloatArray, JtJ: FloatArray, x: FloatArray, r: FloatArray,
-                  residuals: Callable[[FloatArray], FloatArray]
-                  ) -> tuple[FloatArray, FloatArray]:
-    """Damped Gauss-Newton steps on a fixed Jacobian (:func:`_refine_with_drift`'s).
-
-    ``jac`` (m, n) and ``JtJ`` (n, n) at the start, ``x`` (n,) the parameters and ``r`` their
-    residuals, ``residuals(x)`` the residuals anywhere: at most :data:`DRIFT_ITERATIONS`
-    steps, until one lowers the cost by less than :data:`DRIFT_TOLERANCE`. Returns the last
-    parameters and residuals.
-    """
-    cost, lam = float(r @ r), 1e-3
-    scale = np.diag(JtJ) + 1e-12  # Marquardt's
-    for _ in range(DRIFT_ITERATIONS):
-        g, before = jac.T @ r, cost
-        while lam < 1e6:
-            step = np.linalg.solve(JtJ + np.diag(lam * scale), -g)
-            r_new = residuals(x + step)
-            if float(r_new @ r_new) < cost:
-                x, r, cost, lam = x + step, r_new, float(r_new @ r_new), lam / 10
-                break
-            lam *= 10
-        if cost > before * (1 - DRIFT_TOLERANCE):
-            break
-    return x, r
-
-
 def _point_sigma(cost: float, m: int, used: float) -> float:
-    """The boundary points' residual spread (px) behind the covariance of a fit.
+    """The boundary points' residual spread (px) behind a fit's covariance.
 
-    ``cost`` is the sum of the m squared point residuals, ``used`` the parameters the fit
-    spent on them (the hat matrix's trace). The points carry the ellipses' independent
-    noise, :data:`RESIDUAL_CORRELATION` points' worth to a component, and a parameter
-    absorbs a component, not a point: ``cost`` is spread over ``m / RESIDUAL_CORRELATION -
-    used`` components (at least one), each worth :data:`RESIDUAL_CORRELATION` points. (Over
-    ``m - used`` points, as before, a fit of 4-6 ellipses and 8-10 parameters came out
-    about 1.15 times too narrow.)
+    ``cost`` is the sum of m squared point residuals, spread over the independent components
+    that ``used`` parameters leave, :data:`RESIDUAL_CORRELATION` points each
+    (:func:`~service.pose.refine.point_sigma`).
     """
-    components = max(m / RESIDUAL_CORRELATION - used, 1.0)
-    return math.sqrt(cost / components)
+    return float(point_sigma(float(cost), int(m), float(used), RESIDUAL_CORRELATION))
 
 
 def _drift_parameters(centres: FloatArray, up_s: FloatArray | None
@@ -1292,14 +1214,12 @@ SINGULAR_CONDITION = 1e12
 
 
 def _singular(JtJ: FloatArray) -> bool:
-    """Whether a normal matrix (n, n) (symmetric, positive semi-definite) is singular.
+    """Whether a normal matrix (n, n) has parameters the evidence does not fix.
 
-    Its condition number, the largest eigenvalue over the smallest (``np.linalg.cond``'s
-    for such a matrix, at 3/4 of its cost), reaches :data:`SINGULAR_CONDITION`; NaNs are
-    singular.
+    Its condition number reaches :data:`SINGULAR_CONDITION`
+    (:func:`~service.pose.refine.singular`).
     """
-    eig = np.linalg.eigvalsh(JtJ)
-    return not (eig[0] > 0 and eig[-1] < SINGULAR_CONDITION * eig[0])
+    return bool(singular(np.ascontiguousarray(JtJ, dtype=float), SINGULAR_CONDITION))
 
 
 def _covariance(jac: FloatArray, r: FloatArray, ellipses: int) -> FloatArray | None:

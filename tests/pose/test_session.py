@@ -18,6 +18,7 @@ from scipy.spatial.transform import Rotation
 from service.geometry.ellipse import Ellipse
 from service.geometry.rigid import Rigid3, rotation_angle_deg
 from service.pose.estimate import estimate_pose, pose_candidates
+from service.pose.refine import _drift_linearized, _drift_residuals
 from service.pose.session import (
     CHECK_FRAMES,
     MAX_FRAMES,
@@ -27,12 +28,15 @@ from service.pose.session import (
     SessionReport,
     _best_plausible,
     _Drift,
+    _drift_parameters,
     _exact,
     _Frames,
     _grown,
+    _params_to_alignment,
     _refine,
     _refine_with_drift,
     _richest,
+    _Rows,
     align_session,
 )
 from service.pose.types import FailureReason, LocationPrior, PoseOptions
@@ -377,6 +381,49 @@ def test_the_drift_fit_ends_where_it_ends_whatever_its_start() -> None:
     assert np.linalg.norm(cameras[0].t - cameras[1].t) < 0.002
     assert rotation_angle_deg(cameras[0].R, cameras[1].R) < 0.05
     assert np.linalg.norm(cameras[0].t - walk.last_truth.t) < 0.05
+
+
+@pytest.mark.parametrize("with_up", [True, False])
+def test_the_compiled_drift_fit_differentiates_the_corrections_the_answer_applies(
+        with_up: bool) -> None:
+    """The compiled fit's residuals at parameters x are those of the frames that
+    :meth:`_Frames.drifted` corrects (numpy, outside the kernel) under the alignment
+    :func:`_params_to_alignment` gives, and its Jacobian is their central difference: the
+    corrections the answer applies are the ones the fit found."""
+    venue = make_venue(np.random.default_rng(0))
+    rng = np.random.default_rng(1)
+    walk = [VenueWalk(venue, rng, 0.01, 0.5) for _ in range(99)][98]
+    data = _Frames.of(walk.frames, walk.location)
+    matches = [np.array([int(np.flatnonzero(index == o)[0]) for o in objects])
+               for index, objects in zip(data.objects, walk.objects, strict=True)]
+    axis = data.frames[0].problem.up if with_up else None
+    R0, t0 = walk.map_from_session.R, walk.map_from_session.t
+    rows = _Rows.of(data, matches)
+    assert rows is not None
+    na = 4 if with_up else 6
+    basis, _ = _drift_parameters(rows.S_t, None if axis is None else R0.T @ axis)
+    fit = (R0, t0, np.zeros(3) if axis is None else axis, rows.frame, rows.K, rows.centers,
+           rows.duals, rows.frames, rows.points)
+    ones = np.ones(len(rows.frame))
+
+    def expected(x: np.ndarray) -> np.ndarray:
+        corrections = (basis @ x[na:]).reshape(len(data.frames), 6)
+        moved = _Rows.of(data.drifted(corrections), matches)
+        assert moved is not None
+        R, t = _params_to_alignment(x[:na], R0, t0, axis)
+        return np.asarray(moved.residuals(R, t, ones)[0])
+
+    x = np.random.default_rng(2).normal(0.0, 2e-3, na + basis.shape[1])
+    m = len(rows.frame) * rows.points.shape[1]
+    got = _drift_residuals(x, np.zeros((1, basis.shape[1])), na, fit, rows.S_R, rows.S_t,
+                           basis)
+    assert np.allclose(got[:m], expected(x), atol=1e-9)
+    r, J = _drift_linearized(x, na, fit, rows.S_R, rows.S_t, basis, 1e-6)
+    assert np.allclose(r, got[:m], atol=1e-12)
+    h = 1e-6
+    numeric = np.stack([(expected(x + h * e) - expected(x - h * e)) / (2 * h)
+                        for e in np.eye(len(x))], axis=1)
+    assert np.abs(J - numeric).max() < 1e-3 * np.abs(numeric).max()
 
 
 def test_a_venue_walk_without_up_aligns_from_three_pairs_across_frames() -> None:
