@@ -218,6 +218,14 @@ MAIN_SEARCH = _Search(np.radians([-3.0, 0.0, 3.0]), None, 8, True)
 #: turned 10°, 20° or 60°, the refusals were the same as with every frame posed; with one,
 #: 3-7 more sessions a case were answered wrong.
 CHECK_SEARCH = _Search(np.zeros(1), 2, 1)
+#: The mirror check's search: :data:`CHECK_SEARCH`'s, and without ``session_up`` the main
+#: search's three pairs across frames, which then pose alone only the frames whose every
+#: couple of pairs P2E tries (:func:`_hypotheses`). A venue frame's two detections with
+#: ~40 namesakes each give P2E ~1600 couples, of which the frame's 12 samples rarely hold
+#: the mirror's fit: 8-frame venue walks without ``session_up`` took 41 ms instead of 62
+#: (same run), with the same verdicts on 3800 sessions of the bundled maps and the venue
+#: (seeds 0-1, every case) and 1200 venue walks, genuine and mirrored (seeds 2-4).
+MIRROR_SEARCH = replace(CHECK_SEARCH, triples=True)
 #: The mirror and label checks search the session's frames of most detections, this many at
 #: most (:func:`_richest`): a mirrored or label-swapped session is so in every frame, and
 #: the frames of most detections show it best. On 400 generated sessions with
@@ -681,9 +689,9 @@ def _mirror_fits_better(frames: list[SessionFrame], up_s: FloatArray | None,
     # test only matters for a flipped alignment that fits better, which genuine sessions
     # rarely have.
     quick = replace(options, verify=False, max_log10_nfa=math.inf)
-    if not fits_better(_align(flipped, up_s, quick, CHECK_SEARCH)):
+    if not fits_better(_align(flipped, up_s, quick, MIRROR_SEARCH)):
         return False
-    other = _align(flipped, up_s, replace(options, verify=False), CHECK_SEARCH)
+    other = _align(flipped, up_s, replace(options, verify=False), MIRROR_SEARCH)
     return fits_better(other) and other.log10_nfa < report.log10_nfa
 
 
