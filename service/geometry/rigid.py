@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from service.geometry.jit import inline_kernel, kernel
 from service.geometry.types import FloatArray, as_float_array
 
 #: Rotation taking OpenGL camera axes (x right, y up, z backward: ARKit/ARCore) to OpenCV camera
@@ -208,14 +209,170 @@ def rotation_angle_deg(R_a: FloatArray, R_b: FloatArray) -> float:
 def rigid_from_points(x: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatArray]:
     """The rotations (..., 3, 3) and translations (..., 3) best taking ``x`` onto ``y``.
 
-    ``x``, ``y`` (..., N, 3), N >= 3 corresponding points: least squares ``y ≈ R x + t``
-    (Kabsch; a proper rotation, the reflection removed). Degenerate (collinear) point sets
+    ``x``, ``y`` (..., N, 3), N >= 3 corresponding points: least squares ``y ≈ R x + t``,
+    a proper rotation (a reflection never fits): Horn's closed form, the unit quaternion of
+    the largest eigenvalue of a 4×4 symmetric matrix (:func:`_horn_rotations`, compiled; a
+    batch of 3×3 SVDs in numpy took four times as long). Degenerate (collinear) point sets
     give one of the rotations that fit.
     """
+    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
     mx, my = x.mean(axis=-2), y.mean(axis=-2)
-    H = np.swapaxes(y - my[..., None, :], -1, -2) @ (x - mx[..., None, :])  # (..., 3, 3)
-    U, _, Vt = np.linalg.svd(H)
-    D = np.ones(H.shape[:-1])
-    D[..., 2] = np.sign(np.linalg.det(U @ Vt))
-    R = (U * D[..., None, :]) @ Vt
+    n = x.shape[-2]
+    R = _horn_rotations(np.ascontiguousarray((x - mx[..., None, :]).reshape(-1, n, 3)),
+                        np.ascontiguousarray((y - my[..., None, :]).reshape(-1, n, 3)))
+    R = R.reshape(*x.shape[:-2], 3, 3)
     return R, my - np.einsum("...ij,...j->...i", R, mx)
+
+
+@inline_kernel
+def _jacobi_rotate(A: FloatArray, V: FloatArray, p: int, q: int) -> None:
+    """One Jacobi rotation of symmetric ``A`` (n, n), in place, that zeroes ``A[p, q]``.
+
+    ``A ← Jᵀ A J`` and ``V ← V J`` for the plane rotation J of (p, q).
+    """
+    theta = (A[q, q] - A[p, p]) / (2.0 * A[p, q])
+    t = 1.0 / (abs(theta) + np.sqrt(theta * theta + 1.0))
+    if theta < 0.0:
+        t = -t
+    c = 1.0 / np.sqrt(t * t + 1.0)
+    s = t * c
+    for k in range(A.shape[0]):
+        a, b = A[k, p], A[k, q]
+        A[k, p], A[k, q] = c * a - s * b, s * a + c * b
+    for k in range(A.shape[0]):
+        a, b = A[p, k], A[q, k]
+        A[p, k], A[q, k] = c * a - s * b, s * a + c * b
+    for k in range(A.shape[0]):
+        a, b = V[k, p], V[k, q]
+        V[k, p], V[k, q] = c * a - s * b, s * a + c * b
+
+
+@inline_kernel
+def _jacobi_eigen(A: FloatArray, V: FloatArray) -> None:
+    """Diagonalize a symmetric ``A`` (n, n) in place by cyclic Jacobi rotations.
+
+    On return ``A``'s diagonal holds the eigenvalues and ``V`` (written) the eigenvectors as
+    columns (``A_in = V diag Vᵀ``), to machine precision.
+    """
+    n = A.shape[0]
+    V[:] = 0.0
+    for i in range(n):
+        V[i, i] = 1.0
+    scale = np.sum(A * A)
+    for _ in range(50):
+        off = 0.0
+        for p in range(n - 1):
+            for q in range(p + 1, n):
+                off += A[p, q] * A[p, q]
+        if not off > 1e-32 * scale:
+            return
+        for p in range(n - 1):
+            for q in range(p + 1, n):
+                if A[p, q] != 0.0:
+                    _jacobi_rotate(A, V, p, q)
+
+
+@inline_kernel
+def _cofactor4(M: FloatArray, i: int, j: int) -> float:
+    """The (i, j) cofactor of a (4, 4) matrix: ``(-1)^(i+j)`` times its minor's determinant."""
+    r0, r1, r2 = 0 + (i <= 0), 1 + (i <= 1), 2 + (i <= 2)
+    c0, c1, c2 = 0 + (j <= 0), 1 + (j <= 1), 2 + (j <= 2)
+    d = (M[r0, c0] * (M[r1, c1] * M[r2, c2] - M[r1, c2] * M[r2, c1]) -
+         M[r0, c1] * (M[r1, c0] * M[r2, c2] - M[r1, c2] * M[r2, c0]) +
+         M[r0, c2] * (M[r1, c0] * M[r2, c1] - M[r1, c1] * M[r2, c0]))
+    return d if (i + j) % 2 == 0 else -d
+
+
+@inline_kernel
+def _largest_eigenvector(A: FloatArray, upper: float, q: FloatArray, M: FloatArray) -> None:
+    """The unit eigenvector (4,), written to q, of the largest eigenvalue of symmetric ``A``.
+
+    ``A`` is traceless with that eigenvalue at most ``upper`` (Horn's matrix; ``upper`` is
+    half the points' summed squared norms). Theobald's QCP (2005): Newton's iteration on
+    the characteristic quartic from ``upper`` down to the root, then the eigenvector as
+    the largest row of the adjugate of ``A - λI``; where that row vanishes (a repeated
+    root: degenerate points) by Jacobi rotations instead (:func:`_jacobi_eigen`). ``M``
+    (4, 4): scratch space.
+    """
+    # det(λI - A) = λ⁴ + c2 λ² + c1 λ + c0 for traceless A: c2 = -tr(A²)/2,
+    # c1 = -tr(A³)/3, c0 = det(A) (by cofactors along row 0)
+    c2, c1, c0 = 0.0, 0.0, 0.0
+    for i in range(4):
+        c0 += A[0, i] * _cofactor4(A, 0, i)
+        for j in range(4):
+            c2 -= 0.5 * A[i, j] * A[j, i]
+            a2 = A[i, 0] * A[0, j] + A[i, 1] * A[1, j] + A[i, 2] * A[2, j] + A[i, 3] * A[3, j]
+            c1 -= a2 * A[j, i] / 3.0
+    lam = upper
+    for _ in range(50):
+        old = lam
+        b = (lam * lam + c2) * lam
+        a = b + c1
+        lam -= (a * lam + c0) / (2.0 * lam * lam * lam + b + a)
+        if abs(lam - old) <= 1e-11 * abs(lam):
+            break
+    M[:] = A
+    for i in range(4):
+        M[i, i] -= lam
+    norm = -1.0
+    for i in range(4):
+        r0, r1 = _cofactor4(M, i, 0), _cofactor4(M, i, 1)
+        r2, r3 = _cofactor4(M, i, 2), _cofactor4(M, i, 3)
+        total = r0 * r0 + r1 * r1 + r2 * r2 + r3 * r3
+        if total > norm:
+            norm = total
+            q[0], q[1], q[2], q[3] = r0, r1, r2, r3
+    if upper > 0.0 and norm > 1e-12 * upper ** 6:  # else too close to a repeated root
+        q /= np.sqrt(norm)
+        return
+    V = np.empty((4, 4))
+    M[:] = A
+    _jacobi_eigen(M, V)
+    k = 0
+    for j in range(1, 4):
+        if M[j, j] > M[k, k]:
+            k = j
+    q[:] = V[:, k]
+
+
+@kernel
+def _horn_rotations(x: FloatArray, y: FloatArray) -> FloatArray:
+    """The proper rotations (B, 3, 3) best taking centred points x onto y (B, N, 3).
+
+    Horn (1987): with ``S = Σ x_i y_iᵀ``, the rotation's unit quaternion ``(w, x, y, z)``
+    is the eigenvector of the largest eigenvalue of the symmetric 4×4 matrix below
+    (:func:`_largest_eigenvector`).
+    """
+    B, N = x.shape[0], x.shape[1]
+    out = np.empty((B, 3, 3))
+    S, A, M, q = np.empty((3, 3)), np.empty((4, 4)), np.empty((4, 4)), np.empty(4)
+    for b in range(B):
+        S[:] = 0.0
+        upper = 0.0
+        for i in range(N):
+            for r in range(3):
+                upper += 0.5 * (x[b, i, r] * x[b, i, r] + y[b, i, r] * y[b, i, r])
+                for c in range(3):
+                    S[r, c] += x[b, i, r] * y[b, i, c]
+        A[0, 0] = S[0, 0] + S[1, 1] + S[2, 2]
+        A[1, 1] = S[0, 0] - S[1, 1] - S[2, 2]
+        A[2, 2] = -S[0, 0] + S[1, 1] - S[2, 2]
+        A[3, 3] = -S[0, 0] - S[1, 1] + S[2, 2]
+        A[0, 1] = A[1, 0] = S[1, 2] - S[2, 1]
+        A[0, 2] = A[2, 0] = S[2, 0] - S[0, 2]
+        A[0, 3] = A[3, 0] = S[0, 1] - S[1, 0]
+        A[1, 2] = A[2, 1] = S[0, 1] + S[1, 0]
+        A[1, 3] = A[3, 1] = S[2, 0] + S[0, 2]
+        A[2, 3] = A[3, 2] = S[1, 2] + S[2, 1]
+        _largest_eigenvector(A, upper, q, M)
+        w, qx, qy, qz = q[0], q[1], q[2], q[3]
+        out[b, 0, 0] = 1.0 - 2.0 * (qy * qy + qz * qz)
+        out[b, 0, 1] = 2.0 * (qx * qy - w * qz)
+        out[b, 0, 2] = 2.0 * (qx * qz + w * qy)
+        out[b, 1, 0] = 2.0 * (qx * qy + w * qz)
+        out[b, 1, 1] = 1.0 - 2.0 * (qx * qx + qz * qz)
+        out[b, 1, 2] = 2.0 * (qy * qz - w * qx)
+        out[b, 2, 0] = 2.0 * (qx * qz - w * qy)
+        out[b, 2, 1] = 2.0 * (qy * qz + w * qx)
+        out[b, 2, 2] = 1.0 - 2.0 * (qx * qx + qy * qy)
+    return out

@@ -101,3 +101,38 @@ def test_rigid_from_points_recovers_the_transform_and_never_reflects(seed: int) 
     mirrored = y * np.array([1.0, 1.0, -1.0])  # no rotation fits: the best proper one
     R_m, _ = rigid_from_points(x, mirrored)
     assert np.allclose(np.linalg.det(R_m), 1.0)
+
+
+@given(seeds, st.integers(3, 6), st.sampled_from([0.0, 0.05, 1.0]))
+def test_rigid_from_points_is_scipys_kabsch_on_noisy_and_mirrored_points(
+        seed: int, n: int, noise: float) -> None:
+    """Against scipy's own Kabsch (``Rotation.align_vectors`` on the centred points): the
+    same rotation where it is unique, and never a worse fit (noisy, or mirrored points
+    that no rotation fits)."""
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=(n, 3))
+    T = random_rigid(seed)
+    y = x @ T.R.T + T.t + noise * rng.normal(size=(n, 3))
+    if seed % 2:
+        y = y * np.array([1.0, -1.0, 1.0])
+    R, t = rigid_from_points(x, y)
+    xc, yc = x - x.mean(axis=0), y - y.mean(axis=0)
+    theirs = Rotation.align_vectors(yc, xc)[0].as_matrix()
+
+    def cost(rotation: np.ndarray) -> float:
+        return float(np.sum((yc - xc @ rotation.T) ** 2))
+
+    assert np.allclose(R @ R.T, np.eye(3), atol=1e-12) and np.linalg.det(R) > 0
+    assert cost(R) <= cost(theirs) + 1e-9 * (1 + cost(theirs))
+    assert np.allclose(t, y.mean(axis=0) - R @ x.mean(axis=0), atol=1e-12)
+    s = np.linalg.svd(xc.T @ yc, compute_uv=False)
+    if s[1] - s[2] > 1e-3 * s[0] and s[2] > 1e-3 * s[0]:  # a unique optimum
+        assert rotation_angle_deg(R, theirs) < 1e-5
+
+
+def test_rigid_from_points_on_collinear_points_fits_them() -> None:
+    """Collinear points: many rotations fit; the one returned is one of them."""
+    x = np.outer(np.arange(4.0), [1.0, 2.0, 0.5])
+    T = random_rigid(3)
+    R, t = rigid_from_points(x, x @ T.R.T + T.t)
+    assert np.allclose(x @ R.T + t, x @ T.R.T + T.t, atol=1e-9)
