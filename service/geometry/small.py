@@ -103,10 +103,16 @@ def argsort_descending(values: Any, order: Any) -> None:
 def matmul3(A: Any, B: Any) -> Any:
     """``A @ B`` for 3×3 matrices (a new array; no BLAS call)."""
     out = np.empty((3, 3))
+    matmul3_into(A, B, out)
+    return out
+
+
+@inline_kernel
+def matmul3_into(A: Any, B: Any, out: Any) -> None:
+    """``A @ B`` for 3×3 matrices, written to ``out`` (3, 3), which is neither A nor B."""
     for i in range(3):
         for j in range(3):
             out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
-    return out
 
 
 @inline_kernel

@@ -28,20 +28,22 @@ import numpy as np
 from service.geometry.ellipse import Ellipse
 from service.geometry.ellipsoid import Ellipsoid
 from service.geometry.jit import inline_kernel, kernel
-from service.geometry.small import eigh3, inverse3, matmul3
+from service.geometry.small import eigh3, matmul3_into, matvec3
 from service.geometry.types import BoolArray, FloatArray
 
 
 @inline_kernel
-def _half_inverse(R_wc: FloatArray, R_e: FloatArray, axes: FloatArray) -> FloatArray:
-    """``A^(-1/2)`` in camera axes: ``Re diag(axes) Reᵀ`` with ``Re = R_cw R_e`` (3, 3)."""
-    Re = matmul3(R_wc.T, R_e)
-    half_inv = np.empty((3, 3))
+def _half_inverse(R_wc: FloatArray, R_e: FloatArray, axes: FloatArray, Re: FloatArray,
+                  half_inv: FloatArray) -> None:
+    """``A^(-1/2)`` in camera axes, written to ``half_inv`` (3, 3).
+
+    ``A^(-1/2) = Re diag(axes) Reᵀ`` with ``Re = R_cw R_e``, written to ``Re`` (3, 3).
+    """
+    matmul3_into(R_wc.T, R_e, Re)
     for i in range(3):
         for j in range(3):
             half_inv[i, j] = (Re[i, 0] * axes[0] * Re[j, 0] + Re[i, 1] * axes[1] * Re[j, 1]
                               + Re[i, 2] * axes[2] * Re[j, 2])
-    return half_inv
 
 
 @inline_kernel
@@ -57,44 +59,65 @@ def _odd_one(mu: FloatArray) -> int:
 
 
 @inline_kernel
-def _conic(params: FloatArray) -> FloatArray:
-    """Primal conic (3, 3) ``[[D, -D c], [-cᵀ D, cᵀ D c - 1]]`` of ``[cx, cy, a, b, angle]``."""
+def _conic(params: FloatArray, C: FloatArray) -> None:
+    """The primal conic of ``[cx, cy, a, b, angle]``, written to ``C`` (3, 3).
+
+    ``C = [[D, -D c], [-cᵀ D, cᵀ D c - 1]]``.
+    """
     c, s = np.cos(params[4]), np.sin(params[4])
     ia, ib = 1 / params[2] ** 2, 1 / params[3] ** 2
     d11, d12, d22 = c * c * ia + s * s * ib, c * s * (ia - ib), s * s * ia + c * c * ib
     cx, cy = params[0], params[1]
     g1, g2 = d11 * cx + d12 * cy, d12 * cx + d22 * cy
-    C = np.empty((3, 3))
     C[0, 0], C[0, 1], C[1, 1] = d11, d12, d22
     C[1, 0] = d12
     C[0, 2], C[1, 2] = C[2, 0], C[2, 1] = -g1, -g2
     C[2, 2] = cx * g1 + cy * g2 - 1
-    return C
+
+
+@inline_kernel
+def _trace_inverse3(A: FloatArray) -> float:
+    """``tr(A⁻¹)`` of a 3×3 matrix by its adjugate's diagonal (as :func:`inverse3`)."""
+    a00 = A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1]
+    a11 = A[0, 0] * A[2, 2] - A[0, 2] * A[2, 0]
+    a22 = A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]
+    a10 = A[1, 2] * A[2, 0] - A[1, 0] * A[2, 2]
+    a20 = A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]
+    det = A[0, 0] * a00 + A[0, 1] * a10 + A[0, 2] * a20
+    return float(a00 / det + a11 / det + a22 / det)
 
 
 @kernel
 def p1e_one(R_wc: FloatArray, center: FloatArray, R_e: FloatArray, axes: FloatArray,
              params: FloatArray, K: FloatArray, out: FloatArray) -> bool:
     """Camera centre (3,) of one pair into out; returns whether the pair gave one."""
-    half_inv = _half_inverse(R_wc, R_e, axes)
-    B = matmul3(matmul3(K.T, _conic(params)), K)
-    mu, w = eigh3(matmul3(matmul3(half_inv, B), half_inv))  # μ = 1/σ, same signs
+    W = np.empty((4, 3, 3))  # scratch: Re, A^(-1/2), the conic, products
+    half_inv, B, T = W[1], W[2], W[3]
+    _half_inverse(R_wc, R_e, axes, W[0], half_inv)
+    _conic(params, W[0])
+    matmul3_into(K.T, W[0], T)
+    matmul3_into(T, K, B)
+    matmul3_into(half_inv, B, T)
+    matmul3_into(T, half_inv, W[0])
+    mu, w = eigh3(W[0])  # μ = 1/σ, same signs
     odd = _odd_one(mu)
     if odd < 0:
         return False
     sigma2 = (np.sum(1.0 / mu) - 1.0 / mu[odd]) / 2
-    norm2 = np.trace(matmul3(half_inv, half_inv)) - np.trace(inverse3(B)) / sigma2
+    trace = 0.0  # tr(A^(-1/2) A^(-1/2)), as np.trace of the product
+    for i in range(3):
+        trace += (half_inv[i, 0] * half_inv[0, i] + half_inv[i, 1] * half_inv[1, i] +
+                  half_inv[i, 2] * half_inv[2, i])
+    norm2 = trace - _trace_inverse3(B) / sigma2
     if not (np.isfinite(norm2) and norm2 > 0):
         return False
-    v = np.empty(3)
+    v0, v1, v2 = matvec3(half_inv, (w[0, odd], w[1, odd], w[2, odd]))
+    n, depth = np.sqrt(v0 * v0 + v1 * v1 + v2 * v2), np.sqrt(norm2)
+    d0, d1, d2 = v0 / n * depth, v1 / n * depth, v2 / n * depth
+    if d2 < 0:
+        d0, d1, d2 = -d0, -d1, -d2
     for i in range(3):
-        v[i] = half_inv[i, 0] * w[0, odd] + half_inv[i, 1] * w[1, odd] + half_inv[i, 2] * w[2, odd]
-    delta = v / np.sqrt(np.sum(v * v)) * np.sqrt(norm2)
-    if delta[2] < 0:
-        delta = -delta
-    for i in range(3):
-        out[i] = center[i] - (R_wc[i, 0] * delta[0] + R_wc[i, 1] * delta[1]
-                              + R_wc[i, 2] * delta[2])
+        out[i] = center[i] - (R_wc[i, 0] * d0 + R_wc[i, 1] * d1 + R_wc[i, 2] * d2)
     return True
 
 
