@@ -277,7 +277,7 @@ def _cofactor4(M: FloatArray, i: int, j: int) -> float:
     """The (i, j) cofactor of a (4, 4) matrix: ``(-1)^(i+j)`` times its minor's determinant."""
     r0, r1, r2 = 0 + (i <= 0), 1 + (i <= 1), 2 + (i <= 2)
     c0, c1, c2 = 0 + (j <= 0), 1 + (j <= 1), 2 + (j <= 2)
-    d = (M[r0, c0] * (M[r1, c1] * M[r2, c2] - M[r1, c2] * M[r2, c1]) -
+    d: float = (M[r0, c0] * (M[r1, c1] * M[r2, c2] - M[r1, c2] * M[r2, c1]) -
          M[r0, c1] * (M[r1, c0] * M[r2, c2] - M[r1, c2] * M[r2, c0]) +
          M[r0, c2] * (M[r1, c0] * M[r2, c1] - M[r1, c1] * M[r2, c0]))
     return d if (i + j) % 2 == 0 else -d

@@ -358,17 +358,24 @@ def test_a_neighbour_of_the_answer_that_explains_more_becomes_the_answer() -> No
     assert report.num_inliers == 5
 
 
-def test_the_drift_fit_ends_where_it_ends_whatever_its_start() -> None:
-    """A venue walk with ``session_up`` (seed 0, walk 98), every detection matched to its
-    true object: the fit with the tracker's drift started at the true alignment and at the
-    rigid fit's optimum answers the same last camera (linearized once, at its start, it
-    answered 1.2 cm and 5.7 cm off)."""
+def _walk_98_truly_matched() -> tuple[VenueWalk, _Frames, list[np.ndarray]]:
+    """Venue seed 0's walk 98 (with drift), its frames, every detection matched to its
+    true object."""
     venue = make_venue(np.random.default_rng(0))
     rng = np.random.default_rng(1)
     walk = [VenueWalk(venue, rng, 0.01, 0.5) for _ in range(99)][98]
     data = _Frames.of(walk.frames, walk.location)
     matches = [np.array([int(np.flatnonzero(index == o)[0]) for o in objects])
                for index, objects in zip(data.objects, walk.objects, strict=True)]
+    return walk, data, matches
+
+
+def test_the_drift_fit_ends_where_it_ends_whatever_its_start() -> None:
+    """A venue walk with ``session_up`` (seed 0, walk 98), every detection matched to its
+    true object: the fit with the tracker's drift started at the true alignment and at the
+    rigid fit's optimum answers the same last camera (linearized once, at its start, it
+    answered 1.2 cm and 5.7 cm off)."""
+    walk, data, matches = _walk_98_truly_matched()
     up = data.frames[0].problem.up
     truth = walk.map_from_session
     rigid_R, rigid_t, _ = _refine(data, truth.R, truth.t, matches, up)
@@ -390,12 +397,7 @@ def test_the_compiled_drift_fit_differentiates_the_corrections_the_answer_applie
     :meth:`_Frames.drifted` corrects (numpy, outside the kernel) under the alignment
     :func:`_params_to_alignment` gives, and its Jacobian is their central difference: the
     corrections the answer applies are the ones the fit found."""
-    venue = make_venue(np.random.default_rng(0))
-    rng = np.random.default_rng(1)
-    walk = [VenueWalk(venue, rng, 0.01, 0.5) for _ in range(99)][98]
-    data = _Frames.of(walk.frames, walk.location)
-    matches = [np.array([int(np.flatnonzero(index == o)[0]) for o in objects])
-               for index, objects in zip(data.objects, walk.objects, strict=True)]
+    walk, data, matches = _walk_98_truly_matched()
     axis = data.frames[0].problem.up if with_up else None
     R0, t0 = walk.map_from_session.R, walk.map_from_session.t
     rows = _Rows.of(data, matches)
