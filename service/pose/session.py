@@ -1169,6 +1169,10 @@ def _point_sigma(cost: float, m: int, used: float) -> float:
     return float(point_sigma(float(cost), int(m), float(used), RESIDUAL_CORRELATION))
 
 
+#: The random walk's step per axis (rad, m) of :func:`_drift_parameters`.
+_DRIFT_STEPS = np.r_[[math.radians(DRIFT_STEP_DEG)] * 3, [DRIFT_STEP_M] * 3]
+
+
 def _drift_parameters(centres: FloatArray, up_s: FloatArray | None
                       ) -> tuple[FloatArray, FloatArray]:
     """The drift corrections' free parameters and their random-walk prior, per unit spread.
@@ -1187,13 +1191,18 @@ def _drift_parameters(centres: FloatArray, up_s: FloatArray | None
     session frame's up is the tracker's gravity, which the walk starts from).
     """
     F = len(centres)
-    steps = np.r_[[math.radians(DRIFT_STEP_DEG)] * 3, [DRIFT_STEP_M] * 3]
+    steps = _DRIFT_STEPS
     basis = np.eye(6 * F, 6 * (F - 1))
-    D = np.eye(F - 1, F) - np.eye(F - 1, F, k=1)
-    rows = np.kron(D, np.eye(6))  # (6(F-1), 6F), frame-major
-    for i in range(F - 1):  # odometry: a turn of frame i+1 moves frame i by ρ × (p_i - p_{i+1})
-        d = centres[i] - centres[i + 1]
-        rows[6 * i + 3:6 * i + 6, 6 * (i + 1):6 * (i + 1) + 3] = _skew(d)
+    rows = np.zeros((6 * (F - 1), 6 * F))  # frame-major: x_i - x_{i+1}, component-wise
+    k = np.arange(6 * (F - 1))
+    rows[k, k], rows[k, k + 6] = 1.0, -1.0
+    # odometry: a turn of frame i+1 moves frame i by ρ × (p_i - p_{i+1})
+    d = centres[:-1] - centres[1:]  # (F-1, 3)
+    skews = np.zeros((F - 1, 3, 3))
+    skews[:, 0, 1], skews[:, 0, 2], skews[:, 1, 2] = -d[:, 2], d[:, 1], -d[:, 0]
+    skews[:, 1, 0], skews[:, 2, 0], skews[:, 2, 1] = d[:, 2], -d[:, 1], d[:, 0]
+    i = np.arange(F - 1)[:, None, None]
+    rows[6 * i + 3 + np.arange(3)[:, None], 6 * (i + 1) + np.arange(3)] = skews
     rows = rows / np.tile(steps, F - 1)[:, None]
     if up_s is not None:
         tilt = basis_with_last(up_s)[:2].T  # (3, 2): the session's horizontal axes
@@ -1204,11 +1213,6 @@ def _drift_parameters(centres: FloatArray, up_s: FloatArray | None
         first[:, :3] = tilt.T / steps[0]
         rows = np.vstack([rows, first])
     return basis, rows @ basis
-
-
-def _skew(v: FloatArray) -> FloatArray:
-    """The cross-product matrix (3, 3) of v (3,): ``_skew(v) @ w == v × w``."""
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 def _rotations(v: FloatArray) -> FloatArray:
