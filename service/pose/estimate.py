@@ -30,7 +30,7 @@ import numpy as np
 
 from service.geometry.ellipse import Ellipse
 from service.geometry.jit import kernel
-from service.geometry.rigid import Quaternion, Rigid3, rotation_angle_deg
+from service.geometry.rigid import Quaternion, Rigid3, rigid_from_points, rotation_angle_deg
 from service.geometry.types import BoolArray, FloatArray
 from service.pose.consistency import compatible_pairs, depth_bounds, guided_samples
 from service.pose.ransac import RansacOptions, ransac
@@ -742,8 +742,8 @@ def warm_up() -> float:
 
     Runs P1E, P3P and P2E with refinement on a small generated frame (four ellipsoids seen
     from 2 m), with the argument types the service uses, and the sessions' centre pre-score,
-    exact scores, rigid fit and fit with drift, and builds the significance test's shape
-    tables (~1 s).
+    exact scores, rigid fit, fit with drift and three-point alignments, and builds the
+    significance test's shape tables (~1 s).
     Without numba's cache this takes tens of seconds.
     """
     from service.geometry.ellipsoid import Ellipsoid, project_ellipsoids
@@ -778,12 +778,13 @@ def warm_up() -> float:
             np.ascontiguousarray(ellipses.sample(16)), np.ones(4), 5, 1e-8, 1e-8, 1e-6)
         session_drift_fit(  # ... and the fit with the tracker's drift (two frames)
             6 if not axis.any() else 4, R_cw.T.copy(), np.zeros(3), axis,
-            np.array([0, 0, 1, 1], np.int64), np.stack([R_cw.T, R_cw.T]),
+            np.array([0, 0, 1, 1], np.int64), np.ascontiguousarray([R_cw.T, R_cw.T]),
             np.stack([cam_from_world.inverse().t] * 2), np.stack([K, K]), scorer.centers,
             scorer.duals, scorer.frames, np.ascontiguousarray(ellipses.sample(16)),
             np.eye(12, 6), np.eye(6), 1, 1, 1e-3, 1e-6, 16 / 5, 1e12)
     singular(np.eye(6), 1e12)
     point_sigma(1.0, 16, 6.0, 16 / 5)
+    rigid_from_points(centers[None, :3], centers[None, 1:])  # the three-pair alignments
     bases = np.array([0, 4], np.int64)
     session_exact(R_cw.T[None].copy(), np.zeros((1, 3)), R_cw.T[None].copy(),
                   cam_from_world.inverse().t[None].copy(), K[None].copy(), bases, bases, bases,

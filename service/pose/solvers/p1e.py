@@ -144,7 +144,10 @@ def p1e_arrays(R_world_from_cam: FloatArray, centers: FloatArray, R_e: FloatArra
     """
     N = len(centers)
     c = np.ascontiguousarray
-    return _p1e_batch(c(np.broadcast_to(R_world_from_cam, (N, 3, 3)), dtype=float),
+    # A copy: a broadcast view is read-only, and for N = 1 contiguous too, which would
+    # compile the kernel again for read-only arrays.
+    R_wc = np.array(np.broadcast_to(R_world_from_cam, (N, 3, 3)), dtype=float, order="C")
+    return _p1e_batch(R_wc,
                       c(centers, dtype=float), c(R_e, dtype=float), c(axes, dtype=float),
                       c(params, dtype=float).reshape(N, 5), c(K, dtype=float))
 
