@@ -27,6 +27,7 @@ assert len(kernels) > 20, kernels  # the check sees the kernels
 before = {k: len(v.signatures) for k, v in kernels.items()}
 from bench.session import DRIFT_DEG, DRIFT_M, ROOT, Session
 from service.pose.session import align_session
+from service.pose.types import LocationPrior, PoseOptions
 from service.scene.scene_map import load_scene_map
 from tooling.venue import VenueWalk, make_venue
 scene = load_scene_map(ROOT / "scene_maps" / "tabletop.json")
@@ -34,8 +35,13 @@ rng = np.random.default_rng(0)
 for s in [Session(scene, rng) for _ in range(8)]:
     align_session(s.frames, s.session_up)
     align_session(s.frames, None)
-    for f in s.frames:
+    for f, view in zip(s.frames, s.views):  # alone: no prior, gravity, orientation, reach
+        R = view.cam_from_world.R
         estimate_pose(f.problem)
+        estimate_pose(f.problem, gravity=R @ np.array([0.0, 0.0, -1.0]))
+        estimate_pose(f.problem, orientation_prior=R.T)
+        estimate_pose(f.problem, PoseOptions(orientation_prior_sigma_deg=2.0), R.T)
+        estimate_pose(f.problem, location=LocationPrior(view.cam_from_world.inverse().t, 1.0))
 venue = make_venue(np.random.default_rng(0))
 rng = np.random.default_rng(1)
 for w in [VenueWalk(venue, rng, DRIFT_M, DRIFT_DEG) for _ in range(4)]:
@@ -48,7 +54,8 @@ print(json.dumps({k: [before[k], len(v.signatures)] for k, v in kernels.items()
 
 def test_requests_after_warm_up_compile_no_kernel_again() -> None:
     """Sessions with and without up, on a bundled map and in the venue, and their frames
-    alone, after ``warm_up``: no kernel of the pose stage gains a signature."""
+    alone with each kind of prior, after ``warm_up``: no kernel of the pose stage gains a
+    signature."""
     out = subprocess.run([sys.executable, "-c", SCRIPT], cwd=ROOT, capture_output=True,
                          text=True, timeout=600, check=True)
     assert json.loads(out.stdout.strip().splitlines()[-1]) == {}
