@@ -180,6 +180,14 @@ DEPTH_SLACK_SHARE = 0.3
 #: ... and this many such triples at most are tried (found :data:`TRIPLE_CHUNK` couples of
 #: pairs at a time).
 MAX_TRIPLES, TRIPLE_CHUNK = 2000, 1024
+#: The two- and three-pair searches place this many pairs at most (:meth:`_Placed.limited`),
+#: and the two-pair search keeps this many agreeing couples at most. Their matrices are
+#: pairs × pairs, their hypotheses couples × yaws: a venue session of 16 frames and 155
+#: detections without a location prior (~40 namesakes each) took 56 s with
+#: ``session_up`` and 17 s without. Generated sessions place at most 218 pairs and keep at
+#: most ~840 couples (venue walks with a 5 m prior, bundled maps): these leave them as
+#: they were.
+MAX_PLACED, MAX_COUPLES = 512, 2048
 #: Two pairs whose objects' offsets, in the map and as their frames place them in the
 #: session, differ by more than this (m, plus a share of the depths) vertically or in
 #: horizontal length give no alignment.
@@ -799,6 +807,21 @@ class _Placed:
         return cls(fr.astype(np.int64), r.astype(np.int64), d.astype(np.int64),
                    o.astype(np.int64), cm, cs, z)
 
+    def limited(self, most: int) -> _Placed:
+        """At most ``most`` of the pairs: those of the detections with fewest candidates.
+
+        A detection whose label has few objects in reach tells more; the order is stable
+        (frames, then rows), so that the same session keeps the same pairs.
+        """
+        if len(self.frame) <= most:
+            return self
+        key = self.frame * (int(self.detection.max()) + 1) + self.detection
+        _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+        keep = np.sort(np.argsort(counts[inverse], kind="stable")[:most])
+        return _Placed(self.frame[keep], self.row[keep], self.detection[keep],
+                       self.obj[keep], self.centre_map[keep], self.centre_session[keep],
+                       self.depth[keep])
+
     def distinct(self) -> BoolArray:
         """(Q, Q) whether two pairs are of distinct objects and distinct detections."""
         same_detection = (self.frame[:, None] == self.frame[None, :]) & \
@@ -867,7 +890,7 @@ def _two_pair_alignments(data: _Frames, up_s: FloatArray, jitter: FloatArray
     one alignment per yaw of ``jitter`` (radians) about the found one: P1E at that
     orientation places its frame's camera.
     """
-    q = _session_centres(data, up_s)
+    q = _session_centres(data, up_s).limited(MAX_PLACED)
     up_m = data.frames[0].problem.up / np.linalg.norm(data.frames[0].problem.up)
     turn = _up_rotation(up_s, up_m)  # the session's axes turned so that its up is the map's
     c_m, c_s = q.centre_map, q.centre_session @ turn.T  # (Q, 3) each, up along up_m
@@ -882,7 +905,10 @@ def _two_pair_alignments(data: _Frames, up_s: FloatArray, jitter: FloatArray
     h_s = (c_s[a] - c_s[b]) - (z_s[a] - z_s[b])[:, None] * up_m
     n_m, n_s = np.linalg.norm(h_m, axis=1), np.linalg.norm(h_s, axis=1)
     slack = OFFSET_SLACK_M + OFFSET_SLACK_SHARE * (depth[a] + depth[b])
-    ok = (np.abs(n_m - n_s) <= slack) & (n_m > 1e-3) & (n_s > 1e-3)
+    share = np.abs(n_m - n_s) / slack
+    ok = np.flatnonzero((share <= 1) & (n_m > 1e-3) & (n_s > 1e-3))
+    if len(ok) > MAX_COUPLES:  # those whose horizontal offsets agree best
+        ok = np.sort(ok[np.argsort(share[ok], kind="stable")[:MAX_COUPLES]])
     a, h_m, h_s = a[ok], h_m[ok], h_s[ok]
     yaw = np.arctan2(np.cross(h_s, h_m) @ up_m, np.sum(h_s * h_m, axis=1))
     yaw = (yaw[:, None] + jitter).ravel()
@@ -914,7 +940,7 @@ def _three_pair_alignments(data: _Frames) -> tuple[FloatArray, FloatArray]:
     (:func:`rigid_from_points`, at most :data:`MAX_TRIPLES`); P1E at its orientation then
     places each pair's camera exactly, and the objects so re-placed are aligned again.
     """
-    q = _sized_centres(data)
+    q = _sized_centres(data).limited(MAX_PLACED)
     c_m, c_s = q.centre_map, q.centre_session
     gap_m = np.linalg.norm(c_m[:, None] - c_m[None], axis=2)
     gap_s = np.linalg.norm(c_s[:, None] - c_s[None], axis=2)

@@ -17,13 +17,17 @@ from scipy.spatial.transform import Rotation
 
 from service.geometry.ellipse import Ellipse
 from service.geometry.rigid import Rigid3, rotation_angle_deg
+from service.pose import session as session_module
 from service.pose.estimate import estimate_pose, pose_candidates
 from service.pose.refine import _drift_linearized, _drift_residuals
 from service.pose.session import (
     CHECK_FRAMES,
+    MAX_COUPLES,
     MAX_FRAMES,
     MAX_ORIENTATION_STD_DEG,
+    MAX_PLACED,
     MAX_POSITION_STD_M,
+    MAX_TRIPLES,
     SessionFrame,
     SessionReport,
     _best_plausible,
@@ -37,12 +41,16 @@ from service.pose.session import (
     _refine_with_drift,
     _richest,
     _Rows,
+    _session_centres,
+    _sized_centres,
+    _three_pair_alignments,
+    _two_pair_alignments,
     align_session,
 )
 from service.pose.types import FailureReason, LocationPrior, PoseOptions
 from service.scene.scene_map import load_scene_map
 from tooling.odometry import Odometry, drift_step
-from tooling.venue import VenueWalk, make_venue
+from tooling.venue import VenueWalk, make_venue, venue_frame
 from tooling.views import Frame, frames_of, mirrored
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -577,3 +585,34 @@ def test_odometry_drift_is_refined_with_its_spread() -> None:
     assert right(errors[True]) >= 7
     assert np.median([a for _, a in errors[True]]) < np.median([a for _, a in errors[False]])
     assert max(ratios) < 5
+
+
+def test_the_pair_searches_stay_bounded_on_rich_frames_without_a_prior(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Venue frames of 8-12 detections and no location prior: every detection has ~40
+    namesakes, so thousands of pairs. The two- and three-pair searches place at most
+    :data:`MAX_PLACED` of them (the detections of fewest candidates first), and give at
+    most :data:`MAX_COUPLES` couples times the yaws and :data:`MAX_TRIPLES` triples (16
+    such frames took 56 s with ``session_up`` before the bounds)."""
+    venue = make_venue(np.random.default_rng(0))
+    rng = np.random.default_rng(3)
+    start = venue_frame(rng, venue).cam_from_world.inverse().t
+    views = [venue_frame(rng, venue, seen=(8, 12), eye=start + np.array([0.3 * i, 0.0, 0.0]))
+             for i in range(6)]
+    data = _Frames.of([SessionFrame(v.problem, v.cam_from_world.inverse()) for v in views])
+    up = np.array([0.0, 0.0, 1.0])
+    placed = _session_centres(data, up)
+    assert len(placed.frame) > 4 * MAX_PLACED
+    kept = placed.limited(MAX_PLACED)
+    assert len(kept.frame) == MAX_PLACED
+    key = placed.frame * 1000 + placed.detection
+    candidates = dict(zip(*np.unique(key, return_counts=True), strict=True))
+    fewest = [candidates[k] for k in kept.frame * 1000 + kept.detection]
+    others = [candidates[k] for k in set(key) - set(kept.frame * 1000 + kept.detection)]
+    assert max(fewest) <= min(others)
+    assert len(_sized_centres(data).limited(MAX_PLACED).frame) == MAX_PLACED
+    jitter = np.radians([-3.0, 0.0, 3.0])
+    assert len(_two_pair_alignments(data, up, jitter)[0]) <= MAX_COUPLES * len(jitter)
+    assert len(_three_pair_alignments(data)[0]) <= MAX_TRIPLES
+    monkeypatch.setattr(session_module, "MAX_COUPLES", 100)  # ~1000 couples agree here
+    assert 0 < len(_two_pair_alignments(data, up, jitter)[0]) <= 100 * len(jitter)
