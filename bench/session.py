@@ -19,7 +19,9 @@ ellipses of the map's labels, and ``session_up`` turned 10° from the truth) mus
 answered wrong. Time: the pose stage of one request
 (``align_session``, the BLAS at the server's threads), median over the sessions, and over
 those of 8 frames; and for 8 frames with the other CPUs busy, at one BLAS thread and at the
-library's default (:func:`contended`).
+library's default (:func:`contended`). Last, the bound of a rich request: venue sessions of
+16 frames that each keep every one of the 8-12 objects they see, with no location prior
+(:func:`rich`).
 """
 
 from __future__ import annotations
@@ -55,7 +57,7 @@ from service.pose.session import (
 from service.pose.types import LocationPrior, PoseReport
 from service.scene.scene_map import SceneMap, load_scene_map
 from tooling.odometry import Odometry, drift_step
-from tooling.venue import VenueWalk, make_venue
+from tooling.venue import VenueWalk, make_venue, venue_frame
 from tooling.views import Frame, frames_of, mirrored
 
 COMMAND = "make bench-session"
@@ -370,6 +372,47 @@ def contended(n: int, seed: int) -> list[dict[str, Any]]:
     return rows
 
 
+def rich(n: int, seed: int) -> list[dict[str, Any]]:
+    """Venue sessions as rich as a request may be: 16 frames of 8-12 detections, no prior.
+
+    Each detection has ~40 namesakes in the venue, so the searches see thousands of pairs
+    (:data:`service.pose.session.MAX_PLACED` bounds them). Returns, with and without
+    ``session_up``, the sessions' detections and their median and largest time.
+    """
+    venue = make_venue(np.random.default_rng(seed))
+    rng = np.random.default_rng(seed + 11)
+    sessions = []
+    for _ in range(n):
+        start = venue_frame(rng, venue).cam_from_world.inverse().t
+        views = [venue_frame(rng, venue, seen=(8, 12), eye=start + np.array([0.3 * i, 0, 0]))
+                 for i in range(16)]
+        sessions.append([SessionFrame(v.problem, v.cam_from_world.inverse()) for v in views])
+    rows = []
+    for up in (True, False):
+        times = []
+        for frames in sessions:
+            start_s = time.perf_counter()
+            align_session(frames, np.array([0.0, 0.0, 1.0]) if up else None)
+            times.append(time.perf_counter() - start_s)
+        rows.append({"session_up": up, "sessions": n, "detections": statistics.median(
+            sum(f.problem.num_detections for f in frames) for frames in sessions),
+            "median_ms": 1e3 * statistics.median(times), "max_ms": 1e3 * max(times)})
+    return rows
+
+
+def rich_markdown(rows: list[dict[str, Any]]) -> str:
+    """The table of :func:`rich`."""
+    lines = ["## A rich request: 16 venue frames of 8-12 detections, no location prior", "",
+             "Every detection has ~40 namesakes in the venue; the searches place 512 pairs at "
+             "most (`MAX_PLACED`) and keep 2048 agreeing couples at most (`MAX_COUPLES`).", "",
+             "| session_up | sessions | detections (median) | ms (median) | ms (largest) |",
+             "|---|---:|---:|---:|---:|"]
+    for r in rows:
+        lines.append(f"| {'yes' if r['session_up'] else 'no'} | {r['sessions']} | "
+                     f"{r['detections']:.0f} | {r['median_ms']:.0f} | {r['max_ms']:.0f} |")
+    return "\n".join(lines) + "\n"
+
+
 def contended_markdown(rows: list[dict[str, Any]]) -> str:
     """The table of :func:`contended`."""
     lines = ["## Time with the other CPUs busy (tabletop, 8 frames)", "",
@@ -437,9 +480,11 @@ def main(argv: list[str] | None = None) -> None:
     n = 10 if args.quick else 200
     rows = run(n, args.seed) + run_venue(n // 2, args.seed)
     busy = contended(5 if args.quick else 40, args.seed)
+    heavy = rich(1 if args.quick else 4, args.seed)
     print(write_results("session", COMMAND + (" --quick" if args.quick else ""),
-                        {"sessions": rows, "contended": busy},
-                        markdown(rows, n) + "\n" + contended_markdown(busy)))
+                        {"sessions": rows, "contended": busy, "rich": heavy},
+                        markdown(rows, n) + "\n" + contended_markdown(busy) + "\n" +
+                        rich_markdown(heavy)))
 
 
 if __name__ == "__main__":
