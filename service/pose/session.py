@@ -218,8 +218,10 @@ class _Search:
     triples: bool = False
 
 
-#: The answer's own search.
-MAIN_SEARCH = _Search(np.radians([-3.0, 0.0, 3.0]), None, 8, True)
+#: The answer's own search. Without ``session_up`` it poses alone the 8 frames of most
+#: detections at most (a generated session's 3-8 frames, all of them): a frame of 8-12
+#: venue detections takes ~80 ms alone: a 16-frame window of them took 2.2 s, now 1.5 s.
+MAIN_SEARCH = _Search(np.radians([-3.0, 0.0, 3.0]), 8, 8, True)
 #: The checks' searches (labels ignored, mirrored, without ``session_up``): each looks for
 #: a clearly better fit than the answer's, which the two-pair yaws alone find, and which a
 #: frame posed alone gives. Two such frames: on 80 generated sessions with ``session_up``
