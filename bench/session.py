@@ -57,7 +57,7 @@ from service.pose.session import (
 from service.pose.types import LocationPrior, PoseReport
 from service.scene.scene_map import SceneMap, load_scene_map
 from tooling.odometry import Odometry, drift_step
-from tooling.venue import VenueWalk, make_venue, venue_frame
+from tooling.venue import VenueWalk, crowded_session, make_venue
 from tooling.views import Frame, frames_of, mirrored
 
 COMMAND = "make bench-session"
@@ -381,12 +381,7 @@ def rich(n: int, seed: int) -> list[dict[str, Any]]:
     """
     venue = make_venue(np.random.default_rng(seed))
     rng = np.random.default_rng(seed + 11)
-    sessions = []
-    for _ in range(n):
-        start = venue_frame(rng, venue).cam_from_world.inverse().t
-        views = [venue_frame(rng, venue, seen=(8, 12), eye=start + np.array([0.3 * i, 0, 0]))
-                 for i in range(16)]
-        sessions.append([SessionFrame(v.problem, v.cam_from_world.inverse()) for v in views])
+    sessions = [crowded_session(rng, venue) for _ in range(n)]
     rows = []
     for up in (True, False):
         times = []

@@ -16,6 +16,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from service.geometry.jit import inline_kernel, kernel
+from service.geometry.small import jacobi_rotate
 from service.geometry.types import FloatArray, as_float_array
 
 #: Rotation taking OpenGL camera axes (x right, y up, z backward: ARKit/ARCore) to OpenCV camera
@@ -225,34 +226,13 @@ def rigid_from_points(x: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatAr
 
 
 @inline_kernel
-def _jacobi_rotate(A: FloatArray, V: FloatArray, p: int, q: int) -> None:
-    """One Jacobi rotation of symmetric ``A`` (n, n), in place, that zeroes ``A[p, q]``.
-
-    ``A ← Jᵀ A J`` and ``V ← V J`` for the plane rotation J of (p, q).
-    """
-    theta = (A[q, q] - A[p, p]) / (2.0 * A[p, q])
-    t = 1.0 / (abs(theta) + np.sqrt(theta * theta + 1.0))
-    if theta < 0.0:
-        t = -t
-    c = 1.0 / np.sqrt(t * t + 1.0)
-    s = t * c
-    for k in range(A.shape[0]):
-        a, b = A[k, p], A[k, q]
-        A[k, p], A[k, q] = c * a - s * b, s * a + c * b
-    for k in range(A.shape[0]):
-        a, b = A[p, k], A[q, k]
-        A[p, k], A[q, k] = c * a - s * b, s * a + c * b
-    for k in range(A.shape[0]):
-        a, b = V[k, p], V[k, q]
-        V[k, p], V[k, q] = c * a - s * b, s * a + c * b
-
-
-@inline_kernel
 def _jacobi_eigen(A: FloatArray, V: FloatArray) -> None:
     """Diagonalize a symmetric ``A`` (n, n) in place by cyclic Jacobi rotations.
 
-    On return ``A``'s diagonal holds the eigenvalues and ``V`` (written) the eigenvectors as
-    columns (``A_in = V diag Vᵀ``), to machine precision.
+    Each is :func:`~service.geometry.small.jacobi_rotate` (and
+    :func:`~service.geometry.small.eigh3` the sorted 3×3 case). On return ``A``'s diagonal
+    holds the eigenvalues and ``V`` (written) the eigenvectors as columns
+    (``A_in = V diag Vᵀ``), to machine precision.
     """
     n = A.shape[0]
     V[:] = 0.0
@@ -269,7 +249,7 @@ def _jacobi_eigen(A: FloatArray, V: FloatArray) -> None:
         for p in range(n - 1):
             for q in range(p + 1, n):
                 if A[p, q] != 0.0:
-                    _jacobi_rotate(A, V, p, q)
+                    jacobi_rotate(A, V, p, q)
 
 
 @inline_kernel

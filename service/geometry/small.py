@@ -133,6 +133,28 @@ def inverse3(A: Any) -> Any:
 
 
 @inline_kernel
+def jacobi_rotate(A: Any, V: Any, p: int, q: int) -> None:
+    """One Jacobi rotation of a symmetric ``A`` (n, n), in place, that zeroes ``A[p, q]``.
+
+    ``A ← Jᵀ A J`` and ``V ← V J`` for the plane rotation J of (p, q) (Golub & Van Loan,
+    Alg. 8.4.2); ``A[p, q]`` must not be zero.
+    """
+    tau = (A[q, q] - A[p, p]) / (2 * A[p, q])
+    t = np.copysign(1.0, tau) / (abs(tau) + np.sqrt(1 + tau * tau))
+    c = 1 / np.sqrt(1 + t * t)
+    s = t * c
+    for k in range(A.shape[0]):  # A <- Jᵀ A J
+        akp, akq = A[k, p], A[k, q]
+        A[k, p], A[k, q] = c * akp - s * akq, s * akp + c * akq
+    for k in range(A.shape[0]):
+        apk, aqk = A[p, k], A[q, k]
+        A[p, k], A[q, k] = c * apk - s * aqk, s * apk + c * aqk
+    for k in range(A.shape[0]):  # V <- V J
+        vkp, vkq = V[k, p], V[k, q]
+        V[k, p], V[k, q] = c * vkp - s * vkq, s * vkp + c * vkq
+
+
+@inline_kernel
 def eigh3(S: Any) -> tuple[Any, Any]:
     """Eigenvalues (3,) ascending and eigenvectors (3, 3) (columns) of a symmetric 3×3 matrix.
 
@@ -147,22 +169,8 @@ def eigh3(S: Any) -> tuple[Any, Any]:
             break
         for pair in range(3):
             p, q = (0, 0, 1)[pair], (1, 2, 2)[pair]
-            if A[p, q] == 0.0:
-                continue
-            # The rotation that zeroes A[p, q] (Golub & Van Loan, Alg. 8.4.2).
-            tau = (A[q, q] - A[p, p]) / (2 * A[p, q])
-            t = np.copysign(1.0, tau) / (abs(tau) + np.sqrt(1 + tau * tau))
-            c = 1 / np.sqrt(1 + t * t)
-            s = t * c
-            for k in range(3):  # A <- Jᵀ A J
-                akp, akq = A[k, p], A[k, q]
-                A[k, p], A[k, q] = c * akp - s * akq, s * akp + c * akq
-            for k in range(3):
-                apk, aqk = A[p, k], A[q, k]
-                A[p, k], A[q, k] = c * apk - s * aqk, s * apk + c * aqk
-            for k in range(3):  # V <- V J
-                vkp, vkq = V[k, p], V[k, q]
-                V[k, p], V[k, q] = c * vkp - s * vkq, s * vkp + c * vkq
+            if A[p, q] != 0.0:
+                jacobi_rotate(A, V, p, q)
     # Ascending order of the three diagonal entries, written out (no argsort).
     i0, i1, i2 = 0, 1, 2
     if A[i0, i0] > A[i1, i1]:

@@ -50,7 +50,7 @@ from service.pose.session import (
 from service.pose.types import FailureReason, LocationPrior, PoseOptions
 from service.scene.scene_map import load_scene_map
 from tooling.odometry import Odometry, drift_step
-from tooling.venue import VenueWalk, make_venue, venue_frame
+from tooling.venue import VenueWalk, crowded_session, make_venue
 from tooling.views import Frame, frames_of, mirrored
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -595,11 +595,7 @@ def test_the_pair_searches_stay_bounded_on_rich_frames_without_a_prior(
     most :data:`MAX_COUPLES` couples times the yaws and :data:`MAX_TRIPLES` triples (16
     such frames took 56 s with ``session_up`` before the bounds)."""
     venue = make_venue(np.random.default_rng(0))
-    rng = np.random.default_rng(3)
-    start = venue_frame(rng, venue).cam_from_world.inverse().t
-    views = [venue_frame(rng, venue, seen=(8, 12), eye=start + np.array([0.3 * i, 0.0, 0.0]))
-             for i in range(6)]
-    data = _Frames.of([SessionFrame(v.problem, v.cam_from_world.inverse()) for v in views])
+    data = _Frames.of(crowded_session(np.random.default_rng(3), venue, 6))
     up = np.array([0.0, 0.0, 1.0])
     placed = _session_centres(data, up)
     assert len(placed.frame) > 4 * MAX_PLACED

@@ -28,7 +28,7 @@ import numpy as np
 from service.geometry.ellipse import Ellipse
 from service.geometry.ellipsoid import Ellipsoid
 from service.geometry.jit import inline_kernel, kernel
-from service.geometry.small import eigh3, matmul3_into, matvec3
+from service.geometry.small import eigh3, inverse3, matmul3_into, matvec3
 from service.geometry.types import BoolArray, FloatArray
 
 
@@ -75,18 +75,6 @@ def _conic(params: FloatArray, C: FloatArray) -> None:
     C[2, 2] = cx * g1 + cy * g2 - 1
 
 
-@inline_kernel
-def _trace_inverse3(A: FloatArray) -> float:
-    """``tr(A⁻¹)`` of a 3×3 matrix by its adjugate's diagonal (as :func:`inverse3`)."""
-    a00 = A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1]
-    a11 = A[0, 0] * A[2, 2] - A[0, 2] * A[2, 0]
-    a22 = A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]
-    a10 = A[1, 2] * A[2, 0] - A[1, 0] * A[2, 2]
-    a20 = A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]
-    det = A[0, 0] * a00 + A[0, 1] * a10 + A[0, 2] * a20
-    return float(a00 / det + a11 / det + a22 / det)
-
-
 @kernel
 def p1e_one(R_wc: FloatArray, center: FloatArray, R_e: FloatArray, axes: FloatArray,
              params: FloatArray, K: FloatArray, out: FloatArray) -> bool:
@@ -104,11 +92,8 @@ def p1e_one(R_wc: FloatArray, center: FloatArray, R_e: FloatArray, axes: FloatAr
     if odd < 0:
         return False
     sigma2 = (np.sum(1.0 / mu) - 1.0 / mu[odd]) / 2
-    trace = 0.0  # tr(A^(-1/2) A^(-1/2)), as np.trace of the product
-    for i in range(3):
-        trace += (half_inv[i, 0] * half_inv[0, i] + half_inv[i, 1] * half_inv[1, i] +
-                  half_inv[i, 2] * half_inv[2, i])
-    norm2 = trace - _trace_inverse3(B) / sigma2
+    matmul3_into(half_inv, half_inv, T)
+    norm2 = np.trace(T) - np.trace(inverse3(B)) / sigma2
     if not (np.isfinite(norm2) and norm2 > 0):
         return False
     v0, v1, v2 = matvec3(half_inv, (w[0, odd], w[1, odd], w[2, odd]))
