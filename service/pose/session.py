@@ -28,10 +28,12 @@ Hypotheses (:func:`align_session`):
 
 Every hypothesis is scored on every frame at once (a centre pre-score, then the exact
 ellipse IoU of the best :data:`EXACT` per hypothesis batch, summed over frames), the best
-whose every camera is plausible (:func:`_best_plausible`) is refined jointly on all frames'
+whose every camera is plausible (:func:`_by_plausibility`) is refined jointly on all frames'
 inliers (4 or 6 parameters, the level-set residuals of the
 single-frame refinement on 16 boundary points per ellipse, evaluated by one compiled
-kernel), and it is answered only when:
+kernel; a fit that falls short of the significance test is fitted again from what it
+overlaps loosely, and while none passes, the next distinct hypotheses are, up to
+``_Search.tries``: :func:`_tested`), and it is answered only when:
 
 * its spread (the last camera's: ``position_std_m``, ``orientation_std_deg``) is within
   the caller's limits (:data:`MAX_POSITION_STD_M`, :data:`MAX_ORIENTATION_STD_DEG` by
@@ -75,6 +77,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -210,18 +213,25 @@ class _Search:
         triples: without ``session_up``, whether three pairs across frames give
             alignments too (:func:`_three_pair_alignments`) where frames posed alone do;
             they always do where none does.
+        tries: at most this many of the best hypotheses are fitted and tested, distinct
+            ones in turn, until one passes (:func:`_aligned`).
     """
 
     jitter: FloatArray
     lifted: int | None
     poses: int
     triples: bool = False
+    tries: int = 1
 
 
 #: The answer's own search. Without ``session_up`` it poses alone the 8 frames of most
 #: detections at most (a generated session's 3-8 frames, all of them): a frame of 8-12
 #: venue detections takes ~80 ms alone: a 16-frame window of them took 2.2 s, now 1.5 s.
-MAIN_SEARCH = _Search(np.radians([-3.0, 0.0, 3.0]), 8, 8, True)
+#: It tries 4 hypotheses: on 200 venue walks without ``session_up`` (seeds 2-3) 138 right
+#: with one, 145 with two, 149 with four, 151 with six, 5 wrong each (131 before fits
+#: that fail the test grew, :func:`_tested`). Only sessions refused pay for the tries.
+#: The checks' searches try one, as they were measured.
+MAIN_SEARCH = _Search(np.radians([-3.0, 0.0, 3.0]), 8, 8, True, 4)
 #: The checks' searches (labels ignored, mirrored, without ``session_up``): each looks for
 #: a clearly better fit than the answer's, which the two-pair yaws alone find, and which a
 #: frame posed alone gives. Two such frames: on 80 generated sessions with ``session_up``
@@ -1339,12 +1349,13 @@ def _aligned(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
              ) -> tuple[SessionReport, SessionReport]:
     """The answer, and the same answer with the rigid fit's evidence.
 
-    Hypotheses (``search``: :func:`_hypotheses`), scoring, refinement and the tests. A
-    winner whose fit keeps too few inliers for the test (its sample's size, plus one) is
-    fitted again from every detection it overlaps by :data:`GROW_IOU`: a hypothesis of
-    three pairs at their sizes' depths can be a decimetre off, its small ellipses short of
-    ``min_inlier_iou`` until refined (on 300 venue walks without ``session_up``, 198 ->
-    205 right, no more wrong).
+    Hypotheses (``search``: :func:`_hypotheses`), scoring, then the best plausible ones
+    refined and tested in turn (:func:`_tested`), skipping those within
+    :data:`DISTINCT_M` and :data:`DISTINCT_DEG` of where an earlier one started or
+    landed, until one passes or ``search.tries`` have failed (then the first one's
+    failure is the answer's). The tests count every hypothesis the search could try
+    (:func:`session_log10_nfa`'s ``tests``), so trying several does not make a session
+    easier to fool.
     ``drift``: the answer, once significant and plausible, refined again with the
     tracker's drift (:func:`_drift_fit`), and its rivals too (:func:`_rival`); its matches,
     IoUs and inliers are then that fit's. The second report keeps the rigid fit's (the
@@ -1358,30 +1369,24 @@ def _aligned(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
     H = len(R)
     top = np.argsort(-_prescore(data, R, t), kind="stable")[:EXACT]
     score, matches, _ = _exact(data, R[top], t[top], options.min_inlier_iou)
-    best = _best_plausible(data, R[top], t[top], score, matches)
     axis = data.frames[0].problem.up if up_s is not None else None
-    fitted = _fit(data, R[top][best], t[top][best],
-                  [m[best] for m in matches], axis, options)
-    if fitted is None:
-        return failed(FailureReason.NO_CONSISTENT_POSE, H)
-    R1, t1, m1, i1, cov = fitted
-    k = _inliers(m1)
     sample = 1 if up_s is not None else 3
-    if k < sample + 1:  # too few to test: fitted again from what it overlaps loosely
-        R0, t0 = R[top][best], t[top][best]
-        _, loose, _ = _exact(data, R0[None], t0[None], GROW_IOU)
-        again = _fit(data, R0, t0, [m[0] for m in loose], axis, options)
-        if again is not None and _inliers(again[2]) > k:
-            R1, t1, m1, i1, cov = again
-            k = _inliers(m1)
-    if k < sample + 1:
-        return failed(FailureReason.INSUFFICIENT_EVIDENCE, H)
-    nfa = session_log10_nfa(data, R1, t1, m1, i1, sample, tests) if math.isfinite(
-        options.max_log10_nfa) else math.nan  # no test: the label-blind check's search
-    if nfa > options.max_log10_nfa:
-        return failed(FailureReason.INSUFFICIENT_EVIDENCE, H, nfa)
-    if not _plausible(data, R1, t1, m1):
-        return failed(FailureReason.IMPLAUSIBLE_POSE, H, nfa)
+    outcomes: list[_Tested] = []
+    for h in _by_plausibility(data, R[top], t[top], score, matches):
+        if any(_near(data, R[top][h], t[top][h], o.start, DISTINCT_M, DISTINCT_DEG) or
+               (o.fit is not None and _near(data, R[top][h], t[top][h], o.fit[:2],
+                                            DISTINCT_M, DISTINCT_DEG)) for o in outcomes):
+            continue  # where a fit already started or landed
+        outcomes.append(_tested(data, R[top][h], t[top][h], [m[h] for m in matches], axis,
+                                options, sample, tests))
+        if outcomes[-1].failure is None or len(outcomes) >= search.tries:
+            break
+    out = outcomes[-1]
+    if out.failure is not None or out.fit is None:
+        return failed(outcomes[0].failure or FailureReason.NO_CONSISTENT_POSE, H,
+                      outcomes[0].log10_nfa)
+    R1, t1, m1, i1, cov = out.fit
+    k, nfa = out.inliers, out.log10_nfa
     fit, answer, ma, ia = _Drift(R1, t1, cov, np.zeros((len(data.frames), 6))), data, m1, i1
     if drift:
         fit, answer, ma, ia = _drift_fit(data, R1, t1, m1, axis, options)
@@ -1406,20 +1411,104 @@ def _aligned(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
                            num_inliers=k, mean_iou=_evidence(m1, i1)[1])
 
 
-def _best_plausible(data: _Frames, R: FloatArray, t: FloatArray, score: FloatArray,
-                    matches: list[IntArray]) -> int:
-    """The hypothesis of highest score whose cameras are plausible (:func:`_plausible`).
+def _by_plausibility(data: _Frames, R: FloatArray, t: FloatArray, score: FloatArray,
+                     matches: list[IntArray]) -> Iterator[int]:
+    """The hypotheses whose cameras are plausible (:func:`_plausible`) by score, then the rest.
 
     ``R`` (H, 3, 3), ``t`` (H, 3), ``score`` (H,), ``matches`` per frame (H, D_i). A frame's
     poses that it cannot tell apart (the lifted ones) include poses behind or inside its
-    objects, which can score more than the right one on the other frames' few ellipses;
-    none plausible: the highest (refused later).
+    objects, which can score more than the right one on the other frames' few ellipses.
+    Lazily: each is tested for plausibility only when the caller asks past the one before.
     """
-    order = np.argsort(-score, kind="stable")
-    for h in order:
+    implausible = []
+    for h in np.argsort(-score, kind="stable"):
         if _plausible(data, R[h], t[h], [m[h] for m in matches]):
-            return int(h)
-    return int(order[0])
+            yield int(h)
+        else:
+            implausible.append(int(h))
+    yield from implausible
+
+
+def _near(data: _Frames, R: FloatArray, t: FloatArray, other: tuple[FloatArray, FloatArray],
+          metres: float, degrees: float) -> bool:
+    """Whether two alignments put the last camera within ``metres`` and ``degrees``."""
+    last = data.frames[-1].session_from_cam
+    R2, t2 = other
+    return bool(np.linalg.norm(R @ last.t + t - (R2 @ last.t + t2)) < metres and
+                rotation_angle_deg(R, R2) < degrees)
+
+
+_Fitted = tuple[FloatArray, FloatArray, list[IntArray], list[FloatArray], FloatArray | None]
+
+
+@dataclass(frozen=True)
+class _Tested:
+    """A hypothesis fitted and tested (:func:`_tested`).
+
+    Attributes:
+        start: the hypothesis (R (3, 3), t (3,)).
+        fit: :func:`_fit`'s (R, t, matches, IoUs, covariance); None: no inliers.
+        inliers: the fit's inliers over all frames.
+        log10_nfa: its significance (NaN when untested).
+        failure: why it is refused; None: it passed.
+    """
+
+    start: tuple[FloatArray, FloatArray]
+    fit: _Fitted | None
+    inliers: int
+    log10_nfa: float
+    failure: FailureReason | None
+
+
+def _tested(data: _Frames, R0: FloatArray, t0: FloatArray, matches: list[IntArray],
+            axis: FloatArray | None, options: PoseOptions, sample: int, tests: float
+            ) -> _Tested:
+    """A hypothesis refined (:func:`_fit`) and tested: enough inliers, significant, plausible.
+
+    A fit that keeps too few inliers for the test (``sample`` + 1) is fitted again from
+    every detection the hypothesis overlaps by :data:`GROW_IOU`; one of more inliers that
+    fails the test, from every detection the fit overlaps so; either is kept when it has
+    more inliers. A hypothesis of three pairs at their sizes' depths can be a decimetre
+    off, its small ellipses short of ``min_inlier_iou`` until refined (on 300 venue walks
+    without ``session_up``, 198 -> 205 right, no more wrong), and a fit on the few it
+    matched leaves the frames far from them unmatched (a fit of the sample alone says no
+    more than the hypothesis). Untested (an infinite ``max_log10_nfa``, the checks'
+    quick searches): NaN.
+    """
+    testing = math.isfinite(options.max_log10_nfa)
+
+    def significance(f: _Fitted) -> tuple[int, float]:
+        k = _inliers(f[2])
+        if not testing:
+            return k, math.nan
+        return k, session_log10_nfa(data, f[0], f[1], f[2], f[3], sample, tests) \
+            if k > sample else math.inf
+
+    fitted = _fit(data, R0, t0, matches, axis, options)
+    if fitted is None:
+        return _Tested((R0, t0), None, 0, math.nan, FailureReason.NO_CONSISTENT_POSE)
+    k, nfa = significance(fitted)
+
+    def grown(R: FloatArray, t: FloatArray) -> None:
+        """Fitted again from every detection ``(R, t)`` overlaps loosely, if that has more."""
+        nonlocal fitted, k, nfa
+        _, loose, _ = _exact(data, R[None], t[None], GROW_IOU)
+        again = _fit(data, R, t, [m[0] for m in loose], axis, options)
+        if again is not None and _inliers(again[2]) > k:
+            fitted, (k, nfa) = again, significance(again)
+
+    if k <= sample:  # its fit on the sample alone says no more than the hypothesis
+        grown(R0, t0)
+    if k > sample and nfa > options.max_log10_nfa:
+        grown(*fitted[:2])
+    failure = None
+    if k <= sample:
+        failure, nfa = FailureReason.INSUFFICIENT_EVIDENCE, math.nan
+    elif nfa > options.max_log10_nfa:
+        failure = FailureReason.INSUFFICIENT_EVIDENCE
+    elif not _plausible(data, fitted[0], fitted[1], fitted[2]):
+        failure = FailureReason.IMPLAUSIBLE_POSE
+    return _Tested((R0, t0), fitted, k, nfa, failure)
 
 
 def _align_failure(reason: FailureReason, tried: int = 0, log10_nfa: float = math.nan

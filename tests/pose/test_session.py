@@ -30,7 +30,7 @@ from service.pose.session import (
     MAX_TRIPLES,
     SessionFrame,
     SessionReport,
-    _best_plausible,
+    _by_plausibility,
     _Drift,
     _drift_parameters,
     _exact,
@@ -153,9 +153,9 @@ def test_the_label_blind_check_runs_without_up_only_for_few_inliers(
     assert calls == [True, False]
 
 
-def test_the_hypothesis_refined_is_the_best_plausible_one() -> None:
-    """A higher-scoring alignment that puts the cameras under the map's floor loses to the
-    plausible one; when none is plausible, the highest is kept (refused later)."""
+def test_the_hypotheses_are_refined_plausible_ones_first() -> None:
+    """A higher-scoring alignment that puts the cameras under the map's floor comes after
+    the plausible one; an implausible one alone still comes (refused later)."""
     _, frames, session_from_map, _ = session(0)
     data = _Frames.of(frames)
     truth = session_from_map.inverse()  # map_from_session
@@ -165,8 +165,43 @@ def test_the_hypothesis_refined_is_the_best_plausible_one() -> None:
     R = np.stack([truth.R, truth.R])
     t = np.stack([sunk, truth.t])
     _, matches, _ = _exact(data, R, t, PoseOptions().min_inlier_iou)
-    assert _best_plausible(data, R, t, np.array([2.0, 1.0]), matches) == 1
-    assert _best_plausible(data, R[:1], t[:1], np.array([2.0]), [m[:1] for m in matches]) == 0
+    assert list(_by_plausibility(data, R, t, np.array([2.0, 1.0]), matches)) == [1, 0]
+    assert list(_by_plausibility(data, R[:1], t[:1], np.array([2.0]),
+                                 [m[:1] for m in matches])) == [0]
+
+
+def _venue_walk(seed: int, k: int) -> VenueWalk:
+    """Walk ``k`` of a venue seed's walks, as ``make bench-session`` draws them."""
+    venue = make_venue(np.random.default_rng(seed))
+    rng = np.random.default_rng(seed + 1)
+    return [VenueWalk(venue, rng, 0.01, 0.5) for _ in range(k + 1)][k]
+
+
+def test_the_next_hypothesis_is_tried_when_the_best_fails_the_test() -> None:
+    """A venue walk without ``session_up`` (seed 0, walk 30; two detections a frame): its
+    best-scoring hypothesis is 7.6 m off, three inliers after its fit, too few to test. It
+    was refused; the second best (8 cm off) fits all eight detections 1 cm off."""
+    walk = _venue_walk(0, 30)
+    data = _Frames.of(walk.frames, walk.location)
+    once = replace(session_module.MAIN_SEARCH, tries=1)
+    first = session_module._aligned(data, None, PoseOptions(), once)[0]
+    assert first.failure_reason is FailureReason.INSUFFICIENT_EVIDENCE
+    assert session_module.MAIN_SEARCH.tries > 1
+    _assert_right(align_session(walk.frames, None, location=walk.location), walk)
+
+
+def test_a_fit_that_fails_the_test_is_fitted_again_from_what_it_overlaps() -> None:
+    """A venue walk without ``session_up`` (seed 0, walk 58; detections 2, 1, 1, 1, 1, 1):
+    its best hypothesis (18 cm off) matches three detections, its fit five, short of the
+    test; fitted again from the seven that fit overlaps by ``GROW_IOU``, it passes and
+    answers right. (Refitting from the hypothesis's loose matches instead is tried only
+    for fits of the sample alone.)"""
+    walk = _venue_walk(0, 58)
+    data = _Frames.of(walk.frames, walk.location)
+    once = replace(session_module.MAIN_SEARCH, tries=1)
+    report = session_module._aligned(data, None, PoseOptions(), once)[0]
+    assert report.success and report.num_inliers == 7
+    _assert_right(align_session(walk.frames, None, location=walk.location), walk)
 
 
 @pytest.mark.parametrize("seed", [1, 3, 5])
