@@ -868,10 +868,15 @@ def _session_centres(data: _Frames, up_s: FloatArray) -> _Placed:
 
 
 def _sized_centres(data: _Frames) -> _Placed:
-    """Every pair's object centre in the session frame at the depth its size gives.
+    """Every pair's object centre in the session frame at the distance its size gives.
 
-    Without an orientation: on the ray through the pair's ellipse centre, at the depth
-    ``f r / sqrt(a b)`` (``r`` the ellipsoid's mean semi-axis, ``a, b`` the ellipse's).
+    Without an orientation: on the ray through the pair's ellipse centre, at the distance
+    ``f r / (sqrt(a b) cos^1.5 θ)`` (``r`` the ellipsoid's geometric-mean semi-axis, ``a, b``
+    the ellipse's, ``θ`` the ray's angle off the optical axis). A sphere of angular radius
+    ``α`` there images as an ellipse of semi-axes ``f α / cos θ`` across the ray and
+    ``f α / cos² θ`` along it: without the ``cos^1.5 θ`` the objects off the image centre
+    were placed 10-35 % too near (venue walks; the triples of their true pairs failed
+    :data:`DEPTH_SLACK_SHARE`).
     """
     parts: list[tuple[np.ndarray, ...]] = []
     for i, (f, pairs) in enumerate(zip(data.frames, data.pairs, strict=True)):
@@ -882,7 +887,7 @@ def _sized_centres(data: _Frames) -> _Placed:
         ray = scorer.pair_rays / np.linalg.norm(scorer.pair_rays, axis=1, keepdims=True)
         focal = math.sqrt(float(p.K[0, 0] * p.K[1, 1]))
         depth = focal * np.cbrt(np.prod(p.ellipsoids.axes[pairs[:, 1]], axis=1)) / \
-            np.sqrt(params[:, 2] * params[:, 3])
+            (np.sqrt(params[:, 2] * params[:, 3]) * ray[:, 2] ** 1.5)  # ray[:, 2]: cos θ
         parts.append((np.full(len(pairs), i), np.arange(len(pairs)), pairs[:, 0],
                       data.objects[i][pairs[:, 1]], p.ellipsoids.center[pairs[:, 1]],
                       S.t + (depth[:, None] * ray) @ S.R.T, depth))

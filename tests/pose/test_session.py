@@ -16,6 +16,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from service.geometry.ellipse import Ellipse
+from service.geometry.ellipsoid import Ellipsoid, project_ellipsoids
 from service.geometry.rigid import Rigid3, rotation_angle_deg
 from service.pose import session as session_module
 from service.pose.estimate import estimate_pose, pose_candidates
@@ -47,8 +48,9 @@ from service.pose.session import (
     _two_pair_alignments,
     align_session,
 )
-from service.pose.types import FailureReason, LocationPrior, PoseOptions
+from service.pose.types import FailureReason, LocationPrior, PoseOptions, PoseProblem
 from service.scene.scene_map import load_scene_map
+from tooling.cameras import VGA
 from tooling.odometry import Odometry, drift_step
 from tooling.venue import VenueWalk, crowded_session, make_venue
 from tooling.views import Frame, frames_of, mirrored
@@ -178,10 +180,10 @@ def _venue_walk(seed: int, k: int) -> VenueWalk:
 
 
 def test_the_next_hypothesis_is_tried_when_the_best_fails_the_test() -> None:
-    """A venue walk without ``session_up`` (seed 0, walk 30; two detections a frame): its
-    best-scoring hypothesis is 7.6 m off, three inliers after its fit, too few to test. It
-    was refused; the second best (8 cm off) fits all eight detections 1 cm off."""
-    walk = _venue_walk(0, 30)
+    """A venue walk without ``session_up`` (seed 0, walk 50; detections 2, 1, 2): its
+    best-scoring hypothesis, 16 cm off, fits four detections 26 cm off, which fails the
+    test, and the walk was refused; the second best, as far off, fits all five."""
+    walk = _venue_walk(0, 50)
     data = _Frames.of(walk.frames, walk.location)
     once = replace(session_module.MAIN_SEARCH, tries=1)
     first = session_module._aligned(data, None, PoseOptions(), once)[0]
@@ -191,17 +193,36 @@ def test_the_next_hypothesis_is_tried_when_the_best_fails_the_test() -> None:
 
 
 def test_a_fit_that_fails_the_test_is_fitted_again_from_what_it_overlaps() -> None:
-    """A venue walk without ``session_up`` (seed 0, walk 58; detections 2, 1, 1, 1, 1, 1):
-    its best hypothesis (18 cm off) matches three detections, its fit five, short of the
-    test; fitted again from the seven that fit overlaps by ``GROW_IOU``, it passes and
-    answers right. (Refitting from the hypothesis's loose matches instead is tried only
-    for fits of the sample alone.)"""
-    walk = _venue_walk(0, 58)
+    """A venue walk without ``session_up`` (seed 1, walk 19; detections 2, 1, 1, 1, 1, 2):
+    its best hypothesis matches four detections and so does its fit, short of the test;
+    fitted again from the seven that fit overlaps by ``GROW_IOU``, it passes and answers
+    right. (Refitting from the hypothesis's loose matches instead is tried only for fits
+    of the sample alone.)"""
+    walk = _venue_walk(1, 19)
     data = _Frames.of(walk.frames, walk.location)
     once = replace(session_module.MAIN_SEARCH, tries=1)
     report = session_module._aligned(data, None, PoseOptions(), once)[0]
-    assert report.success and report.num_inliers == 7
+    assert report.success and report.num_inliers >= 7
     _assert_right(align_session(walk.frames, None, location=walk.location), walk)
+
+
+@pytest.mark.parametrize("off_axis_deg", [0.0, 15.0, 26.0])
+def test_a_size_places_an_object_off_the_image_centre_at_its_distance(
+        off_axis_deg: float) -> None:
+    """A ball 10 cm across, 4 m away, imaged exactly: placed by its ellipse's size alone
+    (``_sized_centres``) within 1 % of its distance, on the image's axis and off it, out
+    to near the image's edge at 26° (where ``f r / sqrt(a b)`` alone placed it 15 % too
+    near: the ellipse of a ball off the axis is larger, ``1 / cos^1.5`` of the angle)."""
+    angle = np.radians(off_axis_deg)
+    centre = 4.0 * np.array([np.sin(angle), 0.0, np.cos(angle)])  # camera = session frame
+    ball = Ellipsoid(centre[None], np.full((1, 3), 0.05), np.eye(3)[None])
+    ellipses = project_ellipsoids(ball, VGA.K, Rigid3(np.eye(3), np.zeros(3))).ellipses
+    problem = PoseProblem(ellipses, np.zeros(1, np.int64), ball, np.zeros(1, np.int64),
+                          VGA.K, image_size=(VGA.width, VGA.height))
+    placed = _sized_centres(_Frames.of([SessionFrame(problem, Rigid3(np.eye(3),
+                                                                     np.zeros(3)))]))
+    assert len(placed.frame) == 1
+    assert np.linalg.norm(placed.centre_session[0] - centre) < 0.01 * 4.0
 
 
 @pytest.mark.parametrize("seed", [1, 3, 5])
