@@ -10,7 +10,13 @@ Every kernel is compiled with:
 
 * ``cache=True``: machine code is written next to the module (or under ``NUMBA_CACHE_DIR``,
   which the serving image sets to a writable directory), so only the first process compiles
-  (where no location is writable, every process compiles on its first call instead);
+  (where no location is writable, every process compiles on its first call instead). numba
+  stamps a kernel's cache with its own file only, yet a kernel carries the code of every
+  kernel it calls or inlines from other modules, and the module constants it reads
+  (numba#1833): a working tree whose ``small.py`` changed kept running its callers' old
+  machine code. Each kernel's cache entries are therefore also keyed by a digest of every
+  module of the kernel packages (:data:`KERNEL_PACKAGES`, :func:`sources_digest`): any
+  change there compiles every kernel again, once;
 * ``nogil=True``: the server's worker threads run kernels concurrently;
 * ``error_model="numpy"``: division by zero gives inf/NaN as in numpy instead of raising.
 
@@ -22,19 +28,54 @@ warms up by running a pose estimate before it reports ready
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, TypeVar, cast
 
 import numba
+from numba.core.caching import FunctionCache
 
 F = TypeVar("F", bound=Callable[..., Any])
 
+#: The packages (under ``service``) whose modules hold kernels or what kernels read.
+KERNEL_PACKAGES = ("geometry", "pose")
+
+
+def sources_digest(root: Path, packages: tuple[str, ...] = KERNEL_PACKAGES) -> str:
+    """SHA-256 (hex) of every ``.py`` file under ``root / package``, paths and contents."""
+    digest = hashlib.sha256()
+    for package in packages:
+        for path in sorted((root / package).rglob("*.py")):
+            digest.update(path.relative_to(root).as_posix().encode() + b"\0")
+            digest.update(path.read_bytes() + b"\0")
+    return digest.hexdigest()
+
+
+_SOURCES = sources_digest(Path(__file__).resolve().parents[1])
+
+
+class _KernelCache(FunctionCache):
+    """numba's cache of one kernel, its entries keyed by the kernel packages' sources too."""
+
+    def __init__(self, py_func: Callable[..., Any]) -> None:
+        super().__init__(py_func)  # type: ignore[no-untyped-call]
+
+    def _index_key(self, sig: Any, codegen: Any) -> tuple[Any, ...]:
+        key = super()._index_key(sig, codegen)  # type: ignore[no-untyped-call]
+        return (*key, _SOURCES)
+
 
 def _compile(fn: F, **options: Any) -> F:
+    compiled = numba.njit(nogil=True, error_model="numpy", **options)(fn)
+    if not hasattr(compiled, "py_func"):  # NUMBA_DISABLE_JIT: the plain function
+        return cast(F, compiled)
     try:
-        return cast(F, numba.njit(cache=True, nogil=True, error_model="numpy", **options)(fn))
+        cache = _KernelCache(compiled.py_func)
     except RuntimeError:  # no writable cache location (read-only file system): no cache,
-        return cast(F, numba.njit(nogil=True, error_model="numpy", **options)(fn))  # recompile
+        return cast(F, compiled)  # every process compiles
+    compiled._cache = cache  # what numba's ``enable_caching`` (``cache=True``) sets
+    return cast(F, compiled)
 
 
 def kernel(fn: F) -> F:
