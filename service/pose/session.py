@@ -954,8 +954,12 @@ def _three_pair_alignments(data: _Frames) -> tuple[FloatArray, FloatArray]:
     (:func:`_sized_centres`). Three pairs of distinct objects and detections whose placed
     offsets agree in length with their map offsets, within :data:`DEPTH_SLACK_SHARE` of
     their mean depth plus :data:`OFFSET_SLACK_M`, give an alignment
-    (:func:`rigid_from_points`, at most :data:`MAX_TRIPLES`); P1E at its orientation then
-    places each pair's camera exactly, and the objects so re-placed are aligned again.
+    (:func:`rigid_from_points`, at most :data:`MAX_TRIPLES`). At that orientation each
+    ellipsoid is seen along its ray: its outline's radius there (``sqrt(area / π)`` of its
+    orthographic projection, ``(Σ (r_j r_k v_i)²)^¼`` for the ray ``v`` in its axes)
+    replaces the geometric-mean semi-axis in its distance, and the objects so re-placed
+    are aligned again. (P1E's exact placement at that orientation answered 399 of 500
+    venue walks right and 14 wrong, this 397 and 15, and it took 6 of the search's 14 ms.)
     """
     q = _sized_centres(data).limited(MAX_PLACED)
     c_m, c_s = q.centre_map, q.centre_session
@@ -976,17 +980,22 @@ def _three_pair_alignments(data: _Frames) -> tuple[FloatArray, FloatArray]:
     if not len(tri):  # (T, 3) rows into the placed pairs
         return np.zeros((0, 3, 3)), np.zeros((0, 3))
     R = rigid_from_points(c_s[tri], c_m[tri])[0]
-    again = c_s[tri].copy()  # (T, 3, 3): the objects re-placed by P1E at R
-    for i in np.unique(q.frame[tri]):
-        at = np.nonzero(q.frame[tri] == i)
-        f = data.frames[i]
-        S, pairs = f.session_from_cam, data.pairs[i][q.row[tri][at]]
-        ell = f.problem.ellipsoids[pairs[:, 1]]
-        E, good = p1e_arrays(R[at[0]] @ S.R, ell.center, ell.R, ell.axes,
-                             data.scorers[i].det_params[q.row[tri][at]], f.problem.K)
-        placed = np.einsum("hji,hj->hi", R[at[0]], ell.center - E) + S.t
-        again[at] = np.where(good[:, None], placed, again[at])
-    return rigid_from_points(again, c_m[tri])
+    origin = data.session_arrays[1][q.frame]  # (Q, 3) each pair's camera centre
+    ray = (c_s - origin) / q.depth[:, None]  # (Q, 3) unit rays, session frame
+    axes = np.concatenate([np.zeros((0, 3))] + [
+        data.frames[i].problem.ellipsoids.axes[data.pairs[i][q.row[q.frame == i], 1]]
+        for i in np.unique(q.frame)])
+    turn = np.concatenate([np.zeros((0, 3, 3))] + [
+        data.frames[i].problem.ellipsoids.R[data.pairs[i][q.row[q.frame == i], 1]]
+        for i in np.unique(q.frame)])  # (Q, ...) in q's order: q is sorted by frame
+    seen = np.einsum("tkji,tkj->tki", turn[tri],
+                     np.einsum("tij,tkj->tki", R, ray[tri]))  # rays in the ellipsoids' axes
+    a = axes[tri]  # (T, 3, 3)
+    outline = np.sqrt(np.sqrt((a[..., 1] * a[..., 2] * seen[..., 0]) ** 2 +
+                              (a[..., 0] * a[..., 2] * seen[..., 1]) ** 2 +
+                              (a[..., 0] * a[..., 1] * seen[..., 2]) ** 2))
+    distance = q.depth[tri] * outline / np.cbrt(np.prod(a, axis=-1))
+    return rigid_from_points(origin[tri] + distance[..., None] * ray[tri], c_m[tri])
 
 
 def _lift(Rs: list[FloatArray], ts: list[FloatArray], R_cw: FloatArray, t_cw: FloatArray,
