@@ -982,12 +982,10 @@ def _three_pair_alignments(data: _Frames) -> tuple[FloatArray, FloatArray]:
     R = rigid_from_points(c_s[tri], c_m[tri])[0]
     origin = data.session_arrays[1][q.frame]  # (Q, 3) each pair's camera centre
     ray = (c_s - origin) / q.depth[:, None]  # (Q, 3) unit rays, session frame
-    axes = np.concatenate([np.zeros((0, 3))] + [
-        data.frames[i].problem.ellipsoids.axes[data.pairs[i][q.row[q.frame == i], 1]]
-        for i in np.unique(q.frame)])
-    turn = np.concatenate([np.zeros((0, 3, 3))] + [
-        data.frames[i].problem.ellipsoids.R[data.pairs[i][q.row[q.frame == i], 1]]
-        for i in np.unique(q.frame)])  # (Q, ...) in q's order: q is sorted by frame
+    ells = [data.frames[i].problem.ellipsoids[data.pairs[i][q.row[q.frame == i], 1]]
+            for i in np.unique(q.frame)]  # in q's order: q is sorted by frame
+    axes = np.concatenate([e.axes for e in ells])  # (Q, 3)
+    turn = np.concatenate([e.R for e in ells])  # (Q, 3, 3)
     seen = np.einsum("tkji,tkj->tki", turn[tri],
                      np.einsum("tij,tkj->tki", R, ray[tri]))  # rays in the ellipsoids' axes
     a = axes[tri]  # (T, 3, 3)
@@ -1671,15 +1669,10 @@ def _rival(data: _Frames, R: FloatArray, t: FloatArray, score: FloatArray,
     returned as ``better`` (a venue walk's winner left a detection of its oldest frame
     unmatched 6.5 cm off; a rival 4 cm from it matched all five).
     """
-    last = data.frames[-1].session_from_cam
-    centres = [(Rw, Rw @ last.t + tw) for Rw, tw in winner]
-
     def near(R2: FloatArray, t2: FloatArray, metres: float, degrees: float,
              of: list[tuple[FloatArray, FloatArray]]) -> bool:
         """Whether the alignment's last camera is within the radii of one of ``of``."""
-        c = R2 @ last.t + t2
-        return any(np.linalg.norm(c - cw) < metres and rotation_angle_deg(R2, Rw) < degrees
-                   for Rw, cw in of)
+        return any(_near(data, R2, t2, w, metres, degrees) for w in of)
 
     near_m, near_deg = (NEIGHBOUR_M, NEIGHBOUR_DEG) if axis is not None else (DISTINCT_M,
                                                                               DISTINCT_DEG)
@@ -1688,7 +1681,7 @@ def _rival(data: _Frames, R: FloatArray, t: FloatArray, score: FloatArray,
     for h in np.argsort(-score):
         if score[h] <= 0 or tried >= 3:
             break
-        if near(R[h], t[h], near_m, near_deg, centres):
+        if near(R[h], t[h], near_m, near_deg, winner):
             continue
         tried += 1
         _, matches, _ = _exact(data, R[h][None], t[h][None], options.min_inlier_iou)
@@ -1696,12 +1689,12 @@ def _rival(data: _Frames, R: FloatArray, t: FloatArray, score: FloatArray,
         if fitted is None:
             continue
         R2, t2, m2, i2, _ = fitted
-        if near(R2, t2, DISTINCT_M, DISTINCT_DEG, centres):
+        if near(R2, t2, DISTINCT_M, DISTINCT_DEG, winner):
             continue  # the winner's basin (its drift fit would land there too)
         if drift:
             drifted = _drift_fit(data, R2, t2, m2, axis, options)
             fit, _, m2, i2 = drifted
-            if near(fit.R, fit.t, DISTINCT_M, DISTINCT_DEG, centres[:1]):
+            if near(fit.R, fit.t, DISTINCT_M, DISTINCT_DEG, winner[:1]):
                 if better is None and _explains_more(m2, i2, m1, i1):
                     better = drifted
                 continue

@@ -8,6 +8,7 @@ and without ``session_up`` where the frames alone are too few, and hostile sessi
 
 from __future__ import annotations
 
+import functools
 from dataclasses import replace
 from pathlib import Path
 
@@ -52,7 +53,7 @@ from service.pose.types import FailureReason, LocationPrior, PoseOptions, PosePr
 from service.scene.scene_map import load_scene_map
 from tooling.cameras import VGA
 from tooling.odometry import Odometry, drift_step
-from tooling.venue import VenueWalk, crowded_session, make_venue
+from tooling.venue import Venue, VenueWalk, crowded_session, make_venue
 from tooling.views import Frame, frames_of, mirrored
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -172,11 +173,17 @@ def test_the_hypotheses_are_refined_plausible_ones_first() -> None:
                                  [m[:1] for m in matches])) == [0]
 
 
+@functools.cache
+def _venue(seed: int) -> Venue:
+    """The thousand-object venue of a seed (its arrays are only read)."""
+    return make_venue(np.random.default_rng(seed))
+
+
 def _venue_walk(seed: int, k: int) -> VenueWalk:
-    """Walk ``k`` of a venue seed's walks, as ``make bench-session`` draws them."""
-    venue = make_venue(np.random.default_rng(seed))
+    """Walk ``k`` of a venue seed's walks, as ``make bench-session`` draws them (drifting
+    1 cm and 0.5° a frame)."""
     rng = np.random.default_rng(seed + 1)
-    return [VenueWalk(venue, rng, 0.01, 0.5) for _ in range(k + 1)][k]
+    return [VenueWalk(_venue(seed), rng, 0.01, 0.5) for _ in range(k + 1)][k]
 
 
 def test_the_next_hypothesis_is_tried_when_the_best_fails_the_test() -> None:
@@ -381,7 +388,7 @@ def _assert_right(report: SessionReport, walk: VenueWalk) -> None:
 
 @pytest.fixture(scope="module")
 def venue_walks() -> list[VenueWalk]:
-    venue = make_venue(np.random.default_rng(0))
+    venue = _venue(0)
     rng = np.random.default_rng(1)
     return [VenueWalk(venue, rng) for _ in range(4)]
 
@@ -390,9 +397,7 @@ def test_a_rival_whose_fit_is_singular_leaves_no_spread_and_raises_nothing() -> 
     """A venue walk without ``session_up`` (seed 0, walk 60) has a rival alignment whose
     parameters its ellipses do not fix: the drift fit's covariance was exactly singular and
     its spread round raised LinAlgError. Now that fit has no spread, and the walk answers."""
-    venue = make_venue(np.random.default_rng(0))
-    rng = np.random.default_rng(1)
-    walk = [VenueWalk(venue, rng, 0.01, 0.5) for _ in range(61)][60]
+    walk = _venue_walk(0, 60)
     report = align_session(walk.frames, None, location=walk.location)
     assert report.failure_reason in (None, FailureReason.INSUFFICIENT_EVIDENCE,
                                      FailureReason.AMBIGUOUS)
@@ -403,9 +408,7 @@ def test_a_frame_that_lost_its_matches_to_the_drift_does_not_contradict_the_trac
     a frame) whose rigid fit leaves its first frame, of two objects, unmatched: that frame
     localizes alone where the answer puts it, which was taken for a tracker pose the image
     contradicts (``prior_inconsistent``). The answer is right."""
-    venue = make_venue(np.random.default_rng(0))
-    rng = np.random.default_rng(1)
-    walk = [VenueWalk(venue, rng, 0.01, 0.5) for _ in range(41)][40]
+    walk = _venue_walk(0, 40)
     report = align_session(walk.frames, walk.session_up, location=walk.location)
     _assert_right(report, walk)
 
@@ -414,9 +417,7 @@ def test_a_neighbour_of_the_answer_that_explains_more_becomes_the_answer() -> No
     """A venue walk with ``session_up`` (seed 0, walk 50): the refined winner leaves one
     detection of its oldest frame unmatched and sits 6.5 cm off; a rival refined to within
     4 cm of it matches all five detections and misfits less. That rival is the answer."""
-    venue = make_venue(np.random.default_rng(0))
-    rng = np.random.default_rng(1)
-    walk = [VenueWalk(venue, rng, 0.01, 0.5) for _ in range(51)][50]
+    walk = _venue_walk(0, 50)
     report = align_session(walk.frames, walk.session_up, location=walk.location)
     _assert_right(report, walk)
     assert report.num_inliers == 5
@@ -425,9 +426,7 @@ def test_a_neighbour_of_the_answer_that_explains_more_becomes_the_answer() -> No
 def _walk_98_truly_matched() -> tuple[VenueWalk, _Frames, list[np.ndarray]]:
     """Venue seed 0's walk 98 (with drift), its frames, every detection matched to its
     true object."""
-    venue = make_venue(np.random.default_rng(0))
-    rng = np.random.default_rng(1)
-    walk = [VenueWalk(venue, rng, 0.01, 0.5) for _ in range(99)][98]
+    walk = _venue_walk(0, 98)
     data = _Frames.of(walk.frames, walk.location)
     matches = [np.array([int(np.flatnonzero(index == o)[0]) for o in objects])
                for index, objects in zip(data.objects, walk.objects, strict=True)]
@@ -497,9 +496,7 @@ def test_a_venue_walk_without_up_aligns_from_three_pairs_across_frames() -> None
     frame of two objects, posed alone, cannot tell them from their ~40 namesakes in reach,
     and none of its 8 poses lifted was the right one (``insufficient_evidence``). Three
     pairs across frames, each placed at its size's depth, now give the alignment too."""
-    venue = make_venue(np.random.default_rng(0))
-    rng = np.random.default_rng(1)
-    walk = [VenueWalk(venue, rng, 0.01, 0.5) for _ in range(3)][2]
+    walk = _venue_walk(0, 2)
     assert [f.problem.num_detections for f in walk.frames] == [2, 1, 1, 1]
     report = align_session(walk.frames, None, location=walk.location)
     _assert_right(report, walk)
@@ -511,9 +508,7 @@ def test_a_rough_winner_with_too_few_tight_matches_is_fitted_from_its_loose_ones
     detections, but only two by ``min_inlier_iou``; fitted on those two it kept two
     (``insufficient_evidence``). Fitted from the four it overlaps by ``GROW_IOU``, it lands
     1 cm off and answers right."""
-    venue = make_venue(np.random.default_rng(0))
-    rng = np.random.default_rng(1)
-    walk = [VenueWalk(venue, rng, 0.01, 0.5) for _ in range(15)][14]
+    walk = _venue_walk(0, 14)
     assert [f.problem.num_detections for f in walk.frames] == [1, 2, 1]
     report = align_session(walk.frames, None, location=walk.location)
     _assert_right(report, walk)
@@ -650,7 +645,7 @@ def test_the_pair_searches_stay_bounded_on_rich_frames_without_a_prior(
     :data:`MAX_PLACED` of them (the detections of fewest candidates first), and give at
     most :data:`MAX_COUPLES` couples times the yaws and :data:`MAX_TRIPLES` triples (16
     such frames took 56 s with ``session_up`` before the bounds)."""
-    venue = make_venue(np.random.default_rng(0))
+    venue = _venue(0)
     data = _Frames.of(crowded_session(np.random.default_rng(3), venue, 6))
     up = np.array([0.0, 0.0, 1.0])
     placed = _session_centres(data, up)
