@@ -180,9 +180,9 @@ FREE_BLIND_INLIERS = 4
 #: sizes' depths place them at agree with the map's within this share of their depths (plus
 #: :data:`OFFSET_SLACK_M`) ...
 DEPTH_SLACK_SHARE = 0.3
-#: ... and this many such triples at most are tried (found :data:`TRIPLE_CHUNK` couples of
-#: pairs at a time).
-MAX_TRIPLES, TRIPLE_CHUNK = 2000, 1024
+#: ... and this many such triples at most are tried, those that agree best of this many
+#: at most found (:data:`TRIPLE_CHUNK` couples of pairs at a time).
+MAX_TRIPLES, MAX_ENUMERATED_TRIPLES, TRIPLE_CHUNK = 1000, 50_000, 1024
 #: The two- and three-pair searches place this many pairs at most (:meth:`_Placed.limited`),
 #: and the two-pair search keeps this many agreeing couples at most. Their matrices are
 #: pairs × pairs, their hypotheses couples × yaws: a venue session of 16 frames and 155
@@ -954,29 +954,17 @@ def _three_pair_alignments(data: _Frames) -> tuple[FloatArray, FloatArray]:
     (:func:`_sized_centres`). Three pairs of distinct objects and detections whose placed
     offsets agree in length with their map offsets, within :data:`DEPTH_SLACK_SHARE` of
     their mean depth plus :data:`OFFSET_SLACK_M`, give an alignment
-    (:func:`rigid_from_points`, at most :data:`MAX_TRIPLES`). At that orientation each
-    ellipsoid is seen along its ray: its outline's radius there (``sqrt(area / π)`` of its
-    orthographic projection, ``(Σ (r_j r_k v_i)²)^¼`` for the ray ``v`` in its axes)
-    replaces the geometric-mean semi-axis in its distance, and the objects so re-placed
+    (:func:`rigid_from_points`, the :data:`MAX_TRIPLES` that agree best:
+    :func:`_agreeing_triples`). At that orientation each ellipsoid is seen along its ray:
+    its outline's radius there (``sqrt(area / π)`` of its orthographic projection,
+    ``(Σ (r_j r_k v_i)²)^¼`` for the ray ``v`` in its axes) replaces the geometric-mean
+    semi-axis in its distance, and the objects so re-placed
     are aligned again. (P1E's exact placement at that orientation answered 399 of 500
     venue walks right and 14 wrong, this 397 and 15, and it took 6 of the search's 14 ms.)
     """
     q = _sized_centres(data).limited(MAX_PLACED)
     c_m, c_s = q.centre_map, q.centre_session
-    gap_m = np.linalg.norm(c_m[:, None] - c_m[None], axis=2)
-    gap_s = np.linalg.norm(c_s[:, None] - c_s[None], axis=2)
-    slack = OFFSET_SLACK_M + DEPTH_SLACK_SHARE * (q.depth[:, None] + q.depth[None]) / 2
-    ok = (np.abs(gap_m - gap_s) <= slack) & q.distinct() & (gap_m > 1e-3)  # symmetric
-    a, b = np.nonzero(np.triu(ok, 1))  # agreeing couples, then each's agreeing thirds c > b
-    parts, count = [], 0
-    for start in range(0, len(a), TRIPLE_CHUNK):
-        ab = slice(start, start + TRIPLE_CHUNK)
-        row, c = np.nonzero(ok[a[ab]] & ok[b[ab]] & (np.arange(len(ok)) > b[ab, None]))
-        parts.append(np.stack([a[ab][row], b[ab][row], c], 1))
-        count += len(c)
-        if count >= MAX_TRIPLES:
-            break
-    tri = np.concatenate(parts)[:MAX_TRIPLES] if parts else np.zeros((0, 3), np.int64)
+    tri = _agreeing_triples(q)
     if not len(tri):  # (T, 3) rows into the placed pairs
         return np.zeros((0, 3, 3)), np.zeros((0, 3))
     R = rigid_from_points(c_s[tri], c_m[tri])[0]
@@ -994,6 +982,42 @@ def _three_pair_alignments(data: _Frames) -> tuple[FloatArray, FloatArray]:
                               (a[..., 0] * a[..., 1] * seen[..., 2]) ** 2))
     distance = q.depth[tri] * outline / np.cbrt(np.prod(a, axis=-1))
     return rigid_from_points(origin[tri] + distance[..., None] * ray[tri], c_m[tri])
+
+
+def _agreeing_triples(q: _Placed) -> IntArray:
+    """(T, 3) rows into ``q``: triples of pairs whose offsets agree, the best-agreeing first.
+
+    Each of a triple's three offsets agrees in length, in the session and in the map, within
+    :data:`DEPTH_SLACK_SHARE` of its pairs' mean depth plus :data:`OFFSET_SLACK_M`; its
+    share of that slack, squared and summed over the three, ranks it, and the
+    :data:`MAX_TRIPLES` lowest are kept (of :data:`MAX_ENUMERATED_TRIPLES` enumerated at
+    most, :data:`TRIPLE_CHUNK` couples at a time). The enumeration runs in the pairs' order
+    (frames first): stopped at its first :data:`MAX_TRIPLES`, it held no true triple in 15
+    of the 86 venue walks that have more (seeds 2-3, up to 23,000), and ranked, every one
+    of them held some. On 500 venue walks without ``session_up`` (seeds 0-4) 411 were
+    answered right, against 397 with the first 2000 in the pairs' order.
+    """
+    c_m, c_s = q.centre_map, q.centre_session
+    gap_m = np.linalg.norm(c_m[:, None] - c_m[None], axis=2)
+    gap_s = np.linalg.norm(c_s[:, None] - c_s[None], axis=2)
+    slack = OFFSET_SLACK_M + DEPTH_SLACK_SHARE * (q.depth[:, None] + q.depth[None]) / 2
+    share = (gap_m - gap_s) ** 2 / slack ** 2
+    ok = (share <= 1) & q.distinct() & (gap_m > 1e-3)  # symmetric
+    a, b = np.nonzero(np.triu(ok, 1))  # agreeing couples, then each's agreeing thirds c > b
+    parts, count = [np.zeros((0, 3), np.int64)], 0
+    for start in range(0, len(a), TRIPLE_CHUNK):
+        ab = slice(start, start + TRIPLE_CHUNK)
+        row, c = np.nonzero(ok[a[ab]] & ok[b[ab]] & (np.arange(len(ok)) > b[ab, None]))
+        parts.append(np.stack([a[ab][row], b[ab][row], c], 1))
+        count += len(c)
+        if count >= MAX_ENUMERATED_TRIPLES:
+            break
+    tri = np.concatenate(parts)[:MAX_ENUMERATED_TRIPLES]
+    if len(tri) <= MAX_TRIPLES:
+        return tri
+    score = share[tri[:, 0], tri[:, 1]] + share[tri[:, 0], tri[:, 2]] + \
+        share[tri[:, 1], tri[:, 2]]
+    return tri[np.argsort(score, kind="stable")[:MAX_TRIPLES]]
 
 
 def _lift(Rs: list[FloatArray], ts: list[FloatArray], R_cw: FloatArray, t_cw: FloatArray,

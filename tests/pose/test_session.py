@@ -32,6 +32,7 @@ from service.pose.session import (
     MAX_TRIPLES,
     SessionFrame,
     SessionReport,
+    _agreeing_triples,
     _by_plausibility,
     _Drift,
     _drift_parameters,
@@ -210,6 +211,23 @@ def test_a_fit_that_fails_the_test_is_fitted_again_from_what_it_overlaps() -> No
     once = replace(session_module.MAIN_SEARCH, tries=1)
     report = session_module._aligned(data, None, PoseOptions(), once)[0]
     assert report.success and report.num_inliers >= 7
+    _assert_right(align_session(walk.frames, None, location=walk.location), walk)
+
+
+def test_the_triples_that_agree_best_are_tried_first() -> None:
+    """A venue walk without ``session_up`` (seed 2, walk 24; detections 2, 1, 2, 1, 2, 1,
+    1) has 10,583 triples of pairs whose offsets agree, 99 of them true: the first
+    :data:`MAX_TRIPLES` of them in the pairs' order hold none, and the walk was refused.
+    Ranked by how well their offsets agree, the kept ones hold 35, and the walk is answered
+    right."""
+    walk = _venue_walk(2, 24)
+    data = _Frames.of(walk.frames, walk.location)
+    q = _sized_centres(data).limited(MAX_PLACED)
+    true = np.array([walk.objects[f][d] == o
+                     for f, d, o in zip(q.frame, q.detection, q.obj, strict=True)])
+    kept = _agreeing_triples(q)
+    assert len(kept) == MAX_TRIPLES
+    assert true[kept].all(axis=1).sum() >= 20
     _assert_right(align_session(walk.frames, None, location=walk.location), walk)
 
 
