@@ -1502,14 +1502,15 @@ def _tested(data: _Frames, R0: FloatArray, t0: FloatArray, matches: list[IntArra
     """A hypothesis refined (:func:`_fit`) and tested: enough inliers, significant, plausible.
 
     A fit that keeps too few inliers for the test (``sample`` + 1) is fitted again from
-    every detection the hypothesis overlaps by :data:`GROW_IOU`; one of more inliers that
-    fails the test, from every detection the fit overlaps so; either is kept when it has
-    more inliers. A hypothesis of three pairs at their sizes' depths can be a decimetre
-    off, its small ellipses short of ``min_inlier_iou`` until refined (on 300 venue walks
-    without ``session_up``, 198 -> 205 right, no more wrong), and a fit on the few it
-    matched leaves the frames far from them unmatched (a fit of the sample alone says no
-    more than the hypothesis). Untested (an infinite ``max_log10_nfa``, the checks'
-    quick searches): NaN.
+    every detection the hypothesis overlaps by :data:`GROW_IOU`; one that still keeps too
+    few, or that fails the test, from every detection the fit overlaps so; either is kept
+    when it has more inliers. A hypothesis of three pairs at their sizes' depths can be a
+    decimetre off, its small ellipses short of ``min_inlier_iou`` until refined (on 300
+    venue walks without ``session_up``, 198 -> 205 right, no more wrong), and a fit on the
+    few it matched leaves the frames far from them unmatched; a fit of the three a
+    hypothesis matched can be centimetres from the truth where the hypothesis was 13 cm
+    off (growing it too: 411 -> 415 right of 500 walks, 15 -> 15 wrong). Untested (an
+    infinite ``max_log10_nfa``, the checks' quick searches): NaN.
     """
     testing = math.isfinite(options.max_log10_nfa)
 
@@ -1535,7 +1536,7 @@ def _tested(data: _Frames, R0: FloatArray, t0: FloatArray, matches: list[IntArra
 
     if k <= sample:  # its fit on the sample alone says no more than the hypothesis
         grown(R0, t0)
-    if k > sample and nfa > options.max_log10_nfa:
+    if k <= sample or nfa > options.max_log10_nfa:
         grown(*fitted[:2])
     failure = None
     if k <= sample:

@@ -214,6 +214,17 @@ def test_a_fit_that_fails_the_test_is_fitted_again_from_what_it_overlaps() -> No
     _assert_right(align_session(walk.frames, None, location=walk.location), walk)
 
 
+def test_a_fit_of_the_sample_alone_is_grown_from_what_it_overlaps() -> None:
+    """A venue walk without ``session_up`` (seed 2, walk 68; detections 1, 2, 1): its best
+    hypothesis, 13 cm off, matches three detections, and so does what it overlaps loosely;
+    their fit is 2.5 cm off, and grown from what *it* overlaps it matches all four and
+    passes the test. (Grown only from the hypothesis, the walk was refused.)"""
+    walk = _venue_walk(2, 68)
+    report = align_session(walk.frames, None, location=walk.location)
+    _assert_right(report, walk)
+    assert report.num_inliers == 4
+
+
 def test_the_triples_that_agree_best_are_tried_first() -> None:
     """A venue walk without ``session_up`` (seed 2, walk 24; detections 2, 1, 2, 1, 2, 1,
     1) has 10,583 triples of pairs whose offsets agree, 99 of them true: the first
