@@ -1394,7 +1394,12 @@ def _aligned(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
     easier to fool.
     ``drift``: the answer, once significant and plausible, refined again with the
     tracker's drift (:func:`_drift_fit`), and its rivals too (:func:`_rival`); its matches,
-    IoUs and inliers are then that fit's. The second report keeps the rigid fit's (the
+    IoUs and inliers are then that fit's. A distinct rival that explains more than it
+    (:func:`_explains_more`) is tested in turn and, if it passes and has no rival of its
+    own, is the answer; else the session is ambiguous. (The first hypothesis to pass is
+    the most plausible, not always the best fit: on 500 venue walks, seeds 0-4, 415 -> 418
+    right without ``session_up`` and 455 -> 460 with it, no more wrong; no hostile session
+    of seeds 0-1 answered.) The second report keeps the rigid fit's (the
     tracker's poses as given), which the checks compare with their own rigid fits; both
     have the rigid fit's significance.
     """
@@ -1421,21 +1426,20 @@ def _aligned(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
     if out.failure is not None or out.fit is None:
         return failed(outcomes[0].failure or FailureReason.NO_CONSISTENT_POSE, H,
                       outcomes[0].log10_nfa)
-    R1, t1, m1, i1, cov = out.fit
+    settled = _settled(data, R[top], t[top], score, out, axis, options, drift)
+    if settled is not None and settled.stronger is not None:  # a distinct rival explains
+        h = settled.stronger  # more than the answer: it is the answer, if it passes
+        again = _tested(data, R[top][h], t[top][h], [m[h] for m in matches], axis, options,
+                        sample, tests)
+        if again.failure is None and again.fit is not None:
+            out = again
+            settled = _settled(data, R[top], t[top], score, out, axis, options, drift)
+    if settled is None or settled.stronger is not None:
+        return failed(FailureReason.AMBIGUOUS, H, out.log10_nfa)
+    assert out.fit is not None
+    m1, i1 = out.fit[2:4]
     k, nfa = out.inliers, out.log10_nfa
-    fit, answer, ma, ia = _Drift(R1, t1, cov, np.zeros((len(data.frames), 6))), data, m1, i1
-    if drift:
-        fit, answer, ma, ia = _drift_fit(data, R1, t1, m1, axis, options)
-    if options.verify:
-        rigid = (R1, t1)
-        rivals = _rival(data, R[top], t[top], score, [(fit.R, fit.t), rigid], ma, ia, axis,
-                        options, drift)
-        if rivals.better is not None:  # the same alignment, explaining more: the answer
-            fit, answer, ma, ia = rivals.better
-            rivals = _rival(data, R[top], t[top], score, [(fit.R, fit.t), rigid], ma, ia, axis,
-                            options, drift)
-        if rivals.ambiguous:
-            return failed(FailureReason.AMBIGUOUS, H, nfa)
+    fit, answer, ma, ia = settled.fit, settled.frames, settled.matches, settled.ious
     pos_std, rot_std = _spread(answer, fit, axis)
     R_cm, t_cm = (v[0] for v in answer.cameras(fit.R[None], fit.t[None],
                                                len(data.frames) - 1))
@@ -1445,6 +1449,50 @@ def _aligned(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
                            Rigid3.trusted(R_cm, t_cm), pos_std, rot_std)
     return report, replace(report, matches=data.in_map(m1), ious=i1,
                            num_inliers=k, mean_iou=_evidence(m1, i1)[1])
+
+
+@dataclass(frozen=True, eq=False)
+class _Settled:
+    """A tested hypothesis's answer (:func:`_settled`).
+
+    Attributes:
+        fit: its fit (with the tracker's drift, where asked).
+        frames: the frames that fit holds (drift-corrected).
+        matches, ious: per frame, its matches and IoUs.
+        stronger: a distinct hypothesis (a row of the scored ones) whose fit explains
+            more than this one (:func:`_explains_more`); None if none.
+    """
+
+    fit: _Drift
+    frames: _Frames
+    matches: list[IntArray]
+    ious: list[FloatArray]
+    stronger: int | None = None
+
+
+def _settled(data: _Frames, R: FloatArray, t: FloatArray, score: FloatArray, out: _Tested,
+             axis: FloatArray | None, options: PoseOptions, drift: bool) -> _Settled | None:
+    """A passing hypothesis's answer: refined with the drift, then checked for rivals.
+
+    ``R, t, score``: the scored hypotheses (H, 3, 3), (H, 3), (H,). None: ambiguous (a
+    distinct rival misfits about as little, :func:`_rival`).
+    """
+    assert out.fit is not None
+    R1, t1, m1, i1, cov = out.fit
+    fit, answer, ma, ia = _Drift(R1, t1, cov, np.zeros((len(data.frames), 6))), data, m1, i1
+    if drift:
+        fit, answer, ma, ia = _drift_fit(data, R1, t1, m1, axis, options)
+    if not options.verify:
+        return _Settled(fit, answer, ma, ia)
+    rigid = (R1, t1)
+    rivals = _rival(data, R, t, score, [(fit.R, fit.t), rigid], ma, ia, axis, options, drift)
+    if rivals.better is not None:  # the same alignment, explaining more: the answer
+        fit, answer, ma, ia = rivals.better
+        rivals = _rival(data, R, t, score, [(fit.R, fit.t), rigid], ma, ia, axis, options,
+                        drift)
+    if rivals.stronger is not None:
+        return _Settled(fit, answer, ma, ia, rivals.stronger)
+    return None if rivals.ambiguous else _Settled(fit, answer, ma, ia)
 
 
 def _by_plausibility(data: _Frames, R: FloatArray, t: FloatArray, score: FloatArray,
@@ -1668,10 +1716,13 @@ class _Rivals:
         better: a rival fitted with the drift onto the winner's neighbourhood that explains
             more than the winner (:func:`_explains_more`), as :func:`_drift_fit` returns it;
             None if none.
+        stronger: the hypothesis (a row of ``R``, ``t``) of a rival fitted with the drift
+            elsewhere that explains more than the winner (then ``ambiguous``); None if none.
     """
 
     ambiguous: bool
     better: tuple[_Drift, _Frames, list[IntArray], list[FloatArray]] | None = None
+    stronger: int | None = None
 
 
 def _rival(data: _Frames, R: FloatArray, t: FloatArray, score: FloatArray,
@@ -1723,6 +1774,8 @@ def _rival(data: _Frames, R: FloatArray, t: FloatArray, score: FloatArray,
                 if better is None and _explains_more(m2, i2, m1, i1):
                     better = drifted
                 continue
+            if _explains_more(m2, i2, m1, i1):
+                return _Rivals(True, better, int(h))
         n = sum(int(((a > 0) | (b > 0)).sum()) for a, b in zip(i1, i2, strict=True))
         if _misfit(i2, i1) <= options.ambiguity_ratio * _misfit(i1, i2) + 0.01 * n:
             return _Rivals(True, better)

@@ -225,6 +225,18 @@ def test_a_fit_of_the_sample_alone_is_grown_from_what_it_overlaps() -> None:
     assert report.num_inliers == 4
 
 
+def test_a_distinct_rival_that_explains_more_is_the_answer() -> None:
+    """A venue walk without ``session_up`` (seed 2, walk 21; detections 2, 1, 1, 1, 2, 2):
+    the first hypothesis to pass the test fits seven detections 6 cm off, leaving a frame's
+    two unmatched; a rival farther than ``DISTINCT_M`` from it, fitted with the drift,
+    matches all nine and misfits less. The walk was refused as ambiguous; the rival, tested
+    in turn, is the answer."""
+    walk = _venue_walk(2, 21)
+    report = align_session(walk.frames, None, location=walk.location)
+    _assert_right(report, walk)
+    assert report.num_inliers == 9
+
+
 def test_the_triples_that_agree_best_are_tried_first() -> None:
     """A venue walk without ``session_up`` (seed 2, walk 24; detections 2, 1, 2, 1, 2, 1,
     1) has 10,583 triples of pairs whose offsets agree, 99 of them true: the first
