@@ -1396,8 +1396,9 @@ def _aligned(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
     tracker's drift (:func:`_drift_fit`), and its rivals too (:func:`_rival`); its matches,
     IoUs and inliers are then that fit's. A distinct rival that explains more than it
     (:func:`_explains_more`) is tested in turn and, if it passes and has no rival of its
-    own, is the answer; else the session is ambiguous. (The first hypothesis to pass is
-    the most plausible, not always the best fit: on 500 venue walks, seeds 0-4, 415 -> 418
+    own, is the answer; else the session is ambiguous (:func:`_answered`, which also tests
+    again an answer whose drift fit left its rigid fit's basin). (The first hypothesis to
+    pass is the most plausible, not always the best fit: on 500 venue walks, seeds 0-4, 415 -> 418
     right without ``session_up`` and 455 -> 460 with it, no more wrong; no hostile session
     of seeds 0-1 answered.) The second report keeps the rigid fit's (the
     tracker's poses as given), which the checks compare with their own rigid fits; both
@@ -1426,16 +1427,11 @@ def _aligned(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
     if out.failure is not None or out.fit is None:
         return failed(outcomes[0].failure or FailureReason.NO_CONSISTENT_POSE, H,
                       outcomes[0].log10_nfa)
-    settled = _settled(data, R[top], t[top], score, out, axis, options, drift)
-    if settled is not None and settled.stronger is not None:  # a distinct rival explains
-        h = settled.stronger  # more than the answer: it is the answer, if it passes
-        again = _tested(data, R[top][h], t[top][h], [m[h] for m in matches], axis, options,
-                        sample, tests)
-        if again.failure is None and again.fit is not None:
-            out = again
-            settled = _settled(data, R[top], t[top], score, out, axis, options, drift)
-    if settled is None or settled.stronger is not None:
+    answered = _answered(data, R[top], t[top], score, matches, out, axis, options, sample,
+                         tests, drift)
+    if answered is None:
         return failed(FailureReason.AMBIGUOUS, H, out.log10_nfa)
+    out, settled = answered
     assert out.fit is not None
     m1, i1 = out.fit[2:4]
     k, nfa = out.inliers, out.log10_nfa
@@ -1449,6 +1445,47 @@ def _aligned(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
                            Rigid3.trusted(R_cm, t_cm), pos_std, rot_std)
     return report, replace(report, matches=data.in_map(m1), ious=i1,
                            num_inliers=k, mean_iou=_evidence(m1, i1)[1])
+
+
+def _answered(data: _Frames, R: FloatArray, t: FloatArray, score: FloatArray,
+              matches: list[IntArray], out: _Tested, axis: FloatArray | None,
+              options: PoseOptions, sample: int, tests: float, drift: bool
+              ) -> tuple[_Tested, _Settled] | None:
+    """The passing hypothesis ``out`` settled (:func:`_settled`), or what replaces it.
+
+    ``R, t, score, matches``: the scored hypotheses and their matches. A distinct rival
+    that explains more than the answer (:attr:`_Settled.stronger`) is tested in turn and is
+    the answer if it passes; else the session is ambiguous (None). An answer whose drift
+    fit left its rigid fit's basin (beyond :data:`DISTINCT_M`, :data:`DISTINCT_DEG`) is
+    tested again from where it landed, and that is the answer if it passes and has no
+    rival: its significance and its spread are then those of its own matches (a venue
+    walk's rigid fit 41 cm off on 3 inliers drift-fitted to 1 cm on 6 with a spread of
+    8.8 cm, and 1.7 cm so tested again; on the five seeds of venue walks 418 -> 420
+    right and 15 -> 13 wrong without ``session_up``, 460 -> 462 and 8 -> 8 with it).
+    """
+    def settle(R0: FloatArray, t0: FloatArray, m0: list[IntArray]
+               ) -> tuple[_Tested, _Settled | None] | None:
+        """Tested from that start and, if it passes, settled; None: it fails the test."""
+        again = _tested(data, R0, t0, m0, axis, options, sample, tests)
+        if again.failure is not None or again.fit is None:
+            return None
+        return again, _settled(data, R, t, score, again, axis, options, drift)
+
+    settled = _settled(data, R, t, score, out, axis, options, drift)
+    if settled is not None and settled.stronger is not None:
+        h = settled.stronger
+        swapped = settle(R[h], t[h], [m[h] for m in matches])
+        if swapped is not None:
+            out, settled = swapped
+    if settled is None or settled.stronger is not None:
+        return None
+    assert out.fit is not None
+    if drift and not _near(data, settled.fit.R, settled.fit.t, out.fit[:2], DISTINCT_M,
+                           DISTINCT_DEG):
+        moved = settle(settled.fit.R, settled.fit.t, settled.matches)
+        if moved is not None and moved[1] is not None and moved[1].stronger is None:
+            return moved[0], moved[1]
+    return out, settled
 
 
 @dataclass(frozen=True, eq=False)

@@ -237,6 +237,19 @@ def test_a_distinct_rival_that_explains_more_is_the_answer() -> None:
     assert report.num_inliers == 9
 
 
+def test_an_answer_that_left_its_rigid_fits_basin_is_tested_again() -> None:
+    """A venue walk with ``session_up`` (seed 0, walk 78; detections 2, 2, 2): the first
+    hypothesis to pass fits three detections 41 cm off; fitted with the drift it lands 1 cm
+    from the truth on all six, but its spread came out at 8.8 cm and it was refused.
+    Tested again from where it landed, its own rigid and drift fits give the significance
+    and a spread of 1.7 cm."""
+    walk = _venue_walk(0, 78)
+    report = align_session(walk.frames, walk.session_up, location=walk.location)
+    _assert_right(report, walk)
+    assert report.num_inliers == 6
+    assert report.position_std_m is not None and report.position_std_m < 0.03
+
+
 def test_the_triples_that_agree_best_are_tried_first() -> None:
     """A venue walk without ``session_up`` (seed 2, walk 24; detections 2, 1, 2, 1, 2, 1,
     1) has 10,583 triples of pairs whose offsets agree, 99 of them true: the first
