@@ -457,8 +457,8 @@ def markdown(rows: list[dict[str, Any]], n: int) -> str:
         truth = (f"{100 * r['evidence_right']:.1f} / {100 * r['evidence_wrong']:.1f} %"
                  if "evidence_right" in r else "")
         lines.append(f"| {r['scene']} | {r['case']} | {'yes' if r['session_up'] else 'no'} | "
-                     f"{r['frames']:.1f} | {100 * r['right']:.0f} % | {100 * r['wrong']:.0f} % | "
-                     f"{100 * r['gross']:.0f} % | {refused} | {med} | "
+                     f"{r['frames']:.1f} | {100 * r['right']:.1f} % | {100 * r['wrong']:.1f} % | "
+                     f"{100 * r['gross']:.1f} % | {refused} | {med} | "
                      f"{'-' if ratio is None else f'{ratio:.1f}'} | {r['median_ms']:.0f} | "
                      f"{'-' if eight is None else f'{eight:.0f}'} | {single} | {limits} | "
                      f"{truth} |")
