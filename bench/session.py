@@ -47,6 +47,8 @@ from service.geometry.ellipse import Ellipse
 from service.geometry.rigid import Rigid3, rotation_angle_deg
 from service.pose.estimate import estimate_pose, mirrored_problem
 from service.pose.session import (
+    MAX_ORIENTATION_STD_DEG,
+    MAX_POSITION_STD_M,
     SessionFrame,
     SessionReport,
     _Frames,
@@ -434,7 +436,8 @@ def markdown(rows: list[dict[str, Any]], n: int) -> str:
              "the last camera, centred up to 5 m off. Error / std: the last camera's position "
              "error over the answer's `position_std_m`, median (about 0.9 if it were a "
              "calibrated 3-D spread). Answers whose spread (`position_std_m`, "
-             "`orientation_std_deg`) exceeds the request's limits, 5 cm and 2° by default, "
+             "`orientation_std_deg`) exceeds the request's limits, "
+             f"{100 * MAX_POSITION_STD_M:.0f} cm and {MAX_ORIENTATION_STD_DEG:.0f}° by default, "
              "are refused (`insufficient_evidence`); the genuine rows also give the right and "
              "wrong shares with no limits, and with the limits of a client that wants 95 % "
              f"within 5 cm and 2° ({100 * TIGHT_LIMITS[0]:.1f} cm, {TIGHT_LIMITS[1]}°). From "

@@ -132,13 +132,14 @@ from service.pose.types import (
 MAX_FRAMES = 16
 #: The default limits of the answer's spread (its last camera's 1-sigma position radius,
 #: m, and rotation, deg): an answer less precise is refused (``insufficient_evidence``).
-#: An AR session is aligned right within 5 cm and 2° (docs/conventions.md): a 1-sigma
-#: beyond that is no claim. On 3600 generated sessions (``make bench-session``'s
-#: generators, seeds 0-9, 40 sessions a map and 20 venue walks a seed, with and without
-#: ``session_up``, genuine and, on the maps, labels swapped), these refused all 22 answers
-#: beyond 10 cm or 5°, 19 of the 80 others beyond 5 cm or 2°, and 33 of the 2204 right ones
-#: (9 of them genuine).
-MAX_POSITION_STD_M, MAX_ORIENTATION_STD_DEG = 0.05, 2.0
+#: An AR session is aligned right within 5 cm and 2° (docs/conventions.md). A 1-sigma
+#: radius of 5 cm let 2.2 % of 1000 venue walks with ``session_up`` (``make
+#: bench-session``'s generator, seeds 0-9) be answered beyond 5 cm, for 91.5 % right; 4 cm
+#: gives 90.0 % right and 1.1 % wrong (3.5 cm: 88.6 / 0.4 %); without ``session_up`` 81.8 /
+#: 2.5 % at 5 cm, 80.2 / 1.7 % at 4 cm. The bundled maps' 1600 sessions (seeds 0-1, with
+#: and without it) answer the same at both. The rotation's limit: at 1.5° the bundled maps
+#: without ``session_up`` answer 89.1 % right and 1.8 % wrong, against 92.2 / 3.0 % at 2°.
+MAX_POSITION_STD_M, MAX_ORIENTATION_STD_DEG = 0.04, 2.0
 #: Hypotheses scored exactly on every frame, after the centre pre-score.
 EXACT = 48
 #: Boundary points per ellipse in the joint refinement's residuals.
