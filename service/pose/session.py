@@ -959,9 +959,9 @@ def _three_pair_alignments(data: _Frames) -> tuple[FloatArray, FloatArray]:
     :func:`_agreeing_triples`). At that orientation each ellipsoid is seen along its ray:
     its outline's radius there (``sqrt(area / π)`` of its orthographic projection,
     ``(Σ (r_j r_k v_i)²)^¼`` for the ray ``v`` in its axes) replaces the geometric-mean
-    semi-axis in its distance, and the objects so re-placed
-    are aligned again. (P1E's exact placement at that orientation answered 399 of 500
-    venue walks right and 14 wrong, this 397 and 15, and it took 6 of the search's 14 ms.)
+    semi-axis in its distance, and the objects so re-placed are aligned again. (P1E's
+    exact placement at that orientation answered 399 of 500 venue walks right and 14 wrong,
+    this 397 and 15, and it took 6 of the search's 14 ms.)
     """
     q = _sized_centres(data).limited(MAX_PLACED)
     c_m, c_s = q.centre_map, q.centre_session
@@ -986,7 +986,7 @@ def _three_pair_alignments(data: _Frames) -> tuple[FloatArray, FloatArray]:
 
 
 def _agreeing_triples(q: _Placed) -> IntArray:
-    """(T, 3) rows into ``q``: triples of pairs whose offsets agree, the best-agreeing first.
+    """(T, 3) rows into ``q``: triples of pairs whose offsets agree (the best, when many).
 
     Each of a triple's three offsets agrees in length, in the session and in the map, within
     :data:`DEPTH_SLACK_SHARE` of its pairs' mean depth plus :data:`OFFSET_SLACK_M`; its
@@ -1399,9 +1399,9 @@ def _aligned(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
     (:func:`_explains_more`) is tested in turn and, if it passes and has no rival of its
     own, is the answer; else the session is ambiguous (:func:`_answered`, which also tests
     again an answer whose drift fit left its rigid fit's basin). (The first hypothesis to
-    pass is the most plausible, not always the best fit: on 500 venue walks, seeds 0-4, 415 -> 418
-    right without ``session_up`` and 455 -> 460 with it, no more wrong; no hostile session
-    of seeds 0-1 answered.) The second report keeps the rigid fit's (the
+    pass is the most plausible, not always the best fit: on 500 venue walks, seeds 0-4,
+    415 -> 418 right without ``session_up`` and 455 -> 460 with it, no more wrong; no
+    hostile session of seeds 0-1 answered.) The second report keeps the rigid fit's (the
     tracker's poses as given), which the checks compare with their own rigid fits; both
     have the rigid fit's significance.
     """
@@ -1620,7 +1620,7 @@ def _tested(data: _Frames, R0: FloatArray, t0: FloatArray, matches: list[IntArra
         if again is not None and _inliers(again[2]) > k:
             fitted, (k, nfa) = again, significance(again)
 
-    if k <= sample:  # its fit on the sample alone says no more than the hypothesis
+    if k <= sample:  # from what the hypothesis overlaps, then (below) what its fit does
         grown(R0, t0)
     if k <= sample or nfa > options.max_log10_nfa:
         grown(*fitted[:2])
