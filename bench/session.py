@@ -51,11 +51,11 @@ from service.pose.session import (
     MAX_POSITION_STD_M,
     SessionFrame,
     SessionReport,
-    _Frames,
-    _precise,
-    _refine_with_drift,
     align_session,
 )
+from service.pose.session.align import _precise
+from service.pose.session.fit import _refine_with_drift
+from service.pose.session.frames import _Frames
 from service.pose.types import LocationPrior, PoseReport
 from service.scene.scene_map import SceneMap, load_scene_map
 from tooling.odometry import Odometry, drift_step
@@ -378,7 +378,7 @@ def rich(n: int, seed: int) -> list[dict[str, Any]]:
     """Venue sessions as rich as a request may be: 16 frames of 8-12 detections, no prior.
 
     Each detection has ~40 namesakes in the venue, so the searches see thousands of pairs
-    (:data:`service.pose.session.MAX_PLACED` bounds them). Returns, with and without
+    (:data:`service.pose.session.hypotheses.MAX_PLACED` bounds them). Returns, with and without
     ``session_up``, the sessions' detections and their median and largest time.
     """
     venue = make_venue(np.random.default_rng(seed))

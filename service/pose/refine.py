@@ -431,7 +431,7 @@ def _session_alignment(x: FloatArray, R0: FloatArray, t0: FloatArray, axis: Floa
     """``map_from_session`` (R (3, 3), t (3,)), written, of parameters x applied to (R0, t0).
 
     x (4,) is a yaw about ``axis`` then a shift (m); x (6,) a rotation vector then a shift
-    (as :func:`service.pose.session._params_to_alignment`).
+    (as :func:`service.pose.session.fit._params_to_alignment`).
     """
     if x.shape[0] == 4:
         W = rodrigues(x[0] * axis[0], x[0] * axis[1], x[0] * axis[2])

@@ -19,37 +19,41 @@ from scipy.spatial.transform import Rotation
 from service.geometry.ellipse import Ellipse
 from service.geometry.ellipsoid import Ellipsoid, project_ellipsoids
 from service.geometry.rigid import Rigid3, rotation_angle_deg
-from service.pose import session as session_module
 from service.pose.estimate import estimate_pose, pose_candidates
 from service.pose.refine import _drift_linearized, _drift_residuals
 from service.pose.session import (
-    CHECK_FRAMES,
-    MAX_COUPLES,
     MAX_FRAMES,
     MAX_ORIENTATION_STD_DEG,
-    MAX_PLACED,
     MAX_POSITION_STD_M,
-    MAX_TRIPLES,
     SessionFrame,
     SessionReport,
-    _agreeing_triples,
-    _by_plausibility,
+    align_session,
+)
+from service.pose.session import checks as checks_module
+from service.pose.session import hypotheses as hypotheses_module
+from service.pose.session import search as search_module
+from service.pose.session.checks import CHECK_FRAMES, _richest
+from service.pose.session.fit import (
     _Drift,
     _drift_parameters,
-    _exact,
-    _Frames,
-    _grown,
     _params_to_alignment,
     _refine,
     _refine_with_drift,
-    _richest,
     _Rows,
+)
+from service.pose.session.frames import _Frames
+from service.pose.session.hypotheses import (
+    MAX_COUPLES,
+    MAX_PLACED,
+    MAX_TRIPLES,
+    _agreeing_triples,
+    _exact,
     _session_centres,
     _sized_centres,
     _three_pair_alignments,
     _two_pair_alignments,
-    align_session,
 )
+from service.pose.session.search import _by_plausibility, _grown
 from service.pose.types import FailureReason, LocationPrior, PoseOptions, PoseProblem
 from service.scene.scene_map import load_scene_map
 from tooling.cameras import VGA
@@ -138,22 +142,21 @@ def test_the_label_blind_check_runs_without_up_only_for_few_inliers(
         monkeypatch: pytest.MonkeyPatch) -> None:
     """Without ``session_up`` the label-blind search (P2E over every pair of objects) runs
     only for answers of at most FREE_BLIND_INLIERS inliers; with it, always."""
-    import service.pose.session as module
     calls: list[bool] = []
-    original = module._labels_contradicted
+    original = checks_module._labels_contradicted
 
     def spy(frames, up_s, *rest):  # type: ignore[no-untyped-def]
         calls.append(up_s is not None)
         return original(frames, up_s, *rest)
 
-    monkeypatch.setattr(module, "_labels_contradicted", spy)
+    monkeypatch.setattr("service.pose.session.align._labels_contradicted", spy)
     _, frames, _, up = session(3, n=5, per_frame=2)
     free = align_session(frames)
-    assert free.success and free.num_inliers > module.FREE_BLIND_INLIERS and calls == []
+    assert free.success and free.num_inliers > checks_module.FREE_BLIND_INLIERS and calls == []
     assert align_session(frames, up).success and calls == [True]
     _, few, _, _ = session(3, n=2, per_frame=2)
     report = align_session(few)
-    assert report.success and report.num_inliers <= module.FREE_BLIND_INLIERS
+    assert report.success and report.num_inliers <= checks_module.FREE_BLIND_INLIERS
     assert calls == [True, False]
 
 
@@ -193,10 +196,10 @@ def test_the_next_hypothesis_is_tried_when_the_best_fails_the_test() -> None:
     test, and the walk was refused; the second best, as far off, fits all five."""
     walk = _venue_walk(0, 50)
     data = _Frames.of(walk.frames, walk.location)
-    once = replace(session_module.MAIN_SEARCH, tries=1)
-    first = session_module._aligned(data, None, PoseOptions(), once)[0]
+    once = replace(hypotheses_module.MAIN_SEARCH, tries=1)
+    first = search_module._aligned(data, None, PoseOptions(), once)[0]
     assert first.failure_reason is FailureReason.INSUFFICIENT_EVIDENCE
-    assert session_module.MAIN_SEARCH.tries > 1
+    assert hypotheses_module.MAIN_SEARCH.tries > 1
     _assert_right(align_session(walk.frames, None, location=walk.location), walk)
 
 
@@ -208,8 +211,8 @@ def test_a_fit_that_fails_the_test_is_fitted_again_from_what_it_overlaps() -> No
     of the sample alone.)"""
     walk = _venue_walk(1, 19)
     data = _Frames.of(walk.frames, walk.location)
-    once = replace(session_module.MAIN_SEARCH, tries=1)
-    report = session_module._aligned(data, None, PoseOptions(), once)[0]
+    once = replace(hypotheses_module.MAIN_SEARCH, tries=1)
+    report = search_module._aligned(data, None, PoseOptions(), once)[0]
     assert report.success and report.num_inliers >= 7
     _assert_right(align_session(walk.frames, None, location=walk.location), walk)
 
@@ -617,7 +620,7 @@ def test_the_trackers_drift_is_refined_away() -> None:
     a fifth in the median, and no session's orientation worse by a quarter of the 2° that
     counts as right (the drift prior frees each frame's rotation too, which this drift leaves
     alone)."""
-    from service.pose.session import _aligned
+    from service.pose.session.search import _aligned
     from service.pose.types import PoseOptions
 
     rigid: list[float] = []
@@ -664,7 +667,7 @@ def test_odometry_drift_is_refined_with_its_spread() -> None:
     """Sessions whose tracker drifts as odometry does (1 cm and 0.5° a frame at most): the
     drift-refined answer is right (5 cm, 2°) at least as often as the rigid fit, better in
     the median orientation, and its error within 5 times its yaw spread."""
-    from service.pose.session import _aligned
+    from service.pose.session.search import _aligned
     from service.pose.types import PoseOptions
 
     errors: dict[bool, list[tuple[float, float]]] = {False: [], True: []}
@@ -715,5 +718,5 @@ def test_the_pair_searches_stay_bounded_on_rich_frames_without_a_prior(
     jitter = np.radians([-3.0, 0.0, 3.0])
     assert len(_two_pair_alignments(data, up, jitter)[0]) <= MAX_COUPLES * len(jitter)
     assert len(_three_pair_alignments(data)[0]) <= MAX_TRIPLES
-    monkeypatch.setattr(session_module, "MAX_COUPLES", 100)  # ~1000 couples agree here
+    monkeypatch.setattr(hypotheses_module, "MAX_COUPLES", 100)  # ~1000 couples agree here
     assert 0 < len(_two_pair_alignments(data, up, jitter)[0]) <= 100 * len(jitter)

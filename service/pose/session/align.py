@@ -1,0 +1,109 @@
+"""The use case: one alignment of a session's frames, checked, within the caller's limits."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from service.geometry.types import FloatArray
+from service.pose.session.checks import (
+    FREE_BLIND_INLIERS,
+    _labels_contradicted,
+    _mirror_fits_better,
+    _richest,
+    _tracker_contradicted,
+    _up_contradicted,
+)
+from service.pose.session.frames import MAX_FRAMES, SessionFrame, SessionReport, _Frames
+from service.pose.session.search import _aligned
+from service.pose.types import (
+    FailureReason,
+    LocationPrior,
+    PoseOptions,
+)
+
+#: The default limits of the answer's spread (its last camera's 1-sigma position radius,
+#: m, and rotation, deg): an answer less precise is refused (``insufficient_evidence``).
+#: An AR session is aligned right within 5 cm and 2° (docs/conventions.md). A 1-sigma
+#: radius of 5 cm let 2.2 % of 1000 venue walks with ``session_up`` (``make
+#: bench-session``'s generator, seeds 0-9) be answered beyond 5 cm, for 91.5 % right; 4 cm
+#: gives 90.0 % right and 1.1 % wrong (3.5 cm: 88.6 / 0.4 %); without ``session_up`` 81.8 /
+#: 2.5 % at 5 cm, 80.2 / 1.7 % at 4 cm. The bundled maps' 1600 sessions (seeds 0-1, with
+#: and without it) answer the same at both. The rotation's limit: at 1.5° the bundled maps
+#: without ``session_up`` answer 89.1 % right and 1.8 % wrong, against 92.2 / 3.0 % at 2°.
+MAX_POSITION_STD_M, MAX_ORIENTATION_STD_DEG = 0.04, 2.0
+
+
+def align_session(frames: list[SessionFrame], session_up: FloatArray | None = None,
+                  options: PoseOptions | None = None, location: LocationPrior | None = None,
+                  max_position_std_m: float = MAX_POSITION_STD_M,
+                  max_orientation_std_deg: float = MAX_ORIENTATION_STD_DEG) -> SessionReport:
+    """``map_from_session`` from every frame's ellipses (see the module); never raises.
+
+    Args:
+        frames: 1 to :data:`MAX_FRAMES` frames of one session, all of the same map.
+        session_up: (3,) the session frame's up, any norm; None for 6 degrees of freedom.
+        options: the pose options (thresholds, ambiguity, significance).
+        location: where the last frame's camera is (map frame): only objects in reach are
+            candidates, and an alignment that puts the camera outside is refused
+            (``prior_inconsistent``).
+        max_position_std_m: an answer whose ``position_std_m`` exceeds this (or has none)
+            is refused (``insufficient_evidence``); infinite: no limit.
+        max_orientation_std_deg: the same for ``orientation_std_deg``.
+    """
+    options = options or PoseOptions()
+    options.validate()
+    if not frames or len(frames) > MAX_FRAMES or not (
+            max_position_std_m > 0 and max_orientation_std_deg > 0):
+        return SessionReport.failure(FailureReason.INVALID_INPUT)
+    up_s = None
+    if session_up is not None:
+        up_s = np.asarray(session_up, float).reshape(3)
+        if not np.all(np.isfinite(up_s)) or np.linalg.norm(up_s) < 1e-9:
+            return SessionReport.failure(FailureReason.INVALID_INPUT)
+        up_s = up_s / np.linalg.norm(up_s)
+    data = _Frames.of(frames, location)
+    if sum(len(p) for p in data.pairs) == 0:
+        return SessionReport.failure(FailureReason.NO_OBJECTS_DETECTED if not any(
+            f.problem.num_detections for f in frames) else FailureReason.TOO_FEW_CORRESPONDENCES)
+    report, rigid = _aligned(data, up_s, options)
+    if report.success and not _precise(report, max_position_std_m, max_orientation_std_deg):
+        return SessionReport.failure(FailureReason.INSUFFICIENT_EVIDENCE, report.num_hypotheses,
+                                     report.log10_nfa)
+    if report.success and location is not None and report.last_cam_from_map is not None and \
+            np.linalg.norm(report.last_cam_from_map.inverse().t - location.position) > \
+            location.radius_m:
+        return SessionReport.failure(FailureReason.PRIOR_INCONSISTENT, report.num_hypotheses,
+                                     report.log10_nfa)
+    if report.success and options.verify and _tracker_contradicted(frames, data.reach, up_s,
+                                                                   options, report):
+        return SessionReport.failure(FailureReason.PRIOR_INCONSISTENT, report.num_hypotheses,
+                                     report.log10_nfa)
+    if report.success and options.verify:
+        richest, on_them = _richest(frames, rigid)
+        if _mirror_fits_better(richest, up_s, options, on_them, location):
+            return SessionReport.failure(FailureReason.IMPLAUSIBLE_POSE,
+                                         report.num_hypotheses, report.log10_nfa)
+        if (up_s is not None or rigid.num_inliers <= FREE_BLIND_INLIERS) and \
+                _labels_contradicted(richest, up_s, options, on_them, location):
+            return SessionReport.failure(FailureReason.LABELS_INCONSISTENT,
+                                         report.num_hypotheses, report.log10_nfa)
+    if report.success and up_s is not None and options.verify and _up_contradicted(
+            data, up_s, options, rigid, report.num_inliers):
+        return SessionReport.failure(FailureReason.PRIOR_INCONSISTENT, report.num_hypotheses,
+                                     report.log10_nfa)
+    return report
+
+
+def _precise(report: SessionReport, max_position_std_m: float,
+             max_orientation_std_deg: float) -> bool:
+    """Whether the answer's spread is within the limits.
+
+    An unknown spread (a singular covariance) is not, unless both limits are infinite.
+    """
+    if math.isinf(max_position_std_m) and math.isinf(max_orientation_std_deg):
+        return True
+    pos, rot = report.position_std_m, report.orientation_std_deg
+    return pos is not None and rot is not None and pos <= max_position_std_m and \
+        rot <= max_orientation_std_deg
