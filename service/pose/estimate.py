@@ -781,7 +781,7 @@ def warm_up() -> float:
             np.array([0, 0, 1, 1], np.int64), np.ascontiguousarray([R_cw.T, R_cw.T]),
             np.stack([cam_from_world.inverse().t] * 2), np.stack([K, K]), scorer.centers,
             scorer.duals, scorer.frames, np.ascontiguousarray(ellipses.sample(16)),
-            np.eye(12, 6), np.eye(6), 1, 1, 1e-3, 1e-6, 16 / 5, 1e12)
+            np.eye(12, 6), np.eye(6), 1, 1, 1e-3, 1e-6, 16 / 5, 1e12, 0.01)
     singular(np.eye(6), 1e12)
     point_sigma(1.0, 16, 6.0, 16 / 5)
     rigid_from_points(centers[None, :3], centers[None, 1:])  # the three-pair alignments

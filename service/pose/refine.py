@@ -670,7 +670,7 @@ def session_drift_fit(na: int, R0: FloatArray, t0: FloatArray, axis: FloatArray,
                       centers: FloatArray, duals: FloatArray, frames: FloatArray,
                       points: FloatArray, basis: FloatArray, unit_prior: FloatArray,
                       rounds: int, iterations: int, tolerance: float, step: float,
-                      correlation: float, condition: float
+                      correlation: float, condition: float, sigma_tolerance: float
                       ) -> tuple[FloatArray, FloatArray, float]:
     """The alignment and the frames' drift corrections fitted together, in rounds.
 
@@ -681,11 +681,13 @@ def session_drift_fit(na: int, R0: FloatArray, t0: FloatArray, axis: FloatArray,
     corrected session poses, then the random-walk prior's rows ``σ · unit_prior @ x[na:]``
     (``unit_prior`` (p, nc)), σ the ellipses' spread (:func:`point_sigma`).
 
-    Each of ``rounds`` rounds linearizes at the current x (:func:`_drift_linearized`), sets
-    σ (the first round: the rigid fit's, over na parameters; later ones: the fit's at x,
-    over the hat matrix's trace, and none when JᵀJ is ``singular``, which ends the rounds)
-    and takes :func:`_drift_steps` on that Jacobian. Returns x, the last round's JᵀJ (prior
-    rows included) and σ.
+    Each of ``rounds`` rounds at most linearizes at the current x (:func:`_drift_linearized`),
+    sets σ (the first round: the rigid fit's, over na parameters; later ones: the fit's at
+    x, over the hat matrix's trace, and none when JᵀJ is ``singular``, which ends the
+    rounds) and takes :func:`_drift_steps` on that Jacobian, until a round finds σ moved by
+    less than ``sigma_tolerance`` (relative) and the Gauss-Newton step at its linearization
+    would lower the cost by less than ``tolerance`` (relative): x is then the fit, σ its own
+    spread. Returns x, the last round's JᵀJ (prior rows included) and σ.
     """
     fit = (R0, t0, axis, row_frame, K, centers, duals, frames, points)
     m, nc, p = centers.shape[0] * points.shape[1], basis.shape[1], unit_prior.shape[0]
@@ -694,6 +696,7 @@ def session_drift_fit(na: int, R0: FloatArray, t0: FloatArray, axis: FloatArray,
     sigma = point_sigma(float(r_e @ r_e), m, na, correlation)  # the rigid fit's, to start
     jac = np.zeros((m + p, na + nc))
     JtJ = np.zeros((na + nc, na + nc))
+    settled = False
     for round_ in range(rounds):
         if round_:  # linearized again where the last round ended
             r_e, J_e = _drift_linearized(x, na, fit, S_R, S_t, basis, step)
@@ -704,11 +707,16 @@ def session_drift_fit(na: int, R0: FloatArray, t0: FloatArray, axis: FloatArray,
             if singular(JtJ, condition):
                 break  # parameters the ellipses do not fix: no spread, no more rounds
             used = float(np.trace(np.linalg.solve(JtJ, np.dot(J_e.T, J_e))))
-            sigma = point_sigma(float(r_e @ r_e), m, used, correlation)
+            before, sigma = sigma, point_sigma(float(r_e @ r_e), m, used, correlation)
+            settled = abs(sigma - before) <= sigma_tolerance * before
             jac[m:, na:] = sigma * unit_prior
             JtJ = np.dot(jac.T, jac)
         prior = sigma * unit_prior
         r = np.concatenate((r_e, np.dot(prior, x[na:].copy())))
+        if round_ and settled:
+            g = np.dot(jac.T, r)  # the Gauss-Newton step's predicted decrease of the cost
+            if float(g @ np.linalg.solve(JtJ, g)) <= tolerance * float(r @ r):
+                break  # converged: no step the linearization offers, σ the fit's own
         x = _drift_steps(jac, JtJ, x, r, prior, iterations, tolerance, na, fit, S_R, S_t,
                          basis)
     return x, JtJ, sigma

@@ -539,6 +539,11 @@ def session_exact(R: FloatArray, t: FloatArray, S_R: FloatArray, S_t: FloatArray
     return total, matches, ious
 
 
+#: The residual (px) of each boundary point of an ellipsoid whose outline is not an ellipse
+#: under a trial alignment (:func:`session_residuals`): far beyond any fit's.
+INVALID_RESIDUAL_PX = 1000.0
+
+
 @kernel
 def session_residuals(R: FloatArray, t: FloatArray, row_frame: IntArray, S_R: FloatArray,
                       S_t: FloatArray, K: FloatArray, centers: FloatArray, duals: FloatArray,
@@ -550,9 +555,18 @@ def session_residuals(R: FloatArray, t: FloatArray, row_frame: IntArray, S_R: Fl
     and intrinsics ``K`` (F, 3, 3)): the ellipsoid (``centers`` (n, 3), ``duals``
     (n, 4, 4), ``frames`` (n, 3, 3), :func:`object_arrays`) is projected into that frame's
     camera, and each of the detection's T boundary points (``points`` (n, T, 2)) gives
-    ``weight[k] · (|M (x - c)| - 1)``, M mapping the projected ellipse to the unit circle
-    (the single-frame refinement's residual); ``10 · weight[k]`` where the outline is not
-    an ellipse. The session refinement's residual function, compiled.
+    ``weight[k] · (ρ - 1) / |∇ρ|`` with ``ρ = |M (x - c)|``, M mapping the projected
+    ellipse to the unit circle: the point's distance to the projected outline in pixels, to
+    first order (Sampson's). ``weight[k] ·`` :data:`INVALID_RESIDUAL_PX` where the outline is
+    not an ellipse. The session refinement's residual function, compiled.
+
+    In pixels, not in shares of the outline's size (``ρ - 1`` alone, until 2026-12-24): the
+    detections' noise is in pixels (0.5-2 px, the contract's design point), which ``ρ - 1``
+    weighs by the inverse of each ellipse's size, small far objects most. On 800 sessions
+    of the bundled maps without ``session_up`` (``bench/session.py``'s generator, seeds
+    0-1) the last camera's median error fell from 0.82 cm and 0.77° to 0.78 cm and 0.72°;
+    with the spread limits 3 cm and 1.2°, 88.4 % were answered right and 1.0 % wrong
+    instead of 80.2 and 1.1 % (docs/benchmarks.md, AR sessions).
     """
     H, n, T = R.shape[0], centers.shape[0], points.shape[1]
     out = np.empty((H, n * T))
@@ -566,12 +580,15 @@ def session_residuals(R: FloatArray, t: FloatArray, row_frame: IntArray, S_R: Fl
             project_params(P, R_cm, t_cm, centers[k], duals[k], frames[k], q)
             ok = np.isfinite(q[0]) and q[2] > 0 and q[3] > 0 and np.isfinite(q[4])
             c, s = np.cos(q[4]), np.sin(q[4])
+            ia, ib = (1.0 / q[2], 1.0 / q[3]) if ok else (0.0, 0.0)
             for p in range(T):
-                r = 10.0
+                r = INVALID_RESIDUAL_PX
                 if ok:
                     dx, dy = points[k, p, 0] - q[0], points[k, p, 1] - q[1]
-                    u = (dx * c + dy * s) / q[2]
-                    v = (dy * c - dx * s) / q[3]
-                    r = np.sqrt(u * u + v * v) - 1.0
+                    u = (dx * c + dy * s) * ia
+                    v = (dy * c - dx * s) * ib
+                    rho2 = u * u + v * v
+                    slope = np.sqrt(u * u * ia * ia + v * v * ib * ib)  # |grad rho| * rho
+                    r = (rho2 - np.sqrt(rho2)) / slope if slope > 0 else -min(q[2], q[3])
                 out[h, k * T + p] = weight[k] * r
     return out

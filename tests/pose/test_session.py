@@ -540,7 +540,10 @@ def test_the_compiled_drift_fit_differentiates_the_corrections_the_answer_applie
     got = _drift_residuals(x, np.zeros((1, basis.shape[1])), na, fit, rows.S_R, rows.S_t,
                            basis)
     assert np.allclose(got[:m], expected(x), atol=1e-9)
-    r, J = _drift_linearized(x, na, fit, rows.S_R, rows.S_t, basis, 1e-6)
+    # Forward differences of 1e-7, not the fit's 1e-6: a point of a small ellipse that the
+    # drifted frame leaves near its projected centre has a pixel residual that curves by
+    # ~2e7 px/rad², 0.2 % of its 6000 px/rad slope over 1e-6.
+    r, J = _drift_linearized(x, na, fit, rows.S_R, rows.S_t, basis, 1e-7)
     assert np.allclose(r, got[:m], atol=1e-12)
     h = 1e-6
     numeric = np.stack([(expected(x + h * e) - expected(x - h * e)) / (2 * h)

@@ -29,11 +29,12 @@ Hypotheses (:func:`align_session`):
 Every hypothesis is scored on every frame at once (a centre pre-score, then the exact
 ellipse IoU of the best :data:`EXACT` per hypothesis batch, summed over frames), the best
 whose every camera is plausible (:func:`_by_plausibility`) is refined jointly on all frames'
-inliers (4 or 6 parameters, the level-set residuals of the
-single-frame refinement on 16 boundary points per ellipse, evaluated by one compiled
-kernel; a fit that falls short of the significance test is fitted again from what it
-overlaps loosely, and while none passes, the next distinct hypotheses are, up to
-``_Search.tries``: :func:`_tested`), and it is answered only when:
+inliers (4 or 6 parameters; the residuals: each of 16 boundary points per detected ellipse,
+its distance in pixels to the projected outline, evaluated by one compiled kernel,
+:func:`~service.pose.scoring.session_residuals`; a fit that falls short of the
+significance test is fitted again from what it overlaps loosely, and while none passes,
+the next distinct hypotheses are, up to ``_Search.tries``: :func:`_tested`), and it is
+answered only when:
 
 * its spread (the last camera's: ``position_std_m``, ``orientation_std_deg``) is within
   the caller's limits (:data:`MAX_POSITION_STD_M`, :data:`MAX_ORIENTATION_STD_DEG` by

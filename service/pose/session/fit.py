@@ -51,10 +51,16 @@ DRIFT_ITERATIONS = 4
 DRIFT_TOLERANCE = 1e-3
 
 
-#: :func:`_refine_with_drift` solves this many times, each linearized where the previous
-#: one ended and with the ellipses' spread there (the first: the rigid fit's, which the
-#: frames' drift inflates, so that the ellipses would pull the corrections too weakly).
-SIGMA_ROUNDS = 3
+#: :func:`_refine_with_drift` solves this many times at most, each linearized where the
+#: previous one ended and with the ellipses' spread there (the first: the rigid fit's, which
+#: the frames' drift inflates, so that the ellipses would pull the corrections too weakly)
+#: ...
+SIGMA_ROUNDS = 10
+#: ... until the spread moves by less than this share in a round and the linearization
+#: offers no step (:data:`DRIFT_TOLERANCE`). Three rounds, as before the residuals were in
+#: pixels, left a venue walk's fit from the rigid optimum 2.7 cm from its fit from the
+#: truth (the spread 4.7 px, still falling to 3.2 over four more rounds).
+SIGMA_TOLERANCE = 0.01
 
 
 #: The 16 boundary points of an ellipse carry about its 5 parameters' worth of independent
@@ -200,8 +206,9 @@ def _refine_with_drift(data: _Frames, R0: FloatArray, t0: FloatArray,
     Each step between consecutive frames costs as an odometry error of
     :data:`DRIFT_STEP_DEG` / :data:`DRIFT_STEP_M` per axis, against the ellipses' residuals
     at the spread of the rigid fit's (correlated in blocks, :data:`RESIDUAL_CORRELATION`),
-    then :data:`SIGMA_ROUNDS` - 1 times at the spread of the fit with drift (the rigid fit's
-    is inflated by the drift, which would weigh the ellipses too little). Without drift the
+    then at the spread of the fit with drift until it settles (:data:`SIGMA_ROUNDS`,
+    :data:`SIGMA_TOLERANCE`; the rigid fit's is inflated by the drift, which would weigh the
+    ellipses too little). Without drift the
     frames disagree by up to the drift of the window, which tilts a rigid alignment's yaw by
     degrees where the objects lie in few directions.
 
@@ -227,7 +234,7 @@ def _refine_with_drift(data: _Frames, R0: FloatArray, t0: FloatArray,
         np.zeros(3) if axis is None else np.ascontiguousarray(axis, dtype=float), rows.frame,
         rows.S_R, rows.S_t, rows.K, rows.centers, rows.duals, rows.frames, rows.points,
         basis, unit_prior, SIGMA_ROUNDS, DRIFT_ITERATIONS, DRIFT_TOLERANCE, JACOBIAN_STEP,
-        RESIDUAL_CORRELATION, SINGULAR_CONDITION)
+        RESIDUAL_CORRELATION, SINGULAR_CONDITION, SIGMA_TOLERANCE)
     R, t = (v[0] for v in _params_to_alignment(x[:na], R0, t0, axis))
     corrections = (basis @ x[na:]).reshape(F, 6)
     if _singular(JtJ):
