@@ -7,7 +7,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 DEV    := $(VENV)/.installed-dev
 
-.PHONY: run test check lint typecheck unit browser image image-test bench bench-geometry bench-pose bench-pipeline bench-mapping bench-load bench-int8 bench-venue bench-trust bench-session recipe proto demo-models wrk clean
+.PHONY: run test check lint typecheck unit browser image image-test bench bench-geometry bench-pose bench-pipeline bench-mapping bench-load bench-int8 bench-venue bench-trust bench-session bench-session-limits recipe proto demo-models wrk clean
 
 $(DEV): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -121,7 +121,11 @@ bench-trust: $(DEV)
 bench-session: $(DEV)
 	$(BIN)/python -m bench.session
 
-bench: bench-geometry bench-pose bench-pipeline bench-mapping bench-venue bench-trust bench-session
+## bench-session-limits: AR sessions' right / wrong under each pair of spread limits, many seeds -> bench/results/session_limits.{md,json}
+bench-session-limits: $(DEV)
+	$(BIN)/python -m bench.session_limits
+
+bench: bench-geometry bench-pose bench-pipeline bench-mapping bench-venue bench-trust bench-session bench-session-limits
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache .hypothesis

@@ -395,6 +395,39 @@ def test_an_answer_less_precise_than_asked_is_refused() -> None:
     assert last_error(free, views)[0] < 0.03
 
 
+def test_a_limit_only_refuses_the_answer_it_would_give_without() -> None:
+    """``make bench-session-limits`` refuses the unlimited answers by each pair of limits
+    (:func:`bench.session_limits.shares`) instead of aligning again: a limit must change
+    nothing but that. On generated sessions with and without ``session_up``, the answer
+    under limits is the unlimited one where its spread is within them, else refused."""
+    from bench.session import Session
+    from bench.session_limits import shares
+    from service.pose.session.align import _precise
+
+    rng = np.random.default_rng(7)
+    sessions = [Session(SCENE, rng) for _ in range(6)]
+    limits = [(0.035, 1.4), (0.012, 0.6), (0.006, 0.4)]
+    seen = set()
+    for s in sessions:
+        for up in (s.session_up, None):
+            free = align_session(s.frames, up, None, None, np.inf, np.inf)
+            for lim in limits:
+                limited = align_session(s.frames, up, None, None, *lim)
+                kept = free.success and _precise(free, *lim)
+                seen.add(kept)
+                assert limited.success is kept
+                if kept:
+                    assert limited.last_cam_from_map is not None
+                    assert free.last_cam_from_map is not None
+                    assert np.allclose(limited.last_cam_from_map.t, free.last_cam_from_map.t)
+                else:
+                    assert limited.map_from_session is None
+    assert seen == {True, False}  # some answers kept, some refused
+    right, wrong = shares([(align_session(s.frames, None, None, None, np.inf, np.inf), s)
+                           for s in sessions], (np.inf, np.inf))
+    assert 0.5 <= right <= 1 and right + wrong <= 1
+
+
 def test_a_fit_takes_back_the_detections_it_overlaps() -> None:
     """``_grown``: a detection the fit left out, overlapping its object, joins the inliers
     when the fit with it explains more; one that overlaps nothing changes nothing."""

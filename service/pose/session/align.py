@@ -25,14 +25,20 @@ from service.pose.types import (
 
 #: The default limits of the answer's spread (its last camera's 1-sigma position radius,
 #: m, and rotation, deg): an answer less precise is refused (``insufficient_evidence``).
-#: An AR session is aligned right within 5 cm and 2° (docs/conventions.md). A 1-sigma
-#: radius of 5 cm let 2.2 % of 1000 venue walks with ``session_up`` (``make
-#: bench-session``'s generator, seeds 0-9) be answered beyond 5 cm, for 91.5 % right; 4 cm
-#: gives 90.0 % right and 1.1 % wrong (3.5 cm: 88.6 / 0.4 %); without ``session_up`` 81.8 /
-#: 2.5 % at 5 cm, 80.2 / 1.7 % at 4 cm. The bundled maps' 1600 sessions (seeds 0-1, with
-#: and without it) answer the same at both. The rotation's limit: at 1.5° the bundled maps
-#: without ``session_up`` answer 89.1 % right and 1.8 % wrong, against 92.2 / 3.0 % at 2°.
-MAX_POSITION_STD_M, MAX_ORIENTATION_STD_DEG = 0.04, 2.0
+#: An AR session is aligned right within 5 cm and 2° (docs/conventions.md); the limits are
+#: 0.7 of those. A refusal costs a session little (its next frame brings more evidence),
+#: an answer beyond them places the app's content wrong. On the answers of ``make
+#: bench-session``'s generator at no limits (1000 venue walks, seeds 0-9; 800 sessions of
+#: the bundled maps, seeds 0-1; with ``session_up`` / without), right / wrong in %:
+#:
+#: ======================  ===========  ===========  ===========  =============
+#: limits                  venue, up    venue, none  bundled, up  bundled, none
+#: ======================  ===========  ===========  ===========  =============
+#: 5 cm, 2°                91.8 / 2.2   82.9 / 2.4   99.6 / 0.1   93.4 / 3.0
+#: 4 cm, 2° (until 12-24)  91.0 / 1.6   81.8 / 2.0   99.6 / 0.1   93.4 / 3.0
+#: 3.5 cm, 1.4°            89.5 / 0.9   80.7 / 1.5   99.2 / 0.1   90.1 / 1.5
+#: ======================  ===========  ===========  ===========  =============
+MAX_POSITION_STD_M, MAX_ORIENTATION_STD_DEG = 0.035, 1.4
 
 
 def align_session(frames: list[SessionFrame], session_up: FloatArray | None = None,

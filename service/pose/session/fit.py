@@ -55,12 +55,14 @@ DRIFT_TOLERANCE = 1e-3
 #: previous one ended and with the ellipses' spread there (the first: the rigid fit's, which
 #: the frames' drift inflates, so that the ellipses would pull the corrections too weakly)
 #: ...
-SIGMA_ROUNDS = 10
+SIGMA_ROUNDS = 6
 #: ... until the spread moves by less than this share in a round and the linearization
 #: offers no step (:data:`DRIFT_TOLERANCE`). Three rounds, as before the residuals were in
 #: pixels, left a venue walk's fit from the rigid optimum 2.7 cm from its fit from the
-#: truth (the spread 4.7 px, still falling to 3.2 over four more rounds).
-SIGMA_TOLERANCE = 0.01
+#: truth (the spread 4.7 px, still falling to 3.2 over four more rounds; after six, 0.1 mm
+#: apart). On ``make bench-session-limits``' 3600 sessions, 1 % and 10 rounds at most gave
+#: the same verdicts but one; most fits of venue walks settle within 3-4 rounds.
+SIGMA_TOLERANCE = 0.03
 
 
 #: The 16 boundary points of an ellipse carry about its 5 parameters' worth of independent
