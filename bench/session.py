@@ -225,19 +225,25 @@ def run(n: int, seed: int) -> list[dict[str, Any]]:
     return rows
 
 
-def _by_limits(runs: list[tuple[SessionReport, Session | VenueWalk]]) -> dict[str, Any]:
-    """Shares right and wrong with no spread limits, and with :data:`TIGHT_LIMITS`.
+def limited_shares(runs: list[tuple[SessionReport, Session | VenueWalk]],
+                   limits: tuple[float, float]) -> tuple[float, float]:
+    """The shares right and wrong (gross included) of ``runs`` under ``limits`` (m, deg).
 
     ``runs``: each session's report aligned without limits. A limit only refuses answers
     (:func:`~service.pose.session.align_session` checks it on the answer alone, by
     ``_precise``), so the limited verdicts follow from these.
     """
+    verdicts = [_verdict(r, s)[0] if r.success and _precise(r, *limits) else "refused"
+                for r, s in runs]
+    return (verdicts.count("right") / len(runs),
+            (verdicts.count("wrong") + verdicts.count("gross")) / len(runs))
+
+
+def _by_limits(runs: list[tuple[SessionReport, Session | VenueWalk]]) -> dict[str, Any]:
+    """Shares right and wrong with no spread limits and with :data:`TIGHT_LIMITS`."""
     out: dict[str, Any] = {}
-    for key, (pos, rot) in (("unlimited", (math.inf, math.inf)), ("tight", TIGHT_LIMITS)):
-        verdicts = [_verdict(r, s)[0] if r.success and _precise(r, pos, rot) else "refused"
-                    for r, s in runs]
-        out[f"{key}_right"] = verdicts.count("right") / len(runs)
-        out[f"{key}_wrong"] = (verdicts.count("wrong") + verdicts.count("gross")) / len(runs)
+    for key, limits in (("unlimited", (math.inf, math.inf)), ("tight", TIGHT_LIMITS)):
+        out[f"{key}_right"], out[f"{key}_wrong"] = limited_shares(runs, limits)
     return out
 
 

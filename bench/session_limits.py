@@ -20,9 +20,8 @@ from typing import Any
 import numpy as np
 
 from bench.common import as_served, write_results
-from bench.session import DRIFT_DEG, DRIFT_M, ROOT, TIGHT_LIMITS, Session, _verdict
+from bench.session import DRIFT_DEG, DRIFT_M, ROOT, TIGHT_LIMITS, Session, limited_shares
 from service.pose.session import MAX_ORIENTATION_STD_DEG, MAX_POSITION_STD_M, align_session
-from service.pose.session.align import _precise
 from service.pose.session.frames import SessionReport
 from service.scene.scene_map import load_scene_map
 from tooling.venue import VenueWalk, make_venue
@@ -54,15 +53,6 @@ def _answers(bundled_seeds: list[int], venue_seeds: list[int], n: int, up: bool
     return out
 
 
-def shares(runs: list[tuple[SessionReport, Session | VenueWalk]], limits: tuple[float, float]
-           ) -> tuple[float, float]:
-    """The shares right and wrong (gross included) of ``runs`` under ``limits`` (m, deg)."""
-    verdicts = [_verdict(r, s)[0] if r.success and _precise(r, *limits) else "refused"
-                for r, s in runs]
-    return (verdicts.count("right") / len(runs),
-            (verdicts.count("wrong") + verdicts.count("gross")) / len(runs))
-
-
 def run(bundled_seeds: list[int], venue_seeds: list[int], n: int) -> list[dict[str, Any]]:
     """One row per pair of limits (and one with none): right and wrong per case."""
     answers = {up: _answers(bundled_seeds, venue_seeds, n, up) for up in (True, False)}
@@ -73,7 +63,7 @@ def run(bundled_seeds: list[int], venue_seeds: list[int], n: int) -> list[dict[s
         for up in (True, False):
             for case, runs in answers[up].items():
                 key = f"{case}_{'up' if up else 'none'}"
-                row[key] = dict(zip(("right", "wrong"), shares(runs, limits), strict=True),
+                row[key] = dict(zip(("right", "wrong"), limited_shares(runs, limits), strict=True),
                                 sessions=len(runs))
         rows.append(row)
     return rows

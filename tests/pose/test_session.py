@@ -397,11 +397,10 @@ def test_an_answer_less_precise_than_asked_is_refused() -> None:
 
 def test_a_limit_only_refuses_the_answer_it_would_give_without() -> None:
     """``make bench-session-limits`` refuses the unlimited answers by each pair of limits
-    (:func:`bench.session_limits.shares`) instead of aligning again: a limit must change
+    (:func:`bench.session.limited_shares`) instead of aligning again: a limit must change
     nothing but that. On generated sessions with and without ``session_up``, the answer
     under limits is the unlimited one where its spread is within them, else refused."""
-    from bench.session import Session
-    from bench.session_limits import shares
+    from bench.session import Session, limited_shares
     from service.pose.session.align import _precise
 
     rng = np.random.default_rng(7)
@@ -423,7 +422,7 @@ def test_a_limit_only_refuses_the_answer_it_would_give_without() -> None:
                 else:
                     assert limited.map_from_session is None
     assert seen == {True, False}  # some answers kept, some refused
-    right, wrong = shares([(align_session(s.frames, None, None, None, np.inf, np.inf), s)
+    right, wrong = limited_shares([(align_session(s.frames, None, None, None, np.inf, np.inf), s)
                            for s in sessions], (np.inf, np.inf))
     assert 0.5 <= right <= 1 and right + wrong <= 1
 
