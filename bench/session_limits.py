@@ -4,7 +4,8 @@ The evidence behind the default limits (``MAX_POSITION_STD_M``, ``MAX_ORIENTATIO
 of :mod:`service.pose.session.align`): every genuine session of ``make bench-session``'s
 generator aligned once with no limits, then refused by each pair of limits in turn. A limit
 only refuses an answer (``align_session`` checks it on the answer alone), so the limited
-verdicts follow from the unlimited answers.
+verdicts follow from the unlimited answers. Also how well the answers' position covariance
+describes their errors (:func:`calibration`).
 
 Run: ``make bench-session-limits`` (the bundled maps' 200 sessions each of seeds 0-1 and the
 venue's 100 walks each of seeds 0-9, with and without ``session_up``; ``--quick`` for seed
@@ -18,6 +19,7 @@ import math
 from typing import Any
 
 import numpy as np
+from scipy.stats import chi2
 
 from bench.common import as_served, write_results
 from bench.session import DRIFT_DEG, DRIFT_M, ROOT, TIGHT_LIMITS, Session, limited_shares
@@ -28,8 +30,9 @@ from tooling.venue import VenueWalk, make_venue
 
 COMMAND = "make bench-session-limits"
 #: The pairs of limits (m, deg) compared: wider ones, the defaults, and the 95 % client's.
-LIMITS = [(0.05, 2.0), (0.04, 2.0), (0.035, 2.0), (0.04, 1.6), (0.03, 1.2),
-          (MAX_POSITION_STD_M, MAX_ORIENTATION_STD_DEG), TIGHT_LIMITS]
+LIMITS = list(dict.fromkeys([(0.05, 2.0), (0.04, 2.0), (0.035, 2.0), (0.04, 1.6), (0.035, 1.4),
+                             (0.03, 1.2), (MAX_POSITION_STD_M, MAX_ORIENTATION_STD_DEG),
+                             TIGHT_LIMITS]))
 
 
 def _answers(bundled_seeds: list[int], venue_seeds: list[int], n: int, up: bool
@@ -53,9 +56,44 @@ def _answers(bundled_seeds: list[int], venue_seeds: list[int], n: int, up: bool
     return out
 
 
-def run(bundled_seeds: list[int], venue_seeds: list[int], n: int) -> list[dict[str, Any]]:
-    """One row per pair of limits (and one with none): right and wrong per case."""
+#: Answers farther than this (m) from the truth are left out of the calibration: they lie in
+#: another basin, which no local spread describes.
+CALIBRATION_RADIUS_M = 0.2
+
+
+def calibration(runs: list[tuple[SessionReport, Session | VenueWalk]]) -> dict[str, Any]:
+    """How well the answers' position covariance describes their errors.
+
+    Each answered session's last-camera error ``e`` (m, within
+    :data:`CALIBRATION_RADIUS_M`) in its ``position_covariance`` ``Σ``: ``d² = eᵀ Σ⁻¹ e``
+    is χ² of 3 degrees of freedom where ``Σ`` is right. Returned: the median of ``d²``
+    over χ²₃'s (1 when calibrated, above when the spread is too narrow), and the shares
+    beyond χ²₃'s 95 % and 99 % quantiles (0.05 and 0.01 when calibrated).
+    """
+    d2 = []
+    for r, s in runs:
+        if not r.success or r.position_covariance is None or r.last_cam_from_map is None:
+            continue
+        e = r.last_cam_from_map.inverse().t - s.last_truth.t
+        if np.linalg.norm(e) <= CALIBRATION_RADIUS_M:
+            d2.append(float(e @ np.linalg.solve(r.position_covariance, e)))
+    if not d2:
+        return {"answers": 0}
+    v = np.asarray(d2)
+    return {"answers": len(v), "median_ratio": float(np.median(v) / chi2.ppf(0.5, 3)),
+            "beyond_95": float(np.mean(v > chi2.ppf(0.95, 3))),
+            "beyond_99": float(np.mean(v > chi2.ppf(0.99, 3)))}
+
+
+def run(bundled_seeds: list[int], venue_seeds: list[int], n: int
+        ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """One row per pair of limits (and one with none): right and wrong per case.
+
+    Also each case's :func:`calibration` (keys as the rows', ``venue_up`` ...).
+    """
     answers = {up: _answers(bundled_seeds, venue_seeds, n, up) for up in (True, False)}
+    calibrated = {f"{case}_{'up' if up else 'none'}": calibration(runs)
+                  for up in (True, False) for case, runs in answers[up].items()}
     rows = []
     for limits in [*LIMITS, (math.inf, math.inf)]:
         row: dict[str, Any] = {"max_position_std_m": limits[0],
@@ -66,12 +104,12 @@ def run(bundled_seeds: list[int], venue_seeds: list[int], n: int) -> list[dict[s
                 row[key] = dict(zip(("right", "wrong"), limited_shares(runs, limits), strict=True),
                                 sessions=len(runs))
         rows.append(row)
-    return rows
+    return rows, calibrated
 
 
-def markdown(rows: list[dict[str, Any]], bundled_seeds: list[int], venue_seeds: list[int]
-             ) -> str:
-    """The table of :func:`run`."""
+def markdown(rows: list[dict[str, Any]], calibrated: dict[str, Any], bundled_seeds: list[int],
+             venue_seeds: list[int]) -> str:
+    """The tables of :func:`run`."""
     first = rows[0]
     lines = ["## AR sessions: right / wrong (%) under each pair of spread limits", "",
              f"Every genuine session answered with no limits, then refused by each pair: "
@@ -90,6 +128,21 @@ def markdown(rows: list[dict[str, Any]], bundled_seeds: list[int], venue_seeds: 
         cells = [f"{100 * r[k]['right']:.1f} / {100 * r[k]['wrong']:.1f}"
                  for k in ("venue_up", "venue_none", "bundled_up", "bundled_none")]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += ["", "## The spread's calibration", "",
+              "Each answer's last-camera error `e` in its position covariance `Σ` "
+              "(`position_covariance`), `d² = eᵀ Σ⁻¹ e`, over the answers within "
+              f"{100 * CALIBRATION_RADIUS_M:g} cm of the truth (farther ones lie in another "
+              "basin): χ² of 3 degrees of freedom where `Σ` is right, so the median's ratio "
+              "is 1 and 5 % and 1 % lie beyond its 95 % and 99 % quantiles.", "",
+              "| case | answers | median d² / χ²₃'s | beyond 95 % | beyond 99 % |",
+              "|---|---:|---:|---:|---:|"]
+    for key in ("venue_up", "venue_none", "bundled_up", "bundled_none"):
+        c = calibrated[key]
+        if not c["answers"]:
+            lines.append(f"| {key} | 0 | - | - | - |")
+            continue
+        lines.append(f"| {key} | {c['answers']} | {c['median_ratio']:.2f} | "
+                     f"{100 * c['beyond_95']:.1f} % | {100 * c['beyond_99']:.1f} % |")
     return "\n".join(lines) + "\n"
 
 
@@ -101,9 +154,10 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     as_served()
     bundled, venue, n = ([0], [0], 20) if args.quick else ([0, 1], list(range(10)), 200)
-    rows = run(bundled, venue, n)
+    rows, calibrated = run(bundled, venue, n)
     print(write_results("session_limits", COMMAND + (" --quick" if args.quick else ""),
-                        {"limits": rows}, markdown(rows, bundled, venue)))
+                        {"limits": rows, "calibration": calibrated},
+                        markdown(rows, calibrated, bundled, venue)))
 
 
 if __name__ == "__main__":

@@ -427,6 +427,61 @@ def test_a_limit_only_refuses_the_answer_it_would_give_without() -> None:
     assert 0.5 <= right <= 1 and right + wrong <= 1
 
 
+def test_the_position_covariance_is_the_spread_it_reports() -> None:
+    """An answer's ``position_covariance`` (3, 3) is symmetric, positive definite, and its
+    trace is ``position_std_m`` squared, with ``session_up`` and without."""
+    from bench.session import Session
+
+    rng = np.random.default_rng(11)
+    answered = 0
+    for s in [Session(SCENE, rng) for _ in range(4)]:
+        for up in (s.session_up, None):
+            r = align_session(s.frames, up, None, None, np.inf, np.inf)
+            if not r.success or r.position_std_m is None:
+                continue
+            answered += 1
+            cov = r.position_covariance
+            assert cov is not None and cov.shape == (3, 3)
+            assert np.allclose(cov, cov.T) and np.linalg.eigvalsh(cov)[0] > 0
+            assert np.isclose(np.sqrt(np.trace(cov)), r.position_std_m, rtol=1e-9)
+    assert answered >= 4
+
+
+def test_the_calibration_statistic_tells_a_narrow_spread() -> None:
+    """``make bench-session-limits``' calibration: errors drawn from the answers' own
+    covariances give a median d² ratio near 1 and about 1 % beyond χ²₃'s 99 % quantile;
+    covariances half as wide in variance give about 2 and far more beyond; answers beyond
+    its radius (another basin) are left out."""
+    from types import SimpleNamespace
+    from typing import Any
+
+    from bench.session_limits import CALIBRATION_RADIUS_M, calibration
+
+    rng = np.random.default_rng(0)
+
+    def runs(scale: float, gross: int = 0) -> list[tuple[SessionReport, Any]]:
+        out: list[tuple[SessionReport, Any]] = []
+        for i in range(2000 + gross):
+            A = rng.normal(size=(3, 3)) * 0.01
+            cov = A @ A.T + 1e-6 * np.eye(3)
+            e = rng.multivariate_normal(np.zeros(3), cov)
+            if i >= 2000:
+                e = np.array([2 * CALIBRATION_RADIUS_M, 0.0, 0.0])
+            truth = Rigid3(np.eye(3), rng.normal(size=3))
+            report = SessionReport(True, Rigid3(np.eye(3), np.zeros(3)), None,
+                                   last_cam_from_map=Rigid3(np.eye(3), truth.t + e).inverse(),
+                                   position_std_m=float(np.sqrt(np.trace(cov * scale))),
+                                   position_covariance=cov * scale)
+            out.append((report, SimpleNamespace(last_truth=truth)))
+        return out
+
+    right = calibration(runs(1.0, gross=50))
+    assert right["answers"] == 2000
+    assert 0.9 < right["median_ratio"] < 1.1 and right["beyond_99"] < 0.02
+    narrow = calibration(runs(0.5))
+    assert 1.8 < narrow["median_ratio"] < 2.2 and narrow["beyond_99"] > 0.04
+
+
 def test_a_fit_takes_back_the_detections_it_overlaps() -> None:
     """``_grown``: a detection the fit left out, overlapping its object, joins the inliers
     when the fit with it explains more; one that overlaps nothing changes nothing."""

@@ -26,19 +26,25 @@ from service.pose.types import (
 #: The default limits of the answer's spread (its last camera's 1-sigma position radius,
 #: m, and rotation, deg): an answer less precise is refused (``insufficient_evidence``).
 #: An AR session is aligned right within 5 cm and 2° (docs/conventions.md); the limits are
-#: 0.7 of those. A refusal costs a session little (its next frame brings more evidence),
-#: an answer beyond them places the app's content wrong. On the answers of ``make
-#: bench-session``'s generator at no limits (1000 venue walks, seeds 0-9; 800 sessions of
-#: the bundled maps, seeds 0-1; with ``session_up`` / without), right / wrong in %:
+#: 0.8 of those, for a spread that describes the errors (its covariance's Mahalanobis
+#: distances as χ²₃'s, :data:`~service.pose.session.fit.RESIDUAL_CORRELATION`). A refusal
+#: costs a session little (its next frame brings more evidence), an answer beyond them
+#: places the app's content wrong. On the answers of ``make bench-session-limits`` (1000
+#: venue walks, seeds 0-9; 800 sessions of the bundled maps, seeds 0-1; with
+#: ``session_up`` / without), right / wrong in %:
 #:
-#: ======================  ===========  ===========  ===========  =============
-#: limits                  venue, up    venue, none  bundled, up  bundled, none
-#: ======================  ===========  ===========  ===========  =============
-#: 5 cm, 2°                91.8 / 2.2   82.9 / 2.4   99.6 / 0.1   93.4 / 3.0
-#: 4 cm, 2° (until 12-24)  91.0 / 1.6   81.8 / 2.0   99.6 / 0.1   93.4 / 3.0
-#: 3.5 cm, 1.4°            89.5 / 0.9   80.7 / 1.5   99.2 / 0.1   90.1 / 1.5
-#: ======================  ===========  ===========  ===========  =============
-MAX_POSITION_STD_M, MAX_ORIENTATION_STD_DEG = 0.035, 1.4
+#: ==============================  ===========  ===========  ===========  =============
+#: limits                          venue, up    venue, none  bundled, up  bundled, none
+#: ==============================  ===========  ===========  ===========  =============
+#: 5 cm, 2°                        91.8 / 1.6   82.2 / 2.0   99.4 / 0.2   92.6 / 2.1
+#: 4 cm, 1.6°                      90.2 / 0.8   80.9 / 1.4   99.4 / 0.1   90.2 / 1.2
+#: 3.5 cm, 1.4°                    89.1 / 0.6   79.6 / 1.1   99.4 / 0.1   88.0 / 0.6
+#: 3.5 cm, 1.4°, narrower spread   89.5 / 0.9   80.7 / 1.5   99.2 / 0.1   90.1 / 1.5
+#: ==============================  ===========  ===========  ===========  =============
+#:
+#: (The last row: the default until 12-25, with the spread of 5 components an ellipse,
+#: 1.2-1.3 times too narrow in variance.)
+MAX_POSITION_STD_M, MAX_ORIENTATION_STD_DEG = 0.04, 1.6
 
 
 def align_session(frames: list[SessionFrame], session_up: FloatArray | None = None,

@@ -65,10 +65,15 @@ SIGMA_ROUNDS = 6
 SIGMA_TOLERANCE = 0.03
 
 
-#: The 16 boundary points of an ellipse carry about its 5 parameters' worth of independent
-#: noise: the refinement's covariance (from its residuals, as if independent) is scaled by
-#: this.
-RESIDUAL_CORRELATION = BOUNDARY_POINTS / 5
+#: The 16 boundary points of an ellipse carry about 4 components' worth of independent
+#: noise, its centre's and its axes' (its angle moves the outline only as far as the
+#: ellipse is elongated): the refinement's covariance (from its residuals, as if
+#: independent) is scaled by this. With 5 components (the ellipse's parameters), the last
+#: camera's error ``e`` came out too far for the answer's covariance ``Σ``: on ``make
+#: bench-session-limits``' sessions, the median of ``eᵀ Σ⁻¹ e`` was 1.20-1.34 times that of
+#: χ²₃ (bundled maps and venue, with ``session_up`` and without); with 4, 1.01-1.02 on the
+#: bundled maps and 1.09-1.12 in the venue (its far objects, in few directions).
+RESIDUAL_CORRELATION = BOUNDARY_POINTS / 4
 
 
 #: The refinement's covariance is cluster-robust (per inlier ellipse) from this many ellipses
@@ -344,21 +349,24 @@ def _covariance(jac: FloatArray, r: FloatArray, ellipses: int) -> FloatArray | N
 
 
 def _spread(data: _Frames, fit: _Drift, axis: FloatArray | None
-            ) -> tuple[float | None, float | None]:
+            ) -> tuple[float | None, float | None, FloatArray | None]:
     """1-sigma radius of the last camera's centre (m) and of its rotation (deg).
 
     The rotation's: the alignment's, and with ``session_up`` the last frame's fitted tilt
     (about horizontal axes, the alignment's yaw about the vertical: the variances add).
+    Also the centre's covariance (3, 3) in the map (m², its trace the radius squared).
+    Nones when the fit's covariance is singular.
     """
     R, t, cov = fit.R, fit.t, fit.cov
     if cov is None:
-        return None, None
+        return None, None, None
     last = data.frames[-1].session_from_cam
     n = cov.shape[0]
     eps = 1e-6
     Rj, tj = _params_to_alignment(eps * np.eye(n), R, t, axis)
     J = ((Rj @ last.t + tj) - (R @ last.t + t)).T / eps  # (3, n)
-    pos = float(np.sqrt(max(np.trace(J @ cov @ J.T), 0.0)))
+    centre = J @ cov @ J.T
+    pos = float(np.sqrt(max(np.trace(centre), 0.0)))
     rot_block = cov[:1, :1] if axis is not None else cov[:3, :3]
     rot = float(np.degrees(np.sqrt(max(np.trace(rot_block) + fit.turn_var, 0.0))))
-    return pos, rot
+    return pos, rot, centre

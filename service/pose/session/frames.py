@@ -79,6 +79,8 @@ class SessionReport:
         position_std_m: 1-sigma radius of the last frame's camera centre in the map.
         orientation_std_deg: the same for the last camera's rotation (the alignment's,
             and with ``session_up`` the last frame's fitted tilt).
+        position_covariance: (3, 3) the covariance of the last frame's camera centre in
+            the map (m²; its trace is ``position_std_m`` squared).
     """
 
     success: bool
@@ -94,6 +96,7 @@ class SessionReport:
     last_cam_from_map: Rigid3 | None = None
     position_std_m: float | None = None
     orientation_std_deg: float | None = None
+    position_covariance: FloatArray | None = None
 
     @classmethod
     def failure(cls, reason: FailureReason, tried: int = 0,

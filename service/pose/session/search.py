@@ -160,13 +160,13 @@ def _aligned(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
     m1, i1 = out.fit[2:4]
     k, nfa = out.inliers, out.log10_nfa
     fit, answer, ma, ia = settled.fit, settled.frames, settled.matches, settled.ious
-    pos_std, rot_std = _spread(answer, fit, axis)
+    pos_std, rot_std, pos_cov = _spread(answer, fit, axis)
     R_cm, t_cm = (v[0] for v in answer.cameras(fit.R[None], fit.t[None],
                                                len(data.frames) - 1))
     report = SessionReport(True, Rigid3.trusted(fit.R, fit.t), None,
                            "session_up" if up_s is not None else "frame_lifted",
                            data.in_map(ma), ia, *_evidence(ma, ia), nfa, H,
-                           Rigid3.trusted(R_cm, t_cm), pos_std, rot_std)
+                           Rigid3.trusted(R_cm, t_cm), pos_std, rot_std, pos_cov)
     return report, replace(report, matches=data.in_map(m1), ious=i1,
                            num_inliers=k, mean_iou=_evidence(m1, i1)[1])
 
