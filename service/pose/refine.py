@@ -696,21 +696,24 @@ def session_drift_fit(na: int, R0: FloatArray, t0: FloatArray, axis: FloatArray,
     sigma = point_sigma(float(r_e @ r_e), m, na, correlation)  # the rigid fit's, to start
     jac = np.zeros((m + p, na + nc))
     JtJ = np.zeros((na + nc, na + nc))
+    prior_normal = np.zeros((na + nc, na + nc))  # the prior rows' JᵀJ per unit σ²
+    prior_normal[na:, na:] = np.dot(unit_prior.T, unit_prior)
     settled = False
     for round_ in range(rounds):
         if round_:  # linearized again where the last round ended
             r_e, J_e = _drift_linearized(x, na, fit, S_R, S_t, basis, step)
+        ellipses_normal = np.dot(J_e.T, J_e)
         jac[:m], jac[m:, na:] = J_e, sigma * unit_prior
-        JtJ = np.dot(jac.T, jac)
+        JtJ = ellipses_normal + sigma**2 * prior_normal
         if round_:  # the ellipses' spread again, at the fit with drift, over the degrees
             # of freedom its parameters leave them (m minus the hat matrix's trace)
             if singular(JtJ, condition):
                 break  # parameters the ellipses do not fix: no spread, no more rounds
-            used = float(np.trace(np.linalg.solve(JtJ, np.dot(J_e.T, J_e))))
+            used = float(np.trace(np.linalg.solve(JtJ, ellipses_normal)))
             before, sigma = sigma, point_sigma(float(r_e @ r_e), m, used, correlation)
             settled = abs(sigma - before) <= sigma_tolerance * before
             jac[m:, na:] = sigma * unit_prior
-            JtJ = np.dot(jac.T, jac)
+            JtJ = ellipses_normal + sigma**2 * prior_normal
         prior = sigma * unit_prior
         r = np.concatenate((r_e, np.dot(prior, x[na:].copy())))
         if round_ and settled:

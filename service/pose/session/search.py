@@ -504,7 +504,10 @@ def _rival(data: _Frames, R: FloatArray, t: FloatArray, score: FloatArray,
     landed there too). A rival whose drift fit lands within :data:`DISTINCT_M` and
     :data:`DISTINCT_DEG` of the answer is the same alignment; when it explains more, it is
     returned as ``better`` (a venue walk's winner left a detection of its oldest frame
-    unmatched 6.5 cm off; a rival 4 cm from it matched all five).
+    unmatched 6.5 cm off; a rival 4 cm from it matched all five). A rival whose rigid fit
+    lands within those radii of an earlier rival's is that rival, not tried again (on 100
+    venue walks with ``session_up``, 43 of the 120 rivals' drift fits were such repeats,
+    often three hypotheses of a walk refined onto one rigid fit).
     """
     def near(R2: FloatArray, t2: FloatArray, metres: float, degrees: float,
              of: list[tuple[FloatArray, FloatArray]]) -> bool:
@@ -515,6 +518,7 @@ def _rival(data: _Frames, R: FloatArray, t: FloatArray, score: FloatArray,
                                                                               DISTINCT_DEG)
     better = None
     tried = 0
+    landed: list[tuple[FloatArray, FloatArray]] = []  # the rivals' rigid fits so far
     for h in np.argsort(-score):
         if score[h] <= 0 or tried >= 3:
             break
@@ -526,8 +530,9 @@ def _rival(data: _Frames, R: FloatArray, t: FloatArray, score: FloatArray,
         if fitted is None:
             continue
         R2, t2, m2, i2, _ = fitted
-        if near(R2, t2, DISTINCT_M, DISTINCT_DEG, winner):
-            continue  # the winner's basin (its drift fit would land there too)
+        if near(R2, t2, DISTINCT_M, DISTINCT_DEG, winner + landed):
+            continue  # the winner's basin (its drift fit would land there too), or a rival's
+        landed.append((R2, t2))
         if drift:
             drifted = _drift_fit(data, R2, t2, m2, axis, options)
             fit, _, m2, i2 = drifted
