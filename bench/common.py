@@ -38,11 +38,20 @@ def median_seconds(fn: Callable[[], Any], repeats: int = 7, min_time: float = 0.
 
 
 def as_served() -> None:
-    """Hold the BLAS to the server's threads (``Settings.blas_threads``), as ``reloc serve``."""
+    """Hold the BLAS to the server's threads and warm the pose kernels, as ``reloc serve``.
+
+    The threads are ``Settings.blas_threads``; the warm-up compiles (or loads from numba's
+    cache) every pose kernel before anything is timed. Without it, a kernel's first call
+    compiles it inside a timed request whenever its cache is stale (the code or the CPU changed):
+    the first rich venue session without ``session_up`` of ``make bench-session``, the
+    first to pose frames of many detections alone, took 8-13 s instead of ~1.3 s so.
+    """
     from service.api.serve import limit_blas_threads  # the server's stack: not for locust's
     from service.api.settings import Settings
+    from service.pose.estimate import warm_up
 
     limit_blas_threads(Settings().blas_threads)
+    warm_up()
 
 
 def blas_threads() -> int:

@@ -21,7 +21,7 @@ import numpy as np
 
 from bench.common import as_served, write_results
 from service.geometry.rigid import rotation_angle_deg
-from service.pose.estimate import estimate_pose, pairs_in_reach, warm_up
+from service.pose.estimate import estimate_pose, pairs_in_reach
 from service.pose.scoring import candidate_pairs
 from service.pose.types import LocationPrior, PoseOptions
 from tooling.venue import VenueFrame, make_venue, venue_frame
@@ -71,7 +71,6 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     as_served()
-    warm_up()
     rng = np.random.default_rng(args.seed)
     venue = make_venue(rng)
     frames = [venue_frame(rng, venue) for _ in range(args.frames)]
