@@ -16,12 +16,12 @@ each of its frames is posed alone without a prior and with gravity, on the same 
 Right: the last frame's camera within 5 cm and 2°; wrong: answered, and farther. Hostile
 sessions (every frame mirrored left-right, two labels swapped in every frame, random
 ellipses of the map's labels, and ``session_up`` turned 10° from the truth) must not be
-answered wrong. Time: the pose stage of one request
-(``align_session``, the BLAS at the server's threads), median over the sessions, and over
-those of 8 frames; and for 8 frames with the other CPUs busy, at one BLAS thread and at the
-library's default (:func:`contended`). Last, the bound of a rich request: venue sessions of
-16 frames that each keep every one of the 8-12 objects they see, with no location prior
-(:func:`rich`).
+answered wrong. Time: the pose stage of one request (``align_session``, the BLAS at the
+server's threads), median over the sessions, and over those of 8 frames (each its least of
+3 timings, :data:`EIGHT_REPEATS`); and for 8 frames with the other CPUs busy, at one BLAS
+thread and at the library's default (:func:`contended`). Last, the bound of a rich request:
+venue sessions of 16 frames that each keep every one of the 8-12 objects they see, with no
+location prior (:func:`rich`).
 """
 
 from __future__ import annotations
@@ -66,6 +66,22 @@ COMMAND = "make bench-session"
 #: The tracker's drift per frame, at most (a random walk over the session).
 DRIFT_M, DRIFT_DEG = 0.01, 0.5
 ROOT = Path(__file__).resolve().parents[1]
+
+
+#: Each 8-frame session is aligned this many times more, its time the least of them: the
+#: computation's, not the shared machine's interference (single timings of the same code put
+#: the venue's 8-frame median at 23 and 41 ms in two runs 20 minutes apart).
+EIGHT_REPEATS = 2
+
+
+def _least_time(call: Callable[[], object], first: float) -> float:
+    """The least of ``first`` (s) and :data:`EIGHT_REPEATS` more timings of ``call``."""
+    best = first
+    for _ in range(EIGHT_REPEATS):
+        start = time.perf_counter()
+        call()
+        best = min(best, time.perf_counter() - start)
+    return best
 
 
 #: How far the ``session_up turned`` case turns the session's up (degrees).
@@ -118,21 +134,25 @@ class Session:
                 zip(self.views, self.keep, self.frames, strict=True)]
 
 
-def _verdict(report: SessionReport, session: Session | VenueWalk) -> tuple[str, float]:
-    """``right`` / ``wrong`` / the refusal, and the position error (m) when answered.
+def _verdict(report: SessionReport, session: Session | VenueWalk
+             ) -> tuple[str, float, float]:
+    """The verdict, and the last camera's position (m) and rotation (deg) errors.
+
+    The verdict: ``right`` / ``wrong`` / ``gross`` / the refusal; the errors NaN when not
+    answered.
 
     ``right``: within 5 cm and 2°; ``wrong``: farther but within 10 cm and 5° (``make
     bench-venue``'s right); ``gross``: farther still.
     """
     if not report.success or report.map_from_session is None:
-        return str(report.failure_reason), float("nan")
+        return str(report.failure_reason), float("nan"), float("nan")
     assert report.last_cam_from_map is not None
     est = report.last_cam_from_map.inverse()
     error = float(np.linalg.norm(est.t - session.last_truth.t))
-    angle = rotation_angle_deg(est.R, session.last_truth.R)
+    angle = float(rotation_angle_deg(est.R, session.last_truth.R))
     if error <= 0.05 and angle <= 2.0:
-        return "right", error
-    return ("wrong" if error <= 0.10 and angle <= 5.0 else "gross"), error
+        return "right", error, angle
+    return ("wrong" if error <= 0.10 and angle <= 5.0 else "gross"), error, angle
 
 
 def _single(view: Frame, e: Ellipse, labels: np.ndarray, gravity: bool) -> str:
@@ -186,7 +206,7 @@ def run(n: int, seed: int) -> list[dict[str, Any]]:
         cases["session_up turned 10°"] = (True, Session.genuine)
         for case, (hostile, frames_of_case) in cases.items():
             for up in (True, False) if case != "session_up turned 10°" else (True,):
-                verdicts, errors, times, eight, ratios = [], [], [], [], []
+                verdicts, errors, angles, times, eight, ratios = [], [], [], [], [], []
                 for s in sessions:
                     frames = frames_of_case(s)
                     given = s.turned_up if case == "session_up turned 10°" else s.session_up
@@ -194,11 +214,13 @@ def run(n: int, seed: int) -> list[dict[str, Any]]:
                     report = align_session(frames, given if up else None)
                     times.append(time.perf_counter() - start)
                     if len(frames) == 8:
-                        eight.append(times[-1])
-                    verdict, error = _verdict(report, s)
+                        eight.append(_least_time(partial(align_session, frames,
+                                                         given if up else None), times[-1]))
+                    verdict, error, angle = _verdict(report, s)
                     verdicts.append(verdict)
                     if verdict in ("right", "wrong", "gross"):
                         errors.append(error)
+                        angles.append(angle)
                         if report.position_std_m:
                             ratios.append(error / report.position_std_m)
                 row = {"scene": name, "case": case, "hostile": hostile,
@@ -206,6 +228,7 @@ def run(n: int, seed: int) -> list[dict[str, Any]]:
                        "frames": float(np.mean([len(s.frames) for s in sessions])),
                        **_shares(verdicts),
                        "median_error_cm": 100 * statistics.median(errors) if errors else None,
+                       "median_error_deg": statistics.median(angles) if angles else None,
                        "median_ms": 1e3 * statistics.median(times),
                        "median_ms_8_frames": 1e3 * statistics.median(eight) if eight else None,
                        "median_error_over_std": statistics.median(ratios) if ratios else None}
@@ -247,6 +270,17 @@ def _by_limits(runs: list[tuple[SessionReport, Session | VenueWalk]]) -> dict[st
     return out
 
 
+def true_matches(data: _Frames, session: Session | VenueWalk) -> list[np.ndarray]:
+    """Per frame, each detection's true object as ``data`` indexes its ellipsoids (-1: none).
+
+    ``data``: the session's frames stacked (:meth:`_Frames.of`); an object outside the
+    location prior's reach is not among a frame's candidates, so its detection gets -1.
+    """
+    return [np.array([int(np.flatnonzero(index == o)[0]) if (index == o).any() else -1
+                      for o in objects]) for index, objects in
+            zip(data.objects, session.objects, strict=True)]
+
+
 def _evidence_limit(sessions: list[Session] | list[VenueWalk], up: bool) -> dict[str, Any]:
     """Shares right and wrong of the fit from the truth on the true matches.
 
@@ -257,9 +291,7 @@ def _evidence_limit(sessions: list[Session] | list[VenueWalk], up: bool) -> dict
     verdicts = []
     for s in sessions:
         data = _Frames.of(s.frames, s.location if isinstance(s, VenueWalk) else None)
-        matches = [np.array([int(np.flatnonzero(index == o)[0]) if (index == o).any() else -1
-                             for o in objects]) for index, objects in
-                   zip(data.objects, s.objects, strict=True)]
+        matches = true_matches(data, s)
         axis = data.frames[0].problem.up if up else None
         truth = s.map_from_session
         fit = _refine_with_drift(data, truth.R, truth.t, matches, axis)
@@ -298,7 +330,7 @@ def run_venue(n: int, seed: int) -> list[dict[str, Any]]:
     rows = []
     for case in ("genuine", "mirrored left-right"):
         for up in (True, False):
-            verdicts, errors, times, eight, ratios = [], [], [], [], []
+            verdicts, errors, angles, times, eight, ratios = [], [], [], [], [], []
             for w in walks:
                 frames = w.frames if case == "genuine" else [
                     SessionFrame(mirrored_problem(f.problem), f.session_from_cam)
@@ -308,11 +340,14 @@ def run_venue(n: int, seed: int) -> list[dict[str, Any]]:
                                        location=w.location)
                 times.append(time.perf_counter() - start)
                 if len(frames) == 8:
-                    eight.append(times[-1])
-                verdict, error = _verdict(report, w)
+                    eight.append(_least_time(partial(
+                        align_session, frames, w.session_up if up else None,
+                        location=w.location), times[-1]))
+                verdict, error, angle = _verdict(report, w)
                 verdicts.append(verdict)
                 if verdict in ("right", "wrong", "gross"):
                     errors.append(error)
+                    angles.append(angle)
                     if report.position_std_m:
                         ratios.append(error / report.position_std_m)
             row = {"scene": "venue (1000 objects, 5 m prior)", "case": case,
@@ -320,6 +355,7 @@ def run_venue(n: int, seed: int) -> list[dict[str, Any]]:
                    "frames": float(np.mean([len(w.frames) for w in walks])),
                    **_shares(verdicts),
                    "median_error_cm": 100 * statistics.median(errors) if errors else None,
+                       "median_error_deg": statistics.median(angles) if angles else None,
                    "median_ms": 1e3 * statistics.median(times),
                    "median_ms_8_frames": 1e3 * statistics.median(eight) if eight else None,
                    "median_error_over_std": statistics.median(ratios) if ratios else None}
@@ -441,8 +477,9 @@ def markdown(rows: list[dict[str, Any]], n: int) -> str:
              "a 5 m prior centred on its own camera). The venue's walks have a 5 m prior on "
              "the last camera, centred up to 5 m off. Error / std: the last camera's position "
              "error over the answer's `position_std_m`, median (about 0.9 if it were a "
-             "calibrated 3-D spread). Answers whose spread (`position_std_m`, "
-             "`orientation_std_deg`) exceeds the request's limits, "
+             "calibrated 3-D spread). Ms: the pose stage's median; for 8 frames, of each "
+             f"session's least of {1 + EIGHT_REPEATS} timings. Answers whose spread "
+             "(`position_std_m`, `orientation_std_deg`) exceeds the request's limits, "
              f"{100 * MAX_POSITION_STD_M:g} cm and {MAX_ORIENTATION_STD_DEG:g}° by default "
              "(`make bench-session-limits` compares others), "
              "are refused (`insufficient_evidence`); the genuine rows also give the right and "
@@ -452,12 +489,14 @@ def markdown(rows: list[dict[str, Any]], n: int) -> str:
              "matched to its true object (its wrong answers are the evidence's, not the "
              "search's).", "",
              "| map | input | session_up | frames | right | wrong | gross | refused | "
-             "median cm | error / std | ms | ms, 8 frames | single right (no prior / gravity) | "
-             "right / wrong: no limits; 95 % limits | from the truth: right / wrong |",
+             "median cm / ° | error / std | ms | ms, 8 frames | "
+             "single right (no prior / gravity) | right / wrong: no limits; 95 % limits | "
+             "from the truth: right / wrong |",
              "|---|---|---|---:|---:|---:|---:|---|---:|---:|---:|---:|---|---|---|"]
     for r in rows:
         refused = ", ".join(f"{k} {v}" for k, v in r["refused"].items()) or "-"
-        med = "-" if r["median_error_cm"] is None else f"{r['median_error_cm']:.2f}"
+        med = "-" if r["median_error_cm"] is None else \
+            f"{r['median_error_cm']:.2f} / {r['median_error_deg']:.2f}"
         single = (f"{100 * r['single_right']:.0f} % / {100 * r['single_gravity_right']:.0f} %"
                   if "single_right" in r else "")
         eight, ratio = r.get("median_ms_8_frames"), r.get("median_error_over_std")

@@ -4,8 +4,10 @@ The evidence behind the default limits (``MAX_POSITION_STD_M``, ``MAX_ORIENTATIO
 of :mod:`service.pose.session.align`): every genuine session of ``make bench-session``'s
 generator aligned once with no limits, then refused by each pair of limits in turn. A limit
 only refuses an answer (``align_session`` checks it on the answer alone), so the limited
-verdicts follow from the unlimited answers. Also how well the answers' position covariance
-describes their errors (:func:`calibration`).
+verdicts follow from the unlimited answers. The same for a perfect search, the answer's own
+fit and test started at the truth (:func:`perfect_answer`): the ceiling of the search under
+each pair of limits. Also how well the answers' position covariance describes their errors
+(:func:`calibration`).
 
 Run: ``make bench-session-limits`` (the bundled maps' 200 sessions each of seeds 0-1 and the
 venue's 100 walks each of seeds 0-9, with and without ``session_up``; ``--quick`` for seed
@@ -22,9 +24,22 @@ import numpy as np
 from scipy.stats import chi2
 
 from bench.common import as_served, write_results
-from bench.session import DRIFT_DEG, DRIFT_M, ROOT, TIGHT_LIMITS, Session, limited_shares
+from bench.session import (
+    DRIFT_DEG,
+    DRIFT_M,
+    ROOT,
+    TIGHT_LIMITS,
+    Session,
+    limited_shares,
+    true_matches,
+)
+from service.geometry.rigid import Rigid3
 from service.pose.session import MAX_ORIENTATION_STD_DEG, MAX_POSITION_STD_M, align_session
-from service.pose.session.frames import SessionReport
+from service.pose.session.fit import _spread
+from service.pose.session.frames import SessionReport, _Frames
+from service.pose.session.hypotheses import MAIN_SEARCH, _hypotheses
+from service.pose.session.search import _drift_fit, _tested
+from service.pose.types import FailureReason, PoseOptions
 from service.scene.scene_map import load_scene_map
 from tooling.venue import VenueWalk, make_venue
 
@@ -35,25 +50,64 @@ LIMITS = list(dict.fromkeys([(0.05, 2.0), (0.04, 2.0), (0.035, 2.0), (0.04, 1.6)
                              TIGHT_LIMITS]))
 
 
-def _answers(bundled_seeds: list[int], venue_seeds: list[int], n: int, up: bool
-             ) -> dict[str, list[tuple[SessionReport, Session | VenueWalk]]]:
-    """Every genuine session's answer with no limits, per case (``bundled``, ``venue``)."""
-    out: dict[str, list[tuple[SessionReport, Session | VenueWalk]]] = {"bundled": [],
-                                                                       "venue": []}
+Runs = list[tuple[SessionReport, Session | VenueWalk]]
+
+
+def perfect_answer(s: Session | VenueWalk, up: bool) -> SessionReport:
+    """What the search would answer had it found the truth: its ceiling.
+
+    The answer's own fit and test (:func:`_tested`: refined, re-matched, significant,
+    plausible) started at the true alignment with every detection matched to its true
+    object, then fitted with the tracker's drift (:func:`_drift_fit`) and its spread
+    (:func:`_spread`); refused as the test refuses it. No rival, no check: a session the
+    search answers so is at best this.
+    """
+    options = PoseOptions()
+    data = _Frames.of(s.frames, s.location if isinstance(s, VenueWalk) else None)
+    up_s = s.session_up / np.linalg.norm(s.session_up) if up else None
+    axis = data.frames[0].problem.up if up else None
+    _, _, tests = _hypotheses(data, up_s, options, MAIN_SEARCH)
+    truth = s.map_from_session
+    tested = _tested(data, truth.R, truth.t, true_matches(data, s), axis, options,
+                     1 if up else 3, tests)
+    if tested.failure is not None or tested.fit is None:
+        return SessionReport.failure(tested.failure or FailureReason.NO_CONSISTENT_POSE)
+    R1, t1, m1, _, _ = tested.fit
+    fit, answer, _, _ = _drift_fit(data, R1, t1, m1, axis, options)
+    pos, rot, cov = _spread(answer, fit, axis)
+    R_cm, t_cm = (v[0] for v in answer.cameras(fit.R[None], fit.t[None], len(s.frames) - 1))
+    return SessionReport(True, Rigid3.trusted(fit.R, fit.t), None,
+                         last_cam_from_map=Rigid3.trusted(R_cm, t_cm), position_std_m=pos,
+                         orientation_std_deg=rot, position_covariance=cov)
+
+
+def _sessions(bundled_seeds: list[int], venue_seeds: list[int], n: int
+              ) -> dict[str, list[Session | VenueWalk]]:
+    """The genuine sessions per case (``bundled``, ``venue``)."""
+    out: dict[str, list[Session | VenueWalk]] = {"bundled": [], "venue": []}
     for seed in bundled_seeds:
         for name in ("tabletop", "demo"):
             scene = load_scene_map(ROOT / "scene_maps" / f"{name}.json")
             rng = np.random.default_rng(seed)
-            for s in [Session(scene, rng) for _ in range(n)]:
-                out["bundled"].append((align_session(s.frames, s.session_up if up else None,
-                                                     None, None, math.inf, math.inf), s))
+            out["bundled"] += [Session(scene, rng) for _ in range(n)]
     for seed in venue_seeds:
         venue = make_venue(np.random.default_rng(seed))
         rng = np.random.default_rng(seed + 1)
-        for w in [VenueWalk(venue, rng, DRIFT_M, DRIFT_DEG) for _ in range(n // 2)]:
-            out["venue"].append((align_session(w.frames, w.session_up if up else None, None,
-                                               w.location, math.inf, math.inf), w))
+        out["venue"] += [VenueWalk(venue, rng, DRIFT_M, DRIFT_DEG) for _ in range(n // 2)]
     return out
+
+
+def _answers(sessions: dict[str, list[Session | VenueWalk]], up: bool, perfect: bool = False
+             ) -> dict[str, Runs]:
+    """Every session's answer with no limits, per case; ``perfect``: :func:`perfect_answer`."""
+    def answer(s: Session | VenueWalk) -> SessionReport:
+        if perfect:
+            return perfect_answer(s, up)
+        return align_session(s.frames, s.session_up if up else None, None,
+                             s.location if isinstance(s, VenueWalk) else None, math.inf,
+                             math.inf)
+
+    return {case: [(answer(s), s) for s in group] for case, group in sessions.items()}
 
 
 #: Answers farther than this (m) from the truth are left out of the calibration: they lie in
@@ -89,22 +143,41 @@ def run(bundled_seeds: list[int], venue_seeds: list[int], n: int
         ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """One row per pair of limits (and one with none): right and wrong per case.
 
-    Also each case's :func:`calibration` (keys as the rows', ``venue_up`` ...).
+    Each case (``venue_up`` ...) holds the answers' shares, and ``perfect_right`` /
+    ``perfect_wrong`` those of :func:`perfect_answer`. Also each case's :func:`calibration`.
     """
-    answers = {up: _answers(bundled_seeds, venue_seeds, n, up) for up in (True, False)}
+    sessions = _sessions(bundled_seeds, venue_seeds, n)
+    answers = {(up, perfect): _answers(sessions, up, perfect)
+               for up in (True, False) for perfect in (False, True)}
     calibrated = {f"{case}_{'up' if up else 'none'}": calibration(runs)
-                  for up in (True, False) for case, runs in answers[up].items()}
+                  for up in (True, False) for case, runs in answers[up, False].items()}
     rows = []
     for limits in [*LIMITS, (math.inf, math.inf)]:
         row: dict[str, Any] = {"max_position_std_m": limits[0],
                                "max_orientation_std_deg": limits[1]}
         for up in (True, False):
-            for case, runs in answers[up].items():
-                key = f"{case}_{'up' if up else 'none'}"
-                row[key] = dict(zip(("right", "wrong"), limited_shares(runs, limits), strict=True),
-                                sessions=len(runs))
+            for case in sessions:
+                right, wrong = limited_shares(answers[up, False][case], limits)
+                best, worst = limited_shares(answers[up, True][case], limits)
+                row[f"{case}_{'up' if up else 'none'}"] = {
+                    "right": right, "wrong": wrong, "perfect_right": best,
+                    "perfect_wrong": worst, "sessions": len(sessions[case])}
         rows.append(row)
     return rows, calibrated
+
+
+def _limits_table(rows: list[dict[str, Any]], prefix: str) -> list[str]:
+    """The table's rows: per pair of limits, ``{prefix}right`` / ``{prefix}wrong`` per case."""
+    lines = []
+    for r in rows:
+        pos, rot = r["max_position_std_m"], r["max_orientation_std_deg"]
+        name = "none" if math.isinf(pos) else f"{100 * pos:g} cm, {rot:g}°"
+        if (pos, rot) == (MAX_POSITION_STD_M, MAX_ORIENTATION_STD_DEG):
+            name += " (default)"
+        cells = [f"{100 * r[k][prefix + 'right']:.1f} / {100 * r[k][prefix + 'wrong']:.1f}"
+                 for k in ("venue_up", "venue_none", "bundled_up", "bundled_none")]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def markdown(rows: list[dict[str, Any]], calibrated: dict[str, Any], bundled_seeds: list[int],
@@ -120,14 +193,15 @@ def markdown(rows: list[dict[str, Any]], calibrated: dict[str, Any], bundled_see
              "farther. The defaults are marked.", "",
              "| limits | venue, up | venue, none | bundled, up | bundled, none |",
              "|---|---|---|---|---|"]
-    for r in rows:
-        pos, rot = r["max_position_std_m"], r["max_orientation_std_deg"]
-        name = "none" if math.isinf(pos) else f"{100 * pos:g} cm, {rot:g}°"
-        if (pos, rot) == (MAX_POSITION_STD_M, MAX_ORIENTATION_STD_DEG):
-            name += " (default)"
-        cells = [f"{100 * r[k]['right']:.1f} / {100 * r[k]['wrong']:.1f}"
-                 for k in ("venue_up", "venue_none", "bundled_up", "bundled_none")]
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += _limits_table(rows, "")
+    lines += ["", "## A perfect search: the answer's fit and test started at the truth", "",
+              "Each session's own fit and significance test started at the true alignment with "
+              "every detection matched to its true object, fitted with the drift, with its "
+              "spread (`bench.session_limits.perfect_answer`): what the search would answer "
+              "had it found the truth, the ceiling of the table above.", "",
+              "| limits | venue, up | venue, none | bundled, up | bundled, none |",
+              "|---|---|---|---|---|"]
+    lines += _limits_table(rows, "perfect_")
     lines += ["", "## The spread's calibration", "",
               "Each answer's last-camera error `e` in its position covariance `Σ` "
               "(`position_covariance`), `d² = eᵀ Σ⁻¹ e`, over the answers within "

@@ -447,6 +447,25 @@ def test_the_position_covariance_is_the_spread_it_reports() -> None:
     assert answered >= 4
 
 
+def test_the_perfect_search_is_the_ceiling_of_the_real_one() -> None:
+    """``make bench-session-limits``' perfect search (the answer's fit and test started at
+    the truth on the true matches) is right at least as often as the search, with and
+    without ``session_up``, and its answers carry their spread."""
+    from bench.session import Session, _verdict
+    from bench.session_limits import perfect_answer
+
+    rng = np.random.default_rng(5)
+    sessions = [Session(SCENE, rng) for _ in range(8)]
+    for up in (True, False):
+        real = [_verdict(align_session(s.frames, s.session_up if up else None, None, None,
+                                       np.inf, np.inf), s)[0] for s in sessions]
+        perfect = [perfect_answer(s, up) for s in sessions]
+        best = [_verdict(r, s)[0] for r, s in zip(perfect, sessions, strict=True)]
+        assert best.count("right") >= max(real.count("right"), 5)
+        assert all(r.position_std_m is not None and r.position_covariance is not None
+                   for r in perfect if r.success)
+
+
 def test_the_calibration_statistic_tells_a_narrow_spread() -> None:
     """``make bench-session-limits``' calibration: errors drawn from the answers' own
     covariances give a median d² ratio near 1 and about 1 % beyond χ²₃'s 99 % quantile;
