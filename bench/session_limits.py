@@ -167,8 +167,9 @@ def run(bundled_seeds: list[int], venue_seeds: list[int], n: int
 
 
 def _limits_table(rows: list[dict[str, Any]], prefix: str) -> list[str]:
-    """The table's rows: per pair of limits, ``{prefix}right`` / ``{prefix}wrong`` per case."""
-    lines = []
+    """The table: per pair of limits, ``{prefix}right`` / ``{prefix}wrong`` per case."""
+    lines = ["| limits | venue, up | venue, none | bundled, up | bundled, none |",
+             "|---|---|---|---|---|"]
     for r in rows:
         pos, rot = r["max_position_std_m"], r["max_orientation_std_deg"]
         name = "none" if math.isinf(pos) else f"{100 * pos:g} cm, {rot:g}°"
@@ -190,17 +191,13 @@ def markdown(rows: list[dict[str, Any]], calibrated: dict[str, Any], bundled_see
              f"{', '.join(map(str, bundled_seeds))}), {first['venue_up']['sessions']} venue "
              f"walks (seeds {', '.join(map(str, venue_seeds))}), with and without "
              "`session_up`. Right = the last camera within 5 cm and 2°; wrong = answered, "
-             "farther. The defaults are marked.", "",
-             "| limits | venue, up | venue, none | bundled, up | bundled, none |",
-             "|---|---|---|---|---|"]
+             "farther. The defaults are marked.", ""]
     lines += _limits_table(rows, "")
     lines += ["", "## A perfect search: the answer's fit and test started at the truth", "",
               "Each session's own fit and significance test started at the true alignment with "
               "every detection matched to its true object, fitted with the drift, with its "
               "spread (`bench.session_limits.perfect_answer`): what the search would answer "
-              "had it found the truth, the ceiling of the table above.", "",
-              "| limits | venue, up | venue, none | bundled, up | bundled, none |",
-              "|---|---|---|---|---|"]
+              "had it found the truth, the ceiling of the table above.", ""]
     lines += _limits_table(rows, "perfect_")
     lines += ["", "## The spread's calibration", "",
               "Each answer's last-camera error `e` in its position covariance `Σ` "
