@@ -7,7 +7,8 @@ only refuses an answer (``align_session`` checks it on the answer alone), so the
 verdicts follow from the unlimited answers. The same for a perfect search, the answer's own
 fit and test started at the truth (:func:`perfect_answer`): the ceiling of the search under
 each pair of limits. Also how well the answers' position covariance describes their errors
-(:func:`calibration`).
+(:func:`calibration`), and the evidence's own ceiling: the right share at 1 % wrong of an
+estimator that knew each session's posterior (:func:`ideal_shares`).
 
 Run: ``make bench-session-limits`` (the bundled maps' 200 sessions each of seeds 0-1 and the
 venue's 100 walks each of seeds 0-9, with and without ``session_up``; ``--quick`` for seed
@@ -34,6 +35,7 @@ from bench.session import (
     true_matches,
 )
 from service.geometry.rigid import Rigid3
+from service.geometry.types import FloatArray
 from service.pose.session import MAX_ORIENTATION_STD_DEG, MAX_POSITION_STD_M, align_session
 from service.pose.session.fit import _spread
 from service.pose.session.frames import SessionReport, _Frames
@@ -79,6 +81,64 @@ def perfect_answer(s: Session | VenueWalk, up: bool) -> SessionReport:
     return SessionReport(True, Rigid3.trusted(fit.R, fit.t), None,
                          last_cam_from_map=Rigid3.trusted(R_cm, t_cm), position_std_m=pos,
                          orientation_std_deg=rot, position_covariance=cov)
+
+
+def posterior_at_truth(s: Session | VenueWalk, up: bool
+                       ) -> tuple[FloatArray | None, float | None]:
+    """The evidence's posterior of the last camera, linearized at the truth.
+
+    The drift fit (:func:`_drift_fit`) started at the true alignment with every detection
+    matched to its true object, no test: the last camera's position covariance (3, 3, m²)
+    and its rotation's 1-sigma radius (deg) (:func:`_spread`); Nones where singular.
+    """
+    data = _Frames.of(s.frames, s.location if isinstance(s, VenueWalk) else None)
+    axis = data.frames[0].problem.up if up else None
+    truth = s.map_from_session
+    fit, answer, _, _ = _drift_fit(data, truth.R, truth.t, true_matches(data, s), axis,
+                                   PoseOptions())
+    _, rot, cov = _spread(answer, fit, axis)
+    return cov, rot
+
+
+#: Fixed normal draws (3,) for :func:`chance_within`.
+_DRAWS = np.random.default_rng(0).standard_normal((20000, 3))
+
+
+def chance_within(cov: FloatArray, radius: float) -> float:
+    """P(|e| <= radius) for e ~ N(0, cov), cov (3, 3), over :data:`_DRAWS`."""
+    w, v = np.linalg.eigh(cov)
+    e = _DRAWS @ (v * np.sqrt(np.maximum(w, 0.0))).T
+    return float(np.mean(np.einsum("ij,ij->i", e, e) <= radius**2))
+
+
+def chance_right(cov: FloatArray | None, rot_deg: float | None, rotation: bool) -> float:
+    """The chance that an answer with this posterior is right (5 cm; with ``rotation`` 2°).
+
+    The position's from its covariance (:func:`chance_within`); the rotation's (``rot_deg``,
+    a 1-sigma radius) as if isotropic about 3 axes and independent of the position, an
+    approximation. 0 where the posterior is singular (None).
+    """
+    if cov is None or rot_deg is None:
+        return 0.0
+    p = chance_within(cov, 0.05)
+    if rotation:
+        p *= float(chi2.cdf(3 * (2.0 / max(rot_deg, 1e-9)) ** 2, 3))
+    return p
+
+
+def ideal_shares(chances: list[float], wrong: float = 0.01) -> tuple[float, float]:
+    """The right shares of an estimator that knew each session's chance of being right.
+
+    It answers in order of that chance, as long as its expected wrong share stays within
+    ``wrong``: returned, its expected right share then, and with every session answered.
+    Given posteriors, no estimator is right more often at that wrong share: an answer is
+    right with at most its posterior's mass within the tolerance of its centre.
+    """
+    p = np.sort(np.asarray(chances, dtype=float))[::-1]
+    n = len(p)
+    right, worse = np.cumsum(p) / n, np.cumsum(1 - p) / n
+    k = int(np.searchsorted(worse, wrong + 1e-12, side="right"))
+    return (float(right[k - 1]) if k else 0.0), float(right[-1])
 
 
 def _sessions(bundled_seeds: list[int], venue_seeds: list[int], n: int
@@ -140,17 +200,27 @@ def calibration(runs: list[tuple[SessionReport, Session | VenueWalk]]) -> dict[s
 
 
 def run(bundled_seeds: list[int], venue_seeds: list[int], n: int
-        ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+        ) -> tuple[list[dict[str, Any]], dict[str, Any], dict[str, Any]]:
     """One row per pair of limits (and one with none): right and wrong per case.
 
     Each case (``venue_up`` ...) holds the answers' shares, and ``perfect_right`` /
-    ``perfect_wrong`` those of :func:`perfect_answer`. Also each case's :func:`calibration`.
+    ``perfect_wrong`` those of :func:`perfect_answer`. Also each case's :func:`calibration`
+    and of its ideal estimator (:func:`ideal_shares`), per ``position`` and ``pose``.
     """
     sessions = _sessions(bundled_seeds, venue_seeds, n)
     answers = {(up, perfect): _answers(sessions, up, perfect)
                for up in (True, False) for perfect in (False, True)}
     calibrated = {f"{case}_{'up' if up else 'none'}": calibration(runs)
                   for up in (True, False) for case, runs in answers[up, False].items()}
+    ideal = {}
+    for up in (True, False):
+        for case, group in sessions.items():
+            posteriors = [posterior_at_truth(s, up) for s in group]
+            ideal[f"{case}_{'up' if up else 'none'}"] = {
+                key: dict(zip(("right_at_1pct_wrong", "right_answering_all"), ideal_shares(
+                    [chance_right(cov, rot, key == "pose") for cov, rot in posteriors]),
+                    strict=True))
+                for key in ("position", "pose")}
     rows = []
     for limits in [*LIMITS, (math.inf, math.inf)]:
         row: dict[str, Any] = {"max_position_std_m": limits[0],
@@ -163,7 +233,7 @@ def run(bundled_seeds: list[int], venue_seeds: list[int], n: int
                     "right": right, "wrong": wrong, "perfect_right": best,
                     "perfect_wrong": worst, "sessions": len(sessions[case])}
         rows.append(row)
-    return rows, calibrated
+    return rows, calibrated, ideal
 
 
 def _limits_table(rows: list[dict[str, Any]], prefix: str) -> list[str]:
@@ -181,8 +251,8 @@ def _limits_table(rows: list[dict[str, Any]], prefix: str) -> list[str]:
     return lines
 
 
-def markdown(rows: list[dict[str, Any]], calibrated: dict[str, Any], bundled_seeds: list[int],
-             venue_seeds: list[int]) -> str:
+def markdown(rows: list[dict[str, Any]], calibrated: dict[str, Any], ideal: dict[str, Any],
+             bundled_seeds: list[int], venue_seeds: list[int]) -> str:
     """The tables of :func:`run`."""
     first = rows[0]
     lines = ["## AR sessions: right / wrong (%) under each pair of spread limits", "",
@@ -214,7 +284,29 @@ def markdown(rows: list[dict[str, Any]], calibrated: dict[str, Any], bundled_see
             continue
         lines.append(f"| {key} | {c['answers']} | {c['median_ratio']:.2f} | "
                      f"{100 * c['beyond_95']:.1f} % | {100 * c['beyond_99']:.1f} % |")
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines + _ideal_table(ideal)) + "\n"
+
+
+def _ideal_table(ideal: dict[str, Any]) -> list[str]:
+    """The table of the ideal estimators' right shares (:func:`ideal_shares`)."""
+    lines = ["", "## The evidence's ceiling: an estimator that knew each session's posterior", "",
+             "Each session's drift fit started at the truth on the true matches, no test "
+             "(`posterior_at_truth`): the last camera's Gaussian posterior. An estimator "
+             "that knew each session's chance of being right under it (5 cm: the position "
+             "covariance's mass within 5 cm of its centre, an upper bound; 5 cm and 2°: times "
+             "the rotation's, as if isotropic and independent, an approximation) and answered "
+             "in order of that chance: its expected right share (%) while it answers at most "
+             "1 % wrong, and answering every session. No estimator of these posteriors is right "
+             "more often at 1 % wrong.", "",
+             "| case | 5 cm: right at 1 % wrong | 5 cm: answering all | 5 cm and 2°: right at "
+             "1 % wrong | 5 cm and 2°: answering all |", "|---|---:|---:|---:|---:|"]
+    for key in ("venue_up", "venue_none", "bundled_up", "bundled_none"):
+        i = ideal[key]
+        lines.append(f"| {key} | {100 * i['position']['right_at_1pct_wrong']:.1f} | "
+                     f"{100 * i['position']['right_answering_all']:.1f} | "
+                     f"{100 * i['pose']['right_at_1pct_wrong']:.1f} | "
+                     f"{100 * i['pose']['right_answering_all']:.1f} |")
+    return lines
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -225,10 +317,10 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     as_served()
     bundled, venue, n = ([0], [0], 20) if args.quick else ([0, 1], list(range(10)), 200)
-    rows, calibrated = run(bundled, venue, n)
+    rows, calibrated, ideal = run(bundled, venue, n)
     print(write_results("session_limits", COMMAND + (" --quick" if args.quick else ""),
-                        {"limits": rows, "calibration": calibrated},
-                        markdown(rows, calibrated, bundled, venue)))
+                        {"limits": rows, "calibration": calibrated, "ideal": ideal},
+                        markdown(rows, calibrated, ideal, bundled, venue)))
 
 
 if __name__ == "__main__":

@@ -829,3 +829,23 @@ def test_the_pair_searches_stay_bounded_on_rich_frames_without_a_prior(
     assert len(_three_pair_alignments(data)[0]) <= MAX_TRIPLES
     monkeypatch.setattr(hypotheses_module, "MAX_COUPLES", 100)  # ~1000 couples agree here
     assert 0 < len(_two_pair_alignments(data, up, jitter)[0]) <= 100 * len(jitter)
+
+
+def test_the_ideal_estimator_answers_in_order_of_its_chance() -> None:
+    """``make bench-session-limits``' evidence ceiling: the chance that a Gaussian error lies
+    within a radius is χ²₃'s for an isotropic covariance and falls as it widens; the ideal
+    estimator answers the likeliest sessions first while its expected wrong share stays
+    within its bound, and an answer's rotation can only lower its chance."""
+    from scipy.stats import chi2
+
+    from bench.session_limits import chance_right, chance_within, ideal_shares
+
+    for sigma in (0.01, 0.02, 0.04):
+        expected = chi2.cdf((0.05 / sigma) ** 2, 3)
+        assert abs(chance_within(np.eye(3) * sigma**2, 0.05) - expected) < 0.01
+    narrow = np.diag([1e-4, 1e-4, 4e-4])
+    assert chance_right(narrow, 0.5, True) <= chance_right(narrow, 0.5, False)
+    assert chance_right(None, None, False) == 0.0
+    at_1pct, every = ideal_shares([0.0, 1.0, 0.5, 0.99, 1.0], 0.01)
+    assert np.isclose(at_1pct, 2.99 / 5) and np.isclose(every, 3.49 / 5)
+    assert ideal_shares([0.5, 0.5], 0.01) == (0.0, 0.5)
