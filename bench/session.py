@@ -155,10 +155,25 @@ def _verdict(report: SessionReport, session: Session | VenueWalk
     return ("wrong" if error <= 0.10 and angle <= 5.0 else "gross"), error, angle
 
 
-def _single(view: Frame, e: Ellipse, labels: np.ndarray, gravity: bool) -> str:
-    """One frame alone: ``right`` (5 cm, 2°), ``wrong`` or ``refused``."""
-    r = estimate_pose(view.problem(e, labels), None, None, view.gravity if gravity else None)
-    return _outcome(r, view.cam_from_world)
+def _single(view: Frame, e: Ellipse, labels: np.ndarray, gravity: bool) -> tuple[str, float]:
+    """One frame alone: ``right`` (5 cm, 2°), ``wrong`` or ``refused``, and its time (s)."""
+    return _timed(partial(estimate_pose, view.problem(e, labels), None, None,
+                          view.gravity if gravity else None), view.cam_from_world)
+
+
+def _timed(pose: Callable[[], PoseReport], truth: Rigid3) -> tuple[str, float]:
+    """A single frame posed by ``pose()``: its :func:`_outcome` and the call's time (s)."""
+    start = time.perf_counter()
+    report = pose()
+    return _outcome(report, truth), time.perf_counter() - start
+
+
+def _single_shares(key: str, timed: list[tuple[str, float]]) -> dict[str, float]:
+    """``{key}_right``, ``{key}_wrong`` and ``{key}_ms`` (the median) of single frames."""
+    outcomes = [o for o, _ in timed]
+    return {f"{key}_right": outcomes.count("right") / len(outcomes),
+            f"{key}_wrong": outcomes.count("wrong") / len(outcomes),
+            f"{key}_ms": 1e3 * statistics.median(t for _, t in timed)}
 
 
 def _outcome(r: PoseReport, truth: Rigid3) -> str:
@@ -239,11 +254,10 @@ def run(n: int, seed: int) -> list[dict[str, Any]]:
                                            for s in sessions]))
                     row.update(_evidence_limit(sessions, up))
                     for gravity in (False, True):
-                        single = [_single(v, e, lab, gravity) for s in sessions
-                                  for v, (e, lab) in zip(s.views, s.keep, strict=True)]
-                        key = "single_gravity" if gravity else "single"
-                        row[f"{key}_right"] = single.count("right") / len(single)
-                        row[f"{key}_wrong"] = single.count("wrong") / len(single)
+                        row.update(_single_shares(
+                            "single_gravity" if gravity else "single",
+                            [_single(v, e, lab, gravity) for s in sessions
+                             for v, (e, lab) in zip(s.views, s.keep, strict=True)]))
                 rows.append(row)
     return rows
 
@@ -365,16 +379,13 @@ def run_venue(n: int, seed: int) -> list[dict[str, Any]]:
                                         w) for w in walks]))
                 row.update(_evidence_limit(walks, up))
                 for gravity in (False, True):
-                    single = []
-                    for w in walks:
-                        for f, truth in zip(w.frames, w.truths, strict=True):
-                            down = truth.R @ np.array([0.0, 0.0, -1.0]) if gravity else None
-                            r = estimate_pose(f.problem, None, None, down,
-                                              LocationPrior(truth.inverse().t, 5.0))
-                            single.append(_outcome(r, truth))
-                    key = "single_gravity" if gravity else "single"
-                    row[f"{key}_right"] = single.count("right") / len(single)
-                    row[f"{key}_wrong"] = single.count("wrong") / len(single)
+                    row.update(_single_shares(
+                        "single_gravity" if gravity else "single",
+                        [_timed(partial(estimate_pose, f.problem, None, None,
+                                        truth.R @ np.array([0.0, 0.0, -1.0]) if gravity
+                                        else None, LocationPrior(truth.inverse().t, 5.0)),
+                                truth)
+                         for w in walks for f, truth in zip(w.frames, w.truths, strict=True)]))
             rows.append(row)
     return rows
 
@@ -474,7 +485,8 @@ def markdown(rows: list[dict[str, Any]], n: int) -> str:
              "Right = the last frame's camera within 5 cm and 2°; wrong = answered, farther; "
              "gross = answered beyond 10 cm or 5° (`make bench-venue`'s wrong). Single "
              "frames: the same frames posed alone (no prior / gravity; in the venue each with "
-             "a 5 m prior centred on its own camera). The venue's walks have a 5 m prior on "
+             "a 5 m prior centred on its own camera), right and the median time of one frame's "
+             "pose stage (ms). The venue's walks have a 5 m prior on "
              "the last camera, centred up to 5 m off. Error / std: the last camera's position "
              "error over the answer's `position_std_m`, median (about 0.9 if it were a "
              "calibrated 3-D spread). Ms: the pose stage's median; for 8 frames, of each "
@@ -490,14 +502,16 @@ def markdown(rows: list[dict[str, Any]], n: int) -> str:
              "search's).", "",
              "| map | input | session_up | frames | right | wrong | gross | refused | "
              "median cm / ° | error / std | ms | ms, 8 frames | "
-             "single right (no prior / gravity) | right / wrong: no limits; 95 % limits | "
+             "single: right (no prior / gravity); ms a frame | right / wrong: no limits; "
+             "95 % limits | "
              "from the truth: right / wrong |",
              "|---|---|---|---:|---:|---:|---:|---|---:|---:|---:|---:|---|---|---|"]
     for r in rows:
         refused = ", ".join(f"{k} {v}" for k, v in r["refused"].items()) or "-"
         med = "-" if r["median_error_cm"] is None else \
             f"{r['median_error_cm']:.2f} / {r['median_error_deg']:.2f}"
-        single = (f"{100 * r['single_right']:.0f} % / {100 * r['single_gravity_right']:.0f} %"
+        single = (f"{100 * r['single_right']:.0f} % / {100 * r['single_gravity_right']:.0f} %; "
+                  f"{r['single_ms']:.1f} / {r['single_gravity_ms']:.1f}"
                   if "single_right" in r else "")
         eight, ratio = r.get("median_ms_8_frames"), r.get("median_error_over_std")
         limits = (f"{100 * r['unlimited_right']:.0f} / {100 * r['unlimited_wrong']:.0f} %; "
