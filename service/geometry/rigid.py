@@ -17,7 +17,7 @@ from scipy.spatial.transform import Rotation
 
 from service.geometry.jit import inline_kernel, kernel
 from service.geometry.small import jacobi_rotate
-from service.geometry.types import FloatArray, as_float_array
+from service.geometry.types import BoolArray, FloatArray, as_float_array
 
 #: Rotation taking OpenGL camera axes (x right, y up, z backward: ARKit/ARCore) to OpenCV camera
 #: axes (x right, y down, z forward). It is its own inverse.
@@ -223,6 +223,120 @@ def rigid_from_points(x: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatAr
                         np.ascontiguousarray((y - my[..., None, :]).reshape(-1, n, 3)))
     R = R.reshape(*x.shape[:-2], 3, 3)
     return R, my - np.einsum("...ij,...j->...i", R, mx)
+
+
+def depths_on_rays(origins: FloatArray, rays: FloatArray, points: FloatArray,
+                   depths: FloatArray, iterations: int = 8, most_change: float = 0.2
+                   ) -> tuple[FloatArray, BoolArray]:
+    """Depths along three rays that put three points at their known mutual distances.
+
+    ``origins``, ``rays`` (..., 3, 3): each triple's three rays (unit directions) from their
+    centres, in one frame (a generalized camera: the centres may differ); ``points``
+    (..., 3, 3): the three points in another frame, of which only the mutual distances
+    count; ``depths`` (..., 3): where to start. Newton's method on the three equations
+    ``|o_i + λ_i d_i - o_j - λ_j d_j|² = |X_i - X_j|²`` (:func:`_newton_depths`, compiled):
+    the generalized P3P's root near a start (its other roots are not sought; a start nearer
+    another root, as near a critical configuration, finds that one: of generated triples 1 m
+    apart at 5 m with starts ±3 % off, 97 % found their own root, 2 % another). Returned:
+    the depths (..., 3), and whether each triple converged (..., bool): every squared
+    distance within a relative :data:`DEPTHS_CONVERGED` of the map's, depths positive,
+    none more than ``most_change`` of its start away; a triple that did not keeps its start.
+    """
+    o, d = np.asarray(origins, dtype=float), np.asarray(rays, dtype=float)
+    X, lam0 = np.asarray(points, dtype=float), np.asarray(depths, dtype=float)
+    shape = lam0.shape[:-1]
+    lam, ok = _newton_depths(np.ascontiguousarray(o.reshape(-1, 3, 3)),
+                             np.ascontiguousarray(d.reshape(-1, 3, 3)),
+                             np.ascontiguousarray(X.reshape(-1, 3, 3)),
+                             np.ascontiguousarray(lam0.reshape(-1, 3)), iterations, most_change)
+    return lam.reshape(*shape, 3), ok.reshape(shape)
+
+
+#: Converged: every squared distance of :func:`depths_on_rays` within this share of its
+#: target (Newton's quadratic convergence gets there in one step from 1e-5).
+DEPTHS_CONVERGED = 1e-10
+
+
+@inline_kernel
+def _distance_residuals(o: FloatArray, d: FloatArray, lam: FloatArray, target: FloatArray,
+                        f: FloatArray, J: FloatArray) -> float:
+    """One triple's three residuals ``f`` (3,) and their Jacobian ``J`` (3, 3) in place.
+
+    ``o``, ``d`` (3, 3): origins and unit rays; ``lam`` (3,): depths; ``target`` (3,): the
+    squared distances of the pairs (0, 1), (0, 2), (1, 2). Equation ``e`` of ``(i, j)``:
+    ``|Δ|² - target_e`` with ``Δ = p_i - p_j``, ``p = o + λ d``, of gradient ``2 Δ·d_i`` in
+    ``λ_i`` and ``-2 Δ·d_j`` in ``λ_j``. Returned: the largest ``|f_e| / target_e``.
+    """
+    worst = 0.0
+    for e in range(3):
+        i, j = (0, 0, 1)[e], (1, 2, 2)[e]
+        dx = o[i, 0] + lam[i] * d[i, 0] - o[j, 0] - lam[j] * d[j, 0]
+        dy = o[i, 1] + lam[i] * d[i, 1] - o[j, 1] - lam[j] * d[j, 1]
+        dz = o[i, 2] + lam[i] * d[i, 2] - o[j, 2] - lam[j] * d[j, 2]
+        f[e] = dx * dx + dy * dy + dz * dz - target[e]
+        worst = max(worst, abs(f[e]) / target[e])
+        J[e, 0] = J[e, 1] = J[e, 2] = 0.0
+        J[e, i] = 2.0 * (dx * d[i, 0] + dy * d[i, 1] + dz * d[i, 2])
+        J[e, j] = -2.0 * (dx * d[j, 0] + dy * d[j, 1] + dz * d[j, 2])
+    return worst
+
+
+@inline_kernel
+def _solve3(J: FloatArray, f: FloatArray, tiny: float, s: FloatArray) -> bool:
+    """``s`` (3,) with ``J s = f`` (3, 3), (3,) by Cramer's rule; False if ``|det J| <= tiny``.
+
+    A singular system leaves ``s`` untouched.
+    """
+    c0 = J[1, 1] * J[2, 2] - J[1, 2] * J[2, 1]
+    c1 = J[1, 2] * J[2, 0] - J[1, 0] * J[2, 2]
+    c2 = J[1, 0] * J[2, 1] - J[1, 1] * J[2, 0]
+    det = J[0, 0] * c0 + J[0, 1] * c1 + J[0, 2] * c2
+    if not abs(det) > tiny:
+        return False
+    s[0] = (f[0] * c0 + J[0, 1] * (J[1, 2] * f[2] - f[1] * J[2, 2]) +
+            J[0, 2] * (f[1] * J[2, 1] - J[1, 1] * f[2])) / det
+    s[1] = (J[0, 0] * (f[1] * J[2, 2] - J[1, 2] * f[2]) + f[0] * c1 +
+            J[0, 2] * (J[1, 0] * f[2] - f[1] * J[2, 0])) / det
+    s[2] = (J[0, 0] * (J[1, 1] * f[2] - f[1] * J[2, 1]) +
+            J[0, 1] * (f[1] * J[2, 0] - J[1, 0] * f[2]) + f[0] * c2) / det
+    return True
+
+
+@kernel
+def _newton_depths(o: FloatArray, d: FloatArray, X: FloatArray, lam0: FloatArray,
+                   iterations: int, most_change: float) -> tuple[FloatArray, BoolArray]:
+    """:func:`depths_on_rays` on (B, 3, 3) rays and points and (B, 3) starts.
+
+    Newton's steps (:func:`_distance_residuals`, :func:`_solve3`) until every residual is
+    within :data:`DEPTHS_CONVERGED`, or ``iterations``, or a near-singular system (rays nearly
+    parallel where the depths are) stops them.
+    """
+    B = o.shape[0]
+    lam, ok = lam0.copy(), np.zeros(B, dtype=np.bool_)
+    target, f, J, s = np.empty(3), np.empty(3), np.empty((3, 3)), np.empty(3)
+    for b in range(B):
+        for e in range(3):
+            i, j = (0, 0, 1)[e], (1, 2, 2)[e]
+            target[e] = ((X[b, i, 0] - X[b, j, 0]) ** 2 + (X[b, i, 1] - X[b, j, 1]) ** 2 +
+                         (X[b, i, 2] - X[b, j, 2]) ** 2)
+        if not min(target[0], target[1], target[2]) > 0.0:
+            continue
+        tiny = 1e-12 * max(target[0], target[1], target[2]) ** 1.5
+        worst = _distance_residuals(o[b], d[b], lam[b], target, f, J)
+        for _ in range(iterations):
+            if worst <= DEPTHS_CONVERGED or not _solve3(J, f, tiny, s):
+                break
+            for k in range(3):
+                lam[b, k] -= s[k]
+            worst = _distance_residuals(o[b], d[b], lam[b], target, f, J)
+        good = worst <= DEPTHS_CONVERGED
+        for k in range(3):
+            good = good and lam[b, k] > 0.0 and \
+                abs(lam[b, k] - lam0[b, k]) <= most_change * lam0[b, k]
+        ok[b] = good
+        if not good:
+            lam[b] = lam0[b]
+    return lam, ok
 
 
 @inline_kernel

@@ -30,7 +30,13 @@ import numpy as np
 
 from service.geometry.ellipse import Ellipse
 from service.geometry.jit import kernel
-from service.geometry.rigid import Quaternion, Rigid3, rigid_from_points, rotation_angle_deg
+from service.geometry.rigid import (
+    Quaternion,
+    Rigid3,
+    depths_on_rays,
+    rigid_from_points,
+    rotation_angle_deg,
+)
 from service.geometry.types import BoolArray, FloatArray
 from service.pose.consistency import compatible_pairs, depth_bounds, guided_samples
 from service.pose.ransac import RansacOptions, ransac
@@ -742,7 +748,7 @@ def warm_up() -> float:
 
     Runs P1E, P3P and P2E with refinement on a small generated frame (four ellipsoids seen
     from 2 m), with the argument types the service uses, and the sessions' centre pre-score,
-    exact scores, rigid fit, fit with drift and three-point alignments, and builds the
+    exact scores, rigid fit, fit with drift and three-point alignments and depths, and builds the
     significance test's shape tables (~1 s).
     Without numba's cache this takes tens of seconds.
     """
@@ -785,6 +791,7 @@ def warm_up() -> float:
     singular(np.eye(6), 1e12)
     point_sigma(1.0, 16, 6.0, 16 / 5)
     rigid_from_points(centers[None, :3], centers[None, 1:])  # the three-pair alignments
+    depths_on_rays(np.zeros((1, 3, 3)), np.eye(3)[None], centers[None, :3], np.ones((1, 3)))
     bases = np.array([0, 4], np.int64)
     session_exact(R_cw.T[None].copy(), np.zeros((1, 3)), R_cw.T[None].copy(),
                   cam_from_world.inverse().t[None].copy(), K[None].copy(), bases, bases, bases,

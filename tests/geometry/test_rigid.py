@@ -6,12 +6,14 @@ import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
+from scipy.optimize import root
 from scipy.spatial.transform import Rotation
 
 from service.geometry.rigid import (
     CV_FROM_GL,
     Quaternion,
     Rigid3,
+    depths_on_rays,
     rigid_from_points,
     rotation_angle_deg,
 )
@@ -136,3 +138,56 @@ def test_rigid_from_points_on_collinear_points_fits_them() -> None:
     T = random_rigid(3)
     R, t = rigid_from_points(x, x @ T.R.T + T.t)
     assert np.allclose(x @ R.T + t, x @ T.R.T + T.t, atol=1e-9)
+
+
+def _triples_on_rays(seed: int, count: int) -> tuple[np.ndarray, ...]:
+    """``count`` generalized cameras' three rays (origins, unit rays (count, 3, 3)) through
+    three points each, about 4 m away; the points moved rigidly (the map's copy); the true
+    depths (count, 3)."""
+    rng = np.random.default_rng(seed)
+    origins = 0.5 * rng.normal(size=(count, 3, 3))
+    points = rng.normal(size=(count, 3, 3)) + [0.0, 0.0, 4.0]
+    depth = np.linalg.norm(points - origins, axis=-1)
+    turn = Rotation.random(count, random_state=rng).as_matrix()
+    moved = np.einsum("bij,bkj->bki", turn, points) + rng.normal(size=(count, 1, 3))
+    return origins, (points - origins) / depth[..., None], moved, depth
+
+
+def test_depths_on_rays_finds_the_root_near_a_start_as_scipys_solver_does() -> None:
+    """From starts 3 % off, the depths that place the points at the map's distances: the
+    true ones for nearly every triple, and wherever both converge, scipy's MINPACK solver
+    (``optimize.root``) from the same start finds the same."""
+    origins, rays, moved, depth = _triples_on_rays(5, 300)
+    start = depth * (1 + np.random.default_rng(6).uniform(-0.03, 0.03, size=depth.shape))
+    found, ok = depths_on_rays(origins, rays, moved, start)
+    assert np.mean(ok & np.all(np.isclose(found, depth, rtol=1e-8), axis=-1)) > 0.9
+
+    def equations(lam: np.ndarray, o: np.ndarray, d: np.ndarray, x: np.ndarray) -> list[float]:
+        """The relative residuals of the three squared distances."""
+        p = o + lam[:, None] * d
+        return [float(np.sum((p[i] - p[j]) ** 2) / np.sum((x[i] - x[j]) ** 2) - 1.0)
+                for i, j in [(0, 1), (0, 2), (1, 2)]]
+
+    same = []
+    for o, d, x, s, f, k in zip(origins, rays, moved, start, found, ok, strict=True):
+        theirs = root(equations, s, args=(o, d, x))
+        if k:  # what is returned as converged satisfies the equations
+            assert np.allclose(equations(f, o, d, x), 0.0, atol=1e-9)
+        if k and theirs.success and np.all(np.abs(theirs.x - s) <= 0.2 * s):
+            same.append(np.allclose(f, theirs.x, rtol=1e-6))
+    assert len(same) > 250 and np.mean(same) > 0.97
+
+
+def test_depths_on_rays_keeps_the_start_where_no_root_is_near() -> None:
+    """No root near: the start back, flagged. One ray for all three points (no depths
+    spread them), points that coincide, and a start far from the root (past
+    ``most_change``)."""
+    origins, rays, moved, depth = _triples_on_rays(7, 3)
+    rays[0] = rays[0, 0]
+    origins[0] = 0.0
+    moved[1] = moved[1, 0]
+    start = depth.copy()
+    start[2] *= 0.5
+    found, ok = depths_on_rays(origins, rays, moved, start, most_change=0.2)
+    assert not ok.any()
+    assert np.array_equal(found, start)

@@ -9,6 +9,7 @@ and without ``session_up`` where the frames alone are too few, and hostile sessi
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import replace
 from pathlib import Path
 
@@ -191,16 +192,21 @@ def _venue_walk(seed: int, k: int) -> VenueWalk:
 
 
 def test_the_next_hypothesis_is_tried_when_the_best_fails_the_test() -> None:
-    """A venue walk without ``session_up`` (seed 0, walk 50; detections 2, 1, 2): its
-    best-scoring hypothesis, 16 cm off, fits four detections 26 cm off, which fails the
-    test, and the walk was refused; the second best, as far off, fits all five."""
-    walk = _venue_walk(0, 50)
+    """A venue walk without ``session_up`` (seed 0, walk 7; detections 1, 2, 1, 1): its
+    best-scoring hypothesis fails the test; a later one fits all five detections, 4.7 cm
+    off, with a spread (7.9 cm) the default limits refuse. (Walk 50 was the example until
+    the three-pair hypotheses' depths were made exact: its best now passes.)"""
+    walk = _venue_walk(0, 7)
     data = _Frames.of(walk.frames, walk.location)
     once = replace(hypotheses_module.MAIN_SEARCH, tries=1)
     first = search_module._aligned(data, None, PoseOptions(), once)[0]
     assert first.failure_reason is FailureReason.INSUFFICIENT_EVIDENCE
     assert hypotheses_module.MAIN_SEARCH.tries > 1
-    _assert_right(align_session(walk.frames, None, location=walk.location), walk)
+    report = align_session(walk.frames, None, None, walk.location, math.inf, math.inf)
+    _assert_right(report, walk)
+    assert report.num_inliers == 5
+    refused = align_session(walk.frames, None, location=walk.location)
+    assert refused.failure_reason is FailureReason.INSUFFICIENT_EVIDENCE
 
 
 def test_a_fit_that_fails_the_test_is_fitted_again_from_what_it_overlaps() -> None:

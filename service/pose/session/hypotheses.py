@@ -18,6 +18,7 @@ from scipy.spatial.transform import Rotation
 from service.geometry.rigid import (
     Rigid3,
     basis_with_last,
+    depths_on_rays,
     rigid_from_points,
 )
 from service.geometry.types import BoolArray, FloatArray
@@ -347,9 +348,15 @@ def _three_pair_alignments(data: _Frames) -> tuple[FloatArray, FloatArray]:
     :func:`_agreeing_triples`). At that orientation each ellipsoid is seen along its ray:
     its outline's radius there (``sqrt(area / π)`` of its orthographic projection,
     ``(Σ (r_j r_k v_i)²)^¼`` for the ray ``v`` in its axes) replaces the geometric-mean
-    semi-axis in its distance, and the objects so re-placed are aligned again. (P1E's
-    exact placement at that orientation answered 399 of 500 venue walks right and 14 wrong,
-    this 397 and 15, and it took 6 of the search's 14 ms.)
+    semi-axis in its distance. (P1E's exact placement at that orientation answered 399 of
+    500 venue walks right and 14 wrong, this 397 and 15, and it took 6 of the search's
+    14 ms.) Sizes give depths to a few per cent, which leaves the three placed centres
+    0.1–0.3 m and ~5° off on the venue, too far for the exact IoU to rank them: the depths
+    are then made exact for the map's distances between the three centres
+    (:func:`depths_on_rays`, the generalized P3P's root nearest the sizes' depths; one that
+    does not converge keeps them), and the objects so placed are aligned again. That took
+    venue walks without ``session_up`` from 80.9 to 84.0 % right (wrong 1.4 → 1.2 %) and
+    left the bundled scene's unchanged (``bench/session_limits.py``, 2026-12-25).
     """
     q = _sized_centres(data).limited(MAX_PLACED)
     c_m, c_s = q.centre_map, q.centre_session
@@ -370,7 +377,8 @@ def _three_pair_alignments(data: _Frames) -> tuple[FloatArray, FloatArray]:
                               (a[..., 0] * a[..., 2] * seen[..., 1]) ** 2 +
                               (a[..., 0] * a[..., 1] * seen[..., 2]) ** 2))
     distance = q.depth[tri] * outline / np.cbrt(np.prod(a, axis=-1))
-    return rigid_from_points(origin[tri] + distance[..., None] * ray[tri], c_m[tri])
+    exact, _ = depths_on_rays(origin[tri], ray[tri], c_m[tri], distance)
+    return rigid_from_points(origin[tri] + exact[..., None] * ray[tri], c_m[tri])
 
 
 def _agreeing_triples(q: _Placed) -> IntArray:
