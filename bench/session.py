@@ -369,7 +369,7 @@ def run_venue(n: int, seed: int) -> list[dict[str, Any]]:
                    "frames": float(np.mean([len(w.frames) for w in walks])),
                    **_shares(verdicts),
                    "median_error_cm": 100 * statistics.median(errors) if errors else None,
-                       "median_error_deg": statistics.median(angles) if angles else None,
+                   "median_error_deg": statistics.median(angles) if angles else None,
                    "median_ms": 1e3 * statistics.median(times),
                    "median_ms_8_frames": 1e3 * statistics.median(eight) if eight else None,
                    "median_error_over_std": statistics.median(ratios) if ratios else None}
