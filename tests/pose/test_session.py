@@ -348,15 +348,20 @@ def test_labels_swapped_in_every_frame_give_no_confident_wrong_alignment() -> No
 
 
 def test_the_checks_frames_are_the_richest_and_the_report_restricted_to_them() -> None:
+    """The checks' frames, with their reach of the session's location prior (which holds
+    the session's last camera, not the kept frames' last) and the report on them."""
     views, frames, _, up = session(3, n=7)
     two = [SessionFrame(v.problem(v.ellipses[:2], v.labels[:2]), f.session_from_cam)
            for v, f in zip(views[4:6], frames[4:6], strict=True)]
     frames[4:6] = two  # frames 4 and 5 see two objects, the others one
     report = align_session(frames, up)
     assert report.success
-    kept, on_them = _richest(frames, report)
+    reach: list[LocationPrior | None] = [LocationPrior(np.zeros(3), 1.0 + i)
+                                         for i in range(len(frames))]
+    kept, kept_reach, on_them = _richest(frames, report, reach)
     assert len(kept) == CHECK_FRAMES
     assert kept == [frames[i] for i in (3, 4, 5, 6)]  # the two-object ones, then the latest
+    assert kept_reach == [reach[i] for i in (3, 4, 5, 6)]  # the session's, not recomputed
     assert [m.tolist() for m in on_them.matches] == [report.matches[i].tolist()
                                                       for i in (3, 4, 5, 6)]
     inliers = sum(int((m >= 0).sum()) for m in on_them.matches)

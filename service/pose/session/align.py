@@ -93,12 +93,12 @@ def align_session(frames: list[SessionFrame], session_up: FloatArray | None = No
         return SessionReport.failure(FailureReason.PRIOR_INCONSISTENT, report.num_hypotheses,
                                      report.log10_nfa)
     if report.success and options.verify:
-        richest, on_them = _richest(frames, rigid)
-        if _mirror_fits_better(richest, up_s, options, on_them, location):
+        richest, reach, on_them = _richest(frames, rigid, data.reach)
+        if _mirror_fits_better(richest, up_s, options, on_them, reach):
             return SessionReport.failure(FailureReason.IMPLAUSIBLE_POSE,
                                          report.num_hypotheses, report.log10_nfa)
         if (up_s is not None or rigid.num_inliers <= FREE_BLIND_INLIERS) and \
-                _labels_contradicted(richest, up_s, options, on_them, location):
+                _labels_contradicted(richest, up_s, options, on_them, reach):
             return SessionReport.failure(FailureReason.LABELS_INCONSISTENT,
                                          report.num_hypotheses, report.log10_nfa)
     if report.success and up_s is not None and options.verify and _up_contradicted(

@@ -164,29 +164,32 @@ def _tracker_contradicted(frames: list[SessionFrame], reach: list[LocationPrior 
     return False
 
 
-def _richest(frames: list[SessionFrame], report: SessionReport
-             ) -> tuple[list[SessionFrame], SessionReport]:
+def _richest(frames: list[SessionFrame], report: SessionReport,
+             reach: list[LocationPrior | None]
+             ) -> tuple[list[SessionFrame], list[LocationPrior | None], SessionReport]:
     """The :data:`CHECK_FRAMES` frames of most detections (the latest first), in order.
 
-    Also ``report`` restricted to them (matches, IoUs, inliers and their mean IoU; its
-    alignment and significance unchanged): what the mirror and label checks compare with.
+    Also their ``reach`` (the session's, per frame: the location prior holds the session's
+    last camera, which the kept frames may not include), and ``report`` restricted to them
+    (matches, IoUs, inliers and their mean IoU; its alignment and significance unchanged):
+    what the mirror and label checks compare with.
     """
     if len(frames) <= CHECK_FRAMES:
-        return frames, report
+        return frames, reach, report
     order = sorted(range(len(frames)), key=lambda i: (-frames[i].problem.num_detections, -i))
     keep = sorted(order[:CHECK_FRAMES])
     matches = [report.matches[i] for i in keep]
     ious = [report.ious[i] for i in keep]
     inliers = _inliers(matches)
     total = float(sum(v[m >= 0].sum() for v, m in zip(ious, matches, strict=True)))
-    return [frames[i] for i in keep], replace(report, matches=matches, ious=ious,
-                                              num_inliers=inliers,
-                                              mean_iou=total / max(inliers, 1))
+    return [frames[i] for i in keep], [reach[i] for i in keep], replace(
+        report, matches=matches, ious=ious, num_inliers=inliers,
+        mean_iou=total / max(inliers, 1))
 
 
 def _labels_contradicted(frames: list[SessionFrame], up_s: FloatArray | None,
                          options: PoseOptions, report: SessionReport,
-                         location: LocationPrior | None) -> bool:
+                         reach: list[LocationPrior | None]) -> bool:
     """Whether the detections fit other objects clearly better than their labels allow.
 
     As for one frame (``estimate._labels_contradicted``): the same alignment with every
@@ -200,7 +203,7 @@ def _labels_contradicted(frames: list[SessionFrame], up_s: FloatArray | None,
                                   detection_labels=np.zeros_like(f.problem.detection_labels),
                                   object_labels=np.zeros_like(f.problem.object_labels)),
                           f.session_from_cam) for f in frames]
-    other = _align(_Frames.of(blind, location), up_s, replace(options, verify=False,
+    other = _align(_Frames.within(blind, reach), up_s, replace(options, verify=False,
                                                     max_log10_nfa=math.inf), CHECK_SEARCH)
     if not other.success:
         return False
@@ -212,14 +215,14 @@ def _labels_contradicted(frames: list[SessionFrame], up_s: FloatArray | None,
 
 def _mirror_fits_better(frames: list[SessionFrame], up_s: FloatArray | None,
                         options: PoseOptions, report: SessionReport,
-                        location: LocationPrior | None) -> bool:
+                        reach: list[LocationPrior | None]) -> bool:
     """Whether every frame flipped left-right aligns clearly better: a mirrored session.
 
     As for one frame (:func:`~service.pose.estimate.mirrored_problem`): a flipped
     alignment scoring ``labels_margin`` more and less likely by chance refuses the answer.
     """
-    flipped = _Frames.of([SessionFrame(mirrored_problem(f.problem), f.session_from_cam)
-                          for f in frames], location)
+    flipped = _Frames.within([SessionFrame(mirrored_problem(f.problem), f.session_from_cam)
+                              for f in frames], reach)
 
     def fits_better(other: SessionReport) -> bool:
         return other.success and other.num_inliers * other.mean_iou > \

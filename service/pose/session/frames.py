@@ -162,15 +162,25 @@ class _Frames:
         The prior holds the last camera; frame ``i``'s camera is then within the prior's
         radius plus its distance to the last camera in the session (a rigid alignment keeps
         distances), and only the objects such a camera could see are its candidates
-        (:func:`~service.pose.estimate.pairs_in_reach`): what keeps a venue tractable.
-        Each frame's problem keeps only the objects of its candidate pairs
-        (:func:`~service.pose.estimate.candidates_only`): scoring projects those alone.
+        (:meth:`within`).
         """
         reach: list[LocationPrior | None] = [None] * len(frames)
         if location is not None:
             last = frames[-1].session_from_cam.t
             reach = [LocationPrior(location.position, location.radius_m + float(
                 np.linalg.norm(f.session_from_cam.t - last))) for f in frames]
+        return cls.within(frames, reach)
+
+    @classmethod
+    def within(cls, frames: list[SessionFrame], reach: list[LocationPrior | None]) -> _Frames:
+        """The frames' candidate pairs and scorers, each frame's within its ``reach``.
+
+        ``reach``: per frame, the ball its camera lies in (map frame), or None. Only the
+        objects a camera there could see are a frame's candidates
+        (:func:`~service.pose.estimate.pairs_in_reach`): what keeps a venue tractable. Each
+        frame's problem keeps only the objects of its candidate pairs
+        (:func:`~service.pose.estimate.candidates_only`): scoring projects those alone.
+        """
         kept, pairs, objects = [], [], []
         for f, r in zip(frames, reach, strict=True):
             p = candidate_pairs(f.problem)
@@ -184,7 +194,8 @@ class _Frames:
             pairs.append(p)
             objects.append(index)
         return cls(kept, pairs, [FrameScorer.for_problem(f.problem, p)
-                                 for f, p in zip(kept, pairs, strict=True)], reach, objects)
+                                 for f, p in zip(kept, pairs, strict=True)], list(reach),
+                   objects)
 
     @functools.cached_property
     def session_arrays(self) -> tuple[FloatArray, FloatArray, FloatArray]:
