@@ -432,21 +432,29 @@ def rich(n: int, seed: int) -> list[dict[str, Any]]:
 
     Each detection has ~40 namesakes in the venue, so the searches see thousands of pairs
     (:data:`service.pose.session.hypotheses.MAX_PLACED` bounds them). Returns, with and without
-    ``session_up``, the sessions' detections and their median and largest time.
+    ``session_up``, genuine and mirrored left-right (refused, so with ``session_up`` searched
+    again at the session's yaws: the costliest request), the sessions' detections and their
+    median and largest time.
     """
     venue = make_venue(np.random.default_rng(seed))
     rng = np.random.default_rng(seed + 11)
     sessions = [crowded_session(rng, venue) for _ in range(n)]
     rows = []
-    for up in (True, False):
-        times = []
-        for frames in sessions:
-            start_s = time.perf_counter()
-            align_session(frames, np.array([0.0, 0.0, 1.0]) if up else None)
-            times.append(time.perf_counter() - start_s)
-        rows.append({"session_up": up, "sessions": n, "detections": statistics.median(
-            sum(f.problem.num_detections for f in frames) for frames in sessions),
-            "median_ms": 1e3 * statistics.median(times), "max_ms": 1e3 * max(times)})
+    for case in ("genuine", "mirrored left-right"):
+        group = sessions if case == "genuine" else [
+            [SessionFrame(mirrored_problem(f.problem), f.session_from_cam) for f in frames]
+            for frames in sessions]
+        for up in (True, False):
+            times = []
+            for frames in group:
+                start_s = time.perf_counter()
+                align_session(frames, np.array([0.0, 0.0, 1.0]) if up else None)
+                times.append(time.perf_counter() - start_s)
+            rows.append({"case": case, "session_up": up, "sessions": n,
+                         "detections": statistics.median(
+                             sum(f.problem.num_detections for f in frames) for frames in group),
+                         "median_ms": 1e3 * statistics.median(times),
+                         "max_ms": 1e3 * max(times)})
     return rows
 
 
@@ -454,12 +462,16 @@ def rich_markdown(rows: list[dict[str, Any]]) -> str:
     """The table of :func:`rich`."""
     lines = ["## A rich request: 16 venue frames of 8-12 detections, no location prior", "",
              "Every detection has ~40 namesakes in the venue; the searches place 512 pairs at "
-             "most (`MAX_PLACED`) and keep 2048 agreeing couples at most (`MAX_COUPLES`).", "",
-             "| session_up | sessions | detections (median) | ms (median) | ms (largest) |",
-             "|---|---:|---:|---:|---:|"]
+             "most (`MAX_PLACED`) and keep 2048 agreeing couples at most (`MAX_COUPLES`). "
+             "Mirrored sessions are refused, with `session_up` only after a second search "
+             "at the session's yaws (`PLACED_SEARCH`).", "",
+             "| input | session_up | sessions | detections (median) | ms (median) | "
+             "ms (largest) |",
+             "|---|---|---:|---:|---:|---:|"]
     for r in rows:
-        lines.append(f"| {'yes' if r['session_up'] else 'no'} | {r['sessions']} | "
-                     f"{r['detections']:.0f} | {r['median_ms']:.0f} | {r['max_ms']:.0f} |")
+        lines.append(f"| {r['case']} | {'yes' if r['session_up'] else 'no'} | "
+                     f"{r['sessions']} | {r['detections']:.0f} | {r['median_ms']:.0f} | "
+                     f"{r['max_ms']:.0f} |")
     return "\n".join(lines) + "\n"
 
 

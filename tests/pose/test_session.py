@@ -191,6 +191,48 @@ def _venue_walk(seed: int, k: int) -> VenueWalk:
     return [VenueWalk(_venue(seed), rng, 0.01, 0.5) for _ in range(k + 1)][k]
 
 
+def test_pairs_placed_at_the_sessions_yaw_sit_where_their_objects_are() -> None:
+    """A venue walk with ``session_up`` (seed 0, walk 11; detections 1, 1, 2): P1E at each
+    frame's own yaw 0 places its true pairs' objects 0.2-1.2 m off (an elongated object's
+    outline, and so its depth, depends on the yaw it is seen at), too far for the
+    offsets' test; at the session's true yaw, three of the four within 0.2 m (the fourth,
+    small at 6.5 m, 1.3 m off either way)."""
+    walk = _venue_walk(0, 11)
+    data = _Frames.of(walk.frames, walk.location)
+    up = walk.session_up / np.linalg.norm(walk.session_up)
+    up_m = data.frames[0].problem.up
+    turn = hypotheses_module._up_rotation(up, up_m)
+    true_yaw = float(Rotation.from_matrix(walk.map_from_session.R @ turn.T).as_rotvec() @ up_m)
+    session_from_map = walk.map_from_session.inverse()
+
+    def errors(yaw: float | None) -> list[float]:
+        q = _session_centres(data, up, yaw)
+        out = []
+        for i, objects in enumerate(walk.objects):
+            for d, o in enumerate(objects):
+                j = np.flatnonzero((q.frame == i) & (q.detection == d) & (q.obj == o))
+                assert len(j) == 1
+                truth = session_from_map.R @ q.centre_map[j[0]] + session_from_map.t
+                out.append(float(np.linalg.norm(q.centre_session[j[0]] - truth)))
+        return out
+
+    at_zero, at_truth = errors(None), errors(true_yaw)
+    assert sum(e < 0.2 for e in at_zero) == 0
+    assert sum(e < 0.25 for e in at_truth) == 3
+
+
+def test_a_session_refused_at_its_frames_yaw_0_is_searched_at_the_sessions_yaws() -> None:
+    """The same walk: no hypothesis of the main search passes the test; the pairs placed
+    at 8 yaws of the session (``PLACED_SEARCH``) align it right."""
+    walk = _venue_walk(0, 11)
+    data = _Frames.of(walk.frames, walk.location)
+    first = search_module._aligned(data, walk.session_up / np.linalg.norm(walk.session_up),
+                                   PoseOptions())[0]
+    assert first.failure_reason is FailureReason.INSUFFICIENT_EVIDENCE
+    assert hypotheses_module.PLACED_SEARCH.yaws == 8
+    _assert_right(align_session(walk.frames, walk.session_up, location=walk.location), walk)
+
+
 def test_the_next_hypothesis_is_tried_when_the_best_fails_the_test() -> None:
     """A venue walk without ``session_up`` (seed 0, walk 7; detections 1, 2, 1, 1): its
     best-scoring hypothesis fails the test; a later one fits all five detections, 4.7 cm

@@ -14,7 +14,10 @@ Hypotheses (:func:`align_session`):
   the yaw in closed form: each pair places its object in the session frame (P1E with that
   frame's gravity, ``session_up`` seen from its camera), and the two objects' offset there
   must turn onto their offset in the map (:func:`_two_pair_alignments`); P1E at that yaw then
-  places each pair's camera. Sessions without two such pairs fall back to every pair over
+  places each pair's camera. Where nothing so found passes the test, the pairs are placed
+  again at 8 yaws of the session (an elongated object's depth depends on the yaw it is seen
+  at) and searched once more (:data:`~.hypotheses.PLACED_SEARCH`). Sessions without two
+  such pairs fall back to every pair over
   the yaw grid :data:`~service.pose.solvers.gravity.YAW_GRID`
   (:func:`~service.pose.solvers.gravity.gravity_one_ellipse`);
 * without it, 6 degrees of freedom: each frame with two or more detections is posed on its

@@ -16,6 +16,7 @@ from service.pose.session.checks import (
     _up_contradicted,
 )
 from service.pose.session.frames import MAX_FRAMES, SessionFrame, SessionReport, _Frames
+from service.pose.session.hypotheses import PLACED_SEARCH
 from service.pose.session.search import _aligned
 from service.pose.types import (
     FailureReason,
@@ -79,7 +80,7 @@ def align_session(frames: list[SessionFrame], session_up: FloatArray | None = No
     if sum(len(p) for p in data.pairs) == 0:
         return SessionReport.failure(FailureReason.NO_OBJECTS_DETECTED if not any(
             f.problem.num_detections for f in frames) else FailureReason.TOO_FEW_CORRESPONDENCES)
-    report, rigid = _aligned(data, up_s, options)
+    report, rigid = _searched(data, up_s, options)
     if report.success and not _precise(report, max_position_std_m, max_orientation_std_deg):
         return SessionReport.failure(FailureReason.INSUFFICIENT_EVIDENCE, report.num_hypotheses,
                                      report.log10_nfa)
@@ -106,6 +107,21 @@ def align_session(frames: list[SessionFrame], session_up: FloatArray | None = No
         return SessionReport.failure(FailureReason.PRIOR_INCONSISTENT, report.num_hypotheses,
                                      report.log10_nfa)
     return report
+
+
+def _searched(data: _Frames, up_s: FloatArray | None, options: PoseOptions
+              ) -> tuple[SessionReport, SessionReport]:
+    """The search's answer and its rigid fit (:func:`~.search._aligned`).
+
+    With ``session_up``, where no hypothesis of the main search passes the test, the pairs
+    placed at the session's yaws (:data:`~.hypotheses.PLACED_SEARCH`) are searched too:
+    only sessions refused pay for it.
+    """
+    report, rigid = _aligned(data, up_s, options)
+    if up_s is not None and report.failure_reason in (FailureReason.INSUFFICIENT_EVIDENCE,
+                                                       FailureReason.NO_CONSISTENT_POSE):
+        return _aligned(data, up_s, options, PLACED_SEARCH)
+    return report, rigid
 
 
 def _precise(report: SessionReport, max_position_std_m: float,

@@ -86,6 +86,10 @@ class _Search:
             they always do where none does.
         tries: at most this many of the best hypotheses are fitted and tested, distinct
             ones in turn, until one passes (:func:`_aligned`).
+        yaws: with ``session_up``, the two-pair alignments place every pair at this many
+            yaws of the session about the up, evenly spread, each yaw's couples apart
+            (:func:`_session_centres`); 0: each frame at the yaw 0 of its own gravity
+            alignment, once.
     """
 
     jitter: FloatArray
@@ -93,6 +97,7 @@ class _Search:
     poses: int
     triples: bool = False
     tries: int = 1
+    yaws: int = 0
 
 
 #: The answer's own search. Without ``session_up`` it poses alone the 8 frames of most
@@ -103,6 +108,18 @@ class _Search:
 #: that fail the test grew, :func:`_tested`). Only sessions refused pay for the tries.
 #: The checks' searches try one, as they were measured.
 MAIN_SEARCH = _Search(np.radians([-3.0, 0.0, 3.0]), 8, 8, True, 4)
+
+#: With ``session_up``, where the main search finds nothing that passes the test, this one
+#: runs (:func:`~service.pose.session.align.align_session`): the pairs placed at 8 yaws of
+#: the session, every 45°, instead of each frame's own yaw 0. An elongated object's
+#: outline, and so the depth P1E places it at, changes with the yaw it is seen at: at a
+#: frame's yaw 0 the venue's true pairs were placed 0.2-1.2 m off, their couples failed
+#: the offsets' test, and no hypothesis came within 15 cm of the truth. On 500 venue walks
+#: with ``session_up`` (seeds 0-4) it ran for 31 refused walks and answered 4 of them, all
+#: right: 462 -> 466 right, 3 -> 3 wrong. Its yaws share :data:`MAX_COUPLES` (each keeps
+#: an eighth), so it costs about one more search: 3 mirrored venue sessions of 16 rich
+#: frames took 1.25-1.54 s instead of 0.56-0.64 (4.6-5.2 s with every yaw keeping all).
+PLACED_SEARCH = replace(MAIN_SEARCH, yaws=8)
 
 
 def _up_rotation(a: FloatArray, b: FloatArray) -> FloatArray:
@@ -135,7 +152,11 @@ def _hypotheses(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
     Rs: list[FloatArray] = []
     ts: list[FloatArray] = []
     if up_s is not None:
-        R2, t2 = _two_pair_alignments(data, up_s, search.jitter)
+        yaws = [None] if not search.yaws else list(np.arange(search.yaws) * 2 * np.pi /
+                                                   search.yaws)
+        two = [_two_pair_alignments(data, up_s, search.jitter, yaw, MAX_COUPLES // len(yaws))
+               for yaw in yaws]  # as many couples at most as one placement keeps
+        R2, t2 = np.concatenate([R for R, _ in two]), np.concatenate([t for _, t in two])
         if len(R2):
             Rs, ts = [R2], [t2]
         else:
@@ -150,8 +171,10 @@ def _hypotheses(data: _Frames, up_s: FloatArray | None, options: PoseOptions,
                                                  down_cam, p.up)
                 _lift(Rs, ts, R_cw, t_cw, f.session_from_cam)
         # Counted as the yaw grid's tests, which bound the two-pair ones (pairs² ≤ pairs ×
-        # yaws for the few dozen pairs of a session).
-        tests = log10_tests(sum(len(p) for p in data.pairs), 1) + math.log10(len(YAW_GRID))
+        # yaws for the few dozen pairs of a session), times the searches run: the main
+        # one's, and the placed yaws' after it.
+        tests = log10_tests(sum(len(p) for p in data.pairs), 1) + math.log10(len(YAW_GRID)) \
+            + math.log10(1 + search.yaws)
     else:
         free = replace(options, verify=False, max_log10_nfa=math.inf)
         posed = [i for i, f in enumerate(data.frames) if f.problem.num_detections > 2 or (
@@ -231,22 +254,32 @@ class _Placed:
         return np.asarray((self.obj[:, None] != self.obj[None, :]) & ~same_detection)
 
 
-def _session_centres(data: _Frames, up_s: FloatArray) -> _Placed:
+def _session_centres(data: _Frames, up_s: FloatArray, yaw: float | None = None) -> _Placed:
     """Every pair's object centre in the session frame (:class:`_Placed`).
 
     Per pair: P1E at one yaw (the frame's gravity from ``up_s``) puts the ellipsoid's centre
     in the camera frame; a yaw about the map's up turns the camera about the vertical, so
-    the centre's place in the camera frame, and in the session frame, hardly depends on it
-    (only through the ellipsoid's outline, which the yaw turns).
+    the centre's place in the camera frame, and in the session frame, depends on it only
+    through the ellipsoid's outline, which the yaw turns (for an elongated object, much).
+    ``yaw`` None: each frame at the yaw 0 of its own gravity alignment; else every frame
+    at that yaw (radians) of the session's alignment about the map's up, one orientation
+    for the whole session, as the truth is.
     """
     parts: list[tuple[np.ndarray, ...]] = []
+    up_m = data.frames[0].problem.up / np.linalg.norm(data.frames[0].problem.up)
+    if yaw is not None:  # the map_from_session rotation at that yaw
+        R_ms = np.asarray(Rotation.from_rotvec(yaw * up_m).as_matrix()) @ \
+            _up_rotation(up_s, up_m)
     for i, (f, pairs) in enumerate(zip(data.frames, data.pairs, strict=True)):
         if not len(pairs):
             continue
         p, S = f.problem, f.session_from_cam
         ell = p.ellipsoids[pairs[:, 1]]
-        A, U = gravity_alignment(-(S.R.T @ up_s), p.up)
-        R_cw = A @ U  # the yaw 0 of R_cw(ψ) = A Rz(ψ) U
+        if yaw is None:
+            A, U = gravity_alignment(-(S.R.T @ up_s), p.up)
+            R_cw = A @ U  # the yaw 0 of R_cw(ψ) = A Rz(ψ) U
+        else:
+            R_cw = (R_ms @ S.R).T
         E, ok = p1e_arrays(R_cw.T, ell.center, ell.R, ell.axes,
                            p.pair_params(pairs).reshape(-1, 5), p.K)
         in_cam = (ell.center - E) @ R_cw.T  # (N, 3) the centres in the camera frame
@@ -284,7 +317,8 @@ def _sized_centres(data: _Frames) -> _Placed:
     return _Placed.of(parts)
 
 
-def _two_pair_alignments(data: _Frames, up_s: FloatArray, jitter: FloatArray
+def _two_pair_alignments(data: _Frames, up_s: FloatArray, jitter: FloatArray,
+                         yaw: float | None = None, most_couples: int | None = None
                          ) -> tuple[FloatArray, FloatArray]:
     """4-DoF alignments (H, 3, 3), (H, 3) from two pairs of distinct objects, any frames.
 
@@ -295,9 +329,12 @@ def _two_pair_alignments(data: _Frames, up_s: FloatArray, jitter: FloatArray
     in height or horizontal length by more than :data:`OFFSET_SLACK_M` plus
     :data:`OFFSET_SLACK_SHARE` of their depths give none. Each of the two pairs then gives
     one alignment per yaw of ``jitter`` (radians) about the found one: P1E at that
-    orientation places its frame's camera.
+    orientation places its frame's camera. ``yaw``: where the pairs are placed
+    (:func:`_session_centres`); ``most_couples``: the couples kept at most (None:
+    :data:`MAX_COUPLES`).
     """
-    q = _session_centres(data, up_s).limited(MAX_PLACED)
+    most_couples = MAX_COUPLES if most_couples is None else most_couples
+    q = _session_centres(data, up_s, yaw).limited(MAX_PLACED)
     up_m = data.frames[0].problem.up / np.linalg.norm(data.frames[0].problem.up)
     turn = _up_rotation(up_s, up_m)  # the session's axes turned so that its up is the map's
     c_m, c_s = q.centre_map, q.centre_session @ turn.T  # (Q, 3) each, up along up_m
@@ -314,14 +351,14 @@ def _two_pair_alignments(data: _Frames, up_s: FloatArray, jitter: FloatArray
     slack = OFFSET_SLACK_M + OFFSET_SLACK_SHARE * (depth[a] + depth[b])
     share = np.abs(n_m - n_s) / slack
     ok = np.flatnonzero((share <= 1) & (n_m > 1e-3) & (n_s > 1e-3))
-    if len(ok) > MAX_COUPLES:  # those whose horizontal offsets agree best
-        ok = np.sort(ok[np.argsort(share[ok], kind="stable")[:MAX_COUPLES]])
+    if len(ok) > most_couples:  # those whose horizontal offsets agree best
+        ok = np.sort(ok[np.argsort(share[ok], kind="stable")[:most_couples]])
     a, h_m, h_s = a[ok], h_m[ok], h_s[ok]
-    yaw = np.arctan2(np.cross(h_s, h_m) @ up_m, np.sum(h_s * h_m, axis=1))
-    yaw = (yaw[:, None] + jitter).ravel()
+    found = np.arctan2(np.cross(h_s, h_m) @ up_m, np.sum(h_s * h_m, axis=1))
+    found = (found[:, None] + jitter).ravel()
     a = np.repeat(a, len(jitter))
-    R_ms = np.asarray(Rotation.from_rotvec(yaw[:, None] * up_m).as_matrix()).reshape(-1, 3, 3) \
-        @ turn
+    R_ms = np.asarray(Rotation.from_rotvec(found[:, None] * up_m).as_matrix()
+                      ).reshape(-1, 3, 3) @ turn
     Rs, ts = [np.zeros((0, 3, 3))], [np.zeros((0, 3))]
     for i in np.unique(q.frame[a]):
         mine = np.flatnonzero(q.frame[a] == i)
