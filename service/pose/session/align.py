@@ -32,19 +32,19 @@ from service.pose.types import (
 #: costs a session little (its next frame brings more evidence), an answer beyond them
 #: places the app's content wrong. On the answers of ``make bench-session-limits`` (1000
 #: venue walks, seeds 0-9; 800 sessions of the bundled maps, seeds 0-1; with
-#: ``session_up`` / without), right / wrong in %:
+#: ``session_up`` / without; 12-25 03:58), right / wrong in %:
 #:
 #: ==============================  ===========  ===========  ===========  =============
 #: limits                          venue, up    venue, none  bundled, up  bundled, none
 #: ==============================  ===========  ===========  ===========  =============
-#: 5 cm, 2°                        91.9 / 1.6   82.2 / 2.0   99.4 / 0.2   92.6 / 2.1
-#: 4 cm, 1.6°                      90.3 / 0.8   80.9 / 1.4   99.4 / 0.1   90.2 / 1.2
-#: 3.5 cm, 1.4°                    89.2 / 0.6   79.6 / 1.1   99.4 / 0.1   88.0 / 0.6
+#: 5 cm, 2°                        92.5 / 1.7   85.5 / 1.7   99.4 / 0.2   92.6 / 2.1
+#: 4 cm, 1.6°                      90.9 / 0.8   84.0 / 1.2   99.4 / 0.1   90.2 / 1.2
+#: 3.5 cm, 1.4°                    89.8 / 0.6   82.8 / 0.9   99.4 / 0.1   88.0 / 0.6
 #: 3.5 cm, 1.4°, narrower spread   89.5 / 0.9   80.7 / 1.5   99.2 / 0.1   90.1 / 1.5
 #: ==============================  ===========  ===========  ===========  =============
 #:
 #: (The last row: the default until 12-25, with the spread of 5 components an ellipse,
-#: 1.2-1.3 times too narrow in variance.)
+#: 1.2-1.3 times too narrow in variance, and before the search's changes of that day.)
 MAX_POSITION_STD_M, MAX_ORIENTATION_STD_DEG = 0.04, 1.6
 
 

@@ -113,7 +113,7 @@ MAIN_SEARCH = _Search(np.radians([-3.0, 0.0, 3.0]), 8, 8, True, 4)
 #: runs (:func:`~service.pose.session.align.align_session`): the pairs placed at 8 yaws of
 #: the session, every 45°, instead of each frame's own yaw 0. An elongated object's
 #: outline, and so the depth P1E places it at, changes with the yaw it is seen at: at a
-#: frame's yaw 0 the venue's true pairs were placed 0.2-1.2 m off, their couples failed
+#: frame's yaw 0 the venue's true pairs were placed 0.1-1.2 m off, their couples failed
 #: the offsets' test, and no hypothesis came within 15 cm of the truth. On 500 venue walks
 #: with ``session_up`` (seeds 0-4) it ran for 31 refused walks and answered 4 of them, all
 #: right: 462 -> 466 right, 3 -> 3 wrong. Its yaws share :data:`MAX_COUPLES` (each keeps
@@ -266,8 +266,8 @@ def _session_centres(data: _Frames, up_s: FloatArray, yaw: float | None = None) 
     for the whole session, as the truth is.
     """
     parts: list[tuple[np.ndarray, ...]] = []
-    up_m = data.frames[0].problem.up / np.linalg.norm(data.frames[0].problem.up)
     if yaw is not None:  # the map_from_session rotation at that yaw
+        up_m = data.frames[0].problem.up / np.linalg.norm(data.frames[0].problem.up)
         R_ms = np.asarray(Rotation.from_rotvec(yaw * up_m).as_matrix()) @ \
             _up_rotation(up_s, up_m)
     for i, (f, pairs) in enumerate(zip(data.frames, data.pairs, strict=True)):
